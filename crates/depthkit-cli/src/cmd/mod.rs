@@ -1,0 +1,1 @@
+//! One module per subcommand. Each exposes a clap `Args` struct and `run(args) -> Result<Outcome>`.

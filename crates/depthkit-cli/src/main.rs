@@ -1,0 +1,52 @@
+//! The `depthkit` command-line tool: a thin layer over the `depthkit` library.
+//!
+//! `main` parses the flags, runs one subcommand, prints an error chain once and maps the outcome
+//! to an exit code: 0 success, 1 some inputs failed, 2 a fatal error (bad flags, no model, ...).
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod cmd;
+
+/// Monocular depth estimation: Depth Anything V2 inference, DIODE data, training and evaluation.
+#[derive(Debug, Parser)]
+#[command(name = "depthkit", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {}
+
+/// What a subcommand reports when it did not fail outright.
+pub enum Outcome {
+    /// Everything worked.
+    Success,
+    /// The command ran, but some inputs failed (already reported).
+    PartialFailure,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result: anyhow::Result<Outcome> = match cli.command {};
+    match result {
+        Ok(Outcome::Success) => ExitCode::SUCCESS,
+        Ok(Outcome::PartialFailure) => ExitCode::from(1),
+        Err(err) => {
+            if is_broken_pipe(&err) {
+                return ExitCode::SUCCESS;
+            }
+            eprintln!("error: {err:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn is_broken_pipe(err: &anyhow::Error) -> bool {
+    err.chain().any(|e| {
+        e.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}

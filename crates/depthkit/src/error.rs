@@ -1,0 +1,89 @@
+//! The library's error type.
+//!
+//! Every variant that concerns a file carries its path, so that a message shown to a user always
+//! names the file and the problem (ripgrep's `ignore::Error::WithPath` is the model). The CLI adds
+//! context with `anyhow`; the library never prints and never exits.
+
+use std::path::{Path, PathBuf};
+
+/// Result alias used throughout the crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Everything that can go wrong in depthkit.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// An operating-system error while reading or writing `path`.
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+
+    /// An image file that cannot be decoded, is truncated, or is too large.
+    #[error("{}: {message}", path.display())]
+    Image { path: PathBuf, message: String },
+
+    /// A `.npy` file that cannot be read or has the wrong dtype or shape.
+    #[error("{}: {message}", path.display())]
+    Npy { path: PathBuf, message: String },
+
+    /// A model configuration (`config.json`, `preprocessor_config.json`) that is missing,
+    /// malformed or inconsistent.
+    #[error("{}: {message}", path.display())]
+    Config { path: PathBuf, message: String },
+
+    /// A checkpoint that does not match the model: missing, unused or mis-shaped tensors.
+    #[error("{}: {message}", path.display())]
+    Checkpoint { path: PathBuf, message: String },
+
+    /// A dataset problem: empty dataset, corrupt sample, inconsistent files.
+    #[error("{}: {message}", path.display())]
+    Dataset { path: PathBuf, message: String },
+
+    /// A problem with the model hub (download failure, offline mode without a cached copy).
+    #[error("{0}")]
+    Hub(String),
+
+    /// An argument or input that the library cannot work with, e.g. a tensor of the wrong shape.
+    #[error("{0}")]
+    BadInput(String),
+
+    /// An error from the tensor library.
+    #[error(transparent)]
+    Candle(#[from] candle::Error),
+}
+
+impl Error {
+    /// An [`Error::Io`] for `path`.
+    pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
+        Error::Io { path: path.as_ref().to_path_buf(), source }
+    }
+
+    /// An [`Error::Image`] for `path`.
+    pub fn image(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Image { path: path.as_ref().to_path_buf(), message: message.into() }
+    }
+
+    /// An [`Error::Npy`] for `path`.
+    pub fn npy(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Npy { path: path.as_ref().to_path_buf(), message: message.into() }
+    }
+
+    /// An [`Error::Config`] for `path`.
+    pub fn config(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Config { path: path.as_ref().to_path_buf(), message: message.into() }
+    }
+
+    /// An [`Error::Checkpoint`] for `path`.
+    pub fn checkpoint(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Checkpoint { path: path.as_ref().to_path_buf(), message: message.into() }
+    }
+
+    /// An [`Error::Dataset`] for `path`.
+    pub fn dataset(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Dataset { path: path.as_ref().to_path_buf(), message: message.into() }
+    }
+
+    /// An [`Error::BadInput`].
+    pub fn bad_input(message: impl Into<String>) -> Self {
+        Error::BadInput(message.into())
+    }
+}
