@@ -4,7 +4,6 @@
 //! (DIODE's depth and mask arrays are float32); writing produces little-endian float32.
 //! Every error names the file and what is wrong with it.
 
-use std::io::Write;
 use std::path::Path;
 
 use crate::{Error, Result};
@@ -46,7 +45,7 @@ pub fn parse_npy(bytes: &[u8]) -> std::result::Result<NpyArray, String> {
         return Err("not a .npy file (bad magic bytes)".into());
     }
     let major = bytes[6];
-    let (header_len, start) = match major {
+    let (header_len, start): (usize, usize) = match major {
         1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
         2 | 3 => {
             if bytes.len() < 12 {
