@@ -96,9 +96,10 @@ pub fn parse_npy(bytes: &[u8]) -> std::result::Result<NpyArray, String> {
 fn dict_value(header: &str, key: &str) -> Option<String> {
     let pat_a = format!("'{key}'");
     let pat_b = format!("\"{key}\"");
-    let pos = header.find(&pat_a).map(|p| p + pat_a.len()).or_else(|| {
-        header.find(&pat_b).map(|p| p + pat_b.len())
-    })?;
+    let pos = header
+        .find(&pat_a)
+        .map(|p| p + pat_a.len())
+        .or_else(|| header.find(&pat_b).map(|p| p + pat_b.len()))?;
     let rest = header[pos..].trim_start().strip_prefix(':')?.trim_start();
     if rest.starts_with('(') {
         let close = rest.find(')')?;

@@ -1,1 +1,10 @@
 //! Neural network models.
+//!
+//! - [`depth_anything_v2`]: Depth Anything V2 ([`dinov2`] backbone + [`dpt`] neck and head).
+
+pub mod depth_anything_v2;
+pub mod dinov2;
+pub mod dpt;
+pub(crate) mod interp;
+
+pub use depth_anything_v2::{BackboneConfig, DepthAnythingConfig, DepthAnythingV2, DepthKind};

@@ -1,0 +1,300 @@
+//! The DINOv2 ViT backbone of Depth Anything V2, in the Hugging Face (`*-hf`) layout.
+//!
+//! Paper: Oquab et al., "DINOv2: Learning Robust Visual Features without Supervision" (2023).
+//! Reference: transformers 5.27.1 `models/dinov2/modeling_dinov2.py`; the exact behaviour is
+//! written up in `shared/reference/depth_anything_v2.md` §3.1–§3.5.
+//!
+//! Tensor names mirror the checkpoint: `embeddings.{cls_token, mask_token, position_embeddings,
+//! patch_embeddings.projection}`, `encoder.layer.{i}.{norm1, attention.attention.{query,key,value},
+//! attention.output.dense, layer_scale1.lambda1, norm2, mlp.fc1, mlp.fc2, layer_scale2.lambda1}`,
+//! `layernorm`. (The transformers-5 spellings `q_proj/k_proj/v_proj/o_proj` are renamed to these at
+//! load time, in [`crate::weights`].)
+
+use candle::{DType, Module, Tensor, D};
+use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, Linear, VarBuilder};
+
+use super::depth_anything_v2::BackboneConfig;
+use super::interp;
+
+/// Patch embedding: a `patch × patch` convolution with stride `patch`.
+#[derive(Debug, Clone)]
+struct PatchEmbeddings {
+    projection: Conv2d,
+}
+
+impl PatchEmbeddings {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+        let conv_cfg = Conv2dConfig { stride: cfg.patch_size, ..Default::default() };
+        let projection = candle_nn::conv2d(
+            cfg.num_channels,
+            cfg.hidden_size,
+            cfg.patch_size,
+            conv_cfg,
+            vb.pp("projection"),
+        )?;
+        Ok(Self { projection })
+    }
+}
+
+/// Tokens, CLS token and (interpolated) position embeddings.
+#[derive(Debug, Clone)]
+struct Embeddings {
+    cls_token: Tensor,
+    /// Present in every checkpoint, never used at inference (no masked positions).
+    _mask_token: Tensor,
+    position_embeddings: Tensor,
+    patch_embeddings: PatchEmbeddings,
+    /// Side of the square grid the position table was trained for (37 for 518 px).
+    grid: usize,
+}
+
+impl Embeddings {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+        let d = cfg.hidden_size;
+        let cls_token = vb.get((1, 1, d), "cls_token")?;
+        let mask_token = vb.get((1, d), "mask_token")?;
+        // The number of rows decides the grid; the config's image_size defaults to 224 and is
+        // not to be trusted (spec §1.2), so read the table's own shape.
+        let rows = vb.get_unchecked("position_embeddings")?.dim(1)?;
+        let grid = isqrt(rows.saturating_sub(1));
+        if rows == 0 || grid * grid + 1 != rows {
+            candle::bail!(
+                "position_embeddings has {rows} rows; expected 1 + n² for a square grid of patches"
+            );
+        }
+        let position_embeddings = vb.get((1, rows, d), "position_embeddings")?;
+        let patch_embeddings = PatchEmbeddings::new(cfg, vb.pp("patch_embeddings"))?;
+        Ok(Self { cls_token, _mask_token: mask_token, position_embeddings, patch_embeddings, grid })
+    }
+
+    /// The position table for a `gh × gw` grid (spec §3.3): unchanged when the input is the
+    /// square training size, otherwise bicubic-resized (A = −0.75, align_corners = False).
+    fn interpolated_positions(&self, gh: usize, gw: usize, square: bool) -> candle::Result<Tensor> {
+        let n0 = self.grid * self.grid;
+        if gh * gw == n0 && square {
+            return Ok(self.position_embeddings.clone());
+        }
+        let d = self.position_embeddings.dim(2)?;
+        let cls = self.position_embeddings.narrow(1, 0, 1)?;
+        let grid = self.position_embeddings.narrow(1, 1, n0)?.reshape((self.grid, self.grid, d))?;
+        // [g, g, D] -> rows: Wy [gh, g] · grid -> [gh, g, D]; cols: Wx [gw, g].
+        let dev = grid.device();
+        let dtype = grid.dtype();
+        let wy = Tensor::from_vec(interp::bicubic_matrix(self.grid, gh), (gh, self.grid), dev)?
+            .to_dtype(dtype)?;
+        let wx = Tensor::from_vec(interp::bicubic_matrix(self.grid, gw), (gw, self.grid), dev)?
+            .to_dtype(dtype)?;
+        // Columns first (torch interpolates along the width inside each row), then rows.
+        let by_cols = wx.broadcast_left(self.grid)?.matmul(&grid)?; // [g, gw, D]
+        let by_cols = by_cols.reshape((self.grid, gw * d))?;
+        let out = wy.matmul(&by_cols)?.reshape((1, gh * gw, d))?; // [1, gh·gw, D]
+        Tensor::cat(&[cls, out], 1)
+    }
+
+    /// # Shapes
+    /// `pixel_values` [B, 3, H, W] → tokens [B, 1 + (H/14)·(W/14), D].
+    fn forward(&self, pixel_values: &Tensor) -> candle::Result<Tensor> {
+        let (b, _c, h, w) = pixel_values.dims4()?;
+        let x = self.patch_embeddings.projection.forward(pixel_values)?; // [B, D, gh, gw]
+        let (_, d, gh, gw) = x.dims4()?;
+        let x = x.flatten_from(2)?.transpose(1, 2)?; // [B, gh·gw, D]
+        let cls = self.cls_token.broadcast_as((b, 1, d))?;
+        let x = Tensor::cat(&[&cls, &x], 1)?; // [B, 1 + gh·gw, D]
+        let pos = self.interpolated_positions(gh, gw, h == w)?;
+        x.broadcast_add(&pos)
+    }
+}
+
+/// Multi-head self-attention with separate query/key/value projections.
+#[derive(Debug, Clone)]
+struct Attention {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    dense: Linear,
+    heads: usize,
+    scale: f64,
+}
+
+impl Attention {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+        let d = cfg.hidden_size;
+        if cfg.num_attention_heads == 0 || d % cfg.num_attention_heads != 0 {
+            candle::bail!(
+                "hidden_size {d} is not a multiple of num_attention_heads {}",
+                cfg.num_attention_heads
+            );
+        }
+        let att = vb.pp("attention");
+        let linear = |name: &str, vb: &VarBuilder| {
+            candle_nn::linear_b(d, d, cfg.qkv_bias || name == "dense", vb.pp(name))
+        };
+        let head_dim = d / cfg.num_attention_heads;
+        Ok(Self {
+            query: linear("query", &att)?,
+            key: linear("key", &att)?,
+            value: linear("value", &att)?,
+            dense: linear("dense", &vb.pp("output"))?,
+            heads: cfg.num_attention_heads,
+            scale: (head_dim as f64).powf(-0.5),
+        })
+    }
+
+    /// # Shapes
+    /// [B, T, D] → [B, T, D].
+    fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        let hd = d / self.heads;
+        let split = |y: Tensor| -> candle::Result<Tensor> {
+            y.reshape((b, t, self.heads, hd))?.transpose(1, 2)?.contiguous() // [B, h, T, hd]
+        };
+        let q = split(self.query.forward(x)?)?;
+        let k = split(self.key.forward(x)?)?;
+        let v = split(self.value.forward(x)?)?;
+        let scores = (q.matmul(&k.t()?)? * self.scale)?; // [B, h, T, T]
+        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let o = probs.matmul(&v)?; // [B, h, T, hd]
+        let o = o.transpose(1, 2)?.reshape((b, t, d))?;
+        self.dense.forward(&o)
+    }
+}
+
+/// fc1 → exact (erf) GELU → fc2.
+#[derive(Debug, Clone)]
+struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+        let hidden = (cfg.hidden_size as f64 * cfg.mlp_ratio) as usize;
+        Ok(Self {
+            fc1: candle_nn::linear(cfg.hidden_size, hidden, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(hidden, cfg.hidden_size, vb.pp("fc2"))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// One pre-norm transformer layer with LayerScale.
+#[derive(Debug, Clone)]
+struct Layer {
+    norm1: LayerNorm,
+    attention: Attention,
+    layer_scale1: Tensor,
+    norm2: LayerNorm,
+    mlp: Mlp,
+    layer_scale2: Tensor,
+}
+
+impl Layer {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+        let d = cfg.hidden_size;
+        let ln = |name: &str| candle_nn::layer_norm(d, cfg.layer_norm_eps, vb.pp(name));
+        Ok(Self {
+            norm1: ln("norm1")?,
+            attention: Attention::new(cfg, vb.pp("attention"))?,
+            layer_scale1: vb.get(d, "layer_scale1.lambda1")?,
+            norm2: ln("norm2")?,
+            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+            layer_scale2: vb.get(d, "layer_scale2.lambda1")?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+        let h = self.attention.forward(&self.norm1.forward(x)?)?;
+        let x = (x + h.broadcast_mul(&self.layer_scale1)?)?;
+        let m = self.mlp.forward(&self.norm2.forward(&x)?)?;
+        x + m.broadcast_mul(&self.layer_scale2)?
+    }
+}
+
+/// The DINOv2 backbone: embeddings, transformer layers and the shared final LayerNorm.
+#[derive(Debug, Clone)]
+pub struct Dinov2 {
+    embeddings: Embeddings,
+    layers: Vec<Layer>,
+    layernorm: LayerNorm,
+    /// 1-based stage numbers whose hidden states are returned (stage s = output of layer s).
+    out_indices: Vec<usize>,
+    apply_layernorm: bool,
+}
+
+impl Dinov2 {
+    /// Builds the backbone under `vb` (the `backbone.` prefix).
+    pub fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+        let out_indices = cfg.resolved_out_indices().map_err(candle::Error::msg)?;
+        let embeddings = Embeddings::new(cfg, vb.pp("embeddings"))?;
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| Layer::new(cfg, vb.pp(format!("encoder.layer.{i}"))))
+            .collect::<candle::Result<Vec<_>>>()?;
+        let layernorm =
+            candle_nn::layer_norm(cfg.hidden_size, cfg.layer_norm_eps, vb.pp("layernorm"))?;
+        Ok(Self {
+            embeddings,
+            layers,
+            layernorm,
+            out_indices,
+            apply_layernorm: cfg.apply_layernorm,
+        })
+    }
+
+    /// Runs the backbone and returns the (normalised) hidden states of the selected stages.
+    ///
+    /// # Shapes
+    /// `pixel_values` [B, 3, H, W] → one [B, 1 + (H/14)·(W/14), D] tensor per out index.
+    pub fn forward_features(&self, pixel_values: &Tensor) -> candle::Result<Vec<Tensor>> {
+        let last = self.out_indices.iter().copied().max().unwrap_or(0);
+        let mut x = self.embeddings.forward(pixel_values)?;
+        let mut stages: Vec<(usize, Tensor)> = Vec::with_capacity(self.out_indices.len());
+        if self.out_indices.contains(&0) {
+            stages.push((0, x.clone()));
+        }
+        for (i, layer) in self.layers.iter().enumerate().take(last) {
+            x = layer.forward(&x)?;
+            if self.out_indices.contains(&(i + 1)) {
+                stages.push((i + 1, x.clone()));
+            }
+        }
+        self.out_indices
+            .iter()
+            .map(|s| {
+                let h = stages
+                    .iter()
+                    .find(|(k, _)| k == s)
+                    .map(|(_, t)| t.clone())
+                    .ok_or_else(|| candle::Error::msg(format!("stage {s} was not computed")))?;
+                if self.apply_layernorm {
+                    self.layernorm.forward(&h)
+                } else {
+                    Ok(h)
+                }
+            })
+            .collect()
+    }
+
+    /// Hidden size D.
+    pub fn hidden_size(&self) -> candle::Result<usize> {
+        self.embeddings.cls_token.dim(D::Minus1)
+    }
+
+    /// The dtype of the weights.
+    pub fn dtype(&self) -> DType {
+        self.embeddings.cls_token.dtype()
+    }
+}
+
+fn isqrt(n: usize) -> usize {
+    let mut r = (n as f64).sqrt() as usize;
+    while r * r > n {
+        r -= 1;
+    }
+    while (r + 1) * (r + 1) <= n {
+        r += 1;
+    }
+    r
+}

@@ -1,0 +1,265 @@
+//! The DPT neck and depth head of Depth Anything V2, in the Hugging Face (`*-hf`) layout.
+//!
+//! Paper: Ranftl et al., "Vision Transformers for Dense Prediction" (2021); Yang et al.,
+//! "Depth Anything V2" (2024). Reference: transformers 5.27.1
+//! `models/depth_anything/modeling_depth_anything.py`, restated in
+//! `shared/reference/depth_anything_v2.md` §3.6–§3.9.
+//!
+//! Names: `neck.reassemble_stage.layers.{j}.{projection,resize}`, `neck.convs.{j}`,
+//! `neck.fusion_stage.layers.{k}.{projection,residual_layer1,residual_layer2}.convolution{1,2}`,
+//! `head.conv{1,2,3}`. All sizes come from the input's patch grid, never from constants.
+
+use candle::{Module, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, VarBuilder};
+
+use super::depth_anything_v2::{DepthAnythingConfig, DepthKind};
+
+fn conv(
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    padding: usize,
+    bias: bool,
+    vb: VarBuilder,
+) -> candle::Result<Conv2d> {
+    let cfg = Conv2dConfig { stride, padding, ..Default::default() };
+    if bias {
+        candle_nn::conv2d(c_in, c_out, k, cfg, vb)
+    } else {
+        candle_nn::conv2d_no_bias(c_in, c_out, k, cfg, vb)
+    }
+}
+
+/// How a reassemble layer changes the resolution of its feature map.
+#[derive(Debug, Clone)]
+enum Resize {
+    /// Factor > 1: a transposed convolution with kernel = stride = factor.
+    Up(ConvTranspose2d),
+    /// Factor 1.
+    Identity,
+    /// Factor < 1: a 3×3 convolution with stride 1/factor, padding 1.
+    Down(Conv2d),
+}
+
+/// Projects one backbone stage to `N_j` channels and resizes it.
+#[derive(Debug, Clone)]
+struct ReassembleLayer {
+    projection: Conv2d,
+    resize: Resize,
+}
+
+impl ReassembleLayer {
+    fn new(d: usize, channels: usize, factor: f64, vb: VarBuilder) -> candle::Result<Self> {
+        let projection = conv(d, channels, 1, 1, 0, true, vb.pp("projection"))?;
+        let resize = if factor > 1.0 {
+            let k = factor.round() as usize;
+            let cfg = ConvTranspose2dConfig { stride: k, ..Default::default() };
+            Resize::Up(candle_nn::conv_transpose2d(channels, channels, k, cfg, vb.pp("resize"))?)
+        } else if factor == 1.0 {
+            Resize::Identity
+        } else if factor > 0.0 {
+            let stride = (1.0 / factor).round() as usize;
+            Resize::Down(conv(channels, channels, 3, stride, 1, true, vb.pp("resize"))?)
+        } else {
+            candle::bail!("reassemble factor {factor} must be positive");
+        };
+        Ok(Self { projection, resize })
+    }
+
+    /// # Shapes
+    /// tokens [B, 1 + gh·gw, D] → [B, N_j, gh·f, gw·f].
+    fn forward(&self, tokens: &Tensor, gh: usize, gw: usize) -> candle::Result<Tensor> {
+        let (b, t, d) = tokens.dims3()?;
+        let x = tokens.narrow(1, 1, t - 1)?; // drop CLS: [B, gh·gw, D]
+        let x = x.reshape((b, gh, gw, d))?.permute((0, 3, 1, 2))?.contiguous()?; // [B, D, gh, gw]
+        let x = self.projection.forward(&x)?;
+        match &self.resize {
+            Resize::Up(c) => c.forward(&x),
+            Resize::Identity => Ok(x),
+            Resize::Down(c) => c.forward(&x),
+        }
+    }
+}
+
+/// Pre-activation residual unit: `conv2(relu(conv1(relu(x)))) + x`.
+#[derive(Debug, Clone)]
+struct ResidualUnit {
+    convolution1: Conv2d,
+    convolution2: Conv2d,
+}
+
+impl ResidualUnit {
+    fn new(f: usize, vb: VarBuilder) -> candle::Result<Self> {
+        Ok(Self {
+            convolution1: conv(f, f, 3, 1, 1, true, vb.pp("convolution1"))?,
+            convolution2: conv(f, f, 3, 1, 1, true, vb.pp("convolution2"))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+        let h = self.convolution1.forward(&x.relu()?)?;
+        let h = self.convolution2.forward(&h.relu()?)?;
+        h + x
+    }
+}
+
+/// One fusion layer: merge a skip, refine, upsample (bilinear, align_corners), project.
+#[derive(Debug, Clone)]
+struct FusionLayer {
+    projection: Conv2d,
+    /// Refines the skip input. Present in every checkpoint, unused by the first layer.
+    residual_layer1: ResidualUnit,
+    residual_layer2: ResidualUnit,
+}
+
+impl FusionLayer {
+    fn new(f: usize, vb: VarBuilder) -> candle::Result<Self> {
+        Ok(Self {
+            projection: conv(f, f, 1, 1, 0, true, vb.pp("projection"))?,
+            residual_layer1: ResidualUnit::new(f, vb.pp("residual_layer1"))?,
+            residual_layer2: ResidualUnit::new(f, vb.pp("residual_layer2"))?,
+        })
+    }
+
+    /// `out_hw` is the next skip's spatial size; `None` doubles the size.
+    ///
+    /// # Shapes
+    /// x [B, F, h, w], skip [B, F, h, w] → [B, F, out_h, out_w].
+    fn forward(
+        &self,
+        x: &Tensor,
+        skip: Option<&Tensor>,
+        out_hw: Option<(usize, usize)>,
+    ) -> candle::Result<Tensor> {
+        let h = match skip {
+            Some(s) => (x + self.residual_layer1.forward(s)?)?,
+            None => x.clone(),
+        };
+        let h = self.residual_layer2.forward(&h)?;
+        let (_, _, hh, hw) = h.dims4()?;
+        let (oh, ow) = out_hw.unwrap_or((2 * hh, 2 * hw));
+        let h = h.upsample_bilinear2d(oh, ow, true)?;
+        self.projection.forward(&h)
+    }
+}
+
+/// Reassemble stage, neck convolutions and fusion stage.
+#[derive(Debug, Clone)]
+pub struct Neck {
+    reassemble: Vec<ReassembleLayer>,
+    convs: Vec<Conv2d>,
+    fusion: Vec<FusionLayer>,
+}
+
+impl Neck {
+    /// Builds the neck under `vb` (the `neck.` prefix).
+    pub fn new(cfg: &DepthAnythingConfig, vb: VarBuilder) -> candle::Result<Self> {
+        let n = cfg.neck_hidden_sizes.len();
+        if cfg.reassemble_factors.len() != n {
+            candle::bail!(
+                "reassemble_factors has {} entries but neck_hidden_sizes has {n}",
+                cfg.reassemble_factors.len()
+            );
+        }
+        let d = cfg.reassemble_hidden_size;
+        let f = cfg.fusion_hidden_size;
+        let rvb = vb.pp("reassemble_stage.layers");
+        let reassemble = cfg
+            .neck_hidden_sizes
+            .iter()
+            .zip(&cfg.reassemble_factors)
+            .enumerate()
+            .map(|(j, (&c, &factor))| ReassembleLayer::new(d, c, factor, rvb.pp(j)))
+            .collect::<candle::Result<Vec<_>>>()?;
+        let convs = cfg
+            .neck_hidden_sizes
+            .iter()
+            .enumerate()
+            .map(|(j, &c)| conv(c, f, 3, 1, 1, false, vb.pp(format!("convs.{j}"))))
+            .collect::<candle::Result<Vec<_>>>()?;
+        let fusion = (0..n)
+            .map(|k| FusionLayer::new(f, vb.pp(format!("fusion_stage.layers.{k}"))))
+            .collect::<candle::Result<Vec<_>>>()?;
+        Ok(Self { reassemble, convs, fusion })
+    }
+
+    /// # Shapes
+    /// stages: [B, 1 + gh·gw, D] each → the finest fused map [B, F, 8·gh, 8·gw]
+    /// (for the default factors).
+    pub fn forward(&self, stages: &[Tensor], gh: usize, gw: usize) -> candle::Result<Tensor> {
+        if stages.len() != self.reassemble.len() {
+            candle::bail!(
+                "the neck takes {} backbone stages, got {}",
+                self.reassemble.len(),
+                stages.len()
+            );
+        }
+        let features = stages
+            .iter()
+            .zip(&self.reassemble)
+            .zip(&self.convs)
+            .map(|((s, r), c)| c.forward(&r.forward(s, gh, gw)?))
+            .collect::<candle::Result<Vec<_>>>()?;
+        // Coarsest first: features[n-1] (stride 28) ... features[0] (stride 3.5).
+        let reversed: Vec<&Tensor> = features.iter().rev().collect();
+        let mut fused: Option<Tensor> = None;
+        for (k, layer) in self.fusion.iter().enumerate() {
+            let out_hw = match reversed.get(k + 1) {
+                Some(next) => {
+                    let (_, _, h, w) = next.dims4()?;
+                    Some((h, w))
+                }
+                None => None,
+            };
+            fused = Some(match &fused {
+                None => layer.forward(reversed[k], None, out_hw)?,
+                Some(prev) => layer.forward(prev, Some(reversed[k]), out_hw)?,
+            });
+        }
+        fused.ok_or_else(|| candle::Error::msg("the neck has no fusion layers"))
+    }
+}
+
+/// The depth head: conv, upsample to the patch grid × patch size, conv + ReLU, 1×1 conv,
+/// ReLU (relative) or sigmoid (metric), times `max_depth`.
+#[derive(Debug, Clone)]
+pub struct Head {
+    conv1: Conv2d,
+    conv2: Conv2d,
+    conv3: Conv2d,
+    kind: DepthKind,
+    max_depth: f64,
+    patch_size: usize,
+}
+
+impl Head {
+    /// Builds the head under `vb` (the `head.` prefix).
+    pub fn new(cfg: &DepthAnythingConfig, vb: VarBuilder) -> candle::Result<Self> {
+        let f = cfg.fusion_hidden_size;
+        let half = f / 2;
+        Ok(Self {
+            conv1: conv(f, half, 3, 1, 1, true, vb.pp("conv1"))?,
+            conv2: conv(half, cfg.head_hidden_size, 3, 1, 1, true, vb.pp("conv2"))?,
+            conv3: conv(cfg.head_hidden_size, 1, 1, 1, 0, true, vb.pp("conv3"))?,
+            kind: cfg.kind(),
+            max_depth: cfg.resolved_max_depth(),
+            patch_size: cfg.patch_size,
+        })
+    }
+
+    /// # Shapes
+    /// [B, F, h, w] → [B, patch·gh, patch·gw].
+    pub fn forward(&self, x: &Tensor, gh: usize, gw: usize) -> candle::Result<Tensor> {
+        let x = self.conv1.forward(x)?;
+        let x = x.upsample_bilinear2d(gh * self.patch_size, gw * self.patch_size, true)?;
+        let x = self.conv2.forward(&x)?.relu()?;
+        let x = self.conv3.forward(&x)?;
+        let x = match self.kind {
+            DepthKind::Relative => x.relu()?,
+            DepthKind::Metric => candle_nn::ops::sigmoid(&x)?,
+        };
+        let x = if self.max_depth == 1.0 { x } else { (x * self.max_depth)? };
+        x.squeeze(1)
+    }
+}
