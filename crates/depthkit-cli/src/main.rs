@@ -18,7 +18,12 @@ struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-enum Command {}
+enum Command {
+    /// Predict depth maps for images with Depth Anything V2.
+    Predict(cmd::predict::PredictArgs),
+    /// Time the model forward or the whole predict path.
+    Bench(cmd::bench::BenchArgs),
+}
 
 /// What a subcommand reports when it did not fail outright.
 pub enum Outcome {
@@ -30,7 +35,10 @@ pub enum Outcome {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result: anyhow::Result<Outcome> = match cli.command {};
+    let result: anyhow::Result<Outcome> = match cli.command {
+        Command::Predict(args) => cmd::predict::run(args),
+        Command::Bench(args) => cmd::bench::run(args),
+    };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
         Ok(Outcome::PartialFailure) => ExitCode::from(1),

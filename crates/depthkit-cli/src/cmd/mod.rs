@@ -1,1 +1,5 @@
 //! One module per subcommand. Each exposes a clap `Args` struct and `run(args) -> Result<Outcome>`.
+
+pub mod bench;
+pub mod common;
+pub mod predict;

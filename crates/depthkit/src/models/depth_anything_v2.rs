@@ -152,7 +152,68 @@ impl Default for DepthAnythingConfig {
     }
 }
 
+/// The three published sizes of Depth Anything V2.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Variant {
+    /// ViT-S, 24.8 M parameters.
+    Small,
+    /// ViT-B, 97.5 M parameters.
+    Base,
+    /// ViT-L, 335.3 M parameters.
+    Large,
+}
+
 impl DepthAnythingConfig {
+    /// The configuration of a published variant (spec §1.1): relative when `max_depth` is
+    /// `None`, metric with that maximum otherwise (20 for Hypersim/indoor, 80 for VKITTI/outdoor).
+    pub fn preset(variant: Variant, max_depth: Option<f64>) -> Self {
+        let (d, layers, heads, out, neck, f) = match variant {
+            Variant::Small => (384, 12, 6, vec![3, 6, 9, 12], vec![48, 96, 192, 384], 64),
+            Variant::Base => (768, 12, 12, vec![3, 6, 9, 12], vec![96, 192, 384, 768], 128),
+            Variant::Large => (1024, 24, 16, vec![5, 12, 18, 24], vec![256, 512, 1024, 1024], 256),
+        };
+        Self {
+            backbone_config: Some(BackboneConfig {
+                hidden_size: d,
+                num_hidden_layers: layers,
+                num_attention_heads: heads,
+                image_size: 518,
+                out_indices: Some(out),
+                reshape_hidden_states: false,
+                ..BackboneConfig::default()
+            }),
+            reassemble_hidden_size: d,
+            neck_hidden_sizes: neck,
+            fusion_hidden_size: f,
+            depth_estimation_type: max_depth.map(|_| "metric".to_string()),
+            max_depth,
+            ..Self::default()
+        }
+    }
+
+    /// Guesses the configuration of an original Depth-Anything-V2 checkpoint from its file
+    /// name, e.g. `depth_anything_v2_vits.pth` or `depth_anything_v2_metric_hypersim_vitl.pth`.
+    pub fn from_original_file_name(name: &str) -> Option<Self> {
+        let n = name.to_ascii_lowercase();
+        let variant = if n.contains("vits") {
+            Variant::Small
+        } else if n.contains("vitb") {
+            Variant::Base
+        } else if n.contains("vitl") {
+            Variant::Large
+        } else {
+            return None;
+        };
+        let max_depth = if n.contains("hypersim") || n.contains("indoor") {
+            Some(20.0)
+        } else if n.contains("vkitti") || n.contains("outdoor") {
+            Some(80.0)
+        } else {
+            None
+        };
+        Some(Self::preset(variant, max_depth))
+    }
+
     /// Reads and validates `config.json`.
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
@@ -328,6 +389,20 @@ mod tests {
         let cfg = DepthAnythingConfig::from_json(&text).unwrap();
         assert_eq!(cfg.kind(), DepthKind::Metric);
         assert_eq!(cfg.resolved_max_depth(), 1.0);
+    }
+
+    #[test]
+    fn presets_validate_and_names_are_recognised() {
+        for v in [Variant::Small, Variant::Base, Variant::Large] {
+            let cfg = DepthAnythingConfig::preset(v, None);
+            cfg.validate().unwrap();
+        }
+        let c = DepthAnythingConfig::from_original_file_name("depth_anything_v2_metric_vkitti_vitb.pth")
+            .unwrap();
+        assert_eq!(c.kind(), DepthKind::Metric);
+        assert_eq!(c.resolved_max_depth(), 80.0);
+        assert_eq!(c.backbone().hidden_size, 768);
+        assert!(DepthAnythingConfig::from_original_file_name("model.pth").is_none());
     }
 
     #[test]

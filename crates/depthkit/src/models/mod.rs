@@ -7,4 +7,4 @@ pub mod dinov2;
 pub mod dpt;
 pub(crate) mod interp;
 
-pub use depth_anything_v2::{BackboneConfig, DepthAnythingConfig, DepthAnythingV2, DepthKind};
+pub use depth_anything_v2::{BackboneConfig, DepthAnythingConfig, DepthAnythingV2, DepthKind, Variant};

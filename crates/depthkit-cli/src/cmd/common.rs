@@ -1,0 +1,52 @@
+//! Flags and helpers shared by several subcommands.
+
+use clap::Args;
+use depthkit::device::DeviceChoice;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// The model `predict`, `bench` and `eval` use when none is named.
+pub const DEFAULT_MODEL: &str = "depth-anything/Depth-Anything-V2-Small-hf";
+
+/// Where to run and with how many CPU threads.
+#[derive(Debug, Clone, Args)]
+pub struct DeviceArgs {
+    /// Device: auto (a GPU if depthkit was built with one, else the CPU), cpu, cuda, cuda:N, metal.
+    #[arg(long, default_value = "auto", value_parser = parse_device)]
+    pub device: DeviceChoice,
+
+    /// CPU threads for the tensor kernels and image processing (default: all cores).
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
+}
+
+fn parse_device(s: &str) -> Result<DeviceChoice, String> {
+    s.parse()
+}
+
+impl DeviceArgs {
+    /// Applies `--threads` (once, before any parallel work) and returns the device.
+    pub fn device(&self) -> anyhow::Result<candle::Device> {
+        if let Some(n) = self.threads {
+            anyhow::ensure!(n > 0, "--threads must be at least 1");
+            // candle's CPU kernels size their pools from RAYON_NUM_THREADS; set it before
+            // they start, and size rayon's global pool the same.
+            std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+            let _ = rayon::ThreadPoolBuilder::new().num_threads(n).build_global();
+        }
+        Ok(depthkit::device::device(self.device)?)
+    }
+}
+
+/// A progress bar on stderr, hidden with `quiet` or when stderr is not a terminal.
+pub fn progress_bar(len: u64, what: &str, quiet: bool) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    if quiet {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    let style = ProgressStyle::with_template(&format!(
+        "{what} {{bar:30}} {{pos}}/{{len}} [{{elapsed_precise}}<{{eta_precise}}] {{msg}}"
+    ))
+    .unwrap_or_else(|_| ProgressStyle::default_bar());
+    bar.set_style(style);
+    bar
+}

@@ -1,0 +1,148 @@
+//! Writing depth maps: float32 `.npy`, the pipeline's 8-bit PNG, and a 16-bit PNG whose
+//! mapping back to the float values is recorded in the file itself.
+//!
+//! The 16-bit PNG stores `q = round((d − min) / (max − min) · 65535)` and carries three `tEXt`
+//! chunks, `depthkit:min`, `depthkit:max` (the float values of q = 0 and q = 65535, written with
+//! enough digits to round-trip an f32) and `depthkit:kind` (`relative` or `metric`), so that
+//! `d ≈ min + q / 65535 · (max − min)` with an error below (max − min) / 131070.
+
+use std::io::Write;
+use std::path::Path;
+
+use image::GrayImage;
+
+use crate::models::DepthKind;
+use crate::pipeline::DepthMap;
+use crate::{fsutil, npy, Error, Result};
+
+/// Writes `map` as a float32 `.npy` of shape [height, width].
+pub fn write_npy(map: &DepthMap, path: &Path) -> Result<()> {
+    npy::write_npy_f32(path, &[map.height, map.width], &map.data)
+}
+
+/// Encodes an image to PNG bytes in memory.
+fn encode_png(
+    width: u32,
+    height: u32,
+    color: png::ColorType,
+    depth: png::BitDepth,
+    text: &[(&str, String)],
+    data: &[u8],
+) -> std::result::Result<Vec<u8>, String> {
+    let mut bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut bytes, width, height);
+        enc.set_color(color);
+        enc.set_depth(depth);
+        for (k, v) in text {
+            enc.add_text_chunk(k.to_string(), v.clone()).map_err(|e| e.to_string())?;
+        }
+        let mut w = enc.write_header().map_err(|e| e.to_string())?;
+        w.write_image_data(data).map_err(|e| e.to_string())?;
+        w.finish().map_err(|e| e.to_string())?;
+    }
+    Ok(bytes)
+}
+
+/// Writes an 8-bit grayscale PNG atomically.
+pub fn write_gray_png(img: &GrayImage, path: &Path) -> Result<()> {
+    let bytes = encode_png(
+        img.width(),
+        img.height(),
+        png::ColorType::Grayscale,
+        png::BitDepth::Eight,
+        &[],
+        img.as_raw(),
+    )
+    .map_err(|e| Error::image(path, e))?;
+    fsutil::write_bytes_atomic(path, &bytes)
+}
+
+/// Writes `map` as a 16-bit grayscale PNG with its value range in `tEXt` chunks.
+pub fn write_png16(map: &DepthMap, path: &Path) -> Result<()> {
+    let (lo, hi) = map.range().unwrap_or((0.0, 0.0));
+    let span = hi - lo;
+    let mut data = Vec::with_capacity(map.data.len() * 2);
+    for &v in &map.data {
+        let q = if span > 0.0 && v.is_finite() {
+            (((v - lo) / span) as f64 * 65535.0).round().clamp(0.0, 65535.0) as u16
+        } else {
+            0
+        };
+        data.extend_from_slice(&q.to_be_bytes());
+    }
+    let kind = match map.kind {
+        DepthKind::Relative => "relative",
+        DepthKind::Metric => "metric",
+    };
+    let text = [
+        ("depthkit:min", format!("{lo:e}")),
+        ("depthkit:max", format!("{hi:e}")),
+        ("depthkit:kind", kind.to_string()),
+        (
+            "depthkit:decode",
+            "value = min + q / 65535 * (max - min)".to_string(),
+        ),
+    ];
+    let bytes = encode_png(
+        map.width as u32,
+        map.height as u32,
+        png::ColorType::Grayscale,
+        png::BitDepth::Sixteen,
+        &text,
+        &data,
+    )
+    .map_err(|e| Error::image(path, e))?;
+    fsutil::write_atomic(path, |w| w.write_all(&bytes).map_err(|e| Error::io(path, e)))
+}
+
+/// Reads a 16-bit depth PNG written by [`write_png16`] back to float values.
+pub fn read_png16(path: &Path) -> Result<DepthMap> {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let decoder = png::Decoder::new(std::io::BufReader::new(file));
+    let mut reader = decoder.read_info().map_err(|e| Error::image(path, e.to_string()))?;
+    let mut buf = vec![0u8; reader.output_buffer_size().unwrap_or(0)];
+    let info = reader.next_frame(&mut buf).map_err(|e| Error::image(path, e.to_string()))?;
+    if info.bit_depth != png::BitDepth::Sixteen || info.color_type != png::ColorType::Grayscale {
+        return Err(Error::image(path, "not a 16-bit grayscale depth PNG"));
+    }
+    let text = &reader.info().uncompressed_latin1_text;
+    let get = |key: &str| -> Result<String> {
+        text.iter()
+            .find(|c| c.keyword == key)
+            .map(|c| c.text.clone())
+            .ok_or_else(|| Error::image(path, format!("missing {key} text chunk")))
+    };
+    let parse = |key: &str| -> Result<f32> {
+        get(key)?.parse::<f32>().map_err(|_| Error::image(path, format!("bad {key} value")))
+    };
+    let (lo, hi) = (parse("depthkit:min")?, parse("depthkit:max")?);
+    let kind = if get("depthkit:kind")? == "metric" { DepthKind::Metric } else { DepthKind::Relative };
+    let (w, h) = (info.width as usize, info.height as usize);
+    let data = buf[..w * h * 2]
+        .chunks_exact(2)
+        .map(|b| lo + u16::from_be_bytes([b[0], b[1]]) as f32 / 65535.0 * (hi - lo))
+        .collect();
+    Ok(DepthMap { width: w, height: h, data, kind })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn png16_round_trips_within_its_step() {
+        let dir = tempfile::tempdir().unwrap();
+        let data: Vec<f32> = (0..35).map(|i| 0.37 + (i as f32 * 0.7).sin() * 3.0).collect();
+        let map = DepthMap { width: 7, height: 5, data, kind: DepthKind::Metric };
+        let path = dir.path().join("d.png");
+        write_png16(&map, &path).unwrap();
+        let back = read_png16(&path).unwrap();
+        let (lo, hi) = map.range().unwrap();
+        let step = (hi - lo) / 65535.0;
+        assert_eq!((back.width, back.height, back.kind), (7, 5, DepthKind::Metric));
+        for (a, b) in map.data.iter().zip(&back.data) {
+            assert!((a - b).abs() <= step * 0.5 + 1e-6, "{a} vs {b}");
+        }
+    }
+}
