@@ -11,10 +11,11 @@
 //! load time, in [`crate::weights`].)
 
 use candle::{DType, Module, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, Linear, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 
 use super::depth_anything_v2::BackboneConfig;
 use super::interp;
+use super::layers::LayerNorm;
 
 /// Patch embedding: a `patch × patch` convolution with stride `patch`.
 #[derive(Debug, Clone)]
@@ -194,7 +195,7 @@ struct Layer {
 impl Layer {
     fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
         let d = cfg.hidden_size;
-        let ln = |name: &str| candle_nn::layer_norm(d, cfg.layer_norm_eps, vb.pp(name));
+        let ln = |name: &str| LayerNorm::new(d, cfg.layer_norm_eps, vb.pp(name));
         Ok(Self {
             norm1: ln("norm1")?,
             attention: Attention::new(cfg, vb.pp("attention"))?,
@@ -233,7 +234,7 @@ impl Dinov2 {
             .map(|i| Layer::new(cfg, vb.pp(format!("encoder.layer.{i}"))))
             .collect::<candle::Result<Vec<_>>>()?;
         let layernorm =
-            candle_nn::layer_norm(cfg.hidden_size, cfg.layer_norm_eps, vb.pp("layernorm"))?;
+            LayerNorm::new(cfg.hidden_size, cfg.layer_norm_eps, vb.pp("layernorm"))?;
         Ok(Self {
             embeddings,
             layers,

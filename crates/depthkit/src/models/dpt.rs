@@ -13,6 +13,7 @@ use candle::{Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, VarBuilder};
 
 use super::depth_anything_v2::{DepthAnythingConfig, DepthKind};
+use super::interp;
 
 fn conv(
     c_in: usize,
@@ -139,7 +140,7 @@ impl FusionLayer {
         let h = self.residual_layer2.forward(&h)?;
         let (_, _, hh, hw) = h.dims4()?;
         let (oh, ow) = out_hw.unwrap_or((2 * hh, 2 * hw));
-        let h = h.upsample_bilinear2d(oh, ow, true)?;
+        let h = interp::upsample_bilinear_ac(&h, oh, ow)?;
         self.projection.forward(&h)
     }
 }
@@ -252,7 +253,7 @@ impl Head {
     /// [B, F, h, w] → [B, patch·gh, patch·gw].
     pub fn forward(&self, x: &Tensor, gh: usize, gw: usize) -> candle::Result<Tensor> {
         let x = self.conv1.forward(x)?;
-        let x = x.upsample_bilinear2d(gh * self.patch_size, gw * self.patch_size, true)?;
+        let x = interp::upsample_bilinear_ac(&x, gh * self.patch_size, gw * self.patch_size)?;
         let x = self.conv2.forward(&x)?.relu()?;
         let x = self.conv3.forward(&x)?;
         let x = match self.kind {

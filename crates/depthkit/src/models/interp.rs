@@ -66,3 +66,52 @@ mod tests {
         }
     }
 }
+
+/// One output coordinate of a bilinear `align_corners = True` resize: the two taps and the
+/// weight of the second, with PyTorch's f32 arithmetic.
+fn bilinear_ac_tap(n_in: usize, n_out: usize, dst: usize) -> (usize, usize, f32) {
+    let scale = if n_out > 1 { (n_in as f32 - 1.0) / (n_out as f32 - 1.0) } else { 0.0 };
+    let src = scale * dst as f32;
+    let x0 = (src.floor() as usize).min(n_in - 1);
+    let x1 = if x0 + 1 < n_in { x0 + 1 } else { x0 };
+    let l1 = (src - x0 as f32).clamp(0.0, 1.0);
+    (x0, x1, l1)
+}
+
+/// `F.interpolate(x, size, mode="bilinear", align_corners=True)` for a [B, C, H, W] tensor.
+///
+/// On the CPU in f32 it reproduces PyTorch's f32 coordinates exactly (candle's own kernel
+/// computes them in f64, which differs from PyTorch by up to ~1e-4); elsewhere it falls back to
+/// candle's `upsample_bilinear2d`. Inference only: there is no gradient on the CPU path.
+pub fn upsample_bilinear_ac(
+    x: &candle::Tensor,
+    out_h: usize,
+    out_w: usize,
+) -> candle::Result<candle::Tensor> {
+    use rayon::prelude::*;
+
+    let (b, c, h, w) = x.dims4()?;
+    if !x.device().is_cpu() || x.dtype() != candle::DType::F32 || h == 0 || w == 0 {
+        return x.upsample_bilinear2d(out_h, out_w, true);
+    }
+    if (h, w) == (out_h, out_w) {
+        return Ok(x.clone());
+    }
+    let src = x.flatten_all()?.to_vec1::<f32>()?;
+    let cols: Vec<(usize, usize, f32)> = (0..out_w).map(|j| bilinear_ac_tap(w, out_w, j)).collect();
+    let rows: Vec<(usize, usize, f32)> = (0..out_h).map(|i| bilinear_ac_tap(h, out_h, i)).collect();
+    let mut out = vec![0f32; b * c * out_h * out_w];
+    out.par_chunks_mut(out_h * out_w).zip(src.par_chunks(h * w)).for_each(|(o, plane)| {
+        for (i, &(y0, y1, ly1)) in rows.iter().enumerate() {
+            let ly0 = 1.0 - ly1;
+            let r0 = &plane[y0 * w..(y0 + 1) * w];
+            let r1 = &plane[y1 * w..(y1 + 1) * w];
+            let orow = &mut o[i * out_w..(i + 1) * out_w];
+            for (v, &(x0, x1, lx1)) in orow.iter_mut().zip(&cols) {
+                let lx0 = 1.0 - lx1;
+                *v = ly0 * (lx0 * r0[x0] + lx1 * r0[x1]) + ly1 * (lx0 * r1[x0] + lx1 * r1[x1]);
+            }
+        }
+    });
+    candle::Tensor::from_vec(out, (b, c, out_h, out_w), x.device())
+}

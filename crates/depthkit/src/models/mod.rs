@@ -6,5 +6,6 @@ pub mod depth_anything_v2;
 pub mod dinov2;
 pub mod dpt;
 pub(crate) mod interp;
+pub mod layers;
 
 pub use depth_anything_v2::{BackboneConfig, DepthAnythingConfig, DepthAnythingV2, DepthKind, Variant};
