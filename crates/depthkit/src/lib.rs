@@ -2,23 +2,25 @@
 //!
 //! # Layout
 //! - [`pipeline`]: the `depth-estimation` pipeline ([`pipeline::DepthAnything`]).
-//! - [`hub`]: resolving a hub id, directory or checkpoint file to files.
-//! - [`output`]: depth maps to `.npy`, 8-bit and 16-bit PNG.
-//! - [`device`]: CPU / CUDA / Metal choice.
-//! - [`error`]: the typed [`Error`] every fallible function returns.
 //! - [`models`]: the networks (Depth Anything V2, ResNet U-Net).
-//! - [`npy`]: NumPy `.npy` reading and writing.
 //! - [`weights`]: checkpoint reading, the rename table, the key audit.
+//! - [`hub`]: resolving a hub id, directory or checkpoint file to files.
+//! - [`eval`]: depth metrics, alignment protocols and evaluation reports.
+//! - [`output`]: depth maps to `.npy`, 8-bit and 16-bit PNG.
+//! - [`npy`]: NumPy `.npy` reading and writing.
+//! - [`device`]: CPU / CUDA / Metal choice.
 //! - [`fsutil`]: atomic writes; no output is ever half-written.
+//! - [`error`]: the typed [`Error`] every fallible function returns.
 
 pub mod device;
 pub mod error;
+pub mod eval;
 pub mod fsutil;
+pub mod hub;
 pub mod models;
 pub mod npy;
 pub mod output;
 pub mod pipeline;
-pub mod hub;
 pub mod weights;
 
 pub use error::{Error, Result};
