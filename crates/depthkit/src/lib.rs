@@ -10,5 +10,6 @@ pub mod error;
 pub mod models;
 pub mod fsutil;
 pub mod npy;
+pub mod viz;
 
 pub use error::{Error, Result};
