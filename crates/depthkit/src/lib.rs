@@ -6,6 +6,7 @@
 //! - [`weights`]: checkpoint reading, the rename table, the key audit.
 //! - [`hub`]: resolving a hub id, directory or checkpoint file to files.
 //! - [`eval`]: depth metrics, alignment protocols and evaluation reports.
+//! - [`viz`]: colormaps, figures with titles and colour bars, line plots.
 //! - [`output`]: depth maps to `.npy`, 8-bit and 16-bit PNG.
 //! - [`npy`]: NumPy `.npy` reading and writing.
 //! - [`device`]: CPU / CUDA / Metal choice.
@@ -21,6 +22,7 @@ pub mod models;
 pub mod npy;
 pub mod output;
 pub mod pipeline;
+pub mod viz;
 pub mod weights;
 
 pub use error::{Error, Result};
