@@ -2,6 +2,8 @@
 //!
 //! # Layout
 //! - [`pipeline`]: the `depth-estimation` pipeline ([`pipeline::DepthAnything`]).
+//! - [`image_io`]: image decoding as the pipeline does it (EXIF, RGB, bomb limits).
+//! - [`transform`]: the pipeline's preprocessing and post-processing, bit-exact.
 //! - [`models`]: the networks (Depth Anything V2, ResNet U-Net).
 //! - [`weights`]: checkpoint reading, the rename table, the key audit.
 //! - [`hub`]: resolving a hub id, directory or checkpoint file to files.
@@ -18,10 +20,12 @@ pub mod error;
 pub mod eval;
 pub mod fsutil;
 pub mod hub;
+pub mod image_io;
 pub mod models;
 pub mod npy;
 pub mod output;
 pub mod pipeline;
+pub mod transform;
 pub mod viz;
 pub mod weights;
 
