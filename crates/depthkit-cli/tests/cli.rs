@@ -56,7 +56,9 @@ fn help_explains_every_flag() {
     let o = depthkit(args!["predict", "--help"]);
     assert!(o.status.success());
     let text = String::from_utf8_lossy(&o.stdout);
-    for flag in ["--model", "--out", "--color", "--png16", "--side-by-side", "--threads", "--overwrite"] {
+    for flag in
+        ["--model", "--out", "--color", "--png16", "--side-by-side", "--threads", "--overwrite"]
+    {
         assert!(text.contains(flag), "predict --help lacks {flag}");
     }
 }
@@ -71,8 +73,17 @@ fn predicts_all_outputs_with_distinct_names() {
     std::fs::copy(image("gray_300x200.png"), input.join("b/x.png")).unwrap();
     let out = dir.path().join("out");
     let o = depthkit(args![
-        "predict", "--model", tiny_model(), "--out", out, "--color", "turbo", "--png16",
-        "--side-by-side", "--quiet", input
+        "predict",
+        "--model",
+        tiny_model(),
+        "--out",
+        out,
+        "--color",
+        "turbo",
+        "--png16",
+        "--side-by-side",
+        "--quiet",
+        input
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let got = files(&out);
@@ -112,8 +123,18 @@ fn bad_inputs_are_reported_and_the_rest_is_processed() {
     let missing = d.join("missing.jpg");
     let out = d.join("out");
     let o = depthkit(args![
-        "predict", "--model", tiny_model(), "--out", out, "--quiet", good, not_image, truncated,
-        elongated, bomb, missing
+        "predict",
+        "--model",
+        tiny_model(),
+        "--out",
+        out,
+        "--quiet",
+        good,
+        not_image,
+        truncated,
+        elongated,
+        bomb,
+        missing
     ]);
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{err}");

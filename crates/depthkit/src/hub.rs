@@ -85,15 +85,17 @@ pub fn resolve_dir(source: &str, dir: &Path) -> Result<ModelFiles> {
                         "model directory has no weights (model.safetensors or a .pth file)",
                     ))
                 }
-                _ => {
-                    return Err(Error::config(
-                        dir,
-                        format!(
-                            "model directory has several checkpoint files and no model.safetensors: {}",
-                            found.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
-                        ),
-                    ))
-                }
+                _ => return Err(Error::config(
+                    dir,
+                    format!(
+                        "model directory has several checkpoint files and no model.safetensors: {}",
+                        found
+                            .iter()
+                            .map(|p| p.display().to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                )),
             }
         }
     };

@@ -6,7 +6,6 @@
 //! enough digits to round-trip an f32) and `depthkit:kind` (`relative` or `metric`), so that
 //! `d ≈ min + q / 65535 · (max − min)` with an error below (max − min) / 131070.
 
-use std::io::Write;
 use std::path::Path;
 
 use image::GrayImage;
@@ -79,10 +78,7 @@ pub fn write_png16(map: &DepthMap, path: &Path) -> Result<()> {
         ("depthkit:min", format!("{lo:e}")),
         ("depthkit:max", format!("{hi:e}")),
         ("depthkit:kind", kind.to_string()),
-        (
-            "depthkit:decode",
-            "value = min + q / 65535 * (max - min)".to_string(),
-        ),
+        ("depthkit:decode", "value = min + q / 65535 * (max - min)".to_string()),
     ];
     let bytes = encode_png(
         map.width as u32,
@@ -117,7 +113,8 @@ pub fn read_png16(path: &Path) -> Result<DepthMap> {
         get(key)?.parse::<f32>().map_err(|_| Error::image(path, format!("bad {key} value")))
     };
     let (lo, hi) = (parse("depthkit:min")?, parse("depthkit:max")?);
-    let kind = if get("depthkit:kind")? == "metric" { DepthKind::Metric } else { DepthKind::Relative };
+    let kind =
+        if get("depthkit:kind")? == "metric" { DepthKind::Metric } else { DepthKind::Relative };
     let (w, h) = (info.width as usize, info.height as usize);
     let data = buf[..w * h * 2]
         .chunks_exact(2)

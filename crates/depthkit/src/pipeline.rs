@@ -100,9 +100,10 @@ impl DepthAnything {
         let tensors = weights::read_tensors(&files.weights)?;
         let tensors = weights::canonical_depth_anything_names(tensors)
             .map_err(|e| Error::checkpoint(&files.weights, e.to_string()))?;
-        let model = weights::build_audited(&files.weights, tensors, opts.dtype, &opts.device, |vb| {
-            DepthAnythingV2::new(&config, vb)
-        })?;
+        let model =
+            weights::build_audited(&files.weights, tensors, opts.dtype, &opts.device, |vb| {
+                DepthAnythingV2::new(&config, vb)
+            })?;
         Ok(Self { model, processor, device: opts.device.clone(), source: files.source.clone() })
     }
 

@@ -32,12 +32,14 @@ fn rel_err(a: &[f32], b: &[f32]) -> f32 {
 }
 
 fn forward_case(model: &DepthAnything, case: &str) -> (Vec<f32>, Vec<f32>, Vec<usize>) {
-    let input = read_npy(&root().join("expected/forward_inputs").join(case).join("pixel_values.npy"))
-        .unwrap();
+    let input =
+        read_npy(&root().join("expected/forward_inputs").join(case).join("pixel_values.npy"))
+            .unwrap();
     let x = Tensor::from_vec(input.data, input.shape.clone(), &Device::Cpu).unwrap();
     let y = model.model().forward(&x).unwrap();
     let got = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let model_name = if model.kind() == DepthKind::Metric { "tiny-metric" } else { "tiny-relative" };
+    let model_name =
+        if model.kind() == DepthKind::Metric { "tiny-metric" } else { "tiny-relative" };
     let want = read_npy(&root().join("expected").join(model_name).join(case).join("raw_depth.npy"))
         .unwrap();
     assert_eq!(y.dims(), want.shape.as_slice(), "{case}: output shape");
@@ -96,9 +98,13 @@ fn key_audit_names_the_tensor() {
     let mut tensors = depthkit::weights::read_tensors(&dir.join("model.safetensors")).unwrap();
     let cfg = depthkit::models::DepthAnythingConfig::from_file(&dir.join("config.json")).unwrap();
     let build = |t| {
-        depthkit::weights::build_audited(Path::new("m.safetensors"), t, DType::F32, &Device::Cpu, |vb| {
-            depthkit::models::DepthAnythingV2::new(&cfg, vb)
-        })
+        depthkit::weights::build_audited(
+            Path::new("m.safetensors"),
+            t,
+            DType::F32,
+            &Device::Cpu,
+            |vb| depthkit::models::DepthAnythingV2::new(&cfg, vb),
+        )
     };
     let extra = tensors.get("head.conv3.bias").unwrap().clone();
     tensors.insert("head.conv4.bias".into(), extra);
@@ -145,7 +151,8 @@ fn pipeline_matches_transformers_on_images() {
 
             // The raw model output on our pixel_values.
             let x = model.pixel_values(&image).unwrap();
-            let raw = model.model().forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let raw =
+                model.model().forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let raw_want = read_npy(&expected.join("raw_depth.npy")).unwrap();
             let e_raw = rel_err(&raw, &raw_want.data);
 
@@ -181,11 +188,18 @@ fn jpeg_decoding_is_close_to_pillow() {
         let ours = load_rgb(&path, &ImageLimits::default()).unwrap();
         let theirs = image::open(&pillow).unwrap().to_rgb8();
         assert_eq!(ours.dimensions(), theirs.dimensions(), "{stem}: EXIF orientation");
-        let diffs: Vec<i32> =
-            ours.as_raw().iter().zip(theirs.as_raw()).map(|(a, b)| (*a as i32 - *b as i32).abs()).collect();
+        let diffs: Vec<i32> = ours
+            .as_raw()
+            .iter()
+            .zip(theirs.as_raw())
+            .map(|(a, b)| (*a as i32 - *b as i32).abs())
+            .collect();
         let max = diffs.iter().copied().max().unwrap_or(0);
         let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
         println!("{stem}: decoded pixels vs Pillow: max |Δ| {max}, mean |Δ| {mean:.3}");
-        assert!(max <= 8 && mean < 1.0, "{stem}: our JPEG decode is far from Pillow's (max {max}, mean {mean})");
+        assert!(
+            max <= 8 && mean < 1.0,
+            "{stem}: our JPEG decode is far from Pillow's (max {max}, mean {mean})"
+        );
     }
 }

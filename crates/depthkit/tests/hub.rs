@@ -61,12 +61,18 @@ fn handle(mut stream: TcpStream, root: &Path, hits: &AtomicUsize) {
         return;
     };
     let size = body.len() as u64;
-    let etag = format!("\"{:x}-{size}\"", body.iter().fold(0u64, |h, &b| h.wrapping_mul(31) ^ b as u64));
+    let etag =
+        format!("\"{:x}-{size}\"", body.iter().fold(0u64, |h, &b| h.wrapping_mul(31) ^ b as u64));
     let (status, slice, extra) = match range {
         Some((a, b)) => {
             let end = b.unwrap_or(size.saturating_sub(1)).min(size.saturating_sub(1));
-            let part = &body[a.min(size) as usize..=(end as usize).max(a as usize).min(body.len() - 1)];
-            ("206 Partial Content", part.to_vec(), format!("Content-Range: bytes {a}-{end}/{size}\r\n"))
+            let part =
+                &body[a.min(size) as usize..=(end as usize).max(a as usize).min(body.len() - 1)];
+            (
+                "206 Partial Content",
+                part.to_vec(),
+                format!("Content-Range: bytes {a}-{end}/{size}\r\n"),
+            )
         }
         None => ("200 OK", body.clone(), String::new()),
     };
@@ -100,10 +106,8 @@ fn downloads_into_the_standard_cache_and_honours_offline_mode() {
 
     // Online: files land in $HF_HOME/hub/models--org--name/snapshots/<commit>/.
     let files = depthkit::hub::resolve(REPO).expect("download");
-    let snapshot = home
-        .path()
-        .join("hub/models--depthkit-test--tiny-relative/snapshots")
-        .join(COMMIT);
+    let snapshot =
+        home.path().join("hub/models--depthkit-test--tiny-relative/snapshots").join(COMMIT);
     assert_eq!(files.config.as_deref(), Some(snapshot.join("config.json").as_path()));
     assert_eq!(files.weights, snapshot.join("model.safetensors"));
     assert!(files.preprocessor.is_some());

@@ -102,7 +102,8 @@ fn plan_jobs(inputs: &[PathBuf], out: &Path) -> anyhow::Result<(Vec<Job>, Vec<St
         let n = seen.entry(job.base.clone()).or_insert(0);
         *n += 1;
         if *n > 1 {
-            let name = job.base.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let name =
+                job.base.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
             job.base.set_file_name(format!("{name}-{n}"));
         }
     }
@@ -215,17 +216,11 @@ fn predict_one(
         output::write_png16(&depth, &png16_path)?;
     }
     if let (true, Some(img)) = (args.side_by_side, &colored) {
-        let side = viz::side_by_side(&image, img, "Input", &format!("Depth ({})", kind_name(&depth)))?;
+        // Input | colour map with a white gap, as the Depth Anything V2 repository's run.py does.
+        let side = viz::side_by_side(&[&image, img], 50);
         viz::save_rgb(&side, &side_path)?;
     }
     Ok(())
-}
-
-fn kind_name(depth: &DepthMap) -> &'static str {
-    match depth.kind {
-        depthkit::models::DepthKind::Relative => "relative, bright = near",
-        depthkit::models::DepthKind::Metric => "metres",
-    }
 }
 
 fn colorize(depth: &DepthMap, cmap: Colormap) -> anyhow::Result<RgbImage> {

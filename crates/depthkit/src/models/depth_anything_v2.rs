@@ -397,8 +397,10 @@ mod tests {
             let cfg = DepthAnythingConfig::preset(v, None);
             cfg.validate().unwrap();
         }
-        let c = DepthAnythingConfig::from_original_file_name("depth_anything_v2_metric_vkitti_vitb.pth")
-            .unwrap();
+        let c = DepthAnythingConfig::from_original_file_name(
+            "depth_anything_v2_metric_vkitti_vitb.pth",
+        )
+        .unwrap();
         assert_eq!(c.kind(), DepthKind::Metric);
         assert_eq!(c.resolved_max_depth(), 80.0);
         assert_eq!(c.backbone().hidden_size, 768);

@@ -8,4 +8,6 @@ pub mod dpt;
 pub(crate) mod interp;
 pub mod layers;
 
-pub use depth_anything_v2::{BackboneConfig, DepthAnythingConfig, DepthAnythingV2, DepthKind, Variant};
+pub use depth_anything_v2::{
+    BackboneConfig, DepthAnythingConfig, DepthAnythingV2, DepthKind, Variant,
+};
