@@ -85,9 +85,10 @@ pub fn resolve_dir(source: &str, dir: &Path) -> Result<ModelFiles> {
                         "model directory has no weights (model.safetensors or a .pth file)",
                     ))
                 }
-                _ => return Err(Error::config(
-                    dir,
-                    format!(
+                _ => {
+                    return Err(Error::config(
+                        dir,
+                        format!(
                         "model directory has several checkpoint files and no model.safetensors: {}",
                         found
                             .iter()
@@ -95,7 +96,8 @@ pub fn resolve_dir(source: &str, dir: &Path) -> Result<ModelFiles> {
                             .collect::<Vec<_>>()
                             .join(", ")
                     ),
-                )),
+                    ))
+                }
             }
         }
     };

@@ -40,33 +40,6 @@ pub fn bicubic_matrix(n_in: usize, n_out: usize) -> Vec<f32> {
     m
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn identity_when_sizes_match() {
-        let m = bicubic_matrix(5, 5);
-        for r in 0..5 {
-            for c in 0..5 {
-                let expect = if r == c { 1.0 } else { 0.0 };
-                assert!((m[r * 5 + c] - expect).abs() < 1e-7, "{r},{c}: {}", m[r * 5 + c]);
-            }
-        }
-    }
-
-    #[test]
-    fn rows_sum_to_one() {
-        for (a, b) in [(37, 49), (37, 19), (37, 1), (3, 10)] {
-            let m = bicubic_matrix(a, b);
-            for r in 0..b {
-                let s: f32 = m[r * a..(r + 1) * a].iter().sum();
-                assert!((s - 1.0).abs() < 1e-6, "{a}->{b} row {r}: {s}");
-            }
-        }
-    }
-}
-
 /// One output coordinate of a bilinear `align_corners = True` resize: the two taps and the
 /// weight of the second, with PyTorch's f32 arithmetic.
 fn bilinear_ac_tap(n_in: usize, n_out: usize, dst: usize) -> (usize, usize, f32) {
@@ -114,4 +87,31 @@ pub fn upsample_bilinear_ac(
         }
     });
     candle::Tensor::from_vec(out, (b, c, out_h, out_w), x.device())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn identity_when_sizes_match() {
+        let m = bicubic_matrix(5, 5);
+        for r in 0..5 {
+            for c in 0..5 {
+                let expect = if r == c { 1.0 } else { 0.0 };
+                assert!((m[r * 5 + c] - expect).abs() < 1e-7, "{r},{c}: {}", m[r * 5 + c]);
+            }
+        }
+    }
+
+    #[test]
+    fn rows_sum_to_one() {
+        for (a, b) in [(37, 49), (37, 19), (37, 1), (3, 10)] {
+            let m = bicubic_matrix(a, b);
+            for r in 0..b {
+                let s: f32 = m[r * a..(r + 1) * a].iter().sum();
+                assert!((s - 1.0).abs() < 1e-6, "{a}->{b} row {r}: {s}");
+            }
+        }
+    }
 }
