@@ -1,5 +1,23 @@
 //! depthkit: monocular depth estimation in Rust, on candle.
 //!
+//! Depth Anything V2 with the numbers of the transformers `depth-estimation` pipeline:
+//!
+//! ```
+//! use depthkit::pipeline::{DepthAnything, LoadOptions};
+//!
+//! # fn main() -> depthkit::Result<()> {
+//! // A hub id ("depth-anything/Depth-Anything-V2-Small-hf"), a local folder or a .pth file.
+//! # let tiny = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/depth_anything/models/tiny-relative");
+//! let model = DepthAnything::from_pretrained(tiny, &LoadOptions::default())?;
+//! let image = image::DynamicImage::new_rgb8(64, 48);
+//! let depth = model.predict_image(&image)?;
+//! assert_eq!((depth.width, depth.height), (64, 48)); // at the input's own size
+//! let batch = model.predict_batch(&[image.to_rgb8(), image.to_rgb8()])?;
+//! assert_eq!(batch[1].data.len(), depth.data.len());
+//! # Ok(())
+//! # }
+//! ```
+//!
 //! # Layout
 //! - [`pipeline`]: the `depth-estimation` pipeline ([`pipeline::DepthAnything`]).
 //! - [`image_io`]: image decoding as the pipeline does it (EXIF, RGB, bomb limits).

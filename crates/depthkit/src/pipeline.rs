@@ -150,8 +150,15 @@ impl DepthAnything {
         self.postprocess(&raw.squeeze(0)?, image.height() as usize, image.width() as usize)
     }
 
+    /// Predicts the depth of any decoded image (converted to RGB as Pillow's `convert("RGB")`
+    /// does: alpha dropped, gray replicated). EXIF orientation is the caller's business here;
+    /// [`predict_file`](Self::predict_file) applies it.
+    pub fn predict_image(&self, image: &image::DynamicImage) -> Result<DepthMap> {
+        self.predict(&image.to_rgb8())
+    }
+
     /// Predicts a batch. Images that preprocess to the same size run through the network
-    /// together; the results equal those of [`predict`](Self::predict) image by image.
+    /// together; the results match [`predict`](Self::predict) image by image up to f32 rounding.
     pub fn predict_batch(&self, images: &[RgbImage]) -> Result<Vec<DepthMap>> {
         let mut inputs = Vec::with_capacity(images.len());
         for img in images {
