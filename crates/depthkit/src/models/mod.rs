@@ -1,1 +1,4 @@
 //! Neural network models.
+
+pub mod resnet;
+pub mod unet;

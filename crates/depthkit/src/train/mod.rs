@@ -1,0 +1,54 @@
+//! Training the ResNet U-Net: parameters, loss, optimiser, checkpoints.
+//!
+//! - [`init`]: a `VarBuilder` that fills a `VarMap` from pretrained tensors or seeded init.
+//! - [`loss`]: MSE + 0.1·Huber on valid pixels (and the tutorial's unmasked variant).
+//! - [`optim`]: Adam with Keras's defaults and update formula; LR schedules.
+//! - [`checkpoint`]: weights, optimiser state and progress, written atomically.
+//!
+//! One training step, in outline:
+//! ```no_run
+//! # use candle::{DType, Device, Tensor};
+//! # use candle_nn::VarMap;
+//! # use depthkit::models::unet::{ResNetUNet, UNetConfig};
+//! # use depthkit::train::{init, loss, optim, trainable_vars};
+//! # fn main() -> depthkit::Result<()> {
+//! # let (images, targets, masks) = (Tensor::zeros((2, 3, 64, 64), DType::F32, &Device::Cpu)?,
+//! #     Tensor::zeros((2, 1, 64, 64), DType::F32, &Device::Cpu)?, Tensor::ones((2, 1, 64, 64), DType::F32, &Device::Cpu)?);
+//! let varmap = VarMap::new();
+//! let source = init::ParamSource { seed: 42, ..Default::default() };
+//! let (vb, _report) = init::trainable_var_builder(&varmap, source, DType::F32, &Device::Cpu);
+//! let model = ResNetUNet::new(UNetConfig::default(), vb)?;
+//! let mut adam = optim::Adam::new(trainable_vars(&varmap)?, optim::AdamConfig::default())?;
+//! let pred = model.forward_t(&images, true)?; // updates BatchNorm running stats
+//! let l = loss::masked_loss(&pred, &targets, &masks)?;
+//! adam.step(&l.backward()?)?;
+//! # Ok(()) }
+//! ```
+
+pub mod checkpoint;
+pub mod init;
+pub mod loss;
+pub mod optim;
+
+use candle::Var;
+use candle_nn::VarMap;
+
+use crate::{Error, Result};
+
+/// Whether a variable name is a BatchNorm buffer (running statistics), not a parameter.
+pub fn is_buffer(name: &str) -> bool {
+    name.ends_with(".running_mean")
+        || name.ends_with(".running_var")
+        || name.ends_with(".num_batches_tracked")
+}
+
+/// The trainable variables of `varmap`, by name and sorted: everything except BatchNorm
+/// running statistics (which the forward pass updates itself).
+pub fn trainable_vars(varmap: &VarMap) -> Result<Vec<(String, Var)>> {
+    let data =
+        varmap.data().lock().map_err(|_| Error::bad_input("parameter store lock poisoned"))?;
+    let mut vars: Vec<(String, Var)> =
+        data.iter().filter(|(k, _)| !is_buffer(k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(vars)
+}

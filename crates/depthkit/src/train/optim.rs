@@ -1,0 +1,290 @@
+//! Adam exactly as Keras 3 implements it (`keras/src/optimizers/adam.py`), plus learning-rate
+//! schedules.
+//!
+//! For step `t = iterations + 1`, learning rate `lr`, each variable `w` with gradient `g`:
+//! ```text
+//! w     -= w * weight_decay * lr                      (only when weight_decay > 0, first)
+//! alpha  = lr * sqrt(1 - β2^t) / (1 - β1^t)
+//! m     += (g - m) * (1 - β1)
+//! v     += (g² - v) * (1 - β2)
+//! w     -= (m * alpha) / (sqrt(v) + ε)
+//! ```
+//! The bias corrections are folded into `alpha` and ε is added to `sqrt(v)` (not to
+//! `sqrt(v̂)` as in PyTorch's `Adam`), so results differ slightly from `torch.optim.Adam` when
+//! gradients are small. Weight decay is decoupled (AdamW-like), applied to every variable, as
+//! Keras's base optimizer does. The scalars (`alpha`) are computed in f64.
+//!
+//! Variables without a gradient in a step are left untouched (their moments do not move), as
+//! Keras skips `None` gradients; the step counter is global.
+
+use std::collections::HashMap;
+
+use candle::backprop::GradStore;
+use candle::{Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// Adam hyper-parameters; the defaults are Keras's.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct AdamConfig {
+    /// Base learning rate (1e-3).
+    pub lr: f64,
+    /// First-moment decay (0.9).
+    pub beta1: f64,
+    /// Second-moment decay (0.999).
+    pub beta2: f64,
+    /// Added to `sqrt(v)` (1e-7).
+    pub eps: f64,
+    /// Decoupled weight decay (0 = off).
+    pub weight_decay: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-7, weight_decay: 0.0 }
+    }
+}
+
+/// A learning-rate schedule, as a function of the step (0-based, before the update).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// The base rate throughout.
+    #[default]
+    Constant,
+    /// Keras `CosineDecay`: `lr · ((1 - alpha) · ½(1 + cos(π · min(step, decay_steps) /
+    /// decay_steps)) + alpha)`.
+    Cosine {
+        /// Steps over which the rate decays.
+        decay_steps: u64,
+        /// Final rate as a fraction of the base rate.
+        alpha: f64,
+    },
+    /// Multiply by `gamma` every `every` steps.
+    Step {
+        /// Period in steps.
+        every: u64,
+        /// Factor per period.
+        gamma: f64,
+    },
+}
+
+impl LrSchedule {
+    /// The learning rate at `step` for base rate `base`.
+    pub fn lr(&self, base: f64, step: u64) -> f64 {
+        match *self {
+            LrSchedule::Constant => base,
+            LrSchedule::Cosine { decay_steps, alpha } => {
+                if decay_steps == 0 {
+                    return base * alpha;
+                }
+                let p = step.min(decay_steps) as f64 / decay_steps as f64;
+                base * ((1.0 - alpha) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()) + alpha)
+            }
+            LrSchedule::Step { every, gamma } => {
+                if every == 0 {
+                    return base;
+                }
+                base * gamma.powi((step / every).min(i32::MAX as u64) as i32)
+            }
+        }
+    }
+}
+
+/// One trainable variable and its moments.
+#[derive(Debug)]
+struct Slot {
+    name: String,
+    var: Var,
+    m: Tensor,
+    v: Tensor,
+}
+
+/// The Keras Adam optimiser over named variables.
+#[derive(Debug)]
+pub struct Adam {
+    config: AdamConfig,
+    lr: f64,
+    iterations: u64,
+    slots: Vec<Slot>,
+}
+
+impl Adam {
+    /// An optimiser for `vars` (e.g. the trainable variables of a `VarMap`, without the
+    /// BatchNorm running statistics). Moments start at zero.
+    pub fn new(vars: Vec<(String, Var)>, config: AdamConfig) -> Result<Self> {
+        let mut slots = Vec::with_capacity(vars.len());
+        for (name, var) in vars {
+            let m = var.as_tensor().zeros_like()?;
+            let v = var.as_tensor().zeros_like()?;
+            slots.push(Slot { name, var, m, v });
+        }
+        slots.sort_by(|a, b| a.name.cmp(&b.name));
+        Ok(Self { config, lr: config.lr, iterations: 0, slots })
+    }
+
+    /// The hyper-parameters.
+    pub fn config(&self) -> &AdamConfig {
+        &self.config
+    }
+
+    /// Steps taken so far (Keras's `iterations`).
+    pub fn iterations(&self) -> u64 {
+        self.iterations
+    }
+
+    /// The learning rate of the next step.
+    pub fn learning_rate(&self) -> f64 {
+        self.lr
+    }
+
+    /// Sets the learning rate of the next steps (a schedule calls this before each step).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.lr = lr;
+    }
+
+    /// Names of the optimised variables, sorted.
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.slots.iter().map(|s| s.name.as_str())
+    }
+
+    /// One Adam step from the gradients in `grads`.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        let c = self.config;
+        let lr = self.lr;
+        let t = (self.iterations + 1) as f64;
+        let alpha = lr * (1.0 - c.beta2.powf(t)).sqrt() / (1.0 - c.beta1.powf(t));
+        for slot in &mut self.slots {
+            let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
+            let g = g.detach();
+            let mut w = slot.var.as_detached_tensor();
+            if c.weight_decay > 0.0 {
+                w = (&w - (&w * (c.weight_decay * lr))?)?;
+            }
+            let m = (&slot.m + ((&g - &slot.m)? * (1.0 - c.beta1))?)?;
+            let v = (&slot.v + ((g.sqr()? - &slot.v)? * (1.0 - c.beta2))?)?;
+            let update = (&m * alpha)?.div(&(v.sqrt()? + c.eps)?)?;
+            let w = (w - update)?;
+            slot.var.set(&w)?;
+            slot.m = m;
+            slot.v = v;
+        }
+        self.iterations += 1;
+        Ok(())
+    }
+
+    /// The optimiser state as named tensors (`adam.m.<name>`, `adam.v.<name>`), for a
+    /// checkpoint; the step count is [`Adam::iterations`].
+    pub fn state_tensors(&self) -> HashMap<String, Tensor> {
+        let mut out = HashMap::with_capacity(2 * self.slots.len());
+        for s in &self.slots {
+            out.insert(format!("adam.m.{}", s.name), s.m.clone());
+            out.insert(format!("adam.v.{}", s.name), s.v.clone());
+        }
+        out
+    }
+
+    /// Restores a state saved by [`Adam::state_tensors`] and the step count.
+    ///
+    /// # Errors
+    /// If a moment is missing or has the wrong shape.
+    pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>, iterations: u64) -> Result<()> {
+        let mut restored = Vec::with_capacity(self.slots.len());
+        for s in &self.slots {
+            let get = |k: String| -> Result<Tensor> {
+                let t = tensors
+                    .get(&k)
+                    .ok_or_else(|| Error::bad_input(format!("optimizer state has no {k}")))?;
+                if t.shape() != s.var.shape() {
+                    return Err(Error::bad_input(format!(
+                        "optimizer state {k} has shape {:?}, the variable {:?}",
+                        t.shape(),
+                        s.var.shape()
+                    )));
+                }
+                Ok(t.to_device(s.var.device())?.to_dtype(s.var.dtype())?)
+            };
+            restored.push((get(format!("adam.m.{}", s.name))?, get(format!("adam.v.{}", s.name))?));
+        }
+        for (s, (m, v)) in self.slots.iter_mut().zip(restored) {
+            s.m = m;
+            s.v = v;
+        }
+        self.iterations = iterations;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle::{DType, Device};
+
+    #[test]
+    fn two_steps_match_the_keras_formula() {
+        // Scalar reference computed by hand with the Keras formula, f64.
+        let dev = Device::Cpu;
+        let w0 = [0.5f64, -1.0, 2.0];
+        let var = Var::from_slice(&w0, 3, &dev).unwrap();
+        let cfg = AdamConfig { weight_decay: 0.01, ..Default::default() };
+        let mut opt = Adam::new(vec![("w".into(), var.clone())], cfg).unwrap();
+        let (mut w, mut m, mut v) = (w0, [0f64; 3], [0f64; 3]);
+        for step in 1..=2 {
+            // loss = sum(w^3) -> g = 3 w^2
+            let loss = var.as_tensor().powf(3.0).unwrap().sum_all().unwrap();
+            let grads = loss.backward().unwrap();
+            opt.step(&grads).unwrap();
+            let t = step as f64;
+            let alpha = 1e-3 * (1.0 - 0.999f64.powf(t)).sqrt() / (1.0 - 0.9f64.powf(t));
+            for i in 0..3 {
+                let g = 3.0 * w[i] * w[i];
+                w[i] -= w[i] * 0.01 * 1e-3;
+                m[i] += (g - m[i]) * (1.0 - 0.9);
+                v[i] += (g * g - v[i]) * (1.0 - 0.999);
+                w[i] -= m[i] * alpha / (v[i].sqrt() + 1e-7);
+            }
+        }
+        let got = var.as_tensor().to_vec1::<f64>().unwrap();
+        for i in 0..3 {
+            assert!((got[i] - w[i]).abs() < 1e-15, "{got:?} vs {w:?}");
+        }
+        assert_eq!(opt.iterations(), 2);
+    }
+
+    #[test]
+    fn state_round_trip_and_missing_grad() {
+        let dev = Device::Cpu;
+        let a = Var::ones(2, DType::F32, &dev).unwrap();
+        let b = Var::ones(2, DType::F32, &dev).unwrap();
+        let mut opt = Adam::new(
+            vec![("a".into(), a.clone()), ("b".into(), b.clone())],
+            AdamConfig::default(),
+        )
+        .unwrap();
+        let grads = a.as_tensor().sum_all().unwrap().backward().unwrap();
+        opt.step(&grads).unwrap();
+        assert_eq!(b.as_tensor().to_vec1::<f32>().unwrap(), vec![1.0, 1.0]);
+        let state = opt.state_tensors();
+        assert_eq!(state.len(), 4);
+        let mut other =
+            Adam::new(vec![("a".into(), a.clone()), ("b".into(), b)], AdamConfig::default())
+                .unwrap();
+        other.load_state(&state, opt.iterations()).unwrap();
+        assert_eq!(other.iterations(), 1);
+        let mut bad = state.clone();
+        bad.remove("adam.v.b");
+        assert!(other.load_state(&bad, 1).is_err());
+    }
+
+    #[test]
+    fn schedules() {
+        assert_eq!(LrSchedule::Constant.lr(1e-3, 100), 1e-3);
+        let c = LrSchedule::Cosine { decay_steps: 100, alpha: 0.1 };
+        assert!((c.lr(1.0, 0) - 1.0).abs() < 1e-12);
+        assert!((c.lr(1.0, 50) - 0.55).abs() < 1e-12);
+        assert!((c.lr(1.0, 500) - 0.1).abs() < 1e-12);
+        assert!((LrSchedule::Step { every: 10, gamma: 0.5 }.lr(1.0, 25) - 0.25).abs() < 1e-12);
+    }
+}
