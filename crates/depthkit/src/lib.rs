@@ -27,6 +27,8 @@
 //! - [`hub`]: resolving a hub id, directory or checkpoint file to files.
 //! - [`eval`]: depth metrics, alignment protocols and evaluation reports.
 //! - [`viz`]: colormaps, figures with titles and colour bars, line plots.
+//! - [`train`]: loss, Adam, seeded parameters and checkpoints for the ResNet U-Net.
+//! - [`ops`]: custom tensor ops with gradients (padded max-pool).
 //! - [`output`]: depth maps to `.npy`, 8-bit and 16-bit PNG.
 //! - [`npy`]: NumPy `.npy` reading and writing.
 //! - [`device`]: CPU / CUDA / Metal choice.
@@ -41,8 +43,10 @@ pub mod hub;
 pub mod image_io;
 pub mod models;
 pub mod npy;
+pub mod ops;
 pub mod output;
 pub mod pipeline;
+pub mod train;
 pub mod transform;
 pub mod viz;
 pub mod weights;

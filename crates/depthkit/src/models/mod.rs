@@ -1,12 +1,15 @@
 //! Neural network models.
 //!
 //! - [`depth_anything_v2`]: Depth Anything V2 ([`dinov2`] backbone + [`dpt`] neck and head).
+//! - [`resnet`] + [`unet`]: the tutorial's ResNet encoder with a U-Net decoder.
 
 pub mod depth_anything_v2;
 pub mod dinov2;
 pub mod dpt;
 pub(crate) mod interp;
 pub mod layers;
+pub mod resnet;
+pub mod unet;
 
 pub use depth_anything_v2::{
     BackboneConfig, DepthAnythingConfig, DepthAnythingV2, DepthKind, Variant,
