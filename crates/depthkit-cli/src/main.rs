@@ -18,7 +18,10 @@ struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-enum Command {}
+enum Command {
+    /// Generate a synthetic dataset in DIODE's layout and formats.
+    Synth(cmd::synth::SynthArgs),
+}
 
 /// What a subcommand reports when it did not fail outright.
 pub enum Outcome {
@@ -30,7 +33,9 @@ pub enum Outcome {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result: anyhow::Result<Outcome> = match cli.command {};
+    let result: anyhow::Result<Outcome> = match cli.command {
+        Command::Synth(args) => cmd::synth::run(args),
+    };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
         Ok(Outcome::PartialFailure) => ExitCode::from(1),

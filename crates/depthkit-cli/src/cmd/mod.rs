@@ -1,1 +1,3 @@
 //! One module per subcommand. Each exposes a clap `Args` struct and `run(args) -> Result<Outcome>`.
+
+pub mod synth;

@@ -1,0 +1,99 @@
+//! `depthkit synth`: write a synthetic dataset in DIODE's exact layout and formats.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Args;
+use depthkit::data::{Domain, SynthConfig};
+
+/// Generate a synthetic DIODE-format dataset (ray-cast indoor rooms and outdoor scenes).
+///
+/// Writes `<out>/<split>/<domain>/scene_XXXXX/scan_XXXXX/<stem>.png` (RGB) with
+/// `<stem>_depth.npy` (float32 metres, [H, W, 1]) and `<stem>_depth_mask.npy` (float32 0/1,
+/// [H, W]), exactly like DIODE, so that every depthkit command reads it as DIODE. The output is
+/// identical for a given seed, whatever the number of threads (set RAYON_NUM_THREADS to choose).
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Output folder; it must not exist or must be empty (nothing is ever overwritten).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+
+    /// Split folder to write under the output folder (DIODE has `train` and `val`).
+    #[arg(long, default_value = "val", value_name = "NAME")]
+    pub split: String,
+
+    /// Domains to render, comma-separated: `indoors` (furnished rooms) and/or `outdoor`
+    /// (buildings, trees and objects up to hundreds of metres, sky).
+    #[arg(long, value_delimiter = ',', default_value = "indoors,outdoor", value_name = "LIST")]
+    pub domains: Vec<String>,
+
+    /// Scenes per domain (a room or an outdoor site).
+    #[arg(long, default_value_t = 2, value_name = "N")]
+    pub scenes: usize,
+
+    /// Scans per scene: camera positions inside the scene.
+    #[arg(long, default_value_t = 2, value_name = "M")]
+    pub scans_per_scene: usize,
+
+    /// Images per scan: view directions spread around the scan position.
+    #[arg(long, default_value_t = 4, value_name = "K")]
+    pub images_per_scan: usize,
+
+    /// Image size as WIDTHxHEIGHT; DIODE is 1024x768. The camera intrinsics (fx 886.81,
+    /// fy 927.06, cx 512, cy 384 at 1024x768) are scaled to it.
+    #[arg(long, default_value = "1024x768", value_name = "WxH", value_parser = parse_size)]
+    pub size: (usize, usize),
+
+    /// Random seed: the same seed always gives byte-identical files.
+    #[arg(long, default_value_t = 42, value_name = "S")]
+    pub seed: u64,
+}
+
+/// Parses `WIDTHxHEIGHT`, e.g. `256x192`.
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected WIDTHxHEIGHT such as 1024x768, got {s:?}"))?;
+    let parse = |v: &str| {
+        v.trim().parse::<usize>().map_err(|_| format!("{v:?} in {s:?} is not a whole number"))
+    };
+    Ok((parse(w)?, parse(h)?))
+}
+
+/// Runs `depthkit synth`.
+pub fn run(args: SynthArgs) -> anyhow::Result<crate::Outcome> {
+    let domains = args
+        .domains
+        .iter()
+        .map(|d| d.parse::<Domain>())
+        .collect::<Result<Vec<_>, _>>()
+        .context("parsing --domains")?;
+    let cfg = SynthConfig {
+        out: args.out,
+        split: args.split,
+        domains,
+        scenes: args.scenes,
+        scans_per_scene: args.scans_per_scene,
+        images_per_scan: args.images_per_scan,
+        width: args.size.0,
+        height: args.size.1,
+        seed: args.seed,
+    };
+    cfg.validate().context("invalid synth options")?;
+    let start = Instant::now();
+    let report = depthkit::data::generate(&cfg).with_context(|| {
+        format!("generating a synthetic DIODE dataset in {}", cfg.out.display())
+    })?;
+    eprintln!(
+        "wrote {} samples ({} files, {}x{}, {:.1}% valid depth) to {} in {:.1} s",
+        report.samples,
+        report.samples * 3,
+        cfg.width,
+        cfg.height,
+        100.0 * report.valid_fraction,
+        report.out.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(crate::Outcome::Success)
+}

@@ -1,0 +1,449 @@
+//! The training loader: parallel decode and preprocessing, a bounded prefetch window, per-epoch
+//! reshuffle, seeded horizontal flips, and a policy for bad samples.
+//!
+//! [`Loader::epoch`] starts worker threads that claim sample positions of the epoch's order one
+//! at a time, load and preprocess them ([`load_sample`]) and hand them to the consumer, which
+//! reassembles them **in order** into [`Batch`]es. A worker may only start on position `i` while
+//! `i < consumed + prefetch_batches · batch_size`, so the samples held in memory are bounded by
+//! that window and the number of workers, never by the size of the dataset (DIODE train is
+//! 81 GB; the tutorial loads everything into RAM).
+//!
+//! **Determinism:** the epoch's order and its flips come from ChaCha8 streams seeded by
+//! `(seed, epoch)`; batches are assembled in order. The same seed gives the same batches with
+//! any number of workers. With [`BadSamplePolicy::Skip`] a bad sample is left out (the next
+//! good sample takes its place) and recorded in [`Epoch::skipped`]; with
+//! [`BadSamplePolicy::Fail`] the iterator yields the error and stops.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{channel, Receiver, Sender};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+
+use candle::{Device, Tensor};
+
+use crate::{Error, Result};
+
+use super::diode::Sample;
+use super::rng;
+use super::target::{load_sample, Example, PreprocessConfig};
+
+const ORDER_STREAM: u64 = 0x004F_5244_4552; // "ORDER"
+const FLIP_STREAM: u64 = 0x464C_4950; // "FLIP"
+
+/// What to do with a sample that cannot be loaded (corrupt file, wrong shape, NaN depth, ...).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BadSamplePolicy {
+    /// Leave it out, record it in [`Epoch::skipped`] and go on (the default).
+    #[default]
+    Skip,
+    /// Yield the error and end the epoch.
+    Fail,
+}
+
+/// Loader options.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoaderConfig {
+    /// Samples per batch (default 32, the tutorial's).
+    pub batch_size: usize,
+    /// Training size.
+    pub preprocess: PreprocessConfig,
+    /// Reshuffle the samples every epoch (default true).
+    pub shuffle: bool,
+    /// Seed of the shuffles and flips (default 42).
+    pub seed: u64,
+    /// Random horizontal flip with probability 1/2 (training augmentation; default false).
+    pub flip: bool,
+    /// Worker threads; 0 means one per available core (default 0).
+    pub workers: usize,
+    /// How many batches may be prepared ahead of the consumer (default 2).
+    pub prefetch_batches: usize,
+    /// Bad-sample policy (default [`BadSamplePolicy::Skip`]).
+    pub policy: BadSamplePolicy,
+    /// Drop a last batch smaller than `batch_size` (default false).
+    pub drop_last: bool,
+}
+
+impl Default for LoaderConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 32,
+            preprocess: PreprocessConfig::default(),
+            shuffle: true,
+            seed: super::DEFAULT_SEED,
+            flip: false,
+            workers: 0,
+            prefetch_batches: 2,
+            policy: BadSamplePolicy::Skip,
+            drop_last: false,
+        }
+    }
+}
+
+/// A sample left out under [`BadSamplePolicy::Skip`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SkippedSample {
+    /// The sample's stem.
+    pub stem: String,
+    /// The error, naming the file and the problem.
+    pub message: String,
+}
+
+/// A batch of training samples.
+///
+/// # Shapes
+/// `images` is `[B, 3, H, W]` in `[0, 1]`; `targets` `[B, 1, H, W]` (log-depth, 0 where invalid);
+/// `masks` `[B, 1, H, W]` (0/1). All float32, on the loader's device.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Images, `[B, 3, H, W]`.
+    pub images: Tensor,
+    /// Log-depth targets, `[B, 1, H, W]`.
+    pub targets: Tensor,
+    /// Validity masks, `[B, 1, H, W]`.
+    pub masks: Tensor,
+    /// The stems, in batch order.
+    pub stems: Vec<String>,
+    /// Each sample's `m = min(300, P99(depth))` in metres.
+    pub max_depths: Vec<f32>,
+}
+
+/// A reusable loader over a list of samples.
+#[derive(Debug, Clone)]
+pub struct Loader {
+    samples: Arc<Vec<Sample>>,
+    cfg: LoaderConfig,
+    device: Device,
+}
+
+impl Loader {
+    /// A loader over `samples`, producing tensors on `device`.
+    pub fn new(samples: Vec<Sample>, cfg: LoaderConfig, device: &Device) -> Result<Loader> {
+        if cfg.batch_size == 0 {
+            return Err(Error::bad_input("batch size must be at least 1"));
+        }
+        if samples.is_empty() {
+            return Err(Error::bad_input("the loader needs at least one sample"));
+        }
+        cfg.preprocess.validate()?;
+        Ok(Loader { samples: Arc::new(samples), cfg, device: device.clone() })
+    }
+
+    /// The samples, in their original order.
+    pub fn samples(&self) -> &[Sample] {
+        &self.samples
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &LoaderConfig {
+        &self.cfg
+    }
+
+    /// Batches per epoch when no sample is skipped.
+    pub fn batches_per_epoch(&self) -> usize {
+        let (n, b) = (self.samples.len(), self.cfg.batch_size);
+        if self.cfg.drop_last {
+            n / b
+        } else {
+            n.div_ceil(b)
+        }
+    }
+
+    /// The sample order of `epoch` (indices into [`Loader::samples`]).
+    pub fn epoch_order(&self, epoch: u64) -> Vec<usize> {
+        let mut order: Vec<usize> = (0..self.samples.len()).collect();
+        if self.cfg.shuffle {
+            rng::shuffle(
+                &mut rng::seeded(rng::mix(&[self.cfg.seed, epoch, ORDER_STREAM])),
+                &mut order,
+            );
+        }
+        order
+    }
+
+    /// Starts epoch `epoch`: an iterator of batches, prepared by worker threads.
+    pub fn epoch(&self, epoch: u64) -> Epoch {
+        let order = Arc::new(self.epoch_order(epoch));
+        let n = order.len();
+        let flips: Arc<Vec<bool>> = Arc::new(if self.cfg.flip {
+            let mut r = rng::seeded(rng::mix(&[self.cfg.seed, epoch, FLIP_STREAM]));
+            (0..n).map(|_| rng::unit(&mut r) < 0.5).collect()
+        } else {
+            vec![false; n]
+        });
+        let workers = match self.cfg.workers {
+            0 => std::thread::available_parallelism().map_or(1, |p| p.get()),
+            w => w,
+        }
+        .min(n)
+        .max(1);
+        let window = self.cfg.prefetch_batches.max(1).saturating_mul(self.cfg.batch_size).max(1);
+        let shared = Arc::new(Shared {
+            next: AtomicUsize::new(0),
+            consumed: Mutex::new(0),
+            cv: Condvar::new(),
+            stop: AtomicBool::new(false),
+        });
+        let (tx, rx) = channel();
+        let mut handles = Vec::with_capacity(workers);
+        for _ in 0..workers {
+            let job = Job {
+                samples: Arc::clone(&self.samples),
+                order: Arc::clone(&order),
+                flips: Arc::clone(&flips),
+                shared: Arc::clone(&shared),
+                tx: tx.clone(),
+                preprocess: self.cfg.preprocess,
+                window,
+            };
+            // A failed spawn only means fewer workers; with none at all `next` reports it.
+            if let Ok(h) =
+                std::thread::Builder::new().name("depthkit-loader".into()).spawn(move || job.run())
+            {
+                handles.push(h);
+            }
+        }
+        drop(tx);
+        Epoch {
+            samples: Arc::clone(&self.samples),
+            order,
+            rx,
+            pending: BTreeMap::new(),
+            pos: 0,
+            n,
+            shared,
+            handles,
+            batch_size: self.cfg.batch_size,
+            policy: self.cfg.policy,
+            drop_last: self.cfg.drop_last,
+            device: self.device.clone(),
+            skipped: Vec::new(),
+            done: false,
+        }
+    }
+}
+
+struct Shared {
+    /// The next position of the epoch order that a worker may claim.
+    next: AtomicUsize,
+    /// Positions handed to the consumer so far.
+    consumed: Mutex<usize>,
+    cv: Condvar,
+    stop: AtomicBool,
+}
+
+struct Job {
+    samples: Arc<Vec<Sample>>,
+    order: Arc<Vec<usize>>,
+    flips: Arc<Vec<bool>>,
+    shared: Arc<Shared>,
+    tx: Sender<(usize, Result<Example>)>,
+    preprocess: PreprocessConfig,
+    window: usize,
+}
+
+impl Job {
+    fn run(self) {
+        let n = self.order.len();
+        loop {
+            if self.shared.stop.load(Ordering::Acquire) {
+                return;
+            }
+            let i = self.shared.next.fetch_add(1, Ordering::AcqRel);
+            if i >= n {
+                return;
+            }
+            {
+                let mut consumed = self.shared.consumed.lock().unwrap_or_else(|e| e.into_inner());
+                while i >= *consumed + self.window && !self.shared.stop.load(Ordering::Acquire) {
+                    consumed = self.shared.cv.wait(consumed).unwrap_or_else(|e| e.into_inner());
+                }
+            }
+            if self.shared.stop.load(Ordering::Acquire) {
+                return;
+            }
+            let result = match self.order.get(i).and_then(|&k| self.samples.get(k)) {
+                Some(sample) => {
+                    let flip = self.flips.get(i).copied().unwrap_or(false);
+                    let pre = self.preprocess;
+                    let work = std::panic::AssertUnwindSafe(|| {
+                        let mut ex = load_sample(sample, &pre)?;
+                        if flip {
+                            ex.flip_horizontal();
+                        }
+                        Ok(ex)
+                    });
+                    std::panic::catch_unwind(work).unwrap_or_else(|_| {
+                        Err(Error::dataset(&sample.image, "internal error while loading (panic)"))
+                    })
+                }
+                None => Err(Error::bad_input(format!("loader: position {i} out of range"))),
+            };
+            if self.tx.send((i, result)).is_err() {
+                return;
+            }
+        }
+    }
+}
+
+/// One epoch's batches; see [`Loader::epoch`]. Dropping it stops the workers.
+pub struct Epoch {
+    samples: Arc<Vec<Sample>>,
+    order: Arc<Vec<usize>>,
+    rx: Receiver<(usize, Result<Example>)>,
+    pending: BTreeMap<usize, Result<Example>>,
+    pos: usize,
+    n: usize,
+    shared: Arc<Shared>,
+    handles: Vec<JoinHandle<()>>,
+    batch_size: usize,
+    policy: BadSamplePolicy,
+    drop_last: bool,
+    device: Device,
+    skipped: Vec<SkippedSample>,
+    done: bool,
+}
+
+impl Epoch {
+    /// The samples skipped so far (bad samples under [`BadSamplePolicy::Skip`]).
+    pub fn skipped(&self) -> &[SkippedSample] {
+        &self.skipped
+    }
+
+    /// Number of samples consumed so far (delivered or skipped).
+    pub fn position(&self) -> usize {
+        self.pos
+    }
+
+    /// The result for the current position, waiting for the workers when needed.
+    fn take_current(&mut self) -> Result<Example> {
+        if let Some(r) = self.pending.remove(&self.pos) {
+            return r;
+        }
+        loop {
+            match self.rx.recv() {
+                Ok((i, r)) if i == self.pos => return r,
+                Ok((i, r)) => {
+                    self.pending.insert(i, r);
+                }
+                Err(_) => {
+                    return Err(Error::bad_input(
+                        "data loader: the worker threads stopped before the epoch was complete",
+                    ))
+                }
+            }
+        }
+    }
+
+    fn advance(&mut self) {
+        self.pos += 1;
+        let mut consumed = self.shared.consumed.lock().unwrap_or_else(|e| e.into_inner());
+        *consumed = self.pos;
+        self.shared.cv.notify_all();
+    }
+
+    fn stop(&mut self) {
+        self.done = true;
+        self.shared.stop.store(true, Ordering::Release);
+        let _guard = self.shared.consumed.lock().unwrap_or_else(|e| e.into_inner());
+        self.shared.cv.notify_all();
+    }
+}
+
+impl Iterator for Epoch {
+    type Item = Result<Batch>;
+
+    fn next(&mut self) -> Option<Result<Batch>> {
+        if self.done {
+            return None;
+        }
+        let mut examples = Vec::with_capacity(self.batch_size);
+        while examples.len() < self.batch_size && self.pos < self.n {
+            let r = self.take_current();
+            self.advance();
+            match r {
+                Ok(ex) => examples.push(ex),
+                Err(e) => match self.policy {
+                    BadSamplePolicy::Skip => {
+                        let stem = self
+                            .order
+                            .get(self.pos - 1)
+                            .and_then(|&k| self.samples.get(k))
+                            .map(|s| s.stem.clone())
+                            .unwrap_or_default();
+                        self.skipped.push(SkippedSample { stem, message: e.to_string() });
+                    }
+                    BadSamplePolicy::Fail => {
+                        self.stop();
+                        return Some(Err(e));
+                    }
+                },
+            }
+        }
+        if examples.is_empty() || (self.drop_last && examples.len() < self.batch_size) {
+            self.stop();
+            return None;
+        }
+        if self.pos >= self.n {
+            self.done = true;
+        }
+        let batch = make_batch(examples, &self.device);
+        if batch.is_err() {
+            self.stop();
+        }
+        Some(batch)
+    }
+}
+
+impl Drop for Epoch {
+    fn drop(&mut self) {
+        self.stop();
+        for h in self.handles.drain(..) {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Stacks examples of one size into a [`Batch`].
+///
+/// # Shapes
+/// Each example is `[3, H, W]` / `[H, W]` / `[H, W]`; the batch is `[B, 3, H, W]`,
+/// `[B, 1, H, W]`, `[B, 1, H, W]`.
+pub fn make_batch(examples: Vec<Example>, device: &Device) -> Result<Batch> {
+    let b = examples.len();
+    let (h, w) = match examples.first() {
+        Some(e) => (e.height, e.width),
+        None => return Err(Error::bad_input("cannot make an empty batch")),
+    };
+    let plane = h * w;
+    let mut images = Vec::with_capacity(b * 3 * plane);
+    let mut targets = Vec::with_capacity(b * plane);
+    let mut masks = Vec::with_capacity(b * plane);
+    let mut stems = Vec::with_capacity(b);
+    let mut max_depths = Vec::with_capacity(b);
+    for e in examples {
+        if e.height != h
+            || e.width != w
+            || e.image.len() != 3 * plane
+            || e.target.len() != plane
+            || e.mask.len() != plane
+        {
+            return Err(Error::bad_input(format!(
+                "{}: example is {}x{}, the batch is {w}x{h}",
+                e.stem, e.width, e.height
+            )));
+        }
+        images.extend_from_slice(&e.image);
+        targets.extend_from_slice(&e.target);
+        masks.extend_from_slice(&e.mask);
+        stems.push(e.stem);
+        max_depths.push(e.max_depth);
+    }
+    Ok(Batch {
+        images: Tensor::from_vec(images, (b, 3, h, w), device)?,
+        targets: Tensor::from_vec(targets, (b, 1, h, w), device)?,
+        masks: Tensor::from_vec(masks, (b, 1, h, w), device)?,
+        stems,
+        max_depths,
+    })
+}
