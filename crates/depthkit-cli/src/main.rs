@@ -23,6 +23,8 @@ enum Command {
     Predict(cmd::predict::PredictArgs),
     /// Time the model forward or the whole predict path.
     Bench(cmd::bench::BenchArgs),
+    /// Generate a synthetic dataset in DIODE's layout and formats.
+    Synth(cmd::synth::SynthArgs),
 }
 
 /// What a subcommand reports when it did not fail outright.
@@ -38,6 +40,7 @@ fn main() -> ExitCode {
     let result: anyhow::Result<Outcome> = match cli.command {
         Command::Predict(args) => cmd::predict::run(args),
         Command::Bench(args) => cmd::bench::run(args),
+        Command::Synth(args) => cmd::synth::run(args),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,

@@ -25,6 +25,7 @@
 //! - [`models`]: the networks (Depth Anything V2, ResNet U-Net).
 //! - [`weights`]: checkpoint reading, the rename table, the key audit.
 //! - [`hub`]: resolving a hub id, directory or checkpoint file to files.
+//! - [`data`]: the DIODE dataset: index, targets, loader, synthetic generator.
 //! - [`eval`]: depth metrics, alignment protocols and evaluation reports.
 //! - [`viz`]: colormaps, figures with titles and colour bars, line plots.
 //! - [`train`]: loss, Adam, seeded parameters and checkpoints for the ResNet U-Net.
@@ -35,6 +36,7 @@
 //! - [`fsutil`]: atomic writes; no output is ever half-written.
 //! - [`error`]: the typed [`Error`] every fallible function returns.
 
+pub mod data;
 pub mod device;
 pub mod error;
 pub mod eval;

@@ -3,3 +3,4 @@
 pub mod bench;
 pub mod common;
 pub mod predict;
+pub mod synth;
