@@ -25,6 +25,8 @@ enum Command {
     Bench(cmd::bench::BenchArgs),
     /// Generate a synthetic dataset in DIODE's layout and formats.
     Synth(cmd::synth::SynthArgs),
+    /// Draw the tutorial's image / raw depth / masked depth figure for DIODE samples.
+    Show(cmd::show::ShowArgs),
 }
 
 /// What a subcommand reports when it did not fail outright.
@@ -41,6 +43,7 @@ fn main() -> ExitCode {
         Command::Predict(args) => cmd::predict::run(args),
         Command::Bench(args) => cmd::bench::run(args),
         Command::Synth(args) => cmd::synth::run(args),
+        Command::Show(args) => cmd::show::run(args),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,

@@ -212,3 +212,33 @@ fn bad_models_fail_clearly() {
     assert!(stderr(&o).contains("HF_HUB_OFFLINE"), "{}", stderr(&o));
     assert!(!out.exists());
 }
+
+#[test]
+fn synth_then_show_draws_the_tutorial_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("diode");
+    let o = depthkit(args![
+        "synth",
+        "--out",
+        data,
+        "--scenes",
+        "1",
+        "--scans-per-scene",
+        "1",
+        "--images-per-scan",
+        "2",
+        "--size",
+        "128x96"
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = dir.path().join("figs");
+    let o = depthkit(args!["show", "--data", data, "--n", "2", "--out", out]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let figs = files(&out);
+    assert_eq!(figs.len(), 2, "{figs:?}");
+    let img = image::open(out.join(&figs[0])).unwrap();
+    assert!(img.width() > 3 * 128, "three panels side by side");
+    // A second run refuses to overwrite.
+    let o = depthkit(args!["show", "--data", data, "--n", "2", "--out", out]);
+    assert_eq!(o.status.code(), Some(1));
+}

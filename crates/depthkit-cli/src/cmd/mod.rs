@@ -3,4 +3,5 @@
 pub mod bench;
 pub mod common;
 pub mod predict;
+pub mod show;
 pub mod synth;

@@ -1,0 +1,91 @@
+//! `depthkit show`: the tutorial's figure for a few DIODE samples.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use depthkit::data::diode::{self, DiodeIndex, ScanOptions};
+use depthkit::viz::{self, ColorBar, Colormap, Figure, Panel};
+
+use crate::Outcome;
+
+/// Draw the tutorial's figure for N samples of a DIODE-format dataset: "Image", "Raw Depth Map"
+/// (jet, every pixel) and "Masked Depth Map" (jet, invalid pixels black, with a colour bar in
+/// metres). One PNG per sample, <out>/<stem>.png.
+#[derive(Debug, Args)]
+pub struct ShowArgs {
+    /// Dataset folder: the DIODE root, a split (val/) or one domain (val/indoors).
+    #[arg(long)]
+    pub data: PathBuf,
+
+    /// Number of samples to draw (taken in the seeded order `train` uses).
+    #[arg(long, default_value_t = 3)]
+    pub n: usize,
+
+    /// Output folder (created if missing).
+    #[arg(long, default_value = "show-out")]
+    pub out: PathBuf,
+
+    /// Seed of the sample order.
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+
+    /// Write JPEG instead of PNG.
+    #[arg(long)]
+    pub jpeg: bool,
+
+    /// Replace figures that already exist.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+pub fn run(args: ShowArgs) -> anyhow::Result<Outcome> {
+    let opts = ScanOptions { seed: args.seed, ..ScanOptions::default() };
+    let (index, warnings) = DiodeIndex::scan_with(&args.data, &opts)?;
+    for w in &warnings {
+        eprintln!("warning: {}: {}", w.path.display(), w.message);
+    }
+    let mut failed = 0;
+    for sample in index.samples().iter().take(args.n) {
+        let ext = if args.jpeg { "jpg" } else { "png" };
+        let path = args.out.join(format!("{}.{ext}", sample.stem));
+        if path.exists() && !args.overwrite {
+            eprintln!("error: {} already exists (pass --overwrite to replace it)", path.display());
+            failed += 1;
+            continue;
+        }
+        let result = (|| -> anyhow::Result<()> {
+            let raw = diode::load_raw(sample)?;
+            let (w, h) = (raw.width, raw.height);
+            let raw_map = viz::colorize(&raw.depth, w, h, Colormap::Jet, None, None)?;
+            let valid: Vec<f32> =
+                raw.depth.iter().zip(&raw.mask).filter(|(_, &m)| m).map(|(&d, _)| d).collect();
+            let (lo, hi) = valid
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+            let range = (lo.is_finite() && hi.is_finite()).then_some((lo, hi));
+            let masked =
+                viz::colorize(&raw.depth, w, h, Colormap::Jet, range, Some(raw.mask.as_slice()))?;
+            let (lo, hi) = range.unwrap_or((0.0, 1.0));
+            let figure = Figure::new()
+                .panel(Panel::new(raw.image.clone()).title("Image"))
+                .panel(Panel::new(raw_map).title("Raw Depth Map"))
+                .panel(
+                    Panel::new(masked)
+                        .title("Masked Depth Map")
+                        .colorbar(ColorBar::new(Colormap::Jet, lo, hi).unit("m").label("depth")),
+                )
+                .panel_height(h.min(384) as u32);
+            figure.save(&path).with_context(|| format!("writing {}", path.display()))?;
+            Ok(())
+        })();
+        match result {
+            Ok(()) => eprintln!("wrote {}", path.display()),
+            Err(e) => {
+                eprintln!("error: {}: {e:#}", sample.image.display());
+                failed += 1;
+            }
+        }
+    }
+    Ok(if failed == 0 { Outcome::Success } else { Outcome::PartialFailure })
+}
