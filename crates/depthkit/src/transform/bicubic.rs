@@ -41,12 +41,15 @@ fn cubic2(x: f32) -> f32 {
 
 /// Taps and weights of one output coordinate.
 #[derive(Debug, Clone, Copy)]
-struct Tap {
-    idx: [usize; 4],
-    w: [f32; 4],
+pub(crate) struct Tap {
+    /// Source indices (clamped into the input).
+    pub(crate) idx: [usize; 4],
+    /// Their weights.
+    pub(crate) w: [f32; 4],
 }
 
-fn axis_taps(n_in: usize, n_out: usize) -> Vec<Tap> {
+/// The taps of every output coordinate of one axis, `n_in → n_out`.
+pub(crate) fn axis_taps(n_in: usize, n_out: usize) -> Vec<Tap> {
     let scale = n_in as f32 / n_out as f32;
     let last = n_in as i64 - 1;
     (0..n_out)

@@ -11,7 +11,7 @@
 //!    resizing `predicted_depth` back to the image size and for the position-embedding table.
 //! 5. [`depth_to_u8`]: the pipeline's `depth` image (min-max, ×255, truncation).
 
-mod bicubic;
+pub(crate) mod bicubic;
 mod resize;
 
 use std::path::Path;
