@@ -11,7 +11,7 @@ mod cmd;
 
 /// Monocular depth estimation: Depth Anything V2 inference, DIODE data, training and evaluation.
 #[derive(Debug, Parser)]
-#[command(name = "depthkit", version, about, long_about = None, propagate_version = true)]
+#[command(name = "depthkit", version, propagate_version = true)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -19,13 +19,9 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Predict depth maps for images with Depth Anything V2.
     Predict(cmd::predict::PredictArgs),
-    /// Time the model forward or the whole predict path.
     Bench(cmd::bench::BenchArgs),
-    /// Generate a synthetic dataset in DIODE's layout and formats.
     Synth(cmd::synth::SynthArgs),
-    /// Draw the tutorial's image / raw depth / masked depth figure for DIODE samples.
     Show(cmd::show::ShowArgs),
 }
 

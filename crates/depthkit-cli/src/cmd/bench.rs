@@ -12,7 +12,9 @@ use depthkit::pipeline::{DepthAnything, LoadOptions};
 use crate::cmd::common::{self, DeviceArgs};
 use crate::Outcome;
 
-/// Time Depth Anything V2: the network forward on a random input (default), or with --image the
+/// Time Depth Anything V2 (the network forward, or the whole predict path).
+///
+/// By default the network forward on a random input; with --image the
 /// whole predict path (decode, preprocess, forward, resize back). Warm-up runs first, then
 /// --runs timed runs; prints median/min/max in milliseconds.
 #[derive(Debug, Args)]

@@ -9,7 +9,9 @@ use depthkit::viz::{self, ColorBar, Colormap, Figure, Panel};
 
 use crate::Outcome;
 
-/// Draw the tutorial's figure for N samples of a DIODE-format dataset: "Image", "Raw Depth Map"
+/// Draw the tutorial's figure (image, raw depth, masked depth) for DIODE samples.
+///
+/// For N samples of a DIODE-format dataset: "Image", "Raw Depth Map"
 /// (jet, every pixel) and "Masked Depth Map" (jet, invalid pixels black, with a colour bar in
 /// metres). One PNG per sample, <out>/<stem>.png.
 #[derive(Debug, Args)]
