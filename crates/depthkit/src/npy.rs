@@ -88,7 +88,12 @@ pub fn parse_npy(bytes: &[u8]) -> std::result::Result<NpyArray, String> {
             body.len()
         ));
     }
-    let data = body[..need].chunks_exact(size).map(convert).collect();
+    let data = if dtype == "<f4" {
+        // The common case (all of DIODE): a direct loop the compiler vectorises.
+        body[..need].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+    } else {
+        body[..need].chunks_exact(size).map(convert).collect()
+    };
     Ok(NpyArray { shape, data, dtype })
 }
 

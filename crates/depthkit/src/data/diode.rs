@@ -21,7 +21,7 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use crate::npy::{parse_npy, NpyArray};
+use crate::npy::NpyArray;
 use crate::{Error, Result};
 
 use super::rng;
@@ -492,46 +492,9 @@ pub fn load_raw(sample: &Sample) -> Result<RawSample> {
     Ok(RawSample { stem: sample.stem.clone(), height, width, image, depth, mask })
 }
 
-/// Reads a `.npy` file. Little-endian float32 C-order arrays (all of DIODE) take a fast path
-/// whose conversion the compiler vectorises; anything else goes through [`parse_npy`], which
-/// converts other dtypes and words every error.
+/// Reads a `.npy` plane (any supported dtype, converted to f32; errors name the file).
 fn read_plane(path: &Path) -> Result<NpyArray> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    if let Some(arr) = fast_f32_npy(&bytes) {
-        return Ok(arr);
-    }
-    parse_npy(&bytes).map_err(|m| Error::npy(path, m))
-}
-
-fn fast_f32_npy(bytes: &[u8]) -> Option<NpyArray> {
-    if bytes.get(..6)? != b"\x93NUMPY" {
-        return None;
-    }
-    let (len, start) = match *bytes.get(6)? {
-        1 => (u16::from_le_bytes([*bytes.get(8)?, *bytes.get(9)?]) as usize, 10usize),
-        2 | 3 => {
-            let b = bytes.get(8..12)?;
-            (u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize, 12)
-        }
-        _ => return None,
-    };
-    let end = start.checked_add(len)?;
-    let header = std::str::from_utf8(bytes.get(start..end)?).ok()?;
-    if !header.contains("'descr': '<f4'") || !header.contains("'fortran_order': False") {
-        return None;
-    }
-    let after = header.get(header.find("'shape':")? + 8..)?;
-    let dims = after.get(after.find('(')? + 1..after.find(')')?)?;
-    let shape: Vec<usize> = dims
-        .split(',')
-        .map(str::trim)
-        .filter(|d| !d.is_empty())
-        .map(|d| d.parse().ok())
-        .collect::<Option<_>>()?;
-    let count = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d))?;
-    let body = bytes.get(end..end.checked_add(count.checked_mul(4)?)?)?;
-    let data = body.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-    Some(NpyArray { shape, data, dtype: "<f4".into() })
+    crate::npy::read_npy(path)
 }
 
 /// Decodes an image file to RGB8 (grey is replicated, alpha dropped, 16-bit scaled down).
