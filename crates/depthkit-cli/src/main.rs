@@ -27,6 +27,13 @@ enum Command {
     Synth(cmd::synth::SynthArgs),
     /// Draw the tutorial's image / raw depth / masked depth figure for DIODE samples.
     Show(cmd::show::ShowArgs),
+    /// Score a model or saved predictions on DIODE: standard metrics, alignment, JSON report.
+    ///
+    /// AbsRel, SqRel, RMSE, RMSE(log), log10, SILog (λ = 0.5, not ×100) and δ < 1.25, 1.25²,
+    /// 1.25³, per image on the valid pixels within [--min-depth, --max-depth], averaged over
+    /// images (and pixel-pooled), overall and per domain, after the alignment the report names.
+    /// Prints a table and writes a JSON report. The protocol: docs/evaluation.md.
+    Eval(cmd::eval::EvalArgs),
 }
 
 /// What a subcommand reports when it did not fail outright.
@@ -44,6 +51,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => cmd::bench::run(args),
         Command::Synth(args) => cmd::synth::run(args),
         Command::Show(args) => cmd::show::run(args),
+        Command::Eval(args) => cmd::eval::run(args),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,

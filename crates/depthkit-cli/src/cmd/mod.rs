@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod common;
+pub mod eval;
 pub mod predict;
 pub mod show;
 pub mod synth;

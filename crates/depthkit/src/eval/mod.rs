@@ -39,6 +39,8 @@ pub mod align;
 pub mod metrics;
 pub mod report;
 pub mod resize;
+pub mod runner;
+pub mod worst;
 
 use std::borrow::Cow;
 use std::collections::BTreeMap;

@@ -1,0 +1,253 @@
+//! `depthkit eval`: score a model, or saved predictions, on a DIODE-format dataset.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Args;
+use depthkit::data::Domain;
+use depthkit::eval::runner::{self, Selection, SourceSpec, Subset};
+use depthkit::eval::{worst, AlignMode, DepthRange, EvalOptions, PredKind};
+use depthkit::pipeline::LoadOptions;
+
+use crate::cmd::common::{self, DeviceArgs};
+use crate::Outcome;
+
+/// The flags of `depthkit eval` (its help text is the `Eval` variant's doc in `main.rs`).
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Dataset folder: the DIODE root, a split (val/) or one domain (val/indoors).
+    #[arg(long, value_name = "DIR")]
+    pub data: PathBuf,
+
+    /// Model to run: a Depth Anything V2 hub id (optionally `@revision`), a local model folder
+    /// or an original checkpoint, as for `predict` [default: depth-anything/Depth-Anything-V2-Small-hf
+    /// unless --pred-dir is given].
+    #[arg(long, short, value_name = "ID|DIR|RUN_DIR", conflicts_with = "pred_dir")]
+    pub model: Option<String>,
+
+    /// Score saved predictions instead of running a model: one <stem>.npy per image
+    /// ([H, W] or [1, H, W]), anywhere below DIR (e.g. the output of `depthkit predict`).
+    #[arg(long, value_name = "DIR")]
+    pub pred_dir: Option<PathBuf>,
+
+    /// What the saved predictions hold: depth (larger = farther) or disparity (larger = nearer,
+    /// as relative Depth Anything models output).
+    #[arg(long, value_enum, default_value = "depth", requires = "pred_dir")]
+    pub pred_kind: PredKindArg,
+
+    /// Which images: all, or the train / val part of the seeded split `train` uses.
+    #[arg(long, value_enum, default_value = "all")]
+    pub subset: SubsetArg,
+
+    /// Validation fraction of the split, with --subset train|val [default: 0.2].
+    #[arg(long, value_name = "F")]
+    pub val_split: Option<f64>,
+
+    /// Seed of the dataset order and of the split [default: 42].
+    #[arg(long, value_name = "S")]
+    pub seed: Option<u64>,
+
+    /// Domains to score, comma-separated (default: all).
+    #[arg(long, value_delimiter = ',', value_name = "LIST")]
+    pub domains: Vec<String>,
+
+    /// Alignment before scoring: auto (none for metric models, lsq-disparity for relative ones),
+    /// none, median (scale), lsq-depth or lsq-disparity (least-squares scale and shift).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub align: AlignArg,
+
+    /// Smallest scored ground-truth depth, metres (DIODE's scanner range starts at 0.6 m).
+    #[arg(long, default_value_t = 0.6, value_name = "M")]
+    pub min_depth: f32,
+
+    /// Largest scored ground-truth depth, metres; predictions are clamped to the range.
+    #[arg(long, default_value_t = 350.0, value_name = "M")]
+    pub max_depth: f32,
+
+    /// Where to write the JSON report (every number, the options, the model and the dataset).
+    #[arg(long, default_value = "report.json", value_name = "FILE")]
+    pub report: PathBuf,
+
+    /// Also draw the N worst images by AbsRel (image | ground truth | prediction | error) into
+    /// worst.png next to the report.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    pub worst: Option<u64>,
+
+    /// Replace an existing report (and worst.png).
+    #[arg(long)]
+    pub overwrite: bool,
+
+    #[command(flatten)]
+    pub device: DeviceArgs,
+
+    /// Do not show a progress bar.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// `--pred-kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PredKindArg {
+    /// Depth: larger is farther.
+    Depth,
+    /// Disparity-like: larger is nearer.
+    Disparity,
+}
+
+/// `--subset`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SubsetArg {
+    /// Every image.
+    All,
+    /// The training part of the seeded split.
+    Train,
+    /// The validation part of the seeded split.
+    Val,
+}
+
+/// `--align`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AlignArg {
+    /// none for metric models, lsq-disparity for relative ones.
+    Auto,
+    /// Score as predicted.
+    None,
+    /// Median scaling.
+    Median,
+    /// Least-squares scale and shift in depth.
+    LsqDepth,
+    /// Least-squares scale and shift in disparity (MiDaS / Depth Anything).
+    LsqDisparity,
+}
+
+impl From<AlignArg> for AlignMode {
+    fn from(a: AlignArg) -> Self {
+        match a {
+            AlignArg::Auto => AlignMode::Auto,
+            AlignArg::None => AlignMode::None,
+            AlignArg::Median => AlignMode::Median,
+            AlignArg::LsqDepth => AlignMode::LsqDepth,
+            AlignArg::LsqDisparity => AlignMode::LsqDisparity,
+        }
+    }
+}
+
+/// Where `--worst` writes its figure: `worst.png` in the report's folder (the current folder
+/// for a bare file name).
+fn worst_path(report: &Path) -> PathBuf {
+    match report.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir.join("worst.png"),
+        _ => PathBuf::from("worst.png"),
+    }
+}
+
+/// Runs `depthkit eval`.
+pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
+    // Flags first, then outputs, then the (slow) work.
+    let range =
+        DepthRange::new(args.min_depth, args.max_depth).context("--min-depth / --max-depth")?;
+    let domains = args
+        .domains
+        .iter()
+        .map(|d| d.parse::<Domain>())
+        .collect::<Result<Vec<_>, _>>()
+        .context("parsing --domains")?;
+    if let Some(f) = args.val_split {
+        anyhow::ensure!((0.0..=1.0).contains(&f), "--val-split must be in [0, 1], got {f}");
+    }
+    let worst_file = args.worst.map(|_| worst_path(&args.report));
+    if !args.overwrite {
+        for path in std::iter::once(&args.report).chain(worst_file.as_ref()) {
+            anyhow::ensure!(
+                !path.exists(),
+                "{} already exists (pass --overwrite to replace it)",
+                path.display()
+            );
+        }
+    }
+
+    let spec = match &args.pred_dir {
+        Some(dir) => SourceSpec::PredDir {
+            dir: dir.clone(),
+            kind: match args.pred_kind {
+                PredKindArg::Depth => PredKind::Depth,
+                PredKindArg::Disparity => PredKind::Disparity,
+            },
+        },
+        None => {
+            let device = args.device.device()?;
+            SourceSpec::Model {
+                spec: args.model.clone().unwrap_or_else(|| common::DEFAULT_MODEL.to_string()),
+                load: LoadOptions { device, ..LoadOptions::default() },
+            }
+        }
+    };
+    let load_start = Instant::now();
+    let source = runner::open_source(&spec).with_context(|| match &spec {
+        SourceSpec::Model { spec, .. } => format!("loading model {spec}"),
+        SourceSpec::PredDir { dir, .. } => format!("reading predictions in {}", dir.display()),
+    })?;
+    let load_time = load_start.elapsed();
+
+    let defaults = Selection::default();
+    let (run_val_split, run_seed) =
+        source.split_defaults().unwrap_or((defaults.val_split, defaults.seed));
+    let subset = match args.subset {
+        SubsetArg::All => Subset::All,
+        SubsetArg::Train => Subset::Train,
+        SubsetArg::Val => Subset::Val,
+    };
+    let selection = Selection {
+        subset,
+        domains,
+        val_split: args.val_split.unwrap_or(run_val_split),
+        seed: args.seed.unwrap_or(run_seed),
+    };
+    let (samples, warnings) = runner::select_samples(&args.data, &selection)
+        .with_context(|| format!("reading the dataset {}", args.data.display()))?;
+    for w in &warnings {
+        eprintln!("warning: {w}");
+    }
+
+    let mut opts = EvalOptions::new(&args.data);
+    opts.range = range;
+    opts.align = args.align.into();
+    opts.subset = subset.as_str().to_string();
+    opts.domains = selection.domains.iter().map(|d| d.as_str().to_string()).collect();
+    if subset != Subset::All {
+        opts.val_split = Some(selection.val_split);
+        opts.seed = Some(selection.seed);
+    }
+
+    let progress = common::progress_bar(samples.len() as u64, "eval", args.quiet);
+    let start = Instant::now();
+    let result = runner::evaluate_source(&samples, source.as_ref(), &opts, |n| {
+        progress.set_position(n as u64)
+    });
+    progress.finish_and_clear();
+    let report = result?;
+    let elapsed = start.elapsed();
+
+    report.write_json(&args.report)?;
+    print!("{}", report.format_table());
+    eprintln!(
+        "{} image(s) scored in {:.2} s ({}{}); report written to {}",
+        report.overall.n_images,
+        elapsed.as_secs_f64(),
+        if args.pred_dir.is_some() { "saved predictions " } else { "model " },
+        if args.pred_dir.is_some() {
+            source.id()
+        } else {
+            format!("{} loaded in {:.2} s", source.id(), load_time.as_secs_f64())
+        },
+        args.report.display()
+    );
+    if let (Some(n), Some(path)) = (args.worst, &worst_file) {
+        let n = usize::try_from(n).unwrap_or(usize::MAX);
+        let drawn = worst::write_worst_figure(&report, &samples, source.as_ref(), n, path)
+            .with_context(|| format!("drawing the worst images into {}", path.display()))?;
+        eprintln!("worst {drawn} image(s) by AbsRel drawn in {}", path.display());
+    }
+    Ok(Outcome::Success)
+}

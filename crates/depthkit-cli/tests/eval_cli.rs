@@ -1,0 +1,286 @@
+//! End-to-end tests of `depthkit eval` (the real binary) on synthetic DIODE trees written by
+//! `depthkit synth` (16 × 12 pixels) in temporary folders.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn tiny_model() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../depthkit/tests/fixtures/depth_anything/models/tiny-relative")
+}
+
+fn depthkit(cwd: &Path, args: &[&std::ffi::OsStr]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_depthkit"))
+        .current_dir(cwd)
+        .args(args)
+        .env("HF_HUB_OFFLINE", "1")
+        .output()
+        .expect("run depthkit")
+}
+
+macro_rules! args {
+    ($($a:expr),* $(,)?) => { &[$(std::ffi::OsStr::new(&$a)),*] };
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// `depthkit synth` into `<dir>/data`: 2 images per scan, one scan and one scene per domain.
+fn synth(dir: &Path, domains: &str, images: usize) -> PathBuf {
+    let data = dir.join("data");
+    let o = depthkit(
+        dir,
+        args![
+            "synth",
+            "--out",
+            data,
+            "--domains",
+            domains,
+            "--scenes",
+            "1",
+            "--scans-per-scene",
+            "1",
+            "--images-per-scan",
+            images.to_string(),
+            "--size",
+            "16x12"
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    data
+}
+
+/// Writes the ground truth of every image as `<preds>/<stem>.npy`, `[H, W]`; returns the stems.
+fn gt_predictions(data: &Path, preds: &Path) -> Vec<String> {
+    let (index, _) = depthkit::data::DiodeIndex::scan(data).unwrap();
+    std::fs::create_dir_all(preds).unwrap();
+    let mut stems = Vec::new();
+    for s in index.samples() {
+        let raw = depthkit::data::load_raw(s).unwrap();
+        let path = preds.join(format!("{}.npy", s.stem));
+        depthkit::npy::write_npy_f32(&path, &[raw.height, raw.width], &raw.depth).unwrap();
+        stems.push(s.stem.clone());
+    }
+    stems
+}
+
+fn read_report(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn help_lists_every_flag() {
+    let o = depthkit(Path::new("."), args!["eval", "--help"]);
+    assert!(o.status.success());
+    let text = stdout(&o);
+    for flag in [
+        "--data",
+        "--model",
+        "--pred-dir",
+        "--pred-kind",
+        "--subset",
+        "--val-split",
+        "--seed",
+        "--domains",
+        "--align",
+        "--min-depth",
+        "--max-depth",
+        "--report",
+        "--worst",
+        "--overwrite",
+        "--device",
+        "lsq-disparity",
+        "docs/evaluation.md",
+    ] {
+        assert!(text.contains(flag), "eval --help lacks {flag}:\n{text}");
+    }
+}
+
+#[test]
+fn saved_predictions_report_table_and_overwrite() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth(dir.path(), "indoors,outdoor", 2);
+    let preds = dir.path().join("preds");
+    gt_predictions(&data, &preds);
+    let report = dir.path().join("out/report.json");
+    let run = |extra: &[&str]| {
+        let mut a: Vec<std::ffi::OsString> =
+            vec!["eval".into(), "--data".into(), data.clone().into(), "--pred-dir".into()];
+        a.push(preds.clone().into());
+        a.push("--report".into());
+        a.push(report.clone().into());
+        a.extend(extra.iter().map(Into::into));
+        let a: Vec<&std::ffi::OsStr> = a.iter().map(|s| s.as_os_str()).collect();
+        depthkit(dir.path(), &a)
+    };
+    let o = run(&["--worst", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = stdout(&o);
+    assert!(
+        table.contains("overall") && table.contains("  indoors") && table.contains("  outdoor")
+    );
+    assert!(table.contains("alignment: none (requested auto), depth predictions"), "{table}");
+    let v = read_report(&report);
+    assert_eq!(v["overall"]["abs_rel"], 0.0);
+    assert_eq!(v["overall"]["d1"], 1.0);
+    assert_eq!(v["overall"]["n_images"], 4);
+    assert_eq!(v["overall"]["alignment"], "none");
+    assert_eq!(v["per_domain"]["outdoor"]["rmse"], 0.0);
+    assert_eq!(v["per_domain"]["indoors"]["n_images"], 2);
+    assert_eq!(v["model"], Value::Null);
+    assert_eq!(v["options"]["pred_dir"], preds.display().to_string());
+    assert_eq!(v["options"]["subset"], "all");
+    assert!(dir.path().join("out/worst.png").is_file());
+
+    // An existing report is never replaced without --overwrite.
+    let o = run(&[]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("already exists (pass --overwrite"), "{}", stderr(&o));
+
+    // The options reach the report: median alignment, the val subset, one domain, a range.
+    let o = run(&[
+        "--overwrite",
+        "--align",
+        "median",
+        "--subset",
+        "val",
+        "--val-split",
+        "0.5",
+        "--seed",
+        "3",
+        "--domains",
+        "indoors,outdoor",
+        "--max-depth",
+        "80",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = read_report(&report);
+    assert_eq!(v["alignment"], "median");
+    assert_eq!(v["requested_alignment"], "median");
+    assert_eq!(v["overall"]["n_images"], 2);
+    assert_eq!(v["range"]["max"], 80.0);
+    assert_eq!(v["options"]["subset"], "val");
+    assert_eq!(v["options"]["val_split"], 0.5);
+    assert_eq!(v["options"]["seed"], 3);
+    assert!(v["overall"]["abs_rel"].as_f64().unwrap() < 1e-6);
+}
+
+#[test]
+fn missing_predictions_are_all_listed() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth(dir.path(), "indoors", 3);
+    let preds = dir.path().join("preds");
+    let stems = gt_predictions(&data, &preds);
+    for s in &stems[..2] {
+        std::fs::remove_file(preds.join(format!("{s}.npy"))).unwrap();
+    }
+    let o = depthkit(dir.path(), args!["eval", "--data", data, "--pred-dir", preds]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("2 of 3 image(s) have no prediction"), "{err}");
+    assert!(
+        err.contains(&stems[0]) && err.contains(&stems[1]) && !err.contains(&stems[2]),
+        "{err}"
+    );
+    assert!(!dir.path().join("report.json").exists());
+}
+
+#[test]
+fn shape_mismatch_and_empty_dataset_fail_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth(dir.path(), "indoors", 1);
+    let preds = dir.path().join("preds");
+    let stems = gt_predictions(&data, &preds);
+    let path = preds.join(format!("{}.npy", stems[0]));
+    depthkit::npy::write_npy_f32(&path, &[16, 12], &[1.0; 192]).unwrap();
+    let o = depthkit(dir.path(), args!["eval", "--data", data, "--pred-dir", preds]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains(&path.display().to_string()) && err.contains("transposed"), "{err}");
+
+    let empty = dir.path().join("empty/val/outdoor");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = depthkit(dir.path(), args!["eval", "--data", empty, "--pred-dir", preds]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("empty DIODE dataset"), "{}", stderr(&o));
+
+    let o = depthkit(
+        dir.path(),
+        args!["eval", "--data", data, "--pred-dir", preds, "--domains", "outdoor"],
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("nothing to evaluate"), "{}", stderr(&o));
+
+    let o = depthkit(dir.path(), args!["eval", "--data", data, "--pred-kind", "disparity"]);
+    assert_eq!(o.status.code(), Some(2), "--pred-kind needs --pred-dir");
+    let o = depthkit(
+        dir.path(),
+        args!["eval", "--data", data, "--pred-dir", preds, "--min-depth", "0"],
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("invalid depth range"), "{}", stderr(&o));
+}
+
+#[test]
+fn tiny_model_runs_with_lsq_disparity_and_draws_the_worst_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth(dir.path(), "indoors", 1);
+    let o = depthkit(
+        dir.path(),
+        args!["eval", "--data", data, "--model", tiny_model(), "--worst", "1", "--device", "cpu"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("alignment: lsq-disparity (requested auto)"), "{}", stdout(&o));
+    // Default report and figure: in the current folder.
+    let v = read_report(&dir.path().join("report.json"));
+    assert_eq!(v["alignment"], "lsq-disparity");
+    assert_eq!(v["overall"]["alignment"], "lsq-disparity");
+    assert_eq!(v["pred_kind"], "disparity");
+    assert_eq!(v["model"], tiny_model().display().to_string());
+    assert_eq!(v["overall"]["n_images"], 1);
+    assert!(v["overall"]["abs_rel"].as_f64().unwrap().is_finite());
+    assert!(dir.path().join("worst.png").is_file());
+
+    // `predict` then `--pred-dir --pred-kind disparity` scores exactly the same numbers.
+    let preds = dir.path().join("preds");
+    let o =
+        depthkit(dir.path(), args!["predict", "-q", "--model", tiny_model(), "--out", preds, data]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = depthkit(
+        dir.path(),
+        args![
+            "eval",
+            "--data",
+            data,
+            "--pred-dir",
+            preds,
+            "--pred-kind",
+            "disparity",
+            "--report",
+            "saved.json"
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let saved = read_report(&dir.path().join("saved.json"));
+    assert_eq!(saved["overall"], v["overall"]);
+    assert_eq!(saved["images"][0]["scale"], v["images"][0]["scale"]);
+}
+
+#[test]
+fn a_training_run_is_recognised_but_not_supported_yet() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth(dir.path(), "indoors", 1);
+    let run = dir.path().join("run");
+    std::fs::create_dir_all(&run).unwrap();
+    std::fs::write(run.join("run.json"), "{}").unwrap();
+    let o = depthkit(dir.path(), args!["eval", "--data", data, "--model", run]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("not supported yet"), "{}", stderr(&o));
+}
