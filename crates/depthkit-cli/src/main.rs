@@ -1,7 +1,8 @@
 //! The `depthkit` command-line tool: a thin layer over the `depthkit` library.
 //!
 //! `main` parses the flags, runs one subcommand, prints an error chain once and maps the outcome
-//! to an exit code: 0 success, 1 some inputs failed, 2 a fatal error (bad flags, no model, ...).
+//! to an exit code: 0 success, 1 some inputs failed, 2 a fatal error (bad flags, no model, ...), 130 interrupted
+//! (Ctrl-C) after saving.
 
 use std::process::ExitCode;
 
@@ -27,6 +28,10 @@ enum Command {
     Synth(cmd::synth::SynthArgs),
     /// Draw the tutorial's image / raw depth / masked depth figure for DIODE samples.
     Show(cmd::show::ShowArgs),
+    /// Train the tutorial's ResNet U-Net on a DIODE-format dataset.
+    Train(cmd::train::TrainArgs),
+    /// Run the whole tutorial offline on synthetic data (synth, show, train, evaluate, predict).
+    Demo(cmd::demo::DemoArgs),
 }
 
 /// What a subcommand reports when it did not fail outright.
@@ -35,6 +40,8 @@ pub enum Outcome {
     Success,
     /// The command ran, but some inputs failed (already reported).
     PartialFailure,
+    /// Interrupted by Ctrl-C after saving its state (already reported); exit status 130.
+    Interrupted,
 }
 
 fn main() -> ExitCode {
@@ -44,10 +51,13 @@ fn main() -> ExitCode {
         Command::Bench(args) => cmd::bench::run(args),
         Command::Synth(args) => cmd::synth::run(args),
         Command::Show(args) => cmd::show::run(args),
+        Command::Train(args) => cmd::train::run(args),
+        Command::Demo(args) => cmd::demo::run(args),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
         Ok(Outcome::PartialFailure) => ExitCode::from(1),
+        Ok(Outcome::Interrupted) => ExitCode::from(130),
         Err(err) => {
             if is_broken_pipe(&err) {
                 return ExitCode::SUCCESS;

@@ -2,6 +2,8 @@
 
 pub mod bench;
 pub mod common;
+pub mod demo;
 pub mod predict;
 pub mod show;
 pub mod synth;
+pub mod train;

@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::Args;
 use depthkit::image_io::{self, ImageLimits};
 use depthkit::pipeline::{DepthAnything, DepthMap};
+use depthkit::train::{trained, TrainedModel};
 use depthkit::viz::Colormap;
 use depthkit::{output, viz};
 use image::RgbImage;
@@ -27,8 +28,9 @@ pub struct PredictArgs {
     pub inputs: Vec<PathBuf>,
 
     /// Model: a Hugging Face hub id (optionally `@revision`), a local directory with
-    /// config.json + model.safetensors (+ preprocessor_config.json), or an original
-    /// Depth-Anything-V2 checkpoint (depth_anything_v2_vits.pth).
+    /// config.json + model.safetensors (+ preprocessor_config.json), an original
+    /// Depth-Anything-V2 checkpoint (depth_anything_v2_vits.pth), or a `depthkit train` run
+    /// folder (its best checkpoint; metric depth in metres).
     #[arg(long, short, default_value = common::DEFAULT_MODEL)]
     pub model: String,
 
@@ -127,13 +129,45 @@ fn with_suffix(base: &Path, suffix: &str) -> PathBuf {
     base.with_file_name(format!("{name}{suffix}"))
 }
 
+/// Depth Anything, or a trained depthkit run.
+enum Predictor {
+    DepthAnything(Box<DepthAnything>),
+    Run(Box<TrainedModel>),
+}
+
+impl Predictor {
+    fn predict(&self, image: &RgbImage) -> depthkit::Result<DepthMap> {
+        match self {
+            Predictor::DepthAnything(m) => m.predict(image),
+            Predictor::Run(m) => m.predict(image),
+        }
+    }
+
+    fn source(&self) -> String {
+        match self {
+            Predictor::DepthAnything(m) => m.source().to_string(),
+            Predictor::Run(m) => m.checkpoint().display().to_string(),
+        }
+    }
+}
+
 pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let device = args.device.device()?;
     let (jobs, problems) = plan_jobs(&args.inputs, &args.out)?;
     let load_start = Instant::now();
-    let opts = depthkit::pipeline::LoadOptions { device, ..Default::default() };
-    let model = DepthAnything::from_pretrained(&args.model, &opts)
-        .with_context(|| format!("loading model {}", args.model))?;
+    let model = if trained::is_run_dir(Path::new(&args.model)) {
+        let which = trained::WhichCheckpoint::BestOrLast;
+        Predictor::Run(Box::new(
+            TrainedModel::load_with(Path::new(&args.model), which, &device)
+                .with_context(|| format!("loading run {}", args.model))?,
+        ))
+    } else {
+        let opts = depthkit::pipeline::LoadOptions { device, ..Default::default() };
+        Predictor::DepthAnything(Box::new(
+            DepthAnything::from_pretrained(&args.model, &opts)
+                .with_context(|| format!("loading model {}", args.model))?,
+        ))
+    };
     let load_time = load_start.elapsed();
     let limits = ImageLimits { max_pixels: args.max_image_pixels, ..ImageLimits::default() };
 
@@ -168,7 +202,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
 }
 
 fn predict_one(
-    model: &DepthAnything,
+    model: &Predictor,
     job: &Job,
     args: &PredictArgs,
     limits: &ImageLimits,
@@ -215,7 +249,10 @@ fn predict_one(
     if args.png16 {
         output::write_png16(&depth, &png16_path)?;
     }
-    if let (true, Some(img)) = (args.side_by_side, &colored) {
+    if let (true, Predictor::Run(_)) = (args.side_by_side, model) {
+        // The tutorial's figure: "Original Image" | "Predicted Depth Map" (jet).
+        crate::cmd::demo::prediction_figure(&image, &depth)?.save(&side_path)?;
+    } else if let (true, Some(img)) = (args.side_by_side, &colored) {
         // Input | colour map with a white gap, as the Depth Anything V2 repository's run.py does.
         let side = viz::side_by_side(&[&image, img], 50);
         viz::save_rgb(&side, &side_path)?;

@@ -4,6 +4,11 @@
 //! - [`loss`]: MSE + 0.1·Huber on valid pixels (and the tutorial's unmasked variant).
 //! - [`optim`]: Adam with Keras's defaults and update formula; LR schedules.
 //! - [`checkpoint`]: weights, optimiser state and progress, written atomically.
+//! - [`config`]: [`TrainConfig`] (serde, presets `tutorial`, `small`, `tiny`).
+//! - [`run`]: the training loop ([`train`]): run folder, progress, validation, resume.
+//! - [`metrics`]: validation metrics, `metrics.csv` and `loss.png`.
+//! - [`trained`]: [`TrainedModel`] (predict with a run), pretrained encoder weights, the
+//!   mean-log-depth baseline.
 //!
 //! One training step, in outline:
 //! ```no_run
@@ -26,9 +31,17 @@
 //! ```
 
 pub mod checkpoint;
+pub mod config;
 pub mod init;
 pub mod loss;
+pub mod metrics;
 pub mod optim;
+pub mod run;
+pub mod trained;
+
+pub use config::{Preset, TrainConfig};
+pub use run::{train, NoProgress, Progress, StepInfo, StopReason, TrainOptions, TrainSummary};
+pub use trained::TrainedModel;
 
 use candle::Var;
 use candle_nn::VarMap;

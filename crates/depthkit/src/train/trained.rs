@@ -1,0 +1,329 @@
+//! A trained run as a predictor ([`TrainedModel`]), ImageNet weights for the encoder
+//! ([`load_pretrained`]), and the evaluation the demo reports ([`evaluate_samples`] against
+//! the mean-log-depth baseline).
+//!
+//! Prediction mirrors training: the image is resized to the training size with OpenCV
+//! `INTER_LINEAR` weights and scaled to `[0, 1]` (as [`crate::data::target`] does), the network
+//! runs with BatchNorm's running statistics, and `exp` of the predicted log-depth is resized
+//! back to the image's own size with the same weights. The result is metric depth in metres.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle::{DType, Device, Tensor};
+use image::RgbImage;
+
+use super::checkpoint::{self, WEIGHTS_FILE};
+use super::config::TrainConfig;
+use super::run::{RunInfo, BEST_DIR, LAST_DIR, RUN_FILE};
+use crate::data::diode::{load_raw, Sample};
+use crate::data::target::{load_sample, resize_linear};
+use crate::data::PreprocessConfig;
+use crate::eval::{AccumulatedMetrics, DepthRange, MetricAccumulator};
+use crate::models::unet::ResNetUNet;
+use crate::models::DepthKind;
+use crate::pipeline::DepthMap;
+use crate::{weights, Error, Result};
+
+/// Whether `path` is a depthkit training run (a folder with `run.json`).
+pub fn is_run_dir(path: &Path) -> bool {
+    path.join(RUN_FILE).is_file()
+}
+
+/// Which checkpoint of a run to load.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WhichCheckpoint {
+    /// `best` when it exists, else `last` (the default).
+    #[default]
+    BestOrLast,
+    /// The best validation loss.
+    Best,
+    /// The latest.
+    Last,
+}
+
+/// A trained ResNet U-Net with its configuration, ready to predict.
+#[derive(Debug, Clone)]
+pub struct TrainedModel {
+    model: ResNetUNet,
+    config: TrainConfig,
+    device: Device,
+    checkpoint: PathBuf,
+    epoch: u64,
+}
+
+impl TrainedModel {
+    /// Loads the best (else the last) checkpoint of the run in `run_dir`, on the CPU.
+    pub fn load(run_dir: &Path) -> Result<TrainedModel> {
+        Self::load_with(run_dir, WhichCheckpoint::BestOrLast, &Device::Cpu)
+    }
+
+    /// Loads a checkpoint of the run in `run_dir` on `device`. The weights go through the key
+    /// audit ([`weights::build_audited`]): a missing, unused or mis-shaped tensor is an error.
+    pub fn load_with(run_dir: &Path, which: WhichCheckpoint, device: &Device) -> Result<Self> {
+        let info = RunInfo::read(run_dir)?;
+        let best = run_dir.join(BEST_DIR);
+        let last = run_dir.join(LAST_DIR);
+        let dir = match which {
+            WhichCheckpoint::Best => best,
+            WhichCheckpoint::Last => last,
+            WhichCheckpoint::BestOrLast => {
+                if best.join(checkpoint::STATE_FILE).is_file() {
+                    best
+                } else {
+                    last
+                }
+            }
+        };
+        let state_path = dir.join(checkpoint::STATE_FILE);
+        if !state_path.is_file() {
+            return Err(Error::checkpoint(
+                &dir,
+                "the run has no checkpoint yet (it stopped before its first save)",
+            ));
+        }
+        let state = checkpoint::read_state(&dir)?;
+        let path = dir.join(WEIGHTS_FILE);
+        let tensors = weights::read_tensors(&path)?;
+        let cfg = info.config.model;
+        let model = weights::build_audited(&path, tensors, DType::F32, device, |vb| {
+            ResNetUNet::new(cfg, vb).map_err(|e| match e {
+                Error::Candle(e) => e,
+                other => candle::Error::Msg(other.to_string()),
+            })
+        })?;
+        Ok(TrainedModel {
+            model,
+            config: info.config,
+            device: device.clone(),
+            checkpoint: dir,
+            epoch: state.epoch,
+        })
+    }
+
+    /// The run's configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// The network.
+    pub fn model(&self) -> &ResNetUNet {
+        &self.model
+    }
+
+    /// The checkpoint folder the weights came from.
+    pub fn checkpoint(&self) -> &Path {
+        &self.checkpoint
+    }
+
+    /// Completed epochs of that checkpoint.
+    pub fn epoch(&self) -> u64 {
+        self.epoch
+    }
+
+    /// The image at the training size, channel-first in `[0, 1]`, as the loader makes it.
+    ///
+    /// # Shapes
+    /// `image` `h × w` RGB → `[1, 3, S, S]` with `S = img_size`.
+    pub fn input_tensor(&self, image: &RgbImage) -> Result<Tensor> {
+        let (w, h) = (image.width() as usize, image.height() as usize);
+        if w == 0 || h == 0 {
+            return Err(Error::bad_input("cannot predict an empty image"));
+        }
+        let s = self.config.img_size;
+        let raw = image.as_raw();
+        let mut chw = Vec::with_capacity(3 * s * s);
+        for c in 0..3 {
+            let plane: Vec<f32> = raw.iter().skip(c).step_by(3).map(|&v| f32::from(v)).collect();
+            let resized = resize_linear(&plane, h, w, s, s)?;
+            chw.extend(resized.into_iter().map(|v| v / 255.0));
+        }
+        Ok(Tensor::from_vec(chw, (1, 3, s, s), &self.device)?)
+    }
+
+    /// Predicted log-depth at the training size, BatchNorm in evaluation mode.
+    ///
+    /// # Shapes
+    /// `images`: `[b, 3, S, S]` in `[0, 1]` → `[b, 1, S, S]`.
+    pub fn predict_log_depth(&self, images: &Tensor) -> Result<Tensor> {
+        self.model.forward_t(images, false)
+    }
+
+    /// Metric depth (metres) for `image`, at the image's own size.
+    pub fn predict(&self, image: &RgbImage) -> Result<DepthMap> {
+        let (w, h) = (image.width() as usize, image.height() as usize);
+        let x = self.input_tensor(image)?;
+        let log = self.predict_log_depth(&x)?.flatten_all()?.to_vec1::<f32>()?;
+        let depth: Vec<f32> = log.iter().map(|v| v.exp()).collect();
+        let s = self.config.img_size;
+        let data = resize_linear(&depth, s, s, h, w)?;
+        Ok(DepthMap { width: w, height: h, data, kind: DepthKind::Metric })
+    }
+}
+
+/// The mean log-depth target over the valid pixels of `samples` at the training size: the
+/// constant prediction of the baseline.
+pub fn mean_log_depth(samples: &[Sample], preprocess: &PreprocessConfig) -> Result<f64> {
+    let (mut sum, mut n) = (0f64, 0u64);
+    for s in samples {
+        let ex = load_sample(s, preprocess)?;
+        for (&t, &m) in ex.target.iter().zip(&ex.mask) {
+            if m > 0.5 {
+                sum += f64::from(t);
+                n += 1;
+            }
+        }
+    }
+    if n == 0 {
+        return Err(Error::bad_input("no valid depth pixel in the training samples"));
+    }
+    Ok(sum / n as f64)
+}
+
+/// The model's and the baseline's metrics on a set of samples.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Evaluation {
+    /// The trained model.
+    pub model: AccumulatedMetrics,
+    /// The constant prediction `exp(baseline_log_depth)` everywhere.
+    pub baseline: AccumulatedMetrics,
+    /// The baseline's log-depth.
+    pub baseline_log_depth: f64,
+}
+
+/// Scores `model` on `samples` at their full resolution against the raw depth and mask
+/// ([`crate::eval::MetricAccumulator`], DIODE's depth range), and the constant baseline
+/// `exp(baseline_log_depth)` on the same pixels.
+pub fn evaluate_samples(
+    model: &TrainedModel,
+    samples: &[Sample],
+    baseline_log_depth: f64,
+) -> Result<Evaluation> {
+    let range = DepthRange::DIODE;
+    let mut acc = MetricAccumulator::new();
+    let mut base = MetricAccumulator::new();
+    let constant = baseline_log_depth.exp() as f32;
+    for s in samples {
+        let raw = load_raw(s)?;
+        let pred = model.predict(&raw.image)?;
+        acc.add(&pred.data, &raw.depth, &raw.mask, range);
+        let flat = vec![constant; raw.depth.len()];
+        base.add(&flat, &raw.depth, &raw.mask, range);
+    }
+    let none = || Error::bad_input("no sample with a valid pixel in the depth range to evaluate");
+    Ok(Evaluation {
+        model: acc.finish().ok_or_else(none)?,
+        baseline: base.finish().ok_or_else(none)?,
+        baseline_log_depth,
+    })
+}
+
+/// Weight file names tried inside a pretrained-weights folder or hub repository, in order.
+const PRETRAINED_NAMES: &[&str] = &["model.safetensors", "pytorch_model.bin"];
+
+/// Finds the weights file of `spec`: a `.safetensors`/`.pth` file, a folder holding one, or a
+/// hub id (`timm/resnet50.tv_in1k`, optionally `@revision`) whose `model.safetensors` (else
+/// `pytorch_model.bin`) is fetched into the standard cache (only the cache with
+/// `HF_HUB_OFFLINE`).
+pub fn resolve_pretrained(spec: &str) -> Result<PathBuf> {
+    let path = Path::new(spec);
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if path.is_dir() {
+        if let Some(p) = PRETRAINED_NAMES.iter().map(|n| path.join(n)).find(|p| p.is_file()) {
+            return Ok(p);
+        }
+        let mut found: Vec<PathBuf> = std::fs::read_dir(path)
+            .map_err(|e| Error::io(path, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                matches!(p.extension().and_then(|e| e.to_str()), Some("safetensors" | "pth" | "pt"))
+            })
+            .collect();
+        found.sort();
+        return match found.len() {
+            1 => Ok(found.remove(0)),
+            0 => Err(Error::config(path, "folder has no .safetensors or .pth weights")),
+            _ => Err(Error::config(path, "folder has several weight files; name one")),
+        };
+    }
+    let looks_like_id = spec.matches('/').count() == 1
+        && !spec.starts_with(['.', '/', '~'])
+        && !spec.ends_with(".safetensors")
+        && !spec.ends_with(".pth");
+    if !looks_like_id {
+        return Err(Error::config(path, "no such pretrained weights file or folder"));
+    }
+    fetch_hub_weights(spec)
+}
+
+#[cfg(feature = "hub")]
+fn fetch_hub_weights(spec: &str) -> Result<PathBuf> {
+    use hf_hub::{Repo, RepoType};
+    let (id, revision) = match spec.split_once('@') {
+        Some((id, rev)) if !rev.is_empty() => (id, Some(rev)),
+        _ => (spec, None),
+    };
+    let repo = match revision {
+        Some(r) => Repo::with_revision(id.to_string(), RepoType::Model, r.to_string()),
+        None => Repo::model(id.to_string()),
+    };
+    if crate::hub::offline() {
+        let cache = hf_hub::Cache::from_env();
+        let cached = cache.repo(repo);
+        return PRETRAINED_NAMES.iter().find_map(|n| cached.get(n)).ok_or_else(|| {
+            Error::Hub(format!(
+                "pretrained weights {id:?} are not in the local cache {} and HF_HUB_OFFLINE is \
+                 set; download them once online, pass a local file, or use --pretrained none",
+                cache.path().display()
+            ))
+        });
+    }
+    let api = hf_hub::api::sync::ApiBuilder::from_env()
+        .with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .build()
+        .map_err(|e| Error::Hub(format!("cannot set up the hub client: {e}")))?;
+    let api_repo = api.repo(repo);
+    let mut last = String::new();
+    for name in PRETRAINED_NAMES {
+        match api_repo.get(name) {
+            Ok(p) => return Ok(p),
+            Err(e) => last = format!("{name}: {e}"),
+        }
+    }
+    Err(Error::Hub(format!(
+        "cannot download the pretrained weights {id:?} ({last}); no network? pass a local \
+         file, or use --pretrained none"
+    )))
+}
+
+#[cfg(not(feature = "hub"))]
+fn fetch_hub_weights(spec: &str) -> Result<PathBuf> {
+    Err(Error::Hub(format!(
+        "{spec:?} is not a local file or folder, and depthkit was built without the `hub` feature"
+    )))
+}
+
+/// Whether a tensor of a torchvision/timm ResNet checkpoint is one the encoder does not use
+/// (the classifier `fc.*`, BatchNorm step counters).
+fn unused_by_encoder(name: &str) -> bool {
+    name.starts_with("fc.") || name.ends_with(".num_batches_tracked")
+}
+
+/// Reads a torchvision/timm ResNet state dict (safetensors or `.pth`) for the U-Net encoder:
+/// names get the `encoder.` prefix; the classifier and BatchNorm step counters are dropped.
+/// Returns the tensors and the file they came from.
+pub fn load_pretrained(spec: &str) -> Result<(HashMap<String, Tensor>, PathBuf)> {
+    let path = resolve_pretrained(spec)?;
+    let tensors = weights::read_tensors(&path)?;
+    let kept: HashMap<String, Tensor> = tensors
+        .into_iter()
+        .filter(|(k, _)| !unused_by_encoder(k))
+        .map(|(k, v)| (format!("encoder.{k}"), v))
+        .collect();
+    if kept.is_empty() {
+        return Err(Error::checkpoint(&path, "no ResNet encoder tensor in the checkpoint"));
+    }
+    Ok((kept, path))
+}
