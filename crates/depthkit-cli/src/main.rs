@@ -1,7 +1,8 @@
 //! The `depthkit` command-line tool: a thin layer over the `depthkit` library.
 //!
 //! `main` parses the flags, runs one subcommand, prints an error chain once and maps the outcome
-//! to an exit code: 0 success, 1 some inputs failed, 2 a fatal error (bad flags, no model, ...).
+//! to an exit code: 0 success, 1 some inputs failed, 2 a fatal error (bad flags, no model, ...), 130 interrupted
+//! (Ctrl-C) after saving.
 
 use std::process::ExitCode;
 
@@ -30,6 +31,10 @@ enum Command {
     /// images (and pixel-pooled), overall and per domain, after the alignment the report names.
     /// Prints a table and writes a JSON report. The protocol: docs/evaluation.md.
     Eval(cmd::eval::EvalArgs),
+    /// Train the tutorial's ResNet U-Net on a DIODE-format dataset.
+    Train(cmd::train::TrainArgs),
+    /// Run the whole tutorial offline on synthetic data (synth, show, train, evaluate, predict).
+    Demo(cmd::demo::DemoArgs),
 }
 
 /// What a subcommand reports when it did not fail outright.
@@ -38,6 +43,8 @@ pub enum Outcome {
     Success,
     /// The command ran, but some inputs failed (already reported).
     PartialFailure,
+    /// Interrupted by Ctrl-C after saving its state (already reported); exit status 130.
+    Interrupted,
 }
 
 fn main() -> ExitCode {
@@ -48,10 +55,13 @@ fn main() -> ExitCode {
         Command::Synth(args) => cmd::synth::run(args),
         Command::Show(args) => cmd::show::run(args),
         Command::Eval(args) => cmd::eval::run(args),
+        Command::Train(args) => cmd::train::run(args),
+        Command::Demo(args) => cmd::demo::run(args),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
         Ok(Outcome::PartialFailure) => ExitCode::from(1),
+        Ok(Outcome::Interrupted) => ExitCode::from(130),
         Err(err) => {
             if is_broken_pipe(&err) {
                 return ExitCode::SUCCESS;

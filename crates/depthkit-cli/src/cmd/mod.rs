@@ -3,6 +3,8 @@
 pub mod bench;
 pub mod common;
 pub mod eval;
+pub mod demo;
 pub mod predict;
 pub mod show;
 pub mod synth;
+pub mod train;
