@@ -274,7 +274,7 @@ fn tiny_model_runs_with_lsq_disparity_and_draws_the_worst_image() {
 }
 
 #[test]
-fn a_training_run_is_recognised_but_not_supported_yet() {
+fn a_broken_training_run_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth(dir.path(), "indoors", 1);
     let run = dir.path().join("run");
@@ -282,5 +282,5 @@ fn a_training_run_is_recognised_but_not_supported_yet() {
     std::fs::write(run.join("run.json"), "{}").unwrap();
     let o = depthkit(dir.path(), args!["eval", "--data", data, "--model", run]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("not supported yet"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("run.json"), "{}", stderr(&o));
 }

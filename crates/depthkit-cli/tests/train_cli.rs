@@ -123,6 +123,18 @@ fn train_resume_refuse_and_predict_with_the_run() {
     let side = image::open(out.join("photo_side.png")).unwrap();
     assert!(side.width() > 2 * 192, "two panels: {}", side.width());
     assert!(out.join("photo.png").is_file());
+
+    // eval --model RUN_DIR scores the run's own validation split, metric, no alignment.
+    let report = dir.path().join("report.json");
+    let o = depthkit(args![
+        "eval", "--data", data, "--model", run, "--subset", "val", "--report", report, "--quiet"
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(v["alignment"], "none", "{v}");
+    assert!(v["overall"]["n_images"].as_u64().unwrap() >= 1, "{v}");
+    assert!(v["overall"]["abs_rel"].as_f64().unwrap().is_finite(), "{v}");
 }
 
 #[test]

@@ -2,8 +2,8 @@
 
 pub mod bench;
 pub mod common;
-pub mod eval;
 pub mod demo;
+pub mod eval;
 pub mod predict;
 pub mod show;
 pub mod synth;

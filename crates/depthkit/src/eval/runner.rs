@@ -29,7 +29,7 @@
 //! `predict` pipeline (same preprocessing, prediction resized back to the image's size, which is
 //! the ground truth's in DIODE); [`PredDirSource`] reads `<stem>.npy` files saved by `predict`
 //! or by any other tool. [`open_source`] picks one from a [`SourceSpec`]; a depthkit training run
-//! directory is recognised there (and not scored yet, see [`is_run_dir`]).
+//! directory is scored through [`RunSource`] (see [`is_run_dir`]).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -334,32 +334,59 @@ pub enum SourceSpec {
     },
 }
 
-/// True when `path` is a depthkit training run directory (it holds [`RUN_MARKER`]).
-pub fn is_run_dir(path: &Path) -> bool {
-    path.join(RUN_MARKER).is_file()
+pub use crate::train::trained::is_run_dir;
+
+/// A depthkit training run (the tutorial's ResNet U-Net): predicts log-depth at the run's
+/// training size, returned as metric depth at the image's size.
+pub struct RunSource {
+    model: crate::train::trained::TrainedModel,
+    id: String,
+}
+
+impl RunSource {
+    /// Loads the best (else last) checkpoint of the run in `dir`.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let model = crate::train::trained::TrainedModel::load(dir)?;
+        Ok(Self { model, id: dir.display().to_string() })
+    }
+}
+
+impl DepthSource for RunSource {
+    fn predict(&self, _sample: &Sample, image: &RgbImage) -> Result<SourcePrediction> {
+        let d = self.model.predict(image)?;
+        Ok(SourcePrediction { values: d.data, height: d.height, width: d.width })
+    }
+
+    fn kind(&self) -> PredKind {
+        PredKind::Depth
+    }
+
+    fn is_metric(&self) -> Option<bool> {
+        Some(true)
+    }
+
+    fn id(&self) -> String {
+        self.id.clone()
+    }
+
+    fn split_defaults(&self) -> Option<(f64, u64)> {
+        let c = self.model.config();
+        Some((c.val_split, c.seed))
+    }
 }
 
 /// Opens the [`DepthSource`] a [`SourceSpec`] names.
 ///
 /// # Errors
-/// The model cannot be loaded, the prediction folder cannot be read, or the model is a
-/// training run directory (not supported yet).
+/// The model (hub id, folder, checkpoint or training run) cannot be loaded, or the prediction
+/// folder cannot be read.
 pub fn open_source(spec: &SourceSpec) -> Result<Box<dyn DepthSource>> {
     match spec {
         SourceSpec::PredDir { dir, kind } => Ok(Box::new(PredDirSource::open(dir.clone(), *kind)?)),
         SourceSpec::Model { spec, load } => {
             let path = Path::new(spec);
             if is_run_dir(path) {
-                // TODO(lead): wire the ResNet U-Net training run here once `train` lands: a
-                // `DepthSource` around the run's trained model (predict at the run's training
-                // size, metric depth back at the image's size: `kind() = PredKind::Depth`,
-                // `is_metric() = Some(true)`), whose `split_defaults()` returns the run's own
-                // `(val_split, seed)` so that `--subset val` scores its validation images.
-                return Err(Error::config(
-                    path.join(RUN_MARKER),
-                    "evaluating a depthkit training run (--model RUN_DIR) is not supported yet; \
-                     save its predictions as <stem>.npy and use --pred-dir --pred-kind depth",
-                ));
+                return Ok(Box::new(RunSource::load(path)?));
             }
             Ok(Box::new(DepthAnythingSource::load(spec, load)?))
         }
@@ -586,7 +613,7 @@ mod tests {
     }
 
     #[test]
-    fn run_dirs_are_recognised_and_refused_for_now() {
+    fn broken_run_dirs_are_clear_errors() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join(RUN_MARKER), "{}").unwrap();
         assert!(is_run_dir(dir.path()));
@@ -595,7 +622,7 @@ mod tests {
             load: LoadOptions::default(),
         };
         let err = open_source(&spec).err().unwrap().to_string();
-        assert!(err.contains("not supported yet") && err.contains("run.json"), "{err}");
+        assert!(err.contains("run.json"), "{err}");
     }
 
     #[test]
