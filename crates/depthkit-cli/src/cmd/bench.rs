@@ -1,20 +1,28 @@
-//! `depthkit bench`: time the model forward, or the whole predict path.
+//! `depthkit bench`: time the model forward, the whole predict path, or (`--train-step`) one
+//! training step of the ResNet U-Net.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use candle::{DType, Tensor};
+use candle::{DType, Device, Tensor};
+use candle_nn::VarMap;
 use clap::Args;
 use depthkit::image_io::{self, ImageLimits};
+use depthkit::models::resnet::ResNetDepth;
+use depthkit::models::unet::{ResNetUNet, UNetConfig};
+use depthkit::ops::profile;
 use depthkit::pipeline::{DepthAnything, LoadOptions};
+use depthkit::train::{init, loss, optim, trainable_vars};
 
 use crate::cmd::common::{self, DeviceArgs};
 use crate::Outcome;
 
 /// Time Depth Anything V2: the network forward on a random input (default), or with --image the
-/// whole predict path (decode, preprocess, forward, resize back). Warm-up runs first, then
-/// --runs timed runs; prints median/min/max in milliseconds.
+/// whole predict path (decode, preprocess, forward, resize back); or with --train-step one
+/// training step of the ResNet U-Net (forward, masked loss, backward, Adam) on random data.
+/// Warm-up runs first, then --runs timed runs; prints median/min/max in milliseconds (and, for
+/// --train-step, the median of each phase and the peak resident memory).
 #[derive(Debug, Args)]
 pub struct BenchArgs {
     /// Model: hub id, local directory, or original checkpoint (as for `predict`).
@@ -45,6 +53,23 @@ pub struct BenchArgs {
     #[arg(long)]
     pub json: bool,
 
+    /// Time one training step of the ResNet U-Net instead of Depth Anything (--model and
+    /// --size are ignored; see --encoder, --width-scale, --img-size and --batch).
+    #[arg(long)]
+    pub train_step: bool,
+
+    /// Encoder for --train-step: resnet18, resnet34 or resnet50.
+    #[arg(long, default_value = "resnet50")]
+    pub encoder: ResNetDepth,
+
+    /// Decoder width divisor for --train-step (1 = the tutorial's widths).
+    #[arg(long, default_value_t = 1)]
+    pub width_scale: usize,
+
+    /// Square image size for --train-step (a multiple of 32).
+    #[arg(long, default_value_t = 256)]
+    pub img_size: usize,
+
     #[command(flatten)]
     pub device: DeviceArgs,
 }
@@ -62,6 +87,9 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
 pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
     let device = args.device.device()?;
+    if args.train_step {
+        return run_train_step(&args, &device);
+    }
     let opts = LoadOptions { device: device.clone(), dtype: DType::F32 };
     let model = DepthAnything::from_pretrained(&args.model, &opts)
         .with_context(|| format!("loading model {}", args.model))?;
@@ -84,6 +112,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         what = format!("forward {}x3x{h}x{w}", args.batch);
         let x = Tensor::randn(0f32, 1f32, (args.batch, 3, h, w), &device)?;
         for i in 0..args.warmup + args.runs {
+            if i == args.warmup {
+                profile::reset();
+            }
             let t = Instant::now();
             let y = model.model().forward(&x)?;
             device.synchronize()?;
@@ -93,13 +124,11 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
             }
         }
     }
-    times.sort_by(|a, b| a.total_cmp(b));
-    let median = if times.len() % 2 == 1 {
-        times[times.len() / 2]
-    } else {
-        (times[times.len() / 2 - 1] + times[times.len() / 2]) / 2.0
-    };
-    let (min, max) = (times[0], times[times.len() - 1]);
+    let total_ms: f64 = times.iter().sum();
+    let (median, min, max) = stats(&mut times);
+    if profile::enabled() && args.image.is_none() {
+        eprint!("{}", profile_table(total_ms, args.runs));
+    }
     if args.json {
         let obj = serde_json::json!({
             "what": what, "model": args.model, "median_ms": median, "min_ms": min, "max_ms": max,
@@ -111,6 +140,122 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         println!(
             "{what} ({}, {threads} threads, {} runs): median {median:.1} ms, min {min:.1} ms, max {max:.1} ms",
             args.model, args.runs
+        );
+    }
+    Ok(Outcome::Success)
+}
+
+/// Median, minimum and maximum of a non-empty list of times (sorted in place).
+fn stats(times: &mut [f64]) -> (f64, f64, f64) {
+    times.sort_by(|a, b| a.total_cmp(b));
+    let n = times.len();
+    if n == 0 {
+        return (f64::NAN, f64::NAN, f64::NAN);
+    }
+    let median = if n % 2 == 1 { times[n / 2] } else { (times[n / 2 - 1] + times[n / 2]) / 2.0 };
+    (median, times[0], times[n - 1])
+}
+
+/// The profile table (`DEPTHKIT_PROFILE=1`) as Markdown: per section and per run, the time, its
+/// share of the whole forward, the GFLOPs and the achieved GFLOP/s.
+fn profile_table(total_ms: f64, runs: usize) -> String {
+    let runs = runs.max(1) as f64;
+    let mut rows = profile::snapshot();
+    rows.sort_by(|a, b| b.1.seconds.total_cmp(&a.1.seconds));
+    let mut out = String::from(
+        "| section | calls/run | ms/run | % of forward | GFLOP/run | GFLOP/s |\n|---|---|---|---|---|---|\n",
+    );
+    let mut covered = 0.0;
+    for (name, e) in rows {
+        let ms = e.seconds * 1000.0 / runs;
+        covered += ms;
+        let gflop = e.flops / 1e9 / runs;
+        let rate =
+            if e.flops > 0.0 { format!("{:.1}", e.flops / 1e9 / e.seconds) } else { "–".into() };
+        let gf = if e.flops > 0.0 { format!("{gflop:.2}") } else { "–".into() };
+        out += &format!(
+            "| {name} | {:.0} | {ms:.1} | {:.1} | {gf} | {rate} |\n",
+            e.calls as f64 / runs,
+            100.0 * ms * runs / total_ms.max(1e-9)
+        );
+    }
+    let per_run = total_ms / runs;
+    out += &format!(
+        "| (not in a section) | | {:.1} | {:.1} | | |\n| **forward** | 1 | {per_run:.1} | 100 | | |\n",
+        per_run - covered,
+        100.0 * (per_run - covered) / per_run.max(1e-9)
+    );
+    out
+}
+
+/// Peak resident set size of this process in MiB (`VmHWM` of `/proc/self/status`; Linux only).
+fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 =
+        line.trim_start_matches("VmHWM:").trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+/// `--train-step`: forward (train mode), masked loss, backward, Adam, on seeded random data.
+fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> {
+    let (b, s) = (args.batch, args.img_size);
+    anyhow::ensure!(b > 0, "--batch must be at least 1");
+    let config = UNetConfig { encoder: args.encoder, width_scale: args.width_scale };
+    let varmap = VarMap::new();
+    let source = init::ParamSource { seed: 42, ..Default::default() };
+    let (vb, _report) = init::trainable_var_builder(&varmap, source, DType::F32, device);
+    let model = ResNetUNet::new(config, vb).context("building the model")?;
+    let vars = trainable_vars(&varmap)?;
+    let n_params: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
+    let mut adam = optim::Adam::new(vars, optim::AdamConfig::default())?;
+    let images = Tensor::rand(0f32, 1f32, (b, 3, s, s), device)?;
+    let targets = Tensor::randn(0f32, 1f32, (b, 1, s, s), device)?;
+    let masks = Tensor::ones((b, 1, s, s), DType::F32, device)?;
+    let threads = candle::utils::get_num_threads();
+    let (mut total, mut fwd, mut bwd, mut opt) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for i in 0..args.warmup + args.runs {
+        let t0 = Instant::now();
+        let pred = model.forward_t(&images, true)?;
+        let l = loss::masked_loss(&pred, &targets, &masks)?;
+        let _ = l.to_scalar::<f32>()?;
+        let t1 = Instant::now();
+        let grads = l.backward()?;
+        device.synchronize()?;
+        let t2 = Instant::now();
+        adam.step(&grads)?;
+        device.synchronize()?;
+        let t3 = Instant::now();
+        drop(grads);
+        if i >= args.warmup {
+            let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1000.0;
+            total.push(ms(t0, t3));
+            fwd.push(ms(t0, t1));
+            bwd.push(ms(t1, t2));
+            opt.push(ms(t2, t3));
+        }
+    }
+    let (median, min, max) = stats(&mut total);
+    let (fwd, bwd, opt) = (stats(&mut fwd).0, stats(&mut bwd).0, stats(&mut opt).0);
+    let peak = peak_rss_mib();
+    let what = format!("train-step {} /{} {b}x3x{s}x{s}", args.encoder.name(), args.width_scale);
+    if args.json {
+        let obj = serde_json::json!({
+            "what": what, "encoder": args.encoder.name(), "width_scale": args.width_scale,
+            "img_size": s, "batch": b, "params": n_params,
+            "median_ms": median, "min_ms": min, "max_ms": max,
+            "forward_ms": fwd, "backward_ms": bwd, "adam_ms": opt, "peak_rss_mib": peak,
+            "runs": args.runs, "warmup": args.warmup, "threads": threads, "dtype": "fp32",
+            "device": format!("{device:?}"),
+        });
+        println!("{obj}");
+    } else {
+        let peak = peak.map_or_else(|| "unknown".to_string(), |p| format!("{p:.0} MiB"));
+        println!(
+            "{what} ({n_params} parameters, {threads} threads, {} runs): median {median:.1} ms \
+             (forward {fwd:.1}, backward {bwd:.1}, adam {opt:.1}), min {min:.1} ms, max {max:.1} ms, \
+             peak RSS {peak}",
+            args.runs
         );
     }
     Ok(Outcome::Success)

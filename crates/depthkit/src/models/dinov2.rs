@@ -16,6 +16,7 @@ use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 use super::depth_anything_v2::BackboneConfig;
 use super::interp;
 use super::layers::LayerNorm;
+use crate::ops::{attention, conv2d_module, profile};
 
 /// Patch embedding: a `patch × patch` convolution with stride `patch`.
 #[derive(Debug, Clone)]
@@ -96,7 +97,16 @@ impl Embeddings {
     /// `pixel_values` [B, 3, H, W] → tokens [B, 1 + (H/14)·(W/14), D].
     fn forward(&self, pixel_values: &Tensor) -> candle::Result<Tensor> {
         let (b, _c, h, w) = pixel_values.dims4()?;
-        let x = self.patch_embeddings.projection.forward(pixel_values)?; // [B, D, gh, gw]
+        let proj = &self.patch_embeddings.projection;
+        let x = {
+            let (_, c, p, _) = proj.weight().dims4()?;
+            let (d, n) = (proj.weight().dim(0)?, b * (h / p.max(1)) * (w / p.max(1)));
+            let _s = profile::scope(
+                "dinov2.patch_embed (conv 14x14/14)",
+                2.0 * (n * d * c * p * p) as f64,
+            );
+            conv2d_module(proj, pixel_values)? // [B, D, gh, gw]
+        };
         let (_, d, gh, gw) = x.dims4()?;
         let x = x.flatten_from(2)?.transpose(1, 2)?; // [B, gh·gw, D]
         let cls = self.cls_token.broadcast_as((b, 1, d))?;
@@ -149,13 +159,27 @@ impl Attention {
         let split = |y: Tensor| -> candle::Result<Tensor> {
             y.reshape((b, t, self.heads, hd))?.transpose(1, 2)?.contiguous() // [B, h, T, hd]
         };
-        let q = split(self.query.forward(x)?)?;
-        let k = split(self.key.forward(x)?)?;
-        let v = split(self.value.forward(x)?)?;
-        let scores = (q.matmul(&k.t()?)? * self.scale)?; // [B, h, T, T]
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
-        let o = probs.matmul(&v)?; // [B, h, T, hd]
-        let o = o.transpose(1, 2)?.reshape((b, t, d))?;
+        let (bt, btt) = ((b * t) as f64, (b * t * t) as f64);
+        let (q, k, v) = {
+            let _s = profile::scope("dinov2.attn.qkv (3 linear)", 6.0 * bt * (d * d) as f64);
+            (
+                split(self.query.forward(x)?)?,
+                split(self.key.forward(x)?)?,
+                split(self.value.forward(x)?)?,
+            )
+        };
+        let o = {
+            let _s = profile::scope(
+                "dinov2.attn.core (qkᵀ, softmax, pv; blocked)",
+                4.0 * btt * d as f64,
+            );
+            attention(&q, &k, &v, self.scale)? // [B, h, T, hd]
+        };
+        let o = {
+            let _s = profile::scope("dinov2.attn.merge heads", 0.0);
+            o.transpose(1, 2)?.reshape((b, t, d))?
+        };
+        let _s = profile::scope("dinov2.attn.dense (linear)", 2.0 * bt * (d * d) as f64);
         self.dense.forward(&o)
     }
 }
@@ -177,7 +201,19 @@ impl Mlp {
     }
 
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        let (n, d) = (x.elem_count() / x.dim(D::Minus1)?, x.dim(D::Minus1)?);
+        let hidden = self.fc1.weight().dim(0)?;
+        let macs = (n * d * hidden) as f64;
+        let h = {
+            let _s = profile::scope("dinov2.mlp.fc1 (linear)", 2.0 * macs);
+            self.fc1.forward(x)?
+        };
+        let h = {
+            let _s = profile::scope("dinov2.mlp.gelu_erf", 0.0);
+            h.gelu_erf()?
+        };
+        let _s = profile::scope("dinov2.mlp.fc2 (linear)", 2.0 * macs);
+        self.fc2.forward(&h)
     }
 }
 
@@ -207,9 +243,17 @@ impl Layer {
     }
 
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
-        let h = self.attention.forward(&self.norm1.forward(x)?)?;
-        let x = (x + h.broadcast_mul(&self.layer_scale1)?)?;
-        let m = self.mlp.forward(&self.norm2.forward(&x)?)?;
+        let ln = |norm: &LayerNorm, x: &Tensor| {
+            let _s = profile::scope("dinov2.layernorm", 0.0);
+            norm.forward(x)
+        };
+        let h = self.attention.forward(&ln(&self.norm1, x)?)?;
+        let x = {
+            let _s = profile::scope("dinov2.layerscale+residual", 0.0);
+            (x + h.broadcast_mul(&self.layer_scale1)?)?
+        };
+        let m = self.mlp.forward(&ln(&self.norm2, &x)?)?;
+        let _s = profile::scope("dinov2.layerscale+residual", 0.0);
         x + m.broadcast_mul(&self.layer_scale2)?
     }
 }

@@ -14,6 +14,23 @@ use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, Va
 
 use super::depth_anything_v2::{DepthAnythingConfig, DepthKind};
 use super::interp;
+use crate::ops::{conv2d_module, conv_transpose2d_k_eq_s, profile};
+
+/// A conv layer through [`conv2d_module`], timed as `name` when profiling.
+fn conv_fwd(c: &Conv2d, x: &Tensor, name: &'static str) -> candle::Result<Tensor> {
+    let _s = if profile::enabled() {
+        let (co, ci, kh, kw) = c.weight().dims4()?;
+        let (b, _, h, w) = x.dims4()?;
+        let (st, p) = (c.config().stride, c.config().padding);
+        let st = st.max(1);
+        let (ho, wo) =
+            ((h + 2 * p).saturating_sub(kh) / st + 1, (w + 2 * p).saturating_sub(kw) / st + 1);
+        Some(profile::scope(name, 2.0 * (b * co * ci * kh * kw * ho * wo) as f64))
+    } else {
+        None
+    };
+    conv2d_module(c, x)
+}
 
 fn conv(
     c_in: usize,
@@ -74,11 +91,25 @@ impl ReassembleLayer {
         let (b, t, d) = tokens.dims3()?;
         let x = tokens.narrow(1, 1, t - 1)?; // drop CLS: [B, gh·gw, D]
         let x = x.reshape((b, gh, gw, d))?.permute((0, 3, 1, 2))?.contiguous()?; // [B, D, gh, gw]
-        let x = self.projection.forward(&x)?;
+        let x = conv_fwd(&self.projection, &x, "dpt.reassemble.projection (conv 1x1)")?;
         match &self.resize {
-            Resize::Up(c) => c.forward(&x),
+            Resize::Up(c) => {
+                let (ci, co, k, _) = c.weight().dims4()?;
+                let flops = 2.0 * (b * gh * gw * ci * co * k * k) as f64;
+                let _s = profile::scope("dpt.reassemble.resize up (convT k=s)", flops);
+                let cfg = c.config();
+                if cfg.stride == k
+                    && cfg.padding == 0
+                    && cfg.output_padding == 0
+                    && cfg.dilation == 1
+                {
+                    conv_transpose2d_k_eq_s(&x, c.weight(), c.bias())
+                } else {
+                    c.forward(&x)
+                }
+            }
             Resize::Identity => Ok(x),
-            Resize::Down(c) => c.forward(&x),
+            Resize::Down(c) => conv_fwd(c, &x, "dpt.reassemble.resize down (conv 3x3/2)"),
         }
     }
 }
@@ -99,8 +130,8 @@ impl ResidualUnit {
     }
 
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
-        let h = self.convolution1.forward(&x.relu()?)?;
-        let h = self.convolution2.forward(&h.relu()?)?;
+        let h = conv_fwd(&self.convolution1, &x.relu()?, "dpt.fusion.residual (conv 3x3)")?;
+        let h = conv_fwd(&self.convolution2, &h.relu()?, "dpt.fusion.residual (conv 3x3)")?;
         h + x
     }
 }
@@ -140,8 +171,11 @@ impl FusionLayer {
         let h = self.residual_layer2.forward(&h)?;
         let (_, _, hh, hw) = h.dims4()?;
         let (oh, ow) = out_hw.unwrap_or((2 * hh, 2 * hw));
-        let h = interp::upsample_bilinear_ac(&h, oh, ow)?;
-        self.projection.forward(&h)
+        let h = {
+            let _s = profile::scope("dpt.fusion.upsample (bilinear)", 0.0);
+            interp::upsample_bilinear_ac(&h, oh, ow)?
+        };
+        conv_fwd(&self.projection, &h, "dpt.fusion.projection (conv 1x1)")
     }
 }
 
@@ -200,7 +234,7 @@ impl Neck {
             .iter()
             .zip(&self.reassemble)
             .zip(&self.convs)
-            .map(|((s, r), c)| c.forward(&r.forward(s, gh, gw)?))
+            .map(|((s, r), c)| conv_fwd(c, &r.forward(s, gh, gw)?, "dpt.neck.convs (conv 3x3)"))
             .collect::<candle::Result<Vec<_>>>()?;
         // Coarsest first: features[n-1] (stride 28) ... features[0] (stride 3.5).
         let reversed: Vec<&Tensor> = features.iter().rev().collect();
@@ -252,10 +286,13 @@ impl Head {
     /// # Shapes
     /// [B, F, h, w] → [B, patch·gh, patch·gw].
     pub fn forward(&self, x: &Tensor, gh: usize, gw: usize) -> candle::Result<Tensor> {
-        let x = self.conv1.forward(x)?;
-        let x = interp::upsample_bilinear_ac(&x, gh * self.patch_size, gw * self.patch_size)?;
-        let x = self.conv2.forward(&x)?.relu()?;
-        let x = self.conv3.forward(&x)?;
+        let x = conv_fwd(&self.conv1, x, "dpt.head.conv1 (conv 3x3)")?;
+        let x = {
+            let _s = profile::scope("dpt.head.upsample (bilinear)", 0.0);
+            interp::upsample_bilinear_ac(&x, gh * self.patch_size, gw * self.patch_size)?
+        };
+        let x = conv_fwd(&self.conv2, &x, "dpt.head.conv2 (conv 3x3)")?.relu()?;
+        let x = conv_fwd(&self.conv3, &x, "dpt.head.conv3 (conv 1x1)")?;
         let x = match self.kind {
             DepthKind::Relative => x.relu()?,
             DepthKind::Metric => candle_nn::ops::sigmoid(&x)?,

@@ -26,7 +26,7 @@ use candle_nn::init::{FanInOut, NonLinearity, NormalOrUniform};
 use candle_nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, Init, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::ops::max_pool2d;
+use crate::ops::{conv2d_module, max_pool2d};
 use crate::{Error, Result};
 
 /// Which ResNet.
@@ -173,7 +173,7 @@ impl Downsample {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        bn_t(&self.bn, &self.conv.forward(x)?, train)
+        bn_t(&self.bn, &conv2d_module(&self.conv, x)?, train)
     }
 }
 
@@ -229,10 +229,10 @@ impl Block {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = bn_t(&self.bn1, &self.conv1.forward(x)?, train)?.relu()?;
-        let mut y = bn_t(&self.bn2, &self.conv2.forward(&y)?, train)?;
+        let y = bn_t(&self.bn1, &conv2d_module(&self.conv1, x)?, train)?.relu()?;
+        let mut y = bn_t(&self.bn2, &conv2d_module(&self.conv2, &y)?, train)?;
         if let Some((conv3, bn3)) = &self.conv3 {
-            y = bn_t(bn3, &conv3.forward(&y.relu()?)?, train)?;
+            y = bn_t(bn3, &conv2d_module(conv3, &y.relu()?)?, train)?;
         }
         let shortcut = match &self.downsample {
             Some(d) => d.forward_t(x, train)?,
@@ -304,7 +304,7 @@ impl ResNet {
                 x.dims()
             )));
         }
-        let stem = bn_t(&self.bn1, &self.conv1.forward(x)?, train)?.relu()?;
+        let stem = bn_t(&self.bn1, &conv2d_module(&self.conv1, x)?, train)?.relu()?;
         let mut y = max_pool2d(&stem, 3, 2, 1)?;
         let mut outs = Vec::with_capacity(4);
         for layer in &self.layers {

@@ -16,11 +16,12 @@
 //!
 //! Fresh decoder weights follow Keras's defaults (Glorot uniform kernels, zero biases).
 
-use candle::{Module, ModuleT, Tensor};
+use candle::{ModuleT, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::resnet::{ResNet, ResNetConfig, ResNetDepth};
+use crate::ops::conv2d_module;
 use crate::{Error, Result};
 
 /// ImageNet channel means (RGB), as torchvision's weights expect.
@@ -115,8 +116,8 @@ impl DecoderStage {
             }
             None => up,
         };
-        let y = self.conv1.forward(&y)?.relu()?;
-        Ok(self.conv2.forward(&y)?.relu()?)
+        let y = conv2d_module(&self.conv1, &y)?.relu()?;
+        Ok(conv2d_module(&self.conv2, &y)?.relu()?)
     }
 }
 
@@ -154,7 +155,7 @@ impl UNetDecoder {
         for (stage, skip) in self.stages.iter().zip(skips) {
             y = stage.forward(&y, skip)?;
         }
-        Ok(self.head.forward(&y)?)
+        Ok(conv2d_module(&self.head, &y)?)
     }
 }
 

@@ -1,9 +1,21 @@
-//! Tensor operations that candle 0.11 lacks, written as custom ops with their own gradients.
+//! Tensor operations that candle 0.11 lacks or runs slowly on the CPU, written as custom ops
+//! with their own gradients.
 //!
 //! - [`max_pool2d`]: 2-D max-pooling with padding and any stride, with a backward pass that
 //!   matches PyTorch (ResNet's stem pool is 3×3, stride 2, padding 1; candle's own max-pool has
 //!   neither padding nor a backward for kernel ≠ stride).
+//! - [`conv2d`]: convolution as im2col + matmul, forward and both gradients (candle's CPU
+//!   backward is a naive transposed convolution); candle's op on other devices.
+//! - [`conv_transpose2d_k_eq_s`]: a transposed convolution whose kernel equals its stride (DPT's
+//!   reassemble upsampling) as one matmul and a reshuffle.
+//! - [`attention`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores.
+//! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
+pub mod attention;
+pub mod conv;
 pub mod maxpool;
+pub mod profile;
 
+pub use attention::attention;
+pub use conv::{conv2d, conv2d_module, conv_transpose2d_k_eq_s};
 pub use maxpool::{max_pool2d, MaxPool2d};

@@ -1,0 +1,89 @@
+//! Scaled dot-product attention without materialising the whole score matrix.
+//!
+//! The straightforward `softmax(q·kᵀ · scale)·v` writes `B·h·T·T` scores (6 × 1815² × 4 bytes
+//! = 79 MB per ViT-S layer at 518×686) three times (the product, the scaled copy, the softmax)
+//! into freshly allocated, page-faulting memory; on the CPU that costs more than the matrix
+//! products. [`attention`] computes the same thing one block of query rows at a time, per batch
+//! element and head, so each score block stays in cache. The arithmetic per row is unchanged
+//! (the same matmul, scale, softmax and matmul in the same order), so results agree with the
+//! straightforward form to f32 rounding.
+
+use candle::{Device, Tensor};
+
+/// Query rows per block: a `ROWS × T` block of scores is about 1.9 MB for `T = 1815`.
+pub const ROWS: usize = 256;
+
+/// `softmax(q · kᵀ · scale) · v` over the last two dimensions.
+///
+/// On the CPU the scores are computed in blocks of [`ROWS`] query rows; elsewhere (or for
+/// short sequences) in one piece, as before.
+///
+/// # Shapes
+/// `q`: `[B, h, T, d]`, `k`: `[B, h, S, d]`, `v`: `[B, h, S, e]` → `[B, h, T, e]`.
+///
+/// # Errors
+/// On mismatched shapes.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<Tensor> {
+    let (b, h, t, d) = q.dims4()?;
+    let (bk, hk, s, dk) = k.dims4()?;
+    let (bv, hv, sv, e) = v.dims4()?;
+    if (bk, hk, dk) != (b, h, d) || (bv, hv, sv) != (b, h, s) {
+        candle::bail!(
+            "attention: q {:?}, k {:?} and v {:?} do not fit together",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        )
+    }
+    let naive = |q: &Tensor, k: &Tensor, v: &Tensor| -> candle::Result<Tensor> {
+        let scores = (q.matmul(&k.t()?)? * scale)?;
+        candle_nn::ops::softmax_last_dim(&scores)?.matmul(v)
+    };
+    if !matches!(q.device(), Device::Cpu) || t <= ROWS {
+        return naive(q, k, v);
+    }
+    let (q, k, v) = (
+        q.reshape((b * h, t, d))?.contiguous()?,
+        k.reshape((b * h, s, d))?.contiguous()?,
+        v.reshape((b * h, s, e))?.contiguous()?,
+    );
+    let mut heads = Vec::with_capacity(b * h);
+    for i in 0..b * h {
+        let (qi, ki, vi) = (q.get(i)?, k.get(i)?, v.get(i)?);
+        let kt = ki.t()?;
+        let mut blocks = Vec::with_capacity(t.div_ceil(ROWS));
+        let mut r0 = 0;
+        while r0 < t {
+            let n = ROWS.min(t - r0);
+            let scores = (qi.narrow(0, r0, n)?.matmul(&kt)? * scale)?; // [n, S]
+            blocks.push(candle_nn::ops::softmax_last_dim(&scores)?.matmul(&vi)?); // [n, e]
+            r0 += n;
+        }
+        heads.push(Tensor::cat(&blocks, 0)?);
+    }
+    Tensor::stack(&heads, 0)?.reshape((b, h, t, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle::DType;
+
+    #[test]
+    fn blocked_equals_straightforward() {
+        let dev = Device::Cpu;
+        // T not a multiple of ROWS, so the last block is partial.
+        let (b, h, t, d) = (1, 2, ROWS * 2 + 37, 16);
+        let q = Tensor::randn(0f32, 1.0, (b, h, t, d), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (b, h, t, d), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (b, h, t, d), &dev).unwrap();
+        let scale = (d as f64).powf(-0.5);
+        let ours = attention(&q, &k, &v, scale).unwrap();
+        let scores = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();
+        let theirs = candle_nn::ops::softmax_last_dim(&scores).unwrap().matmul(&v).unwrap();
+        let diff = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap();
+        let diff = diff.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
+        assert!(diff < 1e-5, "max abs difference {diff}");
+        assert!(attention(&q, &k.narrow(3, 0, 8).unwrap(), &v, scale).is_err());
+    }
+}

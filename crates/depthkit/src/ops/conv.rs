@@ -1,0 +1,769 @@
+//! 2-D convolution as im2col + matrix multiply, forward **and** backward, on the CPU.
+//!
+//! candle 0.11's CPU `conv2d` is a tiled direct loop (~30 GFLOP/s here), and its backward
+//! computes the input gradient with `conv_transpose2d` (a naive loop) and the weight gradient
+//! with a dilated convolution whose kernel is the whole output gradient; a training step spends
+//! 5–13× its forward time there. [`conv2d`] replaces all three with one formulation:
+//!
+//! - forward: `col = im2col(x)` (`[c_in·kh·kw, b·ho·wo]`, rows `(ci, ky, kx)`), then
+//!   `y = W · col` with `W` the weight as `[c_out, c_in·kh·kw]`;
+//! - input gradient: `gcol = Wᵀ · g`, then `gx = col2im(gcol)` (a scatter-add, the exact adjoint of
+//!   im2col, for any stride and padding);
+//! - weight gradient: `gW = g · colᵀ`, with `col` recomputed from the saved input (nothing extra
+//!   is kept alive between forward and backward).
+//!
+//! The images are processed in chunks so that a `col` matrix stays around [`COL_BUDGET`]
+//! elements; the matrix products are candle's (the `gemm` crate, threaded). Gradients are only
+//! computed for the operands that need one (the network input gets none).
+//!
+//! The fast path is taken on the CPU for f32 and f64 with `dilation = 1` and `groups = 1`;
+//! everything else (other devices, half types, or `DEPTHKIT_CONV=candle` in the environment,
+//! read once) falls back to candle's own `conv2d`, with candle's gradients.
+
+use std::sync::OnceLock;
+
+use candle::backend::BackendStorage;
+use candle::{CpuStorage, CustomOp2, DType, Device, Layout, Shape, Storage, Tensor, WithDType};
+use rayon::prelude::*;
+
+/// Target size, in elements, of one im2col matrix (the images of a batch are processed in
+/// chunks of about this many `col` elements; at least one image per chunk).
+pub const COL_BUDGET: usize = 1 << 23;
+
+/// Geometry of one convolution: input `[b, c_in, h, w]`, weight `[c_out, c_in, kh, kw]`,
+/// square `stride` and zero `padding`, output `[b, c_out, ho, wo]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvGeometry {
+    /// Batch size.
+    pub b: usize,
+    /// Input channels.
+    pub c_in: usize,
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Kernel height.
+    pub kh: usize,
+    /// Kernel width.
+    pub kw: usize,
+    /// Stride, both directions.
+    pub stride: usize,
+    /// Zero padding on each side, both directions.
+    pub padding: usize,
+    /// Output height, `(h + 2p - kh) / stride + 1`.
+    pub ho: usize,
+    /// Output width, `(w + 2p - kw) / stride + 1`.
+    pub wo: usize,
+}
+
+impl ConvGeometry {
+    /// The geometry of `conv2d(x, w, stride, padding)`.
+    ///
+    /// # Shapes
+    /// `x`: `[b, c_in, h, w]`, `weight`: `[c_out, c_in, kh, kw]`.
+    ///
+    /// # Errors
+    /// If the channel counts differ, `stride` is 0, or the padded input is smaller than the
+    /// kernel.
+    pub fn new(
+        x: (usize, usize, usize, usize),
+        weight: (usize, usize, usize, usize),
+        stride: usize,
+        padding: usize,
+    ) -> candle::Result<Self> {
+        let (b, c_in, h, w) = x;
+        let (c_out, c_in_w, kh, kw) = weight;
+        if c_in != c_in_w {
+            candle::bail!("conv2d: input has {c_in} channels, weight expects {c_in_w}")
+        }
+        if stride == 0 || kh == 0 || kw == 0 {
+            candle::bail!("conv2d: stride ({stride}) and kernel ({kh}×{kw}) must be positive")
+        }
+        let (hp, wp) = (h + 2 * padding, w + 2 * padding);
+        if hp < kh || wp < kw {
+            candle::bail!("conv2d: kernel {kh}×{kw} is larger than the padded input {hp}×{wp}")
+        }
+        let (ho, wo) = ((hp - kh) / stride + 1, (wp - kw) / stride + 1);
+        Ok(Self { b, c_in, h, w, c_out, kh, kw, stride, padding, ho, wo })
+    }
+
+    /// Rows of the im2col matrix, `c_in · kh · kw`.
+    pub fn k(&self) -> usize {
+        self.c_in * self.kh * self.kw
+    }
+
+    /// Output pixels per image, `ho · wo`.
+    pub fn m(&self) -> usize {
+        self.ho * self.wo
+    }
+
+    /// Multiply-accumulates of the forward pass (the backward costs twice this).
+    pub fn macs(&self) -> usize {
+        self.b * self.c_out * self.k() * self.m()
+    }
+
+    /// How the work is split so that one im2col matrix stays near [`COL_BUDGET`] elements:
+    /// groups of whole images, or, when one image alone is larger, bands of output rows of one
+    /// image.
+    fn chunks(&self) -> Vec<Chunk> {
+        let per_image = (self.k() * self.m()).max(1);
+        let mut plan = Vec::new();
+        if per_image <= COL_BUDGET {
+            let nb = (COL_BUDGET / per_image).clamp(1, self.b.max(1));
+            let mut n0 = 0;
+            while n0 < self.b {
+                let nb = nb.min(self.b - n0);
+                plan.push(Chunk { n0, nb, oy0: 0, oy1: self.ho });
+                n0 += nb;
+            }
+        } else {
+            let rows = (COL_BUDGET / (self.k() * self.wo).max(1)).clamp(1, self.ho.max(1));
+            for n0 in 0..self.b {
+                let mut oy0 = 0;
+                while oy0 < self.ho {
+                    let oy1 = (oy0 + rows).min(self.ho);
+                    plan.push(Chunk { n0, nb: 1, oy0, oy1 });
+                    oy0 = oy1;
+                }
+            }
+        }
+        plan
+    }
+
+    fn out_shape(&self) -> Shape {
+        Shape::from((self.b, self.c_out, self.ho, self.wo))
+    }
+
+    /// The output positions `lo..hi` along one axis whose input coordinate
+    /// `o · stride + tap - padding` lies in `0..len`.
+    fn valid(&self, tap: usize, len: usize, out_len: usize) -> (usize, usize) {
+        let (s, p) = (self.stride, self.padding);
+        let lo = if tap >= p { 0 } else { (p - tap).div_ceil(s) };
+        let hi = if len + p > tap { ((len + p - tap - 1) / s + 1).min(out_len) } else { 0 };
+        (lo, hi.max(lo))
+    }
+}
+
+/// Images `n0..n0 + nb`, output rows `oy0..oy1` (all rows unless `nb == 1`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Chunk {
+    n0: usize,
+    nb: usize,
+    oy0: usize,
+    oy1: usize,
+}
+
+impl Chunk {
+    /// Output pixels per image in this chunk.
+    fn m(&self, g: &ConvGeometry) -> usize {
+        (self.oy1 - self.oy0) * g.wo
+    }
+}
+
+/// Whether the fast path is switched off by `DEPTHKIT_CONV=candle`.
+fn forced_candle() -> bool {
+    static FORCED: OnceLock<bool> = OnceLock::new();
+    *FORCED.get_or_init(|| {
+        std::env::var("DEPTHKIT_CONV").map(|v| v.eq_ignore_ascii_case("candle")).unwrap_or(false)
+    })
+}
+
+/// Whether [`conv2d`] takes the im2col + matmul path for these operands.
+pub fn fast_path_available(x: &Tensor, weight: &Tensor) -> bool {
+    matches!(x.device(), Device::Cpu)
+        && matches!(weight.device(), Device::Cpu)
+        && x.dtype() == weight.dtype()
+        && matches!(x.dtype(), DType::F32 | DType::F64)
+        && !forced_candle()
+}
+
+/// A differentiable 2-D convolution with optional bias (PyTorch's `conv2d` with `dilation = 1`,
+/// `groups = 1`): im2col + matmul forward and backward on the CPU, candle's `conv2d` elsewhere.
+///
+/// # Shapes
+/// - `x`: `[b, c_in, h, w]`; `weight`: `[c_out, c_in, kh, kw]`; `bias`: `[c_out]`.
+/// - returns `[b, c_out, (h + 2p - kh) / stride + 1, (w + 2p - kw) / stride + 1]`.
+///
+/// # Errors
+/// On mismatched shapes or dtypes, or a kernel larger than the padded input.
+pub fn conv2d(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+) -> candle::Result<Tensor> {
+    let g = ConvGeometry::new(x.dims4()?, weight.dims4()?, stride, padding)?;
+    let y = if fast_path_available(x, weight) {
+        x.contiguous()?.apply_op2(&weight.contiguous()?, Conv2dIm2col(g))?
+    } else {
+        x.conv2d(weight, padding, stride, 1, 1)?
+    };
+    match bias {
+        Some(b) => y.broadcast_add(&b.reshape((1, g.c_out, 1, 1))?),
+        None => Ok(y),
+    }
+}
+
+/// [`conv2d`] with a candle-nn [`candle_nn::Conv2d`]'s weight, bias and configuration; layers
+/// with `dilation ≠ 1` or `groups ≠ 1` use candle's own forward.
+///
+/// # Shapes
+/// `x`: `[b, c_in, h, w]` → `[b, c_out, ho, wo]`.
+pub fn conv2d_module(conv: &candle_nn::Conv2d, x: &Tensor) -> candle::Result<Tensor> {
+    let cfg = conv.config();
+    if cfg.dilation != 1 || cfg.groups != 1 {
+        return candle::Module::forward(conv, x);
+    }
+    conv2d(x, conv.weight(), conv.bias(), cfg.stride, cfg.padding)
+}
+
+/// A transposed convolution whose kernel equals its stride (`padding = 0`, `output_padding = 0`,
+/// `dilation = 1`), as DPT's reassemble stage uses for ×4 and ×2 upsampling.
+///
+/// Every input pixel writes its own disjoint `s × s` output block,
+/// `y[b, co, i·s + ky, j·s + kx] = Σ_ci x[b, ci, i, j] · w[ci, co, ky, kx] + bias[co]`, so the
+/// whole op is one matrix product `[co·s·s, ci] · [ci, b·h·w]` and a reshuffle. candle's CPU
+/// `conv_transpose2d` is a direct loop; this is used on the CPU (unless `DEPTHKIT_CONV=candle`),
+/// candle's op elsewhere.
+///
+/// # Shapes
+/// `x`: `[b, c_in, h, w]`, `weight`: `[c_in, c_out, s, s]`, `bias`: `[c_out]` →
+/// `[b, c_out, h·s, w·s]`.
+///
+/// # Errors
+/// On mismatched channels or a non-square kernel.
+pub fn conv_transpose2d_k_eq_s(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+) -> candle::Result<Tensor> {
+    let (b, ci, h, w) = x.dims4()?;
+    let (ci_w, co, kh, kw) = weight.dims4()?;
+    if ci != ci_w || kh != kw || kh == 0 {
+        candle::bail!(
+            "conv_transpose2d: input {:?} and weight {:?} do not fit a square kernel = stride",
+            x.dims(),
+            weight.dims()
+        )
+    }
+    let s = kh;
+    let y = if matches!(x.device(), Device::Cpu) && !forced_candle() {
+        let wm = weight.reshape((ci, co * s * s))?.t()?; // [co·s·s, ci]
+        let xm = x.transpose(0, 1)?.reshape((ci, b * h * w))?; // [ci, b·h·w]
+        let y = wm.matmul(&xm)?; // [co·s·s, b·h·w], rows (co, ky, kx), columns (b, i, j)
+        y.reshape((co, s, s, b, h, w))?
+            .permute((3, 0, 4, 1, 5, 2))? // [b, co, i, ky, j, kx]
+            .reshape((b, co, h * s, w * s))?
+    } else {
+        x.conv_transpose2d(weight, 0, 0, s, 1)?
+    };
+    match bias {
+        Some(bias) => y.broadcast_add(&bias.reshape((1, co, 1, 1))?),
+        None => Ok(y),
+    }
+}
+
+/// The im2col matrix of one chunk: `[k, nb·mc]`, rows `(ci, ky, kx)`, columns
+/// `(image, oy - oy0, ox)` (see the module docs).
+fn im2col<T: WithDType>(x: &[T], g: &ConvGeometry, c: Chunk) -> Vec<T> {
+    let (mc, plane) = (c.m(g), g.h * g.w);
+    let row_len = c.nb * mc;
+    let mut col = vec![T::zero(); g.k() * row_len];
+    col.par_chunks_mut(row_len.max(1)).enumerate().for_each(|(r, row)| {
+        let (ci, ky, kx) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
+        let (ylo, yhi) = g.valid(ky, g.h, g.ho);
+        let (xlo, xhi) = g.valid(kx, g.w, g.wo);
+        for (j, dst) in row.chunks_mut(mc.max(1)).enumerate() {
+            let src = &x[((c.n0 + j) * g.c_in + ci) * plane..][..plane];
+            for oy in ylo.max(c.oy0)..yhi.min(c.oy1) {
+                let iy = oy * g.stride + ky - g.padding;
+                let srow = &src[iy * g.w..][..g.w];
+                let drow = &mut dst[(oy - c.oy0) * g.wo..][..g.wo];
+                if g.stride == 1 {
+                    let ix0 = xlo + kx - g.padding;
+                    drow[xlo..xhi].copy_from_slice(&srow[ix0..ix0 + (xhi - xlo)]);
+                } else {
+                    for (ox, d) in drow.iter_mut().enumerate().take(xhi).skip(xlo) {
+                        *d = srow[ox * g.stride + kx - g.padding];
+                    }
+                }
+            }
+        }
+    });
+    col
+}
+
+/// Adds one chunk's `gcol` (`[k, nb·mc]`) back onto the input grid; `gx` holds the chunk's
+/// images, `[nb, c_in, h, w]`.
+fn col2im<T: WithDType>(gcol: &[T], g: &ConvGeometry, c: Chunk, gx: &mut [T]) {
+    let (mc, plane) = (c.m(g), g.h * g.w);
+    let row_len = c.nb * mc;
+    gx.par_chunks_mut(plane.max(1)).enumerate().for_each(|(idx, dst)| {
+        let (j, ci) = (idx / g.c_in, idx % g.c_in);
+        for ky in 0..g.kh {
+            let (ylo, yhi) = g.valid(ky, g.h, g.ho);
+            for kx in 0..g.kw {
+                let (xlo, xhi) = g.valid(kx, g.w, g.wo);
+                let r = (ci * g.kh + ky) * g.kw + kx;
+                let src = &gcol[r * row_len + j * mc..][..mc];
+                for oy in ylo.max(c.oy0)..yhi.min(c.oy1) {
+                    let iy = oy * g.stride + ky - g.padding;
+                    let drow = &mut dst[iy * g.w..][..g.w];
+                    let srow = &src[(oy - c.oy0) * g.wo..][..g.wo];
+                    if g.stride == 1 {
+                        let ix0 = xlo + kx - g.padding;
+                        let n = xhi - xlo;
+                        for (d, s) in drow[ix0..ix0 + n].iter_mut().zip(&srow[xlo..xhi]) {
+                            *d += *s;
+                        }
+                    } else {
+                        for (ox, s) in srow.iter().enumerate().take(xhi).skip(xlo) {
+                            drow[ox * g.stride + kx - g.padding] += *s;
+                        }
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// One chunk of NCHW maps with `ch` channels and `m` pixels per plane (`src` is the whole
+/// tensor) → `[ch, nb·mc]` (channels first, the chunk's images side by side).
+fn images_to_rows<T: WithDType>(src: &[T], ch: usize, g: &ConvGeometry, c: Chunk) -> Vec<T> {
+    let (m, mc, off) = (g.m(), c.m(g), c.oy0 * g.wo);
+    let mut dst = vec![T::zero(); ch * c.nb * mc];
+    dst.par_chunks_mut((c.nb * mc).max(1)).enumerate().for_each(|(k, row)| {
+        for (j, d) in row.chunks_mut(mc.max(1)).enumerate() {
+            d.copy_from_slice(&src[((c.n0 + j) * ch + k) * m + off..][..mc]);
+        }
+    });
+    dst
+}
+
+/// `[ch, nb·mc]` → the chunk's part of the whole NCHW tensor `dst`.
+fn rows_to_images<T: WithDType>(src: &[T], ch: usize, g: &ConvGeometry, c: Chunk, dst: &mut [T]) {
+    let (m, mc, off) = (g.m(), c.m(g), c.oy0 * g.wo);
+    let images = &mut dst[c.n0 * ch * m..(c.n0 + c.nb) * ch * m];
+    images.par_chunks_mut(m.max(1)).enumerate().for_each(|(idx, d)| {
+        let (j, k) = (idx / ch, idx % ch);
+        d[off..off + mc].copy_from_slice(&src[k * c.nb * mc + j * mc..][..mc]);
+    });
+}
+
+/// Runs `f` on the contiguous CPU data of `t`.
+fn with_cpu_slice<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> R) -> candle::Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else { candle::bail!("conv2d: expected a CPU tensor") };
+    let data = cpu.as_slice::<T>()?;
+    match layout.contiguous_offsets() {
+        Some((start, end)) if end <= data.len() => Ok(f(&data[start..end])),
+        _ => candle::bail!("conv2d: expected a contiguous tensor"),
+    }
+}
+
+/// The contiguous slice a layout describes.
+fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> candle::Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) if end <= data.len() => Ok(&data[start..end]),
+        _ => candle::bail!("conv2d: {what} must be contiguous"),
+    }
+}
+
+fn check_shape(layout: &Layout, expected: &Shape, what: &str) -> candle::Result<()> {
+    if layout.shape() != expected {
+        candle::bail!("conv2d: {what} has shape {:?}, expected {expected:?}", layout.shape())
+    }
+    Ok(())
+}
+
+/// Runs a generic kernel on a pair of same-dtype f32/f64 storages.
+macro_rules! dispatch2 {
+    ($name:expr, $s1:expr, $l1:expr, $s2:expr, $l2:expr, $this:ident . $f:ident) => {
+        match ($s1, $s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(b)) => {
+                CpuStorage::F32($this.$f(
+                    contiguous(a, $l1, "first operand")?,
+                    contiguous(b, $l2, "second operand")?,
+                )?)
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b)) => {
+                CpuStorage::F64($this.$f(
+                    contiguous(a, $l1, "first operand")?,
+                    contiguous(b, $l2, "second operand")?,
+                )?)
+            }
+            (a, b) => {
+                candle::bail!("{}: unsupported dtypes {:?}, {:?}", $name, a.dtype(), b.dtype())
+            }
+        }
+    };
+}
+
+/// The forward op `(x, weight) -> y` of [`conv2d`] (no bias); its `bwd` computes both gradients
+/// with [`Conv2dBackwardInput`] and [`Conv2dBackwardWeight`].
+#[derive(Debug, Clone, Copy)]
+pub struct Conv2dIm2col(pub ConvGeometry);
+
+impl Conv2dIm2col {
+    fn forward<T: WithDType>(&self, x: &[T], w: &[T]) -> candle::Result<Vec<T>> {
+        let g = &self.0;
+        let (k, m) = (g.k(), g.m());
+        let mut out = vec![T::zero(); g.b * g.c_out * m];
+        if out.is_empty() || k == 0 {
+            return Ok(out);
+        }
+        let wt = Tensor::from_slice(w, (g.c_out, k), &Device::Cpu)?;
+        for c in g.chunks() {
+            let n = c.nb * c.m(g);
+            let col = Tensor::from_vec(im2col(x, g, c), (k, n), &Device::Cpu)?;
+            let y = wt.matmul(&col)?;
+            with_cpu_slice(&y, |y: &[T]| rows_to_images(y, g.c_out, g, c, &mut out))?;
+        }
+        Ok(out)
+    }
+}
+
+impl CustomOp2 for Conv2dIm2col {
+    fn name(&self) -> &'static str {
+        "conv2d-im2col"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        check_shape(l1, &Shape::from((g.b, g.c_in, g.h, g.w)), "input")?;
+        check_shape(l2, &Shape::from((g.c_out, g.c_in, g.kh, g.kw)), "weight")?;
+        let out = dispatch2!("conv2d", s1, l1, s2, l2, self.forward);
+        Ok((out, g.out_shape()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = self.0;
+        let grad = grad.contiguous()?;
+        let gx = if x.track_op() {
+            Some(grad.apply_op2_no_bwd(&w.contiguous()?, &Conv2dBackwardInput(g))?)
+        } else {
+            None
+        };
+        let gw = if w.track_op() {
+            Some(x.contiguous()?.apply_op2_no_bwd(&grad, &Conv2dBackwardWeight(g))?)
+        } else {
+            None
+        };
+        Ok((gx, gw))
+    }
+}
+
+/// `(grad_y, weight) -> grad_x` of a convolution: `col2im(Wᵀ · g)`.
+#[derive(Debug, Clone, Copy)]
+pub struct Conv2dBackwardInput(pub ConvGeometry);
+
+impl Conv2dBackwardInput {
+    fn run<T: WithDType>(&self, gy: &[T], w: &[T]) -> candle::Result<Vec<T>> {
+        let g = &self.0;
+        let (k, m, plane) = (g.k(), g.m(), g.h * g.w);
+        let mut gx = vec![T::zero(); g.b * g.c_in * plane];
+        if gx.is_empty() || m == 0 || g.c_out == 0 {
+            return Ok(gx);
+        }
+        let wt = Tensor::from_slice(w, (g.c_out, k), &Device::Cpu)?.t()?;
+        for c in g.chunks() {
+            let rows = images_to_rows(gy, g.c_out, g, c);
+            let rows = Tensor::from_vec(rows, (g.c_out, c.nb * c.m(g)), &Device::Cpu)?;
+            let gcol = wt.matmul(&rows)?;
+            let gx_images = &mut gx[c.n0 * g.c_in * plane..(c.n0 + c.nb) * g.c_in * plane];
+            with_cpu_slice(&gcol, |gcol: &[T]| col2im(gcol, g, c, gx_images))?;
+        }
+        Ok(gx)
+    }
+}
+
+impl CustomOp2 for Conv2dBackwardInput {
+    fn name(&self) -> &'static str {
+        "conv2d-im2col-bwd-input"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        check_shape(l1, &g.out_shape(), "output gradient")?;
+        check_shape(l2, &Shape::from((g.c_out, g.c_in, g.kh, g.kw)), "weight")?;
+        let out = dispatch2!("conv2d backward", s1, l1, s2, l2, self.run);
+        Ok((out, Shape::from((g.b, g.c_in, g.h, g.w))))
+    }
+}
+
+/// `(x, grad_y) -> grad_weight` of a convolution: `g · im2col(x)ᵀ`, summed over the batch.
+#[derive(Debug, Clone, Copy)]
+pub struct Conv2dBackwardWeight(pub ConvGeometry);
+
+impl Conv2dBackwardWeight {
+    fn run<T: WithDType>(&self, x: &[T], gy: &[T]) -> candle::Result<Vec<T>> {
+        let g = &self.0;
+        let (k, m) = (g.k(), g.m());
+        if g.b == 0 || m == 0 || k == 0 || g.c_out == 0 {
+            return Ok(vec![T::zero(); g.c_out * k]);
+        }
+        let mut acc: Option<Tensor> = None;
+        for c in g.chunks() {
+            let n = c.nb * c.m(g);
+            let col = Tensor::from_vec(im2col(x, g, c), (k, n), &Device::Cpu)?;
+            let rows =
+                Tensor::from_vec(images_to_rows(gy, g.c_out, g, c), (g.c_out, n), &Device::Cpu)?;
+            let part = rows.matmul(&col.t()?)?;
+            acc = Some(match acc {
+                Some(a) => (a + part)?,
+                None => part,
+            });
+        }
+        match acc {
+            Some(a) => with_cpu_slice(&a.contiguous()?, |s: &[T]| s.to_vec()),
+            None => Ok(vec![T::zero(); g.c_out * k]),
+        }
+    }
+}
+
+impl CustomOp2 for Conv2dBackwardWeight {
+    fn name(&self) -> &'static str {
+        "conv2d-im2col-bwd-weight"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        check_shape(l1, &Shape::from((g.b, g.c_in, g.h, g.w)), "input")?;
+        check_shape(l2, &g.out_shape(), "output gradient")?;
+        let out = dispatch2!("conv2d backward", s1, l1, s2, l2, self.run);
+        Ok((out, Shape::from((g.c_out, g.c_in, g.kh, g.kw))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle::Var;
+
+    fn rand(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
+        // A small deterministic generator: tests must not depend on candle's RNG.
+        let n: usize = shape.iter().product();
+        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let data: Vec<f64> = (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+            })
+            .collect();
+        Tensor::from_vec(data, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    }
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
+        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_dtype(DType::F64).unwrap();
+        let s = b.abs().unwrap().max_all().unwrap().to_dtype(DType::F64).unwrap();
+        d.to_scalar::<f64>().unwrap() / s.to_scalar::<f64>().unwrap().max(1e-30)
+    }
+
+    /// (b, c_in, h, w, c_out, k, stride, padding, bias)
+    type Case = (usize, usize, usize, usize, usize, usize, usize, usize, bool);
+    const CASES: &[Case] = &[
+        (2, 3, 9, 7, 4, 3, 1, 1, true),
+        (1, 5, 11, 13, 3, 3, 2, 1, false),
+        (3, 3, 15, 10, 5, 7, 2, 3, false),
+        (2, 4, 6, 5, 6, 1, 1, 0, true),
+        (2, 6, 7, 9, 3, 1, 2, 0, false),
+        (1, 2, 5, 5, 2, 3, 1, 0, true),
+        (2, 3, 8, 8, 4, 3, 2, 0, false),
+        (1, 2, 4, 6, 3, 7, 1, 3, true),
+        (2, 3, 10, 9, 2, 2, 2, 0, false),
+    ];
+
+    /// Forward and both gradients against candle's own conv2d (in f64, so that differences are
+    /// summation order only).
+    #[test]
+    fn matches_candle_forward_and_gradients() {
+        for (i, &(b, ci, h, w, co, k, s, p, bias)) in CASES.iter().enumerate() {
+            let seed = i as u64 * 10;
+            let x = Var::from_tensor(&rand(&[b, ci, h, w], seed, DType::F64)).unwrap();
+            let wt = Var::from_tensor(&rand(&[co, ci, k, k], seed + 1, DType::F64)).unwrap();
+            let bt = Var::from_tensor(&rand(&[co], seed + 2, DType::F64)).unwrap();
+            let bias_t = bias.then(|| bt.as_tensor());
+            let ours = conv2d(&x, &wt, bias_t, s, p).unwrap();
+            let mut theirs = x.conv2d(&wt, p, s, 1, 1).unwrap();
+            if bias {
+                theirs = theirs.broadcast_add(&bt.reshape((1, co, 1, 1)).unwrap()).unwrap();
+            }
+            assert_eq!(ours.dims(), theirs.dims(), "case {i}");
+            let e = max_rel(&ours, &theirs);
+            assert!(e < 1e-12, "case {i}: forward relative error {e}");
+            let up = rand(ours.dims(), seed + 3, DType::F64);
+            let g1 = (&ours * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            // candle's own backward derives the transposed conv's output padding from the height
+            // alone, so it fails when height and width need different ones (15×10 with k7 s2 p3,
+            // 10×9 with k2 s2); finite differences cover those cases.
+            let (ho, wo) = (ours.dim(2).unwrap(), ours.dim(3).unwrap());
+            let pad_h = h + 2 * p - ((ho - 1) * s + k);
+            let pad_w = w + 2 * p - ((wo - 1) * s + k);
+            let Ok(g2) = (&theirs * &up).unwrap().sum_all().unwrap().backward() else {
+                assert_ne!(pad_h, pad_w, "candle's backward failed on case {i}");
+                continue;
+            };
+            for (what, v) in [("x", &x), ("w", &wt)] {
+                let (a, b) = (g1.get(v).unwrap(), g2.get(v).unwrap());
+                let e = max_rel(a, b);
+                assert!(e < 1e-12, "case {i}: d{what} relative error {e}");
+            }
+            if bias {
+                let e = max_rel(g1.get(&bt).unwrap(), g2.get(&bt).unwrap());
+                assert!(e < 1e-12, "case {i}: dbias relative error {e}");
+            }
+        }
+    }
+
+    /// Both gradients against central finite differences of the loss `Σ y · u` (f64).
+    #[test]
+    fn gradients_match_finite_differences() {
+        for (i, &(b, ci, h, w, co, k, s, p, _)) in CASES.iter().enumerate() {
+            let seed = 100 + i as u64 * 10;
+            let x = Var::from_tensor(&rand(&[b, ci, h, w], seed, DType::F64)).unwrap();
+            let wt = Var::from_tensor(&rand(&[co, ci, k, k], seed + 1, DType::F64)).unwrap();
+            let y = conv2d(&x, &wt, None, s, p).unwrap();
+            let up = rand(y.dims(), seed + 3, DType::F64);
+            let loss = |x: &Tensor, w: &Tensor| -> f64 {
+                let y = conv2d(x, w, None, s, p).unwrap();
+                (y * &up).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+            };
+            let grads = (&y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            let eps = 1e-6;
+            for (what, v) in [("x", &x), ("w", &wt)] {
+                let analytic: Vec<f64> =
+                    grads.get(v).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+                let base: Vec<f64> = v.flatten_all().unwrap().to_vec1().unwrap();
+                // A spread of entries, including the first and the last (borders).
+                let n = base.len();
+                for idx in [0, n / 3, n / 2, n - 1, (7 * n) / 11] {
+                    let probe = |d: f64| {
+                        let mut p = base.clone();
+                        p[idx] += d;
+                        Tensor::from_vec(p, v.dims(), &Device::Cpu).unwrap()
+                    };
+                    let (plus, minus) = (probe(eps), probe(-eps));
+                    let fd = if what == "x" {
+                        (loss(&plus, &wt) - loss(&minus, &wt)) / (2.0 * eps)
+                    } else {
+                        (loss(&x, &plus) - loss(&x, &minus)) / (2.0 * eps)
+                    };
+                    let err = (fd - analytic[idx]).abs() / analytic[idx].abs().max(1.0);
+                    assert!(err < 1e-7, "case {i}: d{what}[{idx}] fd {fd} vs {}", analytic[idx]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn f32_matches_candle_and_chunks_split_the_batch() {
+        // Large enough that COL_BUDGET splits the batch into several chunks.
+        let (b, ci, h, w, co) = (5, 8, 200, 190, 4);
+        let g = ConvGeometry::new((b, ci, h, w), (co, ci, 3, 3), 1, 1).unwrap();
+        assert!(g.chunks().len() > 1 && g.chunks().iter().all(|c| c.nb < b));
+        let x = Var::from_tensor(&rand(&[b, ci, h, w], 7, DType::F32)).unwrap();
+        let wt = Var::from_tensor(&rand(&[co, ci, 3, 3], 8, DType::F32)).unwrap();
+        let ours = conv2d(&x, &wt, None, 1, 1).unwrap();
+        let theirs = x.conv2d(&wt, 1, 1, 1, 1).unwrap();
+        assert!(max_rel(&ours, &theirs) < 1e-5);
+        let up = rand(ours.dims(), 9, DType::F32);
+        let g1 = (&ours * &up).unwrap().sum_all().unwrap().backward().unwrap();
+        let x64 = x.to_dtype(DType::F64).unwrap();
+        let w64 = wt.to_dtype(DType::F64).unwrap();
+        let (xv, wv) = (Var::from_tensor(&x64).unwrap(), Var::from_tensor(&w64).unwrap());
+        let y64 = conv2d(&xv, &wv, None, 1, 1).unwrap();
+        let up64 = up.to_dtype(DType::F64).unwrap();
+        let g2 = (&y64 * &up64).unwrap().sum_all().unwrap().backward().unwrap();
+        let dx = g1.get(&x).unwrap().to_dtype(DType::F64).unwrap();
+        let dw = g1.get(&wt).unwrap().to_dtype(DType::F64).unwrap();
+        assert!(max_rel(&dx, g2.get(&xv).unwrap()) < 1e-5);
+        assert!(max_rel(&dw, g2.get(&wv).unwrap()) < 1e-5);
+    }
+
+    /// One image alone exceeds COL_BUDGET: the work is split into bands of output rows.
+    #[test]
+    fn row_bands_match_candle() {
+        for (i, &(b, ci, h, w, co, s)) in
+            [(2, 64, 128, 128, 3, 1), (1, 128, 255, 255, 2, 2)].iter().enumerate()
+        {
+            let g = ConvGeometry::new((b, ci, h, w), (co, ci, 3, 3), s, 1).unwrap();
+            let plan = g.chunks();
+            assert!(plan.len() > b && plan.iter().all(|c| c.nb == 1), "case {i}: {plan:?}");
+            let x = Var::from_tensor(&rand(&[b, ci, h, w], 80 + i as u64, DType::F64)).unwrap();
+            let wt = Var::from_tensor(&rand(&[co, ci, 3, 3], 90 + i as u64, DType::F64)).unwrap();
+            let ours = conv2d(&x, &wt, None, s, 1).unwrap();
+            let theirs = x.conv2d(&wt, 1, s, 1, 1).unwrap();
+            assert!(max_rel(&ours, &theirs) < 1e-12, "case {i}: forward");
+            let up = rand(ours.dims(), 7, DType::F64);
+            let g1 = (&ours * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (&theirs * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&x, &wt] {
+                let e = max_rel(g1.get(v).unwrap(), g2.get(v).unwrap());
+                assert!(e < 1e-12, "case {i}: gradient relative error {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn transposed_conv_kernel_equals_stride_matches_candle() {
+        for (i, &(b, ci, h, w, co, s)) in
+            [(1, 3, 5, 7, 4, 4), (2, 5, 3, 2, 3, 2), (1, 2, 1, 1, 2, 3)].iter().enumerate()
+        {
+            let x = rand(&[b, ci, h, w], 50 + i as u64, DType::F32);
+            let wt = rand(&[ci, co, s, s], 60 + i as u64, DType::F32);
+            let bias = rand(&[co], 70 + i as u64, DType::F32);
+            let ours = conv_transpose2d_k_eq_s(&x, &wt, Some(&bias)).unwrap();
+            let theirs = x
+                .conv_transpose2d(&wt, 0, 0, s, 1)
+                .unwrap()
+                .broadcast_add(&bias.reshape((1, co, 1, 1)).unwrap())
+                .unwrap();
+            assert_eq!(ours.dims(), &[b, co, h * s, w * s]);
+            let e = max_rel(&ours, &theirs);
+            assert!(e < 1e-6, "case {i}: relative error {e}");
+        }
+        let x = rand(&[1, 3, 2, 2], 1, DType::F32);
+        assert!(conv_transpose2d_k_eq_s(&x, &rand(&[4, 2, 2, 2], 2, DType::F32), None).is_err());
+    }
+
+    #[test]
+    fn no_gradient_for_a_constant_input_and_bad_shapes_are_errors() {
+        let x = rand(&[1, 2, 5, 5], 1, DType::F32);
+        let w = Var::from_tensor(&rand(&[3, 2, 3, 3], 2, DType::F32)).unwrap();
+        let grads = conv2d(&x, &w, None, 1, 1).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(grads.get(&x).is_none());
+        assert!(grads.get(&w).is_some());
+        let bad = rand(&[3, 4, 3, 3], 3, DType::F32);
+        assert!(conv2d(&x, &bad, None, 1, 1).is_err());
+        assert!(conv2d(&x, &w, None, 0, 1).is_err());
+        let big = rand(&[3, 2, 9, 9], 4, DType::F32);
+        assert!(conv2d(&x, &big, None, 1, 1).is_err());
+    }
+}
