@@ -1,7 +1,12 @@
 //! End-to-end tests of the `depthkit` binary on the committed tiny fixtures.
 
+#[macro_use]
+mod common;
+
+use common::{depthkit, stderr};
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../depthkit/tests/fixtures/depth_anything")
@@ -13,22 +18,6 @@ fn tiny_model() -> PathBuf {
 
 fn image(name: &str) -> PathBuf {
     fixtures().join("images").join(name)
-}
-
-fn depthkit(args: &[&std::ffi::OsStr]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_depthkit"))
-        .args(args)
-        .env("HF_HUB_OFFLINE", "1")
-        .output()
-        .expect("run depthkit")
-}
-
-macro_rules! args {
-    ($($a:expr),* $(,)?) => { &[$(std::ffi::OsStr::new(&$a)),*] };
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 /// Every file under `dir`, relative, sorted.

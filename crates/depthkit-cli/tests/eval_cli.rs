@@ -1,41 +1,19 @@
 //! End-to-end tests of `depthkit eval` (the real binary) on synthetic DIODE trees written by
 //! `depthkit synth` (16 × 12 pixels) in temporary folders.
 
+#[macro_use]
+mod common;
+
+use common::{depthkit_in, stderr, stdout, tiny_model};
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use serde_json::Value;
-
-fn tiny_model() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../depthkit/tests/fixtures/depth_anything/models/tiny-relative")
-}
-
-fn depthkit(cwd: &Path, args: &[&std::ffi::OsStr]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_depthkit"))
-        .current_dir(cwd)
-        .args(args)
-        .env("HF_HUB_OFFLINE", "1")
-        .output()
-        .expect("run depthkit")
-}
-
-macro_rules! args {
-    ($($a:expr),* $(,)?) => { &[$(std::ffi::OsStr::new(&$a)),*] };
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 /// `depthkit synth` into `<dir>/data`: 2 images per scan, one scan and one scene per domain.
 fn synth(dir: &Path, domains: &str, images: usize) -> PathBuf {
     let data = dir.join("data");
-    let o = depthkit(
+    let o = depthkit_in(
         dir,
         args![
             "synth",
@@ -77,7 +55,7 @@ fn read_report(path: &Path) -> Value {
 
 #[test]
 fn help_lists_every_flag() {
-    let o = depthkit(Path::new("."), args!["eval", "--help"]);
+    let o = depthkit_in(Path::new("."), args!["eval", "--help"]);
     assert!(o.status.success());
     let text = stdout(&o);
     for flag in [
@@ -118,7 +96,7 @@ fn saved_predictions_report_table_and_overwrite() {
         a.push(report.clone().into());
         a.extend(extra.iter().map(Into::into));
         let a: Vec<&std::ffi::OsStr> = a.iter().map(|s| s.as_os_str()).collect();
-        depthkit(dir.path(), &a)
+        depthkit_in(dir.path(), &a)
     };
     let o = run(&["--worst", "2"]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -181,7 +159,7 @@ fn missing_predictions_are_all_listed() {
     for s in &stems[..2] {
         std::fs::remove_file(preds.join(format!("{s}.npy"))).unwrap();
     }
-    let o = depthkit(dir.path(), args!["eval", "--data", data, "--pred-dir", preds]);
+    let o = depthkit_in(dir.path(), args!["eval", "--data", data, "--pred-dir", preds]);
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
     assert!(err.contains("2 of 3 image(s) have no prediction"), "{err}");
@@ -200,27 +178,27 @@ fn shape_mismatch_and_empty_dataset_fail_clearly() {
     let stems = gt_predictions(&data, &preds);
     let path = preds.join(format!("{}.npy", stems[0]));
     depthkit::npy::write_npy_f32(&path, &[16, 12], &[1.0; 192]).unwrap();
-    let o = depthkit(dir.path(), args!["eval", "--data", data, "--pred-dir", preds]);
+    let o = depthkit_in(dir.path(), args!["eval", "--data", data, "--pred-dir", preds]);
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
     assert!(err.contains(&path.display().to_string()) && err.contains("transposed"), "{err}");
 
     let empty = dir.path().join("empty/val/outdoor");
     std::fs::create_dir_all(&empty).unwrap();
-    let o = depthkit(dir.path(), args!["eval", "--data", empty, "--pred-dir", preds]);
+    let o = depthkit_in(dir.path(), args!["eval", "--data", empty, "--pred-dir", preds]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("empty DIODE dataset"), "{}", stderr(&o));
 
-    let o = depthkit(
+    let o = depthkit_in(
         dir.path(),
         args!["eval", "--data", data, "--pred-dir", preds, "--domains", "outdoor"],
     );
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("nothing to evaluate"), "{}", stderr(&o));
 
-    let o = depthkit(dir.path(), args!["eval", "--data", data, "--pred-kind", "disparity"]);
+    let o = depthkit_in(dir.path(), args!["eval", "--data", data, "--pred-kind", "disparity"]);
     assert_eq!(o.status.code(), Some(2), "--pred-kind needs --pred-dir");
-    let o = depthkit(
+    let o = depthkit_in(
         dir.path(),
         args!["eval", "--data", data, "--pred-dir", preds, "--min-depth", "0"],
     );
@@ -232,7 +210,7 @@ fn shape_mismatch_and_empty_dataset_fail_clearly() {
 fn tiny_model_runs_with_lsq_disparity_and_draws_the_worst_image() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth(dir.path(), "indoors", 1);
-    let o = depthkit(
+    let o = depthkit_in(
         dir.path(),
         args!["eval", "--data", data, "--model", tiny_model(), "--worst", "1", "--device", "cpu"],
     );
@@ -250,10 +228,12 @@ fn tiny_model_runs_with_lsq_disparity_and_draws_the_worst_image() {
 
     // `predict` then `--pred-dir --pred-kind disparity` scores exactly the same numbers.
     let preds = dir.path().join("preds");
-    let o =
-        depthkit(dir.path(), args!["predict", "-q", "--model", tiny_model(), "--out", preds, data]);
+    let o = depthkit_in(
+        dir.path(),
+        args!["predict", "-q", "--model", tiny_model(), "--out", preds, data],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
-    let o = depthkit(
+    let o = depthkit_in(
         dir.path(),
         args![
             "eval",
@@ -280,7 +260,7 @@ fn a_broken_training_run_is_a_clear_error() {
     let run = dir.path().join("run");
     std::fs::create_dir_all(&run).unwrap();
     std::fs::write(run.join("run.json"), "{}").unwrap();
-    let o = depthkit(dir.path(), args!["eval", "--data", data, "--model", run]);
+    let o = depthkit_in(dir.path(), args!["eval", "--data", data, "--model", run]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("run.json"), "{}", stderr(&o));
 }

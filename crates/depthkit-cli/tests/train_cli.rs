@@ -1,24 +1,13 @@
 //! End-to-end tests of `depthkit train`, `depthkit predict --model RUN_DIR` and `depthkit demo`
 //! on minuscule synthetic data.
 
+#[macro_use]
+mod common;
+
+use common::{depthkit, stderr};
+
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn depthkit(args: &[&std::ffi::OsStr]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_depthkit"))
-        .args(args)
-        .env("HF_HUB_OFFLINE", "1")
-        .output()
-        .expect("run depthkit")
-}
-
-macro_rules! args {
-    ($($a:expr),* $(,)?) => { &[$(std::ffi::OsStr::new(&$a)),*] };
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use std::process::Command;
 
 fn synth(dir: &Path) -> std::path::PathBuf {
     let data = dir.join("data");
