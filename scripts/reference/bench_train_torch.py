@@ -29,41 +29,15 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torchvision
 
+from unet_torch import Decoder  # noqa: E402  (same folder)
+
 IMAGENET_MEAN = [0.485, 0.456, 0.406]
 IMAGENET_STD = [0.229, 0.224, 0.225]
 DECODER_WIDTHS = [1024, 512, 256, 128, 64]
 SEED = 0
 
 
-class Stage(nn.Module):
-    def __init__(self, c_in, width):
-        super().__init__()
-        self.conv1 = nn.Conv2d(c_in, width, 3, padding=1)
-        self.conv2 = nn.Conv2d(width, width, 3, padding=1)
-
-    def forward(self, x, skip=None):
-        x = F.interpolate(x, scale_factor=2, mode="nearest")
-        if skip is not None:
-            x = torch.cat([x, skip], 1)
-        return F.relu(self.conv2(F.relu(self.conv1(x))))
-
-
-class Decoder(nn.Module):
-    def __init__(self, enc_channels, widths):
-        super().__init__()
-        skips = [enc_channels[3], enc_channels[2], enc_channels[1], enc_channels[0], 0]
-        c_prev, stages = enc_channels[4], []
-        for w, s in zip(widths, skips):
-            stages.append(Stage(c_prev + s, w))
-            c_prev = w
-        self.stages = nn.ModuleList(stages)
-        self.head = nn.Conv2d(c_prev, 1, 1)
-
-    def forward(self, f):
-        y = f[4]
-        for stage, skip in zip(self.stages, [f[3], f[2], f[1], f[0], None]):
-            y = stage(y, skip)
-        return self.head(y)
+# The U-Net decoder lives in unet_torch.py, shared with the other reference script.
 
 
 class ResNetUNet(nn.Module):
