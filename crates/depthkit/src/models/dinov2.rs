@@ -162,11 +162,7 @@ impl Attention {
         let (bt, btt) = ((b * t) as f64, (b * t * t) as f64);
         let (q, k, v) = {
             let _s = profile::scope("dinov2.attn.qkv (3 linear)", 6.0 * bt * (d * d) as f64);
-            (
-                split(self.query.forward(x)?)?,
-                split(self.key.forward(x)?)?,
-                split(self.value.forward(x)?)?,
-            )
+            (split(lin(&self.query, x)?)?, split(lin(&self.key, x)?)?, split(lin(&self.value, x)?)?)
         };
         let o = {
             let _s = profile::scope(
@@ -180,7 +176,7 @@ impl Attention {
             o.transpose(1, 2)?.reshape((b, t, d))?
         };
         let _s = profile::scope("dinov2.attn.dense (linear)", 2.0 * bt * (d * d) as f64);
-        self.dense.forward(&o)
+        lin(&self.dense, &o)
     }
 }
 
@@ -206,14 +202,14 @@ impl Mlp {
         let macs = (n * d * hidden) as f64;
         let h = {
             let _s = profile::scope("dinov2.mlp.fc1 (linear)", 2.0 * macs);
-            self.fc1.forward(x)?
+            lin(&self.fc1, x)?
         };
         let h = {
             let _s = profile::scope("dinov2.mlp.gelu_erf", 0.0);
             h.gelu_erf()?
         };
         let _s = profile::scope("dinov2.mlp.fc2 (linear)", 2.0 * macs);
-        self.fc2.forward(&h)
+        lin(&self.fc2, &h)
     }
 }
 
@@ -341,4 +337,9 @@ fn isqrt(n: usize) -> usize {
         r += 1;
     }
     r
+}
+
+/// A `Linear` layer on depthkit's matmul kernels (`ops::linear`).
+fn lin(l: &Linear, x: &Tensor) -> candle::Result<Tensor> {
+    crate::ops::linear(x, l.weight(), l.bias())
 }

@@ -8,7 +8,10 @@
 //! (the same matmul, scale, softmax and matmul in the same order), so results agree with the
 //! straightforward form to f32 rounding.
 
-use candle::{Device, Tensor};
+use candle::{DType, Device, Tensor};
+use rayon::prelude::*;
+
+use super::matmul::{with_cpu_slice, Element, Mat};
 
 /// Query rows per block: a `ROWS × T` block of scores is about 1.9 MB for `T = 1815`.
 pub const ROWS: usize = 256;
@@ -42,6 +45,10 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Resu
     if !matches!(q.device(), Device::Cpu) || t <= ROWS {
         return naive(q, k, v);
     }
+    let tracked = q.track_op() || k.track_op() || v.track_op();
+    if q.dtype() == DType::F32 && k.dtype() == DType::F32 && v.dtype() == DType::F32 && !tracked {
+        return fused_f32(q, k, v, scale);
+    }
     let (q, k, v) = (
         q.reshape((b * h, t, d))?.contiguous()?,
         k.reshape((b * h, s, d))?.contiguous()?,
@@ -64,6 +71,47 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Resu
     Tensor::stack(&heads, 0)?.reshape((b, h, t, e))
 }
 
+/// The f32 CPU path: per head and block of query rows, `scores = q·kᵀ` into a per-thread
+/// buffer, `softmax(scale · scores)` in place (vectorised exponential), then `scores · v`
+/// straight into the output. Blocks run in parallel, each product on one thread. No gradient
+/// (inference only; tracked inputs take the candle path above).
+fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<Tensor> {
+    let (b, h, t, d) = q.dims4()?;
+    let (s, e) = (k.dim(2)?, v.dim(3)?);
+    let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
+    let mut out = vec![0f32; b * h * t * e];
+    with_cpu_slice(&q, |q: &[f32]| {
+        with_cpu_slice(&k, |k: &[f32]| {
+            with_cpu_slice(&v, |v: &[f32]| -> candle::Result<()> {
+                out.par_chunks_mut(t * e)
+                    .enumerate()
+                    .flat_map(|(head, oh)| {
+                        oh.par_chunks_mut(ROWS * e).enumerate().map(move |(blk, o)| (head, blk, o))
+                    })
+                    .try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (head, blk, o)| {
+                        let r0 = blk * ROWS;
+                        let n = ROWS.min(t - r0);
+                        let qb = &q[(head * t + r0) * d..(head * t + r0 + n) * d];
+                        let kh = &k[head * s * d..(head + 1) * s * d];
+                        let vh = &v[head * s * e..(head + 1) * s * e];
+                        scores.resize(n * s, 0.0);
+                        let qm = Mat::row_major(qb, n, d);
+                        f32::gemm(qm, Mat::row_major(kh, s, d).t(), scores, false, true)?;
+                        depthkit_kernels::softmax::softmax_rows(scores, s, scale as f32);
+                        f32::gemm(
+                            Mat::row_major(scores, n, s),
+                            Mat::row_major(vh, s, e),
+                            o,
+                            false,
+                            true,
+                        )
+                    })
+            })
+        })
+    })????;
+    Tensor::from_vec(out, (b, h, t, e), q.device())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -73,10 +121,11 @@ mod tests {
     fn blocked_equals_straightforward() {
         let dev = Device::Cpu;
         // T not a multiple of ROWS, so the last block is partial.
-        let (b, h, t, d) = (1, 2, ROWS * 2 + 37, 16);
+        let (b, h, t, d) = (2, 3, ROWS * 2 + 37, 16);
         let q = Tensor::randn(0f32, 1.0, (b, h, t, d), &dev).unwrap();
-        let k = Tensor::randn(0f32, 1.0, (b, h, t, d), &dev).unwrap();
-        let v = Tensor::randn(0f32, 1.0, (b, h, t, d), &dev).unwrap();
+        // Keys longer than queries, values wider than keys.
+        let k = Tensor::randn(0f32, 1.0, (b, h, t + 5, d), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (b, h, t + 5, d + 8), &dev).unwrap();
         let scale = (d as f64).powf(-0.5);
         let ours = attention(&q, &k, &v, scale).unwrap();
         let scores = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();

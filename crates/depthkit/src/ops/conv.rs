@@ -13,7 +13,8 @@
 //!   is kept alive between forward and backward).
 //!
 //! The images are processed in chunks so that a `col` matrix stays around [`COL_BUDGET`]
-//! elements; the matrix products are candle's (the `gemm` crate, threaded). Gradients are only
+//! elements; the matrix products are depthkit's own ([`super::matmul`]: packed AVX-512/AVX2
+//! GEMM from `depthkit-kernels`, threaded). Gradients are only
 //! computed for the operands that need one (the network input gets none).
 //!
 //! The fast path is taken on the CPU for f32 and f64 with `dilation = 1` and `groups = 1`;
@@ -23,8 +24,10 @@
 use std::sync::OnceLock;
 
 use candle::backend::BackendStorage;
-use candle::{CpuStorage, CustomOp2, DType, Device, Layout, Shape, Storage, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp2, DType, Device, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
+
+use super::matmul::{Element, Mat};
 
 /// Target size, in elements, of one im2col matrix (the images of a batch are processed in
 /// chunks of about this many `col` elements; at least one image per chunk).
@@ -253,7 +256,7 @@ pub fn conv_transpose2d_k_eq_s(
     let y = if matches!(x.device(), Device::Cpu) && !forced_candle() {
         let wm = weight.reshape((ci, co * s * s))?.t()?; // [co·s·s, ci]
         let xm = x.transpose(0, 1)?.reshape((ci, b * h * w))?; // [ci, b·h·w]
-        let y = wm.matmul(&xm)?; // [co·s·s, b·h·w], rows (co, ky, kx), columns (b, i, j)
+        let y = super::matmul::matmul(&wm, &xm)?; // [co·s·s, b·h·w], rows (co, ky, kx), columns (b, i, j)
         y.reshape((co, s, s, b, h, w))?
             .permute((3, 0, 4, 1, 5, 2))? // [b, co, i, ky, j, kx]
             .reshape((b, co, h * s, w * s))?
@@ -354,16 +357,6 @@ fn rows_to_images<T: WithDType>(src: &[T], ch: usize, g: &ConvGeometry, c: Chunk
 }
 
 /// Runs `f` on the contiguous CPU data of `t`.
-fn with_cpu_slice<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> R) -> candle::Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let Storage::Cpu(cpu) = &*storage else { candle::bail!("conv2d: expected a CPU tensor") };
-    let data = cpu.as_slice::<T>()?;
-    match layout.contiguous_offsets() {
-        Some((start, end)) if end <= data.len() => Ok(f(&data[start..end])),
-        _ => candle::bail!("conv2d: expected a contiguous tensor"),
-    }
-}
-
 /// The contiguous slice a layout describes.
 fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> candle::Result<&'a [T]> {
     match layout.contiguous_offsets() {
@@ -408,21 +401,179 @@ macro_rules! dispatch2 {
 pub struct Conv2dIm2col(pub ConvGeometry);
 
 impl Conv2dIm2col {
-    fn forward<T: WithDType>(&self, x: &[T], w: &[T]) -> candle::Result<Vec<T>> {
+    fn forward<T: ConvElement>(&self, x: &[T], w: &[T]) -> candle::Result<Vec<T>> {
         let g = &self.0;
         let (k, m) = (g.k(), g.m());
         let mut out = vec![T::zero(); g.b * g.c_out * m];
         if out.is_empty() || k == 0 {
             return Ok(out);
         }
-        let wt = Tensor::from_slice(w, (g.c_out, k), &Device::Cpu)?;
+        if let Some(y) = T::direct_s1(x, w, g)? {
+            return Ok(y);
+        }
+        let wm = Mat::row_major(w, g.c_out, k);
+        let mut y = Vec::new();
         for c in g.chunks() {
             let n = c.nb * c.m(g);
-            let col = Tensor::from_vec(im2col(x, g, c), (k, n), &Device::Cpu)?;
-            let y = wt.matmul(&col)?;
-            with_cpu_slice(&y, |y: &[T]| rows_to_images(y, g.c_out, g, c, &mut out))?;
+            if c.nb == 1 {
+                // One image (or a band of its rows): `[c_out, band]` is already its place in
+                // the output, rows m apart.
+                let dst = &mut out[c.n0 * g.c_out * m + c.oy0 * g.wo..];
+                T::conv_chunk(wm, x, g, c, dst, m)?;
+            } else {
+                y.resize(g.c_out * n, T::zero());
+                T::conv_chunk(wm, x, g, c, &mut y, n)?;
+                rows_to_images(&y, g.c_out, g, c, &mut out);
+            }
         }
         Ok(out)
+    }
+}
+
+/// Element types with a convolution-chunk product `y[c_out, nb·mc] = W · col(x)`.
+trait ConvElement: Element {
+    /// The whole forward pass by the direct stride-1 kernel, where it applies (`None`: use
+    /// the chunked product).
+    fn direct_s1(_x: &[Self], _w: &[Self], _g: &ConvGeometry) -> candle::Result<Option<Vec<Self>>> {
+        Ok(None)
+    }
+
+    /// Writes the chunk's `W · col` into `y`, rows `ld` apart.
+    fn conv_chunk(
+        w: Mat<'_, Self>,
+        x: &[Self],
+        g: &ConvGeometry,
+        c: Chunk,
+        y: &mut [Self],
+        ld: usize,
+    ) -> candle::Result<()>;
+}
+
+impl ConvElement for f64 {
+    /// im2col, then the product (f64 serves the gradient tests).
+    fn conv_chunk(
+        w: Mat<'_, f64>,
+        x: &[f64],
+        g: &ConvGeometry,
+        c: Chunk,
+        y: &mut [f64],
+        ld: usize,
+    ) -> candle::Result<()> {
+        let n = c.nb * c.m(g);
+        let col = im2col(x, g, c);
+        let mut tmp = vec![0f64; g.c_out * n];
+        f64::gemm(w, Mat::row_major(&col, g.k(), n), &mut tmp, false, false)?;
+        for (i, row) in tmp.chunks_exact(n.max(1)).enumerate() {
+            y[i * ld..i * ld + n].copy_from_slice(row);
+        }
+        Ok(())
+    }
+}
+
+impl ConvElement for f32 {
+    /// Stride 1: `depthkit_kernels::conv` (B read straight from the padded input).
+    fn direct_s1(x: &[f32], w: &[f32], g: &ConvGeometry) -> candle::Result<Option<Vec<f32>>> {
+        if g.stride != 1 || g.kh != g.kw {
+            return Ok(None);
+        }
+        let d = depthkit_kernels::conv::Conv2dS1 {
+            b: g.b,
+            c_in: g.c_in,
+            h: g.h,
+            w: g.w,
+            c_out: g.c_out,
+            kh: g.kh,
+            kw: g.kw,
+            pad: g.padding,
+        };
+        depthkit_kernels::conv::conv2d_s1(&d, x, w)
+            .map(Some)
+            .map_err(|e| candle::Error::Msg(e.to_string()))
+    }
+
+    /// Implicit GEMM: the kernels pack panels of the im2col matrix straight from the input
+    /// ([`ImplicitCol`]), so it never exists in memory.
+    fn conv_chunk(
+        w: Mat<'_, f32>,
+        x: &[f32],
+        g: &ConvGeometry,
+        c: Chunk,
+        y: &mut [f32],
+        ld: usize,
+    ) -> candle::Result<()> {
+        use depthkit_kernels::gemm::{gemm_packed_b, MatMut, MatRef};
+        let err = |e: depthkit_kernels::gemm::GemmError| candle::Error::Msg(e.to_string());
+        let n = c.nb * c.m(g);
+        let wm = MatRef::new(w.data, w.rows, w.cols, w.rs, w.cs).map_err(err)?;
+        let len = if g.c_out == 0 { 0 } else { (g.c_out - 1) * ld + n };
+        let ym = MatMut::new(&mut y[..len], g.c_out, n, ld).map_err(err)?;
+        gemm_packed_b(wm, &ImplicitCol { x, g: *g, c }, ym, false).map_err(err)
+    }
+}
+
+/// The im2col matrix of one chunk (`[k, nb·mc]`, as [`im2col`] would write it), packed panel
+/// by panel straight from the input.
+struct ImplicitCol<'a> {
+    x: &'a [f32],
+    g: ConvGeometry,
+    c: Chunk,
+}
+
+impl depthkit_kernels::PackB for ImplicitCol<'_> {
+    fn rows(&self) -> usize {
+        self.g.k()
+    }
+
+    fn cols(&self) -> usize {
+        self.c.nb * self.c.m(&self.g)
+    }
+
+    fn pack_panel(&self, p0: usize, kc: usize, j0: usize, live: usize, nr: usize, dst: &mut [f32]) {
+        let (g, c) = (&self.g, self.c);
+        let (mc, plane) = (c.m(g), g.h * g.w);
+        // The panel's columns as runs along output rows: (image, oy, ox0, len, offset).
+        let mut runs = [(0usize, 0usize, 0usize, 0usize, 0usize); 64];
+        let mut count = 0;
+        let mut j = 0;
+        while j < live {
+            let col = j0 + j;
+            let (img, rem) = (col / mc, col % mc);
+            let (oy, ox) = (c.oy0 + rem / g.wo, rem % g.wo);
+            let len = (g.wo - ox).min(live - j);
+            runs[count] = (c.n0 + img, oy, ox, len, j);
+            count += 1;
+            j += len;
+        }
+        for p in 0..kc {
+            let r = p0 + p;
+            let (ci, ky, kx) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
+            let out = &mut dst[p * nr..(p + 1) * nr];
+            out[live..].fill(0.0);
+            let (xlo, xhi) = g.valid(kx, g.w, g.wo);
+            for &(img, oy, ox0, len, off) in &runs[..count] {
+                let seg = &mut out[off..off + len];
+                let iy = (oy * g.stride + ky).checked_sub(g.padding).filter(|&iy| iy < g.h);
+                let Some(iy) = iy else {
+                    seg.fill(0.0);
+                    continue;
+                };
+                let srow = &self.x[(img * g.c_in + ci) * plane + iy * g.w..][..g.w];
+                // Output columns ox0..ox0+len; inputs exist for xlo..xhi.
+                let (lo, hi) = (xlo.clamp(ox0, ox0 + len), xhi.clamp(ox0, ox0 + len));
+                seg[..lo - ox0].fill(0.0);
+                seg[hi.max(lo) - ox0..].fill(0.0);
+                if hi > lo {
+                    if g.stride == 1 {
+                        let ix0 = lo + kx - g.padding;
+                        seg[lo - ox0..hi - ox0].copy_from_slice(&srow[ix0..ix0 + (hi - lo)]);
+                    } else {
+                        for (t, d) in seg[lo - ox0..hi - ox0].iter_mut().enumerate() {
+                            *d = srow[(lo + t) * g.stride + kx - g.padding];
+                        }
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -468,25 +619,60 @@ impl CustomOp2 for Conv2dIm2col {
     }
 }
 
+/// `W'[ci, co, ky, kx] = W[co, ci, kh − 1 − ky, kw − 1 − kx]`.
+fn flip_transpose<T: WithDType>(w: &[T], g: &ConvGeometry) -> Vec<T> {
+    let (kh, kw) = (g.kh, g.kw);
+    let mut out = vec![T::zero(); w.len()];
+    for co in 0..g.c_out {
+        for ci in 0..g.c_in {
+            for ky in 0..kh {
+                for kx in 0..kw {
+                    out[((ci * g.c_out + co) * kh + ky) * kw + kx] =
+                        w[((co * g.c_in + ci) * kh + (kh - 1 - ky)) * kw + (kw - 1 - kx)];
+                }
+            }
+        }
+    }
+    out
+}
+
 /// `(grad_y, weight) -> grad_x` of a convolution: `col2im(Wᵀ · g)`.
 #[derive(Debug, Clone, Copy)]
 pub struct Conv2dBackwardInput(pub ConvGeometry);
 
 impl Conv2dBackwardInput {
-    fn run<T: WithDType>(&self, gy: &[T], w: &[T]) -> candle::Result<Vec<T>> {
+    fn run<T: ConvElement>(&self, gy: &[T], w: &[T]) -> candle::Result<Vec<T>> {
         let g = &self.0;
         let (k, m, plane) = (g.k(), g.m(), g.h * g.w);
         let mut gx = vec![T::zero(); g.b * g.c_in * plane];
         if gx.is_empty() || m == 0 || g.c_out == 0 {
             return Ok(gx);
         }
-        let wt = Tensor::from_slice(w, (g.c_out, k), &Device::Cpu)?.t()?;
+        if g.stride == 1 && g.padding < g.kh && g.kh == g.kw {
+            // The input gradient of a stride-1 convolution is a stride-1 convolution of the
+            // output gradient with the flipped, transposed weights and padding k − 1 − p.
+            let flipped = flip_transpose(w, g);
+            let t = ConvGeometry::new(
+                (g.b, g.c_out, g.ho, g.wo),
+                (g.c_in, g.c_out, g.kh, g.kw),
+                1,
+                g.kh - 1 - g.padding,
+            )?;
+            if (t.ho, t.wo) == (g.h, g.w) {
+                if let Some(gx) = T::direct_s1(gy, &flipped, &t)? {
+                    return Ok(gx);
+                }
+            }
+        }
+        let wt = Mat::row_major(w, g.c_out, k).t();
+        let mut gcol = Vec::new();
         for c in g.chunks() {
+            let n = c.nb * c.m(g);
             let rows = images_to_rows(gy, g.c_out, g, c);
-            let rows = Tensor::from_vec(rows, (g.c_out, c.nb * c.m(g)), &Device::Cpu)?;
-            let gcol = wt.matmul(&rows)?;
+            gcol.resize(k * n, T::zero());
+            T::gemm(wt, Mat::row_major(&rows, g.c_out, n), &mut gcol, false, false)?;
             let gx_images = &mut gx[c.n0 * g.c_in * plane..(c.n0 + c.nb) * g.c_in * plane];
-            with_cpu_slice(&gcol, |gcol: &[T]| col2im(gcol, g, c, gx_images))?;
+            col2im(&gcol, g, c, gx_images);
         }
         Ok(gx)
     }
@@ -517,28 +703,21 @@ impl CustomOp2 for Conv2dBackwardInput {
 pub struct Conv2dBackwardWeight(pub ConvGeometry);
 
 impl Conv2dBackwardWeight {
-    fn run<T: WithDType>(&self, x: &[T], gy: &[T]) -> candle::Result<Vec<T>> {
+    fn run<T: Element>(&self, x: &[T], gy: &[T]) -> candle::Result<Vec<T>> {
         let g = &self.0;
         let (k, m) = (g.k(), g.m());
         if g.b == 0 || m == 0 || k == 0 || g.c_out == 0 {
             return Ok(vec![T::zero(); g.c_out * k]);
         }
-        let mut acc: Option<Tensor> = None;
-        for c in g.chunks() {
+        let mut gw = vec![T::zero(); g.c_out * k];
+        for (i, c) in g.chunks().into_iter().enumerate() {
             let n = c.nb * c.m(g);
-            let col = Tensor::from_vec(im2col(x, g, c), (k, n), &Device::Cpu)?;
-            let rows =
-                Tensor::from_vec(images_to_rows(gy, g.c_out, g, c), (g.c_out, n), &Device::Cpu)?;
-            let part = rows.matmul(&col.t()?)?;
-            acc = Some(match acc {
-                Some(a) => (a + part)?,
-                None => part,
-            });
+            let col = im2col(x, g, c);
+            let rows = images_to_rows(gy, g.c_out, g, c);
+            let (rows, col) = (Mat::row_major(&rows, g.c_out, n), Mat::row_major(&col, k, n));
+            T::gemm(rows, col.t(), &mut gw, i > 0, false)?;
         }
-        match acc {
-            Some(a) => with_cpu_slice(&a.contiguous()?, |s: &[T]| s.to_vec()),
-            None => Ok(vec![T::zero(); g.c_out * k]),
-        }
+        Ok(gw)
     }
 }
 
@@ -708,6 +887,30 @@ mod tests {
     }
 
     /// One image alone exceeds COL_BUDGET: the work is split into bands of output rows.
+    #[test]
+    fn implicit_f32_forward_matches_candle_on_strides_paddings_and_bands() {
+        // (b, c_in, h, w, c_out, k, stride, padding): 3×3, 1×1, the 14×14/14 patch embedding,
+        // a 7×7/2 stem, stride 2 with odd sizes, and one image big enough to be cut in bands.
+        let cases = [
+            (3, 5, 17, 23, 7, 3, 1, 1),
+            (2, 4, 9, 11, 33, 1, 1, 0),
+            (1, 3, 28, 42, 16, 14, 14, 0),
+            (2, 3, 31, 29, 8, 7, 2, 3),
+            (1, 6, 15, 16, 5, 3, 2, 1),
+            (1, 64, 256, 256, 3, 3, 1, 1),
+        ];
+        for (i, &(b, ci, h, w, co, k, s, p)) in cases.iter().enumerate() {
+            let g = ConvGeometry::new((b, ci, h, w), (co, ci, k, k), s, p).unwrap();
+            let x = rand(&[b, ci, h, w], 40 + i as u64, DType::F32);
+            let wt = rand(&[co, ci, k, k], 50 + i as u64, DType::F32);
+            let ours = conv2d(&x, &wt, None, s, p).unwrap();
+            let (x64, w64) = (x.to_dtype(DType::F64).unwrap(), wt.to_dtype(DType::F64).unwrap());
+            let theirs = x64.conv2d(&w64, p, s, 1, 1).unwrap();
+            let e = max_rel(&ours.to_dtype(DType::F64).unwrap(), &theirs);
+            assert!(e < 1e-5, "case {i} ({} chunks): relative error {e}", g.chunks().len());
+        }
+    }
+
     #[test]
     fn row_bands_match_candle() {
         for (i, &(b, ci, h, w, co, s)) in

@@ -8,14 +8,17 @@
 //!   backward is a naive transposed convolution); candle's op on other devices.
 //! - [`conv_transpose2d_k_eq_s`]: a transposed convolution whose kernel equals its stride (DPT's
 //!   reassemble upsampling) as one matmul and a reshuffle.
+//! - [`matmul`], [`linear`]: matrix products on `depthkit-kernels` (AVX-512 / AVX2 GEMM).
 //! - [`attention`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores.
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
 pub mod attention;
 pub mod conv;
+pub mod matmul;
 pub mod maxpool;
 pub mod profile;
 
 pub use attention::attention;
 pub use conv::{conv2d, conv2d_module, conv_transpose2d_k_eq_s};
+pub use matmul::{linear, matmul};
 pub use maxpool::{max_pool2d, MaxPool2d};

@@ -1,0 +1,60 @@
+//! GFLOP/s of each micro-kernel family on the shapes depthkit's models run, against the
+//! machine's measured FMA peak. `cargo bench -p depthkit-kernels --bench gemm` (set
+//! RAYON_NUM_THREADS to compare thread counts).
+
+use std::time::Instant;
+
+use depthkit_kernels::cpu::{self, Isa};
+use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef};
+use depthkit_kernels::peak::fma_peak_gflops;
+
+/// (name, m, k, n, B transposed): the DINOv2-S linears at 518×686 (1 815 tokens), one attention
+/// head's QKᵀ and PV, and conv im2col products of the U-Net and DPT head.
+const SHAPES: &[(&str, usize, usize, usize, bool)] = &[
+    ("vit-s fc1 1815×384·384×1536", 1815, 384, 1536, true),
+    ("vit-s fc2 1815×1536·1536×384", 1815, 1536, 384, true),
+    ("vit-s qkv 1815×384·384×384", 1815, 384, 384, true),
+    ("attn qkᵀ 256×64·64×1815", 256, 64, 1815, true),
+    ("attn pv 256×1815·1815×64", 256, 1815, 64, false),
+    ("conv 3×3 64→64 @ 128² (W·col)", 64, 576, 16384, false),
+    ("conv 3×3 256→256 @ 74×98 (W·col)", 256, 2304, 7252, false),
+    ("square 1024", 1024, 1024, 1024, false),
+];
+
+fn main() {
+    let threads = rayon::current_num_threads();
+    println!("threads: {threads}; detected: {}", cpu::isa().name());
+    for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable] {
+        if !cpu::supported(isa) {
+            continue;
+        }
+        let peak = fma_peak_gflops(isa, 400);
+        println!("\n{} (FMA peak {peak:.0} GFLOP/s)", isa.name());
+        println!("{:<36} {:>9} {:>9} {:>7}", "shape", "ms", "GFLOP/s", "% peak");
+        for &(name, m, k, n, bt) in SHAPES {
+            let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
+            let mut c = vec![0f32; m * n];
+            let am = MatRef::row_major(&a, m, k).unwrap();
+            let bm = if bt {
+                MatRef::row_major(&b, n, k).unwrap().t()
+            } else {
+                MatRef::row_major(&b, k, n).unwrap()
+            };
+            let mut run =
+                || gemm_with(isa, am, bm, MatMut::row_major(&mut c, m, n).unwrap(), false).unwrap();
+            run();
+            let mut times = Vec::new();
+            let reps = if isa == Isa::Portable { 2 } else { 7 };
+            for _ in 0..reps {
+                let t = Instant::now();
+                run();
+                times.push(t.elapsed().as_secs_f64());
+            }
+            times.sort_by(f64::total_cmp);
+            let med = times[times.len() / 2];
+            let gf = 2.0 * (m * k * n) as f64 / med / 1e9;
+            println!("{name:<36} {:>9.2} {gf:>9.1} {:>6.0}%", med * 1e3, 100.0 * gf / peak);
+        }
+    }
+}

@@ -1,0 +1,154 @@
+//! Micro-kernels: `C[MR × NR] (+)= Ã · B̃` over `k` steps of packed panels.
+//!
+//! A packed A panel holds `k` groups of `MR` values (column `p` of `MR` consecutive rows), a
+//! packed B panel `k` groups of `NR` values (row `p` of `NR` consecutive columns). Each step
+//! broadcasts the `MR` values of A and multiplies them with the `NR` values of B, accumulating
+//! an `MR × NR` tile held in registers; the tile is written (or added) to C at the end.
+
+/// The signature every micro-kernel shares.
+///
+/// # Safety
+/// `a` must point to `k · MR` readable floats, `b` to `k · NR`, and `c` to an `MR × NR` tile
+/// with row stride `ldc` that no other thread touches during the call; the CPU must support
+/// the kernel's instruction set.
+pub(crate) type MicroKernel =
+    unsafe fn(k: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool);
+
+/// A micro-kernel and its tile shape.
+#[derive(Clone, Copy)]
+pub(crate) struct Kernel {
+    pub mr: usize,
+    pub nr: usize,
+    pub run: MicroKernel,
+}
+
+/// The portable kernel: plain loops over fixed-size arrays (LLVM vectorises them for whatever
+/// the target has).
+pub(crate) const PORTABLE: Kernel = Kernel { mr: 4, nr: 8, run: portable_4x8 };
+
+/// # Safety
+/// See [`MicroKernel`].
+unsafe fn portable_4x8(
+    k: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    const MR: usize = 4;
+    const NR: usize = 8;
+    // SAFETY: the caller guarantees k·MR floats at `a`, k·NR at `b`.
+    let (a, b) =
+        unsafe { (std::slice::from_raw_parts(a, k * MR), std::slice::from_raw_parts(b, k * NR)) };
+    let mut acc = [[0f32; NR]; MR];
+    for (ap, bp) in a.chunks_exact(MR).zip(b.chunks_exact(NR)) {
+        for i in 0..MR {
+            for j in 0..NR {
+                acc[i][j] += ap[i] * bp[j];
+            }
+        }
+    }
+    for (i, row) in acc.iter().enumerate() {
+        // SAFETY: the caller guarantees an MR × NR tile at `c` with row stride `ldc`.
+        let out = unsafe { std::slice::from_raw_parts_mut(c.add(i * ldc), NR) };
+        for (o, v) in out.iter_mut().zip(row) {
+            *o = if accumulate { *o + v } else { *v };
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod x86 {
+    use super::Kernel;
+    use std::arch::x86_64::*;
+
+    /// AVX-512F: a 14 × 32 tile in 28 zmm accumulators, two B vectors and one broadcast.
+    pub(crate) const AVX512: Kernel = Kernel { mr: 14, nr: 32, run: avx512_14x32 };
+
+    /// AVX2 + FMA: a 6 × 16 tile in 12 ymm accumulators.
+    pub(crate) const AVX2: Kernel = Kernel { mr: 6, nr: 16, run: avx2_6x16 };
+
+    /// # Safety
+    /// See [`super::MicroKernel`]; the CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn avx512_14x32(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 14;
+        let mut lo = [_mm512_setzero_ps(); MR];
+        let mut hi = [_mm512_setzero_ps(); MR];
+        let (mut ap, mut bp) = (a, b);
+        // SAFETY (whole body): the caller guarantees k·14 floats at `a`, k·32 at `b` and a
+        // 14 × 32 tile at `c`; every pointer below stays inside those.
+        unsafe {
+            for _ in 0..k {
+                let b0 = _mm512_loadu_ps(bp);
+                let b1 = _mm512_loadu_ps(bp.add(16));
+                for i in 0..MR {
+                    let ai = _mm512_set1_ps(*ap.add(i));
+                    lo[i] = _mm512_fmadd_ps(ai, b0, lo[i]);
+                    hi[i] = _mm512_fmadd_ps(ai, b1, hi[i]);
+                }
+                ap = ap.add(MR);
+                bp = bp.add(32);
+            }
+            for i in 0..MR {
+                let row = c.add(i * ldc);
+                let (mut l, mut h) = (lo[i], hi[i]);
+                if accumulate {
+                    l = _mm512_add_ps(l, _mm512_loadu_ps(row));
+                    h = _mm512_add_ps(h, _mm512_loadu_ps(row.add(16)));
+                }
+                _mm512_storeu_ps(row, l);
+                _mm512_storeu_ps(row.add(16), h);
+            }
+        }
+    }
+
+    /// # Safety
+    /// See [`super::MicroKernel`]; the CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn avx2_6x16(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 6;
+        let mut lo = [_mm256_setzero_ps(); MR];
+        let mut hi = [_mm256_setzero_ps(); MR];
+        let (mut ap, mut bp) = (a, b);
+        // SAFETY (whole body): as in `avx512_14x32`, for a 6 × 16 tile.
+        unsafe {
+            for _ in 0..k {
+                let b0 = _mm256_loadu_ps(bp);
+                let b1 = _mm256_loadu_ps(bp.add(8));
+                for i in 0..MR {
+                    let ai = _mm256_broadcast_ss(&*ap.add(i));
+                    lo[i] = _mm256_fmadd_ps(ai, b0, lo[i]);
+                    hi[i] = _mm256_fmadd_ps(ai, b1, hi[i]);
+                }
+                ap = ap.add(MR);
+                bp = bp.add(16);
+            }
+            for i in 0..MR {
+                let row = c.add(i * ldc);
+                let (mut l, mut h) = (lo[i], hi[i]);
+                if accumulate {
+                    l = _mm256_add_ps(l, _mm256_loadu_ps(row));
+                    h = _mm256_add_ps(h, _mm256_loadu_ps(row.add(8)));
+                }
+                _mm256_storeu_ps(row, l);
+                _mm256_storeu_ps(row.add(8), h);
+            }
+        }
+    }
+}

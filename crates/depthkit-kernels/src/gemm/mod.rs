@@ -1,0 +1,467 @@
+//! `C (+)= A · B` in f32: packed panels, register-blocked micro-kernels, threads over tiles.
+//!
+//! The loop nest is the usual one for packed GEMM (Goto and van de Geijn): for each block of
+//! [`NC`] columns and each slab of [`KC`] inner indices, B's slab is packed once into panels of
+//! `NR` columns (shared by all threads); the rows are cut into blocks of `MC`, and each task
+//! packs its block of A into panels of `MR` rows and runs the micro-kernel over every
+//! `MR × NR` tile of its part of C. A's block stays in L2 and one B panel in L1 while it is
+//! reused across the block's row panels. Partial tiles at the edges go through a small buffer;
+//! packing pads with zeros, so the micro-kernels only ever see full tiles.
+//!
+//! Sums run over `k` in order within each slab of [`KC`], slab after slab, so results are
+//! deterministic for a given shape and thread count and do not depend on the thread count.
+
+mod kernels;
+
+use std::cell::RefCell;
+use std::fmt;
+
+use rayon::prelude::*;
+
+use crate::cpu::{self, Isa};
+use kernels::Kernel;
+
+/// Inner-dimension slab: one packed B panel (`KC × NR`) stays in L1.
+pub const KC: usize = 256;
+/// Columns per block of packed B (`KC × NC` floats = 2 MiB).
+pub const NC: usize = 2048;
+/// Micro-panels of A per task (`MC = MR × MC_PANELS` rows).
+const MC_PANELS: usize = 16;
+/// Below this many multiply-adds a product runs on the calling thread.
+const SERIAL_MACS: usize = 1 << 16;
+
+/// A read-only strided f32 matrix: element `(i, j)` is `data[i·row_stride + j·col_stride]`.
+#[derive(Clone, Copy)]
+pub struct MatRef<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+/// A mutable row-major f32 matrix with a row stride (`ld ≥ cols`).
+pub struct MatMut<'a> {
+    data: &'a mut [f32],
+    rows: usize,
+    cols: usize,
+    ld: usize,
+}
+
+/// A right-hand operand that packs itself: implicit matrices (a convolution's im2col matrix,
+/// say) never need to exist in memory.
+pub trait PackB: Sync {
+    /// Rows (the inner dimension `k`).
+    fn rows(&self) -> usize;
+    /// Columns (`n`).
+    fn cols(&self) -> usize;
+    /// Fills one panel: `dst[p·nr + j] = B[p0 + p, j0 + j]` for `p < kc`, `j < live`, and
+    /// zero for `live ≤ j < nr`. `dst` holds exactly `kc · nr` values.
+    fn pack_panel(&self, p0: usize, kc: usize, j0: usize, live: usize, nr: usize, dst: &mut [f32]);
+}
+
+impl PackB for MatRef<'_> {
+    fn rows(&self) -> usize {
+        self.rows
+    }
+
+    fn cols(&self) -> usize {
+        self.cols
+    }
+
+    fn pack_panel(&self, p0: usize, kc: usize, j0: usize, live: usize, nr: usize, dst: &mut [f32]) {
+        for p in 0..kc {
+            let out = &mut dst[p * nr..(p + 1) * nr];
+            let row = (p0 + p) * self.rs;
+            if self.cs == 1 {
+                out[..live].copy_from_slice(&self.data[row + j0..row + j0 + live]);
+            } else {
+                for (j, o) in out[..live].iter_mut().enumerate() {
+                    *o = self.data[row + (j0 + j) * self.cs];
+                }
+            }
+            out[live..].fill(0.0);
+        }
+    }
+}
+
+/// A matrix whose strides reach outside its data, or operands whose shapes do not fit.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GemmError(String);
+
+impl fmt::Display for GemmError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for GemmError {}
+
+impl GemmError {
+    pub(crate) fn new(msg: String) -> Self {
+        GemmError(msg)
+    }
+}
+
+fn last_index(rows: usize, cols: usize, rs: usize, cs: usize) -> Option<usize> {
+    if rows == 0 || cols == 0 {
+        return Some(0);
+    }
+    (rows - 1).checked_mul(rs)?.checked_add((cols - 1).checked_mul(cs)?)
+}
+
+impl<'a> MatRef<'a> {
+    /// A `rows × cols` view with the given strides (in elements).
+    ///
+    /// # Errors
+    /// If the last element lies outside `data`.
+    pub fn new(
+        data: &'a [f32],
+        rows: usize,
+        cols: usize,
+        row_stride: usize,
+        col_stride: usize,
+    ) -> Result<Self, GemmError> {
+        match last_index(rows, cols, row_stride, col_stride) {
+            Some(last) if rows == 0 || cols == 0 || last < data.len() => {
+                Ok(MatRef { data, rows, cols, rs: row_stride, cs: col_stride })
+            }
+            _ => Err(GemmError(format!(
+                "a {rows}×{cols} matrix with strides ({row_stride}, {col_stride}) does not fit in {} elements",
+                data.len()
+            ))),
+        }
+    }
+
+    /// A contiguous row-major `rows × cols` matrix.
+    ///
+    /// # Errors
+    /// If `data` is shorter than `rows · cols`.
+    pub fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Result<Self, GemmError> {
+        MatRef::new(data, rows, cols, cols, 1)
+    }
+
+    /// The transpose (a view; nothing is copied).
+    pub fn t(self) -> Self {
+        MatRef { data: self.data, rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs }
+    }
+
+    /// Rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Columns.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+}
+
+impl<'a> MatMut<'a> {
+    /// A row-major `rows × cols` matrix whose rows start `ld` elements apart.
+    ///
+    /// # Errors
+    /// If `ld < cols` or the last element lies outside `data`.
+    pub fn new(
+        data: &'a mut [f32],
+        rows: usize,
+        cols: usize,
+        ld: usize,
+    ) -> Result<Self, GemmError> {
+        let fits = rows == 0 || cols == 0 || (rows - 1) * ld + cols <= data.len();
+        if ld < cols || !fits {
+            return Err(GemmError(format!(
+                "a {rows}×{cols} output with row stride {ld} does not fit in {} elements",
+                data.len()
+            )));
+        }
+        Ok(MatMut { data, rows, cols, ld })
+    }
+
+    /// A contiguous row-major `rows × cols` matrix.
+    ///
+    /// # Errors
+    /// If `data` is shorter than `rows · cols`.
+    pub fn row_major(data: &'a mut [f32], rows: usize, cols: usize) -> Result<Self, GemmError> {
+        MatMut::new(data, rows, cols, cols)
+    }
+}
+
+/// `C = A · B` (or `C += A · B` with `accumulate`), using the best micro-kernel of this CPU
+/// ([`cpu::isa`]) and rayon's current thread pool.
+///
+/// # Errors
+/// If `A` is `m × k`, `B` is not `k × n` or `C` is not `m × n`.
+pub fn gemm(
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    c: MatMut<'_>,
+    accumulate: bool,
+) -> Result<(), GemmError> {
+    gemm_impl(cpu::isa(), a, &b, c, accumulate, true)
+}
+
+/// [`gemm`] on the calling thread only (for callers that already run one product per thread).
+///
+/// # Errors
+/// As [`gemm`].
+pub fn gemm_serial(
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    c: MatMut<'_>,
+    accumulate: bool,
+) -> Result<(), GemmError> {
+    gemm_impl(cpu::isa(), a, &b, c, accumulate, false)
+}
+
+/// `C (+)= A · B` for a right-hand operand that packs itself ([`PackB`]), on rayon's pool.
+///
+/// # Errors
+/// As [`gemm`].
+pub fn gemm_packed_b<B: PackB>(
+    a: MatRef<'_>,
+    b: &B,
+    c: MatMut<'_>,
+    accumulate: bool,
+) -> Result<(), GemmError> {
+    gemm_impl(cpu::isa(), a, b, c, accumulate, true)
+}
+
+/// [`gemm`] with a chosen kernel family (tests and benchmarks compare them).
+///
+/// # Errors
+/// As [`gemm`], and if `isa` cannot run on this CPU.
+pub fn gemm_with(
+    isa: Isa,
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    c: MatMut<'_>,
+    accumulate: bool,
+) -> Result<(), GemmError> {
+    gemm_impl(isa, a, &b, c, accumulate, true)
+}
+
+fn gemm_impl<B: PackB>(
+    isa: Isa,
+    a: MatRef<'_>,
+    b: &B,
+    c: MatMut<'_>,
+    accumulate: bool,
+    parallel: bool,
+) -> Result<(), GemmError> {
+    let (m, k, n) = (a.rows, a.cols, b.cols());
+    if b.rows() != k || c.rows != m || c.cols != n {
+        return Err(GemmError(format!(
+            "gemm: A is {m}×{k}, B is {}×{n}, C is {}×{} (expected {m}×{n})",
+            b.rows(),
+            c.rows,
+            c.cols
+        )));
+    }
+    if !cpu::supported(isa) {
+        return Err(GemmError(format!("gemm: this CPU cannot run the {} kernels", isa.name())));
+    }
+    let kernel = kernel_for(isa);
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                c.data[i * c.ld..i * c.ld + n].fill(0.0);
+            }
+        }
+        return Ok(());
+    }
+    run(kernel, a, b, c, accumulate, parallel);
+    Ok(())
+}
+
+fn kernel_for(isa: Isa) -> Kernel {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => kernels::x86::AVX512,
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => kernels::x86::AVX2,
+        _ => kernels::PORTABLE,
+    }
+}
+
+/// C's base pointer, shared by the tasks; each task writes only its own tiles.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: tasks write disjoint tiles (distinct rows × columns) of C, and `run` keeps the `&mut`
+// borrow of C alive until every task has finished.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+thread_local! {
+    static PACK_A: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+fn run<B: PackB>(
+    kernel: Kernel,
+    a: MatRef<'_>,
+    b: &B,
+    c: MatMut<'_>,
+    accumulate: bool,
+    parallel: bool,
+) {
+    let (m, k, n) = (a.rows, a.cols, b.cols());
+    let (mr, nr) = (kernel.mr, kernel.nr);
+    let mc = mr * MC_PANELS;
+    let threads =
+        if !parallel || m * n * k <= SERIAL_MACS { 1 } else { rayon::current_num_threads().max(1) };
+    let ld = c.ld;
+    let out = OutPtr(c.data.as_mut_ptr());
+    let mut packed_b: Vec<f32> = Vec::new();
+
+    for j0 in (0..n).step_by(NC) {
+        let nc = NC.min(n - j0);
+        let panels = nc.div_ceil(nr);
+        for p0 in (0..k).step_by(KC) {
+            let kc = KC.min(k - p0);
+            let acc = accumulate || p0 > 0;
+            packed_b.resize(panels * kc * nr, 0.0);
+            pack_b(b, p0, kc, j0, nc, nr, &mut packed_b, threads);
+
+            // Tasks: blocks of rows × groups of B panels, enough of them to keep every thread busy.
+            let row_blocks = m.div_ceil(mc);
+            let col_groups =
+                if threads == 1 { 1 } else { (2 * threads).div_ceil(row_blocks).clamp(1, panels) };
+            let per_group = panels.div_ceil(col_groups);
+            let tasks = row_blocks * col_groups;
+            let pb = &packed_b;
+            let task = |t: usize| {
+                let (rb, cg) = (t / col_groups, t % col_groups);
+                let i0 = rb * mc;
+                let rows = mc.min(m - i0);
+                let q0 = cg * per_group;
+                let q1 = ((cg + 1) * per_group).min(panels);
+                if q0 >= q1 {
+                    return;
+                }
+                PACK_A.with(|buf| {
+                    let mut buf = buf.borrow_mut();
+                    let row_panels = rows.div_ceil(mr);
+                    buf.resize(row_panels * kc * mr, 0.0);
+                    pack_a(a, i0, rows, p0, kc, mr, &mut buf);
+                    let mut tile = [0f32; 14 * 32];
+                    for q in q0..q1 {
+                        let col = j0 + q * nr;
+                        let cols = nr.min(j0 + nc - col);
+                        let bp = &pb[q * kc * nr..(q + 1) * kc * nr];
+                        for r in 0..row_panels {
+                            let row = i0 + r * mr;
+                            let nrows = mr.min(i0 + rows - row);
+                            let ap = &buf[r * kc * mr..(r + 1) * kc * mr];
+                            let dst = out;
+                            if nrows == mr && cols == nr {
+                                // SAFETY: the tile (row..row+mr, col..col+nr) lies inside C
+                                // (checked by MatMut::new) and belongs to this task alone; the
+                                // panels hold kc·mr and kc·nr floats; the kernel's ISA was
+                                // checked by gemm_with.
+                                unsafe {
+                                    (kernel.run)(
+                                        kc,
+                                        ap.as_ptr(),
+                                        bp.as_ptr(),
+                                        dst.0.add(row * ld + col),
+                                        ld,
+                                        acc,
+                                    )
+                                };
+                            } else {
+                                // SAFETY: `tile` holds mr·nr ≤ 14·32 floats with row stride nr.
+                                unsafe {
+                                    (kernel.run)(
+                                        kc,
+                                        ap.as_ptr(),
+                                        bp.as_ptr(),
+                                        tile.as_mut_ptr(),
+                                        nr,
+                                        false,
+                                    )
+                                };
+                                for i in 0..nrows {
+                                    // SAFETY: row + i < m and col + cols ≤ n: inside C and inside
+                                    // this task's tiles.
+                                    let o = unsafe {
+                                        std::slice::from_raw_parts_mut(
+                                            dst.0.add((row + i) * ld + col),
+                                            cols,
+                                        )
+                                    };
+                                    let t = &tile[i * nr..i * nr + cols];
+                                    if acc {
+                                        o.iter_mut().zip(t).for_each(|(o, t)| *o += t);
+                                    } else {
+                                        o.copy_from_slice(t);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                });
+            };
+            if threads == 1 || tasks == 1 {
+                (0..tasks).for_each(task);
+            } else {
+                (0..tasks).into_par_iter().for_each(task);
+            }
+        }
+    }
+}
+
+/// Packs rows `i0..i0+rows`, inner indices `p0..p0+kc` of A into panels of `mr` rows: panel
+/// `r`, step `p` holds `A[i0 + r·mr + i, p0 + p]` for `i < mr` (zero past the last row).
+fn pack_a(a: MatRef<'_>, i0: usize, rows: usize, p0: usize, kc: usize, mr: usize, dst: &mut [f32]) {
+    for (r, panel) in dst.chunks_exact_mut(kc * mr).enumerate() {
+        let first = i0 + r * mr;
+        let live = mr.min(i0 + rows - first);
+        if a.cs == 1 {
+            // Rows are contiguous: walk each row once.
+            for i in 0..live {
+                let src = &a.data[(first + i) * a.rs + p0..][..kc];
+                for (p, v) in src.iter().enumerate() {
+                    panel[p * mr + i] = *v;
+                }
+            }
+        } else {
+            for p in 0..kc {
+                for i in 0..live {
+                    panel[p * mr + i] = a.data[(first + i) * a.rs + (p0 + p) * a.cs];
+                }
+            }
+        }
+        if live < mr {
+            for p in 0..kc {
+                panel[p * mr + live..(p + 1) * mr].fill(0.0);
+            }
+        }
+    }
+}
+
+/// Packs inner indices `p0..p0+kc`, columns `j0..j0+nc` of B into panels of `nr` columns:
+/// panel `q`, step `p` holds `B[p0 + p, j0 + q·nr + j]` for `j < nr` (zero past the last column).
+#[allow(clippy::too_many_arguments)]
+fn pack_b<B: PackB>(
+    b: &B,
+    p0: usize,
+    kc: usize,
+    j0: usize,
+    nc: usize,
+    nr: usize,
+    dst: &mut [f32],
+    threads: usize,
+) {
+    let pack = |(q, panel): (usize, &mut [f32])| {
+        let first = j0 + q * nr;
+        b.pack_panel(p0, kc, first, nr.min(j0 + nc - first), nr, panel);
+    };
+    if threads > 1 && nc > nr {
+        dst.par_chunks_exact_mut(kc * nr).enumerate().for_each(pack);
+    } else {
+        dst.chunks_exact_mut(kc * nr).enumerate().for_each(pack);
+    }
+}

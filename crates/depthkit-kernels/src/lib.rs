@@ -1,0 +1,29 @@
+//! depthkit's CPU kernels.
+//!
+//! This crate holds the code that needs `unsafe`: SIMD intrinsics behind run-time CPU feature
+//! detection and the raw pointers that let threads write disjoint tiles of one output. The
+//! `depthkit` library itself stays free of `unsafe`; it calls the safe functions exported here.
+//!
+//! - [`gemm`]: `C (+)= A · B` for f32 matrices with arbitrary row and column strides (so
+//!   transposed operands need no copy). Operands are packed into cache-sized panels and
+//!   multiplied by a register-blocked micro-kernel: AVX-512F (14 × 32) where the CPU has it,
+//!   AVX2 + FMA (6 × 16) next, portable Rust (4 × 8) everywhere else (and on aarch64). The
+//!   work is split over rayon's current thread pool.
+//! - [`conv`]: direct stride-1 convolution (the GEMM micro-kernel reading the padded input
+//!   through a table of tap offsets: no im2col, no packing of B).
+//! - [`softmax`]: row softmax with a vectorised exponential.
+//! - [`peak`]: the measured FMA peak, for reporting efficiency.
+//! - [`cpu`]: which kernel family this process uses.
+//!
+//! Every kernel is checked against a straightforward triple loop on random shapes, odd sizes
+//! and tails included (`tests/gemm.rs`).
+
+#![warn(missing_docs)]
+
+pub mod conv;
+pub mod cpu;
+pub mod gemm;
+pub mod peak;
+pub mod softmax;
+
+pub use gemm::{gemm, gemm_packed_b, gemm_serial, MatMut, MatRef, PackB};

@@ -1,0 +1,228 @@
+//! Every micro-kernel family against a straightforward f64 triple loop: random shapes, odd sizes
+//! and tails, strided and transposed operands, accumulation, and shapes that cross the KC/NC
+//! blocking.
+
+use depthkit_kernels::cpu::{self, Isa};
+use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef, KC, NC};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const ISAS: [Isa; 3] = [Isa::Avx512, Isa::Avx2Fma, Isa::Portable];
+
+fn random(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
+}
+
+/// Checks one product: `a` is `m × k` stored transposed or not, likewise `b`; C has a row
+/// stride wider than `n` so that writes outside the tile would show.
+fn check(
+    isa: Isa,
+    m: usize,
+    k: usize,
+    n: usize,
+    a_t: bool,
+    b_t: bool,
+    accumulate: bool,
+    seed: u64,
+) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let a = random(m * k, &mut rng);
+    let b = random(k * n, &mut rng);
+    let ld = n + 3;
+    let c0 = random(m * ld, &mut rng);
+    let am = if a_t {
+        MatRef::row_major(&a, k, m).unwrap().t()
+    } else {
+        MatRef::row_major(&a, m, k).unwrap()
+    };
+    let bm = if b_t {
+        MatRef::row_major(&b, n, k).unwrap().t()
+    } else {
+        MatRef::row_major(&b, k, n).unwrap()
+    };
+    let at = |i: usize, p: usize| if a_t { a[p * m + i] } else { a[i * k + p] } as f64;
+    let bt = |p: usize, j: usize| if b_t { b[j * k + p] } else { b[p * n + j] } as f64;
+    let mut c = c0.clone();
+    gemm_with(isa, am, bm, MatMut::new(&mut c, m, n, ld).unwrap(), accumulate).unwrap();
+    for i in 0..m {
+        for j in 0..ld {
+            let got = c[i * ld + j] as f64;
+            if j >= n {
+                assert_eq!(got, c0[i * ld + j] as f64, "{isa:?}: wrote outside C at ({i}, {j})");
+                continue;
+            }
+            let (mut want, mut mag) = (0f64, 0f64);
+            for p in 0..k {
+                want += at(i, p) * bt(p, j);
+                mag += (at(i, p) * bt(p, j)).abs();
+            }
+            if accumulate {
+                want += c0[i * ld + j] as f64;
+                mag += (c0[i * ld + j] as f64).abs();
+            }
+            // f32 accumulation over k terms: within k·ε of the sum of magnitudes.
+            let tol = (k as f64 + 2.0) * f32::EPSILON as f64 * mag + 1e-30;
+            assert!(
+                (got - want).abs() <= tol,
+                "{isa:?} m={m} k={k} n={n} a_t={a_t} b_t={b_t} acc={accumulate}: C[{i},{j}] = {got}, want {want} (tol {tol:e})"
+            );
+        }
+    }
+}
+
+#[test]
+fn every_kernel_matches_the_reference_on_odd_shapes() {
+    let shapes = [
+        (1, 1, 1),
+        (1, 7, 1),
+        (3, 5, 2),
+        (14, 9, 32),
+        (15, 17, 33),
+        (13, 31, 31),
+        (29, 64, 65),
+        (6, 3, 16),
+        (7, 100, 17),
+        (100, 1, 100),
+        (257, 37, 45),
+    ];
+    for isa in ISAS.into_iter().filter(|&i| cpu::supported(i)) {
+        for (s, &(m, k, n)) in shapes.iter().enumerate() {
+            for (a_t, b_t, acc) in [
+                (false, false, false),
+                (true, false, true),
+                (false, true, false),
+                (true, true, true),
+            ] {
+                check(isa, m, k, n, a_t, b_t, acc, s as u64);
+            }
+        }
+    }
+}
+
+#[test]
+fn blocking_boundaries_in_k_and_n_and_many_row_blocks() {
+    for isa in ISAS.into_iter().filter(|&i| cpu::supported(i)) {
+        check(isa, 37, KC + 1, 40, false, false, true, 1);
+        check(isa, 9, 2 * KC + 5, NC + 19, false, true, false, 2);
+        check(isa, 500, 70, 33, true, false, false, 3);
+    }
+}
+
+#[test]
+fn empty_and_k_zero_products_and_shape_errors() {
+    let isa = cpu::isa();
+    let mut c = vec![5.0f32; 6];
+    let a: Vec<f32> = vec![];
+    // k = 0: C = 0, or C unchanged when accumulating.
+    let am = MatRef::row_major(&a, 2, 0).unwrap();
+    let bm = MatRef::row_major(&a, 0, 3).unwrap();
+    gemm_with(isa, am, bm, MatMut::row_major(&mut c, 2, 3).unwrap(), true).unwrap();
+    assert_eq!(c, vec![5.0; 6]);
+    gemm_with(isa, am, bm, MatMut::row_major(&mut c, 2, 3).unwrap(), false).unwrap();
+    assert_eq!(c, vec![0.0; 6]);
+    // Mismatched shapes and views that do not fit are errors, not panics.
+    let x = vec![1.0f32; 6];
+    let e = gemm_with(
+        isa,
+        MatRef::row_major(&x, 2, 3).unwrap(),
+        MatRef::row_major(&x, 2, 3).unwrap(),
+        MatMut::row_major(&mut c, 2, 3).unwrap(),
+        false,
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("A is 2×3, B is 2×3"), "{e}");
+    assert!(MatRef::row_major(&x, 3, 3).is_err());
+    assert!(MatRef::new(&x, 2, 3, 3, 2).is_err());
+    assert!(MatMut::new(&mut c, 2, 3, 2).is_err());
+}
+
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let (m, k, n) = (300, 300, 300);
+    let a = random(m * k, &mut rng);
+    let b = random(k * n, &mut rng);
+    let product = |threads: usize| {
+        let mut c = vec![0f32; m * n];
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            gemm_with(
+                cpu::isa(),
+                MatRef::row_major(&a, m, k).unwrap(),
+                MatRef::row_major(&b, k, n).unwrap(),
+                MatMut::row_major(&mut c, m, n).unwrap(),
+                false,
+            )
+            .unwrap()
+        });
+        c
+    };
+    let one = product(1);
+    assert_eq!(one, product(2));
+    assert_eq!(one, product(3));
+}
+
+/// The direct stride-1 convolution against a straightforward loop.
+#[test]
+fn direct_stride1_convolution_matches_the_reference() {
+    use depthkit_kernels::conv::{conv2d_s1_with, Conv2dS1};
+    // (b, c_in, h, w, c_out, k, pad): tails in width and channels, 1×1, 3×3 with and without
+    // padding, a 5×5, and more than one 14-channel panel.
+    let cases = [
+        (2, 3, 7, 9, 5, 3, 1),
+        (1, 4, 5, 40, 15, 3, 1),
+        (1, 2, 6, 33, 29, 1, 0),
+        (3, 5, 8, 8, 14, 3, 0),
+        (1, 3, 9, 11, 2, 5, 2),
+        (1, 17, 12, 70, 31, 3, 1),
+    ];
+    for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
+        for (s, &(b, ci, h, w, co, k, pad)) in cases.iter().enumerate() {
+            let g = Conv2dS1 { b, c_in: ci, h, w, c_out: co, kh: k, kw: k, pad };
+            let mut rng = ChaCha8Rng::seed_from_u64(s as u64);
+            let x = random(b * ci * h * w, &mut rng);
+            let wt = random(co * ci * k * k, &mut rng);
+            let y = conv2d_s1_with(isa, &g, &x, &wt).unwrap();
+            let (ho, wo) = g.out_hw();
+            assert_eq!(y.len(), b * co * ho * wo);
+            for n in 0..b {
+                for o in 0..co {
+                    for oy in 0..ho {
+                        for ox in 0..wo {
+                            let (mut want, mut mag) = (0f64, 0f64);
+                            for c in 0..ci {
+                                for ky in 0..k {
+                                    for kx in 0..k {
+                                        let (iy, ix) = (
+                                            (oy + ky) as isize - pad as isize,
+                                            (ox + kx) as isize - pad as isize,
+                                        );
+                                        if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize
+                                        {
+                                            continue;
+                                        }
+                                        let v = x
+                                            [((n * ci + c) * h + iy as usize) * w + ix as usize]
+                                            as f64
+                                            * wt[((o * ci + c) * k + ky) * k + kx] as f64;
+                                        want += v;
+                                        mag += v.abs();
+                                    }
+                                }
+                            }
+                            let got = y[((n * co + o) * ho + oy) * wo + ox] as f64;
+                            let tol = (ci * k * k) as f64 * f32::EPSILON as f64 * mag + 1e-30;
+                            assert!(
+                                (got - want).abs() <= tol,
+                                "{isa:?} case {s}: y[{n},{o},{oy},{ox}] = {got}, want {want}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let g = Conv2dS1 { b: 1, c_in: 1, h: 2, w: 2, c_out: 1, kh: 3, kw: 3, pad: 0 };
+    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 4], &[0.0; 9]).is_err());
+    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 3], &[0.0; 9]).is_err());
+}

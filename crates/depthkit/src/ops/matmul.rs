@@ -1,0 +1,427 @@
+//! Matrix products on depthkit's own CPU kernels (`depthkit-kernels`: packed AVX-512 / AVX2
+//! GEMM, chosen at run time), with gradients.
+//!
+//! - [`matmul`]: `a · b` over the last two dimensions, batch dimensions equal; strided
+//!   operands (a `.t()` view) are read in place, not copied.
+//! - [`linear`]: `x · Wᵀ + b` (PyTorch's `nn.Linear`), the bias added in the product's output.
+//!
+//! Both take the kernels for f32 tensors on the CPU (f64 goes through a plain loop, for the
+//! gradient tests) and fall back to candle's ops on other devices and dtypes, or everywhere
+//! when `DEPTHKIT_MATMUL=candle` is set (read once; for before/after comparisons).
+
+use std::sync::OnceLock;
+
+use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
+use depthkit_kernels::gemm::{self, MatMut, MatRef};
+use rayon::prelude::*;
+
+/// A strided matrix view over a slice: element `(i, j)` is `data[i·rs + j·cs]`.
+#[derive(Clone, Copy)]
+pub(crate) struct Mat<'a, T> {
+    pub data: &'a [T],
+    pub rows: usize,
+    pub cols: usize,
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl<'a, T> Mat<'a, T> {
+    /// A contiguous row-major matrix.
+    pub fn row_major(data: &'a [T], rows: usize, cols: usize) -> Self {
+        Mat { data, rows, cols, rs: cols, cs: 1 }
+    }
+
+    /// The transpose (a view).
+    pub fn t(self) -> Self {
+        Mat { data: self.data, rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs }
+    }
+}
+
+/// Element types with a matrix product into a row-major output.
+pub(crate) trait Element: WithDType {
+    /// `c = a · b` (or `c += a · b`), `c` row-major `a.rows × b.cols`; `serial` keeps the
+    /// work on the calling thread.
+    fn gemm(
+        a: Mat<'_, Self>,
+        b: Mat<'_, Self>,
+        c: &mut [Self],
+        accumulate: bool,
+        serial: bool,
+    ) -> candle::Result<()>;
+}
+
+impl Element for f32 {
+    fn gemm(
+        a: Mat<'_, f32>,
+        b: Mat<'_, f32>,
+        c: &mut [f32],
+        accumulate: bool,
+        serial: bool,
+    ) -> candle::Result<()> {
+        let err = |e: gemm::GemmError| candle::Error::Msg(e.to_string());
+        let am = MatRef::new(a.data, a.rows, a.cols, a.rs, a.cs).map_err(err)?;
+        let bm = MatRef::new(b.data, b.rows, b.cols, b.rs, b.cs).map_err(err)?;
+        let cm = MatMut::row_major(c, a.rows, b.cols).map_err(err)?;
+        if serial {
+            gemm::gemm_serial(am, bm, cm, accumulate).map_err(err)
+        } else {
+            gemm::gemm(am, bm, cm, accumulate).map_err(err)
+        }
+    }
+}
+
+impl Element for f64 {
+    fn gemm(
+        a: Mat<'_, f64>,
+        b: Mat<'_, f64>,
+        c: &mut [f64],
+        accumulate: bool,
+        _serial: bool,
+    ) -> candle::Result<()> {
+        if a.cols != b.rows || c.len() < a.rows * b.cols {
+            candle::bail!("matmul: {}×{} · {}×{} does not fit", a.rows, a.cols, b.rows, b.cols)
+        }
+        let n = b.cols;
+        for i in 0..a.rows {
+            let row = &mut c[i * n..(i + 1) * n];
+            if !accumulate {
+                row.fill(0.0);
+            }
+            for p in 0..a.cols {
+                let x = a.data[i * a.rs + p * a.cs];
+                for (j, o) in row.iter_mut().enumerate() {
+                    *o += x * b.data[p * b.rs + j * b.cs];
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Runs `f` on the contiguous data of a CPU tensor.
+///
+/// # Errors
+/// If the tensor is not on the CPU, not of dtype `T` or not contiguous.
+pub(crate) fn with_cpu_slice<T: WithDType, R>(
+    t: &Tensor,
+    f: impl FnOnce(&[T]) -> R,
+) -> candle::Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let candle::Storage::Cpu(cpu) = &*storage else { candle::bail!("expected a CPU tensor") };
+    let data = cpu.as_slice::<T>()?;
+    match layout.contiguous_offsets() {
+        Some((start, end)) if end <= data.len() => Ok(f(&data[start..end])),
+        _ => candle::bail!("expected a contiguous tensor"),
+    }
+}
+
+fn forced_candle() -> bool {
+    static FORCED: OnceLock<bool> = OnceLock::new();
+    *FORCED.get_or_init(|| std::env::var("DEPTHKIT_MATMUL").is_ok_and(|v| v == "candle"))
+}
+
+/// Whether the own kernels take tensors of this device and dtype.
+pub fn fast_path(t: &Tensor) -> bool {
+    matches!(t.device(), Device::Cpu)
+        && matches!(t.dtype(), DType::F32 | DType::F64)
+        && !forced_candle()
+}
+
+/// `a · b` over the last two dimensions.
+///
+/// # Shapes
+/// `a`: `[.., m, k]`, `b`: `[.., k, n]` with the same leading dimensions → `[.., m, n]`. On
+/// the fallback path candle's broadcasting rules apply.
+///
+/// # Errors
+/// On mismatched shapes or dtypes.
+pub fn matmul(a: &Tensor, b: &Tensor) -> candle::Result<Tensor> {
+    let (ra, rb) = (a.rank(), b.rank());
+    if !fast_path(a)
+        || a.dtype() != b.dtype()
+        || ra < 2
+        || ra != rb
+        || a.dims()[..ra - 2] != b.dims()[..rb - 2]
+    {
+        return a.matmul(b);
+    }
+    a.apply_op2(b, MatMulOp)
+}
+
+/// `x · weightᵀ + bias`, PyTorch's `nn.Linear`.
+///
+/// # Shapes
+/// `x`: `[.., in]`, `weight`: `[out, in]`, `bias`: `[out]` → `[.., out]`.
+///
+/// # Errors
+/// On mismatched shapes or dtypes.
+pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> candle::Result<Tensor> {
+    let (out, inp) = weight.dims2()?;
+    let fast =
+        fast_path(x) && x.dtype() == weight.dtype() && bias.is_none_or(|b| b.dtype() == x.dtype());
+    if !fast || x.dim(candle::D::Minus1)? != inp {
+        let y = x.broadcast_matmul(&weight.t()?)?;
+        return match bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        };
+    }
+    let mut dims = x.dims().to_vec();
+    let rows = x.elem_count() / inp.max(1);
+    let x2 = x.reshape((rows, inp))?;
+    let y = match bias {
+        Some(b) => {
+            if b.dims() != [out] {
+                candle::bail!("linear: bias {:?} for {out} outputs", b.dims())
+            }
+            x2.apply_op3(weight, b, LinearOp)?
+        }
+        None => x2.apply_op2(&weight.t()?, MatMulOp)?,
+    };
+    *dims.last_mut().expect("rank ≥ 1") = out;
+    y.reshape(dims)
+}
+
+/// The strided matrices of a `[.., r, c]` layout: (count, rows, cols, row stride, col stride,
+/// offset of each matrix).
+fn matrices(l: &Layout) -> candle::Result<(usize, usize, usize, usize, usize, Vec<usize>)> {
+    let (dims, stride) = (l.dims(), l.stride());
+    let r = dims.len();
+    if r < 2 {
+        candle::bail!("matmul: operand of rank {r}")
+    }
+    let batch = &dims[..r - 2];
+    let count: usize = batch.iter().product();
+    let mut offsets = Vec::with_capacity(count);
+    for i in 0..count {
+        let (mut rem, mut off) = (i, l.start_offset());
+        for d in (0..batch.len()).rev() {
+            off += (rem % batch[d]) * stride[d];
+            rem /= batch[d];
+        }
+        offsets.push(off);
+    }
+    Ok((count, dims[r - 2], dims[r - 1], stride[r - 2], stride[r - 1], offsets))
+}
+
+/// Batched `a · b` into a fresh contiguous buffer.
+fn batched<T: Element>(
+    a: &[T],
+    la: &Layout,
+    b: &[T],
+    lb: &Layout,
+) -> candle::Result<(Vec<T>, Shape)> {
+    let (count, m, k, ars, acs, aoff) = matrices(la)?;
+    let (count_b, kb, n, brs, bcs, boff) = matrices(lb)?;
+    if count != count_b || k != kb {
+        candle::bail!("matmul: {:?} · {:?}", la.dims(), lb.dims())
+    }
+    let mut out = vec![T::zero(); count * m * n];
+    let one = |i: usize, c: &mut [T], serial: bool| -> candle::Result<()> {
+        let am = Mat { data: &a[aoff[i]..], rows: m, cols: k, rs: ars, cs: acs };
+        let bm = Mat { data: &b[boff[i]..], rows: k, cols: n, rs: brs, cs: bcs };
+        T::gemm(am, bm, c, false, serial)
+    };
+    if m * n > 0 {
+        if count >= rayon::current_num_threads() * 2 {
+            out.par_chunks_mut(m * n).enumerate().try_for_each(|(i, c)| one(i, c, true))?;
+        } else {
+            for (i, c) in out.chunks_mut(m * n).enumerate() {
+                one(i, c, false)?;
+            }
+        }
+    }
+    let mut dims = la.dims().to_vec();
+    let r = dims.len();
+    dims[r - 1] = n;
+    Ok((out, Shape::from(dims)))
+}
+
+/// `(a, b) -> a · b` over the last two dimensions (see [`matmul`]).
+struct MatMulOp;
+
+impl CustomOp2 for MatMulOp {
+    fn name(&self) -> &'static str {
+        "depthkit-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        match (s1, s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(b)) => {
+                let (out, shape) = batched(a, l1, b, l2)?;
+                Ok((CpuStorage::F32(out), shape))
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b)) => {
+                let (out, shape) = batched(a, l1, b, l2)?;
+                Ok((CpuStorage::F64(out), shape))
+            }
+            _ => candle::bail!("matmul: unsupported dtypes"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
+        let ga = if a.track_op() { Some(matmul(grad, &b.t()?)?) } else { None };
+        let gb = if b.track_op() { Some(matmul(&a.t()?, grad)?) } else { None };
+        Ok((ga, gb))
+    }
+}
+
+/// `(x [rows, in], weight [out, in], bias [out]) -> x · weightᵀ + bias` (see [`linear`]).
+struct LinearOp;
+
+fn linear_fwd<T: Element>(
+    x: &[T],
+    lx: &Layout,
+    w: &[T],
+    lw: &Layout,
+    b: &[T],
+    lb: &Layout,
+) -> candle::Result<(Vec<T>, Shape)> {
+    let (rows, inp) = lx.shape().dims2()?;
+    let (out, inp_w) = lw.shape().dims2()?;
+    if inp != inp_w || lb.dims() != [out] {
+        candle::bail!("linear: x {:?}, weight {:?}, bias {:?}", lx.dims(), lw.dims(), lb.dims())
+    }
+    let (xs, ws, bs) = (lx.stride(), lw.stride(), lb.stride());
+    let xm = Mat { data: &x[lx.start_offset()..], rows, cols: inp, rs: xs[0], cs: xs[1] };
+    let wt = Mat { data: &w[lw.start_offset()..], rows: out, cols: inp, rs: ws[0], cs: ws[1] }.t();
+    let mut y = vec![T::zero(); rows * out];
+    let bias: Vec<T> = (0..out).map(|j| b[lb.start_offset() + j * bs[0]]).collect();
+    if out > 0 {
+        for row in y.chunks_exact_mut(out) {
+            row.copy_from_slice(&bias);
+        }
+    }
+    T::gemm(xm, wt, &mut y, true, false)?;
+    Ok((y, Shape::from((rows, out))))
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "depthkit-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
+                let (y, shape) = linear_fwd(x, l1, w, l2, b, l3)?;
+                Ok((CpuStorage::F32(y), shape))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
+                let (y, shape) = linear_fwd(x, l1, w, l2, b, l3)?;
+                Ok((CpuStorage::F64(y), shape))
+            }
+            _ => candle::bail!("linear: unsupported dtypes"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let gx = if x.track_op() { Some(matmul(grad, w)?) } else { None };
+        let gw = if w.track_op() { Some(matmul(&grad.t()?, x)?) } else { None };
+        let gb = if b.track_op() { Some(grad.sum(0)?) } else { None };
+        Ok((gx, gw, gb))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle::Var;
+
+    fn rand(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n)
+            .map(|i| (((i as u64 + 1) * (seed * 2 + 7919)) % 1000) as f64 / 500.0 - 1.0)
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    }
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
+        let a = a.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let b = b.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let scale = b.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-30);
+        a.iter().zip(&b).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / scale
+    }
+
+    #[test]
+    fn matmul_matches_candle_for_batched_and_transposed_operands() {
+        for dtype in [DType::F32, DType::F64] {
+            let a = rand(&[2, 3, 37, 19], 1, dtype);
+            let b = rand(&[2, 3, 45, 19], 2, dtype); // used as bᵀ: [2, 3, 19, 45]
+            let ours = matmul(&a, &b.transpose(2, 3).unwrap()).unwrap();
+            let theirs = a.matmul(&b.transpose(2, 3).unwrap().contiguous().unwrap()).unwrap();
+            let tol = if dtype == DType::F32 { 1e-6 } else { 1e-12 };
+            assert!(max_rel(&ours, &theirs) < tol, "{dtype:?}");
+            // A narrowed (offset) operand.
+            let a2 = a.narrow(2, 5, 20).unwrap();
+            let ours = matmul(&a2, &b.transpose(2, 3).unwrap()).unwrap();
+            let theirs = a2
+                .contiguous()
+                .unwrap()
+                .matmul(&b.transpose(2, 3).unwrap().contiguous().unwrap())
+                .unwrap();
+            assert!(max_rel(&ours, &theirs) < tol, "{dtype:?} narrowed");
+        }
+    }
+
+    #[test]
+    fn linear_and_matmul_gradients_match_candle() {
+        let x = Var::from_tensor(&rand(&[4, 5, 33], 3, DType::F64)).unwrap();
+        let w = Var::from_tensor(&rand(&[17, 33], 4, DType::F64)).unwrap();
+        let b = Var::from_tensor(&rand(&[17], 5, DType::F64)).unwrap();
+        let g = rand(&[4, 5, 17], 6, DType::F64);
+        let loss = |y: Tensor| (y * &g).unwrap().sum_all().unwrap();
+        let ours = loss(linear(&x, &w, Some(&b)).unwrap()).backward().unwrap();
+        let theirs = loss(x.broadcast_matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap())
+            .backward()
+            .unwrap();
+        for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
+            let (o, t) = (ours.get(v.as_tensor()).unwrap(), theirs.get(v.as_tensor()).unwrap());
+            assert!(max_rel(o, t) < 1e-12, "gradient of {name}");
+        }
+        let y = linear(&x, &w, Some(&b)).unwrap();
+        let want = x.broadcast_matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
+        assert!(max_rel(&y, &want) < 1e-12);
+        let y32 = linear(&x.to_dtype(DType::F32).unwrap(), &w.to_dtype(DType::F32).unwrap(), None)
+            .unwrap();
+        let want32 = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+        assert!(max_rel(&y32, &want32) < 1e-6);
+    }
+
+    #[test]
+    fn mismatched_shapes_are_errors() {
+        let a = rand(&[3, 4], 1, DType::F32);
+        assert!(matmul(&a, &a).is_err());
+        assert!(linear(&a, &rand(&[2, 5], 2, DType::F32), None).is_err());
+        assert!(
+            linear(&a, &rand(&[2, 4], 2, DType::F32), Some(&rand(&[3], 3, DType::F32))).is_err()
+        );
+    }
+}
