@@ -11,6 +11,7 @@
 //!   work is split over rayon's current thread pool.
 //! - [`conv`]: direct stride-1 convolution (the GEMM micro-kernel reading the padded input
 //!   through a table of tap offsets: no im2col, no packing of B).
+//! - [`activation`]: the exact (erf) GELU, vectorised.
 //! - [`softmax`]: row softmax with a vectorised exponential.
 //! - [`peak`]: the measured FMA peak, for reporting efficiency.
 //! - [`cpu`]: which kernel family this process uses.
@@ -20,10 +21,11 @@
 
 #![warn(missing_docs)]
 
+pub mod activation;
 pub mod conv;
 pub mod cpu;
 pub mod gemm;
 pub mod peak;
 pub mod softmax;
 
-pub use gemm::{gemm, gemm_packed_b, gemm_serial, MatMut, MatRef, PackB};
+pub use gemm::{gemm, gemm_packed_b, gemm_prepacked, gemm_serial, MatMut, MatRef, PackB, PackedB};

@@ -51,12 +51,12 @@ fn portable_row(row: &mut [f32], scale: f32) {
 }
 
 #[cfg(target_arch = "x86_64")]
-mod x86 {
+pub(crate) mod x86 {
     use std::arch::x86_64::*;
 
     /// `e^x` for 16 lanes (x ≤ 88.7; very negative x flushes to 0).
     #[target_feature(enable = "avx512f")]
-    pub(super) fn exp16(x: __m512) -> __m512 {
+    pub(crate) fn exp16(x: __m512) -> __m512 {
         let x = _mm512_max_ps(x, _mm512_set1_ps(-87.336_55));
         let x = _mm512_min_ps(x, _mm512_set1_ps(88.722_83));
         let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(

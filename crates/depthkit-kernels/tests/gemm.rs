@@ -226,3 +226,28 @@ fn direct_stride1_convolution_matches_the_reference() {
     assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 4], &[0.0; 9]).is_err());
     assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 3], &[0.0; 9]).is_err());
 }
+
+#[test]
+fn prepacked_b_gives_the_same_product() {
+    use depthkit_kernels::gemm::{gemm, gemm_prepacked, PackedB};
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    for &(m, k, n, bt) in &[(37, KC + 9, NC + 40, true), (5, 3, 7, false), (300, 64, 100, true)] {
+        let a = random(m * k, &mut rng);
+        let b = random(k * n, &mut rng);
+        let am = MatRef::row_major(&a, m, k).unwrap();
+        let bm = if bt {
+            MatRef::row_major(&b, n, k).unwrap().t()
+        } else {
+            MatRef::row_major(&b, k, n).unwrap()
+        };
+        let mut want = vec![0f32; m * n];
+        gemm(am, bm, MatMut::row_major(&mut want, m, n).unwrap(), false).unwrap();
+        for (packed, serial) in [(PackedB::new(bm), false), (PackedB::new_serial(bm), true)] {
+            assert_eq!((packed.rows(), packed.cols()), (k, n));
+            let mut got = vec![1f32; m * n];
+            gemm_prepacked(am, &packed, MatMut::row_major(&mut got, m, n).unwrap(), false, serial)
+                .unwrap();
+            assert_eq!(got, want, "m={m} k={k} n={n} serial={serial}");
+        }
+    }
+}

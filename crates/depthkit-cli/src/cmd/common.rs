@@ -32,6 +32,11 @@ impl DeviceArgs {
             // they start, and size rayon's global pool the same.
             std::env::set_var("RAYON_NUM_THREADS", n.to_string());
             let _ = rayon::ThreadPoolBuilder::new().num_threads(n).build_global();
+        } else if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            // Without the variable candle counts the physical cores by reading /proc/cpuinfo
+            // on every parallel op (8% of a small training step); count once.
+            let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+            std::env::set_var("RAYON_NUM_THREADS", n.to_string());
         }
         Ok(depthkit::device::device(self.device)?)
     }

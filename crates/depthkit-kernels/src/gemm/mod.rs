@@ -85,6 +85,145 @@ impl PackB for MatRef<'_> {
     }
 }
 
+/// A right-hand operand packed once, for products that reuse it (a layer's weights, one
+/// attention head's keys and values). Packed for the kernel family of this process.
+pub struct PackedB {
+    k: usize,
+    n: usize,
+    isa: Isa,
+    data: Vec<f32>,
+    /// Start of each (column block, inner slab) in `data`, column blocks outer.
+    offsets: Vec<usize>,
+}
+
+impl fmt::Debug for PackedB {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "PackedB({}×{}, {})", self.k, self.n, self.isa.name())
+    }
+}
+
+impl PackedB {
+    /// Packs `b` for [`cpu::isa`]'s kernels.
+    pub fn new(b: MatRef<'_>) -> Self {
+        PackedB::new_with(cpu::isa(), &b, true)
+    }
+
+    /// Packs `b` on the calling thread only.
+    pub fn new_serial(b: MatRef<'_>) -> Self {
+        PackedB::new_with(cpu::isa(), &b, false)
+    }
+
+    fn new_with<B: PackB>(isa: Isa, b: &B, parallel: bool) -> Self {
+        let (k, n) = (b.rows(), b.cols());
+        let nr = kernel_for(isa).nr;
+        let threads = if parallel { rayon::current_num_threads() } else { 1 };
+        let mut data = Vec::with_capacity(n.div_ceil(nr) * nr * k);
+        let mut offsets = Vec::new();
+        for j0 in (0..n).step_by(NC) {
+            let nc = NC.min(n - j0);
+            let panels = nc.div_ceil(nr);
+            for p0 in (0..k).step_by(KC) {
+                let kc = KC.min(k - p0);
+                offsets.push(data.len());
+                let start = data.len();
+                data.resize(start + panels * kc * nr, 0.0);
+                pack_b(b, p0, kc, j0, nc, nr, &mut data[start..], threads);
+            }
+        }
+        PackedB { k, n, isa, data, offsets }
+    }
+
+    /// Rows (`k`).
+    pub fn rows(&self) -> usize {
+        self.k
+    }
+
+    /// Columns (`n`).
+    pub fn cols(&self) -> usize {
+        self.n
+    }
+}
+
+/// Where `run` gets each packed slab of B: packed on the fly into a scratch buffer, or
+/// borrowed from a [`PackedB`].
+trait Source {
+    fn dims(&self) -> (usize, usize);
+    #[allow(clippy::too_many_arguments)]
+    fn slab<'s>(
+        &'s self,
+        block: usize,
+        j0: usize,
+        nc: usize,
+        p0: usize,
+        kc: usize,
+        nr: usize,
+        scratch: &'s mut Vec<f32>,
+        threads: usize,
+    ) -> &'s [f32];
+}
+
+struct OnTheFly<'a, B: PackB>(&'a B);
+
+impl<B: PackB> Source for OnTheFly<'_, B> {
+    fn dims(&self) -> (usize, usize) {
+        (self.0.rows(), self.0.cols())
+    }
+
+    fn slab<'s>(
+        &'s self,
+        _block: usize,
+        j0: usize,
+        nc: usize,
+        p0: usize,
+        kc: usize,
+        nr: usize,
+        scratch: &'s mut Vec<f32>,
+        threads: usize,
+    ) -> &'s [f32] {
+        scratch.resize(nc.div_ceil(nr) * kc * nr, 0.0);
+        pack_b(self.0, p0, kc, j0, nc, nr, scratch, threads);
+        scratch
+    }
+}
+
+impl Source for PackedB {
+    fn dims(&self) -> (usize, usize) {
+        (self.k, self.n)
+    }
+
+    fn slab<'s>(
+        &'s self,
+        block: usize,
+        _j0: usize,
+        nc: usize,
+        _p0: usize,
+        kc: usize,
+        nr: usize,
+        _scratch: &'s mut Vec<f32>,
+        _threads: usize,
+    ) -> &'s [f32] {
+        &self.data[self.offsets[block]..][..nc.div_ceil(nr) * kc * nr]
+    }
+}
+
+/// `C (+)= A · B` with B packed beforehand ([`PackedB`]); `serial` keeps the work on the
+/// calling thread.
+///
+/// # Errors
+/// As [`gemm`], and if `b` was packed for another kernel family.
+pub fn gemm_prepacked(
+    a: MatRef<'_>,
+    b: &PackedB,
+    c: MatMut<'_>,
+    accumulate: bool,
+    serial: bool,
+) -> Result<(), GemmError> {
+    if b.isa != cpu::isa() {
+        return Err(GemmError(format!("gemm: B was packed for {}", b.isa.name())));
+    }
+    check_and_run(b.isa, a, b, c, accumulate, !serial)
+}
+
 /// A matrix whose strides reach outside its data, or operands whose shapes do not fit.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct GemmError(String);
@@ -249,13 +388,23 @@ fn gemm_impl<B: PackB>(
     accumulate: bool,
     parallel: bool,
 ) -> Result<(), GemmError> {
-    let (m, k, n) = (a.rows, a.cols, b.cols());
-    if b.rows() != k || c.rows != m || c.cols != n {
+    check_and_run(isa, a, &OnTheFly(b), c, accumulate, parallel)
+}
+
+fn check_and_run<S: Source>(
+    isa: Isa,
+    a: MatRef<'_>,
+    b: &S,
+    c: MatMut<'_>,
+    accumulate: bool,
+    parallel: bool,
+) -> Result<(), GemmError> {
+    let (m, k) = (a.rows, a.cols);
+    let (kb, n) = b.dims();
+    if kb != k || c.rows != m || c.cols != n {
         return Err(GemmError(format!(
-            "gemm: A is {m}×{k}, B is {}×{n}, C is {}×{} (expected {m}×{n})",
-            b.rows(),
-            c.rows,
-            c.cols
+            "gemm: A is {m}×{k}, B is {kb}×{n}, C is {}×{} (expected {m}×{n})",
+            c.rows, c.cols
         )));
     }
     if !cpu::supported(isa) {
@@ -299,15 +448,16 @@ thread_local! {
     static PACK_A: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
-fn run<B: PackB>(
+fn run<S: Source>(
     kernel: Kernel,
     a: MatRef<'_>,
-    b: &B,
+    b: &S,
     c: MatMut<'_>,
     accumulate: bool,
     parallel: bool,
 ) {
-    let (m, k, n) = (a.rows, a.cols, b.cols());
+    let (m, k) = (a.rows, a.cols);
+    let n = b.dims().1;
     let (mr, nr) = (kernel.mr, kernel.nr);
     let mc = mr * MC_PANELS;
     let threads =
@@ -316,14 +466,15 @@ fn run<B: PackB>(
     let out = OutPtr(c.data.as_mut_ptr());
     let mut packed_b: Vec<f32> = Vec::new();
 
+    let mut block = 0;
     for j0 in (0..n).step_by(NC) {
         let nc = NC.min(n - j0);
         let panels = nc.div_ceil(nr);
         for p0 in (0..k).step_by(KC) {
             let kc = KC.min(k - p0);
             let acc = accumulate || p0 > 0;
-            packed_b.resize(panels * kc * nr, 0.0);
-            pack_b(b, p0, kc, j0, nc, nr, &mut packed_b, threads);
+            let pb = b.slab(block, j0, nc, p0, kc, nr, &mut packed_b, threads);
+            block += 1;
 
             // Tasks: blocks of rows × groups of B panels, enough of them to keep every thread busy.
             let row_blocks = m.div_ceil(mc);
@@ -331,7 +482,6 @@ fn run<B: PackB>(
                 if threads == 1 { 1 } else { (2 * threads).div_ceil(row_blocks).clamp(1, panels) };
             let per_group = panels.div_ceil(col_groups);
             let tasks = row_blocks * col_groups;
-            let pb = &packed_b;
             let task = |t: usize| {
                 let (rb, cg) = (t / col_groups, t % col_groups);
                 let i0 = rb * mc;

@@ -11,12 +11,12 @@
 //! load time, in [`crate::weights`].)
 
 use candle::{DType, Module, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 use super::depth_anything_v2::BackboneConfig;
 use super::interp;
 use super::layers::LayerNorm;
-use crate::ops::{attention, conv2d_module, profile};
+use crate::ops::{attention, conv2d_module, profile, Activation, Linear};
 
 /// Patch embedding: a `patch × patch` convolution with stride `patch`.
 #[derive(Debug, Clone)]
@@ -138,7 +138,7 @@ impl Attention {
         }
         let att = vb.pp("attention");
         let linear = |name: &str, vb: &VarBuilder| {
-            candle_nn::linear_b(d, d, cfg.qkv_bias || name == "dense", vb.pp(name))
+            candle_nn::linear_b(d, d, cfg.qkv_bias || name == "dense", vb.pp(name)).map(packed)
         };
         let head_dim = d / cfg.num_attention_heads;
         Ok(Self {
@@ -162,7 +162,11 @@ impl Attention {
         let (bt, btt) = ((b * t) as f64, (b * t * t) as f64);
         let (q, k, v) = {
             let _s = profile::scope("dinov2.attn.qkv (3 linear)", 6.0 * bt * (d * d) as f64);
-            (split(lin(&self.query, x)?)?, split(lin(&self.key, x)?)?, split(lin(&self.value, x)?)?)
+            (
+                split(self.query.forward(x)?)?,
+                split(self.key.forward(x)?)?,
+                split(self.value.forward(x)?)?,
+            )
         };
         let o = {
             let _s = profile::scope(
@@ -176,7 +180,7 @@ impl Attention {
             o.transpose(1, 2)?.reshape((b, t, d))?
         };
         let _s = profile::scope("dinov2.attn.dense (linear)", 2.0 * bt * (d * d) as f64);
-        lin(&self.dense, &o)
+        self.dense.forward(&o)
     }
 }
 
@@ -191,8 +195,8 @@ impl Mlp {
     fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
         let hidden = (cfg.hidden_size as f64 * cfg.mlp_ratio) as usize;
         Ok(Self {
-            fc1: candle_nn::linear(cfg.hidden_size, hidden, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(hidden, cfg.hidden_size, vb.pp("fc2"))?,
+            fc1: packed(candle_nn::linear(cfg.hidden_size, hidden, vb.pp("fc1"))?),
+            fc2: packed(candle_nn::linear(hidden, cfg.hidden_size, vb.pp("fc2"))?),
         })
     }
 
@@ -201,15 +205,11 @@ impl Mlp {
         let hidden = self.fc1.weight().dim(0)?;
         let macs = (n * d * hidden) as f64;
         let h = {
-            let _s = profile::scope("dinov2.mlp.fc1 (linear)", 2.0 * macs);
-            lin(&self.fc1, x)?
-        };
-        let h = {
-            let _s = profile::scope("dinov2.mlp.gelu_erf", 0.0);
-            h.gelu_erf()?
+            let _s = profile::scope("dinov2.mlp.fc1 + gelu_erf (fused)", 2.0 * macs);
+            self.fc1.forward_act(x, Activation::GeluErf)?
         };
         let _s = profile::scope("dinov2.mlp.fc2 (linear)", 2.0 * macs);
-        lin(&self.fc2, &h)
+        self.fc2.forward(&h)
     }
 }
 
@@ -339,7 +339,7 @@ fn isqrt(n: usize) -> usize {
     r
 }
 
-/// A `Linear` layer on depthkit's matmul kernels (`ops::linear`).
-fn lin(l: &Linear, x: &Tensor) -> candle::Result<Tensor> {
-    crate::ops::linear(x, l.weight(), l.bias())
+/// A checkpoint's `Linear` on depthkit's kernels (weight packed once, on first use).
+fn packed(l: candle_nn::Linear) -> Linear {
+    Linear::new(l.weight().clone(), l.bias().cloned())
 }

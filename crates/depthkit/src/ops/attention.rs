@@ -11,7 +11,7 @@
 use candle::{DType, Device, Tensor};
 use rayon::prelude::*;
 
-use super::matmul::{with_cpu_slice, Element, Mat};
+use super::matmul::with_cpu_slice;
 
 /// Query rows per block: a `ROWS × T` block of scores is about 1.9 MB for `T = 1815`.
 pub const ROWS: usize = 256;
@@ -71,18 +71,31 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Resu
     Tensor::stack(&heads, 0)?.reshape((b, h, t, e))
 }
 
-/// The f32 CPU path: per head and block of query rows, `scores = q·kᵀ` into a per-thread
-/// buffer, `softmax(scale · scores)` in place (vectorised exponential), then `scores · v`
-/// straight into the output. Blocks run in parallel, each product on one thread. No gradient
-/// (inference only; tracked inputs take the candle path above).
+/// The f32 CPU path: each head's `kᵀ` and `v` are packed once for the GEMM kernels; then per
+/// head and block of query rows, `scores = q·kᵀ` into a per-thread buffer,
+/// `softmax(scale · scores)` in place (vectorised exponential), and `scores · v` straight into
+/// the output. Blocks run in parallel, each product on one thread. No gradient (inference
+/// only; tracked inputs take the candle path above).
 fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<Tensor> {
+    use depthkit_kernels::gemm::{gemm_prepacked, GemmError, MatMut, MatRef, PackedB};
     let (b, h, t, d) = q.dims4()?;
     let (s, e) = (k.dim(2)?, v.dim(3)?);
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
+    let err = |e: GemmError| candle::Error::Msg(e.to_string());
     let mut out = vec![0f32; b * h * t * e];
     with_cpu_slice(&q, |q: &[f32]| {
         with_cpu_slice(&k, |k: &[f32]| {
             with_cpu_slice(&v, |v: &[f32]| -> candle::Result<()> {
+                let packed: Vec<(PackedB, PackedB)> = (0..b * h)
+                    .into_par_iter()
+                    .map(|head| -> candle::Result<(PackedB, PackedB)> {
+                        let kh =
+                            MatRef::row_major(&k[head * s * d..][..s * d], s, d).map_err(err)?;
+                        let vh =
+                            MatRef::row_major(&v[head * s * e..][..s * e], s, e).map_err(err)?;
+                        Ok((PackedB::new_serial(kh.t()), PackedB::new_serial(vh)))
+                    })
+                    .collect::<candle::Result<_>>()?;
                 out.par_chunks_mut(t * e)
                     .enumerate()
                     .flat_map(|(head, oh)| {
@@ -91,20 +104,16 @@ fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<T
                     .try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (head, blk, o)| {
                         let r0 = blk * ROWS;
                         let n = ROWS.min(t - r0);
+                        let (kt, vh) = &packed[head];
                         let qb = &q[(head * t + r0) * d..(head * t + r0 + n) * d];
-                        let kh = &k[head * s * d..(head + 1) * s * d];
-                        let vh = &v[head * s * e..(head + 1) * s * e];
                         scores.resize(n * s, 0.0);
-                        let qm = Mat::row_major(qb, n, d);
-                        f32::gemm(qm, Mat::row_major(kh, s, d).t(), scores, false, true)?;
+                        let qm = MatRef::row_major(qb, n, d).map_err(err)?;
+                        let sm = MatMut::row_major(scores, n, s).map_err(err)?;
+                        gemm_prepacked(qm, kt, sm, false, true).map_err(err)?;
                         depthkit_kernels::softmax::softmax_rows(scores, s, scale as f32);
-                        f32::gemm(
-                            Mat::row_major(scores, n, s),
-                            Mat::row_major(vh, s, e),
-                            o,
-                            false,
-                            true,
-                        )
+                        let pm = MatRef::row_major(scores, n, s).map_err(err)?;
+                        let om = MatMut::row_major(o, n, e).map_err(err)?;
+                        gemm_prepacked(pm, vh, om, false, true).map_err(err)
                     })
             })
         })

@@ -473,7 +473,11 @@ impl ConvElement for f64 {
 impl ConvElement for f32 {
     /// Stride 1: `depthkit_kernels::conv` (B read straight from the padded input).
     fn direct_s1(x: &[f32], w: &[f32], g: &ConvGeometry) -> candle::Result<Option<Vec<f32>>> {
-        if g.stride != 1 || g.kh != g.kw {
+        // Tiles run along output rows, NR = 32 pixels wide: narrow outputs (the deep layers of
+        // a small image) would waste most of each tile, and go to the implicit GEMM instead,
+        // whose tiles run across rows and images.
+        let tiles = g.wo.div_ceil(32) * 32;
+        if g.stride != 1 || g.kh != g.kw || 4 * g.wo < 3 * tiles {
             return Ok(None);
         }
         let d = depthkit_kernels::conv::Conv2dS1 {

@@ -12,7 +12,9 @@
 use std::sync::OnceLock;
 
 use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
-use depthkit_kernels::gemm::{self, MatMut, MatRef};
+use std::sync::Arc;
+
+use depthkit_kernels::gemm::{self, MatMut, MatRef, PackedB};
 use rayon::prelude::*;
 
 /// A strided matrix view over a slice: element `(i, j)` is `data[i·rs + j·cs]`.
@@ -174,12 +176,107 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> candle::Res
             if b.dims() != [out] {
                 candle::bail!("linear: bias {:?} for {out} outputs", b.dims())
             }
-            x2.apply_op3(weight, b, LinearOp)?
+            x2.apply_op3(weight, b, LinearOp::plain())?
         }
         None => x2.apply_op2(&weight.t()?, MatMulOp)?,
     };
     *dims.last_mut().expect("rank ≥ 1") = out;
     y.reshape(dims)
+}
+
+/// An `nn.Linear` layer whose weight is packed for the GEMM kernels once, on first use (only
+/// for constant weights: a trainable `Var` is read afresh every time).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    packed: Arc<OnceLock<Option<Arc<PackedB>>>>,
+}
+
+/// What [`Linear::forward_act`] applies to the output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    /// Nothing.
+    None,
+    /// The exact (erf) GELU, fused into the product's output (inference only).
+    GeluErf,
+}
+
+impl Linear {
+    /// A layer from `weight` `[out, in]` and an optional `bias` `[out]`.
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Linear { weight, bias, packed: Arc::new(OnceLock::new()) }
+    }
+
+    /// The weight, `[out, in]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// `x · Wᵀ + b`.
+    ///
+    /// # Shapes
+    /// `[.., in]` → `[.., out]`.
+    ///
+    /// # Errors
+    /// On mismatched shapes or dtypes.
+    pub fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+        self.forward_act(x, Activation::None)
+    }
+
+    /// `act(x · Wᵀ + b)`; the activation is fused on the kernel path when nothing needs a
+    /// gradient, and a separate op otherwise.
+    ///
+    /// # Errors
+    /// On mismatched shapes or dtypes.
+    pub fn forward_act(&self, x: &Tensor, act: Activation) -> candle::Result<Tensor> {
+        let w = &self.weight;
+        let tracked =
+            x.track_op() || w.track_op() || self.bias.as_ref().is_some_and(|b| b.track_op());
+        let fusable = !tracked
+            && !w.is_variable()
+            && x.dtype() == DType::F32
+            && w.dtype() == DType::F32
+            && self.bias.as_ref().is_none_or(|b| b.dtype() == DType::F32)
+            && fast_path(x);
+        if !fusable {
+            let y = linear(x, w, self.bias.as_ref())?;
+            return match act {
+                Activation::None => Ok(y),
+                Activation::GeluErf => y.gelu_erf(),
+            };
+        }
+        let packed = self
+            .packed
+            .get_or_init(|| {
+                let (out, inp) = w.dims2().ok()?;
+                let w = w.contiguous().ok()?;
+                with_cpu_slice(&w, |d: &[f32]| {
+                    MatRef::row_major(d, out, inp).ok().map(|m| Arc::new(PackedB::new(m.t())))
+                })
+                .ok()
+                .flatten()
+            })
+            .clone();
+        let (out, inp) = w.dims2()?;
+        if x.dim(candle::D::Minus1)? != inp {
+            candle::bail!("linear: input {:?} for a weight {:?}", x.dims(), w.dims())
+        }
+        let mut dims = x.dims().to_vec();
+        let rows = x.elem_count() / inp.max(1);
+        let x2 = x.reshape((rows, inp))?;
+        let zeros;
+        let bias = match &self.bias {
+            Some(b) => b,
+            None => {
+                zeros = Tensor::zeros(out, DType::F32, x.device())?;
+                &zeros
+            }
+        };
+        let y = x2.apply_op3_no_bwd(w, bias, &LinearOp { packed, act })?;
+        *dims.last_mut().expect("rank ≥ 1") = out;
+        y.reshape(dims)
+    }
 }
 
 /// The strided matrices of a `[.., r, c]` layout: (count, rows, cols, row stride, col stride,
@@ -278,8 +375,18 @@ impl CustomOp2 for MatMulOp {
     }
 }
 
-/// `(x [rows, in], weight [out, in], bias [out]) -> x · weightᵀ + bias` (see [`linear`]).
-struct LinearOp;
+/// `(x [rows, in], weight [out, in], bias [out]) -> act(x · weightᵀ + bias)` (see [`linear`],
+/// [`Linear`]); `packed` is the weight already packed (f32 only).
+struct LinearOp {
+    packed: Option<Arc<PackedB>>,
+    act: Activation,
+}
+
+impl LinearOp {
+    fn plain() -> Self {
+        LinearOp { packed: None, act: Activation::None }
+    }
+}
 
 fn linear_fwd<T: Element>(
     x: &[T],
@@ -308,6 +415,39 @@ fn linear_fwd<T: Element>(
     Ok((y, Shape::from((rows, out))))
 }
 
+/// [`linear_fwd`] with the weight packed beforehand.
+fn linear_fwd_packed(
+    x: &[f32],
+    lx: &Layout,
+    w: &PackedB,
+    b: &[f32],
+    lb: &Layout,
+) -> candle::Result<(Vec<f32>, Shape)> {
+    let (rows, inp) = lx.shape().dims2()?;
+    let out = w.cols();
+    if inp != w.rows() || lb.dims() != [out] {
+        candle::bail!(
+            "linear: x {:?}, weight {}×{}, bias {:?}",
+            lx.dims(),
+            out,
+            w.rows(),
+            lb.dims()
+        )
+    }
+    let err = |e: gemm::GemmError| candle::Error::Msg(e.to_string());
+    let xs = lx.stride();
+    let xm = MatRef::new(&x[lx.start_offset()..], rows, inp, xs[0], xs[1]).map_err(err)?;
+    let mut y = vec![0f32; rows * out];
+    let bs = lb.stride()[0];
+    let bias: Vec<f32> = (0..out).map(|j| b[lb.start_offset() + j * bs]).collect();
+    if out > 0 {
+        y.par_chunks_exact_mut(out).for_each(|row| row.copy_from_slice(&bias));
+    }
+    let ym = MatMut::row_major(&mut y, rows, out).map_err(err)?;
+    gemm::gemm_prepacked(xm, w, ym, true, false).map_err(err)?;
+    Ok((y, Shape::from((rows, out))))
+}
+
 impl CustomOp3 for LinearOp {
     fn name(&self) -> &'static str {
         "depthkit-linear"
@@ -324,10 +464,20 @@ impl CustomOp3 for LinearOp {
     ) -> candle::Result<(CpuStorage, Shape)> {
         match (s1, s2, s3) {
             (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
-                let (y, shape) = linear_fwd(x, l1, w, l2, b, l3)?;
+                let (mut y, shape) = match &self.packed {
+                    Some(p) => linear_fwd_packed(x, l1, p, b, l3)?,
+                    None => linear_fwd(x, l1, w, l2, b, l3)?,
+                };
+                if self.act == Activation::GeluErf {
+                    let chunk = shape.dims()[1].max(1) * 16;
+                    y.par_chunks_mut(chunk)
+                        .for_each(depthkit_kernels::activation::gelu_erf_in_place);
+                }
                 Ok((CpuStorage::F32(y), shape))
             }
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b))
+                if self.act == Activation::None =>
+            {
                 let (y, shape) = linear_fwd(x, l1, w, l2, b, l3)?;
                 Ok((CpuStorage::F64(y), shape))
             }

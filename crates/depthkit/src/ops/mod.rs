@@ -20,5 +20,5 @@ pub mod profile;
 
 pub use attention::attention;
 pub use conv::{conv2d, conv2d_module, conv_transpose2d_k_eq_s};
-pub use matmul::{linear, matmul};
+pub use matmul::{linear, matmul, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};

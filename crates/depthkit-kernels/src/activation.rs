@@ -1,0 +1,157 @@
+//! Element-wise activations, vectorised.
+//!
+//! [`gelu_erf_in_place`] is the exact (erf) GELU, `x/2 · (1 + erf(x/√2))`, written through
+//! `erfc`: for `x < 0` it is `x/2 · erfc(|x|/√2)`, for `x ≥ 0` `x/2 · (2 − erfc(x/√2))`, with
+//! `erfc(z) = t·exp(−z² + P(t))`, `t = 1/(1 + z/2)` and `P` the degree-9 Chebyshev fit of
+//! Numerical Recipes (fractional error below 1.2e-7 for every z ≥ 0). Result: absolute error
+//! below 4e-7 on [−10, 10], relative error below 2e-6 (on the negative tail any f32 erfc
+//! inherits the rounding of −z²).
+
+use crate::cpu::{self, Isa};
+
+const P: [f32; 10] = [
+    -1.265_512_2,
+    1.000_023_7,
+    0.374_091_96,
+    0.096_784_18,
+    -0.186_288_06,
+    0.278_868_07,
+    -1.135_203_98,
+    1.488_515_87,
+    -0.822_152_23,
+    0.170_872_77,
+];
+
+/// `erfc(z)` for `z ≥ 0` (scalar form of the vector code).
+fn erfc_pos(z: f32) -> f32 {
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let mut p = P[9];
+    for c in P[..9].iter().rev() {
+        p = p * t + c;
+    }
+    t * (-z * z + p).exp()
+}
+
+fn gelu_scalar(x: f32) -> f32 {
+    let e = erfc_pos(x.abs() * std::f32::consts::FRAC_1_SQRT_2);
+    let half = 0.5 * x;
+    if x < 0.0 {
+        half * e
+    } else {
+        half * (2.0 - e)
+    }
+}
+
+/// The exact GELU of every value, in place (rayon-free: callers split the work).
+pub fn gelu_erf_in_place(v: &mut [f32]) {
+    gelu_erf_in_place_with(cpu::isa(), v)
+}
+
+/// [`gelu_erf_in_place`] with a chosen kernel family.
+pub fn gelu_erf_in_place_with(isa: Isa, v: &mut [f32]) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX-512F (checked just before the call).
+        Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::gelu(v) },
+        _ => v.iter_mut().for_each(|x| *x = gelu_scalar(*x)),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::P;
+    use crate::softmax::x86::exp16;
+    use std::arch::x86_64::*;
+
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn gelu(v: &mut [f32]) {
+        for c in v.chunks_mut(16) {
+            let mask: __mmask16 = ((1u32 << c.len()) - 1) as __mmask16;
+            // SAFETY: masked access to the chunk's c.len() ≤ 16 values.
+            unsafe {
+                let x = _mm512_maskz_loadu_ps(mask, c.as_ptr());
+                _mm512_mask_storeu_ps(c.as_mut_ptr(), mask, gelu16(x));
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    fn gelu16(x: __m512) -> __m512 {
+        let ax = _mm512_abs_ps(x);
+        let z = _mm512_mul_ps(ax, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
+        let one = _mm512_set1_ps(1.0);
+        let t = _mm512_div_ps(one, _mm512_fmadd_ps(z, _mm512_set1_ps(0.5), one));
+        let mut p = _mm512_set1_ps(P[9]);
+        for c in P[..9].iter().rev() {
+            p = _mm512_fmadd_ps(p, t, _mm512_set1_ps(*c));
+        }
+        let arg = _mm512_fnmadd_ps(z, z, p); // −z² + P(t)
+        let e = _mm512_mul_ps(t, exp16(arg));
+        let half = _mm512_mul_ps(x, _mm512_set1_ps(0.5));
+        let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_setzero_ps());
+        let pos = _mm512_sub_ps(_mm512_set1_ps(2.0), e);
+        _mm512_mul_ps(half, _mm512_mask_blend_ps(neg, pos, e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// erf in f64 by its Taylor series (|x| ≤ 3) or the continued fraction of erfc (beyond).
+    fn erf64(x: f64) -> f64 {
+        let a = x.abs();
+        let r = if a <= 3.0 {
+            let (mut term, mut sum, mut n) = (a, a, 0.0);
+            loop {
+                n += 1.0;
+                term *= -a * a / n;
+                let add = term / (2.0 * n + 1.0);
+                sum += add;
+                if add.abs() < 1e-17 {
+                    break;
+                }
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        } else {
+            let mut f = 0.0;
+            for k in (1..60).rev() {
+                f = (k as f64 / 2.0) / (a + f);
+            }
+            1.0 - (-a * a).exp() / (std::f64::consts::PI.sqrt() * (a + f))
+        };
+        r.copysign(x)
+    }
+
+    #[test]
+    fn gelu_matches_f64_on_both_tails() {
+        for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
+            let xs: Vec<f32> = (0..=40_000)
+                .map(|i| -10.0 + 20.0 * i as f32 / 40_000.0)
+                .chain([0.0, -0.0, 1e-6, -1e-6])
+                .collect();
+            let mut y = xs.clone();
+            gelu_erf_in_place_with(isa, &mut y[..40_001]);
+            gelu_erf_in_place_with(isa, &mut y[40_001..]);
+            let (mut worst_abs, mut worst_rel) = (0f64, 0f64);
+            for (&x, &g) in xs.iter().zip(&y) {
+                let x64 = x as f64;
+                let want = 0.5 * x64 * (1.0 + erf64(x64 / std::f64::consts::SQRT_2));
+                let err = (g as f64 - want).abs();
+                worst_abs = worst_abs.max(err);
+                if want.abs() > 1e-3 {
+                    worst_rel = worst_rel.max(err / want.abs());
+                }
+            }
+            // Absolute: a few f32 ulps of the inputs' scale. Relative, on the negative tail: any
+            // f32 evaluation of erfc(z) inherits the rounding of −z² (conditioning ≈ 2z²·ε,
+            // 1e-6 at z = 3), so the bound is 2e-6 where |GELU| > 1e-3.
+            assert!(
+                worst_abs < 5e-7 && worst_rel < 2e-6,
+                "{isa:?}: abs {worst_abs:e}, rel {worst_rel:e}"
+            );
+        }
+    }
+}
