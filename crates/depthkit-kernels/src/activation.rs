@@ -9,6 +9,8 @@
 
 use crate::cpu::{self, Isa};
 
+// The published coefficients, as printed (more digits than f32 holds).
+#[allow(clippy::excessive_precision)]
 const P: [f32; 10] = [
     -1.265_512_2,
     1.000_023_7,

@@ -12,6 +12,7 @@
 //! - [`conv`]: direct stride-1 convolution (the GEMM micro-kernel reading the padded input
 //!   through a table of tap offsets: no im2col, no packing of B).
 //! - [`activation`]: the exact (erf) GELU, vectorised.
+//! - [`norm`]: two-pass LayerNorm over rows.
 //! - [`softmax`]: row softmax with a vectorised exponential.
 //! - [`peak`]: the measured FMA peak, for reporting efficiency.
 //! - [`cpu`]: which kernel family this process uses.
@@ -25,6 +26,7 @@ pub mod activation;
 pub mod conv;
 pub mod cpu;
 pub mod gemm;
+pub mod norm;
 pub mod peak;
 pub mod softmax;
 

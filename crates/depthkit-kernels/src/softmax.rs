@@ -25,7 +25,7 @@ pub fn softmax_rows(data: &mut [f32], cols: usize, scale: f32) {
 /// As [`softmax_rows`].
 pub fn softmax_rows_with(isa: Isa, data: &mut [f32], cols: usize, scale: f32) {
     assert!(
-        cols > 0 && data.len() % cols == 0,
+        cols > 0 && data.len().is_multiple_of(cols),
         "softmax_rows: {} values in rows of {cols}",
         data.len()
     );

@@ -15,6 +15,7 @@ fn random(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
 
 /// Checks one product: `a` is `m × k` stored transposed or not, likewise `b`; C has a row
 /// stride wider than `n` so that writes outside the tile would show.
+#[allow(clippy::too_many_arguments)]
 fn check(
     isa: Isa,
     m: usize,

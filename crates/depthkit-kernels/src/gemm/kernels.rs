@@ -14,17 +14,69 @@
 pub(crate) type MicroKernel =
     unsafe fn(k: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool);
 
+/// The same with A read in place from a row-major matrix: step `p` of row `i` is
+/// `a[i·lda + p]` (no packing of A).
+///
+/// # Safety
+/// As [`MicroKernel`], with `a[i·lda + p]` readable for `i < MR`, `p < k`.
+pub(crate) type MicroKernelRowMajorA = unsafe fn(
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+);
+
 /// A micro-kernel and its tile shape.
 #[derive(Clone, Copy)]
 pub(crate) struct Kernel {
     pub mr: usize,
     pub nr: usize,
     pub run: MicroKernel,
+    pub run_rm: MicroKernelRowMajorA,
 }
 
 /// The portable kernel: plain loops over fixed-size arrays (LLVM vectorises them for whatever
 /// the target has).
-pub(crate) const PORTABLE: Kernel = Kernel { mr: 4, nr: 8, run: portable_4x8 };
+pub(crate) const PORTABLE: Kernel =
+    Kernel { mr: 4, nr: 8, run: portable_4x8, run_rm: portable_4x8_rm };
+
+/// # Safety
+/// See [`MicroKernelRowMajorA`].
+unsafe fn portable_4x8_rm(
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    const MR: usize = 4;
+    let mut packed = [0f32; 4 * 256];
+    let mut p0 = 0;
+    // Pack 256 steps at a time on the stack and reuse the packed kernel.
+    while p0 < k {
+        let kc = 256.min(k - p0);
+        for p in 0..kc {
+            for i in 0..MR {
+                // SAFETY: the caller guarantees a[i·lda + p] for i < MR, p < k.
+                packed[p * MR + i] = unsafe { *a.add(i * lda + p0 + p) };
+            }
+        }
+        // SAFETY: `packed` holds kc·MR values; b and c as guaranteed by the caller.
+        unsafe { portable_4x8(kc, packed.as_ptr(), b.add(p0 * 8), c, ldc, accumulate || p0 > 0) };
+        p0 += kc;
+    }
+    if k == 0 && !accumulate {
+        for i in 0..MR {
+            // SAFETY: the tile is the caller's.
+            unsafe { std::slice::from_raw_parts_mut(c.add(i * ldc), 8) }.fill(0.0);
+        }
+    }
+}
 
 /// # Safety
 /// See [`MicroKernel`].
@@ -64,10 +116,96 @@ pub(crate) mod x86 {
     use std::arch::x86_64::*;
 
     /// AVX-512F: a 14 × 32 tile in 28 zmm accumulators, two B vectors and one broadcast.
-    pub(crate) const AVX512: Kernel = Kernel { mr: 14, nr: 32, run: avx512_14x32 };
+    pub(crate) const AVX512: Kernel =
+        Kernel { mr: 14, nr: 32, run: avx512_14x32, run_rm: avx512_14x32_rm };
 
     /// AVX2 + FMA: a 6 × 16 tile in 12 ymm accumulators.
-    pub(crate) const AVX2: Kernel = Kernel { mr: 6, nr: 16, run: avx2_6x16 };
+    pub(crate) const AVX2: Kernel = Kernel { mr: 6, nr: 16, run: avx2_6x16, run_rm: avx2_6x16_rm };
+
+    /// # Safety
+    /// See [`super::MicroKernelRowMajorA`]; the CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn avx512_14x32_rm(
+        k: usize,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 14;
+        let mut lo = [_mm512_setzero_ps(); MR];
+        let mut hi = [_mm512_setzero_ps(); MR];
+        let mut bp = b;
+        // SAFETY (whole body): the caller guarantees a[i·lda + p] for i < 14, p < k, k·32
+        // floats at `b` and a 14 × 32 tile at `c`.
+        unsafe {
+            for p in 0..k {
+                let b0 = _mm512_loadu_ps(bp);
+                let b1 = _mm512_loadu_ps(bp.add(16));
+                let ap = a.add(p);
+                for i in 0..MR {
+                    let ai = _mm512_set1_ps(*ap.add(i * lda));
+                    lo[i] = _mm512_fmadd_ps(ai, b0, lo[i]);
+                    hi[i] = _mm512_fmadd_ps(ai, b1, hi[i]);
+                }
+                bp = bp.add(32);
+            }
+            for i in 0..MR {
+                let row = c.add(i * ldc);
+                let (mut l, mut h) = (lo[i], hi[i]);
+                if accumulate {
+                    l = _mm512_add_ps(l, _mm512_loadu_ps(row));
+                    h = _mm512_add_ps(h, _mm512_loadu_ps(row.add(16)));
+                }
+                _mm512_storeu_ps(row, l);
+                _mm512_storeu_ps(row.add(16), h);
+            }
+        }
+    }
+
+    /// # Safety
+    /// See [`super::MicroKernelRowMajorA`]; the CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn avx2_6x16_rm(
+        k: usize,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 6;
+        let mut lo = [_mm256_setzero_ps(); MR];
+        let mut hi = [_mm256_setzero_ps(); MR];
+        let mut bp = b;
+        // SAFETY (whole body): as in `avx512_14x32_rm`, for a 6 × 16 tile.
+        unsafe {
+            for p in 0..k {
+                let b0 = _mm256_loadu_ps(bp);
+                let b1 = _mm256_loadu_ps(bp.add(8));
+                let ap = a.add(p);
+                for i in 0..MR {
+                    let ai = _mm256_broadcast_ss(&*ap.add(i * lda));
+                    lo[i] = _mm256_fmadd_ps(ai, b0, lo[i]);
+                    hi[i] = _mm256_fmadd_ps(ai, b1, hi[i]);
+                }
+                bp = bp.add(16);
+            }
+            for i in 0..MR {
+                let row = c.add(i * ldc);
+                let (mut l, mut h) = (lo[i], hi[i]);
+                if accumulate {
+                    l = _mm256_add_ps(l, _mm256_loadu_ps(row));
+                    h = _mm256_add_ps(h, _mm256_loadu_ps(row.add(8)));
+                }
+                _mm256_storeu_ps(row, l);
+                _mm256_storeu_ps(row.add(8), h);
+            }
+        }
+    }
 
     /// # Safety
     /// See [`super::MicroKernel`]; the CPU must have AVX-512F.

@@ -494,8 +494,21 @@ fn run<S: Source>(
                 PACK_A.with(|buf| {
                     let mut buf = buf.borrow_mut();
                     let row_panels = rows.div_ceil(mr);
-                    buf.resize(row_panels * kc * mr, 0.0);
-                    pack_a(a, i0, rows, p0, kc, mr, &mut buf);
+                    // A row-major A is read in place by the `run_rm` kernels, except for a
+                    // partial last panel (which must not read past the last row): only that
+                    // one is packed, at the start of `buf`.
+                    let in_place = a.cs == 1;
+                    let full_panels = if in_place { rows / mr } else { 0 };
+                    if in_place {
+                        if full_panels < row_panels {
+                            buf.resize(kc * mr, 0.0);
+                            let first = i0 + full_panels * mr;
+                            pack_a(a, first, i0 + rows - first, p0, kc, mr, &mut buf[..kc * mr]);
+                        }
+                    } else {
+                        buf.resize(row_panels * kc * mr, 0.0);
+                        pack_a(a, i0, rows, p0, kc, mr, &mut buf);
+                    }
                     let mut tile = [0f32; 14 * 32];
                     for q in q0..q1 {
                         let col = j0 + q * nr;
@@ -504,35 +517,42 @@ fn run<S: Source>(
                         for r in 0..row_panels {
                             let row = i0 + r * mr;
                             let nrows = mr.min(i0 + rows - row);
-                            let ap = &buf[r * kc * mr..(r + 1) * kc * mr];
                             let dst = out;
+                            // The micro-kernel for this panel, writing to (c, ldc, accumulate).
+                            let micro = |c: *mut f32, ldc: usize, acc: bool| {
+                                if r < full_panels {
+                                    let ap = &a.data[row * a.rs + p0..];
+                                    // SAFETY: rows row..row+mr < m and columns p0..p0+kc ≤ k of
+                                    // a row-major A lie inside `a.data` (checked by
+                                    // MatRef::new); B's panel holds kc·nr floats; the tile at
+                                    // `c` is this task's; the ISA was checked by gemm_with.
+                                    unsafe {
+                                        (kernel.run_rm)(
+                                            kc,
+                                            ap.as_ptr(),
+                                            a.rs,
+                                            bp.as_ptr(),
+                                            c,
+                                            ldc,
+                                            acc,
+                                        )
+                                    }
+                                } else {
+                                    let slot = if in_place { 0 } else { r };
+                                    let ap = &buf[slot * kc * mr..(slot + 1) * kc * mr];
+                                    // SAFETY: the panels hold kc·mr and kc·nr floats; the tile
+                                    // at `c` is this task's; the ISA was checked by gemm_with.
+                                    unsafe {
+                                        (kernel.run)(kc, ap.as_ptr(), bp.as_ptr(), c, ldc, acc)
+                                    }
+                                }
+                            };
                             if nrows == mr && cols == nr {
                                 // SAFETY: the tile (row..row+mr, col..col+nr) lies inside C
-                                // (checked by MatMut::new) and belongs to this task alone; the
-                                // panels hold kc·mr and kc·nr floats; the kernel's ISA was
-                                // checked by gemm_with.
-                                unsafe {
-                                    (kernel.run)(
-                                        kc,
-                                        ap.as_ptr(),
-                                        bp.as_ptr(),
-                                        dst.0.add(row * ld + col),
-                                        ld,
-                                        acc,
-                                    )
-                                };
+                                // (checked by MatMut::new) and belongs to this task alone.
+                                micro(unsafe { dst.0.add(row * ld + col) }, ld, acc);
                             } else {
-                                // SAFETY: `tile` holds mr·nr ≤ 14·32 floats with row stride nr.
-                                unsafe {
-                                    (kernel.run)(
-                                        kc,
-                                        ap.as_ptr(),
-                                        bp.as_ptr(),
-                                        tile.as_mut_ptr(),
-                                        nr,
-                                        false,
-                                    )
-                                };
+                                micro(tile.as_mut_ptr(), nr, false);
                                 for i in 0..nrows {
                                     // SAFETY: row + i < m and col + cols ≤ n: inside C and inside
                                     // this task's tiles.

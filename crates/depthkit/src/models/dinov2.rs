@@ -130,7 +130,7 @@ struct Attention {
 impl Attention {
     fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
         let d = cfg.hidden_size;
-        if cfg.num_attention_heads == 0 || d % cfg.num_attention_heads != 0 {
+        if cfg.num_attention_heads == 0 || !d.is_multiple_of(cfg.num_attention_heads) {
             candle::bail!(
                 "hidden_size {d} is not a multiple of num_attention_heads {}",
                 cfg.num_attention_heads

@@ -7,7 +7,8 @@ use candle_nn::VarBuilder;
 ///
 /// candle-nn's fused `layer_norm` computes the variance as E[x²] − E[x]² in f32, which loses
 /// precision when the mean is large against the spread (as in a ViT's residual stream); PyTorch
-/// does not. This version matches PyTorch to f32 rounding. Names: `weight`, `bias`.
+/// does not. This version matches PyTorch to f32 rounding. Names: `weight`, `bias`. f32 on the
+/// CPU without gradients runs `depthkit_kernels::norm` (the same arithmetic, one pass per row).
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
     weight: Tensor,
@@ -22,8 +23,45 @@ impl LayerNorm {
     }
 }
 
+impl LayerNorm {
+    /// The f32 CPU path without gradients: one pass of `depthkit_kernels::norm` per block of
+    /// rows, in parallel (the same two-pass arithmetic).
+    fn forward_kernel(&self, x: &Tensor) -> candle::Result<Option<Tensor>> {
+        use rayon::prelude::*;
+        let tracked = x.track_op() || self.weight.track_op() || self.bias.track_op();
+        if tracked
+            || !matches!(x.device(), candle::Device::Cpu)
+            || x.dtype() != DType::F32
+            || self.weight.dtype() != DType::F32
+            || self.bias.dtype() != DType::F32
+        {
+            return Ok(None);
+        }
+        let n = x.dim(D::Minus1)?;
+        if n == 0 || self.weight.dims() != [n] || self.bias.dims() != [n] {
+            return Ok(None);
+        }
+        let (x, g, b) = (x.contiguous()?, self.weight.contiguous()?, self.bias.contiguous()?);
+        use crate::ops::matmul::with_cpu_slice;
+        let gamma = with_cpu_slice(&g, |v: &[f32]| v.to_vec())?;
+        let beta = with_cpu_slice(&b, |v: &[f32]| v.to_vec())?;
+        let eps = self.eps as f32;
+        let out = with_cpu_slice(&x, |xs: &[f32]| {
+            let mut out = vec![0f32; xs.len()];
+            out.par_chunks_mut(n * 64).zip(xs.par_chunks(n * 64)).for_each(|(o, xi)| {
+                depthkit_kernels::norm::layer_norm_rows(xi, o, &gamma, &beta, eps)
+            });
+            out
+        })?;
+        Tensor::from_vec(out, x.dims(), x.device()).map(Some)
+    }
+}
+
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+        if let Some(y) = self.forward_kernel(x)? {
+            return Ok(y);
+        }
         let dtype = x.dtype();
         let x = match dtype {
             DType::F16 | DType::BF16 => x.to_dtype(DType::F32)?,

@@ -13,8 +13,13 @@ use rayon::prelude::*;
 
 use super::matmul::with_cpu_slice;
 
-/// Query rows per block: a `ROWS × T` block of scores is about 1.9 MB for `T = 1815`.
+/// Query rows per block on the candle path: a `ROWS × T` block of scores is about 1.9 MB for
+/// `T = 1815`.
 pub const ROWS: usize = 256;
+
+/// Query rows per block on the f32 kernel path: 8 panels of the AVX-512 kernel's 14 rows; the
+/// scores (0.8 MB for `T = 1815`) and their packed copy stay in L2.
+pub const FUSED_ROWS: usize = 112;
 
 /// `softmax(q · kᵀ · scale) · v` over the last two dimensions.
 ///
@@ -99,11 +104,13 @@ fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<T
                 out.par_chunks_mut(t * e)
                     .enumerate()
                     .flat_map(|(head, oh)| {
-                        oh.par_chunks_mut(ROWS * e).enumerate().map(move |(blk, o)| (head, blk, o))
+                        oh.par_chunks_mut(FUSED_ROWS * e)
+                            .enumerate()
+                            .map(move |(blk, o)| (head, blk, o))
                     })
                     .try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (head, blk, o)| {
-                        let r0 = blk * ROWS;
-                        let n = ROWS.min(t - r0);
+                        let r0 = blk * FUSED_ROWS;
+                        let n = FUSED_ROWS.min(t - r0);
                         let (kt, vh) = &packed[head];
                         let qb = &q[(head * t + r0) * d..(head * t + r0 + n) * d];
                         scores.resize(n * s, 0.0);

@@ -36,7 +36,7 @@ pub enum Preset {
     Tutorial,
     /// ResNet18 from scratch, widths / 4, 128², batch 8, 6 epochs.
     Small,
-    /// ResNet18 from scratch, widths / 8, 64², batch 8, 8 epochs: the offline demo.
+    /// ResNet18 from scratch, widths / 8, 64², batch 8, 12 epochs: the offline demo.
     Tiny,
 }
 
@@ -141,7 +141,7 @@ impl TrainConfig {
                 ..base
             },
             Preset::Tiny => TrainConfig {
-                epochs: 8,
+                epochs: 12,
                 batch_size: 8,
                 schedule: LrSchedule::Cosine { decay_steps: 0, alpha: 0.05 },
                 flip: true,
@@ -173,7 +173,7 @@ impl TrainConfig {
             // BatchNorm in training mode needs more than one value per channel at layer4.
             return bad(format!("batch size must be at least 2, got {}", self.batch_size));
         }
-        if self.img_size == 0 || self.img_size % 32 != 0 || self.img_size > 4096 {
+        if self.img_size == 0 || !self.img_size.is_multiple_of(32) || self.img_size > 4096 {
             return bad(format!(
                 "image size must be a positive multiple of 32 (the encoder's stride), at most \
                  4096, got {}",
