@@ -24,6 +24,41 @@ const SHAPES: &[(&str, usize, usize, usize, bool)] = &[
 fn main() {
     let threads = rayon::current_num_threads();
     println!("threads: {threads}; detected: {}", cpu::isa().name());
+    if depthkit_kernels::amx::available() {
+        println!("\nAMX bf16 (inputs rounded to bf16, f32 accumulation)");
+        println!("{:<36} {:>9} {:>9}", "shape", "ms", "GFLOP/s");
+        for &(name, m, k, n, bt) in SHAPES {
+            let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
+            let mut c = vec![0f32; m * n];
+            let am = MatRef::row_major(&a, m, k).unwrap();
+            let bm = if bt {
+                MatRef::row_major(&b, n, k).unwrap().t()
+            } else {
+                MatRef::row_major(&b, k, n).unwrap()
+            };
+            let mut run = || {
+                depthkit_kernels::amx::gemm_bf16(
+                    am,
+                    &bm,
+                    MatMut::row_major(&mut c, m, n).unwrap(),
+                    false,
+                    true,
+                )
+                .unwrap()
+            };
+            run();
+            let mut times = Vec::new();
+            for _ in 0..7 {
+                let t = Instant::now();
+                run();
+                times.push(t.elapsed().as_secs_f64());
+            }
+            times.sort_by(f64::total_cmp);
+            let med = times[times.len() / 2];
+            println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
+        }
+    }
     for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable] {
         if !cpu::supported(isa) {
             continue;

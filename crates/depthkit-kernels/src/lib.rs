@@ -15,6 +15,8 @@
 //! - [`norm`]: two-pass LayerNorm over rows.
 //! - [`softmax`]: row softmax with a vectorised exponential.
 //! - [`peak`]: the measured FMA peak, for reporting efficiency.
+//! - [`amx`]: bf16 GEMM on AMX tiles (f32 accumulation), taken by every product when
+//!   [`set_precision`]`(Precision::Bf16)` is in force and the CPU has AMX.
 //! - [`cpu`]: which kernel family this process uses.
 //!
 //! Every kernel is checked against a straightforward triple loop on random shapes, odd sizes
@@ -23,6 +25,7 @@
 #![warn(missing_docs)]
 
 pub mod activation;
+pub mod amx;
 pub mod conv;
 pub mod cpu;
 pub mod gemm;
@@ -30,4 +33,7 @@ pub mod norm;
 pub mod peak;
 pub mod softmax;
 
-pub use gemm::{gemm, gemm_packed_b, gemm_prepacked, gemm_serial, MatMut, MatRef, PackB, PackedB};
+pub use gemm::{
+    gemm, gemm_packed_b, gemm_prepacked, gemm_serial, precision, set_precision, MatMut, MatRef,
+    PackB, PackedB, Precision,
+};

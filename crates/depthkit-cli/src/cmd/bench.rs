@@ -74,6 +74,9 @@ pub struct BenchArgs {
 
     #[command(flatten)]
     pub device: DeviceArgs,
+
+    #[command(flatten)]
+    pub dtype: common::DtypeArgs,
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
@@ -89,7 +92,9 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
 pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
     let device = args.device.device()?;
+    let dtype = args.dtype.apply();
     if args.train_step {
+        anyhow::ensure!(dtype == "f32", "--train-step runs in f32 (bf16 is for inference)");
         return run_train_step(&args, &device);
     }
     let opts = LoadOptions { device: device.clone(), dtype: DType::F32 };
@@ -97,6 +102,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         .with_context(|| format!("loading model {}", args.model))?;
     let threads = candle::utils::get_num_threads();
     let mut times = Vec::with_capacity(args.runs);
+    let mut bf16_error: Option<f32> = None;
     let what;
     if let Some(path) = &args.image {
         what = format!("predict {}", path.display());
@@ -113,6 +119,17 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         let (h, w) = args.size;
         what = format!("forward {}x3x{h}x{w}", args.batch);
         let x = Tensor::randn(0f32, 1f32, (args.batch, 3, h, w), &device)?;
+        if dtype == "bf16" {
+            // How far bf16 moves this model's output: one forward at each precision.
+            let reduced = model.model().forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
+            depthkit::ops::set_precision(depthkit::ops::Precision::F32);
+            let full = model.model().forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
+            depthkit::ops::set_precision(depthkit::ops::Precision::Bf16);
+            let num = reduced.iter().zip(&full).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let den = full.iter().map(|v| v.abs()).fold(0f32, f32::max);
+            bf16_error = Some(num / den.max(f32::MIN_POSITIVE));
+            eprintln!("bf16 vs f32 on this input: max |Δ| / max |f32| = {:.2e}", num / den);
+        }
         for i in 0..args.warmup + args.runs {
             if i == args.warmup {
                 profile::reset();
@@ -135,12 +152,13 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         let obj = serde_json::json!({
             "what": what, "model": args.model, "median_ms": median, "min_ms": min, "max_ms": max,
             "runs": args.runs, "warmup": args.warmup, "size": format!("{}x{}", args.size.0, args.size.1),
-            "batch": args.batch, "threads": threads, "dtype": "fp32", "device": format!("{device:?}"),
+            "batch": args.batch, "threads": threads, "dtype": dtype, "device": format!("{device:?}"),
+            "bf16_max_rel_err_vs_f32": bf16_error,
         });
         println!("{obj}");
     } else {
         println!(
-            "{what} ({}, {threads} threads, {} runs): median {median:.1} ms, min {min:.1} ms, max {max:.1} ms",
+            "{what} ({}, {threads} threads, {dtype}, {} runs): median {median:.1} ms, min {min:.1} ms, max {max:.1} ms",
             args.model, args.runs
         );
     }
@@ -247,7 +265,7 @@ fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> 
             "img_size": s, "batch": b, "params": n_params,
             "median_ms": median, "min_ms": min, "max_ms": max,
             "forward_ms": fwd, "backward_ms": bwd, "adam_ms": opt, "peak_rss_mib": peak,
-            "runs": args.runs, "warmup": args.warmup, "threads": threads, "dtype": "fp32",
+            "runs": args.runs, "warmup": args.warmup, "threads": threads, "dtype": "f32",
             "device": format!("{device:?}"),
         });
         println!("{obj}");

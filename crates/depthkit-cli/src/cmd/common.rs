@@ -19,6 +19,36 @@ pub struct DeviceArgs {
     pub threads: Option<usize>,
 }
 
+/// The arithmetic of matrix products and convolutions (`predict`, `eval`, `bench`).
+#[derive(Debug, Clone, Args)]
+pub struct DtypeArgs {
+    /// f32, or bf16: matrix products and convolutions round their inputs to bf16 and
+    /// accumulate in f32 on the CPU's AMX tiles, like PyTorch's bf16 autocast (everything
+    /// else stays f32). Where the CPU has no AMX, bf16 falls back to f32 with a warning.
+    #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
+    pub dtype: String,
+}
+
+impl DtypeArgs {
+    /// Applies the precision to the whole process; returns the name of the one in force.
+    pub fn apply(&self) -> &'static str {
+        use depthkit::ops::Precision;
+        let want = if self.dtype == "bf16" { Precision::Bf16 } else { Precision::F32 };
+        depthkit::ops::set_precision(want);
+        match depthkit::ops::precision() {
+            Precision::Bf16 => "bf16",
+            Precision::F32 => {
+                if want == Precision::Bf16 {
+                    eprintln!(
+                        "warning: --dtype bf16 needs AMX (this CPU or OS has none); running in f32"
+                    );
+                }
+                "f32"
+            }
+        }
+    }
+}
+
 fn parse_device(s: &str) -> Result<DeviceChoice, String> {
     s.parse()
 }

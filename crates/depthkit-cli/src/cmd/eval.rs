@@ -81,6 +81,9 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub device: DeviceArgs,
 
+    #[command(flatten)]
+    pub dtype: common::DtypeArgs,
+
     /// Do not show a progress bar.
     #[arg(long, short)]
     pub quiet: bool,
@@ -177,6 +180,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
         },
         None => {
             let device = args.device.device()?;
+            args.dtype.apply();
             SourceSpec::Model {
                 spec: args.model.clone().unwrap_or_else(|| common::DEFAULT_MODEL.to_string()),
                 load: LoadOptions { device, ..LoadOptions::default() },

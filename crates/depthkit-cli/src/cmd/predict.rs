@@ -62,6 +62,9 @@ pub struct PredictArgs {
     #[command(flatten)]
     pub device: DeviceArgs,
 
+    #[command(flatten)]
+    pub dtype: common::DtypeArgs,
+
     /// Do not show a progress bar.
     #[arg(long, short)]
     pub quiet: bool,
@@ -153,6 +156,7 @@ impl Predictor {
 
 pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let device = args.device.device()?;
+    args.dtype.apply();
     let (jobs, problems) = plan_jobs(&args.inputs, &args.out)?;
     let load_start = Instant::now();
     let model = if trained::is_run_dir(Path::new(&args.model)) {

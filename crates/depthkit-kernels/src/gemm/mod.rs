@@ -94,6 +94,36 @@ pub struct PackedB {
     data: Vec<f32>,
     /// Start of each (column block, inner slab) in `data`, column blocks outer.
     offsets: Vec<usize>,
+    /// Packed for the AMX bf16 kernels instead (when [`precision`] was bf16 at packing time).
+    bf16: Option<crate::amx::PackedBf16>,
+}
+
+/// The arithmetic of f32 matrix products (like PyTorch's `set_float32_matmul_precision`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    /// f32 inputs, f32 multiply-adds.
+    F32,
+    /// Inputs rounded to bf16, products accumulated in f32, on AMX tiles where the CPU and
+    /// OS offer them (f32 elsewhere).
+    Bf16,
+}
+
+static PRECISION: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// Sets the precision of every later product of this process (f32 by default).
+pub fn set_precision(p: Precision) {
+    PRECISION.store(p as u8, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The precision products actually run at: bf16 only if requested and AMX is available.
+pub fn precision() -> Precision {
+    if PRECISION.load(std::sync::atomic::Ordering::Relaxed) == Precision::Bf16 as u8
+        && crate::amx::available()
+    {
+        Precision::Bf16
+    } else {
+        Precision::F32
+    }
 }
 
 impl fmt::Debug for PackedB {
@@ -115,6 +145,10 @@ impl PackedB {
 
     fn new_with<B: PackB>(isa: Isa, b: &B, parallel: bool) -> Self {
         let (k, n) = (b.rows(), b.cols());
+        if precision() == Precision::Bf16 {
+            let bf16 = Some(crate::amx::PackedBf16::new(b, parallel));
+            return PackedB { k, n, isa, data: Vec::new(), offsets: Vec::new(), bf16 };
+        }
         let nr = kernel_for(isa).nr;
         let threads = if parallel { rayon::current_num_threads() } else { 1 };
         let mut data = Vec::with_capacity(n.div_ceil(nr) * nr * k);
@@ -130,7 +164,7 @@ impl PackedB {
                 pack_b(b, p0, kc, j0, nc, nr, &mut data[start..], threads);
             }
         }
-        PackedB { k, n, isa, data, offsets }
+        PackedB { k, n, isa, data, offsets, bf16: None }
     }
 
     /// Rows (`k`).
@@ -218,6 +252,9 @@ pub fn gemm_prepacked(
     accumulate: bool,
     serial: bool,
 ) -> Result<(), GemmError> {
+    if let Some(p) = &b.bf16 {
+        return crate::amx::gemm_bf16_prepacked(a, p, c, accumulate, !serial);
+    }
     if b.isa != cpu::isa() {
         return Err(GemmError(format!("gemm: B was packed for {}", b.isa.name())));
     }
@@ -290,6 +327,18 @@ impl<'a> MatRef<'a> {
         self.rows
     }
 
+    /// Row `i`, columns `j..j+len`, as a slice when columns are contiguous.
+    #[inline(always)]
+    pub fn row_slice(&self, i: usize, j: usize, len: usize) -> Option<&'a [f32]> {
+        (self.cs == 1 || len <= 1).then(|| &self.data[i * self.rs + j..][..len])
+    }
+
+    /// Element `(i, j)` (bounds-checked).
+    #[inline(always)]
+    pub fn at(&self, i: usize, j: usize) -> f32 {
+        self.data[i * self.rs + j * self.cs]
+    }
+
     /// Columns.
     pub fn cols(&self) -> usize {
         self.cols
@@ -324,10 +373,15 @@ impl<'a> MatMut<'a> {
     pub fn row_major(data: &'a mut [f32], rows: usize, cols: usize) -> Result<Self, GemmError> {
         MatMut::new(data, rows, cols, cols)
     }
+
+    /// (rows, cols, row stride, data).
+    pub(crate) fn parts(self) -> (usize, usize, usize, &'a mut [f32]) {
+        (self.rows, self.cols, self.ld, self.data)
+    }
 }
 
 /// `C = A · B` (or `C += A · B` with `accumulate`), using the best micro-kernel of this CPU
-/// ([`cpu::isa`]) and rayon's current thread pool.
+/// ([`cpu::isa`]) and rayon's current thread pool, at the process's [`precision`].
 ///
 /// # Errors
 /// If `A` is `m × k`, `B` is not `k × n` or `C` is not `m × n`.
@@ -337,6 +391,9 @@ pub fn gemm(
     c: MatMut<'_>,
     accumulate: bool,
 ) -> Result<(), GemmError> {
+    if precision() == Precision::Bf16 {
+        return crate::amx::gemm_bf16(a, &b, c, accumulate, true);
+    }
     gemm_impl(cpu::isa(), a, &b, c, accumulate, true)
 }
 
@@ -350,6 +407,9 @@ pub fn gemm_serial(
     c: MatMut<'_>,
     accumulate: bool,
 ) -> Result<(), GemmError> {
+    if precision() == Precision::Bf16 {
+        return crate::amx::gemm_bf16(a, &b, c, accumulate, false);
+    }
     gemm_impl(cpu::isa(), a, &b, c, accumulate, false)
 }
 
@@ -363,6 +423,9 @@ pub fn gemm_packed_b<B: PackB>(
     c: MatMut<'_>,
     accumulate: bool,
 ) -> Result<(), GemmError> {
+    if precision() == Precision::Bf16 {
+        return crate::amx::gemm_bf16(a, b, c, accumulate, true);
+    }
     gemm_impl(cpu::isa(), a, b, c, accumulate, true)
 }
 

@@ -480,6 +480,8 @@ impl ConvElement for f32 {
         if g.stride != 1 || g.kh != g.kw || 4 * g.wo < 3 * tiles {
             return Ok(None);
         }
+        // (At bf16 precision too: for these shapes the f32 direct kernel is faster than
+        // packing bf16 panels for the tiles, and exact in f32.)
         let d = depthkit_kernels::conv::Conv2dS1 {
             b: g.b,
             c_in: g.c_in,

@@ -190,7 +190,8 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> candle::Res
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
-    packed: Arc<OnceLock<Option<Arc<PackedB>>>>,
+    /// The packed weight, per precision (index: `Precision as usize`).
+    packed: Arc<[OnceLock<Option<Arc<PackedB>>>; 2]>,
 }
 
 /// What [`Linear::forward_act`] applies to the output.
@@ -205,7 +206,7 @@ pub enum Activation {
 impl Linear {
     /// A layer from `weight` `[out, in]` and an optional `bias` `[out]`.
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Linear { weight, bias, packed: Arc::new(OnceLock::new()) }
+        Linear { weight, bias, packed: Arc::new([OnceLock::new(), OnceLock::new()]) }
     }
 
     /// The weight, `[out, in]`.
@@ -246,8 +247,7 @@ impl Linear {
                 Activation::GeluErf => y.gelu_erf(),
             };
         }
-        let packed = self
-            .packed
+        let packed = self.packed[depthkit_kernels::precision() as usize]
             .get_or_init(|| {
                 let (out, inp) = w.dims2().ok()?;
                 let w = w.contiguous().ok()?;

@@ -9,6 +9,8 @@
 //! - [`conv_transpose2d_k_eq_s`]: a transposed convolution whose kernel equals its stride (DPT's
 //!   reassemble upsampling) as one matmul and a reshuffle.
 //! - [`matmul`], [`linear`]: matrix products on `depthkit-kernels` (AVX-512 / AVX2 GEMM).
+//! - [`set_precision`]: f32 or bf16 (AMX) arithmetic for every product of the process, like
+//!   PyTorch's `set_float32_matmul_precision`.
 //! - [`attention`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores.
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
@@ -20,5 +22,6 @@ pub mod profile;
 
 pub use attention::attention;
 pub use conv::{conv2d, conv2d_module, conv_transpose2d_k_eq_s};
+pub use depthkit_kernels::{precision, set_precision, Precision};
 pub use matmul::{linear, matmul, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};
