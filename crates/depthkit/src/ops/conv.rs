@@ -473,6 +473,9 @@ impl ConvElement for f64 {
 impl ConvElement for f32 {
     /// Stride 1: `depthkit_kernels::conv` (B read straight from the padded input).
     fn direct_s1(x: &[f32], w: &[f32], g: &ConvGeometry) -> candle::Result<Option<Vec<f32>>> {
+        if g.kh == 1 && g.kw == 1 && g.stride == 1 && g.padding == 0 {
+            return pointwise(x, w, g).map(Some);
+        }
         // Tiles run along output rows, NR = 32 pixels wide: narrow outputs (the deep layers of
         // a small image) would waste most of each tile, and go to the implicit GEMM instead,
         // whose tiles run across rows and images.
@@ -515,6 +518,40 @@ impl ConvElement for f32 {
         let ym = MatMut::new(&mut y[..len], g.c_out, n, ld).map_err(err)?;
         gemm_packed_b(wm, &ImplicitCol { x, g: *g, c }, ym, false).map_err(err)
     }
+}
+
+/// A 1×1 convolution (stride 1, no padding): per image `Y = W · X` with the image itself as
+/// `X` (`[c_in, h·w]`); with at most 4 output channels (a depth head's last layer) a weighted
+/// sum of planes instead, which streams the input once.
+fn pointwise(x: &[f32], w: &[f32], g: &ConvGeometry) -> candle::Result<Vec<f32>> {
+    let (plane, ci, co) = (g.h * g.w, g.c_in, g.c_out);
+    let mut out = vec![0f32; g.b * co * plane];
+    if out.is_empty() || ci == 0 {
+        return Ok(out);
+    }
+    if co <= 4 {
+        const CHUNK: usize = 4096;
+        for (img, dst) in out.chunks_mut(co * plane).enumerate() {
+            let src = &x[img * ci * plane..(img + 1) * ci * plane];
+            for (o, row) in dst.chunks_mut(plane).enumerate() {
+                let wo = &w[o * ci..(o + 1) * ci];
+                row.par_chunks_mut(CHUNK).enumerate().for_each(|(c, d)| {
+                    let p0 = c * CHUNK;
+                    for (i, &wv) in wo.iter().enumerate() {
+                        let s = &src[i * plane + p0..i * plane + p0 + d.len()];
+                        d.iter_mut().zip(s).for_each(|(d, s)| *d += wv * s);
+                    }
+                });
+            }
+        }
+        return Ok(out);
+    }
+    let wm = Mat::row_major(w, co, ci);
+    for (img, dst) in out.chunks_mut(co * plane).enumerate() {
+        let xm = Mat::row_major(&x[img * ci * plane..(img + 1) * ci * plane], ci, plane);
+        f32::gemm(wm, xm, dst, false, false)?;
+    }
+    Ok(out)
 }
 
 /// The im2col matrix of one chunk (`[k, nb·mc]`, as [`im2col`] would write it), packed panel
@@ -896,7 +933,8 @@ mod tests {
     #[test]
     fn implicit_f32_forward_matches_candle_on_strides_paddings_and_bands() {
         // (b, c_in, h, w, c_out, k, stride, padding): 3×3, 1×1, the 14×14/14 patch embedding,
-        // a 7×7/2 stem, stride 2 with odd sizes, and one image big enough to be cut in bands.
+        // a 7×7/2 stem, stride 2 with odd sizes, one image big enough to be cut in bands, and
+        // pointwise convolutions with one and with many output channels.
         let cases = [
             (3, 5, 17, 23, 7, 3, 1, 1),
             (2, 4, 9, 11, 33, 1, 1, 0),
@@ -904,6 +942,8 @@ mod tests {
             (2, 3, 31, 29, 8, 7, 2, 3),
             (1, 6, 15, 16, 5, 3, 2, 1),
             (1, 64, 256, 256, 3, 3, 1, 1),
+            (2, 32, 37, 49, 1, 1, 1, 0),
+            (1, 19, 70, 90, 40, 1, 1, 0),
         ];
         for (i, &(b, ci, h, w, co, k, s, p)) in cases.iter().enumerate() {
             let g = ConvGeometry::new((b, ci, h, w), (co, ci, k, k), s, p).unwrap();

@@ -159,6 +159,12 @@ impl Adam {
         for slot in &mut self.slots {
             let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
             let g = g.detach();
+            if let Some((w, m, v)) = fused_f32(slot, &g, c, lr, alpha)? {
+                slot.var.set(&w)?;
+                slot.m = m;
+                slot.v = v;
+                continue;
+            }
             let mut w = slot.var.as_detached_tensor();
             if c.weight_decay > 0.0 {
                 w = (&w - (&w * (c.weight_decay * lr))?)?;
@@ -217,10 +223,90 @@ impl Adam {
     }
 }
 
+/// The same update as [`Adam::step`]'s tensor ops, element by element in one pass, for f32
+/// tensors on the CPU (`None` elsewhere): three allocations per parameter instead of a dozen.
+fn fused_f32(
+    slot: &Slot,
+    g: &Tensor,
+    c: AdamConfig,
+    lr: f64,
+    alpha: f64,
+) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+    use crate::ops::matmul::with_cpu_slice;
+    use candle::DType;
+    use rayon::prelude::*;
+    let w = slot.var.as_detached_tensor();
+    let all_f32 = [&w, g, &slot.m, &slot.v].iter().all(|t| t.dtype() == DType::F32);
+    if !all_f32 || !matches!(w.device(), candle::Device::Cpu) || g.shape() != w.shape() {
+        return Ok(None);
+    }
+    let (w, g, m, v) =
+        (w.contiguous()?, g.contiguous()?, slot.m.contiguous()?, slot.v.contiguous()?);
+    let (b1, b2) = ((1.0 - c.beta1) as f32, (1.0 - c.beta2) as f32);
+    let (decay, alpha, eps) = ((c.weight_decay * lr) as f32, alpha as f32, c.eps as f32);
+    let n = w.elem_count();
+    let (mut w2, mut m2, mut v2) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+    with_cpu_slice(&w, |w: &[f32]| {
+        with_cpu_slice(&g, |g: &[f32]| {
+            with_cpu_slice(&m, |m: &[f32]| {
+                with_cpu_slice(&v, |v: &[f32]| {
+                    const CHUNK: usize = 1 << 14;
+                    w2.par_chunks_mut(CHUNK)
+                        .zip(m2.par_chunks_mut(CHUNK))
+                        .zip(v2.par_chunks_mut(CHUNK))
+                        .enumerate()
+                        .for_each(|(i, ((wo, mo), vo))| {
+                            let r = i * CHUNK..i * CHUNK + wo.len();
+                            let (w, g, m, v) = (&w[r.clone()], &g[r.clone()], &m[r.clone()], &v[r]);
+                            for j in 0..wo.len() {
+                                let mj = m[j] + (g[j] - m[j]) * b1;
+                                let vj = v[j] + (g[j] * g[j] - v[j]) * b2;
+                                let wj = if decay > 0.0 { w[j] - w[j] * decay } else { w[j] };
+                                wo[j] = wj - (mj * alpha) / (vj.sqrt() + eps);
+                                mo[j] = mj;
+                                vo[j] = vj;
+                            }
+                        })
+                })
+            })
+        })
+    })????;
+    let shape = w.shape();
+    let dev = w.device();
+    Ok(Some((
+        Tensor::from_vec(w2, shape, dev)?,
+        Tensor::from_vec(m2, shape, dev)?,
+        Tensor::from_vec(v2, shape, dev)?,
+    )))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle::{DType, Device};
+
+    #[test]
+    fn fused_f32_step_matches_the_f64_tensor_ops() {
+        // The f32 CPU path (one fused pass) against the generic tensor ops in f64.
+        let dev = Device::Cpu;
+        let w0: Vec<f64> = (0..40_000).map(|i| ((i * 7919) % 1000) as f64 / 250.0 - 2.0).collect();
+        let cfg = AdamConfig { weight_decay: 0.01, ..Default::default() };
+        let run = |dtype: DType| -> Vec<f64> {
+            let var = Var::from_tensor(
+                &Tensor::new(w0.as_slice(), &dev).unwrap().to_dtype(dtype).unwrap(),
+            )
+            .unwrap();
+            let mut opt = Adam::new(vec![("w".into(), var.clone())], cfg).unwrap();
+            for _ in 0..3 {
+                let loss = var.as_tensor().powf(3.0).unwrap().sum_all().unwrap();
+                opt.step(&loss.backward().unwrap()).unwrap();
+            }
+            var.as_tensor().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()
+        };
+        let (f32_path, f64_path) = (run(DType::F32), run(DType::F64));
+        let worst = f32_path.iter().zip(&f64_path).map(|(a, b)| (a - b).abs()).fold(0f64, f64::max);
+        assert!(worst < 1e-6, "max |f32 fused − f64| = {worst:e}");
+    }
 
     #[test]
     fn two_steps_match_the_keras_formula() {
