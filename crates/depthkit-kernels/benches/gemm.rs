@@ -21,6 +21,38 @@ const SHAPES: &[(&str, usize, usize, usize, bool)] = &[
     ("square 1024", 1024, 1024, 1024, false),
 ];
 
+/// Median seconds of `reps` calls (after one warm-up) of `product(A, B, C)` on one shape.
+fn time_shape(
+    (m, k, n, bt): (usize, usize, usize, bool),
+    reps: usize,
+    product: impl Fn(MatRef<'_>, MatRef<'_>, MatMut<'_>),
+) -> f64 {
+    let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
+    let mut c = vec![0f32; m * n];
+    let am = MatRef::row_major(&a, m, k).unwrap();
+    let bm = if bt {
+        MatRef::row_major(&b, n, k).unwrap().t()
+    } else {
+        MatRef::row_major(&b, k, n).unwrap()
+    };
+    median_seconds(reps, || product(am, bm, MatMut::row_major(&mut c, m, n).unwrap()))
+}
+
+/// One warm-up call, then the median of `reps` timed calls, in seconds.
+fn median_seconds(reps: usize, mut run: impl FnMut()) -> f64 {
+    run();
+    let mut times: Vec<f64> = (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            run();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
 fn main() {
     let threads = rayon::current_num_threads();
     println!("threads: {threads}; detected: {}", cpu::isa().name());
@@ -28,34 +60,9 @@ fn main() {
         println!("\nAMX bf16 (inputs rounded to bf16, f32 accumulation)");
         println!("{:<36} {:>9} {:>9}", "shape", "ms", "GFLOP/s");
         for &(name, m, k, n, bt) in SHAPES {
-            let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
-            let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
-            let mut c = vec![0f32; m * n];
-            let am = MatRef::row_major(&a, m, k).unwrap();
-            let bm = if bt {
-                MatRef::row_major(&b, n, k).unwrap().t()
-            } else {
-                MatRef::row_major(&b, k, n).unwrap()
-            };
-            let mut run = || {
-                depthkit_kernels::amx::gemm_bf16(
-                    am,
-                    &bm,
-                    MatMut::row_major(&mut c, m, n).unwrap(),
-                    false,
-                    true,
-                )
-                .unwrap()
-            };
-            run();
-            let mut times = Vec::new();
-            for _ in 0..7 {
-                let t = Instant::now();
-                run();
-                times.push(t.elapsed().as_secs_f64());
-            }
-            times.sort_by(f64::total_cmp);
-            let med = times[times.len() / 2];
+            let med = time_shape((m, k, n, bt), 7, |a, b, c| {
+                depthkit_kernels::amx::gemm_bf16(a, &b, c, false, true).unwrap()
+            });
             println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
         }
     }
@@ -67,27 +74,9 @@ fn main() {
         println!("\n{} (FMA peak {peak:.0} GFLOP/s)", isa.name());
         println!("{:<36} {:>9} {:>9} {:>7}", "shape", "ms", "GFLOP/s", "% peak");
         for &(name, m, k, n, bt) in SHAPES {
-            let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
-            let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
-            let mut c = vec![0f32; m * n];
-            let am = MatRef::row_major(&a, m, k).unwrap();
-            let bm = if bt {
-                MatRef::row_major(&b, n, k).unwrap().t()
-            } else {
-                MatRef::row_major(&b, k, n).unwrap()
-            };
-            let mut run =
-                || gemm_with(isa, am, bm, MatMut::row_major(&mut c, m, n).unwrap(), false).unwrap();
-            run();
-            let mut times = Vec::new();
             let reps = if isa == Isa::Portable { 2 } else { 7 };
-            for _ in 0..reps {
-                let t = Instant::now();
-                run();
-                times.push(t.elapsed().as_secs_f64());
-            }
-            times.sort_by(f64::total_cmp);
-            let med = times[times.len() / 2];
+            let med =
+                time_shape((m, k, n, bt), reps, |a, b, c| gemm_with(isa, a, b, c, false).unwrap());
             let gf = 2.0 * (m * k * n) as f64 / med / 1e9;
             println!("{name:<36} {:>9.2} {gf:>9.1} {:>6.0}%", med * 1e3, 100.0 * gf / peak);
         }

@@ -117,15 +117,48 @@ pub(crate) mod x86 {
 
     /// AVX-512F: a 14 × 32 tile in 28 zmm accumulators, two B vectors and one broadcast.
     pub(crate) const AVX512: Kernel =
-        Kernel { mr: 14, nr: 32, run: avx512_14x32, run_rm: avx512_14x32_rm };
+        Kernel { mr: 14, nr: 32, run: avx512_14x32::<false>, run_rm: avx512_14x32_rm };
 
     /// AVX2 + FMA: a 6 × 16 tile in 12 ymm accumulators.
-    pub(crate) const AVX2: Kernel = Kernel { mr: 6, nr: 16, run: avx2_6x16, run_rm: avx2_6x16_rm };
+    pub(crate) const AVX2: Kernel =
+        Kernel { mr: 6, nr: 16, run: avx2_6x16::<false>, run_rm: avx2_6x16_rm };
 
     /// # Safety
     /// See [`super::MicroKernelRowMajorA`]; the CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
     unsafe fn avx512_14x32_rm(
+        k: usize,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        // SAFETY: forwarded from the caller.
+        unsafe { avx512_14x32_impl::<true>(k, a, lda, b, c, ldc, accumulate) }
+    }
+
+    /// # Safety
+    /// See [`super::MicroKernel`]; the CPU must have AVX-512F.
+    unsafe fn avx512_14x32<const ROW_MAJOR: bool>(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        // SAFETY: forwarded from the caller.
+        unsafe { avx512_14x32_impl::<ROW_MAJOR>(k, a, 0, b, c, ldc, accumulate) }
+    }
+
+    /// The AVX-512 tile; A is packed (`a[p·14 + i]`) or, with `ROW_MAJOR`, read in place
+    /// (`a[i·lda + p]`).
+    ///
+    /// # Safety
+    /// As the two wrappers above.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn avx512_14x32_impl<const ROW_MAJOR: bool>(
         k: usize,
         a: *const f32,
         lda: usize,
@@ -138,15 +171,15 @@ pub(crate) mod x86 {
         let mut lo = [_mm512_setzero_ps(); MR];
         let mut hi = [_mm512_setzero_ps(); MR];
         let mut bp = b;
-        // SAFETY (whole body): the caller guarantees a[i·lda + p] for i < 14, p < k, k·32
-        // floats at `b` and a 14 × 32 tile at `c`.
+        // SAFETY (whole body): the caller guarantees the A values (k·14 packed, or
+        // a[i·lda + p] for i < 14, p < k), k·32 floats at `b` and a 14 × 32 tile at `c`.
         unsafe {
             for p in 0..k {
                 let b0 = _mm512_loadu_ps(bp);
                 let b1 = _mm512_loadu_ps(bp.add(16));
-                let ap = a.add(p);
                 for i in 0..MR {
-                    let ai = _mm512_set1_ps(*ap.add(i * lda));
+                    let av = if ROW_MAJOR { *a.add(i * lda + p) } else { *a.add(p * MR + i) };
+                    let ai = _mm512_set1_ps(av);
                     lo[i] = _mm512_fmadd_ps(ai, b0, lo[i]);
                     hi[i] = _mm512_fmadd_ps(ai, b1, hi[i]);
                 }
@@ -167,8 +200,39 @@ pub(crate) mod x86 {
 
     /// # Safety
     /// See [`super::MicroKernelRowMajorA`]; the CPU must have AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
     unsafe fn avx2_6x16_rm(
+        k: usize,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        // SAFETY: forwarded from the caller.
+        unsafe { avx2_6x16_impl::<true>(k, a, lda, b, c, ldc, accumulate) }
+    }
+
+    /// # Safety
+    /// See [`super::MicroKernel`]; the CPU must have AVX2 and FMA.
+    unsafe fn avx2_6x16<const ROW_MAJOR: bool>(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        // SAFETY: forwarded from the caller.
+        unsafe { avx2_6x16_impl::<ROW_MAJOR>(k, a, 0, b, c, ldc, accumulate) }
+    }
+
+    /// The AVX2 tile, A packed or in place as in `avx512_14x32_impl`.
+    ///
+    /// # Safety
+    /// As the two wrappers above, for a 6 × 16 tile.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn avx2_6x16_impl<const ROW_MAJOR: bool>(
         k: usize,
         a: *const f32,
         lda: usize,
@@ -181,100 +245,17 @@ pub(crate) mod x86 {
         let mut lo = [_mm256_setzero_ps(); MR];
         let mut hi = [_mm256_setzero_ps(); MR];
         let mut bp = b;
-        // SAFETY (whole body): as in `avx512_14x32_rm`, for a 6 × 16 tile.
+        // SAFETY (whole body): as in `avx512_14x32_impl`, for a 6 × 16 tile.
         unsafe {
             for p in 0..k {
                 let b0 = _mm256_loadu_ps(bp);
                 let b1 = _mm256_loadu_ps(bp.add(8));
-                let ap = a.add(p);
                 for i in 0..MR {
-                    let ai = _mm256_broadcast_ss(&*ap.add(i * lda));
+                    let ap = if ROW_MAJOR { a.add(i * lda + p) } else { a.add(p * MR + i) };
+                    let ai = _mm256_broadcast_ss(&*ap);
                     lo[i] = _mm256_fmadd_ps(ai, b0, lo[i]);
                     hi[i] = _mm256_fmadd_ps(ai, b1, hi[i]);
                 }
-                bp = bp.add(16);
-            }
-            for i in 0..MR {
-                let row = c.add(i * ldc);
-                let (mut l, mut h) = (lo[i], hi[i]);
-                if accumulate {
-                    l = _mm256_add_ps(l, _mm256_loadu_ps(row));
-                    h = _mm256_add_ps(h, _mm256_loadu_ps(row.add(8)));
-                }
-                _mm256_storeu_ps(row, l);
-                _mm256_storeu_ps(row.add(8), h);
-            }
-        }
-    }
-
-    /// # Safety
-    /// See [`super::MicroKernel`]; the CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    unsafe fn avx512_14x32(
-        k: usize,
-        a: *const f32,
-        b: *const f32,
-        c: *mut f32,
-        ldc: usize,
-        accumulate: bool,
-    ) {
-        const MR: usize = 14;
-        let mut lo = [_mm512_setzero_ps(); MR];
-        let mut hi = [_mm512_setzero_ps(); MR];
-        let (mut ap, mut bp) = (a, b);
-        // SAFETY (whole body): the caller guarantees k·14 floats at `a`, k·32 at `b` and a
-        // 14 × 32 tile at `c`; every pointer below stays inside those.
-        unsafe {
-            for _ in 0..k {
-                let b0 = _mm512_loadu_ps(bp);
-                let b1 = _mm512_loadu_ps(bp.add(16));
-                for i in 0..MR {
-                    let ai = _mm512_set1_ps(*ap.add(i));
-                    lo[i] = _mm512_fmadd_ps(ai, b0, lo[i]);
-                    hi[i] = _mm512_fmadd_ps(ai, b1, hi[i]);
-                }
-                ap = ap.add(MR);
-                bp = bp.add(32);
-            }
-            for i in 0..MR {
-                let row = c.add(i * ldc);
-                let (mut l, mut h) = (lo[i], hi[i]);
-                if accumulate {
-                    l = _mm512_add_ps(l, _mm512_loadu_ps(row));
-                    h = _mm512_add_ps(h, _mm512_loadu_ps(row.add(16)));
-                }
-                _mm512_storeu_ps(row, l);
-                _mm512_storeu_ps(row.add(16), h);
-            }
-        }
-    }
-
-    /// # Safety
-    /// See [`super::MicroKernel`]; the CPU must have AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn avx2_6x16(
-        k: usize,
-        a: *const f32,
-        b: *const f32,
-        c: *mut f32,
-        ldc: usize,
-        accumulate: bool,
-    ) {
-        const MR: usize = 6;
-        let mut lo = [_mm256_setzero_ps(); MR];
-        let mut hi = [_mm256_setzero_ps(); MR];
-        let (mut ap, mut bp) = (a, b);
-        // SAFETY (whole body): as in `avx512_14x32`, for a 6 × 16 tile.
-        unsafe {
-            for _ in 0..k {
-                let b0 = _mm256_loadu_ps(bp);
-                let b1 = _mm256_loadu_ps(bp.add(8));
-                for i in 0..MR {
-                    let ai = _mm256_broadcast_ss(&*ap.add(i));
-                    lo[i] = _mm256_fmadd_ps(ai, b0, lo[i]);
-                    hi[i] = _mm256_fmadd_ps(ai, b1, hi[i]);
-                }
-                ap = ap.add(MR);
                 bp = bp.add(16);
             }
             for i in 0..MR {

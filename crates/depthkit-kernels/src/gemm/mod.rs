@@ -391,10 +391,7 @@ pub fn gemm(
     c: MatMut<'_>,
     accumulate: bool,
 ) -> Result<(), GemmError> {
-    if precision() == Precision::Bf16 {
-        return crate::amx::gemm_bf16(a, &b, c, accumulate, true);
-    }
-    gemm_impl(cpu::isa(), a, &b, c, accumulate, true)
+    at_precision(a, &b, c, accumulate, true)
 }
 
 /// [`gemm`] on the calling thread only (for callers that already run one product per thread).
@@ -407,10 +404,7 @@ pub fn gemm_serial(
     c: MatMut<'_>,
     accumulate: bool,
 ) -> Result<(), GemmError> {
-    if precision() == Precision::Bf16 {
-        return crate::amx::gemm_bf16(a, &b, c, accumulate, false);
-    }
-    gemm_impl(cpu::isa(), a, &b, c, accumulate, false)
+    at_precision(a, &b, c, accumulate, false)
 }
 
 /// `C (+)= A · B` for a right-hand operand that packs itself ([`PackB`]), on rayon's pool.
@@ -423,10 +417,21 @@ pub fn gemm_packed_b<B: PackB>(
     c: MatMut<'_>,
     accumulate: bool,
 ) -> Result<(), GemmError> {
+    at_precision(a, b, c, accumulate, true)
+}
+
+/// The AMX bf16 kernels at bf16 [`precision`], the best f32 family otherwise.
+fn at_precision<B: PackB>(
+    a: MatRef<'_>,
+    b: &B,
+    c: MatMut<'_>,
+    accumulate: bool,
+    parallel: bool,
+) -> Result<(), GemmError> {
     if precision() == Precision::Bf16 {
-        return crate::amx::gemm_bf16(a, b, c, accumulate, true);
+        return crate::amx::gemm_bf16(a, b, c, accumulate, parallel);
     }
-    gemm_impl(cpu::isa(), a, b, c, accumulate, true)
+    gemm_impl(cpu::isa(), a, b, c, accumulate, parallel)
 }
 
 /// [`gemm`] with a chosen kernel family (tests and benchmarks compare them).

@@ -51,7 +51,13 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Resu
         return naive(q, k, v);
     }
     let tracked = q.track_op() || k.track_op() || v.track_op();
-    if q.dtype() == DType::F32 && k.dtype() == DType::F32 && v.dtype() == DType::F32 && !tracked {
+    let kernels = super::matmul::fast_path(q); // not with DEPTHKIT_MATMUL=candle
+    if kernels
+        && q.dtype() == DType::F32
+        && k.dtype() == DType::F32
+        && v.dtype() == DType::F32
+        && !tracked
+    {
         return fused_f32(q, k, v, scale);
     }
     let (q, k, v) = (
