@@ -39,10 +39,12 @@ fn fma_loop(isa: Isa, iters: u64) -> f64 {
         // SAFETY: as above.
         Isa::Avx2Fma => unsafe { x86::avx2(iters) },
         _ => {
+            // Multiply and add (what the portable GEMM kernel does; `mul_add` without an FMA
+            // target feature would be a library call).
             let mut acc = [1.0f32; 64];
             for _ in 0..iters {
                 for a in acc.iter_mut() {
-                    *a = a.mul_add(0.999_999, 1e-7);
+                    *a = *a * 0.999_999 + 1e-7;
                 }
             }
             std::hint::black_box(acc);

@@ -31,7 +31,7 @@ pub struct DemoArgs {
     pub out: PathBuf,
 
     /// Synthetic scenes per domain (4 views each, indoors and outdoor).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = 32)]
     pub scenes: usize,
 
     /// Epochs (default: the tiny preset's).

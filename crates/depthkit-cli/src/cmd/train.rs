@@ -35,7 +35,7 @@ pub struct TrainArgs {
     pub out: PathBuf,
 
     /// Defaults for every other flag: tutorial (ResNet50, ImageNet, 256², batch 32, 60 epochs),
-    /// small (ResNet18, widths/4, 128², 6 epochs), tiny (ResNet18, widths/8, 64², 8 epochs).
+    /// small (ResNet18, widths/4, 128², 6 epochs), tiny (ResNet18, widths/8, 64², batch 4, 16 epochs).
     #[arg(long, default_value = "tutorial", value_parser = ["tutorial", "small", "tiny"])]
     pub preset: String,
 

@@ -5,7 +5,7 @@
 //! |------------|----------|---------------|------|-------|--------|-------------------------|
 //! | `tutorial` | ResNet50 | 1             | 256² | 32    | 60     | `timm/resnet50.tv_in1k` |
 //! | `small`    | ResNet18 | 4             | 128² | 8     | 6      | none                    |
-//! | `tiny`     | ResNet18 | 8             | 64²  | 8     | 8      | none                    |
+//! | `tiny`     | ResNet18 | 8             | 64²  | 4     | 16     | none                    |
 //!
 //! `small` and `tiny` start from random weights because no ImageNet weights can be downloaded
 //! on an offline machine; pass `pretrained` to use them. They use random flips and a cosine
@@ -36,7 +36,7 @@ pub enum Preset {
     Tutorial,
     /// ResNet18 from scratch, widths / 4, 128², batch 8, 6 epochs.
     Small,
-    /// ResNet18 from scratch, widths / 8, 64², batch 8, 12 epochs: the offline demo.
+    /// ResNet18 from scratch, widths / 8, 64², batch 4, 16 epochs: the offline demo.
     Tiny,
 }
 
@@ -141,8 +141,8 @@ impl TrainConfig {
                 ..base
             },
             Preset::Tiny => TrainConfig {
-                epochs: 12,
-                batch_size: 8,
+                epochs: 16,
+                batch_size: 4,
                 schedule: LrSchedule::Cosine { decay_steps: 0, alpha: 0.05 },
                 flip: true,
                 img_size: 64,

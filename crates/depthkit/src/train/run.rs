@@ -227,12 +227,12 @@ impl RunData {
         if let Some(n) = config.max_train_samples {
             train.truncate(n);
         }
-        if train.is_empty() || val.is_empty() {
+        if train.len() < 2 || val.is_empty() {
             return Err(Error::dataset(
                 &config.data,
                 format!(
-                    "{} sample(s) give {} for training and {} for validation (split {}); both \
-                     need at least one",
+                    "{} sample(s) give {} for training and {} for validation (split {}); \
+                     training needs at least two (BatchNorm), validation one",
                     index.len(),
                     train.len(),
                     val.len(),
@@ -249,9 +249,12 @@ impl RunData {
             workers: config.workers,
             prefetch_batches: 2,
             policy: BadSamplePolicy::Skip,
-            drop_last: false,
+            // A last batch of one sample would put BatchNorm's training statistics on a single
+            // image (and on 1×1 maps, nothing at all): skip it, as `validate` refuses batch 1.
+            drop_last: train.len() % config.batch_size == 1,
         };
-        let val_cfg = LoaderConfig { shuffle: false, flip: false, ..base.clone() };
+        let val_cfg =
+            LoaderConfig { shuffle: false, flip: false, drop_last: false, ..base.clone() };
         Ok(RunData {
             train: Loader::new(train, base, device)?,
             val: Loader::new(val, val_cfg, device)?,
