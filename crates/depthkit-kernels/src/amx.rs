@@ -267,10 +267,87 @@ mod imp {
     /// Converts `src` to bf16 into `dst[..src.len()]` and zeroes the rest of `dst`.
     #[inline(always)]
     fn convert(src: &[f32], dst: &mut [u16]) {
+        if dst.len() == 32 && vector_bf16() {
+            // SAFETY: the CPU has AVX512-BF16 and BW (checked); 32 outputs, ≤ 32 inputs.
+            unsafe { convert32(src, dst) };
+            return;
+        }
         for (o, &v) in dst.iter_mut().zip(src) {
             *o = to_bf16(v);
         }
         dst[src.len()..].fill(0);
+    }
+
+    /// Whether `vcvtne2ps2bf16` (round to nearest even, like [`to_bf16`] but with denormal
+    /// inputs flushed to zero) and AVX512-BW's 16-bit permutes are there.
+    fn vector_bf16() -> bool {
+        static OK: OnceLock<bool> = OnceLock::new();
+        *OK.get_or_init(|| {
+            std::arch::is_x86_feature_detected!("avx512bf16")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+        })
+    }
+
+    /// Up to 32 floats → 32 bf16 (zero past `src.len()`).
+    ///
+    /// # Safety
+    /// The CPU must have AVX512-BF16 and AVX512-BW; `dst.len() == 32`, `src.len() ≤ 32`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    unsafe fn convert32(src: &[f32], dst: &mut [u16]) {
+        use std::arch::x86_64::*;
+        let n = src.len().min(32);
+        let (m0, m1) = (mask16(n), mask16(n.saturating_sub(16)));
+        // SAFETY: masked loads read only the n values of `src`; the store writes 32 × u16.
+        unsafe {
+            let a = _mm512_maskz_loadu_ps(m0, src.as_ptr());
+            let b = _mm512_maskz_loadu_ps(m1, src.as_ptr().wrapping_add(16));
+            let r = _mm512_cvtne2ps_pbh(b, a);
+            _mm512_storeu_si512(
+                dst.as_mut_ptr().cast(),
+                std::mem::transmute::<__m512bh, __m512i>(r),
+            );
+        }
+    }
+
+    /// The first `n` (≤ 16) lanes.
+    fn mask16(n: usize) -> u16 {
+        if n >= 16 {
+            u16::MAX
+        } else {
+            ((1u32 << n) - 1) as u16
+        }
+    }
+
+    /// Two rows of 32 floats → 32 pairs `(r0[j], r1[j])` of bf16, the VNNI layout.
+    ///
+    /// # Safety
+    /// As [`convert32`], with `r0`, `r1` of 32 values and `out` of 64.
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    unsafe fn interleave32(r0: &[f32], r1: &[f32], out: &mut [u16]) {
+        use std::arch::x86_64::*;
+        // SAFETY: 32 values read from each row, 64 × u16 written.
+        unsafe {
+            let lo = _mm512_cvtne2ps_pbh(
+                _mm512_loadu_ps(r0.as_ptr().add(16)),
+                _mm512_loadu_ps(r0.as_ptr()),
+            );
+            let hi = _mm512_cvtne2ps_pbh(
+                _mm512_loadu_ps(r1.as_ptr().add(16)),
+                _mm512_loadu_ps(r1.as_ptr()),
+            );
+            let lo = std::mem::transmute::<__m512bh, __m512i>(lo);
+            let hi = std::mem::transmute::<__m512bh, __m512i>(hi);
+            // Lane 2j ← r0[j], 2j + 1 ← r1[j]: indices 0..32 pick from `lo`, 32..64 from `hi`.
+            let first: [i16; 32] = std::array::from_fn(|t| ((t / 2) + 32 * (t % 2)) as i16);
+            let second: [i16; 32] = std::array::from_fn(|t| ((t / 2) + 16 + 32 * (t % 2)) as i16);
+            let i0 = _mm512_loadu_si512(first.as_ptr().cast());
+            let i1 = _mm512_loadu_si512(second.as_ptr().cast());
+            _mm512_storeu_si512(out.as_mut_ptr().cast(), _mm512_permutex2var_epi16(lo, i0, hi));
+            _mm512_storeu_si512(
+                out.as_mut_ptr().add(32).cast(),
+                _mm512_permutex2var_epi16(lo, i1, hi),
+            );
+        }
     }
 
     /// One A panel: rows `row0..row0+32` (zero at and past `end`), inner indices
@@ -324,6 +401,11 @@ mod imp {
             for pair in 0..16 {
                 let (r0, r1) = (&src[2 * pair * 32..][..32], &src[(2 * pair + 1) * 32..][..32]);
                 let o = &mut out[pair * 64..pair * 64 + 64];
+                if vector_bf16() {
+                    // SAFETY: checked CPU features; 32 + 32 values in, 64 out.
+                    unsafe { interleave32(r0, r1, o) };
+                    continue;
+                }
                 for j in 0..32 {
                     o[2 * j] = to_bf16(r0[j]);
                     o[2 * j + 1] = to_bf16(r1[j]);

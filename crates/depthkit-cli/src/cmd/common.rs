@@ -22,9 +22,10 @@ pub struct DeviceArgs {
 /// The arithmetic of matrix products and convolutions (`predict`, `eval`, `bench`).
 #[derive(Debug, Clone, Args)]
 pub struct DtypeArgs {
-    /// f32, or bf16: matrix products and convolutions round their inputs to bf16 and
-    /// accumulate in f32 on the CPU's AMX tiles, like PyTorch's bf16 autocast (everything
-    /// else stays f32). Where the CPU has no AMX, bf16 falls back to f32 with a warning.
+    /// f32, or bf16: the matrix products (linear layers, attention) round their inputs to
+    /// bf16 and accumulate in f32 on the CPU's AMX tiles, like PyTorch's bf16 autocast;
+    /// convolutions, normalisation and activations stay f32. Where the CPU has no AMX, bf16
+    /// falls back to f32 with a warning.
     #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
     pub dtype: String,
 }

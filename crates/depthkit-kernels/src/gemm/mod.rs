@@ -420,6 +420,20 @@ pub fn gemm_packed_b<B: PackB>(
     at_precision(a, b, c, accumulate, true)
 }
 
+/// [`gemm_packed_b`] in f32 with a chosen kernel family, whatever the [`precision`].
+///
+/// # Errors
+/// As [`gemm_with`].
+pub fn gemm_packed_b_with<B: PackB>(
+    isa: Isa,
+    a: MatRef<'_>,
+    b: &B,
+    c: MatMut<'_>,
+    accumulate: bool,
+) -> Result<(), GemmError> {
+    gemm_impl(isa, a, b, c, accumulate, true)
+}
+
 /// The AMX bf16 kernels at bf16 [`precision`], the best f32 family otherwise.
 fn at_precision<B: PackB>(
     a: MatRef<'_>,
@@ -434,7 +448,8 @@ fn at_precision<B: PackB>(
     gemm_impl(cpu::isa(), a, b, c, accumulate, parallel)
 }
 
-/// [`gemm`] with a chosen kernel family (tests and benchmarks compare them).
+/// [`gemm`] in f32 with a chosen kernel family, whatever the [`precision`] (tests and
+/// benchmarks compare families; convolutions stay f32 at bf16 precision).
 ///
 /// # Errors
 /// As [`gemm`], and if `isa` cannot run on this CPU.

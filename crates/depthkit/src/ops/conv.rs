@@ -510,13 +510,15 @@ impl ConvElement for f32 {
         y: &mut [f32],
         ld: usize,
     ) -> candle::Result<()> {
-        use depthkit_kernels::gemm::{gemm_packed_b, MatMut, MatRef};
+        use depthkit_kernels::gemm::{gemm_packed_b_with, MatMut, MatRef};
         let err = |e: depthkit_kernels::gemm::GemmError| candle::Error::Msg(e.to_string());
         let n = c.nb * c.m(g);
         let wm = MatRef::new(w.data, w.rows, w.cols, w.rs, w.cs).map_err(err)?;
         let len = if g.c_out == 0 { 0 } else { (g.c_out - 1) * ld + n };
         let ym = MatMut::new(&mut y[..len], g.c_out, n, ld).map_err(err)?;
-        gemm_packed_b(wm, &ImplicitCol { x, g: *g, c }, ym, false).map_err(err)
+        // f32 at every precision: bf16 is for the matrix products (see `ops::set_precision`).
+        let isa = depthkit_kernels::cpu::isa();
+        gemm_packed_b_with(isa, wm, &ImplicitCol { x, g: *g, c }, ym, false).map_err(err)
     }
 }
 
@@ -546,10 +548,16 @@ fn pointwise(x: &[f32], w: &[f32], g: &ConvGeometry) -> candle::Result<Vec<f32>>
         }
         return Ok(out);
     }
-    let wm = Mat::row_major(w, co, ci);
+    use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef};
+    let err = |e: depthkit_kernels::gemm::GemmError| candle::Error::Msg(e.to_string());
+    let isa = depthkit_kernels::cpu::isa();
+    let wm = MatRef::row_major(w, co, ci).map_err(err)?;
     for (img, dst) in out.chunks_mut(co * plane).enumerate() {
-        let xm = Mat::row_major(&x[img * ci * plane..(img + 1) * ci * plane], ci, plane);
-        f32::gemm(wm, xm, dst, false, false)?;
+        let xm = MatRef::row_major(&x[img * ci * plane..(img + 1) * ci * plane], ci, plane)
+            .map_err(err)?;
+        // f32 at every precision, like the other convolutions.
+        gemm_with(isa, wm, xm, MatMut::row_major(dst, co, plane).map_err(err)?, false)
+            .map_err(err)?;
     }
     Ok(out)
 }

@@ -9,8 +9,9 @@
 //! - [`conv_transpose2d_k_eq_s`]: a transposed convolution whose kernel equals its stride (DPT's
 //!   reassemble upsampling) as one matmul and a reshuffle.
 //! - [`matmul`], [`linear`]: matrix products on `depthkit-kernels` (AVX-512 / AVX2 GEMM).
-//! - [`set_precision`]: f32 or bf16 (AMX) arithmetic for every product of the process, like
-//!   PyTorch's `set_float32_matmul_precision`.
+//! - [`set_precision`]: f32 or bf16 (AMX) arithmetic for the matrix products of the process
+//!   (linear layers, attention; convolutions stay f32), like PyTorch's
+//!   `set_float32_matmul_precision`.
 //! - [`attention`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores.
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
