@@ -25,53 +25,14 @@ import statistics
 import time
 
 import torch
-import torch.nn as nn
-import torch.nn.functional as F
 import torchvision
 
-from unet_torch import Decoder  # noqa: E402  (same folder)
+from unet_torch import DECODER_WIDTHS, ResNetUNet, masked_loss  # noqa: E402  (same folder)
 
-IMAGENET_MEAN = [0.485, 0.456, 0.406]
-IMAGENET_STD = [0.229, 0.224, 0.225]
-DECODER_WIDTHS = [1024, 512, 256, 128, 64]
 SEED = 0
 
 
-# The U-Net decoder lives in unet_torch.py, shared with the other reference script.
-
-
-class ResNetUNet(nn.Module):
-    def __init__(self, encoder: str, width_scale: int):
-        super().__init__()
-        enc = getattr(torchvision.models, encoder)(weights=None)
-        enc.fc = nn.Identity()
-        self.encoder = enc
-        channels = [64, 256, 512, 1024, 2048] if encoder == "resnet50" else [64, 64, 128, 256, 512]
-        self.decoder = Decoder(channels, [w // width_scale for w in DECODER_WIDTHS])
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-
-    def forward(self, x):
-        e = self.encoder
-        x = (x - self.mean) / self.std
-        stem = e.relu(e.bn1(e.conv1(x)))
-        l1 = e.layer1(e.maxpool(stem))
-        l2 = e.layer2(l1)
-        l3 = e.layer3(l2)
-        l4 = e.layer4(l3)
-        return self.decoder([stem, l1, l2, l3, l4])
-
-
-def huber(d):
-    a = d.abs()
-    return torch.where(a <= 1.0, 0.5 * d * d, a - 0.5)
-
-
-def masked_loss(pred, target, mask):
-    valid = mask > 0.5
-    d = torch.where(valid, pred - target, torch.zeros_like(pred))
-    n = valid.float().sum().clamp(min=1.0)
-    return (d * d).sum() / n + 0.1 * huber(d).sum() / n
+# The U-Net and its loss live in unet_torch.py, shared with the fixture script.
 
 
 def peak_rss_mib():
@@ -101,7 +62,7 @@ def main():
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(SEED)
-    model = ResNetUNet(args.encoder, args.width_scale).train()
+    model = ResNetUNet(args.encoder, [w // args.width_scale for w in DECODER_WIDTHS]).train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-7)
     b, s = args.batch, args.img_size
     images = torch.rand(b, 3, s, s)

@@ -48,15 +48,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torchvision
 
-from unet_torch import Decoder  # noqa: E402  (same folder)
+from unet_torch import ResNetUNet, huber, masked_loss  # noqa: E402  (same folder)
 
 WIDTH_SCALE = 8
 WIDTHS = [w // WIDTH_SCALE for w in (1024, 512, 256, 128, 64)]
 BATCH, H, W = 2, 64, 64
 DATA_SEED = 1234
 INIT_SEED = 42  # mixed into every parameter's hash
-IMAGENET_MEAN = [0.485, 0.456, 0.406]
-IMAGENET_STD = [0.229, 0.224, 0.225]
 # Keras 3 Adam defaults.
 LR, BETA1, BETA2, EPS = 1e-3, 0.9, 0.999, 1e-7
 
@@ -115,40 +113,7 @@ def init_rule(name: str, shape) -> tuple:
     raise ValueError(name)
 
 
-# The U-Net decoder lives in unet_torch.py, shared with the other reference script.
-
-
-class ResNetUNet(nn.Module):
-    def __init__(self):
-        super().__init__()
-        enc = torchvision.models.resnet18(weights=None)
-        enc.fc = nn.Identity()  # encoder only: no fc parameters
-        self.encoder = enc
-        self.decoder = Decoder([64, 64, 128, 256, 512], WIDTHS)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-
-    def forward(self, x):
-        e = self.encoder
-        x = (x - self.mean) / self.std
-        stem = e.relu(e.bn1(e.conv1(x)))
-        l1 = e.layer1(e.maxpool(stem))
-        l2 = e.layer2(l1)
-        l3 = e.layer3(l2)
-        l4 = e.layer4(l3)
-        return self.decoder([stem, l1, l2, l3, l4])
-
-
-def huber(d):
-    a = d.abs()
-    return torch.where(a <= 1.0, 0.5 * d * d, a - 0.5)
-
-
-def masked_loss(pred, target, mask):
-    valid = mask > 0.5
-    d = torch.where(valid, pred - target, torch.zeros_like(pred))
-    n = valid.float().sum().clamp(min=1.0)
-    return (d * d).sum() / n + 0.1 * huber(d).sum() / n
+# The ResNet U-Net and its masked loss live in unet_torch.py, shared with the benchmark script.
 
 
 def unmasked_loss(pred, target):
@@ -167,7 +132,7 @@ def stats(t):
 
 
 def init_model():
-    model = ResNetUNet().double()
+    model = ResNetUNet("resnet18", WIDTHS).double()
     init_spec = []
     with torch.no_grad():
         for name, p in model.named_parameters():

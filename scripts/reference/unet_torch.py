@@ -1,13 +1,18 @@
-"""The tutorial's U-Net decoder in PyTorch, shared by the reference scripts.
+"""The tutorial's ResNet U-Net and its loss in PyTorch, shared by the reference scripts.
 
-Five stages, each: nearest ×2 upsampling, concatenation of the encoder skip (stages 1-4), two
-3×3 conv + ReLU; then a 1×1 conv to one channel. Parameter names (`stages.{i}.conv{1,2}`,
-`head`) match depthkit's `decoder.*` names.
+Decoder: five stages, each nearest ×2 upsampling, concatenation of the encoder skip (stages
+1-4), two 3×3 conv + ReLU; then a 1×1 conv to one channel. Parameter names (`encoder.*`,
+`decoder.stages.{i}.conv{1,2}`, `decoder.head`) match depthkit's.
 """
 
 import torch
 import torch.nn.functional as F
+import torchvision
 from torch import nn
+
+IMAGENET_MEAN = [0.485, 0.456, 0.406]
+IMAGENET_STD = [0.229, 0.224, 0.225]
+DECODER_WIDTHS = [1024, 512, 256, 128, 64]
 
 
 class Stage(nn.Module):
@@ -39,3 +44,40 @@ class Decoder(nn.Module):
         for stage, skip in zip(self.stages, [f[3], f[2], f[1], f[0], None]):
             y = stage(y, skip)
         return self.head(y)
+
+
+class ResNetUNet(nn.Module):
+    """torchvision ResNet encoder (no fc) + the decoder, ImageNet normalisation inside."""
+
+    def __init__(self, encoder="resnet18", widths=DECODER_WIDTHS):
+        super().__init__()
+        enc = getattr(torchvision.models, encoder)(weights=None)
+        enc.fc = nn.Identity()  # encoder only: no fc parameters
+        self.encoder = enc
+        channels = [64, 256, 512, 1024, 2048] if encoder == "resnet50" else [64, 64, 128, 256, 512]
+        self.decoder = Decoder(channels, widths)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x):
+        e = self.encoder
+        x = (x - self.mean) / self.std
+        stem = e.relu(e.bn1(e.conv1(x)))
+        l1 = e.layer1(e.maxpool(stem))
+        l2 = e.layer2(l1)
+        l3 = e.layer3(l2)
+        l4 = e.layer4(l3)
+        return self.decoder([stem, l1, l2, l3, l4])
+
+
+def huber(d):
+    a = d.abs()
+    return torch.where(a <= 1.0, 0.5 * d * d, a - 0.5)
+
+
+def masked_loss(pred, target, mask):
+    """MSE + 0.1 × Huber (δ = 1), both averaged over the valid pixels."""
+    valid = mask > 0.5
+    d = torch.where(valid, pred - target, torch.zeros_like(pred))
+    n = valid.float().sum().clamp(min=1.0)
+    return (d * d).sum() / n + 0.1 * huber(d).sum() / n
