@@ -133,6 +133,8 @@ mod imp {
 
     use rayon::prelude::*;
 
+    use crate::tile::{SharedOut, Task, TaskGrid};
+
     /// Inner-dimension slab (a multiple of 32): one B panel is 32 KiB of bf16.
     const KC: usize = 512;
     /// Columns per packed block of B.
@@ -414,17 +416,6 @@ mod imp {
         }
     }
 
-    #[derive(Clone, Copy)]
-    struct OutPtr(*mut f32);
-    // SAFETY: tasks write disjoint tiles of C while `gemm_bf16` holds its `&mut`.
-    unsafe impl Send for OutPtr {}
-    unsafe impl Sync for OutPtr {}
-    impl OutPtr {
-        fn get(self) -> *mut f32 {
-            self.0
-        }
-    }
-
     /// Where `run` gets each packed bf16 slab of B.
     pub(super) trait Source: Sync {
         fn dims(&self) -> (usize, usize);
@@ -553,7 +544,7 @@ mod imp {
             return Ok(());
         }
         let threads = if parallel { rayon::current_num_threads().max(1) } else { 1 };
-        let out = OutPtr(c_data.as_mut_ptr());
+        let out = SharedOut::new(c_data);
         let mut packed_b: Vec<u16> = Vec::new();
         let mut block = 0;
         for j0 in (0..n).step_by(NC) {
@@ -565,21 +556,7 @@ mod imp {
                 let acc = accumulate || p0 > 0;
                 let pb = b.slab(block, j0, nc, p0, kc, &mut packed_b, threads);
                 block += 1;
-                let row_blocks = m.div_ceil(MC);
-                let col_groups = if threads == 1 {
-                    1
-                } else {
-                    (2 * threads).div_ceil(row_blocks).clamp(1, panels)
-                };
-                let per_group = panels.div_ceil(col_groups);
-                let task = |t: usize| {
-                    let (rb, cg) = (t / col_groups, t % col_groups);
-                    let i0 = rb * MC;
-                    let rows = MC.min(m - i0);
-                    let (q0, q1) = (cg * per_group, ((cg + 1) * per_group).min(panels));
-                    if q0 >= q1 {
-                        return;
-                    }
+                TaskGrid::new(m, MC, panels, threads).run(threads, |Task { i0, rows, q0, q1 }| {
                     let row_panels = rows.div_ceil(32);
                     PACK_A.with(|buf| {
                         let mut buf = buf.borrow_mut();
@@ -602,39 +579,28 @@ mod imp {
                                     // SAFETY: tiles configured; the panels hold kb·1024 bf16;
                                     // the 32 × 32 tile of C at (row, col) is inside C and this
                                     // task's alone.
-                                    unsafe {
-                                        micro(kb, ap, bp, out.get().add(row * ld + col), ld, acc)
-                                    };
+                                    unsafe { micro(kb, ap, bp, out.at(row * ld + col), ld, acc) };
                                 } else {
                                     // SAFETY: as above, into the local 32 × 32 buffer.
                                     unsafe { micro(kb, ap, bp, tile.as_mut_ptr(), 32, false) };
-                                    for i in 0..nrows {
-                                        // SAFETY: row + i < m, col + cols ≤ n: inside C, this
-                                        // task's tiles.
-                                        let o = unsafe {
-                                            std::slice::from_raw_parts_mut(
-                                                out.get().add((row + i) * ld + col),
-                                                cols,
-                                            )
-                                        };
-                                        let t = &tile[i * 32..i * 32 + cols];
-                                        if acc {
-                                            o.iter_mut().zip(t).for_each(|(o, t)| *o += t);
-                                        } else {
-                                            o.copy_from_slice(t);
-                                        }
-                                    }
+                                    // SAFETY: row + nrows ≤ m, col + cols ≤ n: inside C, this
+                                    // task's tiles.
+                                    unsafe {
+                                        out.write_tile(
+                                            row * ld + col,
+                                            ld,
+                                            &tile,
+                                            32,
+                                            nrows,
+                                            cols,
+                                            acc,
+                                        )
+                                    };
                                 }
                             }
                         }
                     });
-                };
-                let tasks = row_blocks * col_groups;
-                if threads == 1 || tasks == 1 {
-                    (0..tasks).for_each(task);
-                } else {
-                    (0..tasks).into_par_iter().for_each(task);
-                }
+                });
             }
         }
         Ok(())

@@ -13,6 +13,7 @@ use rayon::prelude::*;
 
 use crate::cpu::{self, Isa};
 use crate::gemm::GemmError;
+use crate::tile::SharedOut;
 
 /// Geometry of a stride-1 convolution over a batch: input `[b, c_in, h, w]`, weight
 /// `[c_out, c_in, kh, kw]`, zero padding `pad` on every side, output `[b, c_out, ho, wo]`
@@ -132,10 +133,10 @@ pub fn conv2d_s1_with(
     let out_plane = ho * wo;
     let img_in = g.c_in * plane;
     // One task per (image, output row): writes out[img, :, y, :] only.
-    let rows: Vec<(usize, usize)> = (0..g.b).flat_map(|i| (0..ho).map(move |y| (i, y))).collect();
-    let out_ptr = OutPtr(out.as_mut_ptr());
+    let out_ptr = SharedOut::new(&mut out);
     let (xp, wpk, offsets) = (&xp, &wpk, &offsets);
-    rows.par_iter().for_each(|&(img, y)| {
+    (0..g.b * ho).into_par_iter().for_each(|task| {
+        let (img, y) = (task / ho, task % ho);
         let mut tmp = [0f32; 14 * 32];
         let base_img = img * img_in + y * wp;
         for x0 in (0..wo).step_by(nr) {
@@ -150,38 +151,17 @@ pub fn conv2d_s1_with(
                     // SAFETY: rows co0..co0+mr of out[img], pixels (y, x0..x0+nr) are inside
                     // `out` and written by this task only; every b read is at most
                     // offsets[p] + nr − 1 past `b`, inside `xp` thanks to the slack.
-                    unsafe { micro(isa, k, a, b, offsets, out_ptr.get().add(c_off), out_plane) };
+                    unsafe { micro(isa, k, a, b, offsets, out_ptr.at(c_off), out_plane) };
                 } else {
                     // SAFETY: `tmp` holds mr·nr values with row stride nr; reads as above.
                     unsafe { micro(isa, k, a, b, offsets, tmp.as_mut_ptr(), nr) };
-                    for i in 0..live {
-                        // SAFETY: as above, the valid part of the tile only.
-                        let o = unsafe {
-                            std::slice::from_raw_parts_mut(
-                                out_ptr.get().add(c_off + i * out_plane),
-                                cols,
-                            )
-                        };
-                        o.copy_from_slice(&tmp[i * nr..i * nr + cols]);
-                    }
+                    // SAFETY: as above, the valid part of the tile only.
+                    unsafe { out_ptr.write_tile(c_off, out_plane, &tmp, nr, live, cols, false) };
                 }
             }
         }
     });
     Ok(out)
-}
-
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: tasks write disjoint output rows; `conv2d_s1_with` holds the buffer until all end.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// The pointer (a method, so that closures capture the whole `Send` wrapper).
-    fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 /// # Safety

@@ -32,6 +32,7 @@ pub mod gemm;
 pub mod norm;
 pub mod peak;
 pub mod softmax;
+mod tile;
 
 pub use gemm::{
     gemm, gemm_packed_b, gemm_prepacked, gemm_serial, precision, set_precision, MatMut, MatRef,

@@ -19,6 +19,7 @@ use std::fmt;
 use rayon::prelude::*;
 
 use crate::cpu::{self, Isa};
+use crate::tile::{SharedOut, Task, TaskGrid};
 use kernels::Kernel;
 
 /// Inner-dimension slab: one packed B panel (`KC × NR`) stays in L1.
@@ -519,14 +520,6 @@ fn kernel_for(isa: Isa) -> Kernel {
     }
 }
 
-/// C's base pointer, shared by the tasks; each task writes only its own tiles.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: tasks write disjoint tiles (distinct rows × columns) of C, and `run` keeps the `&mut`
-// borrow of C alive until every task has finished.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
 thread_local! {
     static PACK_A: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
@@ -546,7 +539,7 @@ fn run<S: Source>(
     let threads =
         if !parallel || m * n * k <= SERIAL_MACS { 1 } else { rayon::current_num_threads().max(1) };
     let ld = c.ld;
-    let out = OutPtr(c.data.as_mut_ptr());
+    let out = SharedOut::new(c.data);
     let mut packed_b: Vec<f32> = Vec::new();
 
     let mut block = 0;
@@ -559,21 +552,7 @@ fn run<S: Source>(
             let pb = b.slab(block, j0, nc, p0, kc, nr, &mut packed_b, threads);
             block += 1;
 
-            // Tasks: blocks of rows × groups of B panels, enough of them to keep every thread busy.
-            let row_blocks = m.div_ceil(mc);
-            let col_groups =
-                if threads == 1 { 1 } else { (2 * threads).div_ceil(row_blocks).clamp(1, panels) };
-            let per_group = panels.div_ceil(col_groups);
-            let tasks = row_blocks * col_groups;
-            let task = |t: usize| {
-                let (rb, cg) = (t / col_groups, t % col_groups);
-                let i0 = rb * mc;
-                let rows = mc.min(m - i0);
-                let q0 = cg * per_group;
-                let q1 = ((cg + 1) * per_group).min(panels);
-                if q0 >= q1 {
-                    return;
-                }
+            TaskGrid::new(m, mc, panels, threads).run(threads, |Task { i0, rows, q0, q1 }| {
                 PACK_A.with(|buf| {
                     let mut buf = buf.borrow_mut();
                     let row_panels = rows.div_ceil(mr);
@@ -600,7 +579,6 @@ fn run<S: Source>(
                         for r in 0..row_panels {
                             let row = i0 + r * mr;
                             let nrows = mr.min(i0 + rows - row);
-                            let dst = out;
                             // The micro-kernel for this panel, writing to (c, ldc, accumulate).
                             let micro = |c: *mut f32, ldc: usize, acc: bool| {
                                 if r < full_panels {
@@ -631,37 +609,21 @@ fn run<S: Source>(
                                 }
                             };
                             if nrows == mr && cols == nr {
-                                // SAFETY: the tile (row..row+mr, col..col+nr) lies inside C
-                                // (checked by MatMut::new) and belongs to this task alone.
-                                micro(unsafe { dst.0.add(row * ld + col) }, ld, acc);
+                                // The tile (row..row+mr, col..col+nr) lies inside C (checked
+                                // by MatMut::new) and belongs to this task alone.
+                                micro(out.at(row * ld + col), ld, acc);
                             } else {
                                 micro(tile.as_mut_ptr(), nr, false);
-                                for i in 0..nrows {
-                                    // SAFETY: row + i < m and col + cols ≤ n: inside C and inside
-                                    // this task's tiles.
-                                    let o = unsafe {
-                                        std::slice::from_raw_parts_mut(
-                                            dst.0.add((row + i) * ld + col),
-                                            cols,
-                                        )
-                                    };
-                                    let t = &tile[i * nr..i * nr + cols];
-                                    if acc {
-                                        o.iter_mut().zip(t).for_each(|(o, t)| *o += t);
-                                    } else {
-                                        o.copy_from_slice(t);
-                                    }
-                                }
+                                // SAFETY: row + nrows ≤ m and col + cols ≤ n: inside C and
+                                // inside this task's tiles.
+                                unsafe {
+                                    out.write_tile(row * ld + col, ld, &tile, nr, nrows, cols, acc)
+                                };
                             }
                         }
                     }
                 });
-            };
-            if threads == 1 || tasks == 1 {
-                (0..tasks).for_each(task);
-            } else {
-                (0..tasks).into_par_iter().for_each(task);
-            }
+            });
         }
     }
 }

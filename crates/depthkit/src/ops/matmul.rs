@@ -401,18 +401,23 @@ fn linear_fwd<T: Element>(
     if inp != inp_w || lb.dims() != [out] {
         candle::bail!("linear: x {:?}, weight {:?}, bias {:?}", lx.dims(), lw.dims(), lb.dims())
     }
-    let (xs, ws, bs) = (lx.stride(), lw.stride(), lb.stride());
+    let (xs, ws) = (lx.stride(), lw.stride());
     let xm = Mat { data: &x[lx.start_offset()..], rows, cols: inp, rs: xs[0], cs: xs[1] };
     let wt = Mat { data: &w[lw.start_offset()..], rows: out, cols: inp, rs: ws[0], cs: ws[1] }.t();
-    let mut y = vec![T::zero(); rows * out];
-    let bias: Vec<T> = (0..out).map(|j| b[lb.start_offset() + j * bs[0]]).collect();
-    if out > 0 {
-        for row in y.chunks_exact_mut(out) {
-            row.copy_from_slice(&bias);
-        }
-    }
+    let mut y = bias_rows(b, lb, rows, out);
     T::gemm(xm, wt, &mut y, true, false)?;
     Ok((y, Shape::from((rows, out))))
+}
+
+/// A `rows × out` output whose every row starts as the bias (the product is then added).
+fn bias_rows<T: WithDType>(b: &[T], lb: &Layout, rows: usize, out: usize) -> Vec<T> {
+    let bs = lb.stride()[0];
+    let bias: Vec<T> = (0..out).map(|j| b[lb.start_offset() + j * bs]).collect();
+    let mut y = vec![T::zero(); rows * out];
+    if out > 0 {
+        y.par_chunks_exact_mut(out).for_each(|row| row.copy_from_slice(&bias));
+    }
+    y
 }
 
 /// [`linear_fwd`] with the weight packed beforehand.
@@ -437,12 +442,7 @@ fn linear_fwd_packed(
     let err = |e: gemm::GemmError| candle::Error::Msg(e.to_string());
     let xs = lx.stride();
     let xm = MatRef::new(&x[lx.start_offset()..], rows, inp, xs[0], xs[1]).map_err(err)?;
-    let mut y = vec![0f32; rows * out];
-    let bs = lb.stride()[0];
-    let bias: Vec<f32> = (0..out).map(|j| b[lb.start_offset() + j * bs]).collect();
-    if out > 0 {
-        y.par_chunks_exact_mut(out).for_each(|row| row.copy_from_slice(&bias));
-    }
+    let mut y = bias_rows(b, lb, rows, out);
     let ym = MatMut::row_major(&mut y, rows, out).map_err(err)?;
     gemm::gemm_prepacked(xm, w, ym, true, false).map_err(err)?;
     Ok((y, Shape::from((rows, out))))
