@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use candle::Device;
 use depthkit::data::target::{load_sample, PreprocessConfig};
 use depthkit::data::{
-    generate, load_raw, split, BadSamplePolicy, DiodeIndex, Domain, Loader, LoaderConfig, Sample,
-    ScanOptions, SynthConfig,
+    generate, load_raw, split, BadSamplePolicy, ColorAugment, DiodeIndex, Domain, Loader,
+    LoaderConfig, Sample, ScanOptions, SynthConfig,
 };
 use depthkit::npy::{read_npy, write_npy_f32};
 
@@ -403,6 +403,54 @@ fn loader_batches_are_deterministic_and_bounded() {
     let mut e = loader.epoch(2);
     assert!(e.next().is_some());
     drop(e);
+}
+
+#[test]
+fn colour_augmentation_is_seeded_changes_only_images_and_leaves_flips_alone() {
+    let tmp = tempfile::tempdir().unwrap();
+    tree(tmp.path(), 7);
+    let (idx, _) = DiodeIndex::scan(tmp.path()).unwrap();
+    let plain = LoaderConfig {
+        batch_size: 4,
+        preprocess: PreprocessConfig { width: 6, height: 5 },
+        workers: 1,
+        flip: true,
+        ..Default::default()
+    };
+    let color = LoaderConfig { color: ColorAugment::STANDARD, ..plain.clone() };
+    let collect = |cfg: &LoaderConfig, epoch: u64| {
+        let loader = Loader::new(idx.samples().to_vec(), cfg.clone(), &Device::Cpu).unwrap();
+        loader.epoch(epoch).map(|b| b.unwrap()).collect::<Vec<_>>()
+    };
+    let flat = |t: &candle::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let (p, c) = (collect(&plain, 0), collect(&color, 0));
+    let c3 = collect(&LoaderConfig { workers: 3, ..color.clone() }, 0);
+    let c_next = collect(&color, 1);
+    let (mut changed, mut same) = (0, 0);
+    for ((a, b), b3) in p.iter().zip(&c).zip(&c3) {
+        // The same order, flips, targets and masks; only (some) images change.
+        assert_eq!(a.stems, b.stems);
+        assert_eq!(flat(&a.targets), flat(&b.targets));
+        assert_eq!(flat(&a.masks), flat(&b.masks));
+        assert_eq!(flat(&b.images), flat(&b3.images), "any number of workers");
+        let (ia, ib) = (flat(&a.images), flat(&b.images));
+        assert!(ib.iter().all(|v| (0.0..=1.0).contains(v)));
+        for k in 0..a.stems.len() {
+            if ia[k * 90..(k + 1) * 90] == ib[k * 90..(k + 1) * 90] {
+                same += 1;
+            } else {
+                changed += 1;
+            }
+        }
+    }
+    assert!(changed > 0 && same > 0, "changed {changed}, same {same}");
+    let all =
+        |bs: &[depthkit::data::Batch]| bs.iter().flat_map(|b| flat(&b.images)).collect::<Vec<_>>();
+    assert_eq!(all(&c), all(&collect(&color, 0)), "the same epoch gives the same transforms");
+    assert_ne!(all(&c), all(&c_next));
+    let bad = LoaderConfig { color: ColorAugment { hue: 0.9, ..ColorAugment::STANDARD }, ..plain };
+    let err = Loader::new(idx.samples().to_vec(), bad, &Device::Cpu).unwrap_err().to_string();
+    assert!(err.contains("color.hue"), "{err}");
 }
 
 fn files_of(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {

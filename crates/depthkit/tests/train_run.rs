@@ -165,8 +165,8 @@ fn a_diverging_run_stops_with_a_clear_error_and_keeps_its_checkpoint() {
 #[ignore]
 fn tiny_preset_learns_synthetic_depth() {
     let dir = tempfile::tempdir().unwrap();
-    // The demo's dataset size: 32 scenes per domain, 256 samples of 128×96.
-    let data = synth(dir.path(), 32, 128, 96);
+    // The demo's dataset size: 64 scenes per domain, 512 samples of 128×96.
+    let data = synth(dir.path(), 64, 128, 96);
     let cfg = TrainConfig { data: data.clone(), ..TrainConfig::preset(Preset::Tiny) };
     let run_dir = dir.path().join("run");
     let t0 = std::time::Instant::now();

@@ -30,8 +30,9 @@ pub struct DemoArgs {
     #[arg(long, default_value = "demo-out")]
     pub out: PathBuf,
 
-    /// Synthetic scenes per domain (4 views each, indoors and outdoor).
-    #[arg(long, default_value_t = 32)]
+    /// Synthetic scenes per domain (4 views each, indoors and outdoor). 64 gives 410 training
+    /// and 102 validation images; with 32 the 2× learning bar held on some data seeds only.
+    #[arg(long, default_value_t = 64)]
     pub scenes: usize,
 
     /// Epochs (default: the tiny preset's).
@@ -209,13 +210,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<Outcome> {
     );
     let _ = writeln!(
         s,
-        "Tiny preset: {} + U-Net (widths / {}), {}², batch {}, {} epochs, random init; trained in \
-         {train_secs:.0} s.\n",
+        "Tiny preset: {} + U-Net (widths / {}), {}², batch {}, {} epochs, random init{}{}; \
+         trained in {train_secs:.0} s.\n",
         cfg.model.encoder.name(),
         cfg.model.width_scale,
         cfg.img_size,
         cfg.batch_size,
-        cfg.epochs
+        cfg.epochs,
+        if cfg.flip { ", flips" } else { "" },
+        if cfg.color.is_active() { ", colour augmentation" } else { "" }
     );
     let _ = writeln!(s, "## Curves (run/metrics.csv, run/loss.png)\n");
     let _ = writeln!(s, "| epoch | train loss | val loss | val MAE (log) | val AbsRel | val δ1 |");

@@ -35,7 +35,8 @@ pub struct TrainArgs {
     pub out: PathBuf,
 
     /// Defaults for every other flag: tutorial (ResNet50, ImageNet, 256², batch 32, 60 epochs),
-    /// small (ResNet18, widths/4, 128², 6 epochs), tiny (ResNet18, widths/8, 64², batch 4, 16 epochs).
+    /// small (ResNet18, widths/4, 128², 6 epochs), tiny (ResNet18, widths/8, 64², batch 4,
+    /// 16 epochs); small and tiny add flips, colour augmentation and a cosine learning rate.
     #[arg(long, default_value = "tutorial", value_parser = ["tutorial", "small", "tiny"])]
     pub preset: String,
 
@@ -88,6 +89,19 @@ pub struct TrainArgs {
     #[arg(long)]
     pub flip: bool,
 
+    /// Colour augmentation of training images (on in the small and tiny presets): Monodepth2's
+    /// colour jitter (brightness, contrast and saturation ×[0.8, 1.2], hue ±0.1 turn) on half of
+    /// the samples and a random permutation of the RGB channels on half of them, drawn per
+    /// sample from --seed like the flips. Depth does not depend on colour; this keeps a small
+    /// training set's colour coincidences (green ⇒ outdoor grass) from becoming depth cues.
+    /// Finer settings: the "color" object of a --config file.
+    #[arg(long, conflicts_with = "no_color_aug")]
+    pub color_aug: bool,
+
+    /// No colour augmentation (turns off the small and tiny presets' --color-aug).
+    #[arg(long)]
+    pub no_color_aug: bool,
+
     /// Loader threads (default: one per core).
     #[arg(long)]
     pub workers: Option<usize>,
@@ -125,6 +139,8 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
             ("--lr", args.lr.is_some()),
             ("--loss-all-pixels", args.loss_all_pixels),
             ("--flip", args.flip),
+            ("--color-aug", args.color_aug),
+            ("--no-color-aug", args.no_color_aug),
         ];
         let given: Vec<&str> = ignored.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
         anyhow::ensure!(
@@ -177,6 +193,12 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     }
     if args.flip {
         cfg.flip = true;
+    }
+    if args.color_aug {
+        cfg.color = depthkit::data::ColorAugment::STANDARD;
+    }
+    if args.no_color_aug {
+        cfg.color = depthkit::data::ColorAugment::OFF;
     }
     anyhow::ensure!(!cfg.data.as_os_str().is_empty(), "--data is required");
     cfg.validate()?;

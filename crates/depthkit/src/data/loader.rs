@@ -1,5 +1,5 @@
 //! The training loader: parallel decode and preprocessing, a bounded prefetch window, per-epoch
-//! reshuffle, seeded horizontal flips, and a policy for bad samples.
+//! reshuffle, seeded horizontal flips and colour augmentation, and a policy for bad samples.
 //!
 //! [`Loader::epoch`] starts worker threads that claim sample positions of the epoch's order one
 //! at a time, load and preprocess them ([`load_sample`]) and hand them to the consumer, which
@@ -8,8 +8,8 @@
 //! that window and the number of workers, never by the size of the dataset (DIODE train is
 //! 81 GB; the tutorial loads everything into RAM).
 //!
-//! **Determinism:** the epoch's order and its flips come from ChaCha8 streams seeded by
-//! `(seed, epoch)`; batches are assembled in order. The same seed gives the same batches with
+//! **Determinism:** the epoch's order, its flips and its colour transforms come from ChaCha8
+//! streams seeded by `(seed, epoch)`, one stream each; batches are assembled in order. The same seed gives the same batches with
 //! any number of workers. With [`BadSamplePolicy::Skip`] a bad sample is left out (the next
 //! good sample takes its place) and recorded in [`Epoch::skipped`]; with
 //! [`BadSamplePolicy::Fail`] the iterator yields the error and stops.
@@ -24,12 +24,14 @@ use candle::{Device, Tensor};
 
 use crate::{Error, Result};
 
+use super::augment::{ColorAugment, ColorParams};
 use super::diode::Sample;
 use super::rng;
 use super::target::{load_sample, Example, PreprocessConfig};
 
 const ORDER_STREAM: u64 = 0x004F_5244_4552; // "ORDER"
 const FLIP_STREAM: u64 = 0x464C_4950; // "FLIP"
+const COLOR_STREAM: u64 = 0x0043_4F4C_4F52; // "COLOR"
 
 /// What to do with a sample that cannot be loaded (corrupt file, wrong shape, NaN depth, ...).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -54,6 +56,9 @@ pub struct LoaderConfig {
     pub seed: u64,
     /// Random horizontal flip with probability 1/2 (training augmentation; default false).
     pub flip: bool,
+    /// Colour augmentation of the images (training augmentation; default off, see
+    /// [`augment`](super::augment)).
+    pub color: ColorAugment,
     /// Worker threads; 0 means one per available core (default 0).
     pub workers: usize,
     /// How many batches may be prepared ahead of the consumer (default 2).
@@ -72,6 +77,7 @@ impl Default for LoaderConfig {
             shuffle: true,
             seed: super::DEFAULT_SEED,
             flip: false,
+            color: ColorAugment::OFF,
             workers: 0,
             prefetch_batches: 2,
             policy: BadSamplePolicy::Skip,
@@ -126,6 +132,7 @@ impl Loader {
             return Err(Error::bad_input("the loader needs at least one sample"));
         }
         cfg.preprocess.validate()?;
+        cfg.color.validate()?;
         Ok(Loader { samples: Arc::new(samples), cfg, device: device.clone() })
     }
 
@@ -171,6 +178,12 @@ impl Loader {
         } else {
             vec![false; n]
         });
+        let colors: Arc<Vec<ColorParams>> = Arc::new(if self.cfg.color.is_active() {
+            let mut r = rng::seeded(rng::mix(&[self.cfg.seed, epoch, COLOR_STREAM]));
+            (0..n).map(|_| self.cfg.color.draw(&mut r)).collect()
+        } else {
+            Vec::new()
+        });
         let workers = match self.cfg.workers {
             0 => std::thread::available_parallelism().map_or(1, |p| p.get()),
             w => w,
@@ -191,6 +204,7 @@ impl Loader {
                 samples: Arc::clone(&self.samples),
                 order: Arc::clone(&order),
                 flips: Arc::clone(&flips),
+                colors: Arc::clone(&colors),
                 shared: Arc::clone(&shared),
                 tx: tx.clone(),
                 preprocess: self.cfg.preprocess,
@@ -236,6 +250,8 @@ struct Job {
     samples: Arc<Vec<Sample>>,
     order: Arc<Vec<usize>>,
     flips: Arc<Vec<bool>>,
+    /// One transform per position, or empty when colour augmentation is off.
+    colors: Arc<Vec<ColorParams>>,
     shared: Arc<Shared>,
     tx: Sender<(usize, Result<Example>)>,
     preprocess: PreprocessConfig,
@@ -265,11 +281,15 @@ impl Job {
             let result = match self.order.get(i).and_then(|&k| self.samples.get(k)) {
                 Some(sample) => {
                     let flip = self.flips.get(i).copied().unwrap_or(false);
+                    let color = self.colors.get(i).copied();
                     let pre = self.preprocess;
                     let work = std::panic::AssertUnwindSafe(|| {
                         let mut ex = load_sample(sample, &pre)?;
                         if flip {
                             ex.flip_horizontal();
+                        }
+                        if let Some(c) = color {
+                            c.apply(&mut ex.image);
                         }
                         Ok(ex)
                     });

@@ -6,8 +6,10 @@
 //!   validated raw sample at full resolution ([`RawSample`]).
 //! - [`target`]: the tutorial's `load_and_preprocess_data`, fixed: resized image in `[0, 1]`,
 //!   log-depth target and a mask that travels with it ([`Example`]).
-//! - [`loader`]: worker threads, a bounded prefetch window, per-epoch reshuffle, seeded flips and a
-//!   bad-sample policy; yields [`Batch`]es of candle tensors.
+//! - [`loader`]: worker threads, a bounded prefetch window, per-epoch reshuffle, seeded flips and
+//!   colour augmentation, a bad-sample policy; yields [`Batch`]es of candle tensors.
+//! - [`augment`]: the colour augmentation (Monodepth2's colour jitter and an RGB channel
+//!   permutation), drawn per sample from the loader's seed.
 //! - [`synth`]: a ray-cast renderer that writes DIODE-format data (`depthkit synth`).
 //! - [`bench`]: samples per second of the preprocessing path (for `depthkit bench`).
 //!
@@ -35,12 +37,14 @@
 //! `scripts/reference/export_diode_fixtures.py` implements exactly this with numpy and cv2, and
 //! `tests/data.rs` checks the Rust implementation against its output.
 
+pub mod augment;
 pub mod bench;
 pub mod diode;
 pub mod loader;
 pub mod synth;
 pub mod target;
 
+pub use augment::{ColorAugment, ColorParams};
 pub use diode::{load_raw, split, DiodeIndex, Domain, RawSample, Sample, ScanOptions, Warning};
 pub use loader::{BadSamplePolicy, Batch, Epoch, Loader, LoaderConfig, SkippedSample};
 pub use synth::{generate, SynthConfig, SynthReport};

@@ -8,10 +8,13 @@
 //! | `tiny`     | ResNet18 | 8             | 64²  | 4     | 16     | none                    |
 //!
 //! `small` and `tiny` start from random weights because no ImageNet weights can be downloaded
-//! on an offline machine; pass `pretrained` to use them. They use random flips and a cosine
-//! learning-rate decay over the whole run (to 5% of the base rate), which steadies the last
-//! epochs of such short runs; the tutorial preset keeps Keras's constant rate. Every field has a default (the
-//! tutorial preset), so a partial JSON file is a valid configuration.
+//! on an offline machine; pass `pretrained` to use them. They use random flips, colour
+//! augmentation ([`ColorAugment::STANDARD`]: Monodepth2's colour jitter and a random RGB channel
+//! permutation, which keep a small set's colour coincidences from becoming depth cues) and a
+//! cosine learning-rate decay over the whole run (to 5% of the base rate), which steadies the
+//! last epochs of such short runs; the tutorial preset keeps Keras's constant rate and has no
+//! augmentation. Every field has a default (the tutorial preset), so a partial JSON file is a
+//! valid configuration.
 
 use std::path::{Path, PathBuf};
 
@@ -19,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use super::loss::LossMode;
 use super::optim::{AdamConfig, LrSchedule};
-use crate::data::PreprocessConfig;
+use crate::data::{ColorAugment, PreprocessConfig};
 use crate::models::resnet::ResNetDepth;
 use crate::models::unet::UNetConfig;
 use crate::{Error, Result};
@@ -96,6 +99,11 @@ pub struct TrainConfig {
     pub loss: LossMode,
     /// Random horizontal flips of training samples (false; the tutorial has none).
     pub flip: bool,
+    /// Colour augmentation of training images (off; the tutorial has none): Monodepth2's colour
+    /// jitter and a random RGB channel permutation, drawn per sample from `seed` (see
+    /// [`crate::data::augment`]). A `run.json` written before this field existed reads as off,
+    /// which is how such runs were trained.
+    pub color: ColorAugment,
     /// Loader worker threads; 0 = one per core.
     pub workers: usize,
     /// Use at most this many training samples (after the split); `None` = all.
@@ -125,6 +133,7 @@ impl TrainConfig {
             schedule: LrSchedule::Constant,
             loss: LossMode::ValidPixels,
             flip: false,
+            color: ColorAugment::OFF,
             workers: 0,
             max_train_samples: None,
         };
@@ -135,6 +144,7 @@ impl TrainConfig {
                 batch_size: 8,
                 schedule: LrSchedule::Cosine { decay_steps: 0, alpha: 0.05 },
                 flip: true,
+                color: ColorAugment::STANDARD,
                 img_size: 128,
                 model: UNetConfig { encoder: ResNetDepth::Resnet18, width_scale: 4 },
                 pretrained: "none".into(),
@@ -145,6 +155,7 @@ impl TrainConfig {
                 batch_size: 4,
                 schedule: LrSchedule::Cosine { decay_steps: 0, alpha: 0.05 },
                 flip: true,
+                color: ColorAugment::STANDARD,
                 img_size: 64,
                 model: UNetConfig { encoder: ResNetDepth::Resnet18, width_scale: 8 },
                 pretrained: "none".into(),
@@ -201,6 +212,7 @@ impl TrainConfig {
         if !(a.weight_decay.is_finite() && a.weight_decay >= 0.0) {
             return bad(format!("weight decay must be >= 0, got {}", a.weight_decay));
         }
+        self.color.validate()?;
         if self.max_train_samples == Some(0) {
             return bad("max_train_samples must be at least 1".into());
         }
@@ -242,5 +254,27 @@ mod tests {
         assert!(e.contains("multiple of 32"), "{e}");
         assert!(TrainConfig { val_split: 1.0, ..c.clone() }.validate().is_err());
         assert!(TrainConfig { batch_size: 1, ..c }.validate().is_err());
+    }
+
+    #[test]
+    fn colour_augmentation_defaults_off_and_old_run_files_read_as_trained() {
+        assert_eq!(TrainConfig::default().color, ColorAugment::OFF);
+        assert_eq!(TrainConfig::preset(Preset::Tiny).color, ColorAugment::STANDARD);
+        assert_eq!(TrainConfig::preset(Preset::Small).color, ColorAugment::STANDARD);
+        // A tiny run.json written before the field existed: it was trained without colour
+        // augmentation, and resuming it must go on without.
+        let mut old = serde_json::to_value(TrainConfig::preset(Preset::Tiny)).unwrap();
+        old.as_object_mut().unwrap().remove("color");
+        let c: TrainConfig = serde_json::from_value(old).unwrap();
+        assert_eq!(c.color, ColorAugment::OFF);
+        let c: TrainConfig =
+            serde_json::from_str(r#"{"color": {"channel_shuffle": 1.0}}"#).unwrap();
+        assert_eq!(c.color, ColorAugment { channel_shuffle: 1.0, ..ColorAugment::OFF });
+        assert!(serde_json::from_str::<TrainConfig>(r#"{"color": {"shuffle": 1}}"#).is_err());
+        let e = TrainConfig { color: ColorAugment { probability: 2.0, ..c.color }, ..c }
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("color.probability"), "{e}");
     }
 }

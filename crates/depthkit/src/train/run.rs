@@ -12,11 +12,12 @@
 //! statistics, running statistics updated), loss, backward, Keras Adam. Each epoch ends with a
 //! validation pass in evaluation mode, the metrics, and the checkpoints.
 //!
-//! **Resume is exact.** The sample order and flips of epoch `e` depend only on `(seed, e)`; a
-//! checkpoint holds every variable (BatchNorm statistics included), Adam's moments and step
-//! count, and, when it was written in the middle of an epoch (interruption), how many batches
-//! of that epoch were done and the partial loss sums. Resuming replays the order and continues
-//! with the next batch, so `n` epochs in one go and `k` + resume `n − k` give identical weights.
+//! **Resume is exact.** The sample order, flips and colour transforms of epoch `e` depend only
+//! on `(seed, e)`; a checkpoint holds every variable (BatchNorm statistics included), Adam's
+//! moments and step count, and, when it was written in the middle of an epoch (interruption),
+//! how many batches of that epoch were done and the partial loss sums. Resuming replays the
+//! order and continues with the next batch, so `n` epochs in one go and `k` + resume `n − k`
+//! give identical weights.
 //!
 //! **Failures keep the last good state.** A non-finite loss stops the run before the optimiser
 //! step with an error naming the epoch and step; nothing is written, so `last` is the last good
@@ -40,7 +41,7 @@ use super::optim::{Adam, LrSchedule};
 use super::trainable_vars;
 use super::trained::load_pretrained;
 use crate::data::diode::{self, DiodeIndex, ScanOptions};
-use crate::data::{BadSamplePolicy, Batch, Loader, LoaderConfig};
+use crate::data::{BadSamplePolicy, Batch, ColorAugment, Loader, LoaderConfig};
 use crate::fsutil::write_atomic;
 use crate::models::unet::ResNetUNet;
 use crate::{Error, Result};
@@ -246,6 +247,7 @@ impl RunData {
             shuffle: true,
             seed: config.seed,
             flip: config.flip,
+            color: config.color,
             workers: config.workers,
             prefetch_batches: 2,
             policy: BadSamplePolicy::Skip,
@@ -253,8 +255,13 @@ impl RunData {
             // image (and on 1×1 maps, nothing at all): skip it, as `validate` refuses batch 1.
             drop_last: train.len() % config.batch_size == 1,
         };
-        let val_cfg =
-            LoaderConfig { shuffle: false, flip: false, drop_last: false, ..base.clone() };
+        let val_cfg = LoaderConfig {
+            shuffle: false,
+            flip: false,
+            color: ColorAugment::OFF,
+            drop_last: false,
+            ..base.clone()
+        };
         Ok(RunData {
             train: Loader::new(train, base, device)?,
             val: Loader::new(val, val_cfg, device)?,
