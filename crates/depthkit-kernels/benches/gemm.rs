@@ -1,6 +1,7 @@
 //! GFLOP/s of each micro-kernel family on the shapes depthkit's models run, against the
-//! machine's measured FMA peak. `cargo bench -p depthkit-kernels --bench gemm` (set
-//! RAYON_NUM_THREADS to compare thread counts).
+//! machine's measured FMA peak. `cargo bench -p depthkit-kernels --bench gemm [FAMILY...]`
+//! (families: amx, avx512, avx2, portable; all by default). Set RAYON_NUM_THREADS to compare
+//! thread counts.
 
 use std::time::Instant;
 
@@ -54,10 +55,17 @@ fn median_seconds(reps: usize, mut run: impl FnMut()) -> f64 {
 }
 
 fn main() {
+    // Optional arguments name the families to run (`amx` or `bf16`: the bf16 engine, AMX or
+    // AVX512-BF16; `avx512`, `avx2`, `portable`) or
+    // `epilogue` (the cost of fused bias/GELU/residual on a prepacked ViT-S fc1).
+    let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let wanted = |name: &str| only.is_empty() || only.iter().any(|o| name.starts_with(o.as_str()));
     let threads = rayon::current_num_threads();
     println!("threads: {threads}; detected: {}", cpu::isa().name());
-    if depthkit_kernels::amx::available() {
-        println!("\nAMX bf16 (inputs rounded to bf16, f32 accumulation)");
+    if let Some(engine) =
+        depthkit_kernels::amx::engine().filter(|_| wanted("amx") || wanted("bf16"))
+    {
+        println!("\nbf16 on {} (inputs rounded to bf16, f32 accumulation)", engine.name());
         println!("{:<36} {:>9} {:>9}", "shape", "ms", "GFLOP/s");
         for &(name, m, k, n, bt) in SHAPES {
             let med = time_shape((m, k, n, bt), 7, |a, b, c| {
@@ -66,8 +74,14 @@ fn main() {
             println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
         }
     }
+    if wanted("epilogue") {
+        epilogues();
+    }
+    if wanted("linears") {
+        linears();
+    }
     for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable] {
-        if !cpu::supported(isa) {
+        if !cpu::supported(isa) || !wanted(isa.name()) {
             continue;
         }
         let peak = fma_peak_gflops(isa, 400);
@@ -80,5 +94,77 @@ fn main() {
             let gf = 2.0 * (m * k * n) as f64 / med / 1e9;
             println!("{name:<36} {:>9.2} {gf:>9.1} {:>6.0}%", med * 1e3, 100.0 * gf / peak);
         }
+    }
+}
+
+/// The prepacked fc1 product of ViT-S (1815 × 384 · 384 × 1536) with each fused epilogue, and
+/// the same GELU as a separate pass, to show what each costs.
+fn epilogues() {
+    use depthkit_kernels::gemm::{gemm_prepacked_with, Act, Bias, Epilogue, PackedB};
+    let (m, k, n) = (1815, 384, 1536);
+    let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
+    let bias: Vec<f32> = (0..n).map(|i| (i % 7) as f32 / 7.0).collect();
+    let residual = vec![0.5f32; m * n];
+    let am = MatRef::row_major(&a, m, k).unwrap();
+    let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t());
+    let mut c = vec![0f32; m * n];
+    println!("\nfused epilogues on fc1 {m}×{k}·{k}×{n} (prepacked, {})", cpu::isa().name());
+    println!("{:<36} {:>9} {:>9}", "epilogue", "ms", "GFLOP/s");
+    let cases: [(&str, Epilogue<'_>); 4] = [
+        ("none", Epilogue::NONE),
+        ("bias", Epilogue { bias: Bias::Columns(&bias), ..Epilogue::NONE }),
+        (
+            "bias + GELU",
+            Epilogue { bias: Bias::Columns(&bias), act: Act::GeluErf, ..Epilogue::NONE },
+        ),
+        (
+            "bias + scale + residual",
+            Epilogue {
+                bias: Bias::Columns(&bias),
+                scale: Some(&bias),
+                residual: Some((&residual, n)),
+                ..Epilogue::NONE
+            },
+        ),
+    ];
+    for (name, epi) in cases {
+        let med = median_seconds(7, || {
+            let cm = MatMut::row_major(&mut c, m, n).unwrap();
+            gemm_prepacked_with(am, &packed, cm, false, false, &epi).unwrap()
+        });
+        println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
+    }
+    let bias_only = Epilogue { bias: Bias::Columns(&bias), ..Epilogue::NONE };
+    let med = median_seconds(7, || {
+        use rayon::prelude::*;
+        let cm = MatMut::row_major(&mut c, m, n).unwrap();
+        gemm_prepacked_with(am, &packed, cm, false, false, &bias_only).unwrap();
+        c.par_chunks_mut(n * 16).for_each(depthkit_kernels::activation::gelu_erf_in_place)
+    });
+    let name = "bias, then GELU as a separate pass";
+    println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
+}
+
+/// The ViT-S linears with B prepacked, as the model runs them.
+fn linears() {
+    use depthkit_kernels::gemm::{gemm_prepacked, PackedB};
+    println!("\nprepacked ViT-S linears ({})", cpu::isa().name());
+    for (name, m, k, n) in [
+        ("fc1", 1815, 384, 1536),
+        ("fc2", 1815, 1536, 384),
+        ("qkv", 1815, 384, 1152),
+        ("dense", 1815, 384, 384),
+    ] {
+        let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
+        let am = MatRef::row_major(&a, m, k).unwrap();
+        let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t());
+        let mut c = vec![0f32; m * n];
+        let med = median_seconds(9, || {
+            gemm_prepacked(am, &packed, MatMut::row_major(&mut c, m, n).unwrap(), false, false)
+                .unwrap()
+        });
+        println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
     }
 }

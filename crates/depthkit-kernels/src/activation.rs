@@ -5,7 +5,10 @@
 //! `erfc(z) = t·exp(−z² + P(t))`, `t = 1/(1 + z/2)` and `P` the degree-9 Chebyshev fit of
 //! Numerical Recipes (fractional error below 1.2e-7 for every z ≥ 0). Result: absolute error
 //! below 4e-7 on [−10, 10], relative error below 2e-6 (on the negative tail any f32 erfc
-//! inherits the rounding of −z²).
+//! inherits the rounding of −z²). Below x = −12 the result (|GELU| < 1e-32) is 0: computing
+//! it would pass through subnormal numbers, which cost the CPU a microcode assist per
+//! instruction (GELU over a layer's activations ran 8× slower with a few such values in each
+//! vector).
 
 use crate::cpu::{self, Isa};
 
@@ -34,8 +37,14 @@ fn erfc_pos(z: f32) -> f32 {
     t * (-z * z + p).exp()
 }
 
+/// Below this the GELU is taken as 0 (see the module docs).
+const FLUSH_BELOW: f32 = -12.0;
+
 fn gelu_scalar(x: f32) -> f32 {
-    let e = erfc_pos(x.abs() * std::f32::consts::FRAC_1_SQRT_2);
+    if x < FLUSH_BELOW {
+        return 0.0;
+    }
+    let e = erfc_pos(x.abs().min(-FLUSH_BELOW) * std::f32::consts::FRAC_1_SQRT_2);
     let half = 0.5 * x;
     if x < 0.0 {
         half * e
@@ -61,7 +70,7 @@ pub fn gelu_erf_in_place_with(isa: Isa, v: &mut [f32]) {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::P;
+    use super::{FLUSH_BELOW, P};
     use crate::softmax::x86::exp16;
     use std::arch::x86_64::*;
 
@@ -81,10 +90,16 @@ mod x86 {
 
     #[target_feature(enable = "avx512f")]
     fn gelu16(x: __m512) -> __m512 {
-        let ax = _mm512_abs_ps(x);
+        // |x| capped at 12: no lane ever reaches the subnormal range (the capped lanes are
+        // exactly x for x > 12 and flushed to 0 for x < −12).
+        let ax = _mm512_min_ps(_mm512_abs_ps(x), _mm512_set1_ps(-FLUSH_BELOW));
         let z = _mm512_mul_ps(ax, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
         let one = _mm512_set1_ps(1.0);
-        let t = _mm512_div_ps(one, _mm512_fmadd_ps(z, _mm512_set1_ps(0.5), one));
+        // t = 1/(1 + z/2): the 14-bit reciprocal and one Newton step (2⁻²⁸ relative), cheaper
+        // than a division.
+        let d = _mm512_fmadd_ps(z, _mm512_set1_ps(0.5), one);
+        let r = _mm512_rcp14_ps(d);
+        let t = _mm512_fmadd_ps(_mm512_fnmadd_ps(d, r, one), r, r);
         let mut p = _mm512_set1_ps(P[9]);
         for c in P[..9].iter().rev() {
             p = _mm512_fmadd_ps(p, t, _mm512_set1_ps(*c));
@@ -94,7 +109,9 @@ mod x86 {
         let half = _mm512_mul_ps(x, _mm512_set1_ps(0.5));
         let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_setzero_ps());
         let pos = _mm512_sub_ps(_mm512_set1_ps(2.0), e);
-        _mm512_mul_ps(half, _mm512_mask_blend_ps(neg, pos, e))
+        let g = _mm512_mul_ps(half, _mm512_mask_blend_ps(neg, pos, e));
+        let far = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_set1_ps(FLUSH_BELOW));
+        _mm512_mask_mov_ps(g, far, _mm512_setzero_ps())
     }
 }
 
@@ -133,11 +150,16 @@ mod tests {
             let xs: Vec<f32> = (0..=40_000)
                 .map(|i| -10.0 + 20.0 * i as f32 / 40_000.0)
                 .chain([0.0, -0.0, 1e-6, -1e-6])
+                .chain((0..400).map(|i| -40.0 + i as f32 * 0.075)) // the far negative tail
+                .chain([12.5, 40.0])
                 .collect();
             let mut y = xs.clone();
             gelu_erf_in_place_with(isa, &mut y[..40_001]);
             gelu_erf_in_place_with(isa, &mut y[40_001..]);
             let (mut worst_abs, mut worst_rel) = (0f64, 0f64);
+            // Never a subnormal output (they are flushed to 0 below x = −12).
+            assert!(y.iter().all(|g| !g.is_subnormal()), "{isa:?}: subnormal output");
+            assert_eq!(y[y.len() - 2..], [12.5, 40.0]);
             for (&x, &g) in xs.iter().zip(&y) {
                 let x64 = x as f64;
                 let want = 0.5 * x64 * (1.0 + erf64(x64 / std::f64::consts::SQRT_2));

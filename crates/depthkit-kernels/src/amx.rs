@@ -1,4 +1,5 @@
-//! bf16 matrix multiply on Intel AMX tiles, accumulating in f32.
+//! bf16 matrix multiply on Intel AMX tiles, or with AVX512-BF16 dot products where the CPU
+//! has no AMX (AMD Zen 4 and later, Intel Cooper Lake), accumulating in f32.
 //!
 //! `C (+)= A · B` with f32 operands in memory: A and B are rounded to bf16 (round to nearest
 //! even) while they are packed, the tile unit (`tdpbf16ps`) multiplies 16 × 32 by 32 × 16 bf16
@@ -13,13 +14,45 @@
 //!
 //! The instructions are written with `asm!` (Rust has no stable AMX intrinsics); the CPU
 //! features are read with `cpuid`, the OS support from XCR0, and the tile state is requested
-//! from Linux once per process. Elsewhere [`available`] is false and callers use the f32 path.
+//! from Linux once per process.
+//!
+//! Without AMX, the same packed panels feed an AVX512-BF16 micro-kernel ([`Engine::Avx512Bf16`]):
+//! the 32 × 32 micro-tile is computed as four groups of 8 rows × 32 columns held in 16 vector
+//! accumulators; per pair of k, two B vectors (16 columns × 2 bf16 each, the VNNI layout) and one
+//! 32-bit broadcast of each row's A pair feed `vdpbf16ps`. Products of bf16 values are exact in
+//! f32, so both engines round only when they add. Elsewhere [`available`] is false and callers
+//! use the f32 path.
 
-use crate::gemm::{GemmError, MatMut, MatRef, PackB};
+use crate::gemm::{Epilogue, GemmError, MatMut, MatRef, PackB};
 
-/// Whether this process can use AMX bf16 (CPU support, OS support, permission granted).
+/// How the bf16 products are computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Engine {
+    /// AMX tiles (`tdpbf16ps`).
+    Amx,
+    /// AVX512-BF16 dot products (`vdpbf16ps`) on the same packed panels.
+    Avx512Bf16,
+}
+
+impl Engine {
+    /// A short name for reports: `amx` or `avx512bf16`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Engine::Amx => "amx",
+            Engine::Avx512Bf16 => "avx512bf16",
+        }
+    }
+}
+
+/// The bf16 engine of this process: AMX where the CPU and OS offer it (unless
+/// `DEPTHKIT_BF16_ENGINE=avx512bf16` asks for the other), else AVX512-BF16, else none.
+pub fn engine() -> Option<Engine> {
+    imp::engine()
+}
+
+/// Whether this process can multiply in bf16 at all ([`engine`] is not `None`).
 pub fn available() -> bool {
-    imp::available()
+    engine().is_some()
 }
 
 /// `C (+)= A · B` in bf16 × bf16 → f32 on AMX tiles.
@@ -33,7 +66,7 @@ pub fn gemm_bf16<B: PackB>(
     accumulate: bool,
     parallel: bool,
 ) -> Result<(), GemmError> {
-    imp::run(a, &imp::OnTheFly(b), c, accumulate, parallel)
+    imp::run(a, &imp::OnTheFly(b), c, accumulate, parallel, &Epilogue::NONE)
 }
 
 /// A right-hand operand rounded to bf16 and packed once for [`gemm_bf16_prepacked`].
@@ -78,7 +111,24 @@ pub fn gemm_bf16_prepacked(
     accumulate: bool,
     parallel: bool,
 ) -> Result<(), GemmError> {
-    imp::run(a, &imp::Prepacked(b), c, accumulate, parallel)
+    gemm_bf16_prepacked_with(a, b, c, accumulate, parallel, &Epilogue::NONE)
+}
+
+/// [`gemm_bf16_prepacked`] followed by `epi` on every value of C (see
+/// [`crate::gemm::gemm_prepacked_with`]).
+///
+/// # Errors
+/// As [`gemm_bf16`], and when the bias does not have one value per column of C.
+pub fn gemm_bf16_prepacked_with(
+    a: MatRef<'_>,
+    b: &PackedBf16,
+    c: MatMut<'_>,
+    accumulate: bool,
+    parallel: bool,
+    epi: &Epilogue<'_>,
+) -> Result<(), GemmError> {
+    epi.check(a.rows(), b.n)?;
+    imp::run(a, &imp::Prepacked(b), c, accumulate, parallel, epi)
 }
 
 /// f32 → bf16, rounding to nearest even (NaN stays NaN).
@@ -102,8 +152,8 @@ pub fn from_bf16(h: u16) -> f32 {
 mod imp {
     use super::*;
 
-    pub(super) fn available() -> bool {
-        false
+    pub(super) fn engine() -> Option<Engine> {
+        None
     }
 
     pub(super) struct OnTheFly<'a, B>(pub &'a B);
@@ -115,6 +165,7 @@ mod imp {
         _c: MatMut<'_>,
         _accumulate: bool,
         _parallel: bool,
+        _epi: &Epilogue<'_>,
     ) -> Result<(), GemmError> {
         Err(GemmError::new("AMX is not available on this platform".into()))
     }
@@ -142,7 +193,25 @@ mod imp {
     /// Rows per task (8 panels of 32).
     const MC: usize = 256;
 
-    pub(super) fn available() -> bool {
+    pub(super) fn engine() -> Option<Engine> {
+        static ENGINE: OnceLock<Option<Engine>> = OnceLock::new();
+        *ENGINE.get_or_init(|| {
+            let dp = std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+                && std::arch::is_x86_feature_detected!("avx512bf16");
+            let forced = std::env::var("DEPTHKIT_BF16_ENGINE")
+                .is_ok_and(|v| v.eq_ignore_ascii_case("avx512bf16"));
+            if amx_available() && !forced {
+                Some(Engine::Amx)
+            } else if dp {
+                Some(Engine::Avx512Bf16)
+            } else {
+                None
+            }
+        })
+    }
+
+    fn amx_available() -> bool {
         static OK: OnceLock<bool> = OnceLock::new();
         *OK.get_or_init(|| {
             let (max, l7) = (std::arch::x86_64::__cpuid(0).eax, std::arch::x86_64::__cpuid_count(7, 0));
@@ -185,7 +254,7 @@ mod imp {
 
     impl Tiles {
         fn configure() -> Tiles {
-            // SAFETY: `available()` was checked by the caller; CONFIG is a valid palette-1
+            // SAFETY: only called for the AMX engine (CPU, OS and permission checked); CONFIG is a valid palette-1
             // configuration, 64-byte aligned.
             unsafe {
                 asm!("ldtilecfg [{}]", in(reg) &CONFIG as *const TileConfig, options(nostack))
@@ -259,6 +328,60 @@ mod imp {
                 c = in(reg) c, c1 = in(reg) c.add(16), c2 = in(reg) c.add(16 * ldc),
                 c3 = in(reg) c.add(16 * ldc + 16), s = in(reg) cs, options(nostack)
             );
+        }
+    }
+
+    /// A 32 × 32 micro-tile kernel (see [`micro`]).
+    type Micro = unsafe fn(usize, *const u16, *const u16, *mut f32, usize, bool);
+
+    /// [`micro`] with AVX512-BF16 dot products: four groups of 8 rows × 32 columns.
+    ///
+    /// # Safety
+    /// As [`micro`], but instead of configured tiles the CPU must have AVX512-F and
+    /// AVX512-BF16.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn micro_dp(
+        kb: usize,
+        a: *const u16,
+        b: *const u16,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        use std::arch::x86_64::*;
+        // SAFETY (whole body): reads stay inside the two panels (kb·1024 bf16 each), writes
+        // inside the 32 × 32 tile of C.
+        unsafe {
+            for g in 0..4 {
+                let mut acc = [[_mm512_setzero_ps(); 2]; 8];
+                if accumulate {
+                    for (r, row) in acc.iter_mut().enumerate() {
+                        let cr = c.add((g * 8 + r) * ldc);
+                        *row = [_mm512_loadu_ps(cr), _mm512_loadu_ps(cr.add(16))];
+                    }
+                }
+                for blk in 0..kb {
+                    let ap = a.add(blk * 1024 + g * 8 * 32);
+                    let bp = b.add(blk * 1024);
+                    for p in 0..16 {
+                        let b0: __m512bh =
+                            std::mem::transmute(_mm512_loadu_si512(bp.add(p * 64).cast()));
+                        let b1: __m512bh =
+                            std::mem::transmute(_mm512_loadu_si512(bp.add(p * 64 + 32).cast()));
+                        for (r, row) in acc.iter_mut().enumerate() {
+                            let pair = (ap.add(r * 32 + 2 * p) as *const i32).read_unaligned();
+                            let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair));
+                            row[0] = _mm512_dpbf16_ps(row[0], av, b0);
+                            row[1] = _mm512_dpbf16_ps(row[1], av, b1);
+                        }
+                    }
+                }
+                for (r, row) in acc.iter().enumerate() {
+                    let cr = c.add((g * 8 + r) * ldc);
+                    _mm512_storeu_ps(cr, row[0]);
+                    _mm512_storeu_ps(cr.add(16), row[1]);
+                }
+            }
         }
     }
 
@@ -520,10 +643,17 @@ mod imp {
         c: MatMut<'_>,
         accumulate: bool,
         parallel: bool,
+        epi: &Epilogue<'_>,
     ) -> Result<(), GemmError> {
-        if !available() {
-            return Err(GemmError::new("this CPU or OS does not offer AMX bf16".into()));
-        }
+        let Some(engine) = engine() else {
+            return Err(GemmError::new(
+                "this CPU or OS offers neither AMX nor AVX512-BF16 for bf16 products".into(),
+            ));
+        };
+        let micro: Micro = match engine {
+            Engine::Amx => micro,
+            Engine::Avx512Bf16 => micro_dp,
+        };
         let (m, k) = (a.rows(), a.cols());
         let (kb_rows, n) = b.dims();
         let (c_rows, c_cols, ld, c_data) = c.parts();
@@ -536,10 +666,12 @@ mod imp {
             return Ok(());
         }
         if k == 0 {
-            if !accumulate {
-                for i in 0..m {
-                    c_data[i * ld..i * ld + n].fill(0.0);
+            for i in 0..m {
+                let row = &mut c_data[i * ld..i * ld + n];
+                if !accumulate {
+                    row.fill(0.0);
                 }
+                epi.apply(row, i, 0);
             }
             return Ok(());
         }
@@ -554,6 +686,7 @@ mod imp {
                 let kc = KC.min(k - p0);
                 let kb = kc.div_ceil(32);
                 let acc = accumulate || p0 > 0;
+                let last = p0 + kc == k;
                 let pb = b.slab(block, j0, nc, p0, kc, &mut packed_b, threads);
                 block += 1;
                 TaskGrid::new(m, MC, panels, threads).run(threads, |Task { i0, rows, q0, q1 }| {
@@ -565,7 +698,7 @@ mod imp {
                             let dst = &mut buf[r * kb * 1024..(r + 1) * kb * 1024];
                             pack_a_panel(a, i0 + r * 32, i0 + rows, p0, kc, kb, dst);
                         }
-                        let _tiles = Tiles::configure();
+                        let _tiles = (engine == Engine::Amx).then(Tiles::configure);
                         let mut tile = [0f32; 32 * 32];
                         for q in q0..q1 {
                             let col = j0 + q * 32;
@@ -595,6 +728,13 @@ mod imp {
                                             cols,
                                             acc,
                                         )
+                                    };
+                                }
+                                if last {
+                                    // SAFETY: the same tile, inside C and this task's; the
+                                    // bias has n values (checked by the caller).
+                                    unsafe {
+                                        out.finish(row * ld + col, ld, row, nrows, col, cols, epi)
                                     };
                                 }
                             }

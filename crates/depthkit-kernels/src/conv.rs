@@ -1,10 +1,14 @@
 //! Direct stride-1 convolution: the GEMM micro-kernel with B read straight from the input.
 //!
 //! For stride 1, row `(ci, ky, kx)` of the im2col matrix restricted to `NR` consecutive output
-//! pixels of one output row is just `NR` consecutive values of the zero-padded input plane
-//! `ci`, starting at `(y + ky, x + kx)`. So no packing of B is needed: the micro-kernel walks a
-//! table of per-tap offsets into the padded input. The weights are packed once per call into
-//! panels of `MR` output channels. Work is split over output rows of all images.
+//! pixels of one output row is just `NR` consecutive values of input plane `ci`, starting at
+//! `(y + ky − pad, x + kx − pad)`. So no packing of B is needed: the micro-kernel walks a table
+//! of per-tap offsets into the input, read in place. Only tiles whose window touches the
+//! padding (the image's border) read a small packed, zero-filled copy of their window, so the
+//! padded image is never built. The weights are packed once per call into panels of `MR`
+//! output channels, and the taps run in slabs of whole input channels, so that a slab's window
+//! stays in L1 while the weight panels stream past. Work is split over output rows of all
+//! images.
 //!
 //! The same kernel computes the input gradient of a stride-1 convolution (a convolution of the
 //! output gradient with the flipped, transposed weights and padding `k − 1 − p`).
@@ -12,7 +16,7 @@
 use rayon::prelude::*;
 
 use crate::cpu::{self, Isa};
-use crate::gemm::GemmError;
+use crate::gemm::{Bias, Epilogue, GemmError};
 use crate::tile::SharedOut;
 
 /// Geometry of a stride-1 convolution over a batch: input `[b, c_in, h, w]`, weight
@@ -48,17 +52,33 @@ impl Conv2dS1 {
     }
 }
 
-/// Pixels per micro-tile along an output row, and channels per weight panel.
-struct Tile {
-    mr: usize,
-    nr: usize,
-}
+/// Taps (`c_in · kh · kw` rows of the implicit im2col matrix) per slab, rounded down to whole
+/// input channels: one slab's B strip (its taps × 32 pixels, a few KiB of scattered rows) stays
+/// in L1 while the weight panels stream past it.
+const KC_TAPS: usize = 256;
 
-fn tile(isa: Isa) -> Tile {
-    match isa {
-        Isa::Avx512 => Tile { mr: 14, nr: 32 },
-        _ => Tile { mr: 4, nr: 8 },
+/// The micro-kernel for tiles of `mr` output channels (`nr` = 32 pixels on AVX-512, 8 on the
+/// portable path).
+type Micro = unsafe fn(
+    k: usize,
+    a: *const f32,
+    b: *const f32,
+    offsets: *const usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+);
+
+/// Channels per weight panel and the kernel for them: on AVX-512 the fewest 14-row panels that
+/// hold `c_out`, each as full as possible (32 channels: 3 panels of 11 rather than 14 + 14 + 4).
+fn kernel(isa: Isa, c_out: usize) -> (usize, usize, Micro) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx512 {
+        let mr = c_out.div_ceil(c_out.div_ceil(14).max(1)).clamp(1, 14);
+        return (mr, 32, x86::for_rows(mr));
     }
+    let _ = (isa, c_out);
+    (4, 8, portable_4x8)
 }
 
 /// `y = conv(x, weight)` (no bias), stride 1, NCHW, into a fresh buffer.
@@ -67,18 +87,34 @@ fn tile(isa: Isa) -> Tile {
 /// If the slices do not have the sizes the geometry gives, or the kernel is larger than the
 /// padded input.
 pub fn conv2d_s1(g: &Conv2dS1, x: &[f32], weight: &[f32]) -> Result<Vec<f32>, GemmError> {
-    conv2d_s1_with(cpu::isa(), g, x, weight)
+    conv2d_s1_with(cpu::isa(), g, x, weight, &Epilogue::NONE)
 }
 
-/// [`conv2d_s1`] with a chosen kernel family (AVX-512 or portable; others use portable).
+/// [`conv2d_s1`] followed by `epi` on each output value while its tile is in cache (typically
+/// `Bias::Rows` with one bias per output channel, and a ReLU).
 ///
 /// # Errors
-/// As [`conv2d_s1`].
+/// As [`conv2d_s1`], and when a row bias does not have `c_out` values; column biases, scales
+/// and residuals are refused (the output is not one matrix with fixed columns).
+pub fn conv2d_s1_fused(
+    g: &Conv2dS1,
+    x: &[f32],
+    weight: &[f32],
+    epi: &Epilogue<'_>,
+) -> Result<Vec<f32>, GemmError> {
+    conv2d_s1_with(cpu::isa(), g, x, weight, epi)
+}
+
+/// [`conv2d_s1_fused`] with a chosen kernel family (AVX-512 or portable; others use portable).
+///
+/// # Errors
+/// As [`conv2d_s1_fused`].
 pub fn conv2d_s1_with(
     isa: Isa,
     g: &Conv2dS1,
     x: &[f32],
     weight: &[f32],
+    epi: &Epilogue<'_>,
 ) -> Result<Vec<f32>, GemmError> {
     let (ho, wo) = g.out_hw();
     let k = g.c_in * g.kh * g.kw;
@@ -94,32 +130,40 @@ pub fn conv2d_s1_with(
             "conv2d_s1: kernel larger than the padded input in {g:?}"
         )));
     }
+    if matches!(epi.bias, Bias::Columns(_)) || epi.scale.is_some() || epi.residual.is_some() {
+        return Err(GemmError::new(
+            "conv2d_s1: only a per-channel bias and an activation can be fused".into(),
+        ));
+    }
+    epi.check(g.c_out, 0)?;
     let isa =
         if isa == Isa::Avx512 && cpu::supported(Isa::Avx512) { Isa::Avx512 } else { Isa::Portable };
-    let Tile { mr, nr } = tile(isa);
+    let (mr, nr, micro) = kernel(isa, g.c_out);
     let mut out = vec![0f32; g.b * g.c_out * ho * wo];
-    if out.is_empty() || k == 0 {
+    if out.is_empty() {
         return Ok(out);
     }
-    // Zero-padded input, with nr values of slack so that tail tiles may read past a row.
-    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
-    let plane = hp * wp;
-    let mut xp = vec![0f32; g.b * g.c_in * plane + nr];
-    xp[..g.b * g.c_in * plane].par_chunks_mut(plane).zip(x.par_chunks(g.h * g.w)).for_each(
-        |(dst, src)| {
-            for (r, row) in src.chunks_exact(g.w).enumerate() {
-                dst[(r + g.pad) * wp + g.pad..][..g.w].copy_from_slice(row);
-            }
-        },
-    );
-    // Tap offsets in the padded image and weight panels: panel q, tap p holds
-    // weight[q·mr + i, p] for i < mr (zero past c_out).
+    if k == 0 {
+        for (r, row) in out.chunks_mut(ho * wo).enumerate() {
+            epi.apply(row, r % g.c_out, 0);
+        }
+        return Ok(out);
+    }
+    // The input is read in place; padding is virtual. Tap p = (ci, ky, kx) of the tile whose
+    // first output pixel is (y, x0) reads input row y + ky − pad from column x0 + kx − pad:
+    // at `base + offsets[p]` with base = (y − pad)·w + (x0 − pad), for tiles whose whole window
+    // lies inside the image. Tiles touching the padding read a packed copy of their window.
+    let (h, w, pad) = (g.h, g.w, g.pad);
+    let plane = h * w;
+    let src = x;
     let offsets: Vec<usize> = (0..k)
         .map(|p| {
             let (ci, ky, kx) = (p / (g.kh * g.kw), (p / g.kw) % g.kh, p % g.kw);
-            ci * plane + ky * wp + kx
+            ci * plane + ky * w + kx
         })
         .collect();
+    let strip_offsets: Vec<usize> = (0..k).map(|p| p * nr).collect();
+    // Weight panels: panel q, tap p holds weight[q·mr + i, p] for i < mr (zero past c_out).
     let panels = g.c_out.div_ceil(mr);
     let mut wpk = vec![0f32; panels * k * mr];
     for (q, panel) in wpk.chunks_exact_mut(k * mr).enumerate() {
@@ -130,33 +174,83 @@ pub fn conv2d_s1_with(
             }
         }
     }
+    let taps = g.kh * g.kw;
+    // Slabs of whole input channels, as even as possible (32 channels of 3×3: 2 × 16, not
+    // 28 + 4).
+    let slabs = g.c_in.div_ceil((KC_TAPS / taps).max(1)).max(1);
+    let kc = g.c_in.div_ceil(slabs) * taps;
     let out_plane = ho * wo;
     let img_in = g.c_in * plane;
     // One task per (image, output row): writes out[img, :, y, :] only.
     let out_ptr = SharedOut::new(&mut out);
-    let (xp, wpk, offsets) = (&xp, &wpk, &offsets);
-    (0..g.b * ho).into_par_iter().for_each(|task| {
+    let (wpk, offsets, strip_offsets) = (&wpk, &offsets, &strip_offsets);
+    (0..g.b * ho).into_par_iter().for_each_init(Vec::new, |strip: &mut Vec<f32>, task| {
         let (img, y) = (task / ho, task % ho);
         let mut tmp = [0f32; 14 * 32];
-        let base_img = img * img_in + y * wp;
-        for x0 in (0..wo).step_by(nr) {
-            let cols = nr.min(wo - x0);
-            let b = &xp[base_img + x0..];
-            for q in 0..panels {
-                let co0 = q * mr;
-                let live = mr.min(g.c_out - co0);
-                let a = &wpk[q * k * mr..(q + 1) * k * mr];
-                let c_off = (img * g.c_out + co0) * out_plane + y * wo + x0;
-                if live == mr && cols == nr {
-                    // SAFETY: rows co0..co0+mr of out[img], pixels (y, x0..x0+nr) are inside
-                    // `out` and written by this task only; every b read is at most
-                    // offsets[p] + nr − 1 past `b`, inside `xp` thanks to the slack.
-                    unsafe { micro(isa, k, a, b, offsets, out_ptr.at(c_off), out_plane) };
+        // Output rows whose window rows all lie inside the image.
+        let rows_inside = y >= pad && y + g.kh <= h + pad;
+        for p0 in (0..k).step_by(kc) {
+            let kcur = kc.min(k - p0);
+            let (acc, last) = (p0 > 0, p0 + kcur == k);
+            let reach = offsets[p0 + kcur - 1] + nr; // values read past a tile's base
+            for x0 in (0..wo).step_by(nr) {
+                let cols = nr.min(wo - x0);
+                // Columns x0 − pad .. x0 + cols − 1 + kw − 1 − pad must be inside the row (reads
+                // past `cols` only feed discarded columns, but must stay inside the input).
+                let inside = rows_inside && x0 >= pad && x0 + cols + g.kw <= w + pad + 1;
+                let base = if inside {
+                    Some(img * img_in + (y - pad) * w + x0 - pad)
+                        .filter(|base| base + reach <= src.len())
                 } else {
-                    // SAFETY: `tmp` holds mr·nr values with row stride nr; reads as above.
-                    unsafe { micro(isa, k, a, b, offsets, tmp.as_mut_ptr(), nr) };
-                    // SAFETY: as above, the valid part of the tile only.
-                    unsafe { out_ptr.write_tile(c_off, out_plane, &tmp, nr, live, cols, false) };
+                    None
+                };
+                let (b, offs) = if let Some(base) = base {
+                    (&src[base..], &offsets[p0..])
+                } else {
+                    pack_window(src, g, img, y, x0, p0, kcur, nr, strip);
+                    (&strip[..], &strip_offsets[..])
+                };
+                for q in 0..panels {
+                    let co0 = q * mr;
+                    let live = mr.min(g.c_out - co0);
+                    let a = &wpk[(q * k + p0) * mr..][..kcur * mr];
+                    let c_off = (img * g.c_out + co0) * out_plane + y * wo + x0;
+                    if live == mr && cols == nr {
+                        // SAFETY: rows co0..co0+mr of out[img], pixels (y, x0..x0+nr) are
+                        // inside `out` and written by this task only; every b read is at most
+                        // offs[kcur − 1] + nr − 1 past `b`, inside `b` (checked above, or the
+                        // packed strip of kcur·nr values); `a` holds kcur·mr values.
+                        unsafe {
+                            micro(
+                                kcur,
+                                a.as_ptr(),
+                                b.as_ptr(),
+                                offs.as_ptr(),
+                                out_ptr.at(c_off),
+                                out_plane,
+                                acc,
+                            )
+                        };
+                    } else {
+                        // SAFETY: `tmp` holds mr·nr values with row stride nr; reads as above.
+                        unsafe {
+                            micro(
+                                kcur,
+                                a.as_ptr(),
+                                b.as_ptr(),
+                                offs.as_ptr(),
+                                tmp.as_mut_ptr(),
+                                nr,
+                                false,
+                            )
+                        };
+                        // SAFETY: as above, the valid part of the tile only.
+                        unsafe { out_ptr.write_tile(c_off, out_plane, &tmp, nr, live, cols, acc) };
+                    }
+                    if last {
+                        // SAFETY: the same tile; the row bias has c_out values (checked).
+                        unsafe { out_ptr.finish(c_off, out_plane, co0, live, x0, cols, epi) };
+                    }
                 }
             }
         }
@@ -164,40 +258,75 @@ pub fn conv2d_s1_with(
     Ok(out)
 }
 
+/// Packs the input window of one tile for taps `p0..p0 + kc`: `dst[p·nr + j]` is input
+/// `(img, ci, y + ky − pad, x0 + j + kx − pad)` for tap `p0 + p = (ci, ky, kx)`, zero where that
+/// falls in the padding (or past the image).
+#[allow(clippy::too_many_arguments)]
+fn pack_window(
+    x: &[f32],
+    g: &Conv2dS1,
+    img: usize,
+    y: usize,
+    x0: usize,
+    p0: usize,
+    kc: usize,
+    nr: usize,
+    dst: &mut Vec<f32>,
+) {
+    let (h, w, pad) = (g.h as isize, g.w as isize, g.pad as isize);
+    dst.clear();
+    dst.resize(kc * nr, 0.0);
+    for (p, out) in dst.chunks_exact_mut(nr).enumerate() {
+        let tap = p0 + p;
+        let (ci, ky, kx) = (tap / (g.kh * g.kw), (tap / g.kw) % g.kh, tap % g.kw);
+        let iy = y as isize + ky as isize - pad;
+        if iy < 0 || iy >= h {
+            continue;
+        }
+        // Columns j with 0 ≤ x0 + j + kx − pad < w.
+        let ix0 = x0 as isize + kx as isize - pad;
+        let j_lo = (-ix0).clamp(0, nr as isize) as usize;
+        let j_hi = (w - ix0).clamp(0, nr as isize) as usize;
+        if j_lo < j_hi {
+            let row = ((img * g.c_in + ci) as isize * h + iy) * w;
+            let from = (row + ix0 + j_lo as isize) as usize;
+            out[j_lo..j_hi].copy_from_slice(&x[from..from + (j_hi - j_lo)]);
+        }
+    }
+}
+
+/// The portable 4 × 8 tile.
+///
 /// # Safety
-/// `a` holds `k·mr` values; `b[offsets[p] + j]` is readable for every `p < k`, `j < nr`; `c` is
-/// an `mr × nr` tile with row stride `ldc` owned by the caller; the ISA is supported.
-unsafe fn micro(
-    isa: Isa,
+/// `a` holds `k·4` values; `b[offsets[p] + j]` is readable for every `p < k`, `j < 8`; `c` is a
+/// 4 × 8 tile with row stride `ldc` owned by the caller.
+unsafe fn portable_4x8(
     k: usize,
-    a: &[f32],
-    b: &[f32],
-    offsets: &[usize],
+    a: *const f32,
+    b: *const f32,
+    offsets: *const usize,
     c: *mut f32,
     ldc: usize,
+    accumulate: bool,
 ) {
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: forwarded from the caller.
-        Isa::Avx512 => unsafe {
-            x86::conv_14x32(k, a.as_ptr(), b.as_ptr(), offsets.as_ptr(), c, ldc)
-        },
-        _ => {
-            const MR: usize = 4;
-            const NR: usize = 8;
-            let mut acc = [[0f32; NR]; MR];
-            for p in 0..k {
-                let bp = &b[offsets[p]..offsets[p] + NR];
-                for i in 0..MR {
-                    let av = a[p * MR + i];
-                    for j in 0..NR {
-                        acc[i][j] += av * bp[j];
-                    }
+    const MR: usize = 4;
+    const NR: usize = 8;
+    let mut acc = [[0f32; NR]; MR];
+    // SAFETY (whole body): forwarded from the caller.
+    unsafe {
+        for p in 0..k {
+            let bp = std::slice::from_raw_parts(b.add(*offsets.add(p)), NR);
+            let ap = std::slice::from_raw_parts(a.add(p * MR), MR);
+            for i in 0..MR {
+                for j in 0..NR {
+                    acc[i][j] += ap[i] * bp[j];
                 }
             }
-            for (i, row) in acc.iter().enumerate() {
-                // SAFETY: forwarded from the caller.
-                unsafe { std::slice::from_raw_parts_mut(c.add(i * ldc), NR) }.copy_from_slice(row);
+        }
+        for (i, row) in acc.iter().enumerate() {
+            let out = std::slice::from_raw_parts_mut(c.add(i * ldc), NR);
+            for (o, v) in out.iter_mut().zip(row) {
+                *o = if accumulate { *o + v } else { *v };
             }
         }
     }
@@ -205,20 +334,44 @@ unsafe fn micro(
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
+    use super::Micro;
     use std::arch::x86_64::*;
 
+    /// The AVX-512 kernel for panels of `mr` (1 to 14) output channels.
+    pub(super) fn for_rows(mr: usize) -> Micro {
+        match mr {
+            1 => conv_x32::<1>,
+            2 => conv_x32::<2>,
+            3 => conv_x32::<3>,
+            4 => conv_x32::<4>,
+            5 => conv_x32::<5>,
+            6 => conv_x32::<6>,
+            7 => conv_x32::<7>,
+            8 => conv_x32::<8>,
+            9 => conv_x32::<9>,
+            10 => conv_x32::<10>,
+            11 => conv_x32::<11>,
+            12 => conv_x32::<12>,
+            13 => conv_x32::<13>,
+            _ => conv_x32::<14>,
+        }
+    }
+
+    /// An `MR × 32` tile: two B vectors per tap, one broadcast per channel.
+    ///
     /// # Safety
-    /// See `micro`; the CPU must have AVX-512F.
+    /// As `portable_4x8` for an `MR × 32` tile (`a` holds `k·MR` values); the CPU must have
+    /// AVX-512F.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn conv_14x32(
+    unsafe fn conv_x32<const MR: usize>(
         k: usize,
         a: *const f32,
         b: *const f32,
         offsets: *const usize,
         c: *mut f32,
         ldc: usize,
+        accumulate: bool,
     ) {
-        const MR: usize = 14;
         let mut lo = [_mm512_setzero_ps(); MR];
         let mut hi = [_mm512_setzero_ps(); MR];
         // SAFETY (whole body): the caller guarantees the reads and the tile.
@@ -237,8 +390,13 @@ mod x86 {
             }
             for i in 0..MR {
                 let row = c.add(i * ldc);
-                _mm512_storeu_ps(row, lo[i]);
-                _mm512_storeu_ps(row.add(16), hi[i]);
+                let (mut l, mut h) = (lo[i], hi[i]);
+                if accumulate {
+                    l = _mm512_add_ps(l, _mm512_loadu_ps(row));
+                    h = _mm512_add_ps(h, _mm512_loadu_ps(row.add(16)));
+                }
+                _mm512_storeu_ps(row, l);
+                _mm512_storeu_ps(row.add(16), h);
             }
         }
     }

@@ -11,12 +11,15 @@
 //!   work is split over rayon's current thread pool.
 //! - [`conv`]: direct stride-1 convolution (the GEMM micro-kernel reading the padded input
 //!   through a table of tap offsets: no im2col, no packing of B).
+//! - [`conv_grad`]: the weight gradient of a stride-1 convolution, vectorised along output rows
+//!   straight from the input and the output gradient (no im2col).
 //! - [`activation`]: the exact (erf) GELU, vectorised.
 //! - [`norm`]: two-pass LayerNorm over rows.
 //! - [`softmax`]: row softmax with a vectorised exponential.
 //! - [`peak`]: the measured FMA peak, for reporting efficiency.
-//! - [`amx`]: bf16 GEMM on AMX tiles (f32 accumulation), taken by every product when
-//!   [`set_precision`]`(Precision::Bf16)` is in force and the CPU has AMX.
+//! - [`amx`]: bf16 GEMM on AMX tiles, or with AVX512-BF16 dot products on CPUs without AMX
+//!   (f32 accumulation), taken by every product when [`set_precision`]`(Precision::Bf16)` is in
+//!   force and the CPU has either.
 //! - [`cpu`]: which kernel family this process uses.
 //!
 //! Every kernel is checked against a straightforward triple loop on random shapes, odd sizes
@@ -27,6 +30,7 @@
 pub mod activation;
 pub mod amx;
 pub mod conv;
+pub mod conv_grad;
 pub mod cpu;
 pub mod gemm;
 pub mod norm;
@@ -35,6 +39,6 @@ pub mod softmax;
 mod tile;
 
 pub use gemm::{
-    gemm, gemm_packed_b, gemm_prepacked, gemm_serial, precision, set_precision, MatMut, MatRef,
-    PackB, PackedB, Precision,
+    gemm, gemm_packed_b, gemm_prepacked, gemm_prepacked_with, gemm_serial, precision,
+    set_precision, Act, Bias, Epilogue, MatMut, MatRef, PackB, PackedB, Precision,
 };

@@ -1,10 +1,13 @@
 //! Row-wise `softmax(scale · x)` in place, with a vectorised exponential.
 //!
 //! Per row: the maximum, `exp(scale · (x − max))` (the same as `exp(scale·x − max(scale·x))`
-//! for `scale > 0`), their sum, and a multiplication by its reciprocal. The AVX-512 exponential
-//! is `2ⁿ · p(r)` with `n = round(x · log₂e)`, `r = x − n·ln 2` (ln 2 split in two parts) and
-//! `p` the degree-7 Taylor polynomial, within 2 ulp of `f32::exp` over the range softmax uses
-//! (arguments ≤ 0); elsewhere `f32::exp` itself.
+//! for `scale > 0`), their sum, and a multiplication by its reciprocal ([`exp_rows`] stops
+//! before it). On AVX-512 the rows use `2^t` with `t = log₂e·scale·(x − max)`: `2ⁿ · p(f)`,
+//! `n = round(t)`, `f = t − n`, `p` of degree 6 (relative error below 2e-7 on top of the
+//! rounding of `t`), never subnormal. [`exp_in_place_with`]'s exponential (also GELU's) is
+//! `2ⁿ · p(r)` with `n = round(x · log₂e)`, `r = x − n·ln 2` (ln 2 split in two parts) and `p`
+//! the degree-7 Taylor polynomial, within 2 ulp of `f32::exp` over the range softmax uses
+//! (arguments ≤ 0). Elsewhere `f32::exp` itself.
 
 use crate::cpu::{self, Isa};
 
@@ -24,30 +27,73 @@ pub fn softmax_rows(data: &mut [f32], cols: usize, scale: f32) {
 /// # Panics
 /// As [`softmax_rows`].
 pub fn softmax_rows_with(isa: Isa, data: &mut [f32], cols: usize, scale: f32) {
+    check(data, cols);
+    for row in data.chunks_exact_mut(cols) {
+        let inv = 1.0 / exp_row(isa, row, scale);
+        scale_row(isa, row, inv);
+    }
+}
+
+/// Softmax without its last step: replaces each `cols`-long row of `data` by
+/// `exp(scale · (row − max(row)))` and writes the reciprocal of the row's sum to `inv_sums`.
+/// For callers that can apply the reciprocals to a smaller result: attention scales the rows
+/// of `P·V` (64 values) instead of those of `P` (thousands).
+///
+/// # Panics
+/// If `cols` is 0 or does not divide `data.len()`, or `inv_sums` does not have one value per
+/// row.
+pub fn exp_rows(data: &mut [f32], cols: usize, scale: f32, inv_sums: &mut [f32]) {
+    exp_rows_with(cpu::isa(), data, cols, scale, inv_sums)
+}
+
+/// [`exp_rows`] with a chosen kernel family.
+///
+/// # Panics
+/// As [`exp_rows`].
+pub fn exp_rows_with(isa: Isa, data: &mut [f32], cols: usize, scale: f32, inv_sums: &mut [f32]) {
+    check(data, cols);
+    assert_eq!(inv_sums.len(), data.len() / cols, "exp_rows: one sum per row");
+    for (row, inv) in data.chunks_exact_mut(cols).zip(inv_sums) {
+        *inv = 1.0 / exp_row(isa, row, scale);
+    }
+}
+
+fn check(data: &[f32], cols: usize) {
     assert!(
         cols > 0 && data.len().is_multiple_of(cols),
-        "softmax_rows: {} values in rows of {cols}",
+        "softmax: {} values in rows of {cols}",
         data.len()
     );
-    for row in data.chunks_exact_mut(cols) {
-        match isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: the CPU supports AVX-512F (checked just before the call).
-            Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::softmax_row(row, scale) },
-            _ => portable_row(row, scale),
+}
+
+/// `row ← exp(scale · (row − max))`; returns the sum.
+fn exp_row(isa: Isa, row: &mut [f32], scale: f32) -> f32 {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX-512F (checked just before the call).
+        Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::exp_row(row, scale) },
+        _ => {
+            let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            // An f64 running sum: a sequential f32 sum of thousands of terms drifts by
+            // ~√n ulp (2e-6 on a 1815-wide attention row); the vector path sums 16 lanes.
+            let mut sum = 0f64;
+            for v in row.iter_mut() {
+                *v = ((*v - max) * scale).exp();
+                sum += f64::from(*v);
+            }
+            sum as f32
         }
     }
 }
 
-fn portable_row(row: &mut [f32], scale: f32) {
-    let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-    let mut sum = 0f32;
-    for v in row.iter_mut() {
-        *v = ((*v - max) * scale).exp();
-        sum += *v;
+/// `row ← row · s`.
+fn scale_row(isa: Isa, row: &mut [f32], s: f32) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX-512F (checked just before the call).
+        Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::scale_row(row, s) },
+        _ => row.iter_mut().for_each(|v| *v *= s),
     }
-    let inv = 1.0 / sum;
-    row.iter_mut().for_each(|v| *v *= inv);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -72,10 +118,37 @@ pub(crate) mod x86 {
         _mm512_scalef_ps(p, n)
     }
 
+    /// `2^t` for `t ≤ 0` (16 lanes): `2ⁿ · p(f)` with `n = round(t)`, `f = t − n ∈ [−½, ½]` and
+    /// `p` the degree-6 Taylor polynomial of `e^(f·ln 2)` (relative error below 2e-7). `t` is
+    /// clamped at −126, so nothing is subnormal: arguments below give 2⁻¹²⁶ ≈ 1.2e-38.
+    #[target_feature(enable = "avx512f")]
+    fn exp2_16(t: __m512) -> __m512 {
+        let t = _mm512_max_ps(t, _mm512_set1_ps(-126.0));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+        let f = _mm512_sub_ps(t, n);
+        const LN2: f32 = std::f32::consts::LN_2;
+        let coef = [
+            LN2 * LN2 * LN2 * LN2 * LN2 * LN2 / 720.0,
+            LN2 * LN2 * LN2 * LN2 * LN2 / 120.0,
+            LN2 * LN2 * LN2 * LN2 / 24.0,
+            LN2 * LN2 * LN2 / 6.0,
+            LN2 * LN2 / 2.0,
+            LN2,
+            1.0,
+        ];
+        let mut p = _mm512_set1_ps(coef[0]);
+        for c in &coef[1..] {
+            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
+        }
+        _mm512_scalef_ps(p, n)
+    }
+
+    /// `row ← exp(scale · (row − max))`, returning the sum.
+    ///
     /// # Safety
     /// The CPU must have AVX-512F.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn softmax_row(row: &mut [f32], scale: f32) {
+    pub(super) unsafe fn exp_row(row: &mut [f32], scale: f32) -> f32 {
         let n = row.len();
         let full = n / 16 * 16;
         let tail: __mmask16 = ((1u32 << (n - full)) - 1) as __mmask16;
@@ -89,28 +162,46 @@ pub(crate) mod x86 {
             }
             let t = _mm512_mask_loadu_ps(_mm512_set1_ps(f32::NEG_INFINITY), tail, ptr.add(full));
             let max = _mm512_reduce_max_ps(_mm512_max_ps(vmax, t));
-            let (vmax, vscale) = (_mm512_set1_ps(max), _mm512_set1_ps(scale));
+            // log₂e·scale·(x − max): exactly 0, so exactly 1 after exp, at the maximum.
+            let c = scale * std::f32::consts::LOG2_E;
+            let (vmax, vc) = (_mm512_set1_ps(max), _mm512_set1_ps(c));
             let mut vsum = _mm512_setzero_ps();
             for i in (0..full).step_by(16) {
-                let e =
-                    exp16(_mm512_mul_ps(_mm512_sub_ps(_mm512_loadu_ps(ptr.add(i)), vmax), vscale));
+                let x = _mm512_loadu_ps(ptr.add(i));
+                let e = exp2_16(_mm512_mul_ps(_mm512_sub_ps(x, vmax), vc));
                 _mm512_storeu_ps(ptr.add(i), e);
                 vsum = _mm512_add_ps(vsum, e);
             }
             if full < n {
-                let v = _mm512_maskz_loadu_ps(tail, ptr.add(full));
-                let e = exp16(_mm512_mul_ps(_mm512_sub_ps(v, vmax), vscale));
+                let x = _mm512_maskz_loadu_ps(tail, ptr.add(full));
+                let e = exp2_16(_mm512_mul_ps(_mm512_sub_ps(x, vmax), vc));
                 let e = _mm512_maskz_mov_ps(tail, e);
                 _mm512_mask_storeu_ps(ptr.add(full), tail, e);
                 vsum = _mm512_add_ps(vsum, e);
             }
-            let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(vsum));
+            _mm512_reduce_add_ps(vsum)
+        }
+    }
+
+    /// `row ← row · s`.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn scale_row(row: &mut [f32], s: f32) {
+        let n = row.len();
+        let full = n / 16 * 16;
+        let tail: __mmask16 = ((1u32 << (n - full)) - 1) as __mmask16;
+        let ptr = row.as_mut_ptr();
+        let vs = _mm512_set1_ps(s);
+        // SAFETY: accesses as in `exp_row`.
+        unsafe {
             for i in (0..full).step_by(16) {
-                _mm512_storeu_ps(ptr.add(i), _mm512_mul_ps(_mm512_loadu_ps(ptr.add(i)), inv));
+                _mm512_storeu_ps(ptr.add(i), _mm512_mul_ps(_mm512_loadu_ps(ptr.add(i)), vs));
             }
             if full < n {
                 let v = _mm512_maskz_loadu_ps(tail, ptr.add(full));
-                _mm512_mask_storeu_ps(ptr.add(full), tail, _mm512_mul_ps(v, inv));
+                _mm512_mask_storeu_ps(ptr.add(full), tail, _mm512_mul_ps(v, vs));
             }
         }
     }

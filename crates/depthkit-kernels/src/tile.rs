@@ -3,6 +3,11 @@
 
 use rayon::prelude::*;
 
+use crate::gemm::{Act, Epilogue};
+
+/// The largest tile any driver finishes at once (AMX: 32 × 32).
+const TILE_MAX: usize = 32 * 32;
+
 /// The base pointer of an output buffer shared by parallel tasks.
 #[derive(Clone, Copy)]
 pub(crate) struct SharedOut(*mut f32);
@@ -48,6 +53,52 @@ impl SharedOut {
             } else {
                 o.copy_from_slice(t);
             }
+        }
+    }
+}
+
+impl SharedOut {
+    /// Applies `epi` to the `rows × cols` values at `offset` (rows `ld` apart), which are
+    /// rows `row0..`, columns `col0..` of the output.
+    ///
+    /// # Safety
+    /// As [`SharedOut::write_tile`]; the epilogue's bias must cover those rows and columns.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) unsafe fn finish(
+        self,
+        offset: usize,
+        ld: usize,
+        row0: usize,
+        rows: usize,
+        col0: usize,
+        cols: usize,
+        epi: &Epilogue<'_>,
+    ) {
+        if epi.is_identity() {
+            return;
+        }
+        // SAFETY: forwarded from the caller.
+        let row =
+            |i: usize| unsafe { std::slice::from_raw_parts_mut(self.0.add(offset + i * ld), cols) };
+        if epi.act == Act::GeluErf && rows * cols <= TILE_MAX {
+            // GELU over the whole tile in one call: its constants are set up once per tile
+            // rather than once per row (which made the fused GELU slower than a separate pass).
+            let mut buf = [0f32; TILE_MAX];
+            for i in 0..rows {
+                let o = row(i);
+                epi.add_bias(o, row0 + i, col0);
+                buf[i * cols..(i + 1) * cols].copy_from_slice(o);
+            }
+            crate::activation::gelu_erf_in_place(&mut buf[..rows * cols]);
+            for i in 0..rows {
+                let o = row(i);
+                o.copy_from_slice(&buf[i * cols..(i + 1) * cols]);
+                epi.scale_and_add(o, row0 + i, col0);
+            }
+            return;
+        }
+        for i in 0..rows {
+            epi.apply(row(i), row0 + i, col0);
         }
     }
 }

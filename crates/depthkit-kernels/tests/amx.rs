@@ -1,4 +1,5 @@
-//! The AMX bf16 GEMM against f64 products of the bf16-rounded operands.
+//! The bf16 GEMM (AMX, or AVX512-BF16 where there is no AMX) against f64 products of the
+//! bf16-rounded operands.
 
 use depthkit_kernels::amx::{available, from_bf16, gemm_bf16, to_bf16};
 use depthkit_kernels::gemm::{MatMut, MatRef};
@@ -18,7 +19,7 @@ fn bf16_rounding_is_to_nearest_even() {
 #[test]
 fn amx_product_matches_the_rounded_reference() {
     if !available() {
-        eprintln!("AMX not available here: skipped");
+        eprintln!("no bf16 engine (AMX or AVX512-BF16) here: skipped");
         return;
     }
     let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -100,4 +101,21 @@ fn prepacked_and_precision_switch_give_the_same_bf16_product() {
     set_precision(Precision::F32);
     assert_eq!(diff(&via_gemm, &want), 0.0, "gemm at bf16 precision");
     assert_eq!(diff(&via_packed, &want), 0.0, "PackedB at bf16 precision");
+}
+
+#[path = "common/epilogue.rs"]
+mod epilogue;
+
+/// The fused epilogue on the AMX path (the f32 one is in tests/gemm.rs).
+#[test]
+fn fused_epilogue_on_amx_equals_the_separate_ops() {
+    use depthkit_kernels::amx::{gemm_bf16_prepacked, gemm_bf16_prepacked_with, PackedBf16};
+    if !available() {
+        return;
+    }
+    epilogue::check(
+        |b| PackedBf16::new(&b, false),
+        |a, b, c, acc| gemm_bf16_prepacked(a, b, c, acc, true),
+        |a, b, c, acc, epi| gemm_bf16_prepacked_with(a, b, c, acc, true, epi),
+    );
 }

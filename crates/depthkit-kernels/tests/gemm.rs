@@ -163,12 +163,16 @@ fn results_do_not_depend_on_the_thread_count() {
     assert_eq!(one, product(3));
 }
 
-/// The direct stride-1 convolution against a straightforward loop.
+/// The direct stride-1 convolution against a straightforward loop, with and without a
+/// per-channel bias and ReLU.
 #[test]
 fn direct_stride1_convolution_matches_the_reference() {
     use depthkit_kernels::conv::{conv2d_s1_with, Conv2dS1};
+    use depthkit_kernels::gemm::{Act, Bias, Epilogue};
     // (b, c_in, h, w, c_out, k, pad): tails in width and channels, 1×1, 3×3 with and without
-    // padding, a 5×5, and more than one 14-channel panel.
+    // padding, a 5×5, more than one 14-channel panel, channel counts that give every panel
+    // height, and more taps than one slab (c_in · 9 > 256), without padding too (the last
+    // strip of the input is read through a packed copy).
     let cases = [
         (2, 3, 7, 9, 5, 3, 1),
         (1, 4, 5, 40, 15, 3, 1),
@@ -176,6 +180,11 @@ fn direct_stride1_convolution_matches_the_reference() {
         (3, 5, 8, 8, 14, 3, 0),
         (1, 3, 9, 11, 2, 5, 2),
         (1, 17, 12, 70, 31, 3, 1),
+        (1, 40, 6, 37, 32, 3, 1),
+        (2, 31, 5, 35, 13, 3, 0),
+        (1, 300, 3, 20, 9, 1, 0),
+        (1, 6, 4, 50, 1, 3, 1),
+        (1, 7, 4, 19, 27, 3, 1),
     ];
     for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
         for (s, &(b, ci, h, w, co, k, pad)) in cases.iter().enumerate() {
@@ -183,7 +192,14 @@ fn direct_stride1_convolution_matches_the_reference() {
             let mut rng = ChaCha8Rng::seed_from_u64(s as u64);
             let x = random(b * ci * h * w, &mut rng);
             let wt = random(co * ci * k * k, &mut rng);
-            let y = conv2d_s1_with(isa, &g, &x, &wt).unwrap();
+            let bias = random(co, &mut rng);
+            let y = conv2d_s1_with(isa, &g, &x, &wt, &Epilogue::NONE).unwrap();
+            let fused = Epilogue { bias: Bias::Rows(&bias), act: Act::Relu, ..Epilogue::NONE };
+            let yb = conv2d_s1_with(isa, &g, &x, &wt, &fused).unwrap();
+            for (i, (&yb, &y)) in yb.iter().zip(&y).enumerate() {
+                let o = (i / (g.out_hw().0 * g.out_hw().1)) % co;
+                assert_eq!(yb, (y + bias[o]).max(0.0), "{isa:?} case {s}: bias + ReLU at {i}");
+            }
             let (ho, wo) = g.out_hw();
             assert_eq!(y.len(), b * co * ho * wo);
             for n in 0..b {
@@ -224,8 +240,12 @@ fn direct_stride1_convolution_matches_the_reference() {
         }
     }
     let g = Conv2dS1 { b: 1, c_in: 1, h: 2, w: 2, c_out: 1, kh: 3, kw: 3, pad: 0 };
-    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 4], &[0.0; 9]).is_err());
-    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 3], &[0.0; 9]).is_err());
+    let none = Epilogue::NONE;
+    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 4], &[0.0; 9], &none).is_err());
+    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 3], &[0.0; 9], &none).is_err());
+    let g = Conv2dS1 { b: 1, c_in: 1, h: 3, w: 3, c_out: 2, kh: 3, kw: 3, pad: 0 };
+    let short = Epilogue { bias: Bias::Rows(&[1.0]), ..Epilogue::NONE };
+    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 9], &[0.0; 18], &short).is_err());
 }
 
 #[test]
@@ -251,4 +271,18 @@ fn prepacked_b_gives_the_same_product() {
             assert_eq!(got, want, "m={m} k={k} n={n} serial={serial}");
         }
     }
+}
+
+#[path = "common/epilogue.rs"]
+mod epilogue;
+
+/// The fused epilogue in f32 (the AMX one is in tests/amx.rs).
+#[test]
+fn fused_epilogue_equals_the_separate_ops() {
+    use depthkit_kernels::gemm::{gemm_prepacked, gemm_prepacked_with, PackedB};
+    epilogue::check(
+        PackedB::new_serial,
+        |a, b, c, acc| gemm_prepacked(a, b, c, acc, false),
+        |a, b, c, acc, epi| gemm_prepacked_with(a, b, c, acc, false, epi),
+    );
 }

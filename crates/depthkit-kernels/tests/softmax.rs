@@ -1,7 +1,7 @@
 //! The vectorised exponential and row softmax against f64.
 
 use depthkit_kernels::cpu::{self, Isa};
-use depthkit_kernels::softmax::{exp_in_place_with, softmax_rows_with};
+use depthkit_kernels::softmax::{exp_in_place_with, exp_rows_with, softmax_rows_with};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -49,6 +49,29 @@ fn softmax_rows_match_f64_on_odd_widths() {
                         e / s
                     );
                 }
+            }
+        }
+    }
+}
+
+#[test]
+fn exp_rows_scaled_by_their_inverse_sums_are_the_softmax() {
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
+        for cols in [1usize, 15, 33, 1815] {
+            let rows = 4;
+            let x: Vec<f32> = (0..rows * cols).map(|_| rng.random_range(-30.0f32..30.0)).collect();
+            let (mut soft, mut e) = (x.clone(), x.clone());
+            softmax_rows_with(isa, &mut soft, cols, 0.125);
+            let mut inv = vec![0f32; rows];
+            exp_rows_with(isa, &mut e, cols, 0.125, &mut inv);
+            for r in 0..rows {
+                for j in 0..cols {
+                    assert_eq!(e[r * cols + j] * inv[r], soft[r * cols + j], "{isa:?} cols {cols}");
+                }
+                // The row's largest value maps to exp(0) = 1.
+                let top = e[r * cols..(r + 1) * cols].iter().fold(0f32, |m, &v| m.max(v));
+                assert_eq!(top, 1.0);
             }
         }
     }

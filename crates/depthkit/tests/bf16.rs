@@ -1,4 +1,4 @@
-//! bf16 precision (AMX tiles, f32 accumulation) against f32 on the Depth Anything fixtures.
+//! bf16 precision (AMX tiles or AVX512-BF16, f32 accumulation) against f32 on the Depth Anything fixtures.
 //!
 //! A test binary of its own: the precision is process-wide, and the f32 parity tests must not
 //! see it switched.
@@ -36,7 +36,10 @@ fn bf16_forward_is_within_1e_2_of_f32() {
         set_precision(Precision::F32);
         let num = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         let den = want.iter().map(|v| v.abs()).fold(0f32, f32::max);
-        println!("{name}: bf16 vs f32 max relative error {:.2e} (AMX used: {ran_bf16})", num / den);
+        println!(
+            "{name}: bf16 vs f32 max relative error {:.2e} (bf16 engine used: {ran_bf16})",
+            num / den
+        );
         assert!(num / den <= 1e-2, "{name}: bf16 relative error {:e}", num / den);
         if ran_bf16 {
             // The products really ran in bf16 (f32 would agree to ~1e-6).

@@ -170,12 +170,27 @@ fn eval_forward_matches_pytorch() {
 fn f32_train_forward_and_losses_match_pytorch() {
     let m = manifest();
     let e = load("expected.safetensors");
-    let (model, _, _) = parity_model(&m, DType::F32);
+    let (model, varmap, _) = parity_model(&m, DType::F32);
     let b = batch(DType::F32);
     let pred = model.forward_t(&b["images"], true).unwrap();
     let err = rel_err(&pred, &e["train_pred_f32"]);
     eprintln!("train forward F32: relative error {err:e}");
     assert!(err <= TOL);
+    // The running statistics the train-mode forward leaves (in f32 by the fused BatchNorm op)
+    // against PyTorch's float64 ones.
+    let mut worst = (0f64, String::new());
+    let mut n = 0;
+    for (key, expected) in e.iter().filter(|(k, _)| k.starts_with("buffers_after.")) {
+        let name = key.trim_start_matches("buffers_after.");
+        let err = rel_err(&var_tensor(&varmap, name), expected);
+        n += 1;
+        if err > worst.0 {
+            worst = (err, name.to_string());
+        }
+    }
+    eprintln!("F32: {n} running statistics: worst relative error {:e} ({})", worst.0, worst.1);
+    assert_eq!(n, 40);
+    assert!(worst.0 <= TOL, "running stat {} relative error {}", worst.1, worst.0);
     let l =
         masked_loss(&pred, &b["targets"], &b["masks"]).unwrap().to_scalar::<f32>().unwrap() as f64;
     let lu = unmasked_loss(&pred, &b["targets"]).unwrap().to_scalar::<f32>().unwrap() as f64;

@@ -146,7 +146,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     let total_ms: f64 = times.iter().sum();
     let (median, min, max) = stats(&mut times);
     if profile::enabled() && args.image.is_none() {
-        eprint!("{}", profile_table(total_ms, args.runs));
+        eprint!("{}", profile_table(total_ms, args.runs, "forward"));
     }
     if args.json {
         let obj = serde_json::json!({
@@ -178,12 +178,12 @@ fn stats(times: &mut [f64]) -> (f64, f64, f64) {
 
 /// The profile table (`DEPTHKIT_PROFILE=1`) as Markdown: per section and per run, the time, its
 /// share of the whole forward, the GFLOPs and the achieved GFLOP/s.
-fn profile_table(total_ms: f64, runs: usize) -> String {
+fn profile_table(total_ms: f64, runs: usize, whole: &str) -> String {
     let runs = runs.max(1) as f64;
     let mut rows = profile::snapshot();
     rows.sort_by(|a, b| b.1.seconds.total_cmp(&a.1.seconds));
-    let mut out = String::from(
-        "| section | calls/run | ms/run | % of forward | GFLOP/run | GFLOP/s |\n|---|---|---|---|---|---|\n",
+    let mut out = format!(
+        "| section | calls/run | ms/run | % of {whole} | GFLOP/run | GFLOP/s |\n|---|---|---|---|---|---|\n",
     );
     let mut covered = 0.0;
     for (name, e) in rows {
@@ -201,7 +201,7 @@ fn profile_table(total_ms: f64, runs: usize) -> String {
     }
     let per_run = total_ms / runs;
     out += &format!(
-        "| (not in a section) | | {:.1} | {:.1} | | |\n| **forward** | 1 | {per_run:.1} | 100 | | |\n",
+        "| (not in a section) | | {:.1} | {:.1} | | |\n| **{whole}** | 1 | {per_run:.1} | 100 | | |\n",
         per_run - covered,
         100.0 * (per_run - covered) / per_run.max(1e-9)
     );
@@ -235,6 +235,9 @@ fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> 
     let threads = candle::utils::get_num_threads();
     let (mut total, mut fwd, mut bwd, mut opt) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..args.warmup + args.runs {
+        if i == args.warmup {
+            profile::reset();
+        }
         let t0 = Instant::now();
         let pred = model.forward_t(&images, true)?;
         let l = loss::masked_loss(&pred, &targets, &masks)?;
@@ -257,6 +260,10 @@ fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> 
     }
     let (median, min, max) = stats(&mut total);
     let (fwd, bwd, opt) = (stats(&mut fwd).0, stats(&mut bwd).0, stats(&mut opt).0);
+    if profile::enabled() {
+        eprint!("{}", profile_table(median * args.runs as f64, args.runs, "train step"));
+        eprintln!("(median step: forward {fwd:.1} ms, backward {bwd:.1} ms, adam {opt:.1} ms)");
+    }
     let peak = peak_rss_mib();
     let what = format!("train-step {} /{} {b}x3x{s}x{s}", args.encoder.name(), args.width_scale);
     if args.json {

@@ -23,9 +23,9 @@ pub struct DeviceArgs {
 #[derive(Debug, Clone, Args)]
 pub struct DtypeArgs {
     /// f32, or bf16: the matrix products (linear layers, attention) round their inputs to
-    /// bf16 and accumulate in f32 on the CPU's AMX tiles, like PyTorch's bf16 autocast;
-    /// convolutions, normalisation and activations stay f32. Where the CPU has no AMX, bf16
-    /// falls back to f32 with a warning.
+    /// bf16 and accumulate in f32, on the CPU's AMX tiles or else with its AVX512-BF16 dot
+    /// products, like PyTorch's bf16 autocast; convolutions, normalisation and activations stay
+    /// f32. Where the CPU has neither, bf16 falls back to f32 with a warning.
     #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
     pub dtype: String,
 }
@@ -41,7 +41,8 @@ impl DtypeArgs {
             Precision::F32 => {
                 if want == Precision::Bf16 {
                     eprintln!(
-                        "warning: --dtype bf16 needs AMX (this CPU or OS has none); running in f32"
+                        "warning: --dtype bf16 needs AMX or AVX512-BF16 (this CPU or OS has neither); \
+                         running in f32"
                     );
                 }
                 "f32"

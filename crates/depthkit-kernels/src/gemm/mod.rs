@@ -71,6 +71,20 @@ impl PackB for MatRef<'_> {
     }
 
     fn pack_panel(&self, p0: usize, kc: usize, j0: usize, live: usize, nr: usize, dst: &mut [f32]) {
+        if self.rs == 1 && self.cs != 1 {
+            // Columns are contiguous (a transposed operand such as a weight or the keys):
+            // read each column once and scatter it down the panel, which stays in L1.
+            if live < nr {
+                dst.fill(0.0);
+            }
+            for j in 0..live {
+                let col = &self.data[(j0 + j) * self.cs + p0..][..kc];
+                for (p, v) in col.iter().enumerate() {
+                    dst[p * nr + j] = *v;
+                }
+            }
+            return;
+        }
         for p in 0..kc {
             let out = &mut dst[p * nr..(p + 1) * nr];
             let row = (p0 + p) * self.rs;
@@ -95,8 +109,133 @@ pub struct PackedB {
     data: Vec<f32>,
     /// Start of each (column block, inner slab) in `data`, column blocks outer.
     offsets: Vec<usize>,
-    /// Packed for the AMX bf16 kernels instead (when [`precision`] was bf16 at packing time).
+    /// Packed for the bf16 kernels (AMX or AVX512-BF16) instead (when [`precision`] was bf16 at packing time).
     bf16: Option<crate::amx::PackedBf16>,
+}
+
+/// What happens to each value of C once its sum is complete, while the tile is still in cache:
+/// `C[i, j] = act(C[i, j] + bias) · scale[j] + residual[i, j]`, the bias one value per column
+/// (a linear layer) or per row (a convolution's output channels). Saves the passes over C that
+/// separate ops would make (a transformer's LayerScale and residual add are the last two).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    /// Added first.
+    pub bias: Bias<'a>,
+    /// Applied after the bias.
+    pub act: Act,
+    /// Then multiplied in, one value per column.
+    pub scale: Option<&'a [f32]>,
+    /// Then added: a row-major matrix the shape of C with this row stride.
+    pub residual: Option<(&'a [f32], usize)>,
+}
+
+/// The bias of an [`Epilogue`].
+#[derive(Debug, Clone, Copy, Default)]
+pub enum Bias<'a> {
+    /// None.
+    #[default]
+    None,
+    /// `bias[j]` added to column `j` (length: the columns of C).
+    Columns(&'a [f32]),
+    /// `bias[i]` added to row `i` (length: the rows of C).
+    Rows(&'a [f32]),
+}
+
+/// An element-wise activation applied by an [`Epilogue`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Act {
+    /// The identity.
+    #[default]
+    None,
+    /// `max(x, 0)`.
+    Relu,
+    /// The exact (erf) GELU of [`crate::activation::gelu_erf_in_place`].
+    GeluErf,
+}
+
+impl Epilogue<'_> {
+    /// Nothing to do.
+    pub const NONE: Epilogue<'static> =
+        Epilogue { bias: Bias::None, act: Act::None, scale: None, residual: None };
+
+    pub(crate) fn is_identity(&self) -> bool {
+        matches!(self.bias, Bias::None)
+            && self.act == Act::None
+            && self.scale.is_none()
+            && self.residual.is_none()
+    }
+
+    /// Applies the epilogue to `row`, the values of row `i` of C from column `col0` on.
+    pub(crate) fn apply(&self, row: &mut [f32], i: usize, col0: usize) {
+        self.add_bias(row, i, col0);
+        match self.act {
+            Act::None => {}
+            Act::Relu => row.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Act::GeluErf => crate::activation::gelu_erf_in_place(row),
+        }
+        self.scale_and_add(row, i, col0);
+    }
+
+    /// The bias step of [`Epilogue::apply`].
+    pub(crate) fn add_bias(&self, row: &mut [f32], i: usize, col0: usize) {
+        match self.bias {
+            Bias::None => {}
+            Bias::Columns(b) => {
+                let len = row.len();
+                row.iter_mut().zip(&b[col0..col0 + len]).for_each(|(v, b)| *v += b);
+            }
+            Bias::Rows(b) => {
+                let b = b[i];
+                row.iter_mut().for_each(|v| *v += b);
+            }
+        }
+    }
+
+    /// The scale and residual steps of [`Epilogue::apply`].
+    pub(crate) fn scale_and_add(&self, row: &mut [f32], i: usize, col0: usize) {
+        let len = row.len();
+        if let Some(s) = self.scale {
+            row.iter_mut().zip(&s[col0..col0 + len]).for_each(|(v, s)| *v *= s);
+        }
+        if let Some((r, ld)) = self.residual {
+            let r = &r[i * ld + col0..][..len];
+            row.iter_mut().zip(r).for_each(|(v, r)| *v += r);
+        }
+    }
+
+    /// Checks that the bias, scale and residual fit an `m × n` output.
+    pub(crate) fn check(&self, m: usize, n: usize) -> Result<(), GemmError> {
+        let bias = match self.bias {
+            Bias::None => None,
+            Bias::Columns(b) => Some((b.len(), n, "columns")),
+            Bias::Rows(b) => Some((b.len(), m, "rows")),
+        };
+        if let Some((len, want, what)) = bias {
+            if len != want {
+                return Err(GemmError(format!(
+                    "gemm: a bias of {len} values for an output of {want} {what}"
+                )));
+            }
+        }
+        if let Some(s) = self.scale {
+            if s.len() != n {
+                return Err(GemmError(format!(
+                    "gemm: a scale of {} values for an output of {n} columns",
+                    s.len()
+                )));
+            }
+        }
+        if let Some((r, ld)) = self.residual {
+            let fits = m == 0 || n == 0 || (ld >= n && (m - 1) * ld + n <= r.len());
+            if !fits {
+                return Err(GemmError(format!(
+                    "gemm: a residual of {} values (row stride {ld}) for a {m}×{n} output",
+                    r.len()
+                )));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The arithmetic of f32 matrix products (like PyTorch's `set_float32_matmul_precision`).
@@ -105,7 +244,7 @@ pub enum Precision {
     /// f32 inputs, f32 multiply-adds.
     F32,
     /// Inputs rounded to bf16, products accumulated in f32, on AMX tiles where the CPU and
-    /// OS offer them (f32 elsewhere).
+    /// OS offer them, with AVX512-BF16 dot products where only those exist (f32 elsewhere).
     Bf16,
 }
 
@@ -116,7 +255,8 @@ pub fn set_precision(p: Precision) {
     PRECISION.store(p as u8, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// The precision products actually run at: bf16 only if requested and AMX is available.
+/// The precision products actually run at: bf16 only if requested and a bf16 engine (AMX or
+/// AVX512-BF16) is available.
 pub fn precision() -> Precision {
     if PRECISION.load(std::sync::atomic::Ordering::Relaxed) == Precision::Bf16 as u8
         && crate::amx::available()
@@ -253,13 +393,29 @@ pub fn gemm_prepacked(
     accumulate: bool,
     serial: bool,
 ) -> Result<(), GemmError> {
+    gemm_prepacked_with(a, b, c, accumulate, serial, &Epilogue::NONE)
+}
+
+/// [`gemm_prepacked`] followed by `epi` on every value of C: `C = act((C +) A·B + bias)`.
+///
+/// # Errors
+/// As [`gemm_prepacked`], and when the bias does not have one value per column of C.
+pub fn gemm_prepacked_with(
+    a: MatRef<'_>,
+    b: &PackedB,
+    c: MatMut<'_>,
+    accumulate: bool,
+    serial: bool,
+    epi: &Epilogue<'_>,
+) -> Result<(), GemmError> {
+    epi.check(a.rows, b.n)?;
     if let Some(p) = &b.bf16 {
-        return crate::amx::gemm_bf16_prepacked(a, p, c, accumulate, !serial);
+        return crate::amx::gemm_bf16_prepacked_with(a, p, c, accumulate, !serial, epi);
     }
     if b.isa != cpu::isa() {
         return Err(GemmError(format!("gemm: B was packed for {}", b.isa.name())));
     }
-    check_and_run(b.isa, a, b, c, accumulate, !serial)
+    check_and_run(b.isa, a, b, c, accumulate, !serial, epi)
 }
 
 /// A matrix whose strides reach outside its data, or operands whose shapes do not fit.
@@ -435,7 +591,7 @@ pub fn gemm_packed_b_with<B: PackB>(
     gemm_impl(isa, a, b, c, accumulate, true)
 }
 
-/// The AMX bf16 kernels at bf16 [`precision`], the best f32 family otherwise.
+/// The bf16 kernels (AMX or AVX512-BF16) at bf16 [`precision`], the best f32 family otherwise.
 fn at_precision<B: PackB>(
     a: MatRef<'_>,
     b: &B,
@@ -472,7 +628,7 @@ fn gemm_impl<B: PackB>(
     accumulate: bool,
     parallel: bool,
 ) -> Result<(), GemmError> {
-    check_and_run(isa, a, &OnTheFly(b), c, accumulate, parallel)
+    check_and_run(isa, a, &OnTheFly(b), c, accumulate, parallel, &Epilogue::NONE)
 }
 
 fn check_and_run<S: Source>(
@@ -482,6 +638,7 @@ fn check_and_run<S: Source>(
     c: MatMut<'_>,
     accumulate: bool,
     parallel: bool,
+    epi: &Epilogue<'_>,
 ) -> Result<(), GemmError> {
     let (m, k) = (a.rows, a.cols);
     let (kb, n) = b.dims();
@@ -499,14 +656,16 @@ fn check_and_run<S: Source>(
         return Ok(());
     }
     if k == 0 {
-        if !accumulate {
-            for i in 0..m {
-                c.data[i * c.ld..i * c.ld + n].fill(0.0);
+        for i in 0..m {
+            let row = &mut c.data[i * c.ld..i * c.ld + n];
+            if !accumulate {
+                row.fill(0.0);
             }
+            epi.apply(row, i, 0);
         }
         return Ok(());
     }
-    run(kernel, a, b, c, accumulate, parallel);
+    run(kernel, a, b, c, accumulate, parallel, epi);
     Ok(())
 }
 
@@ -531,6 +690,7 @@ fn run<S: Source>(
     c: MatMut<'_>,
     accumulate: bool,
     parallel: bool,
+    epi: &Epilogue<'_>,
 ) {
     let (m, k) = (a.rows, a.cols);
     let n = b.dims().1;
@@ -549,6 +709,7 @@ fn run<S: Source>(
         for p0 in (0..k).step_by(KC) {
             let kc = KC.min(k - p0);
             let acc = accumulate || p0 > 0;
+            let last = p0 + kc == k;
             let pb = b.slab(block, j0, nc, p0, kc, nr, &mut packed_b, threads);
             block += 1;
 
@@ -618,6 +779,13 @@ fn run<S: Source>(
                                 // inside this task's tiles.
                                 unsafe {
                                     out.write_tile(row * ld + col, ld, &tile, nr, nrows, cols, acc)
+                                };
+                            }
+                            if last {
+                                // SAFETY: the same tile, inside C and this task's; the bias
+                                // has n values (checked by the caller).
+                                unsafe {
+                                    out.finish(row * ld + col, ld, row, nrows, col, cols, epi)
                                 };
                             }
                         }

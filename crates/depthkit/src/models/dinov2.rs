@@ -16,7 +16,7 @@ use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 use super::depth_anything_v2::BackboneConfig;
 use super::interp;
 use super::layers::LayerNorm;
-use crate::ops::{attention, conv2d_module, profile, Activation, Linear};
+use crate::ops::{attention_qkv, conv2d_module, profile, Activation, Linear};
 
 /// Patch embedding: a `patch × patch` convolution with stride `patch`.
 #[derive(Debug, Clone)]
@@ -116,12 +116,12 @@ impl Embeddings {
     }
 }
 
-/// Multi-head self-attention with separate query/key/value projections.
+/// Multi-head self-attention. The checkpoint's separate query/key/value projections are stacked
+/// into one `[3·D, D]` layer at load, so one product makes all three and attention reads them
+/// in place.
 #[derive(Debug, Clone)]
 struct Attention {
-    query: Linear,
-    key: Linear,
-    value: Linear,
+    qkv: Linear,
     dense: Linear,
     heads: usize,
     scale: f64,
@@ -138,49 +138,45 @@ impl Attention {
         }
         let att = vb.pp("attention");
         let linear = |name: &str, vb: &VarBuilder| {
-            candle_nn::linear_b(d, d, cfg.qkv_bias || name == "dense", vb.pp(name)).map(packed)
+            candle_nn::linear_b(d, d, cfg.qkv_bias || name == "dense", vb.pp(name))
         };
         let head_dim = d / cfg.num_attention_heads;
+        let (q, k, v) = (linear("query", &att)?, linear("key", &att)?, linear("value", &att)?);
+        let weight = Tensor::cat(&[q.weight(), k.weight(), v.weight()], 0)?;
+        let bias = match (q.bias(), k.bias(), v.bias()) {
+            (Some(q), Some(k), Some(v)) => Some(Tensor::cat(&[q, k, v], 0)?),
+            _ => None,
+        };
         Ok(Self {
-            query: linear("query", &att)?,
-            key: linear("key", &att)?,
-            value: linear("value", &att)?,
-            dense: linear("dense", &vb.pp("output"))?,
+            qkv: Linear::new(weight, bias),
+            dense: packed(linear("dense", &vb.pp("output"))?),
             heads: cfg.num_attention_heads,
             scale: (head_dim as f64).powf(-0.5),
         })
     }
 
+    /// `residual + scale ⊙ attention(x)` (the LayerScale and residual add fused into the
+    /// output projection).
+    ///
     /// # Shapes
-    /// [B, T, D] → [B, T, D].
-    fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+    /// `x`, `residual`: [B, T, D], `scale`: [D] → [B, T, D].
+    fn forward(&self, x: &Tensor, scale: &Tensor, residual: &Tensor) -> candle::Result<Tensor> {
         let (b, t, d) = x.dims3()?;
-        let hd = d / self.heads;
-        let split = |y: Tensor| -> candle::Result<Tensor> {
-            y.reshape((b, t, self.heads, hd))?.transpose(1, 2)?.contiguous() // [B, h, T, hd]
-        };
         let (bt, btt) = ((b * t) as f64, (b * t * t) as f64);
-        let (q, k, v) = {
-            let _s = profile::scope("dinov2.attn.qkv (3 linear)", 6.0 * bt * (d * d) as f64);
-            (
-                split(self.query.forward(x)?)?,
-                split(self.key.forward(x)?)?,
-                split(self.value.forward(x)?)?,
-            )
+        let qkv = {
+            let _s = profile::scope("dinov2.attn.qkv (fused linear)", 6.0 * bt * (d * d) as f64);
+            self.qkv.forward(x)? // [B, T, 3·D]
         };
         let o = {
             let _s = profile::scope(
                 "dinov2.attn.core (qkᵀ, softmax, pv; blocked)",
                 4.0 * btt * d as f64,
             );
-            attention(&q, &k, &v, self.scale)? // [B, h, T, hd]
+            attention_qkv(&qkv, self.heads, self.scale)? // [B, T, D]
         };
-        let o = {
-            let _s = profile::scope("dinov2.attn.merge heads", 0.0);
-            o.transpose(1, 2)?.reshape((b, t, d))?
-        };
-        let _s = profile::scope("dinov2.attn.dense (linear)", 2.0 * bt * (d * d) as f64);
-        self.dense.forward(&o)
+        let _s =
+            profile::scope("dinov2.attn.dense + layerscale + residual", 2.0 * bt * (d * d) as f64);
+        self.dense.forward_scaled_residual(&o, scale, residual)
     }
 }
 
@@ -200,7 +196,8 @@ impl Mlp {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+    /// `residual + scale ⊙ mlp(x)`.
+    fn forward(&self, x: &Tensor, scale: &Tensor, residual: &Tensor) -> candle::Result<Tensor> {
         let (n, d) = (x.elem_count() / x.dim(D::Minus1)?, x.dim(D::Minus1)?);
         let hidden = self.fc1.weight().dim(0)?;
         let macs = (n * d * hidden) as f64;
@@ -208,8 +205,8 @@ impl Mlp {
             let _s = profile::scope("dinov2.mlp.fc1 + gelu_erf (fused)", 2.0 * macs);
             self.fc1.forward_act(x, Activation::GeluErf)?
         };
-        let _s = profile::scope("dinov2.mlp.fc2 (linear)", 2.0 * macs);
-        self.fc2.forward(&h)
+        let _s = profile::scope("dinov2.mlp.fc2 + layerscale + residual", 2.0 * macs);
+        self.fc2.forward_scaled_residual(&h, scale, residual)
     }
 }
 
@@ -243,14 +240,8 @@ impl Layer {
             let _s = profile::scope("dinov2.layernorm", 0.0);
             norm.forward(x)
         };
-        let h = self.attention.forward(&ln(&self.norm1, x)?)?;
-        let x = {
-            let _s = profile::scope("dinov2.layerscale+residual", 0.0);
-            (x + h.broadcast_mul(&self.layer_scale1)?)?
-        };
-        let m = self.mlp.forward(&ln(&self.norm2, &x)?)?;
-        let _s = profile::scope("dinov2.layerscale+residual", 0.0);
-        x + m.broadcast_mul(&self.layer_scale2)?
+        let x = self.attention.forward(&ln(&self.norm1, x)?, &self.layer_scale1, x)?;
+        self.mlp.forward(&ln(&self.norm2, &x)?, &self.layer_scale2, &x)
     }
 }
 

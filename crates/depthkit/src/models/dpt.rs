@@ -14,10 +14,16 @@ use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, Va
 
 use super::depth_anything_v2::{DepthAnythingConfig, DepthKind};
 use super::interp;
-use crate::ops::{conv2d_module, conv_transpose2d_k_eq_s, profile};
+use crate::ops::{conv2d_fused, conv2d_module, conv_transpose2d_k_eq_s, profile};
 
 /// A conv layer through [`conv2d_module`], timed as `name` when profiling.
 fn conv_fwd(c: &Conv2d, x: &Tensor, name: &'static str) -> candle::Result<Tensor> {
+    conv_act(c, x, name, false)
+}
+
+/// [`conv_fwd`], then a ReLU if `relu`: bias and ReLU applied inside the convolution where the
+/// kernels allow ([`conv2d_fused`]).
+fn conv_act(c: &Conv2d, x: &Tensor, name: &'static str, relu: bool) -> candle::Result<Tensor> {
     let _s = if profile::enabled() {
         let (co, ci, kh, kw) = c.weight().dims4()?;
         let (b, _, h, w) = x.dims4()?;
@@ -29,7 +35,12 @@ fn conv_fwd(c: &Conv2d, x: &Tensor, name: &'static str) -> candle::Result<Tensor
     } else {
         None
     };
-    conv2d_module(c, x)
+    let cfg = c.config();
+    if cfg.dilation != 1 || cfg.groups != 1 {
+        let y = conv2d_module(c, x)?;
+        return if relu { y.relu() } else { Ok(y) };
+    }
+    conv2d_fused(x, c.weight(), c.bias(), cfg.stride, cfg.padding, relu)
 }
 
 fn conv(
@@ -130,8 +141,8 @@ impl ResidualUnit {
     }
 
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
-        let h = conv_fwd(&self.convolution1, &x.relu()?, "dpt.fusion.residual (conv 3x3)")?;
-        let h = conv_fwd(&self.convolution2, &h.relu()?, "dpt.fusion.residual (conv 3x3)")?;
+        let h = conv_act(&self.convolution1, &x.relu()?, "dpt.fusion.residual (conv 3x3)", true)?;
+        let h = conv_fwd(&self.convolution2, &h, "dpt.fusion.residual (conv 3x3)")?;
         h + x
     }
 }
@@ -291,7 +302,7 @@ impl Head {
             let _s = profile::scope("dpt.head.upsample (bilinear)", 0.0);
             interp::upsample_bilinear_ac(&x, gh * self.patch_size, gw * self.patch_size)?
         };
-        let x = conv_fwd(&self.conv2, &x, "dpt.head.conv2 (conv 3x3)")?.relu()?;
+        let x = conv_act(&self.conv2, &x, "dpt.head.conv2 (conv 3x3)", true)?;
         let x = conv_fwd(&self.conv3, &x, "dpt.head.conv3 (conv 1x1)")?;
         let x = match self.kind {
             DepthKind::Relative => x.relu()?,

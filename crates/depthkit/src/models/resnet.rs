@@ -21,7 +21,7 @@
 //! Fresh weights follow torchvision's initialisation: Kaiming normal (fan-out, ReLU) for convs,
 //! BatchNorm weight 1 and bias 0, running mean 0 and variance 1; `fc` as `nn.Linear`.
 
-use candle::{Module, ModuleT, Tensor};
+use candle::{DType, Module, ModuleT, Tensor};
 use candle_nn::init::{FanInOut, NonLinearity, NormalOrUniform};
 use candle_nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, Init, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -145,8 +145,9 @@ fn bn(vb: VarBuilder, c: usize) -> Result<BatchNorm> {
     Ok(candle_nn::batch_norm(c, cfg, vb)?)
 }
 
-/// BatchNorm with PyTorch's guard: training needs more than one value per channel.
-fn bn_t(bn: &BatchNorm, x: &Tensor, train: bool) -> Result<Tensor> {
+/// BatchNorm (then a ReLU if `relu`) with PyTorch's guard: training needs more than one value
+/// per channel. In training mode on f32 CPU tensors, one fused op ([`crate::ops::batch_norm_train`]).
+fn bn_t(bn: &BatchNorm, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
     if train {
         let c = x.dim(1)?;
         if x.elem_count() <= c {
@@ -157,7 +158,37 @@ fn bn_t(bn: &BatchNorm, x: &Tensor, train: bool) -> Result<Tensor> {
             )));
         }
     }
-    Ok(bn.forward_t(x, train)?)
+    if train {
+        if let Some((w, b)) = bn.weight_and_bias() {
+            if let Some((y, stats)) = crate::ops::batch_norm_train(x, w, b, bn.eps(), relu)? {
+                update_running_stats(bn, &stats)?;
+                return Ok(y);
+            }
+        }
+    }
+    let y = bn.forward_t(x, train)?;
+    Ok(if relu { y.relu()? } else { y })
+}
+
+/// PyTorch's running averages after a training-mode batch: `r ← (1 − m)·r + m·s`, with the
+/// unbiased variance `var · n / (n − 1)` (what candle's `forward_train` does too).
+fn update_running_stats(bn: &BatchNorm, stats: &crate::ops::BatchStats) -> Result<()> {
+    let m = bn.momentum();
+    let n = stats.count as f64;
+    let unbias = if stats.count > 1 { n / (n - 1.0) } else { 1.0 };
+    for (running, batch, factor) in
+        [(bn.running_mean(), &stats.mean, 1.0), (bn.running_var(), &stats.var, unbias)]
+    {
+        let old = running.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+        let new: Vec<f32> = old
+            .iter()
+            .zip(batch)
+            .map(|(&r, &s)| ((1.0 - m) * r as f64 + m * factor * s as f64) as f32)
+            .collect();
+        let new = Tensor::from_vec(new, old.len(), running.device())?.to_dtype(running.dtype())?;
+        candle::Var::from_tensor(running)?.set(&new)?;
+    }
+    Ok(())
 }
 
 /// `downsample`: 1×1 conv (`0`) + BatchNorm (`1`) on the shortcut.
@@ -173,7 +204,7 @@ impl Downsample {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        bn_t(&self.bn, &conv2d_module(&self.conv, x)?, train)
+        bn_t(&self.bn, &conv2d_module(&self.conv, x)?, train, false)
     }
 }
 
@@ -229,11 +260,14 @@ impl Block {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = bn_t(&self.bn1, &conv2d_module(&self.conv1, x)?, train)?.relu()?;
-        let mut y = bn_t(&self.bn2, &conv2d_module(&self.conv2, &y)?, train)?;
-        if let Some((conv3, bn3)) = &self.conv3 {
-            y = bn_t(bn3, &conv2d_module(conv3, &y.relu()?)?, train)?;
-        }
+        let y = bn_t(&self.bn1, &conv2d_module(&self.conv1, x)?, train, true)?;
+        let y = match &self.conv3 {
+            Some((conv3, bn3)) => {
+                let y = bn_t(&self.bn2, &conv2d_module(&self.conv2, &y)?, train, true)?;
+                bn_t(bn3, &conv2d_module(conv3, &y)?, train, false)?
+            }
+            None => bn_t(&self.bn2, &conv2d_module(&self.conv2, &y)?, train, false)?,
+        };
         let shortcut = match &self.downsample {
             Some(d) => d.forward_t(x, train)?,
             None => x.clone(),
@@ -304,7 +338,7 @@ impl ResNet {
                 x.dims()
             )));
         }
-        let stem = bn_t(&self.bn1, &conv2d_module(&self.conv1, x)?, train)?.relu()?;
+        let stem = bn_t(&self.bn1, &conv2d_module(&self.conv1, x)?, train, true)?;
         let mut y = max_pool2d(&stem, 3, 2, 1)?;
         let mut outs = Vec::with_capacity(4);
         for layer in &self.layers {

@@ -21,7 +21,7 @@ use candle_nn::{Conv2d, Conv2dConfig, Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::resnet::{ResNet, ResNetConfig, ResNetDepth};
-use crate::ops::conv2d_module;
+use crate::ops::{conv2d_module, conv2d_module_fused, profile, upsample2x_cat};
 use crate::{Error, Result};
 
 /// ImageNet channel means (RGB), as torchvision's weights expect.
@@ -101,23 +101,27 @@ impl DecoderStage {
     /// `x`: `[b, c, h, w]`, `skip`: `[b, s, 2h, 2w]` → `[b, width, 2h, 2w]`.
     pub fn forward(&self, x: &Tensor, skip: Option<&Tensor>) -> Result<Tensor> {
         let (_, _, h, w) = x.dims4()?;
-        let up = x.upsample_nearest2d(2 * h, 2 * w)?;
-        let y = match skip {
-            Some(s) => {
-                let (_, _, sh, sw) = s.dims4()?;
-                if (sh, sw) != (2 * h, 2 * w) {
-                    return Err(Error::bad_input(format!(
-                        "decoder: skip is {sh}×{sw} but the upsampled input is {}×{}",
-                        2 * h,
-                        2 * w
-                    )));
-                }
-                Tensor::cat(&[&up, s], 1)?
+        if let Some(s) = skip {
+            let (_, _, sh, sw) = s.dims4()?;
+            if (sh, sw) != (2 * h, 2 * w) {
+                return Err(Error::bad_input(format!(
+                    "decoder: skip is {sh}×{sw} but the upsampled input is {}×{}",
+                    2 * h,
+                    2 * w
+                )));
             }
-            None => up,
+        }
+        let y = upsample2x_cat(x, skip)?;
+        let _s = if profile::enabled() {
+            let (b, ci, h2, w2) = y.dims4()?;
+            let co = self.conv1.weight().dim(0)?;
+            let flops = 2.0 * (b * h2 * w2 * 9 * co * (ci + co)) as f64;
+            Some(profile::scope("unet.decoder 2 × (conv 3x3 + bias + relu), fwd", flops))
+        } else {
+            None
         };
-        let y = conv2d_module(&self.conv1, &y)?.relu()?;
-        Ok(conv2d_module(&self.conv2, &y)?.relu()?)
+        let y = conv2d_module_fused(&self.conv1, &y, true)?;
+        Ok(conv2d_module_fused(&self.conv2, &y, true)?)
     }
 }
 

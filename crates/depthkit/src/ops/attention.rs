@@ -134,6 +134,93 @@ fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<T
     Tensor::from_vec(out, (b, h, t, e), q.device())
 }
 
+/// Multi-head self-attention straight from a fused projection, heads merged on output.
+///
+/// `qkv` holds the queries, keys and values side by side (columns `0..D`, `D..2D`, `2D..3D`;
+/// head `i` in columns `i·D/h..(i+1)·D/h` of each), as one linear layer with the three weights
+/// stacked produces them. The result is what [`attention`] gives on the split heads, merged
+/// back (`transpose(1, 2).reshape(B, T, D)`). On the f32 kernel path nothing is split, copied
+/// or merged: each head's keys and values are packed straight from `qkv`, query rows are read
+/// in place, and each block of output rows is written in its final layout. Each row of the
+/// exponentiated scores is normalised after `P·V` (64 values a row) instead of before (T).
+///
+/// # Shapes
+/// `qkv`: `[B, T, 3·D]` → `[B, T, D]`, with `D` a multiple of `heads`.
+///
+/// # Errors
+/// If the last dimension is not `3 · heads · head_dim`.
+pub fn attention_qkv(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<Tensor> {
+    let (b, t, d3) = qkv.dims3()?;
+    if heads == 0 || d3 == 0 || !d3.is_multiple_of(3 * heads) {
+        candle::bail!("attention_qkv: {d3} columns are not 3 × {heads} heads × a head size")
+    }
+    let (d, hd) = (d3 / 3, d3 / 3 / heads);
+    let fused = matches!(qkv.device(), Device::Cpu)
+        && qkv.dtype() == DType::F32
+        && !qkv.track_op()
+        && super::matmul::fast_path(qkv);
+    if fused {
+        return fused_qkv_f32(qkv, heads, scale);
+    }
+    let part = |i: usize| -> candle::Result<Tensor> {
+        qkv.narrow(2, i * d, d)?.reshape((b, t, heads, hd))?.transpose(1, 2)?.contiguous()
+    };
+    let o = attention(&part(0)?, &part(1)?, &part(2)?, scale)?; // [B, h, T, hd]
+    o.transpose(1, 2)?.reshape((b, t, d))
+}
+
+fn fused_qkv_f32(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<Tensor> {
+    use depthkit_kernels::gemm::{gemm_prepacked, GemmError, MatMut, MatRef, PackedB};
+    let (b, t, d3) = qkv.dims3()?;
+    let (d, hd) = (d3 / 3, d3 / 3 / heads);
+    let qkv = qkv.contiguous()?;
+    let err = |e: GemmError| candle::Error::Msg(e.to_string());
+    let mut out = vec![0f32; b * t * d];
+    with_cpu_slice(&qkv, |x: &[f32]| -> candle::Result<()> {
+        // Kᵀ and V of every (batch element, head), packed once; column offsets into qkv.
+        let packed: Vec<(PackedB, PackedB)> = (0..b * heads)
+            .into_par_iter()
+            .map(|bh| -> candle::Result<(PackedB, PackedB)> {
+                let base = (bh / heads) * t * d3 + (bh % heads) * hd;
+                let kh = MatRef::new(&x[base + d..], t, hd, d3, 1).map_err(err)?;
+                let vh = MatRef::new(&x[base + 2 * d..], t, hd, d3, 1).map_err(err)?;
+                Ok((PackedB::new_serial(kh.t()), PackedB::new_serial(vh)))
+            })
+            .collect::<candle::Result<_>>()?;
+        // One task per block of query rows: every head of those rows, written in place.
+        out.par_chunks_mut(t * d)
+            .enumerate()
+            .flat_map(|(bi, ob)| {
+                ob.par_chunks_mut(FUSED_ROWS * d).enumerate().map(move |(blk, o)| (bi, blk, o))
+            })
+            .try_for_each_init(
+                || (Vec::new(), Vec::new()),
+                |(scores, inv): &mut (Vec<f32>, Vec<f32>), (bi, blk, o)| {
+                    let r0 = blk * FUSED_ROWS;
+                    let n = FUSED_ROWS.min(t - r0);
+                    scores.resize(n * t, 0.0);
+                    inv.resize(n, 0.0);
+                    for h in 0..heads {
+                        let (kt, vh) = &packed[bi * heads + h];
+                        let q0 = (bi * t + r0) * d3 + h * hd;
+                        let qm = MatRef::new(&x[q0..], n, hd, d3, 1).map_err(err)?;
+                        let sm = MatMut::row_major(scores, n, t).map_err(err)?;
+                        gemm_prepacked(qm, kt, sm, false, true).map_err(err)?;
+                        depthkit_kernels::softmax::exp_rows(scores, t, scale as f32, inv);
+                        let pm = MatRef::row_major(scores, n, t).map_err(err)?;
+                        let om = MatMut::new(&mut o[h * hd..], n, hd, d).map_err(err)?;
+                        gemm_prepacked(pm, vh, om, false, true).map_err(err)?;
+                        for (row, s) in o.chunks_mut(d).zip(inv.iter()) {
+                            row[h * hd..(h + 1) * hd].iter_mut().for_each(|v| *v *= s);
+                        }
+                    }
+                    Ok(())
+                },
+            )
+    })??;
+    Tensor::from_vec(out, (b, t, d), qkv.device())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -156,5 +243,33 @@ mod tests {
         let diff = diff.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
         assert!(diff < 1e-5, "max abs difference {diff}");
         assert!(attention(&q, &k.narrow(3, 0, 8).unwrap(), &v, scale).is_err());
+    }
+
+    #[test]
+    fn fused_projection_equals_split_heads() {
+        let dev = Device::Cpu;
+        let (b, t, heads, hd) = (2, FUSED_ROWS + 37, 3, 16);
+        let d = heads * hd;
+        let qkv = Tensor::randn(0f32, 1.0, (b, t, 3 * d), &dev).unwrap();
+        let scale = (hd as f64).powf(-0.5);
+        let ours = attention_qkv(&qkv, heads, scale).unwrap();
+        let part = |i: usize| {
+            qkv.narrow(2, i * d, d)
+                .unwrap()
+                .reshape((b, t, heads, hd))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        let (q, k, v) = (part(0), part(1), part(2));
+        let scores = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();
+        let o = candle_nn::ops::softmax_last_dim(&scores).unwrap().matmul(&v).unwrap();
+        let theirs = o.transpose(1, 2).unwrap().reshape((b, t, d)).unwrap();
+        let diff = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap();
+        let diff = diff.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
+        assert!(diff < 1e-5, "max abs difference {diff}");
+        assert!(attention_qkv(&qkv.narrow(2, 0, 3 * d - 3).unwrap(), heads, scale).is_err());
     }
 }

@@ -21,13 +21,16 @@
 //! everything else (other devices, half types, or `DEPTHKIT_CONV=candle` in the environment,
 //! read once) falls back to candle's own `conv2d`, with candle's gradients.
 
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 use candle::backend::BackendStorage;
-use candle::{CpuStorage, CustomOp2, DType, Device, Layout, Shape, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
+use depthkit_kernels::gemm::{Act, Bias, Epilogue};
+
 use super::matmul::{Element, Mat};
+use super::profile;
 
 /// Target size, in elements, of one im2col matrix (the images of a batch are processed in
 /// chunks of about this many `col` elements; at least one image per chunk).
@@ -97,6 +100,21 @@ impl ConvGeometry {
         self.c_in * self.kh * self.kw
     }
 
+    /// The kernels' description of this convolution read as stride 1 (the caller checks the
+    /// stride).
+    fn stride1(&self) -> depthkit_kernels::conv::Conv2dS1 {
+        depthkit_kernels::conv::Conv2dS1 {
+            b: self.b,
+            c_in: self.c_in,
+            h: self.h,
+            w: self.w,
+            c_out: self.c_out,
+            kh: self.kh,
+            kw: self.kw,
+            pad: self.padding,
+        }
+    }
+
     /// Output pixels per image, `ho · wo`.
     pub fn m(&self) -> usize {
         self.ho * self.wo
@@ -105,6 +123,38 @@ impl ConvGeometry {
     /// Multiply-accumulates of the forward pass (the backward costs twice this).
     pub fn macs(&self) -> usize {
         self.b * self.c_out * self.k() * self.m()
+    }
+
+    /// The profile section of one of the three passes (`conv.fwd`, `conv.bwd_input`,
+    /// `conv.bwd_weight`) for this kind of convolution.
+    fn section(&self, pass: &str) -> &'static str {
+        let kind = match (self.kh, self.kw, self.stride) {
+            (1, 1, 1) => 0,
+            (3, 3, 1) => 1,
+            (1, 1, _) => 2,
+            _ => 3,
+        };
+        const NAMES: [[&str; 4]; 3] = [
+            ["conv.fwd 1x1", "conv.fwd 3x3 s1", "conv.fwd 1x1 strided", "conv.fwd other"],
+            [
+                "conv.bwd_input 1x1",
+                "conv.bwd_input 3x3 s1",
+                "conv.bwd_input 1x1 strided",
+                "conv.bwd_input other",
+            ],
+            [
+                "conv.bwd_weight 1x1",
+                "conv.bwd_weight 3x3 s1",
+                "conv.bwd_weight 1x1 strided",
+                "conv.bwd_weight other",
+            ],
+        ];
+        let p = match pass {
+            "conv.fwd" => 0,
+            "conv.bwd_input" => 1,
+            _ => 2,
+        };
+        NAMES[p][kind]
     }
 
     /// How the work is split so that one im2col matrix stays near [`COL_BUDGET`] elements:
@@ -207,6 +257,269 @@ pub fn conv2d(
     match bias {
         Some(b) => y.broadcast_add(&b.reshape((1, g.c_out, 1, 1))?),
         None => Ok(y),
+    }
+}
+
+/// `act(conv2d(x, weight, bias))`, with `act` the identity or a ReLU: on the CPU kernel path
+/// (f32) the bias and ReLU are applied to each output tile while it is in cache (no passes over
+/// the output), and the backward masks the output gradient by `y > 0` (PyTorch's rule at 0),
+/// sums it per channel for the bias and runs the two convolution gradients on it. Other dtypes
+/// and devices take [`conv2d`] and separate ops.
+///
+/// # Shapes
+/// As [`conv2d`].
+///
+/// # Errors
+/// As [`conv2d`].
+pub fn conv2d_fused(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    relu: bool,
+) -> candle::Result<Tensor> {
+    let tracked = x.track_op() || weight.track_op() || bias.is_some_and(|b| b.track_op());
+    let f32s = x.dtype() == DType::F32
+        && weight.dtype() == DType::F32
+        && bias.is_none_or(|b| b.dtype() == DType::F32);
+    if !f32s || !fast_path_available(x, weight) {
+        let y = conv2d(x, weight, bias, stride, padding)?;
+        return if relu { y.relu() } else { Ok(y) };
+    }
+    let g = ConvGeometry::new(x.dims4()?, weight.dims4()?, stride, padding)?;
+    let op = Conv2dFused { g, relu };
+    let (x, w) = (x.contiguous()?, weight.contiguous()?);
+    match (bias, tracked) {
+        (Some(b), true) => x.apply_op3(&w, &b.contiguous()?, op),
+        (Some(b), false) => x.apply_op3_no_bwd(&w, &b.contiguous()?, &op),
+        (None, true) => x.apply_op2(&w, op),
+        (None, false) => x.apply_op2_no_bwd(&w, &op),
+    }
+}
+
+/// [`conv2d_fused`] with a candle-nn [`candle_nn::Conv2d`]'s weight, bias and configuration
+/// (as [`conv2d_module`]).
+pub fn conv2d_module_fused(
+    conv: &candle_nn::Conv2d,
+    x: &Tensor,
+    relu: bool,
+) -> candle::Result<Tensor> {
+    let cfg = conv.config();
+    if cfg.dilation != 1 || cfg.groups != 1 {
+        let y = candle::Module::forward(conv, x)?;
+        return if relu { y.relu() } else { Ok(y) };
+    }
+    conv2d_fused(x, conv.weight(), conv.bias(), cfg.stride, cfg.padding, relu)
+}
+
+/// The op of [`conv2d_fused`] (f32, no gradient).
+struct Conv2dFused {
+    g: ConvGeometry,
+    relu: bool,
+}
+
+impl Conv2dFused {
+    fn run(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        bias: Option<(&CpuStorage, &Layout)>,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let g = &self.g;
+        check_shape(l1, &Shape::from((g.b, g.c_in, g.h, g.w)), "input")?;
+        check_shape(l2, &Shape::from((g.c_out, g.c_in, g.kh, g.kw)), "weight")?;
+        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (s1, s2) else {
+            candle::bail!("conv2d_fused: f32 input and weight expected")
+        };
+        let (x, w) = (contiguous(x, l1, "input")?, contiguous(w, l2, "weight")?);
+        let b = match bias {
+            Some((CpuStorage::F32(b), lb)) => {
+                check_shape(lb, &Shape::from(g.c_out), "bias")?;
+                Some(contiguous(b, lb, "bias")?)
+            }
+            Some(_) => candle::bail!("conv2d_fused: f32 bias expected"),
+            None => None,
+        };
+        let epi = Epilogue {
+            bias: b.map_or(Bias::None, Bias::Rows),
+            act: if self.relu { Act::Relu } else { Act::None },
+            ..Epilogue::NONE
+        };
+        let y = match f32::direct_s1(x, w, g, &epi)? {
+            Some(y) => y,
+            None => {
+                let mut y = Conv2dIm2col(*g).forward::<f32>(x, w)?;
+                apply_epilogue(&mut y, g, &epi);
+                y
+            }
+        };
+        Ok((CpuStorage::F32(y), g.out_shape()))
+    }
+}
+
+impl Conv2dFused {
+    /// The gradients of `(x, weight, bias)` from the output `y` and its gradient.
+    fn backward(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        y: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = self.g;
+        let sums = Arc::new(OnceLock::new());
+        // Without a ReLU to undo or a bias to sum for, the gradient passes through as it is.
+        let gpre = if self.relu || bias.is_some_and(|b| b.track_op()) {
+            let op = ActBiasGrad { relu: self.relu, c_out: g.c_out, sums: Arc::clone(&sums) };
+            y.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &op)?
+        } else {
+            grad.contiguous()?
+        };
+        let gx = if x.track_op() {
+            Some(gpre.apply_op2_no_bwd(&w.contiguous()?, &Conv2dBackwardInput(g))?)
+        } else {
+            None
+        };
+        let gw = if w.track_op() {
+            Some(x.contiguous()?.apply_op2_no_bwd(&gpre, &Conv2dBackwardWeight(g))?)
+        } else {
+            None
+        };
+        let gb = match bias {
+            Some(b) if b.track_op() => {
+                let s: &Vec<f32> = sums.get().ok_or_else(|| {
+                    candle::Error::Msg("conv2d_fused backward ran no pass".into())
+                })?;
+                Some(Tensor::from_vec(s.clone(), g.c_out, x.device())?)
+            }
+            _ => None,
+        };
+        Ok((gx, gw, gb))
+    }
+}
+
+/// `(y, grad_y) -> grad` before the activation (`grad_y · [y > 0]` after a ReLU, `grad_y`
+/// otherwise), leaving its per-channel sums (the bias gradient) in `sums`.
+struct ActBiasGrad {
+    relu: bool,
+    c_out: usize,
+    sums: Arc<OnceLock<Vec<f32>>>,
+}
+
+impl CustomOp2 for ActBiasGrad {
+    fn name(&self) -> &'static str {
+        "conv2d-fused-act-bias-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(y), CpuStorage::F32(gy)) = (s1, s2) else {
+            candle::bail!("conv2d_fused backward: f32 expected")
+        };
+        let (y, gy) = (contiguous(y, l1, "output")?, contiguous(gy, l2, "output gradient")?);
+        if l1.dims() != l2.dims() || l1.dims().len() != 4 || l1.dims()[1] != self.c_out {
+            candle::bail!(
+                "conv2d_fused backward: gradient {:?} for output {:?}",
+                l2.dims(),
+                l1.dims()
+            );
+        }
+        let plane = l1.dims()[2] * l1.dims()[3];
+        let c = self.c_out;
+        let mut out = vec![0f32; gy.len()];
+        // Per (image, channel) plane: the masked gradient and its sum (f64).
+        let plane_sums: Vec<f64> = out
+            .par_chunks_mut(plane.max(1))
+            .enumerate()
+            .map(|(i, o)| {
+                let (ys, gs) = (&y[i * plane..][..plane], &gy[i * plane..][..plane]);
+                let mut s = 0f64;
+                for block in 0..plane.div_ceil(1024) {
+                    let r = block * 1024..((block + 1) * 1024).min(plane);
+                    let mut acc = 0f32;
+                    for ((o, &yv), &gv) in o[r.clone()].iter_mut().zip(&ys[r.clone()]).zip(&gs[r]) {
+                        let v = if !self.relu || yv > 0.0 { gv } else { 0.0 };
+                        *o = v;
+                        acc += v;
+                    }
+                    s += acc as f64;
+                }
+                s
+            })
+            .collect();
+        let mut sums = vec![0f64; c];
+        for (i, s) in plane_sums.iter().enumerate() {
+            sums[i % c] += s;
+        }
+        self.sums
+            .set(sums.iter().map(|&s| s as f32).collect())
+            .map_err(|_| candle::Error::Msg("conv2d_fused backward ran twice".into()))?;
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+impl CustomOp2 for Conv2dFused {
+    fn name(&self) -> &'static str {
+        "conv2d-fused"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        self.run(s1, l1, s2, l2, None)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (gx, gw, _) = self.backward(x, w, None, res, grad)?;
+        Ok((gx, gw))
+    }
+}
+
+impl CustomOp3 for Conv2dFused {
+    fn name(&self) -> &'static str {
+        "conv2d-fused"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        self.run(s1, l1, s2, l2, Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        self.backward(x, w, Some(b), res, grad)
     }
 }
 
@@ -359,10 +672,7 @@ fn rows_to_images<T: WithDType>(src: &[T], ch: usize, g: &ConvGeometry, c: Chunk
 /// Runs `f` on the contiguous CPU data of `t`.
 /// The contiguous slice a layout describes.
 fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> candle::Result<&'a [T]> {
-    match layout.contiguous_offsets() {
-        Some((start, end)) if end <= data.len() => Ok(&data[start..end]),
-        _ => candle::bail!("conv2d: {what} must be contiguous"),
-    }
+    super::contiguous(data, layout, "conv2d", what)
 }
 
 fn check_shape(layout: &Layout, expected: &Shape, what: &str) -> candle::Result<()> {
@@ -408,7 +718,7 @@ impl Conv2dIm2col {
         if out.is_empty() || k == 0 {
             return Ok(out);
         }
-        if let Some(y) = T::direct_s1(x, w, g)? {
+        if let Some(y) = T::direct_s1(x, w, g, &Epilogue::NONE)? {
             return Ok(y);
         }
         let wm = Mat::row_major(w, g.c_out, k);
@@ -434,7 +744,22 @@ impl Conv2dIm2col {
 trait ConvElement: Element {
     /// The whole forward pass by the direct stride-1 kernel, where it applies (`None`: use
     /// the chunked product).
-    fn direct_s1(_x: &[Self], _w: &[Self], _g: &ConvGeometry) -> candle::Result<Option<Vec<Self>>> {
+    fn direct_s1(
+        _x: &[Self],
+        _w: &[Self],
+        _g: &ConvGeometry,
+        _epi: &Epilogue<'_>,
+    ) -> candle::Result<Option<Vec<Self>>> {
+        Ok(None)
+    }
+
+    /// The weight gradient by the direct stride-1 kernel, where it applies (`None`: use
+    /// `g · colᵀ`).
+    fn weight_grad_s1(
+        _x: &[Self],
+        _gy: &[Self],
+        _g: &ConvGeometry,
+    ) -> candle::Result<Option<Vec<Self>>> {
         Ok(None)
     }
 
@@ -471,10 +796,19 @@ impl ConvElement for f64 {
 }
 
 impl ConvElement for f32 {
-    /// Stride 1: `depthkit_kernels::conv` (B read straight from the padded input).
-    fn direct_s1(x: &[f32], w: &[f32], g: &ConvGeometry) -> candle::Result<Option<Vec<f32>>> {
-        if g.kh == 1 && g.kw == 1 && g.stride == 1 && g.padding == 0 {
-            return pointwise(x, w, g).map(Some);
+    /// Stride 1: `depthkit_kernels::conv` (B read straight from the padded input), with
+    /// `epi` applied to each output tile; 1×1 convolutions with at most 4 outputs as sums of
+    /// planes (`epi` applied after).
+    fn direct_s1(
+        x: &[f32],
+        w: &[f32],
+        g: &ConvGeometry,
+        epi: &Epilogue<'_>,
+    ) -> candle::Result<Option<Vec<f32>>> {
+        if g.kh == 1 && g.kw == 1 && g.stride == 1 && g.padding == 0 && g.c_out <= 4 {
+            let mut y = planes_sum(x, w, g);
+            apply_epilogue(&mut y, g, epi);
+            return Ok(Some(y));
         }
         // Tiles run along output rows, NR = 32 pixels wide: narrow outputs (the deep layers of
         // a small image) would waste most of each tile, and go to the implicit GEMM instead,
@@ -485,17 +819,24 @@ impl ConvElement for f32 {
         }
         // (At bf16 precision too: for these shapes the f32 direct kernel is faster than
         // packing bf16 panels for the tiles, and exact in f32.)
-        let d = depthkit_kernels::conv::Conv2dS1 {
-            b: g.b,
-            c_in: g.c_in,
-            h: g.h,
-            w: g.w,
-            c_out: g.c_out,
-            kh: g.kh,
-            kw: g.kw,
-            pad: g.padding,
-        };
-        depthkit_kernels::conv::conv2d_s1(&d, x, w)
+        let d = g.stride1();
+        depthkit_kernels::conv::conv2d_s1_fused(&d, x, w, epi)
+            .map(Some)
+            .map_err(|e| candle::Error::Msg(e.to_string()))
+    }
+
+    /// Stride 1 on AVX-512 with at most 32 output channels and output rows of at least 16
+    /// pixels: `depthkit_kernels::conv_grad` (vectorised along output rows, no im2col). On the
+    /// U-Net decoder's last stages (16 and 32 channels at 64² and 128², batch 32) it is 2–8×
+    /// faster than `g · colᵀ`; from 64 channels on, or on rows of one 16-pixel vector, the
+    /// product is as fast or faster.
+    fn weight_grad_s1(x: &[f32], gy: &[f32], g: &ConvGeometry) -> candle::Result<Option<Vec<f32>>> {
+        let avx512 = depthkit_kernels::cpu::isa() == depthkit_kernels::cpu::Isa::Avx512;
+        if g.stride != 1 || g.wo < 16 || g.c_out > 32 || !avx512 {
+            return Ok(None);
+        }
+        let d = g.stride1();
+        depthkit_kernels::conv_grad::conv2d_s1_weight_grad(&d, x, gy)
             .map(Some)
             .map_err(|e| candle::Error::Msg(e.to_string()))
     }
@@ -522,44 +863,53 @@ impl ConvElement for f32 {
     }
 }
 
-/// A 1×1 convolution (stride 1, no padding): per image `Y = W · X` with the image itself as
-/// `X` (`[c_in, h·w]`); with at most 4 output channels (a depth head's last layer) a weighted
-/// sum of planes instead, which streams the input once.
-fn pointwise(x: &[f32], w: &[f32], g: &ConvGeometry) -> candle::Result<Vec<f32>> {
+/// A 1×1 convolution (stride 1, no padding) with at most 4 output channels (a depth head's
+/// last layer) as a weighted sum of input planes, which streams the input once.
+fn planes_sum(x: &[f32], w: &[f32], g: &ConvGeometry) -> Vec<f32> {
     let (plane, ci, co) = (g.h * g.w, g.c_in, g.c_out);
     let mut out = vec![0f32; g.b * co * plane];
     if out.is_empty() || ci == 0 {
-        return Ok(out);
+        return out;
     }
-    if co <= 4 {
-        const CHUNK: usize = 4096;
-        for (img, dst) in out.chunks_mut(co * plane).enumerate() {
-            let src = &x[img * ci * plane..(img + 1) * ci * plane];
-            for (o, row) in dst.chunks_mut(plane).enumerate() {
-                let wo = &w[o * ci..(o + 1) * ci];
-                row.par_chunks_mut(CHUNK).enumerate().for_each(|(c, d)| {
-                    let p0 = c * CHUNK;
-                    for (i, &wv) in wo.iter().enumerate() {
-                        let s = &src[i * plane + p0..i * plane + p0 + d.len()];
-                        d.iter_mut().zip(s).for_each(|(d, s)| *d += wv * s);
-                    }
-                });
-            }
-        }
-        return Ok(out);
-    }
-    use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef};
-    let err = |e: depthkit_kernels::gemm::GemmError| candle::Error::Msg(e.to_string());
-    let isa = depthkit_kernels::cpu::isa();
-    let wm = MatRef::row_major(w, co, ci).map_err(err)?;
+    const CHUNK: usize = 4096;
     for (img, dst) in out.chunks_mut(co * plane).enumerate() {
-        let xm = MatRef::row_major(&x[img * ci * plane..(img + 1) * ci * plane], ci, plane)
-            .map_err(err)?;
-        // f32 at every precision, like the other convolutions.
-        gemm_with(isa, wm, xm, MatMut::row_major(dst, co, plane).map_err(err)?, false)
-            .map_err(err)?;
+        let src = &x[img * ci * plane..(img + 1) * ci * plane];
+        for (o, row) in dst.chunks_mut(plane).enumerate() {
+            let wo = &w[o * ci..(o + 1) * ci];
+            row.par_chunks_mut(CHUNK).enumerate().for_each(|(c, d)| {
+                let p0 = c * CHUNK;
+                for (i, &wv) in wo.iter().enumerate() {
+                    let s = &src[i * plane + p0..i * plane + p0 + d.len()];
+                    d.iter_mut().zip(s).for_each(|(d, s)| *d += wv * s);
+                }
+            });
+        }
     }
-    Ok(out)
+    out
+}
+
+/// Applies a per-channel bias and activation to an NCHW output in place (for the paths whose
+/// kernels do not apply it themselves).
+fn apply_epilogue(y: &mut [f32], g: &ConvGeometry, epi: &Epilogue<'_>) {
+    let plane = g.m().max(1);
+    let bias = match epi.bias {
+        Bias::Rows(b) => Some(b),
+        _ => None,
+    };
+    if bias.is_none() && epi.act == Act::None {
+        return;
+    }
+    y.par_chunks_mut(plane).enumerate().for_each(|(r, p)| {
+        if let Some(b) = bias {
+            let b = b[r % g.c_out];
+            p.iter_mut().for_each(|v| *v += b);
+        }
+        match epi.act {
+            Act::None => {}
+            Act::Relu => p.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Act::GeluErf => depthkit_kernels::activation::gelu_erf_in_place(p),
+        }
+    });
 }
 
 /// The im2col matrix of one chunk (`[k, nb·mc]`, as [`im2col`] would write it), packed panel
@@ -643,6 +993,7 @@ impl CustomOp2 for Conv2dIm2col {
         let g = &self.0;
         check_shape(l1, &Shape::from((g.b, g.c_in, g.h, g.w)), "input")?;
         check_shape(l2, &Shape::from((g.c_out, g.c_in, g.kh, g.kw)), "weight")?;
+        let _s = profile::scope(g.section("conv.fwd"), 2.0 * g.macs() as f64);
         let out = dispatch2!("conv2d", s1, l1, s2, l2, self.forward);
         Ok((out, g.out_shape()))
     }
@@ -710,7 +1061,7 @@ impl Conv2dBackwardInput {
                 g.kh - 1 - g.padding,
             )?;
             if (t.ho, t.wo) == (g.h, g.w) {
-                if let Some(gx) = T::direct_s1(gy, &flipped, &t)? {
+                if let Some(gx) = T::direct_s1(gy, &flipped, &t, &Epilogue::NONE)? {
                     return Ok(gx);
                 }
             }
@@ -744,6 +1095,7 @@ impl CustomOp2 for Conv2dBackwardInput {
         let g = &self.0;
         check_shape(l1, &g.out_shape(), "output gradient")?;
         check_shape(l2, &Shape::from((g.c_out, g.c_in, g.kh, g.kw)), "weight")?;
+        let _s = profile::scope(g.section("conv.bwd_input"), 2.0 * g.macs() as f64);
         let out = dispatch2!("conv2d backward", s1, l1, s2, l2, self.run);
         Ok((out, Shape::from((g.b, g.c_in, g.h, g.w))))
     }
@@ -754,11 +1106,14 @@ impl CustomOp2 for Conv2dBackwardInput {
 pub struct Conv2dBackwardWeight(pub ConvGeometry);
 
 impl Conv2dBackwardWeight {
-    fn run<T: Element>(&self, x: &[T], gy: &[T]) -> candle::Result<Vec<T>> {
+    fn run<T: ConvElement>(&self, x: &[T], gy: &[T]) -> candle::Result<Vec<T>> {
         let g = &self.0;
         let (k, m) = (g.k(), g.m());
         if g.b == 0 || m == 0 || k == 0 || g.c_out == 0 {
             return Ok(vec![T::zero(); g.c_out * k]);
+        }
+        if let Some(gw) = T::weight_grad_s1(x, gy, g)? {
+            return Ok(gw);
         }
         let mut gw = vec![T::zero(); g.c_out * k];
         for (i, c) in g.chunks().into_iter().enumerate() {
@@ -787,6 +1142,7 @@ impl CustomOp2 for Conv2dBackwardWeight {
         let g = &self.0;
         check_shape(l1, &Shape::from((g.b, g.c_in, g.h, g.w)), "input")?;
         check_shape(l2, &g.out_shape(), "output gradient")?;
+        let _s = profile::scope(g.section("conv.bwd_weight"), 2.0 * g.macs() as f64);
         let out = dispatch2!("conv2d backward", s1, l1, s2, l2, self.run);
         Ok((out, Shape::from((g.c_out, g.c_in, g.kh, g.kw))))
     }
@@ -1022,5 +1378,88 @@ mod tests {
         assert!(conv2d(&x, &w, None, 0, 1).is_err());
         let big = rand(&[3, 2, 9, 9], 4, DType::F32);
         assert!(conv2d(&x, &big, None, 1, 1).is_err());
+    }
+
+    #[test]
+    fn fused_bias_and_relu_equal_the_separate_ops() {
+        // (x shape, weight shape, stride, padding): direct 3×3 with 32 and 64 outputs, 1×1
+        // with many and with 3 outputs (plane sums), and a strided conv (implicit GEMM).
+        let cases = [
+            ([1, 16, 9, 40], [32, 16, 3, 3], 1, 1),
+            ([2, 8, 7, 33], [64, 8, 3, 3], 1, 1),
+            ([1, 24, 5, 48], [20, 24, 1, 1], 1, 0),
+            ([1, 24, 5, 48], [3, 24, 1, 1], 1, 0),
+            ([1, 6, 11, 13], [10, 6, 3, 3], 2, 1),
+        ];
+        for (s, (xs, ws, stride, pad)) in cases.into_iter().enumerate() {
+            let x = rand(&xs, s as u64, DType::F32);
+            let w = rand(&ws, s as u64 + 10, DType::F32);
+            let b = rand(&[ws[0]], s as u64 + 20, DType::F32);
+            for relu in [false, true] {
+                let want = conv2d(&x, &w, Some(&b), stride, pad).unwrap();
+                let want = if relu { want.relu().unwrap() } else { want };
+                let got = conv2d_fused(&x, &w, Some(&b), stride, pad, relu).unwrap();
+                assert_eq!(got.dims(), want.dims());
+                assert!(max_rel(&got, &want) < 1e-6, "case {s} relu {relu}");
+            }
+            let got = conv2d_fused(&x, &w, None, stride, pad, true).unwrap();
+            let want = conv2d(&x, &w, None, stride, pad).unwrap().relu().unwrap();
+            assert!(max_rel(&got, &want) < 1e-6, "case {s} without bias");
+        }
+        let x = rand(&[1, 4, 5, 5], 1, DType::F32);
+        let w = rand(&[6, 4, 3, 3], 2, DType::F32);
+        assert!(conv2d_fused(&x, &w, Some(&rand(&[5], 3, DType::F32)), 1, 1, false).is_err());
+    }
+
+    /// The fused op's gradients (ReLU mask, bias sums, both convolution gradients) against
+    /// conv2d + bias + ReLU in f64, with and without bias and ReLU; only what tracks gradients
+    /// gets one.
+    #[test]
+    fn fused_gradients_equal_the_separate_ops_in_f64() {
+        let cases = [
+            ([2, 16, 9, 40], [12, 16, 3, 3], 1, 1),
+            ([2, 8, 7, 33], [40, 8, 3, 3], 1, 1),
+            ([3, 5, 20, 17], [4, 5, 3, 3], 1, 1),
+            ([1, 24, 5, 48], [20, 24, 1, 1], 1, 0),
+            ([1, 6, 11, 13], [10, 6, 3, 3], 2, 1),
+        ];
+        for (s, (xs, ws, stride, pad)) in cases.into_iter().enumerate() {
+            let x = Var::from_tensor(&rand(&xs, s as u64, DType::F32)).unwrap();
+            let w = Var::from_tensor(&rand(&ws, s as u64 + 10, DType::F32)).unwrap();
+            let b = Var::from_tensor(&rand(&[ws[0]], s as u64 + 20, DType::F32)).unwrap();
+            let to64 = |t: &Tensor| Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap();
+            let (x64, w64, b64) = (to64(&x), to64(&w), to64(&b));
+            for (relu, bias) in [(true, true), (false, true), (true, false)] {
+                let y =
+                    conv2d_fused(&x, &w, bias.then_some(b.as_tensor()), stride, pad, relu).unwrap();
+                let y64 = conv2d(&x64, &w64, bias.then_some(b64.as_tensor()), stride, pad).unwrap();
+                let y64 = if relu { y64.relu().unwrap() } else { y64 };
+                let up = rand(y.dims(), s as u64 + 30, DType::F32);
+                let g = (&y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+                let up64 = up.to_dtype(DType::F64).unwrap();
+                let g64 = (&y64 * &up64).unwrap().sum_all().unwrap().backward().unwrap();
+                let y32 = y64.to_dtype(DType::F32).unwrap();
+                assert!(max_rel(&y, &y32) < 1e-5, "case {s}: forward");
+                let mut pairs = vec![("x", &x, &x64), ("w", &w, &w64)];
+                if bias {
+                    pairs.push(("bias", &b, &b64));
+                } else {
+                    assert!(g.get(&b).is_none());
+                }
+                for (what, v, v64) in pairs {
+                    let ours = g.get(v).unwrap().to_dtype(DType::F64).unwrap();
+                    let e = max_rel(&ours, g64.get(v64).unwrap());
+                    assert!(
+                        e < 1e-5,
+                        "case {s} relu {relu} bias {bias}: d{what} relative error {e}"
+                    );
+                }
+            }
+            // A constant input gets no gradient; the weight still does.
+            let xc = x.as_tensor().detach();
+            let y = conv2d_fused(&xc, &w, Some(b.as_tensor()), stride, pad, true).unwrap();
+            let g = y.sum_all().unwrap().backward().unwrap();
+            assert!(g.get(&xc).is_none() && g.get(&w).is_some());
+        }
     }
 }

@@ -231,6 +231,33 @@ impl Linear {
     /// # Errors
     /// On mismatched shapes or dtypes.
     pub fn forward_act(&self, x: &Tensor, act: Activation) -> candle::Result<Tensor> {
+        self.forward_fused(x, act, None)
+    }
+
+    /// `residual + scale ⊙ (x · Wᵀ + b)` (a transformer's LayerScale and residual add), applied
+    /// to each output tile on the kernel path when nothing needs a gradient, as separate ops
+    /// otherwise.
+    ///
+    /// # Shapes
+    /// `x`: `[.., in]`, `scale`: `[out]`, `residual`: `[.., out]` (the output's shape).
+    ///
+    /// # Errors
+    /// On mismatched shapes or dtypes.
+    pub fn forward_scaled_residual(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        residual: &Tensor,
+    ) -> candle::Result<Tensor> {
+        self.forward_fused(x, Activation::None, Some((scale, residual)))
+    }
+
+    fn forward_fused(
+        &self,
+        x: &Tensor,
+        act: Activation,
+        post: Option<(&Tensor, &Tensor)>,
+    ) -> candle::Result<Tensor> {
         let w = &self.weight;
         let tracked =
             x.track_op() || w.track_op() || self.bias.as_ref().is_some_and(|b| b.track_op());
@@ -239,12 +266,19 @@ impl Linear {
             && x.dtype() == DType::F32
             && w.dtype() == DType::F32
             && self.bias.as_ref().is_none_or(|b| b.dtype() == DType::F32)
+            && post.is_none_or(|(s, r)| {
+                s.dtype() == DType::F32 && r.dtype() == DType::F32 && !s.track_op() && !r.track_op()
+            })
             && fast_path(x);
         if !fusable {
             let y = linear(x, w, self.bias.as_ref())?;
-            return match act {
-                Activation::None => Ok(y),
-                Activation::GeluErf => y.gelu_erf(),
+            let y = match act {
+                Activation::None => y,
+                Activation::GeluErf => y.gelu_erf()?,
+            };
+            return match post {
+                Some((s, r)) => r + y.broadcast_mul(s)?,
+                None => Ok(y),
             };
         }
         let packed = self.packed[depthkit_kernels::precision() as usize]
@@ -273,8 +307,21 @@ impl Linear {
                 &zeros
             }
         };
-        let y = x2.apply_op3_no_bwd(w, bias, &LinearOp { packed, act })?;
         *dims.last_mut().expect("rank ≥ 1") = out;
+        let post = match post {
+            Some((s, r)) => {
+                if s.dims() != [out] || r.dims() != dims.as_slice() {
+                    candle::bail!(
+                        "linear: scale {:?} and residual {:?} for an output {dims:?}",
+                        s.dims(),
+                        r.dims()
+                    )
+                }
+                Some((s.contiguous()?, r.reshape((rows, out))?.contiguous()?))
+            }
+            None => None,
+        };
+        let y = x2.apply_op3_no_bwd(w, bias, &LinearOp { packed, act, post })?;
         y.reshape(dims)
     }
 }
@@ -380,11 +427,13 @@ impl CustomOp2 for MatMulOp {
 struct LinearOp {
     packed: Option<Arc<PackedB>>,
     act: Activation,
+    /// LayerScale `[out]` and residual `[rows, out]` (contiguous), for the packed path.
+    post: Option<(Tensor, Tensor)>,
 }
 
 impl LinearOp {
     fn plain() -> Self {
-        LinearOp { packed: None, act: Activation::None }
+        LinearOp { packed: None, act: Activation::None, post: None }
     }
 }
 
@@ -420,13 +469,16 @@ fn bias_rows<T: WithDType>(b: &[T], lb: &Layout, rows: usize, out: usize) -> Vec
     y
 }
 
-/// [`linear_fwd`] with the weight packed beforehand.
+/// [`linear_fwd`] with the weight packed beforehand, the bias and activation applied to each
+/// output tile while it is in cache.
 fn linear_fwd_packed(
     x: &[f32],
     lx: &Layout,
     w: &PackedB,
     b: &[f32],
     lb: &Layout,
+    act: Activation,
+    post: Option<(&[f32], &[f32])>,
 ) -> candle::Result<(Vec<f32>, Shape)> {
     let (rows, inp) = lx.shape().dims2()?;
     let out = w.cols();
@@ -442,9 +494,21 @@ fn linear_fwd_packed(
     let err = |e: gemm::GemmError| candle::Error::Msg(e.to_string());
     let xs = lx.stride();
     let xm = MatRef::new(&x[lx.start_offset()..], rows, inp, xs[0], xs[1]).map_err(err)?;
-    let mut y = bias_rows(b, lb, rows, out);
+    let bs = lb.stride()[0];
+    let bias: Vec<f32> = (0..out).map(|j| b[lb.start_offset() + j * bs]).collect();
+    let act = match act {
+        Activation::None => gemm::Act::None,
+        Activation::GeluErf => gemm::Act::GeluErf,
+    };
+    let epi = gemm::Epilogue {
+        bias: gemm::Bias::Columns(&bias),
+        act,
+        scale: post.map(|(s, _)| s),
+        residual: post.map(|(_, r)| (r, out)),
+    };
+    let mut y = vec![0f32; rows * out];
     let ym = MatMut::row_major(&mut y, rows, out).map_err(err)?;
-    gemm::gemm_prepacked(xm, w, ym, true, false).map_err(err)?;
+    gemm::gemm_prepacked_with(xm, w, ym, false, false, &epi).map_err(err)?;
     Ok((y, Shape::from((rows, out))))
 }
 
@@ -464,14 +528,34 @@ impl CustomOp3 for LinearOp {
     ) -> candle::Result<(CpuStorage, Shape)> {
         match (s1, s2, s3) {
             (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
-                let (mut y, shape) = match &self.packed {
-                    Some(p) => linear_fwd_packed(x, l1, p, b, l3)?,
-                    None => linear_fwd(x, l1, w, l2, b, l3)?,
-                };
+                if let Some(p) = &self.packed {
+                    let (y, shape) = match &self.post {
+                        Some((s, r)) => with_cpu_slice(s, |s: &[f32]| {
+                            with_cpu_slice(r, |r: &[f32]| {
+                                linear_fwd_packed(x, l1, p, b, l3, self.act, Some((s, r)))
+                            })
+                        })???,
+                        None => linear_fwd_packed(x, l1, p, b, l3, self.act, None)?,
+                    };
+                    return Ok((CpuStorage::F32(y), shape));
+                }
+                let (mut y, shape) = linear_fwd(x, l1, w, l2, b, l3)?;
                 if self.act == Activation::GeluErf {
                     let chunk = shape.dims()[1].max(1) * 16;
                     y.par_chunks_mut(chunk)
                         .for_each(depthkit_kernels::activation::gelu_erf_in_place);
+                }
+                if let Some((s, r)) = &self.post {
+                    let out = shape.dims()[1];
+                    with_cpu_slice(s, |s: &[f32]| {
+                        with_cpu_slice(r, |r: &[f32]| {
+                            for (y, r) in y.chunks_mut(out.max(1)).zip(r.chunks(out.max(1))) {
+                                for ((y, r), s) in y.iter_mut().zip(r).zip(s) {
+                                    *y = *y * s + r;
+                                }
+                            }
+                        })
+                    })??;
                 }
                 Ok((CpuStorage::F32(y), shape))
             }
@@ -518,6 +602,26 @@ mod tests {
         let b = b.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
         let scale = b.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-30);
         a.iter().zip(&b).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / scale
+    }
+
+    #[test]
+    fn fused_layer_scale_and_residual_equal_the_separate_ops() {
+        let x = rand(&[2, 37, 24], 1, DType::F32);
+        let w = rand(&[40, 24], 2, DType::F32);
+        let b = rand(&[40], 3, DType::F32);
+        let scale = rand(&[40], 4, DType::F32);
+        let residual = rand(&[2, 37, 40], 5, DType::F32);
+        let layer = Linear::new(w.clone(), Some(b.clone()));
+        let got = layer.forward_scaled_residual(&x, &scale, &residual).unwrap();
+        let plain = candle_nn::Linear::new(w, Some(b));
+        let y = candle::Module::forward(&plain, &x).unwrap();
+        let want = (&residual + y.broadcast_mul(&scale).unwrap()).unwrap();
+        assert!(max_rel(&got, &want) < 1e-6, "{}", max_rel(&got, &want));
+        let gelu = layer.forward_act(&x, Activation::GeluErf).unwrap();
+        let want = candle::Module::forward(&plain, &x).unwrap().gelu_erf().unwrap();
+        assert!(max_rel(&gelu, &want) < 1e-6, "{}", max_rel(&gelu, &want));
+        let wrong = rand(&[2, 37, 39], 6, DType::F32);
+        assert!(layer.forward_scaled_residual(&x, &scale, &wrong).is_err());
     }
 
     #[test]

@@ -158,10 +158,7 @@ struct Geometry {
 
 /// The contiguous slice a layout describes, or an error for a strided view.
 fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> candle::Result<&'a [T]> {
-    match layout.contiguous_offsets() {
-        Some((start, end)) if end <= data.len() => Ok(&data[start..end]),
-        _ => candle::bail!("max_pool2d: {what} must be contiguous"),
-    }
+    super::contiguous(data, layout, "max_pool2d", what)
 }
 
 impl CustomOp1 for MaxPool2d {

@@ -1,0 +1,314 @@
+//! The weight gradient of a stride-1 convolution, read straight from the input and the output
+//! gradient: no im2col matrix, no packing.
+//!
+//! `gw[co, ci, ky, kx] = Σ_{img, y, x} gy[img, co, y, x] · input[img, ci, y + ky − pad, x + kx − pad]`
+//! (zero outside the image). For one output row `(img, y)` and one tap `(ci, ky, kx)`, the
+//! input values that meet the row's output pixels are consecutive values of one input row,
+//! shifted by `kx − pad`; those outside the image are masked off. So the micro-kernel
+//! vectorises along the output row: it holds an `MR × NR` block of the gradient (`MR` output
+//! channels, `NR` taps) as vectors of partial sums, adds `gy · input` for every 16 pixels of
+//! every row of a slab, and reduces each vector to its sum once per slab.
+//!
+//! This is what the im2col formulation (`g · colᵀ`) cannot do well for the narrow,
+//! high-resolution layers of a U-Net decoder: there `col` is nine times the input and each of
+//! its values meets only `c_out` (16–64) multiply-adds, so packing it costs as much as the
+//! product.
+//!
+//! Work is split into a fixed number of row ranges (whatever the thread count), each summed
+//! into its own partial gradient; the partials are added in order, so the result is the same
+//! on any machine with the same kernel family.
+
+use rayon::prelude::*;
+
+use crate::conv::Conv2dS1;
+use crate::cpu::{self, Isa};
+use crate::gemm::GemmError;
+
+/// At most this many partial gradients (row ranges).
+const MAX_PARTS: usize = 8;
+/// Partial gradients are limited to about this many bytes in all.
+const PARTS_BUDGET: usize = 64 << 20;
+/// Bytes of one slab's output gradient and input rows, about one core's L2 (on the U-Net's
+/// shapes 1 MiB was up to 10 % faster than 384 KiB: fewer reductions per block).
+const SLAB_BYTES: usize = 1 << 20;
+
+/// `gw = ∂L/∂weight` of `y = conv(x, weight)` (stride 1, [`Conv2dS1`] geometry), from the input
+/// `x [b, c_in, h, w]` and the output gradient `gy [b, c_out, ho, wo]`; returns
+/// `[c_out, c_in, kh, kw]`.
+///
+/// # Errors
+/// If the slices do not have the sizes the geometry gives, or the kernel is larger than the
+/// padded input.
+pub fn conv2d_s1_weight_grad(g: &Conv2dS1, x: &[f32], gy: &[f32]) -> Result<Vec<f32>, GemmError> {
+    conv2d_s1_weight_grad_with(cpu::isa(), g, x, gy)
+}
+
+/// [`conv2d_s1_weight_grad`] with a chosen kernel family (AVX-512 or portable; others use
+/// portable).
+///
+/// # Errors
+/// As [`conv2d_s1_weight_grad`].
+pub fn conv2d_s1_weight_grad_with(
+    isa: Isa,
+    g: &Conv2dS1,
+    x: &[f32],
+    gy: &[f32],
+) -> Result<Vec<f32>, GemmError> {
+    let (ho, wo) = g.out_hw();
+    let k = g.c_in * g.kh * g.kw;
+    if g.kh == 0 || g.kw == 0 || g.h + 2 * g.pad < g.kh || g.w + 2 * g.pad < g.kw {
+        return Err(GemmError::new(format!(
+            "conv2d_s1_weight_grad: kernel larger than the padded input in {g:?}"
+        )));
+    }
+    if x.len() != g.b * g.c_in * g.h * g.w || gy.len() != g.b * g.c_out * ho * wo {
+        return Err(GemmError::new(format!(
+            "conv2d_s1_weight_grad: input of {} values and output gradient of {} for {g:?}",
+            x.len(),
+            gy.len()
+        )));
+    }
+    let rows = g.b * ho;
+    let size = g.c_out * k;
+    if rows == 0 || size == 0 || wo == 0 {
+        return Ok(vec![0f32; size]);
+    }
+    let parts = rows.min(MAX_PARTS).min((PARTS_BUDGET / (4 * size)).max(1));
+    let per = rows.div_ceil(parts);
+    let avx512 = isa == Isa::Avx512 && cpu::supported(Isa::Avx512);
+    let partials: Vec<Vec<f32>> = (0..parts)
+        .into_par_iter()
+        .map(|p| {
+            let (r0, r1) = (p * per, ((p + 1) * per).min(rows));
+            let mut gw = vec![0f32; size];
+            if r0 < r1 {
+                if avx512 {
+                    #[cfg(target_arch = "x86_64")]
+                    x86::rows(g, x, gy, r0, r1, &mut gw);
+                } else {
+                    portable_rows(g, x, gy, r0, r1, &mut gw);
+                }
+            }
+            gw
+        })
+        .collect();
+    let mut it = partials.into_iter();
+    let mut gw = it.next().unwrap_or_else(|| vec![0f32; size]);
+    for part in it {
+        for (a, b) in gw.iter_mut().zip(&part) {
+            *a += b;
+        }
+    }
+    Ok(gw)
+}
+
+/// Output rows `r0..r1` (row `r` is `(img, y) = (r / ho, r % ho)`) added into `gw`, plainly.
+fn portable_rows(g: &Conv2dS1, x: &[f32], gy: &[f32], r0: usize, r1: usize, gw: &mut [f32]) {
+    let (ho, wo) = g.out_hw();
+    let (h, w, pad) = (g.h as isize, g.w as isize, g.pad as isize);
+    let taps = g.kh * g.kw;
+    for r in r0..r1 {
+        let (img, y) = (r / ho, r % ho);
+        for co in 0..g.c_out {
+            let grow = &gy[((img * g.c_out + co) * ho + y) * wo..][..wo];
+            for ci in 0..g.c_in {
+                for ky in 0..g.kh {
+                    let iy = y as isize + ky as isize - pad;
+                    if iy < 0 || iy >= h {
+                        continue;
+                    }
+                    let xrow = &x[((img * g.c_in + ci) * g.h + iy as usize) * g.w..][..g.w];
+                    for kx in 0..g.kw {
+                        let shift = kx as isize - pad;
+                        // Output columns whose input column ox + shift lies in 0..w.
+                        let lo = (-shift).clamp(0, wo as isize) as usize;
+                        let hi = (w - shift).clamp(0, wo as isize) as usize;
+                        let mut s = 0f32;
+                        for ox in lo..hi {
+                            s += grow[ox] * xrow[(ox as isize + shift) as usize];
+                        }
+                        gw[(co * g.c_in + ci) * taps + ky * g.kw + kx] += s;
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{Conv2dS1, SLAB_BYTES};
+    use std::arch::x86_64::*;
+
+    const MR: usize = 4;
+    const NR: usize = 6;
+
+    /// What the micro-kernel reads for one slab and one block of `NR` taps.
+    struct Slab<'a> {
+        /// Per slab row: the offset of `gy[img, 0, y, 0]`.
+        gy_rows: &'a [usize],
+        /// Per slab row and tap of the block (`[row · NR + j]`): the offset of the input value
+        /// that meets output pixel 0 (may be negative or past a row: those lanes are masked).
+        x_offs: &'a [isize],
+        /// Per slab row and tap: the index of its lane-mask row in `masks` (0: all off).
+        mask_rows: &'a [usize],
+    }
+
+    type Micro = unsafe fn(&Slab<'_>, &Ctx<'_>, usize, usize, *mut f32);
+
+    /// What is the same for every block.
+    struct Ctx<'a> {
+        gy: &'a [f32],
+        x: &'a [f32],
+        /// Lane masks, `nv` per row: row 0 all off, row 1 + kx for tap column kx, then (last)
+        /// the output-gradient mask (pixels < wo).
+        masks: &'a [u16],
+        /// 16-pixel vectors per output row.
+        nv: usize,
+        /// Output-channel stride of `gy` (`ho · wo`).
+        plane: usize,
+        /// Row stride of `gw` (`c_in · kh · kw`).
+        ldg: usize,
+    }
+
+    /// Output rows `r0..r1` added into `gw` (see the module docs).
+    pub(super) fn rows(g: &Conv2dS1, x: &[f32], gy: &[f32], r0: usize, r1: usize, gw: &mut [f32]) {
+        let (ho, wo) = g.out_hw();
+        let (h, pad) = (g.h as isize, g.pad as isize);
+        let k = g.c_in * g.kh * g.kw;
+        let nv = wo.div_ceil(16);
+        // Lane masks: row 1 + kx has lane l of vector v on where pixel v·16 + l < wo and its
+        // input column v·16 + l + kx − pad lies in 0..w; the last row is the pixel mask.
+        let mut masks = vec![0u16; (g.kw + 2) * nv];
+        for kx in 0..=g.kw {
+            for v in 0..nv {
+                let mut m = 0u16;
+                for l in 0..16 {
+                    let ox = v * 16 + l;
+                    let ix = ox as isize + kx as isize - pad;
+                    let ok = ox < wo && (kx == g.kw || (ix >= 0 && ix < g.w as isize));
+                    m |= (ok as u16) << l;
+                }
+                masks[(1 + kx) * nv + v] = m;
+            }
+        }
+        let row_bytes = 4 * (g.c_out * wo + g.c_in * g.w);
+        let slab_rows = (SLAB_BYTES / row_bytes.max(1)).clamp(1, 64);
+        let ctx = Ctx { gy, x, masks: &masks, nv, plane: ho * wo, ldg: k };
+        let (mut gy_rows, mut x_offs, mut mask_rows) = (Vec::new(), Vec::new(), Vec::new());
+        for s0 in (r0..r1).step_by(slab_rows) {
+            let s1 = (s0 + slab_rows).min(r1);
+            gy_rows.clear();
+            gy_rows.extend((s0..s1).map(|r| ((r / ho) * g.c_out * ho + r % ho) * wo));
+            for j0 in (0..k).step_by(NR) {
+                let nr = NR.min(k - j0);
+                x_offs.clear();
+                mask_rows.clear();
+                for r in s0..s1 {
+                    let (img, y) = (r / ho, r % ho);
+                    for j in 0..NR {
+                        let tap = j0 + j.min(nr - 1);
+                        let (ci, ky, kx) = (tap / (g.kh * g.kw), (tap / g.kw) % g.kh, tap % g.kw);
+                        let iy = y as isize + ky as isize - pad;
+                        if j >= nr || iy < 0 || iy >= h {
+                            x_offs.push(0);
+                            mask_rows.push(0);
+                        } else {
+                            let row = ((img * g.c_in + ci) * g.h) as isize + iy;
+                            x_offs.push(row * g.w as isize + kx as isize - pad);
+                            mask_rows.push(1 + kx);
+                        }
+                    }
+                }
+                let slab = Slab { gy_rows: &gy_rows, x_offs: &x_offs, mask_rows: &mask_rows };
+                for co0 in (0..g.c_out).step_by(MR) {
+                    let mr = MR.min(g.c_out - co0);
+                    let out = &mut gw[co0 * k + j0..];
+                    // The last row of the block starts (mr − 1)·k + nr − 1 values on.
+                    debug_assert!(out.len() > (mr - 1) * k + nr - 1);
+                    // SAFETY: AVX-512F is present (the caller checked); the kernel reads gy
+                    // rows co0..co0 + mr of each slab row (inside gy by the geometry), input
+                    // values only in unmasked lanes (inside x: the masks keep each read inside
+                    // its input row), and adds into gw[co0 + i, j0 + j] for i < mr, j < nr,
+                    // inside `out`.
+                    unsafe { micro(mr, nr)(&slab, &ctx, s1 - s0, co0, out.as_mut_ptr()) };
+                }
+            }
+        }
+    }
+
+    fn micro(mr: usize, nr: usize) -> Micro {
+        macro_rules! pick {
+            ($($m:literal),*) => {
+                match (mr, nr) {
+                    $(($m, 1) => block::<$m, 1>, ($m, 2) => block::<$m, 2>,
+                      ($m, 3) => block::<$m, 3>, ($m, 4) => block::<$m, 4>,
+                      ($m, 5) => block::<$m, 5>,)*
+                    (1, _) => block::<1, 6>,
+                    (2, _) => block::<2, 6>,
+                    (3, _) => block::<3, 6>,
+                    _ => block::<4, 6>,
+                }
+            };
+        }
+        pick!(1, 2, 3, 4)
+    }
+
+    /// One `M × N` block of the gradient over the slab's rows, added into `out` (row stride
+    /// `ctx.ldg`).
+    ///
+    /// # Safety
+    /// AVX-512F; the slab tables hold `rows · NR` entries; `out[i · ldg + j]` is writable for
+    /// `i < M`, `j < N`; gy rows `co0..co0 + M` exist for every slab row.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn block<const M: usize, const N: usize>(
+        slab: &Slab<'_>,
+        ctx: &Ctx<'_>,
+        rows: usize,
+        co0: usize,
+        out: *mut f32,
+    ) {
+        let nv = ctx.nv;
+        let mut acc = [[_mm512_setzero_ps(); N]; M];
+        let gmask = &ctx.masks[ctx.masks.len() - nv..];
+        let (gy, x) = (ctx.gy.as_ptr(), ctx.x.as_ptr());
+        for r in 0..rows {
+            let g0 = slab.gy_rows[r] + co0 * ctx.plane;
+            let mut xp = [x; N];
+            let mut mk = [gmask.as_ptr(); N];
+            for j in 0..N {
+                xp[j] = x.wrapping_offset(slab.x_offs[r * NR_STRIDE + j]);
+                mk[j] = ctx.masks[slab.mask_rows[r * NR_STRIDE + j] * nv..].as_ptr();
+            }
+            for v in 0..nv {
+                // SAFETY: the masks only enable lanes inside gy's row and inside x's rows
+                // (see `rows`); masked-off lanes are not read.
+                unsafe {
+                    let gm = *gmask.get_unchecked(v);
+                    let mut gv = [_mm512_setzero_ps(); M];
+                    for (i, gvi) in gv.iter_mut().enumerate() {
+                        *gvi = _mm512_maskz_loadu_ps(gm, gy.add(g0 + i * ctx.plane + v * 16));
+                    }
+                    for j in 0..N {
+                        let xv = _mm512_maskz_loadu_ps(*mk[j].add(v), xp[j].wrapping_add(v * 16));
+                        for i in 0..M {
+                            acc[i][j] = _mm512_fmadd_ps(gv[i], xv, acc[i][j]);
+                        }
+                    }
+                }
+            }
+        }
+        for (i, row) in acc.iter().enumerate() {
+            for (j, &a) in row.iter().enumerate() {
+                // SAFETY: inside the block the caller owns.
+                unsafe {
+                    let o = out.add(i * ctx.ldg + j);
+                    *o += _mm512_reduce_add_ps(a);
+                }
+            }
+        }
+    }
+
+    /// Entries per slab row in the tables (always `NR`, whatever the block's width).
+    const NR_STRIDE: usize = NR;
+}
