@@ -57,7 +57,9 @@ fn median_seconds(reps: usize, mut run: impl FnMut()) -> f64 {
 fn main() {
     // Optional arguments name the families to run (`amx` or `bf16`: the bf16 engine, AMX or
     // AVX512-BF16; `avx512`, `avx2`, `portable`) or
-    // `epilogue` (the cost of fused bias/GELU/residual on a prepacked ViT-S fc1).
+    // `epilogue` (the cost of fused bias/GELU/residual on a prepacked ViT-S fc1), `linears`
+    // (the prepacked ViT-S linears), `conv` (the direct stride-1 convolution and its weight
+    // gradient on the U-Net's and the DPT head's 3×3 layers).
     let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
     let wanted = |name: &str| only.is_empty() || only.iter().any(|o| name.starts_with(o.as_str()));
     let threads = rayon::current_num_threads();
@@ -79,6 +81,9 @@ fn main() {
     }
     if wanted("linears") {
         linears();
+    }
+    if wanted("conv") {
+        convs();
     }
     for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable] {
         if !cpu::supported(isa) || !wanted(isa.name()) {
@@ -166,5 +171,62 @@ fn linears() {
                 .unwrap()
         });
         println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
+    }
+}
+
+/// The direct stride-1 convolution (forward; the input gradient runs the same kernel) and the
+/// direct weight gradient on the 3×3 layers of the ResNet18 /4 U-Net at 128², batch 32, and of
+/// the DPT head of V2-Small at 518×686.
+fn convs() {
+    use depthkit_kernels::conv::{conv2d_s1, Conv2dS1};
+    use depthkit_kernels::conv_grad::conv2d_s1_weight_grad;
+    println!("\ndirect 3×3 convolutions ({}): forward and weight gradient", cpu::isa().name());
+    println!("{:<36} {:>9} {:>9} {:>9} {:>9}", "shape", "fwd ms", "GFLOP/s", "dW ms", "GFLOP/s");
+    for (name, b, c_in, c_out, h, w) in [
+        ("unet s5 16→16 @128² b32", 32, 16, 16, 128, 128),
+        ("unet s4 128→32 @64² b32", 32, 128, 32, 64, 64),
+        ("unet s3 192→64 @32² b32", 32, 192, 64, 32, 32),
+        ("unet s3 64→64 @32² b32", 32, 64, 64, 32, 32),
+        ("unet s2 384→128 @16² b32", 32, 384, 128, 16, 16),
+        ("resnet l1 64→64 @32² b32", 32, 64, 64, 32, 32),
+        ("dpt fusion 64→64 @148×196", 1, 64, 64, 148, 196),
+        ("dpt head 32→32 @518×686", 1, 32, 32, 518, 686),
+        ("1×1 dpt projection 64→64 @296×392", 1, 64, 64, 296, 392),
+    ] {
+        let kk = if name.starts_with("1×1") { 1 } else { 3 };
+        let g = Conv2dS1 { b, c_in, h, w, c_out, kh: kk, kw: kk, pad: kk / 2 };
+        let x: Vec<f32> = (0..b * c_in * h * w).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
+        let wt: Vec<f32> =
+            (0..c_out * c_in * kk * kk).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
+        let gy: Vec<f32> =
+            (0..b * c_out * h * w).map(|i| ((i % 83) as f32 - 41.0) / 83.0).collect();
+        let flops = 2.0 * (b * h * w * c_out * c_in * kk * kk) as f64;
+        let fwd = median_seconds(5, || {
+            std::hint::black_box(conv2d_s1(&g, &x, &wt).unwrap());
+        });
+        let dw = median_seconds(5, || {
+            std::hint::black_box(conv2d_s1_weight_grad(&g, &x, &gy).unwrap());
+        });
+        println!(
+            "{name:<36} {:>9.2} {:>9.1} {:>9.2} {:>9.1}",
+            fwd * 1e3,
+            flops / fwd / 1e9,
+            dw * 1e3,
+            flops / dw / 1e9
+        );
+        if kk == 1 && b == 1 {
+            // The same 1×1 convolution as a plain product W · X (X: c_in × h·w).
+            let mut y = vec![0f32; c_out * h * w];
+            let (wm, xm) = (
+                MatRef::row_major(&wt, c_out, c_in).unwrap(),
+                MatRef::row_major(&x, c_in, h * w).unwrap(),
+            );
+            let t = median_seconds(5, || {
+                let ym = MatMut::row_major(&mut y, c_out, h * w).unwrap();
+                depthkit_kernels::gemm::gemm(wm, xm, ym, false).unwrap()
+            });
+            let name = "  same as W·X (gemm)";
+            println!("{name:<36} {:>9.2} {:>9.1}", t * 1e3, flops / t / 1e9);
+        }
     }
 }

@@ -57,8 +57,8 @@ impl Conv2dS1 {
 /// in L1 while the weight panels stream past it.
 const KC_TAPS: usize = 256;
 
-/// The micro-kernel for tiles of `mr` output channels (`nr` = 32 pixels on AVX-512, 8 on the
-/// portable path).
+/// The micro-kernel for tiles of `mr` output channels (`nr` = 32 pixels on AVX-512, 16 on
+/// AVX2, 8 on the portable path).
 type Micro = unsafe fn(
     k: usize,
     a: *const f32,
@@ -69,16 +69,41 @@ type Micro = unsafe fn(
     accumulate: bool,
 );
 
-/// Channels per weight panel and the kernel for them: on AVX-512 the fewest 14-row panels that
-/// hold `c_out`, each as full as possible (32 channels: 3 panels of 11 rather than 14 + 14 + 4).
+/// Channels per weight panel, pixels per tile and the kernel for them: on AVX-512 the fewest
+/// 14-row panels that hold `c_out`, each as full as possible (32 channels: 3 panels of 11
+/// rather than 14 + 14 + 4), 32 pixels wide; on AVX2 (16 registers) the same with 6-row panels,
+/// 16 pixels wide.
 fn kernel(isa: Isa, c_out: usize) -> (usize, usize, Micro) {
+    let even = |max: usize| c_out.div_ceil(c_out.div_ceil(max).max(1)).clamp(1, max);
     #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx512 {
-        let mr = c_out.div_ceil(c_out.div_ceil(14).max(1)).clamp(1, 14);
-        return (mr, 32, x86::for_rows(mr));
+    match isa {
+        Isa::Avx512 => {
+            let mr = even(14);
+            return (mr, 32, x86::for_rows(mr));
+        }
+        Isa::Avx2Fma => {
+            let mr = even(6);
+            return (mr, 16, x86::for_rows_avx2(mr));
+        }
+        Isa::Portable => {}
     }
-    let _ = (isa, c_out);
+    let _ = even;
     (4, 8, portable_4x8)
+}
+
+/// The kernel family [`conv2d_s1_with`] runs for `isa` on this CPU (AVX-512, AVX2 or portable).
+fn family(isa: Isa) -> Isa {
+    match isa {
+        Isa::Avx512 if cpu::supported(Isa::Avx512) => Isa::Avx512,
+        Isa::Avx512 | Isa::Avx2Fma if cpu::supported(Isa::Avx2Fma) => Isa::Avx2Fma,
+        _ => Isa::Portable,
+    }
+}
+
+/// Output pixels per tile of the direct convolution on this CPU (tiles run along output rows,
+/// so rows much narrower than this waste most of each tile).
+pub fn tile_width() -> usize {
+    kernel(family(cpu::isa()), 1).1
 }
 
 /// `y = conv(x, weight)` (no bias), stride 1, NCHW, into a fresh buffer.
@@ -105,7 +130,8 @@ pub fn conv2d_s1_fused(
     conv2d_s1_with(cpu::isa(), g, x, weight, epi)
 }
 
-/// [`conv2d_s1_fused`] with a chosen kernel family (AVX-512 or portable; others use portable).
+/// [`conv2d_s1_fused`] with a chosen kernel family (AVX-512, AVX2 or portable; one the CPU
+/// lacks falls back to the next).
 ///
 /// # Errors
 /// As [`conv2d_s1_fused`].
@@ -136,9 +162,7 @@ pub fn conv2d_s1_with(
         ));
     }
     epi.check(g.c_out, 0)?;
-    let isa =
-        if isa == Isa::Avx512 && cpu::supported(Isa::Avx512) { Isa::Avx512 } else { Isa::Portable };
-    let (mr, nr, micro) = kernel(isa, g.c_out);
+    let (mr, nr, micro) = kernel(family(isa), g.c_out);
     let mut out = vec![0f32; g.b * g.c_out * ho * wo];
     if out.is_empty() {
         return Ok(out);
@@ -354,6 +378,63 @@ mod x86 {
             12 => conv_x32::<12>,
             13 => conv_x32::<13>,
             _ => conv_x32::<14>,
+        }
+    }
+
+    /// The AVX2 kernel for panels of `mr` (1 to 6) output channels.
+    pub(super) fn for_rows_avx2(mr: usize) -> Micro {
+        match mr {
+            1 => conv_avx2_x16::<1>,
+            2 => conv_avx2_x16::<2>,
+            3 => conv_avx2_x16::<3>,
+            4 => conv_avx2_x16::<4>,
+            5 => conv_avx2_x16::<5>,
+            _ => conv_avx2_x16::<6>,
+        }
+    }
+
+    /// An `MR × 16` tile with AVX2: two B vectors of 8 per tap, one broadcast per channel
+    /// (12 accumulators, 2 B vectors and a broadcast: 15 of the 16 registers).
+    ///
+    /// # Safety
+    /// As `portable_4x8` for an `MR × 16` tile (`a` holds `k·MR` values); the CPU must have
+    /// AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn conv_avx2_x16<const MR: usize>(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        offsets: *const usize,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        let mut lo = [_mm256_setzero_ps(); MR];
+        let mut hi = [_mm256_setzero_ps(); MR];
+        // SAFETY (whole body): the caller guarantees the reads and the tile.
+        unsafe {
+            let mut ap = a;
+            for p in 0..k {
+                let bp = b.add(*offsets.add(p));
+                let b0 = _mm256_loadu_ps(bp);
+                let b1 = _mm256_loadu_ps(bp.add(8));
+                for i in 0..MR {
+                    let ai = _mm256_broadcast_ss(&*ap.add(i));
+                    lo[i] = _mm256_fmadd_ps(ai, b0, lo[i]);
+                    hi[i] = _mm256_fmadd_ps(ai, b1, hi[i]);
+                }
+                ap = ap.add(MR);
+            }
+            for i in 0..MR {
+                let row = c.add(i * ldc);
+                let (mut l, mut h) = (lo[i], hi[i]);
+                if accumulate {
+                    l = _mm256_add_ps(l, _mm256_loadu_ps(row));
+                    h = _mm256_add_ps(h, _mm256_loadu_ps(row.add(8)));
+                }
+                _mm256_storeu_ps(row, l);
+                _mm256_storeu_ps(row.add(8), h);
+            }
         }
     }
 

@@ -29,7 +29,8 @@ const MAX_PARTS: usize = 8;
 /// Partial gradients are limited to about this many bytes in all.
 const PARTS_BUDGET: usize = 64 << 20;
 /// Bytes of one slab's output gradient and input rows, about one core's L2 (on the U-Net's
-/// shapes 1 MiB was up to 10 % faster than 384 KiB: fewer reductions per block).
+/// shapes 1 MiB was up to 10 % faster than 384 KiB on Zen 4, whose L2 is 1 MiB: fewer
+/// reductions per block). The AVX2 kernel uses half (Zen 2 has 512 KiB per core).
 const SLAB_BYTES: usize = 1 << 20;
 
 /// `gw = ∂L/∂weight` of `y = conv(x, weight)` (stride 1, [`Conv2dS1`] geometry), from the input
@@ -43,8 +44,8 @@ pub fn conv2d_s1_weight_grad(g: &Conv2dS1, x: &[f32], gy: &[f32]) -> Result<Vec<
     conv2d_s1_weight_grad_with(cpu::isa(), g, x, gy)
 }
 
-/// [`conv2d_s1_weight_grad`] with a chosen kernel family (AVX-512 or portable; others use
-/// portable).
+/// [`conv2d_s1_weight_grad`] with a chosen kernel family (AVX-512, AVX2 or portable; one the
+/// CPU lacks falls back to the next).
 ///
 /// # Errors
 /// As [`conv2d_s1_weight_grad`].
@@ -75,18 +76,27 @@ pub fn conv2d_s1_weight_grad_with(
     }
     let parts = rows.min(MAX_PARTS).min((PARTS_BUDGET / (4 * size)).max(1));
     let per = rows.div_ceil(parts);
-    let avx512 = isa == Isa::Avx512 && cpu::supported(Isa::Avx512);
+    let family = match isa {
+        Isa::Avx512 if cpu::supported(Isa::Avx512) => Isa::Avx512,
+        Isa::Avx512 | Isa::Avx2Fma if cpu::supported(Isa::Avx2Fma) => Isa::Avx2Fma,
+        _ => Isa::Portable,
+    };
+    // AVX2 reads zero-padded copies, so that every load is a whole vector.
+    #[cfg(target_arch = "x86_64")]
+    let padded =
+        if family == Isa::Avx2Fma { avx2::Padded::new(g, x, gy) } else { avx2::Padded::default() };
     let partials: Vec<Vec<f32>> = (0..parts)
         .into_par_iter()
         .map(|p| {
             let (r0, r1) = (p * per, ((p + 1) * per).min(rows));
             let mut gw = vec![0f32; size];
             if r0 < r1 {
-                if avx512 {
+                match family {
                     #[cfg(target_arch = "x86_64")]
-                    x86::rows(g, x, gy, r0, r1, &mut gw);
-                } else {
-                    portable_rows(g, x, gy, r0, r1, &mut gw);
+                    Isa::Avx512 => x86::rows(g, x, gy, r0, r1, &mut gw),
+                    #[cfg(target_arch = "x86_64")]
+                    Isa::Avx2Fma => padded.rows(g, gy, r0, r1, &mut gw),
+                    _ => portable_rows(g, x, gy, r0, r1, &mut gw),
                 }
             }
             gw
@@ -311,4 +321,177 @@ mod x86 {
 
     /// Entries per slab row in the tables (always `NR`, whatever the block's width).
     const NR_STRIDE: usize = NR;
+}
+
+/// The AVX2 weight gradient. AVX2 has no cheap masked loads, so it reads zero-padded copies
+/// instead: the input with its padding made real and rows wide enough for whole 8-pixel
+/// vectors, and (when `wo` is not a multiple of 8) the output gradient with zeros past `wo`.
+/// Then every load is a plain vector load, and lanes past an output row meet zero gradient.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Conv2dS1, SLAB_BYTES};
+    use rayon::prelude::*;
+    use std::arch::x86_64::*;
+
+    const MR: usize = 3;
+    const NR: usize = 4;
+
+    /// The padded operands of one call.
+    #[derive(Default)]
+    pub(super) struct Padded {
+        /// `[b, c_in, hp, wp]`: the input at `(pad, pad)`, zeros around.
+        x: Vec<f32>,
+        hp: usize,
+        wp: usize,
+        /// `[b, c_out, ho, ldo]` with zeros past `wo`, or empty when `ldo == wo` (then the
+        /// original output gradient is read).
+        gy: Vec<f32>,
+        ldo: usize,
+        /// Vectors per output row.
+        nv: usize,
+    }
+
+    impl Padded {
+        pub(super) fn new(g: &Conv2dS1, x: &[f32], gy: &[f32]) -> Self {
+            let (ho, wo) = g.out_hw();
+            let nv = wo.div_ceil(8);
+            let ldo = nv * 8;
+            let hp = g.h + 2 * g.pad;
+            // Vector v of tap column kx reads columns v·8 + kx .. v·8 + kx + 8.
+            let wp = (g.w + 2 * g.pad).max(ldo + g.kw - 1);
+            let mut xp = vec![0f32; g.b * g.c_in * hp * wp];
+            xp.par_chunks_mut(hp * wp).zip(x.par_chunks(g.h * g.w)).for_each(|(dst, src)| {
+                for (y, row) in src.chunks_exact(g.w).enumerate() {
+                    let at = (y + g.pad) * wp + g.pad;
+                    dst[at..at + g.w].copy_from_slice(row);
+                }
+            });
+            let gyp = if ldo == wo {
+                Vec::new()
+            } else {
+                let mut p = vec![0f32; g.b * g.c_out * ho * ldo];
+                p.par_chunks_mut(ldo).zip(gy.par_chunks(wo)).for_each(|(d, s)| {
+                    d[..wo].copy_from_slice(s);
+                });
+                p
+            };
+            Padded { x: xp, hp, wp, gy: gyp, ldo, nv }
+        }
+
+        /// Output rows `r0..r1` added into `gw`, in slabs of rows and blocks of `MR` output
+        /// channels × `NR` taps (`gy` is the original gradient, read when no copy was needed).
+        pub(super) fn rows(&self, g: &Conv2dS1, gy: &[f32], r0: usize, r1: usize, gw: &mut [f32]) {
+            let (ho, _) = g.out_hw();
+            let k = g.c_in * g.kh * g.kw;
+            let gy = if self.gy.is_empty() { gy } else { &self.gy };
+            let row_bytes = 4 * (g.c_out * self.ldo + g.c_in * self.wp);
+            let slab_rows = (SLAB_BYTES / 2 / row_bytes.max(1)).clamp(1, 64);
+            let plane = ho * self.ldo;
+            let (mut gy_rows, mut x_offs) = (Vec::new(), Vec::new());
+            for s0 in (r0..r1).step_by(slab_rows) {
+                let s1 = (s0 + slab_rows).min(r1);
+                gy_rows.clear();
+                gy_rows.extend((s0..s1).map(|r| ((r / ho) * g.c_out * ho + r % ho) * self.ldo));
+                for j0 in (0..k).step_by(NR) {
+                    let nb = NR.min(k - j0);
+                    x_offs.clear();
+                    for r in s0..s1 {
+                        let (img, y) = (r / ho, r % ho);
+                        for j in 0..NR {
+                            let tap = j0 + j.min(nb - 1);
+                            let (ci, ky, kx) =
+                                (tap / (g.kh * g.kw), (tap / g.kw) % g.kh, tap % g.kw);
+                            x_offs.push(((img * g.c_in + ci) * self.hp + y + ky) * self.wp + kx);
+                        }
+                    }
+                    for co0 in (0..g.c_out).step_by(MR) {
+                        let m = MR.min(g.c_out - co0);
+                        let out = &mut gw[co0 * k + j0..];
+                        debug_assert!(out.len() > (m - 1) * k + nb - 1);
+                        let blk = Block {
+                            gy_rows: &gy_rows,
+                            x_offs: &x_offs,
+                            gy: gy[co0 * plane..].as_ptr(),
+                            x: self.x.as_ptr(),
+                            plane,
+                            nv: self.nv,
+                            ldg: k,
+                        };
+                        // SAFETY: AVX2 and FMA are present (the caller checked). Slab row r
+                        // reads gy[co0 + i] row values gy_rows[r] + i·plane + 0..nv·8 for
+                        // i < m: whole rows of the (padded) gradient, rows of width nv·8;
+                        // and x_offs[r·NR + j] + 0..nv·8 of the padded input, inside one of its
+                        // rows (wp ≥ nv·8 + kw − 1 and y + ky < hp); it adds into
+                        // gw[co0 + i, j0 + j] for i < m, j < nb, inside `out`.
+                        unsafe { micro(m, nb)(&blk, s1 - s0, out.as_mut_ptr()) };
+                    }
+                }
+            }
+        }
+    }
+
+    /// One block's operands.
+    struct Block<'a> {
+        gy_rows: &'a [usize],
+        x_offs: &'a [usize],
+        /// `gy` from output channel `co0` on.
+        gy: *const f32,
+        x: *const f32,
+        plane: usize,
+        nv: usize,
+        ldg: usize,
+    }
+
+    type Micro = unsafe fn(&Block<'_>, usize, *mut f32);
+
+    fn micro(m: usize, n: usize) -> Micro {
+        macro_rules! table {
+            ($($m:literal),*) => {
+                match (m, n) {
+                    $(($m, 1) => block::<$m, 1>, ($m, 2) => block::<$m, 2>,
+                      ($m, 3) => block::<$m, 3>,)*
+                    (1, _) => block::<1, 4>,
+                    (2, _) => block::<2, 4>,
+                    _ => block::<3, 4>,
+                }
+            };
+        }
+        table!(1, 2, 3)
+    }
+
+    /// An `M × N` block of the gradient (`M ≤ 3` channels, `N ≤ 4` taps: 12 accumulators, 3
+    /// gradient vectors and an input vector fill the 16 registers) over `rows` slab rows,
+    /// added into `out` (row stride `ldg`).
+    ///
+    /// # Safety
+    /// AVX2 and FMA; the reads described in `Padded::rows` are in bounds.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block<const M: usize, const N: usize>(b: &Block<'_>, rows: usize, out: *mut f32) {
+        let mut acc = [[_mm256_setzero_ps(); N]; M];
+        // SAFETY (whole body): forwarded from the caller.
+        unsafe {
+            for r in 0..rows {
+                let g0 = b.gy.add(b.gy_rows[r]);
+                let xr: [*const f32; N] = std::array::from_fn(|j| b.x.add(b.x_offs[r * NR + j]));
+                for v in 0..b.nv {
+                    let gv: [__m256; M] =
+                        std::array::from_fn(|i| _mm256_loadu_ps(g0.add(i * b.plane + v * 8)));
+                    for j in 0..N {
+                        let xv = _mm256_loadu_ps(xr[j].add(v * 8));
+                        for i in 0..M {
+                            acc[i][j] = _mm256_fmadd_ps(gv[i], xv, acc[i][j]);
+                        }
+                    }
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                for (j, &a) in row.iter().enumerate() {
+                    let s = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
+                    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+                    let s = _mm_add_ss(s, _mm_shuffle_ps::<1>(s, s));
+                    *out.add(i * b.ldg + j) += _mm_cvtss_f32(s);
+                }
+            }
+        }
+    }
 }

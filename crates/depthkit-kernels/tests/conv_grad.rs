@@ -1,5 +1,5 @@
-//! The stride-1 weight gradient (AVX-512 and portable) against a straightforward f64 loop:
-//! widths around the 16-pixel vectors, padding 0 to 2, 1×1 to 5×5 kernels, every block height
+//! The stride-1 weight gradient (AVX-512, AVX2 and portable) against a straightforward f64
+//! loop: widths around the 16- and 8-pixel vectors (AVX2 also reads whole vectors unmasked), padding 0 to 2, 1×1 to 5×5 kernels, every block height
 //! and width (output channels mod 4, taps mod 6), batches that split into several row ranges,
 //! and more rows than one slab.
 
@@ -28,8 +28,13 @@ fn weight_gradient_matches_an_f64_loop() {
         (2, 16, 70, 20, 9, 3, 1),
         (1, 6, 4, 50, 1, 3, 2),
         (2, 2, 300, 16, 2, 3, 1),
+        // AVX2: whole 8-lane vectors between masked row ends, blocks of 3 × 4.
+        (2, 4, 9, 41, 7, 3, 1),
+        (1, 8, 6, 64, 3, 3, 1),
+        (2, 3, 7, 24, 5, 3, 0),
     ];
-    for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
+    for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
+    {
         for (s, &(b, ci, h, w, co, k, pad)) in cases.iter().enumerate() {
             let g = Conv2dS1 { b, c_in: ci, h, w, c_out: co, kh: k, kw: k, pad };
             let (ho, wo) = g.out_hw();

@@ -170,8 +170,8 @@ fn direct_stride1_convolution_matches_the_reference() {
     use depthkit_kernels::conv::{conv2d_s1_with, Conv2dS1};
     use depthkit_kernels::gemm::{Act, Bias, Epilogue};
     // (b, c_in, h, w, c_out, k, pad): tails in width and channels, 1×1, 3×3 with and without
-    // padding, a 5×5, more than one 14-channel panel, channel counts that give every panel
-    // height, and more taps than one slab (c_in · 9 > 256), without padding too (the last
+    // padding, a 5×5, more than one 14-channel (AVX2: 6-channel) panel, channel counts that
+    // give every panel height, and more taps than one slab (c_in · 9 > 256), without padding too (the last
     // strip of the input is read through a packed copy).
     let cases = [
         (2, 3, 7, 9, 5, 3, 1),
@@ -185,8 +185,12 @@ fn direct_stride1_convolution_matches_the_reference() {
         (1, 300, 3, 20, 9, 1, 0),
         (1, 6, 4, 50, 1, 3, 1),
         (1, 7, 4, 19, 27, 3, 1),
+        // AVX2 panels of 3 and 4 channels (6-row panels: 7 channels are 2 × 4).
+        (1, 5, 6, 23, 7, 3, 1),
+        (2, 3, 5, 17, 3, 3, 1),
     ];
-    for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
+    for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
+    {
         for (s, &(b, ci, h, w, co, k, pad)) in cases.iter().enumerate() {
             let g = Conv2dS1 { b, c_in: ci, h, w, c_out: co, kh: k, kw: k, pad };
             let mut rng = ChaCha8Rng::seed_from_u64(s as u64);

@@ -145,8 +145,12 @@ impl DepthAnything {
 
     /// Predicts the depth of one image: the pipeline's `predicted_depth` at the image's size.
     pub fn predict(&self, image: &RgbImage) -> Result<DepthMap> {
-        let pixel_values = self.pixel_values(image)?;
+        let pixel_values = {
+            let _s = crate::ops::profile::scope("predict.preprocess (resize, normalise)", 0.0);
+            self.pixel_values(image)?
+        };
         let raw = self.model.forward(&pixel_values)?; // [1, h, w]
+        let _s = crate::ops::profile::scope("predict.postprocess (bicubic to input size)", 0.0);
         self.postprocess(&raw.squeeze(0)?, image.height() as usize, image.width() as usize)
     }
 

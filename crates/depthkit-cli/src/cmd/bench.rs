@@ -107,8 +107,14 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     if let Some(path) = &args.image {
         what = format!("predict {}", path.display());
         for i in 0..args.warmup + args.runs {
+            if i == args.warmup {
+                profile::reset();
+            }
             let t = Instant::now();
-            let image = image_io::load_rgb(path, &ImageLimits::default())?;
+            let image = {
+                let _s = profile::scope("predict.decode (read, decode image)", 0.0);
+                image_io::load_rgb(path, &ImageLimits::default())?
+            };
             let depth = model.predict(&image)?;
             std::hint::black_box(&depth);
             if i >= args.warmup {
@@ -145,8 +151,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     }
     let total_ms: f64 = times.iter().sum();
     let (median, min, max) = stats(&mut times);
-    if profile::enabled() && args.image.is_none() {
-        eprint!("{}", profile_table(total_ms, args.runs, "forward"));
+    if profile::enabled() {
+        let whole = if args.image.is_some() { "predict" } else { "forward" };
+        eprint!("{}", profile_table(total_ms, args.runs, whole));
     }
     if args.json {
         let obj = serde_json::json!({

@@ -216,6 +216,26 @@ impl Chunk {
 }
 
 /// Whether the fast path is switched off by `DEPTHKIT_CONV=candle`.
+/// `DEPTHKIT_CONV_WGRAD`: how stride-1 weight gradients are computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum WgradChoice {
+    /// The direct kernel where it is the faster one (the default).
+    Auto,
+    /// Always `g · colᵀ`.
+    Im2col,
+    /// The direct kernel wherever it applies (AVX-512 or AVX2, rows of ≥ 16 pixels).
+    Direct,
+}
+
+fn wgrad_choice() -> WgradChoice {
+    static CHOICE: OnceLock<WgradChoice> = OnceLock::new();
+    *CHOICE.get_or_init(|| match std::env::var("DEPTHKIT_CONV_WGRAD").as_deref() {
+        Ok("im2col") => WgradChoice::Im2col,
+        Ok("direct") => WgradChoice::Direct,
+        _ => WgradChoice::Auto,
+    })
+}
+
 fn forced_candle() -> bool {
     static FORCED: OnceLock<bool> = OnceLock::new();
     *FORCED.get_or_init(|| {
@@ -810,10 +830,11 @@ impl ConvElement for f32 {
             apply_epilogue(&mut y, g, epi);
             return Ok(Some(y));
         }
-        // Tiles run along output rows, NR = 32 pixels wide: narrow outputs (the deep layers of
-        // a small image) would waste most of each tile, and go to the implicit GEMM instead,
-        // whose tiles run across rows and images.
-        let tiles = g.wo.div_ceil(32) * 32;
+        // Tiles run along output rows (32 pixels wide on AVX-512, 16 on AVX2): narrow outputs
+        // (the deep layers of a small image) would waste most of each tile, and go to the
+        // implicit GEMM instead, whose tiles run across rows and images.
+        let nr = depthkit_kernels::conv::tile_width();
+        let tiles = g.wo.div_ceil(nr) * nr;
         if g.stride != 1 || g.kh != g.kw || 4 * g.wo < 3 * tiles {
             return Ok(None);
         }
@@ -825,14 +846,26 @@ impl ConvElement for f32 {
             .map_err(|e| candle::Error::Msg(e.to_string()))
     }
 
-    /// Stride 1 on AVX-512 with at most 32 output channels and output rows of at least 16
-    /// pixels: `depthkit_kernels::conv_grad` (vectorised along output rows, no im2col). On the
-    /// U-Net decoder's last stages (16 and 32 channels at 64² and 128², batch 32) it is 2–8×
-    /// faster than `g · colᵀ`; from 64 channels on, or on rows of one 16-pixel vector, the
-    /// product is as fast or faster.
+    /// Stride 1 with output rows of at least 16 pixels: `depthkit_kernels::conv_grad`
+    /// (vectorised along output rows, no im2col). On AVX-512 only up to 32 output channels: on
+    /// the U-Net decoder's last stages (16 and 32 channels at 64² and 128², batch 32) it is
+    /// 2–8× faster than `g · colᵀ`, and from 64 channels on the product is as fast or faster.
+    /// On AVX2 for every width (see [`wgrad_choice`]). `DEPTHKIT_CONV_WGRAD=im2col|direct`
+    /// overrides the choice (for measurements).
     fn weight_grad_s1(x: &[f32], gy: &[f32], g: &ConvGeometry) -> candle::Result<Option<Vec<f32>>> {
-        let avx512 = depthkit_kernels::cpu::isa() == depthkit_kernels::cpu::Isa::Avx512;
-        if g.stride != 1 || g.wo < 16 || g.c_out > 32 || !avx512 {
+        use depthkit_kernels::cpu::{self, Isa};
+        let isa = cpu::isa();
+        let auto = match isa {
+            Isa::Avx512 => g.c_out <= 32,
+            Isa::Avx2Fma => true,
+            Isa::Portable => false,
+        };
+        let direct = match wgrad_choice() {
+            WgradChoice::Auto => auto,
+            WgradChoice::Im2col => false,
+            WgradChoice::Direct => isa != Isa::Portable,
+        };
+        if g.stride != 1 || g.wo < 16 || !direct {
             return Ok(None);
         }
         let d = g.stride1();

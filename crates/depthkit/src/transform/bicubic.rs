@@ -126,13 +126,15 @@ pub fn resize_bicubic(
     out.par_chunks_mut(out_plane).zip(src.par_chunks(in_plane)).for_each(|(dst, plane)| {
         // Horizontal pass for every input row; torch's nested evaluation computes exactly
         // these inner sums.
+        // Rows run in parallel too: a single plane (the depth map) is the common case.
         let mut tmp = vec![0f32; in_h * out_w];
-        for (row_out, row_in) in tmp.chunks_exact_mut(out_w).zip(plane.chunks_exact(in_w)) {
+        let rows_in = tmp.par_chunks_exact_mut(out_w).zip(plane.par_chunks_exact(in_w));
+        rows_in.for_each(|(row_out, row_in)| {
             for (o, tap) in row_out.iter_mut().zip(&xt) {
                 *o = apply(tap, |i| row_in.get(i).copied().unwrap_or(0.0));
             }
-        }
-        for (row_out, tap) in dst.chunks_exact_mut(out_w).zip(&yt) {
+        });
+        dst.par_chunks_exact_mut(out_w).zip(yt.par_iter()).for_each(|(row_out, tap)| {
             let rows = tap.idx.map(|i| tmp.get(i * out_w..(i + 1) * out_w).unwrap_or(&[]));
             for (x, o) in row_out.iter_mut().enumerate() {
                 let v = |k: usize| rows[k].get(x).copied().unwrap_or(0.0);
@@ -142,7 +144,7 @@ pub fn resize_bicubic(
                 }
                 *o = acc;
             }
-        }
+        });
     });
     Ok(out)
 }
