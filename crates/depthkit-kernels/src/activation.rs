@@ -64,6 +64,9 @@ pub fn gelu_erf_in_place_with(isa: Isa, v: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the CPU supports AVX-512F (checked just before the call).
         Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::gelu(v) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX2 and FMA (checked just before the call).
+        Isa::Avx512 | Isa::Avx2Fma if cpu::supported(Isa::Avx2Fma) => unsafe { x86::gelu_avx2(v) },
         _ => v.iter_mut().for_each(|x| *x = gelu_scalar(*x)),
     }
 }
@@ -71,6 +74,7 @@ pub fn gelu_erf_in_place_with(isa: Isa, v: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{FLUSH_BELOW, P};
+    use crate::softmax::avx2::exp8;
     use crate::softmax::x86::exp16;
     use std::arch::x86_64::*;
 
@@ -86,6 +90,49 @@ mod x86 {
                 _mm512_mask_storeu_ps(c.as_mut_ptr(), mask, gelu16(x));
             }
         }
+    }
+
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn gelu_avx2(v: &mut [f32]) {
+        let mut chunks = v.chunks_exact_mut(8);
+        for c in &mut chunks {
+            // SAFETY: c holds exactly 8 values.
+            unsafe { _mm256_storeu_ps(c.as_mut_ptr(), gelu8(_mm256_loadu_ps(c.as_ptr()))) };
+        }
+        let tail = chunks.into_remainder();
+        if !tail.is_empty() {
+            let mut buf = [0f32; 8];
+            buf[..tail.len()].copy_from_slice(tail);
+            // SAFETY: buf holds 8 values.
+            unsafe { _mm256_storeu_ps(buf.as_mut_ptr(), gelu8(_mm256_loadu_ps(buf.as_ptr()))) };
+            let n = tail.len();
+            tail.copy_from_slice(&buf[..n]);
+        }
+    }
+
+    /// [`gelu16`] on 8 lanes with AVX2 (a true division for `t`: AVX2's reciprocal estimate
+    /// has 12 bits, not 14).
+    #[target_feature(enable = "avx2,fma")]
+    fn gelu8(x: __m256) -> __m256 {
+        let abs = _mm256_andnot_ps(_mm256_set1_ps(-0.0), x);
+        let ax = _mm256_min_ps(abs, _mm256_set1_ps(-FLUSH_BELOW));
+        let z = _mm256_mul_ps(ax, _mm256_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
+        let one = _mm256_set1_ps(1.0);
+        let t = _mm256_div_ps(one, _mm256_fmadd_ps(z, _mm256_set1_ps(0.5), one));
+        let mut p = _mm256_set1_ps(P[9]);
+        for c in P[..9].iter().rev() {
+            p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(*c));
+        }
+        let arg = _mm256_fnmadd_ps(z, z, p);
+        let e = _mm256_mul_ps(t, exp8(arg));
+        let half = _mm256_mul_ps(x, _mm256_set1_ps(0.5));
+        let neg = _mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_setzero_ps());
+        let pos = _mm256_sub_ps(_mm256_set1_ps(2.0), e);
+        let g = _mm256_mul_ps(half, _mm256_blendv_ps(pos, e, neg));
+        let far = _mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_set1_ps(FLUSH_BELOW));
+        _mm256_blendv_ps(g, _mm256_setzero_ps(), far)
     }
 
     #[target_feature(enable = "avx512f")]
@@ -146,7 +193,9 @@ mod tests {
 
     #[test]
     fn gelu_matches_f64_on_both_tails() {
-        for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
+        for isa in
+            [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
+        {
             let xs: Vec<f32> = (0..=40_000)
                 .map(|i| -10.0 + 20.0 * i as f32 / 40_000.0)
                 .chain([0.0, -0.0, 1e-6, -1e-6])

@@ -7,7 +7,8 @@
 //! rounding of `t`), never subnormal. [`exp_in_place_with`]'s exponential (also GELU's) is
 //! `2ⁿ · p(r)` with `n = round(x · log₂e)`, `r = x − n·ln 2` (ln 2 split in two parts) and `p`
 //! the degree-7 Taylor polynomial, within 2 ulp of `f32::exp` over the range softmax uses
-//! (arguments ≤ 0). Elsewhere `f32::exp` itself.
+//! (arguments ≤ 0). AVX2 evaluates the same polynomials on 8 lanes, with `2ⁿ` built in the
+//! exponent bits instead of `vscalefps`. Elsewhere `f32::exp` itself.
 
 use crate::cpu::{self, Isa};
 
@@ -72,6 +73,11 @@ fn exp_row(isa: Isa, row: &mut [f32], scale: f32) -> f32 {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the CPU supports AVX-512F (checked just before the call).
         Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::exp_row(row, scale) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX2 and FMA (checked just before the call).
+        Isa::Avx512 | Isa::Avx2Fma if cpu::supported(Isa::Avx2Fma) => unsafe {
+            avx2::exp_row(row, scale)
+        },
         _ => {
             let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
             // An f64 running sum: a sequential f32 sum of thousands of terms drifts by
@@ -92,6 +98,11 @@ fn scale_row(isa: Isa, row: &mut [f32], s: f32) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the CPU supports AVX-512F (checked just before the call).
         Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::scale_row(row, s) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX2 (checked just before the call).
+        Isa::Avx512 | Isa::Avx2Fma if cpu::supported(Isa::Avx2Fma) => unsafe {
+            avx2::scale_row(row, s)
+        },
         _ => row.iter_mut().for_each(|v| *v *= s),
     }
 }
@@ -230,5 +241,135 @@ pub fn exp_in_place_with(isa: Isa, v: &mut [f32]) {
         // SAFETY: the CPU supports AVX-512F (checked just before the call).
         Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::exp_slice(v) },
         _ => v.iter_mut().for_each(|x| *x = x.exp()),
+    }
+}
+
+/// The AVX2 + FMA forms of the AVX-512 code above (8 lanes; row tails through a small buffer).
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx2 {
+    use std::arch::x86_64::*;
+
+    /// `2ⁿ` for integral `n` in `[−126, 127]`, built in the exponent field.
+    #[target_feature(enable = "avx2,fma")]
+    fn pow2i(n: __m256) -> __m256 {
+        let e = _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127));
+        _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e))
+    }
+
+    /// `e^x` for 8 lanes, as `x86::exp16` (Cody–Waite reduction, degree-7 Taylor polynomial)
+    /// for `x ≤ 88` (larger arguments are clamped there; GELU's are below 1); very negative
+    /// `x` gives about 1e-38 or less.
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn exp8(x: __m256) -> __m256 {
+        let x = _mm256_max_ps(x, _mm256_set1_ps(-87.336_55));
+        let x = _mm256_min_ps(x, _mm256_set1_ps(88.0));
+        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)),
+        );
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let mut p = _mm256_set1_ps(1.0 / 5040.0);
+        for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        _mm256_mul_ps(p, pow2i(n))
+    }
+
+    /// `2^t` for `t ≤ 0`, as `x86::exp2_16` (clamped at −126).
+    #[target_feature(enable = "avx2,fma")]
+    fn exp2_8(t: __m256) -> __m256 {
+        let t = _mm256_max_ps(t, _mm256_set1_ps(-126.0));
+        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+        let f = _mm256_sub_ps(t, n);
+        const LN2: f32 = std::f32::consts::LN_2;
+        let coef = [
+            LN2 * LN2 * LN2 * LN2 * LN2 * LN2 / 720.0,
+            LN2 * LN2 * LN2 * LN2 * LN2 / 120.0,
+            LN2 * LN2 * LN2 * LN2 / 24.0,
+            LN2 * LN2 * LN2 / 6.0,
+            LN2 * LN2 / 2.0,
+            LN2,
+            1.0,
+        ];
+        let mut p = _mm256_set1_ps(coef[0]);
+        for c in &coef[1..] {
+            p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(*c));
+        }
+        _mm256_mul_ps(p, pow2i(n))
+    }
+
+    /// Horizontal sum of 8 lanes.
+    #[target_feature(enable = "avx2,fma")]
+    fn hsum(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
+    }
+
+    /// `row ← exp(scale · (row − max))`, returning the sum: 16 values a step in two
+    /// accumulators (the lanes of the AVX-512 loop), then one vector, then the tail.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn exp_row(row: &mut [f32], scale: f32) -> f32 {
+        let n = row.len();
+        let full = n / 8 * 8;
+        let ptr = row.as_mut_ptr();
+        // SAFETY (whole body): every vector access is to ptr[i..i + 8] with i + 8 ≤ full ≤ n;
+        // the tail goes through `buf`.
+        unsafe {
+            let mut vmax = _mm256_set1_ps(f32::NEG_INFINITY);
+            for i in (0..full).step_by(8) {
+                vmax = _mm256_max_ps(vmax, _mm256_loadu_ps(ptr.add(i)));
+            }
+            let mut lanes = [0f32; 8];
+            _mm256_storeu_ps(lanes.as_mut_ptr(), vmax);
+            let max = lanes.iter().chain(&row[full..]).fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let c = scale * std::f32::consts::LOG2_E;
+            let (vmax, vc) = (_mm256_set1_ps(max), _mm256_set1_ps(c));
+            let step = |x: __m256| exp2_8(_mm256_mul_ps(_mm256_sub_ps(x, vmax), vc));
+            let (mut s0, mut s1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+            let pairs = n / 16 * 16;
+            for i in (0..pairs).step_by(16) {
+                let e0 = step(_mm256_loadu_ps(ptr.add(i)));
+                let e1 = step(_mm256_loadu_ps(ptr.add(i + 8)));
+                _mm256_storeu_ps(ptr.add(i), e0);
+                _mm256_storeu_ps(ptr.add(i + 8), e1);
+                s0 = _mm256_add_ps(s0, e0);
+                s1 = _mm256_add_ps(s1, e1);
+            }
+            if pairs < full {
+                let e = step(_mm256_loadu_ps(ptr.add(pairs)));
+                _mm256_storeu_ps(ptr.add(pairs), e);
+                s0 = _mm256_add_ps(s0, e);
+            }
+            let mut sum = hsum(_mm256_add_ps(s0, s1));
+            if full < n {
+                let mut buf = [max; 8];
+                buf[..n - full].copy_from_slice(&row[full..]);
+                _mm256_storeu_ps(buf.as_mut_ptr(), step(_mm256_loadu_ps(buf.as_ptr())));
+                row[full..].copy_from_slice(&buf[..n - full]);
+                sum += buf[..n - full].iter().sum::<f32>();
+            }
+            sum
+        }
+    }
+
+    /// `row ← row · s`.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn scale_row(row: &mut [f32], s: f32) {
+        let mut chunks = row.chunks_exact_mut(8);
+        let vs = _mm256_set1_ps(s);
+        for c in &mut chunks {
+            // SAFETY: c holds exactly 8 values.
+            unsafe {
+                _mm256_storeu_ps(c.as_mut_ptr(), _mm256_mul_ps(_mm256_loadu_ps(c.as_ptr()), vs))
+            };
+        }
+        chunks.into_remainder().iter_mut().for_each(|v| *v *= s);
     }
 }

@@ -7,7 +7,8 @@ use rand_chacha::ChaCha8Rng;
 
 #[test]
 fn exponential_is_within_two_ulp_over_softmax_arguments() {
-    for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
+    for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
+    {
         let mut x: Vec<f32> = (0..200_001).map(|i| -87.0 + 87.0 * i as f32 / 200_000.0).collect();
         x.extend([0.0, -1e-8, -0.5, 1.0, 10.0, 80.0]);
         let mut y = x.clone();
@@ -28,7 +29,8 @@ fn exponential_is_within_two_ulp_over_softmax_arguments() {
 #[test]
 fn softmax_rows_match_f64_on_odd_widths() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
+    for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
+    {
         for cols in [1usize, 5, 16, 17, 31, 100, 1815] {
             let rows = 3;
             let x: Vec<f32> = (0..rows * cols).map(|_| rng.random_range(-30.0f32..30.0)).collect();
@@ -57,7 +59,8 @@ fn softmax_rows_match_f64_on_odd_widths() {
 #[test]
 fn exp_rows_scaled_by_their_inverse_sums_are_the_softmax() {
     let mut rng = ChaCha8Rng::seed_from_u64(4);
-    for isa in [Isa::Avx512, Isa::Portable].into_iter().filter(|&i| cpu::supported(i)) {
+    for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
+    {
         for cols in [1usize, 15, 33, 1815] {
             let rows = 4;
             let x: Vec<f32> = (0..rows * cols).map(|_| rng.random_range(-30.0f32..30.0)).collect();

@@ -847,17 +847,19 @@ impl ConvElement for f32 {
     }
 
     /// Stride 1 with output rows of at least 16 pixels: `depthkit_kernels::conv_grad`
-    /// (vectorised along output rows, no im2col). On AVX-512 only up to 32 output channels: on
-    /// the U-Net decoder's last stages (16 and 32 channels at 64² and 128², batch 32) it is
-    /// 2–8× faster than `g · colᵀ`, and from 64 channels on the product is as fast or faster.
-    /// On AVX2 for every width (see [`wgrad_choice`]). `DEPTHKIT_CONV_WGRAD=im2col|direct`
-    /// overrides the choice (for measurements).
+    /// (vectorised along output rows, no im2col). On AVX-512 up to 32 output channels: on the
+    /// U-Net decoder's last stages (16 and 32 channels at 64² and 128², batch 32) it is 2–8×
+    /// faster than `g · colᵀ`, and from 64 channels on the product is as fast or faster. On
+    /// AVX2 up to 128 channels (76–113 GFLOP/s against about 50 for im2col + product on Zen 2).
+    /// `DEPTHKIT_CONV_WGRAD=im2col|direct` overrides the choice (for measurements).
     fn weight_grad_s1(x: &[f32], gy: &[f32], g: &ConvGeometry) -> candle::Result<Option<Vec<f32>>> {
         use depthkit_kernels::cpu::{self, Isa};
         let isa = cpu::isa();
         let auto = match isa {
             Isa::Avx512 => g.c_out <= 32,
-            Isa::Avx2Fma => true,
+            // Zen 2, ResNet U-Net steps: up to 128 channels 2-4 % faster than up to 64; with
+            // every width (1024 at batch 2) the step took 1.6× as long.
+            Isa::Avx2Fma => g.c_out <= 128,
             Isa::Portable => false,
         };
         let direct = match wgrad_choice() {
