@@ -96,7 +96,19 @@ mod x86 {
     /// The CPU must have AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn gelu_avx2(v: &mut [f32]) {
-        let mut chunks = v.chunks_exact_mut(8);
+        // Two vectors a step: one GELU is a chain of ~25 dependent operations, and two
+        // independent chains keep both FMA pipes busy.
+        let mut pairs = v.chunks_exact_mut(16);
+        for c in &mut pairs {
+            // SAFETY: c holds exactly 16 values.
+            unsafe {
+                let (a, b) = (_mm256_loadu_ps(c.as_ptr()), _mm256_loadu_ps(c.as_ptr().add(8)));
+                let (a, b) = (gelu8(a), gelu8(b));
+                _mm256_storeu_ps(c.as_mut_ptr(), a);
+                _mm256_storeu_ps(c.as_mut_ptr().add(8), b);
+            }
+        }
+        let mut chunks = pairs.into_remainder().chunks_exact_mut(8);
         for c in &mut chunks {
             // SAFETY: c holds exactly 8 values.
             unsafe { _mm256_storeu_ps(c.as_mut_ptr(), gelu8(_mm256_loadu_ps(c.as_ptr()))) };
