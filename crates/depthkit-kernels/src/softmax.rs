@@ -12,6 +12,23 @@
 
 use crate::cpu::{self, Isa};
 
+/// Coefficients of `e^r` (degree 7 Taylor, highest first) for the vector exponentials.
+const EXP_TAYLOR: [f32; 8] =
+    [1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
+
+const LN2: f32 = std::f32::consts::LN_2;
+
+/// Coefficients of `2^f = e^(f·ln 2)` (degree 6 Taylor, highest first) for the softmax rows.
+const EXP2_TAYLOR: [f32; 7] = [
+    LN2 * LN2 * LN2 * LN2 * LN2 * LN2 / 720.0,
+    LN2 * LN2 * LN2 * LN2 * LN2 / 120.0,
+    LN2 * LN2 * LN2 * LN2 / 24.0,
+    LN2 * LN2 * LN2 / 6.0,
+    LN2 * LN2 / 2.0,
+    LN2,
+    1.0,
+];
+
 /// Applies `softmax(scale · row)` to each `cols`-long row of `data`.
 ///
 /// `scale` must be positive (attention's `1/√d`). A row containing NaN gives NaN.
@@ -122,8 +139,8 @@ pub(crate) mod x86 {
         // r = x − n·ln2, with ln2 = 0.693359375 + (−2.12194440e-4) (Cody–Waite).
         let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
         let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
-        let mut p = _mm512_set1_ps(1.0 / 5040.0);
-        for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        let mut p = _mm512_set1_ps(super::EXP_TAYLOR[0]);
+        for &c in &super::EXP_TAYLOR[1..] {
             p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
         }
         _mm512_scalef_ps(p, n)
@@ -137,18 +154,8 @@ pub(crate) mod x86 {
         let t = _mm512_max_ps(t, _mm512_set1_ps(-126.0));
         let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
         let f = _mm512_sub_ps(t, n);
-        const LN2: f32 = std::f32::consts::LN_2;
-        let coef = [
-            LN2 * LN2 * LN2 * LN2 * LN2 * LN2 / 720.0,
-            LN2 * LN2 * LN2 * LN2 * LN2 / 120.0,
-            LN2 * LN2 * LN2 * LN2 / 24.0,
-            LN2 * LN2 * LN2 / 6.0,
-            LN2 * LN2 / 2.0,
-            LN2,
-            1.0,
-        ];
-        let mut p = _mm512_set1_ps(coef[0]);
-        for c in &coef[1..] {
+        let mut p = _mm512_set1_ps(super::EXP2_TAYLOR[0]);
+        for c in &super::EXP2_TAYLOR[1..] {
             p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
         }
         _mm512_scalef_ps(p, n)
@@ -268,8 +275,8 @@ pub(crate) mod avx2 {
         );
         let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
         let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
-        let mut p = _mm256_set1_ps(1.0 / 5040.0);
-        for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        let mut p = _mm256_set1_ps(super::EXP_TAYLOR[0]);
+        for &c in &super::EXP_TAYLOR[1..] {
             p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
         }
         _mm256_mul_ps(p, pow2i(n))
@@ -281,18 +288,8 @@ pub(crate) mod avx2 {
         let t = _mm256_max_ps(t, _mm256_set1_ps(-126.0));
         let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
         let f = _mm256_sub_ps(t, n);
-        const LN2: f32 = std::f32::consts::LN_2;
-        let coef = [
-            LN2 * LN2 * LN2 * LN2 * LN2 * LN2 / 720.0,
-            LN2 * LN2 * LN2 * LN2 * LN2 / 120.0,
-            LN2 * LN2 * LN2 * LN2 / 24.0,
-            LN2 * LN2 * LN2 / 6.0,
-            LN2 * LN2 / 2.0,
-            LN2,
-            1.0,
-        ];
-        let mut p = _mm256_set1_ps(coef[0]);
-        for c in &coef[1..] {
+        let mut p = _mm256_set1_ps(super::EXP2_TAYLOR[0]);
+        for c in &super::EXP2_TAYLOR[1..] {
             p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(*c));
         }
         _mm256_mul_ps(p, pow2i(n))
