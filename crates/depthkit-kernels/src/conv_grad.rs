@@ -387,30 +387,31 @@ mod avx2 {
             let row_bytes = 4 * (g.c_out * self.ldo + g.c_in * self.wp);
             let slab_rows = (SLAB_BYTES / 2 / row_bytes.max(1)).clamp(1, 64);
             let plane = ho * self.ldo;
-            let (mut gy_rows, mut x_offs) = (Vec::new(), Vec::new());
+            // The padded input value that meets pixel 0 of output row r for tap p lies at
+            // x_rows[r] + taps[p].
+            let taps: Vec<usize> = (0..k)
+                .map(|p| {
+                    let (ci, ky, kx) = (p / (g.kh * g.kw), (p / g.kw) % g.kh, p % g.kw);
+                    (ci * self.hp + ky) * self.wp + kx
+                })
+                .collect();
+            let (mut gy_rows, mut x_rows) = (Vec::new(), Vec::new());
             for s0 in (r0..r1).step_by(slab_rows) {
                 let s1 = (s0 + slab_rows).min(r1);
                 gy_rows.clear();
                 gy_rows.extend((s0..s1).map(|r| ((r / ho) * g.c_out * ho + r % ho) * self.ldo));
+                x_rows.clear();
+                x_rows.extend((s0..s1).map(|r| ((r / ho) * g.c_in * self.hp + r % ho) * self.wp));
                 for j0 in (0..k).step_by(NR) {
                     let nb = NR.min(k - j0);
-                    x_offs.clear();
-                    for r in s0..s1 {
-                        let (img, y) = (r / ho, r % ho);
-                        for j in 0..NR {
-                            let tap = j0 + j.min(nb - 1);
-                            let (ci, ky, kx) =
-                                (tap / (g.kh * g.kw), (tap / g.kw) % g.kh, tap % g.kw);
-                            x_offs.push(((img * g.c_in + ci) * self.hp + y + ky) * self.wp + kx);
-                        }
-                    }
                     for co0 in (0..g.c_out).step_by(MR) {
                         let m = MR.min(g.c_out - co0);
                         let out = &mut gw[co0 * k + j0..];
                         debug_assert!(out.len() > (m - 1) * k + nb - 1);
                         let blk = Block {
                             gy_rows: &gy_rows,
-                            x_offs: &x_offs,
+                            x_rows: &x_rows,
+                            taps: &taps[j0..j0 + nb],
                             gy: gy[co0 * plane..].as_ptr(),
                             x: self.x.as_ptr(),
                             plane,
@@ -420,8 +421,8 @@ mod avx2 {
                         // SAFETY: AVX2 and FMA are present (the caller checked). Slab row r
                         // reads gy[co0 + i] row values gy_rows[r] + i·plane + 0..nv·8 for
                         // i < m: whole rows of the (padded) gradient, rows of width nv·8;
-                        // and x_offs[r·NR + j] + 0..nv·8 of the padded input, inside one of its
-                        // rows (wp ≥ nv·8 + kw − 1 and y + ky < hp); it adds into
+                        // and x_rows[r] + taps[j0 + j] + 0..nv·8 of the padded input, inside
+                        // one of its rows (wp ≥ nv·8 + kw − 1 and y + ky < hp); it adds into
                         // gw[co0 + i, j0 + j] for i < m, j < nb, inside `out`.
                         unsafe { micro(m, nb)(&blk, s1 - s0, out.as_mut_ptr()) };
                     }
@@ -433,7 +434,10 @@ mod avx2 {
     /// One block's operands.
     struct Block<'a> {
         gy_rows: &'a [usize],
-        x_offs: &'a [usize],
+        /// Per slab row: the offset of its input row for tap 0.
+        x_rows: &'a [usize],
+        /// The block's taps: offsets from `x_rows[r]`.
+        taps: &'a [usize],
         /// `gy` from output channel `co0` on.
         gy: *const f32,
         x: *const f32,
@@ -472,7 +476,8 @@ mod avx2 {
         unsafe {
             for r in 0..rows {
                 let g0 = b.gy.add(b.gy_rows[r]);
-                let xr: [*const f32; N] = std::array::from_fn(|j| b.x.add(b.x_offs[r * NR + j]));
+                let x0 = b.x.add(b.x_rows[r]);
+                let xr: [*const f32; N] = std::array::from_fn(|j| x0.add(b.taps[j]));
                 for v in 0..b.nv {
                     let gv: [__m256; M] =
                         std::array::from_fn(|i| _mm256_loadu_ps(g0.add(i * b.plane + v * 8)));

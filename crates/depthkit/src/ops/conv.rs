@@ -128,25 +128,35 @@ impl ConvGeometry {
     /// The profile section of one of the three passes (`conv.fwd`, `conv.bwd_input`,
     /// `conv.bwd_weight`) for this kind of convolution.
     fn section(&self, pass: &str) -> &'static str {
+        // 3×3 stride 1 split by output row width: the direct kernels take rows of ≥ 16 pixels.
         let kind = match (self.kh, self.kw, self.stride) {
             (1, 1, 1) => 0,
-            (3, 3, 1) => 1,
+            (3, 3, 1) if self.wo >= 16 => 1,
+            (3, 3, 1) => 4,
             (1, 1, _) => 2,
             _ => 3,
         };
-        const NAMES: [[&str; 4]; 3] = [
-            ["conv.fwd 1x1", "conv.fwd 3x3 s1", "conv.fwd 1x1 strided", "conv.fwd other"],
+        const NAMES: [[&str; 5]; 3] = [
+            [
+                "conv.fwd 1x1",
+                "conv.fwd 3x3 s1",
+                "conv.fwd 1x1 strided",
+                "conv.fwd other",
+                "conv.fwd 3x3 s1 (rows < 16)",
+            ],
             [
                 "conv.bwd_input 1x1",
                 "conv.bwd_input 3x3 s1",
                 "conv.bwd_input 1x1 strided",
                 "conv.bwd_input other",
+                "conv.bwd_input 3x3 s1 (rows < 16)",
             ],
             [
                 "conv.bwd_weight 1x1",
                 "conv.bwd_weight 3x3 s1",
                 "conv.bwd_weight 1x1 strided",
                 "conv.bwd_weight other",
+                "conv.bwd_weight 3x3 s1 (rows < 16)",
             ],
         ];
         let p = match pass {
