@@ -177,9 +177,30 @@ pub fn conv2d_s1_with(
     // first output pixel is (y, x0) reads input row y + ky − pad from column x0 + kx − pad:
     // at `base + offsets[p]` with base = (y − pad)·w + (x0 − pad), for tiles whose whole window
     // lies inside the image. Tiles touching the padding read a packed copy of their window.
-    let (h, w, pad) = (g.h, g.w, g.pad);
+    // Narrow rows: most tiles touch the padding and would each pack their window (a copy of
+    // every tap's strip, nine per input value for 3×3), so the input is zero-padded once and
+    // every tile reads it in place. Wide rows have only two border tiles each; copying the
+    // whole input would cost more than packing those.
+    let padded: Vec<f32>;
+    let tiles = wo.div_ceil(nr);
+    let (src, gs) = if g.pad > 0 && 2 * g.kh * g.kw > tiles {
+        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+        let n = g.b * g.c_in * hp * wp;
+        // nr values of slack: the last tile's reads past its columns stay inside.
+        let mut xp = vec![0f32; n + nr];
+        xp[..n].par_chunks_mut(hp * wp).zip(x.par_chunks(g.h * g.w)).for_each(|(dst, plane)| {
+            for (y, row) in plane.chunks_exact(g.w).enumerate() {
+                let at = (y + g.pad) * wp + g.pad;
+                dst[at..at + g.w].copy_from_slice(row);
+            }
+        });
+        padded = xp;
+        (&padded[..], Conv2dS1 { h: hp, w: wp, pad: 0, ..*g })
+    } else {
+        (x, *g)
+    };
+    let (h, w, pad) = (gs.h, gs.w, gs.pad);
     let plane = h * w;
-    let src = x;
     let offsets: Vec<usize> = (0..k)
         .map(|p| {
             let (ci, ky, kx) = (p / (g.kh * g.kw), (p / g.kw) % g.kh, p % g.kw);
@@ -231,7 +252,7 @@ pub fn conv2d_s1_with(
                 let (b, offs) = if let Some(base) = base {
                     (&src[base..], &offsets[p0..])
                 } else {
-                    pack_window(src, g, img, y, x0, p0, kcur, nr, strip);
+                    pack_window(src, &gs, img, y, x0, p0, kcur, nr, strip);
                     (&strip[..], &strip_offsets[..])
                 };
                 for q in 0..panels {

@@ -188,6 +188,9 @@ fn direct_stride1_convolution_matches_the_reference() {
         // AVX2 panels of 3 and 4 channels (6-row panels: 7 channels are 2 × 4).
         (1, 5, 6, 23, 7, 3, 1),
         (2, 3, 5, 17, 3, 3, 1),
+        // Rows wide enough (≥ 18 tiles on every family) that the border tiles pack their
+        // window instead of the input being padded once.
+        (1, 3, 3, 600, 5, 3, 1),
     ];
     for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
     {
