@@ -845,7 +845,17 @@ impl ConvElement for f32 {
         // implicit GEMM instead, whose tiles run across rows and images.
         let nr = depthkit_kernels::conv::tile_width();
         let tiles = g.wo.div_ceil(nr) * nr;
-        if g.stride != 1 || g.kh != g.kw || 4 * g.wo < 3 * tiles {
+        // The direct kernel streams all the weights once per output row and reuses each
+        // weight over one tile: weights that do not stay in the last-level cache (the
+        // tutorial decoder's 1024- and 512-channel stages: 113 and 28 MB) go to the implicit
+        // GEMM, which blocks them. ResNet50 /1 step on Zen 2 (16 MiB L3): no limit 5953 ms,
+        // 2 MiB 5876, 8 MiB 5584–5637, 16 MiB 5476, 32 MiB 5521.
+        const DIRECT_MAX_WEIGHT_BYTES: usize = 16 << 20;
+        if g.stride != 1
+            || g.kh != g.kw
+            || 4 * g.wo < 3 * tiles
+            || 4 * g.c_out * g.k() > DIRECT_MAX_WEIGHT_BYTES
+        {
             return Ok(None);
         }
         // (At bf16 precision too: for these shapes the f32 direct kernel is faster than
