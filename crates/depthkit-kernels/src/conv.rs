@@ -91,19 +91,10 @@ fn kernel(isa: Isa, c_out: usize) -> (usize, usize, Micro) {
     (4, 8, portable_4x8)
 }
 
-/// The kernel family [`conv2d_s1_with`] runs for `isa` on this CPU (AVX-512, AVX2 or portable).
-fn family(isa: Isa) -> Isa {
-    match isa {
-        Isa::Avx512 if cpu::supported(Isa::Avx512) => Isa::Avx512,
-        Isa::Avx512 | Isa::Avx2Fma if cpu::supported(Isa::Avx2Fma) => Isa::Avx2Fma,
-        _ => Isa::Portable,
-    }
-}
-
 /// Output pixels per tile of the direct convolution on this CPU (tiles run along output rows,
 /// so rows much narrower than this waste most of each tile).
 pub fn tile_width() -> usize {
-    kernel(family(cpu::isa()), 1).1
+    kernel(cpu::available(cpu::isa()), 1).1
 }
 
 /// `y = conv(x, weight)` (no bias), stride 1, NCHW, into a fresh buffer.
@@ -162,7 +153,7 @@ pub fn conv2d_s1_with(
         ));
     }
     epi.check(g.c_out, 0)?;
-    let (mr, nr, micro) = kernel(family(isa), g.c_out);
+    let (mr, nr, micro) = kernel(cpu::available(isa), g.c_out);
     let mut out = vec![0f32; g.b * g.c_out * ho * wo];
     if out.is_empty() {
         return Ok(out);
@@ -185,16 +176,8 @@ pub fn conv2d_s1_with(
     let tiles = wo.div_ceil(nr);
     let (src, gs) = if g.pad > 0 && 2 * g.kh * g.kw > tiles {
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
-        let n = g.b * g.c_in * hp * wp;
         // nr values of slack: the last tile's reads past its columns stay inside.
-        let mut xp = vec![0f32; n + nr];
-        xp[..n].par_chunks_mut(hp * wp).zip(x.par_chunks(g.h * g.w)).for_each(|(dst, plane)| {
-            for (y, row) in plane.chunks_exact(g.w).enumerate() {
-                let at = (y + g.pad) * wp + g.pad;
-                dst[at..at + g.w].copy_from_slice(row);
-            }
-        });
-        padded = xp;
+        padded = pad_planes(x, g, wp, nr);
         (&padded[..], Conv2dS1 { h: hp, w: wp, pad: 0, ..*g })
     } else {
         (x, *g)
@@ -301,6 +284,21 @@ pub fn conv2d_s1_with(
         }
     });
     Ok(out)
+}
+
+/// The input planes of `g` zero-padded by `g.pad` on every side into rows of `wp ≥ w + 2·pad`
+/// values (`[b, c_in, h + 2·pad, wp]`, the input at `(pad, pad)`), plus `slack` zeros at the end.
+pub(crate) fn pad_planes(x: &[f32], g: &Conv2dS1, wp: usize, slack: usize) -> Vec<f32> {
+    let hp = g.h + 2 * g.pad;
+    let n = g.b * g.c_in * hp * wp;
+    let mut xp = vec![0f32; n + slack];
+    xp[..n].par_chunks_mut(hp * wp).zip(x.par_chunks(g.h * g.w)).for_each(|(dst, plane)| {
+        for (y, row) in plane.chunks_exact(g.w).enumerate() {
+            let at = (y + g.pad) * wp + g.pad;
+            dst[at..at + g.w].copy_from_slice(row);
+        }
+    });
+    xp
 }
 
 /// Packs the input window of one tile for taps `p0..p0 + kc`: `dst[p·nr + j]` is input

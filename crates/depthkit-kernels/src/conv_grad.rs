@@ -76,11 +76,7 @@ pub fn conv2d_s1_weight_grad_with(
     }
     let parts = rows.min(MAX_PARTS).min((PARTS_BUDGET / (4 * size)).max(1));
     let per = rows.div_ceil(parts);
-    let family = match isa {
-        Isa::Avx512 if cpu::supported(Isa::Avx512) => Isa::Avx512,
-        Isa::Avx512 | Isa::Avx2Fma if cpu::supported(Isa::Avx2Fma) => Isa::Avx2Fma,
-        _ => Isa::Portable,
-    };
+    let family = cpu::available(isa);
     // AVX2 reads zero-padded copies, so that every load is a whole vector.
     #[cfg(target_arch = "x86_64")]
     let padded =
@@ -359,13 +355,7 @@ mod avx2 {
             let hp = g.h + 2 * g.pad;
             // Vector v of tap column kx reads columns v·8 + kx .. v·8 + kx + 8.
             let wp = (g.w + 2 * g.pad).max(ldo + g.kw - 1);
-            let mut xp = vec![0f32; g.b * g.c_in * hp * wp];
-            xp.par_chunks_mut(hp * wp).zip(x.par_chunks(g.h * g.w)).for_each(|(dst, src)| {
-                for (y, row) in src.chunks_exact(g.w).enumerate() {
-                    let at = (y + g.pad) * wp + g.pad;
-                    dst[at..at + g.w].copy_from_slice(row);
-                }
-            });
+            let xp = crate::conv::pad_planes(x, g, wp, 0);
             let gyp = if ldo == wo {
                 Vec::new()
             } else {

@@ -57,6 +57,16 @@ fn detect() -> Isa {
     Isa::Portable
 }
 
+/// The family that runs for a requested one on this CPU: `isa` itself if the CPU has it, else
+/// the next one down (AVX-512 → AVX2 + FMA → portable).
+pub fn available(isa: Isa) -> Isa {
+    match isa {
+        Isa::Avx512 if supported(Isa::Avx512) => Isa::Avx512,
+        Isa::Avx512 | Isa::Avx2Fma if supported(Isa::Avx2Fma) => Isa::Avx2Fma,
+        _ => Isa::Portable,
+    }
+}
+
 /// Whether `isa` can run on this CPU (every family can be forced in tests).
 pub fn supported(isa: Isa) -> bool {
     match isa {
