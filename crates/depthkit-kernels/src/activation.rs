@@ -71,6 +71,33 @@ pub fn gelu_erf_in_place_with(isa: Isa, v: &mut [f32]) {
     }
 }
 
+/// `GELU(x + bias)` over a `rows × cols` tile of a larger matrix (rows `ld` apart), the bias
+/// one value per column or per row; `false` (nothing done) where no vector kernel fits (the
+/// CPU lacks AVX2, or `cols` is not a multiple of 8), so that the caller takes its own path.
+///
+/// # Safety
+/// `p` must point to a writable `rows × cols` tile with row stride `ld` that no other thread
+/// touches during the call; `col_bias` must hold `cols` values, `row_bias` `rows`.
+pub(crate) unsafe fn gelu_erf_tile(
+    p: *mut f32,
+    ld: usize,
+    rows: usize,
+    cols: usize,
+    col_bias: Option<&[f32]>,
+    row_bias: Option<&[f32]>,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if cols.is_multiple_of(8) && cpu::isa() == Isa::Avx2Fma {
+        debug_assert!(col_bias.is_none_or(|b| b.len() == cols));
+        debug_assert!(row_bias.is_none_or(|b| b.len() == rows));
+        // SAFETY: the CPU has AVX2 and FMA (the detected family); the rest is the caller's.
+        unsafe { x86::gelu_tile_avx2(p, ld, rows, cols, col_bias, row_bias) };
+        return true;
+    }
+    let _ = (p, ld, rows, cols, col_bias, row_bias);
+    false
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{FLUSH_BELOW, P};
@@ -96,19 +123,22 @@ mod x86 {
     /// The CPU must have AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn gelu_avx2(v: &mut [f32]) {
-        // Two vectors a step: one GELU is a chain of ~25 dependent operations, and two
-        // independent chains keep both FMA pipes busy.
-        let mut pairs = v.chunks_exact_mut(16);
-        for c in &mut pairs {
-            // SAFETY: c holds exactly 16 values.
+        // Four vectors a step: one GELU is a chain of ~30 dependent operations (~120 cycles),
+        // longer than the FP scheduler's window; four chains written side by side keep both
+        // FMA pipes busy (two ran at ~56 cycles a vector).
+        let mut quads = v.chunks_exact_mut(32);
+        for c in &mut quads {
+            let p = c.as_mut_ptr();
+            // SAFETY: c holds exactly 32 values.
             unsafe {
-                let (a, b) = (_mm256_loadu_ps(c.as_ptr()), _mm256_loadu_ps(c.as_ptr().add(8)));
-                let (a, b) = (gelu8(a), gelu8(b));
-                _mm256_storeu_ps(c.as_mut_ptr(), a);
-                _mm256_storeu_ps(c.as_mut_ptr().add(8), b);
+                let x = [0, 8, 16, 24].map(|o| _mm256_loadu_ps(p.add(o)));
+                let y = [gelu8(x[0]), gelu8(x[1]), gelu8(x[2]), gelu8(x[3])];
+                for (o, y) in [0, 8, 16, 24].into_iter().zip(y) {
+                    _mm256_storeu_ps(p.add(o), y);
+                }
             }
         }
-        let mut chunks = pairs.into_remainder().chunks_exact_mut(8);
+        let mut chunks = quads.into_remainder().chunks_exact_mut(8);
         for c in &mut chunks {
             // SAFETY: c holds exactly 8 values.
             unsafe { _mm256_storeu_ps(c.as_mut_ptr(), gelu8(_mm256_loadu_ps(c.as_ptr()))) };
@@ -121,6 +151,58 @@ mod x86 {
             unsafe { _mm256_storeu_ps(buf.as_mut_ptr(), gelu8(_mm256_loadu_ps(buf.as_ptr()))) };
             let n = tail.len();
             tail.copy_from_slice(&buf[..n]);
+        }
+    }
+
+    /// `tile[i, j] = GELU(tile[i, j] + bias)` over a `rows × cols` tile at `p` (rows `ld`
+    /// apart, `cols` a multiple of 8), the bias one value per column (`col_bias[j]`) or per
+    /// row (`row_bias[i]`), four vectors a step as in [`gelu_avx2`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA; the tile must be writable and the caller's alone;
+    /// `col_bias` holds `cols` values and `row_bias` `rows` when given.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn gelu_tile_avx2(
+        p: *mut f32,
+        ld: usize,
+        rows: usize,
+        cols: usize,
+        col_bias: Option<&[f32]>,
+        row_bias: Option<&[f32]>,
+    ) {
+        let per_row = cols / 8;
+        let total = rows * per_row;
+        // The address and bias of vector `v` (row v / per_row, columns 8·(v % per_row)..).
+        let at = |v: usize| {
+            let (i, j) = (v / per_row, 8 * (v % per_row));
+            // SAFETY: i < rows, j + 8 ≤ cols: inside the caller's tile and biases.
+            unsafe {
+                let ptr = p.add(i * ld + j);
+                let mut x = _mm256_loadu_ps(ptr);
+                if let Some(b) = col_bias {
+                    x = _mm256_add_ps(x, _mm256_loadu_ps(b.as_ptr().add(j)));
+                }
+                if let Some(b) = row_bias {
+                    x = _mm256_add_ps(x, _mm256_set1_ps(*b.get_unchecked(i)));
+                }
+                (ptr, x)
+            }
+        };
+        let mut v = 0;
+        while v + 4 <= total {
+            let (a, b, c, d) = (at(v), at(v + 1), at(v + 2), at(v + 3));
+            let y = [gelu8(a.1), gelu8(b.1), gelu8(c.1), gelu8(d.1)];
+            for (ptr, y) in [a.0, b.0, c.0, d.0].into_iter().zip(y) {
+                // SAFETY: `ptr` is one of the tile's vectors (see `at`).
+                unsafe { _mm256_storeu_ps(ptr, y) };
+            }
+            v += 4;
+        }
+        while v < total {
+            let (ptr, x) = at(v);
+            // SAFETY: as above.
+            unsafe { _mm256_storeu_ps(ptr, gelu8(x)) };
+            v += 1;
         }
     }
 

@@ -3,7 +3,7 @@
 
 use rayon::prelude::*;
 
-use crate::gemm::{Act, Epilogue};
+use crate::gemm::{Act, Bias, Epilogue};
 
 /// The largest tile any driver finishes at once (AMX: 32 × 32).
 const TILE_MAX: usize = 32 * 32;
@@ -80,6 +80,33 @@ impl SharedOut {
         // SAFETY: forwarded from the caller.
         let row =
             |i: usize| unsafe { std::slice::from_raw_parts_mut(self.0.add(offset + i * ld), cols) };
+        if epi.act == Act::GeluErf {
+            let (col_bias, row_bias) = match epi.bias {
+                Bias::None => (None, None),
+                Bias::Columns(b) => (Some(&b[col0..col0 + cols]), None),
+                Bias::Rows(b) => (None, Some(&b[row0..row0 + rows])),
+            };
+            // SAFETY: the tile is inside the buffer and the caller's (forwarded); the bias
+            // slices have `cols` and `rows` values.
+            let done = unsafe {
+                crate::activation::gelu_erf_tile(
+                    self.0.add(offset),
+                    ld,
+                    rows,
+                    cols,
+                    col_bias,
+                    row_bias,
+                )
+            };
+            if done {
+                if epi.scale.is_some() || epi.residual.is_some() {
+                    for i in 0..rows {
+                        epi.scale_and_add(row(i), row0 + i, col0);
+                    }
+                }
+                return;
+            }
+        }
         if epi.act == Act::GeluErf && rows * cols <= TILE_MAX {
             // GELU over the whole tile in one call: its constants are set up once per tile
             // rather than once per row (which made the fused GELU slower than a separate pass).

@@ -28,9 +28,12 @@ pub fn check<P>(
         let c0 = random(m * n, &mut rng);
         let am = MatRef::row_major(&a, m, k).unwrap();
         let packed = pack(MatRef::row_major(&b, n, k).unwrap().t());
-        for (act, accumulate, rows) in
-            [(Act::GeluErf, false, false), (Act::Relu, true, true), (Act::None, false, true)]
-        {
+        for (act, accumulate, rows) in [
+            (Act::GeluErf, false, false),
+            (Act::GeluErf, true, true),
+            (Act::Relu, true, true),
+            (Act::None, false, true),
+        ] {
             let epi = Epilogue {
                 bias: if rows { Bias::Rows(&row_bias) } else { Bias::Columns(&bias) },
                 act,
