@@ -303,8 +303,10 @@ pub(crate) mod avx2 {
         _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
     }
 
-    /// `row ← exp(scale · (row − max))`, returning the sum: 16 values a step in two
-    /// accumulators (the lanes of the AVX-512 loop), then one vector, then the tail.
+    /// `row ← exp(scale · (row − max))`, returning the sum: 32 values a step in four
+    /// accumulators (an exponential is a chain of ~15 dependent operations; four chains side
+    /// by side keep the FMA pipes busy where two left them waiting), then single vectors,
+    /// then the tail.
     ///
     /// # Safety
     /// The CPU must have AVX2 and FMA.
@@ -312,36 +314,45 @@ pub(crate) mod avx2 {
     pub(super) unsafe fn exp_row(row: &mut [f32], scale: f32) -> f32 {
         let n = row.len();
         let full = n / 8 * 8;
+        let quads = n / 32 * 32;
         let ptr = row.as_mut_ptr();
         // SAFETY (whole body): every vector access is to ptr[i..i + 8] with i + 8 ≤ full ≤ n;
         // the tail goes through `buf`.
         unsafe {
-            let mut vmax = _mm256_set1_ps(f32::NEG_INFINITY);
-            for i in (0..full).step_by(8) {
-                vmax = _mm256_max_ps(vmax, _mm256_loadu_ps(ptr.add(i)));
+            let mut vmax = [_mm256_set1_ps(f32::NEG_INFINITY); 4];
+            for i in (0..quads).step_by(32) {
+                for (k, m) in vmax.iter_mut().enumerate() {
+                    *m = _mm256_max_ps(*m, _mm256_loadu_ps(ptr.add(i + 8 * k)));
+                }
             }
+            for i in (quads..full).step_by(8) {
+                vmax[0] = _mm256_max_ps(vmax[0], _mm256_loadu_ps(ptr.add(i)));
+            }
+            let vm =
+                _mm256_max_ps(_mm256_max_ps(vmax[0], vmax[1]), _mm256_max_ps(vmax[2], vmax[3]));
             let mut lanes = [0f32; 8];
-            _mm256_storeu_ps(lanes.as_mut_ptr(), vmax);
+            _mm256_storeu_ps(lanes.as_mut_ptr(), vm);
             let max = lanes.iter().chain(&row[full..]).fold(f32::NEG_INFINITY, |m, &v| m.max(v));
             let c = scale * std::f32::consts::LOG2_E;
             let (vmax, vc) = (_mm256_set1_ps(max), _mm256_set1_ps(c));
             let step = |x: __m256| exp2_8(_mm256_mul_ps(_mm256_sub_ps(x, vmax), vc));
-            let (mut s0, mut s1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
-            let pairs = n / 16 * 16;
-            for i in (0..pairs).step_by(16) {
-                let e0 = step(_mm256_loadu_ps(ptr.add(i)));
-                let e1 = step(_mm256_loadu_ps(ptr.add(i + 8)));
-                _mm256_storeu_ps(ptr.add(i), e0);
-                _mm256_storeu_ps(ptr.add(i + 8), e1);
-                s0 = _mm256_add_ps(s0, e0);
-                s1 = _mm256_add_ps(s1, e1);
+            let mut sums = [_mm256_setzero_ps(); 4];
+            for i in (0..quads).step_by(32) {
+                let x = [0, 8, 16, 24].map(|o| _mm256_loadu_ps(ptr.add(i + o)));
+                let e = [step(x[0]), step(x[1]), step(x[2]), step(x[3])];
+                for (k, e) in e.into_iter().enumerate() {
+                    _mm256_storeu_ps(ptr.add(i + 8 * k), e);
+                    sums[k] = _mm256_add_ps(sums[k], e);
+                }
             }
-            if pairs < full {
-                let e = step(_mm256_loadu_ps(ptr.add(pairs)));
-                _mm256_storeu_ps(ptr.add(pairs), e);
-                s0 = _mm256_add_ps(s0, e);
+            for i in (quads..full).step_by(8) {
+                let e = step(_mm256_loadu_ps(ptr.add(i)));
+                _mm256_storeu_ps(ptr.add(i), e);
+                sums[0] = _mm256_add_ps(sums[0], e);
             }
-            let mut sum = hsum(_mm256_add_ps(s0, s1));
+            let total =
+                _mm256_add_ps(_mm256_add_ps(sums[0], sums[1]), _mm256_add_ps(sums[2], sums[3]));
+            let mut sum = hsum(total);
             if full < n {
                 let mut buf = [max; 8];
                 buf[..n - full].copy_from_slice(&row[full..]);
