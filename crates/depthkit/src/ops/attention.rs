@@ -21,6 +21,18 @@ pub const ROWS: usize = 256;
 /// scores (0.8 MB for `T = 1815`) and their packed copy stay in L2.
 pub const FUSED_ROWS: usize = 112;
 
+/// Query rows per block of [`attention_qkv`]'s kernel path: [`FUSED_ROWS`] for the AVX-512
+/// kernels (whose CPUs here had 1–2 MB of L2 per core), 24 (4 panels of the AVX2 kernel's 6
+/// rows, 174 KB of scores at `T = 1815`) for AVX2, where the L2 is 512 KB: on Zen 2 the
+/// attention core took 420 ms per forward with 24 rows against 440 with 112 (12–72 rows
+/// measured).
+fn fused_rows() -> usize {
+    match depthkit_kernels::cpu::isa() {
+        depthkit_kernels::cpu::Isa::Avx2Fma => 24,
+        _ => FUSED_ROWS,
+    }
+}
+
 /// `softmax(q · kᵀ · scale) · v` over the last two dimensions.
 ///
 /// On the CPU the scores are computed in blocks of [`ROWS`] query rows; elsewhere (or for
@@ -94,6 +106,7 @@ fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<T
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
     let err = |e: GemmError| candle::Error::Msg(e.to_string());
     let mut out = vec![0f32; b * h * t * e];
+    let fr = fused_rows();
     with_cpu_slice(&q, |q: &[f32]| {
         with_cpu_slice(&k, |k: &[f32]| {
             with_cpu_slice(&v, |v: &[f32]| -> candle::Result<()> {
@@ -110,13 +123,11 @@ fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<T
                 out.par_chunks_mut(t * e)
                     .enumerate()
                     .flat_map(|(head, oh)| {
-                        oh.par_chunks_mut(FUSED_ROWS * e)
-                            .enumerate()
-                            .map(move |(blk, o)| (head, blk, o))
+                        oh.par_chunks_mut(fr * e).enumerate().map(move |(blk, o)| (head, blk, o))
                     })
                     .try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (head, blk, o)| {
-                        let r0 = blk * FUSED_ROWS;
-                        let n = FUSED_ROWS.min(t - r0);
+                        let r0 = blk * fr;
+                        let n = fr.min(t - r0);
                         let (kt, vh) = &packed[head];
                         let qb = &q[(head * t + r0) * d..(head * t + r0 + n) * d];
                         scores.resize(n * s, 0.0);
@@ -176,6 +187,7 @@ fn fused_qkv_f32(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<Tenso
     let qkv = qkv.contiguous()?;
     let err = |e: GemmError| candle::Error::Msg(e.to_string());
     let mut out = vec![0f32; b * t * d];
+    let fr = fused_rows();
     with_cpu_slice(&qkv, |x: &[f32]| -> candle::Result<()> {
         // Kᵀ and V of every (batch element, head), packed once; column offsets into qkv.
         let packed: Vec<(PackedB, PackedB)> = (0..b * heads)
@@ -191,13 +203,13 @@ fn fused_qkv_f32(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<Tenso
         out.par_chunks_mut(t * d)
             .enumerate()
             .flat_map(|(bi, ob)| {
-                ob.par_chunks_mut(FUSED_ROWS * d).enumerate().map(move |(blk, o)| (bi, blk, o))
+                ob.par_chunks_mut(fr * d).enumerate().map(move |(blk, o)| (bi, blk, o))
             })
             .try_for_each_init(
                 || (Vec::new(), Vec::new()),
                 |(scores, inv): &mut (Vec<f32>, Vec<f32>), (bi, blk, o)| {
-                    let r0 = blk * FUSED_ROWS;
-                    let n = FUSED_ROWS.min(t - r0);
+                    let r0 = blk * fr;
+                    let n = fr.min(t - r0);
                     scores.resize(n * t, 0.0);
                     inv.resize(n, 0.0);
                     for h in 0..heads {
