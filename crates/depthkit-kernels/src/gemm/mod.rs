@@ -720,7 +720,9 @@ fn run<S: Source>(
                     // A row-major A is read in place by the `run_rm` kernels, except for a
                     // partial last panel (which must not read past the last row): only that
                     // one is packed, at the start of `buf`.
-                    let in_place = a.cs == 1;
+                    // Rows a multiple of 4 KiB apart (a [c, 2048] gradient, say) all map to
+                    // the same L1 sets and alias one another's loads: those are packed.
+                    let in_place = a.cs == 1 && !a.rs.is_multiple_of(1024);
                     let full_panels = if in_place { rows / mr } else { 0 };
                     if in_place {
                         if full_panels < row_panels {
