@@ -793,6 +793,22 @@ trait ConvElement: Element {
         Ok(None)
     }
 
+    /// `gw (+)= rows · colᵀ` for one chunk (`rows`: the chunk's output gradient `[c_out,
+    /// nb·mc]`, `col` its im2col matrix), the weight gradient's product. By default with
+    /// `col` written out.
+    fn weight_grad_chunk(
+        rows: Mat<'_, Self>,
+        x: &[Self],
+        g: &ConvGeometry,
+        c: Chunk,
+        gw: &mut [Self],
+        accumulate: bool,
+    ) -> candle::Result<()> {
+        let col = im2col(x, g, c);
+        let col = Mat::row_major(&col, g.k(), c.nb * c.m(g));
+        Self::gemm(rows, col.t(), gw, accumulate, false)
+    }
+
     /// Writes the chunk's `W · col` into `y`, rows `ld` apart.
     fn conv_chunk(
         w: Mat<'_, Self>,
@@ -894,6 +910,30 @@ impl ConvElement for f32 {
         depthkit_kernels::conv_grad::conv2d_s1_weight_grad(&d, x, gy)
             .map(Some)
             .map_err(|e| candle::Error::Msg(e.to_string()))
+    }
+
+    /// With `colᵀ` packed panel by panel straight from the input ([`ImplicitColT`]) where the
+    /// kernel has at most 64 taps; otherwise written out.
+    fn weight_grad_chunk(
+        rows: Mat<'_, f32>,
+        x: &[f32],
+        g: &ConvGeometry,
+        c: Chunk,
+        gw: &mut [f32],
+        accumulate: bool,
+    ) -> candle::Result<()> {
+        use depthkit_kernels::gemm::{gemm_packed_b_with, MatMut, MatRef};
+        let err = |e: depthkit_kernels::gemm::GemmError| candle::Error::Msg(e.to_string());
+        if g.kh * g.kw > 64 {
+            let col = im2col(x, g, c);
+            let col = Mat::row_major(&col, g.k(), c.nb * c.m(g));
+            return f32::gemm(rows, col.t(), gw, accumulate, false);
+        }
+        let a = MatRef::new(rows.data, rows.rows, rows.cols, rows.rs, rows.cs).map_err(err)?;
+        let out = MatMut::row_major(gw, g.c_out, g.k()).map_err(err)?;
+        let isa = depthkit_kernels::cpu::isa();
+        let colt = ImplicitColT::new(x, *g, c);
+        gemm_packed_b_with(isa, a, &colt, out, accumulate).map_err(err)
     }
 
     /// Implicit GEMM: the kernels pack panels of the im2col matrix straight from the input
@@ -1000,6 +1040,44 @@ impl depthkit_kernels::PackB for ImplicitCol<'_> {
             count += 1;
             j += len;
         }
+        let taps = g.kh * g.kw;
+        if count > 1 && taps <= 64 && nr <= 32 {
+            // Short runs (output rows narrower than a panel): a copy and two fills per run
+            // and step cost more than the values they move. Gather instead: column `j`
+            // reads `x[base[j] + ci·plane + ky·w + kx − pad·(w + 1)]` where bit `ky·kw + kx`
+            // of `valid[j]` says that the tap lands inside the image.
+            let (mut base, mut valid) = ([0usize; 32], [0u64; 32]);
+            for &(img, oy, ox0, len, off) in &runs[..count] {
+                for t in 0..len {
+                    let (iy0, ix0) = (oy * g.stride, (ox0 + t) * g.stride);
+                    base[off + t] = img * g.c_in * plane + iy0 * g.w + ix0;
+                    let mut bits = 0u64;
+                    for ky in 0..g.kh {
+                        let iy = (iy0 + ky).checked_sub(g.padding).filter(|&iy| iy < g.h);
+                        for kx in 0..g.kw {
+                            let ix = (ix0 + kx).checked_sub(g.padding).filter(|&ix| ix < g.w);
+                            if iy.is_some() && ix.is_some() {
+                                bits |= 1 << (ky * g.kw + kx);
+                            }
+                        }
+                    }
+                    valid[off + t] = bits;
+                }
+            }
+            let shift = g.padding * (g.w + 1);
+            for p in 0..kc {
+                let r = p0 + p;
+                let (ci, t) = (r / taps, r % taps);
+                let delta = ci * plane + (t / g.kw) * g.w + t % g.kw;
+                let out = &mut dst[p * nr..(p + 1) * nr];
+                for ((o, &b), &v) in out[..live].iter_mut().zip(&base).zip(&valid) {
+                    // A valid tap has iy, ix ≥ 0: the index is at least 0.
+                    *o = if v >> t & 1 != 0 { self.x[b + delta - shift] } else { 0.0 };
+                }
+                out[live..].fill(0.0);
+            }
+            return;
+        }
         for p in 0..kc {
             let r = p0 + p;
             let (ci, ky, kx) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
@@ -1029,6 +1107,77 @@ impl depthkit_kernels::PackB for ImplicitCol<'_> {
                     }
                 }
             }
+        }
+    }
+}
+
+/// The transpose of one chunk's im2col matrix (`[nb·mc, k]`: a row per output pixel, a column
+/// per `(ci, ky, kx)`), packed panel by panel straight from the input for the weight gradient
+/// `g · colᵀ`. Column `j` of pixel `p` is `x[base[p] + delta[j] − pad·(w + 1)]` when tap
+/// `ky·kw + kx` of `j` lands inside the image (bit of `rows_ok[oy] & cols_ok[ox]`), else 0.
+struct ImplicitColT<'a> {
+    x: &'a [f32],
+    g: ConvGeometry,
+    c: Chunk,
+    /// Per output row `oy`: the taps whose input row exists.
+    rows_ok: Vec<u64>,
+    /// Per output column `ox`: the taps whose input column exists.
+    cols_ok: Vec<u64>,
+}
+
+impl<'a> ImplicitColT<'a> {
+    /// `g.kh · g.kw` must be at most 64.
+    fn new(x: &'a [f32], g: ConvGeometry, c: Chunk) -> Self {
+        let mask = |out: usize, len: usize, along_y: bool| -> u64 {
+            let mut bits = 0u64;
+            for ky in 0..g.kh {
+                for kx in 0..g.kw {
+                    let tap = if along_y { ky } else { kx };
+                    let i = (out * g.stride + tap).checked_sub(g.padding);
+                    if i.is_some_and(|i| i < len) {
+                        bits |= 1 << (ky * g.kw + kx);
+                    }
+                }
+            }
+            bits
+        };
+        let rows_ok = (0..g.ho).map(|oy| mask(oy, g.h, true)).collect();
+        let cols_ok = (0..g.wo).map(|ox| mask(ox, g.w, false)).collect();
+        ImplicitColT { x, g, c, rows_ok, cols_ok }
+    }
+}
+
+impl depthkit_kernels::PackB for ImplicitColT<'_> {
+    fn rows(&self) -> usize {
+        self.c.nb * self.c.m(&self.g)
+    }
+
+    fn cols(&self) -> usize {
+        self.g.k()
+    }
+
+    fn pack_panel(&self, p0: usize, kc: usize, j0: usize, live: usize, nr: usize, dst: &mut [f32]) {
+        let (g, c) = (&self.g, self.c);
+        let (mc, plane, taps) = (c.m(g), g.h * g.w, g.kh * g.kw);
+        let (mut delta, mut tap) = ([0usize; 32], [0u32; 32]);
+        for j in 0..live {
+            let r = j0 + j;
+            let (ci, t) = (r / taps, r % taps);
+            delta[j] = ci * plane + (t / g.kw) * g.w + t % g.kw;
+            tap[j] = t as u32;
+        }
+        let shift = g.padding * (g.w + 1);
+        for (p, out) in dst.chunks_exact_mut(nr).take(kc).enumerate() {
+            let pixel = p0 + p;
+            let (img, rem) = (pixel / mc, pixel % mc);
+            let (oy, ox) = (c.oy0 + rem / g.wo, rem % g.wo);
+            let ok = self.rows_ok[oy] & self.cols_ok[ox];
+            let base = (c.n0 + img) * g.c_in * plane + oy * g.stride * g.w + ox * g.stride;
+            for ((o, &d), &t) in out[..live].iter_mut().zip(&delta).zip(&tap) {
+                // A valid tap has iy, ix ≥ 0: the index is at least 0.
+                *o = if ok >> t & 1 != 0 { self.x[base + d - shift] } else { 0.0 };
+            }
+            out[live..].fill(0.0);
         }
     }
 }
@@ -1101,13 +1250,14 @@ impl Conv2dBackwardInput {
     fn run<T: ConvElement>(&self, gy: &[T], w: &[T]) -> candle::Result<Vec<T>> {
         let g = &self.0;
         let (k, m, plane) = (g.k(), g.m(), g.h * g.w);
-        let mut gx = vec![T::zero(); g.b * g.c_in * plane];
-        if gx.is_empty() || m == 0 || g.c_out == 0 {
-            return Ok(gx);
+        if g.b * g.c_in * plane == 0 || m == 0 || g.c_out == 0 {
+            return Ok(vec![T::zero(); g.b * g.c_in * plane]);
         }
         if g.stride == 1 && g.padding < g.kh && g.kh == g.kw {
             // The input gradient of a stride-1 convolution is a stride-1 convolution of the
-            // output gradient with the flipped, transposed weights and padding k − 1 − p.
+            // output gradient with the flipped, transposed weights and padding k − 1 − p: the
+            // forward's kernels (direct, or the implicit GEMM for narrow rows and large
+            // weights), with no `Wᵀ·g` matrix written out and scattered back by col2im.
             let flipped = flip_transpose(w, g);
             let t = ConvGeometry::new(
                 (g.b, g.c_out, g.ho, g.wo),
@@ -1116,11 +1266,10 @@ impl Conv2dBackwardInput {
                 g.kh - 1 - g.padding,
             )?;
             if (t.ho, t.wo) == (g.h, g.w) {
-                if let Some(gx) = T::direct_s1(gy, &flipped, &t, &Epilogue::NONE)? {
-                    return Ok(gx);
-                }
+                return Conv2dIm2col(t).forward::<T>(gy, &flipped);
             }
         }
+        let mut gx = vec![T::zero(); g.b * g.c_in * plane];
         let wt = Mat::row_major(w, g.c_out, k).t();
         let mut gcol = Vec::new();
         for c in g.chunks() {
@@ -1173,10 +1322,8 @@ impl Conv2dBackwardWeight {
         let mut gw = vec![T::zero(); g.c_out * k];
         for (i, c) in g.chunks().into_iter().enumerate() {
             let n = c.nb * c.m(g);
-            let col = im2col(x, g, c);
             let rows = images_to_rows(gy, g.c_out, g, c);
-            let (rows, col) = (Mat::row_major(&rows, g.c_out, n), Mat::row_major(&col, k, n));
-            T::gemm(rows, col.t(), &mut gw, i > 0, false)?;
+            T::weight_grad_chunk(Mat::row_major(&rows, g.c_out, n), x, g, c, &mut gw, i > 0)?;
         }
         Ok(gw)
     }
@@ -1346,6 +1493,30 @@ mod tests {
         let dw = g1.get(&wt).unwrap().to_dtype(DType::F64).unwrap();
         assert!(max_rel(&dx, g2.get(&xv).unwrap()) < 1e-5);
         assert!(max_rel(&dw, g2.get(&wv).unwrap()) < 1e-5);
+    }
+
+    /// The f32 kernels' gradients (the implicit GEMMs on narrow rows and strides: the input
+    /// gradient as a convolution, the weight gradient with `colᵀ` packed from the input)
+    /// against the f64 path, on every case above and on 8×8 and 4×4 maps with more channels.
+    #[test]
+    fn f32_gradients_match_f64_on_narrow_and_strided_convolutions() {
+        let extra: &[Case] = &[(4, 16, 8, 8, 24, 3, 1, 1, true), (3, 32, 4, 4, 20, 3, 1, 1, false)];
+        for (i, &(b, ci, h, w, co, k, s, p, bias)) in CASES.iter().chain(extra).enumerate() {
+            let seed = 300 + i as u64 * 10;
+            let grads = |dtype: DType| {
+                let x = Var::from_tensor(&rand(&[b, ci, h, w], seed, dtype)).unwrap();
+                let wt = Var::from_tensor(&rand(&[co, ci, k, k], seed + 1, dtype)).unwrap();
+                let bt = Var::from_tensor(&rand(&[co], seed + 2, dtype)).unwrap();
+                let y = conv2d(&x, &wt, bias.then(|| bt.as_tensor()), s, p).unwrap();
+                let up = rand(y.dims(), seed + 3, dtype);
+                let g = (&y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+                let get = |v: &Var| g.get(v).unwrap().to_dtype(DType::F64).unwrap();
+                (get(&x), get(&wt))
+            };
+            let ((dx, dw), (dx64, dw64)) = (grads(DType::F32), grads(DType::F64));
+            let (ex, ew) = (max_rel(&dx, &dx64), max_rel(&dw, &dw64));
+            assert!(ex < 1e-5 && ew < 1e-5, "case {i}: dx {ex:e}, dw {ew:e}");
+        }
     }
 
     /// One image alone exceeds COL_BUDGET: the work is split into bands of output rows.
