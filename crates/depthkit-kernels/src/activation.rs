@@ -27,6 +27,10 @@ const P: [f32; 10] = [
     0.170_872_77,
 ];
 
+/// [`P`] highest power first (for the AVX2 code's Estrin evaluation).
+#[cfg(target_arch = "x86_64")]
+const P_HIGH_FIRST: [f32; 10] = [P[9], P[8], P[7], P[6], P[5], P[4], P[3], P[2], P[1], P[0]];
+
 /// `erfc(z)` for `z ≥ 0` (scalar form of the vector code).
 fn erfc_pos(z: f32) -> f32 {
     let t = 1.0 / (1.0 + 0.5 * z);
@@ -100,8 +104,8 @@ pub(crate) unsafe fn gelu_erf_tile(
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{FLUSH_BELOW, P};
-    use crate::softmax::avx2::exp8;
+    use super::{FLUSH_BELOW, P, P_HIGH_FIRST};
+    use crate::softmax::avx2::{estrin, exp8};
     use crate::softmax::x86::exp16;
     use std::arch::x86_64::*;
 
@@ -123,7 +127,7 @@ mod x86 {
     /// The CPU must have AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn gelu_avx2(v: &mut [f32]) {
-        // Four vectors a step: one GELU is a chain of ~30 dependent operations (~120 cycles),
+        // Four vectors a step: one GELU is a chain of ~25 dependent operations (~80 cycles),
         // longer than the FP scheduler's window; four chains written side by side keep both
         // FMA pipes busy (two ran at ~56 cycles a vector).
         let mut quads = v.chunks_exact_mut(32);
@@ -215,10 +219,7 @@ mod x86 {
         let z = _mm256_mul_ps(ax, _mm256_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
         let one = _mm256_set1_ps(1.0);
         let t = _mm256_div_ps(one, _mm256_fmadd_ps(z, _mm256_set1_ps(0.5), one));
-        let mut p = _mm256_set1_ps(P[9]);
-        for c in P[..9].iter().rev() {
-            p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(*c));
-        }
+        let p = estrin(&P_HIGH_FIRST, t);
         let arg = _mm256_fnmadd_ps(z, z, p);
         let e = _mm256_mul_ps(t, exp8(arg));
         let half = _mm256_mul_ps(x, _mm256_set1_ps(0.5));

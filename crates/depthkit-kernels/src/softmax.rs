@@ -275,11 +275,45 @@ pub(crate) mod avx2 {
         );
         let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
         let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
-        let mut p = _mm256_set1_ps(super::EXP_TAYLOR[0]);
-        for &c in &super::EXP_TAYLOR[1..] {
-            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        _mm256_mul_ps(estrin(&super::EXP_TAYLOR, r), pow2i(n))
+    }
+
+    /// `Σ c[i]·x^(N−1−i)` (coefficients highest first, `N` of them, 1 ≤ N ≤ 10) by Estrin's
+    /// scheme: pairs `c·x + c'`, then pairs of pairs with `x²`, `x⁴`, `x⁸`; four dependent
+    /// FMAs deep for degree 7 instead of Horner's seven. An exponential or a GELU is one long
+    /// dependency chain, and its latency, not the FMA count, bounds the loops that use them.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub(crate) fn estrin<const N: usize>(c: &[f32; N], x: __m256) -> __m256 {
+        let k = |i: usize| _mm256_set1_ps(c[N - 1 - i]); // coefficient of x^i
+        let pair = |i: usize| {
+            if i + 1 < N {
+                _mm256_fmadd_ps(k(i + 1), x, k(i))
+            } else {
+                k(i)
+            }
+        };
+        let x2 = _mm256_mul_ps(x, x);
+        let x4 = _mm256_mul_ps(x2, x2);
+        let quad = |i: usize| {
+            if i + 2 < N {
+                _mm256_fmadd_ps(pair(i + 2), x2, pair(i))
+            } else {
+                pair(i)
+            }
+        };
+        let oct = |i: usize| {
+            if i + 4 < N {
+                _mm256_fmadd_ps(quad(i + 4), x4, quad(i))
+            } else {
+                quad(i)
+            }
+        };
+        if N > 8 {
+            _mm256_fmadd_ps(oct(8), _mm256_mul_ps(x4, x4), oct(0))
+        } else {
+            oct(0)
         }
-        _mm256_mul_ps(p, pow2i(n))
     }
 
     /// `2^t` for `t ≤ 0`, as `x86::exp2_16` (clamped at −126).
@@ -288,11 +322,7 @@ pub(crate) mod avx2 {
         let t = _mm256_max_ps(t, _mm256_set1_ps(-126.0));
         let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
         let f = _mm256_sub_ps(t, n);
-        let mut p = _mm256_set1_ps(super::EXP2_TAYLOR[0]);
-        for c in &super::EXP2_TAYLOR[1..] {
-            p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(*c));
-        }
-        _mm256_mul_ps(p, pow2i(n))
+        _mm256_mul_ps(estrin(&super::EXP2_TAYLOR, f), pow2i(n))
     }
 
     /// Horizontal sum of 8 lanes.
