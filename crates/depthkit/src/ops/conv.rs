@@ -744,13 +744,13 @@ impl Conv2dIm2col {
     fn forward<T: ConvElement>(&self, x: &[T], w: &[T]) -> candle::Result<Vec<T>> {
         let g = &self.0;
         let (k, m) = (g.k(), g.m());
-        let mut out = vec![T::zero(); g.b * g.c_out * m];
-        if out.is_empty() || k == 0 {
-            return Ok(out);
+        if g.b * g.c_out * m == 0 || k == 0 {
+            return Ok(vec![T::zero(); g.b * g.c_out * m]);
         }
         if let Some(y) = T::direct_s1(x, w, g, &Epilogue::NONE)? {
             return Ok(y);
         }
+        let mut out = vec![T::zero(); g.b * g.c_out * m];
         let wm = Mat::row_major(w, g.c_out, k);
         let mut y = Vec::new();
         for c in g.chunks() {
