@@ -60,6 +60,12 @@ fn main() -> ExitCode {
     if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
         std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT);
     }
+    // Freed tensors' memory stays in the process for the next ones (fewer page faults; see
+    // `depthkit_kernels::alloc`), unless the user tunes glibc's malloc themselves.
+    let tuned = ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES"];
+    if tuned.iter().all(|v| std::env::var_os(v).is_none()) {
+        depthkit_kernels::alloc::retain_freed_memory();
+    }
     let cli = Cli::parse();
     let result: anyhow::Result<Outcome> = match cli.command {
         Command::Predict(args) => cmd::predict::run(args),

@@ -21,6 +21,7 @@
 //!   (f32 accumulation), taken by every product when [`set_precision`]`(Precision::Bf16)` is in
 //!   force and the CPU has either.
 //! - [`cpu`]: which kernel family this process uses.
+//! - [`alloc`]: malloc settings that keep freed tensor memory for reuse.
 //!
 //! Every kernel is checked against a straightforward triple loop on random shapes, odd sizes
 //! and tails included (`tests/gemm.rs`).
@@ -28,6 +29,7 @@
 #![warn(missing_docs)]
 
 pub mod activation;
+pub mod alloc;
 pub mod amx;
 pub mod conv;
 pub mod conv_grad;
