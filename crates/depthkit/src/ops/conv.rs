@@ -954,7 +954,53 @@ impl ConvElement for f32 {
         let ym = MatMut::new(&mut y[..len], g.c_out, n, ld).map_err(err)?;
         // f32 at every precision: bf16 is for the matrix products (see `ops::set_precision`).
         let isa = depthkit_kernels::cpu::isa();
-        gemm_packed_b_with(isa, wm, &ImplicitCol { x, g: *g, c }, ym, false).map_err(err)
+        // Narrow stride-1 rows: pad the chunk's images once, so that every panel row is a
+        // few whole-row copies with no border tests.
+        let padded = (g.stride == 1 && g.wo < NARROW_ROWS).then(|| Padded::new(x, g, c));
+        let col = ImplicitCol { x, g: *g, c, padded };
+        gemm_packed_b_with(isa, wm, &col, ym, false).map_err(err)
+    }
+}
+
+/// Output rows narrower than this (a panel of the AVX2 kernel is 16 columns) are packed
+/// from a zero-padded copy of the input.
+const NARROW_ROWS: usize = 16;
+
+/// A chunk's images zero-padded by the convolution's padding: `[nb, c_in, hp, wp]`, image
+/// `n0 + i` at `i`, the input at `(padding, padding)`.
+struct Padded {
+    data: Vec<f32>,
+    hp: usize,
+    wp: usize,
+}
+
+impl Padded {
+    fn new(x: &[f32], g: &ConvGeometry, c: Chunk) -> Self {
+        let (hp, wp, p) = (g.h + 2 * g.padding, g.w + 2 * g.padding, g.padding);
+        let planes = &x[c.n0 * g.c_in * g.h * g.w..(c.n0 + c.nb) * g.c_in * g.h * g.w];
+        let mut data = vec![0f32; c.nb * g.c_in * hp * wp];
+        for (dst, src) in data.chunks_exact_mut(hp * wp).zip(planes.chunks_exact(g.h * g.w)) {
+            for (y, row) in src.chunks_exact(g.w).enumerate() {
+                dst[(y + p) * wp + p..][..g.w].copy_from_slice(row);
+            }
+        }
+        Padded { data, hp, wp }
+    }
+}
+
+/// `dst = src[..dst.len()]`, with the common short lengths as fixed-size moves (a call to
+/// `memcpy` for 4 or 8 values costs more than the copy).
+fn copy_short(dst: &mut [f32], src: &[f32]) {
+    match dst.len() {
+        8 => {
+            let d: &mut [f32; 8] = dst.try_into().expect("8 values");
+            *d = src[..8].try_into().expect("8 values");
+        }
+        4 => {
+            let d: &mut [f32; 4] = dst.try_into().expect("4 values");
+            *d = src[..4].try_into().expect("4 values");
+        }
+        n => dst.copy_from_slice(&src[..n]),
     }
 }
 
@@ -1013,6 +1059,8 @@ struct ImplicitCol<'a> {
     x: &'a [f32],
     g: ConvGeometry,
     c: Chunk,
+    /// The chunk's input zero-padded, for narrow stride-1 rows.
+    padded: Option<Padded>,
 }
 
 impl depthkit_kernels::PackB for ImplicitCol<'_> {
@@ -1041,6 +1089,23 @@ impl depthkit_kernels::PackB for ImplicitCol<'_> {
             j += len;
         }
         let taps = g.kh * g.kw;
+        if let Some(pd) = self.padded.as_ref().filter(|_| count > 1) {
+            // Stride 1 on the padded copy: tap (ci, ky, kx) of output (oy, ox) is padded value
+            // (ci, oy + ky, ox + kx), so each run is one contiguous copy.
+            for p in 0..kc {
+                let r = p0 + p;
+                let (ci, t) = (r / taps, r % taps);
+                let (ky, kx) = (t / g.kw, t % g.kw);
+                let out = &mut dst[p * nr..(p + 1) * nr];
+                for &(img, oy, ox0, len, off) in &runs[..count] {
+                    let plane = ((img - c.n0) * g.c_in + ci) * pd.hp;
+                    let src = &pd.data[(plane + oy + ky) * pd.wp + ox0 + kx..];
+                    copy_short(&mut out[off..off + len], src);
+                }
+                out[live..].fill(0.0);
+            }
+            return;
+        }
         if count > 1 && taps <= 64 && nr <= 32 {
             // Short runs (output rows narrower than a panel): a copy and two fills per run
             // and step cost more than the values they move. Gather instead: column `j`
