@@ -154,16 +154,17 @@ pub fn conv2d_s1_with(
     }
     epi.check(g.c_out, 0)?;
     let (mr, nr, micro) = kernel(cpu::available(isa), g.c_out);
-    let mut out = vec![0f32; g.b * g.c_out * ho * wo];
-    if out.is_empty() {
-        return Ok(out);
-    }
-    if k == 0 {
-        for (r, row) in out.chunks_mut(ho * wo).enumerate() {
+    let len = g.b * g.c_out * ho * wo;
+    if len == 0 || k == 0 {
+        let mut out = vec![0f32; len];
+        for (r, row) in out.chunks_mut((ho * wo).max(1)).enumerate() {
             epi.apply(row, r % g.c_out, 0);
         }
         return Ok(out);
     }
+    // Every value is written below before its length is set: no zero fill first (on a large
+    // map, zeroing the output cost about as much memory traffic as the convolution itself).
+    let mut out: Vec<f32> = Vec::with_capacity(len);
     // The input is read in place; padding is virtual. Tap p = (ci, ky, kx) of the tile whose
     // first output pixel is (y, x0) reads input row y + ky − pad from column x0 + kx − pad:
     // at `base + offsets[p]` with base = (y − pad)·w + (x0 − pad), for tiles whose whole window
@@ -210,7 +211,7 @@ pub fn conv2d_s1_with(
     let out_plane = ho * wo;
     let img_in = g.c_in * plane;
     // One task per (image, output row): writes out[img, :, y, :] only.
-    let out_ptr = SharedOut::new(&mut out);
+    let out_ptr = SharedOut::spare(&mut out);
     let (wpk, offsets, strip_offsets) = (&wpk, &offsets, &strip_offsets);
     (0..g.b * ho).into_par_iter().for_each_init(Vec::new, |strip: &mut Vec<f32>, task| {
         let (img, y) = (task / ho, task % ho);
@@ -283,21 +284,45 @@ pub fn conv2d_s1_with(
             }
         }
     });
+    // SAFETY: the tasks covered every (image, output row); each wrote every output channel
+    // (all panels, partial ones through `write_tile`) and every column (all tiles) of its
+    // row, the first inner slab without accumulating; `len` ≤ the capacity.
+    unsafe { out.set_len(len) };
     Ok(out)
 }
 
 /// The input planes of `g` zero-padded by `g.pad` on every side into rows of `wp ≥ w + 2·pad`
 /// values (`[b, c_in, h + 2·pad, wp]`, the input at `(pad, pad)`), plus `slack` zeros at the end.
 pub(crate) fn pad_planes(x: &[f32], g: &Conv2dS1, wp: usize, slack: usize) -> Vec<f32> {
+    use std::mem::MaybeUninit;
     let hp = g.h + 2 * g.pad;
     let n = g.b * g.c_in * hp * wp;
-    let mut xp = vec![0f32; n + slack];
-    xp[..n].par_chunks_mut(hp * wp).zip(x.par_chunks(g.h * g.w)).for_each(|(dst, plane)| {
-        for (y, row) in plane.chunks_exact(g.w).enumerate() {
-            let at = (y + g.pad) * wp + g.pad;
-            dst[at..at + g.w].copy_from_slice(row);
-        }
-    });
+    // One input plane for every padded plane (the SAFETY argument below needs it).
+    assert!(x.len() == g.b * g.c_in * g.h * g.w && wp >= g.w + 2 * g.pad, "pad_planes: {g:?}");
+    let mut xp: Vec<f32> = Vec::with_capacity(n + slack);
+    // Each value written once (zeros only in the border), not zero-filled and then copied.
+    let zero = |d: &mut [MaybeUninit<f32>]| d.iter_mut().for_each(|v| _ = v.write(0.0));
+    let spare = &mut xp.spare_capacity_mut()[..n + slack];
+    let (planes, tail) = spare.split_at_mut(n);
+    zero(tail);
+    if hp * wp > 0 {
+        planes.par_chunks_mut(hp * wp).zip(x.par_chunks(g.h * g.w)).for_each(|(dst, plane)| {
+            zero(&mut dst[..g.pad * wp]);
+            zero(&mut dst[(g.pad + g.h) * wp..]);
+            for (y, row) in plane.chunks_exact(g.w).enumerate() {
+                let line = &mut dst[(y + g.pad) * wp..(y + g.pad + 1) * wp];
+                let (left, rest) = line.split_at_mut(g.pad);
+                let (mid, right) = rest.split_at_mut(g.w);
+                zero(left);
+                zero(right);
+                mid.iter_mut().zip(row).for_each(|(d, v)| _ = d.write(*v));
+            }
+        });
+    }
+    // SAFETY: every one of the n + slack values was written above (top and bottom rows,
+    // left and right margins and the tail zeroed, the input rows copied); n + slack is the
+    // capacity asked for.
+    unsafe { xp.set_len(n + slack) };
     xp
 }
 

@@ -41,6 +41,6 @@ pub mod softmax;
 mod tile;
 
 pub use gemm::{
-    gemm, gemm_packed_b, gemm_prepacked, gemm_prepacked_with, gemm_serial, precision,
-    set_precision, Act, Bias, Epilogue, MatMut, MatRef, PackB, PackedB, Precision,
+    gemm, gemm_packed_b, gemm_prepacked, gemm_prepacked_new, gemm_prepacked_with, gemm_serial,
+    precision, set_precision, Act, Bias, Epilogue, MatMut, MatRef, PackB, PackedB, Precision,
 };

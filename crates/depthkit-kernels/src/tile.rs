@@ -22,6 +22,13 @@ impl SharedOut {
         SharedOut(buf.as_mut_ptr())
     }
 
+    /// The spare capacity of `buf` (which must be empty), to be written in full before the
+    /// caller sets its length.
+    pub(crate) fn spare(buf: &mut Vec<f32>) -> Self {
+        debug_assert!(buf.is_empty());
+        SharedOut(buf.spare_capacity_mut().as_mut_ptr().cast())
+    }
+
     /// The pointer `offset` elements in (a method, so that closures capture the whole
     /// `Send` wrapper rather than its raw field).
     pub(crate) fn at(self, offset: usize) -> *mut f32 {

@@ -293,3 +293,33 @@ fn fused_epilogue_equals_the_separate_ops() {
         |a, b, c, acc, epi| gemm_prepacked_with(a, b, c, acc, false, epi),
     );
 }
+
+/// The product into a fresh, never zero-filled buffer equals the one into a zeroed buffer,
+/// on shapes with several slabs and column blocks, partial tiles, and the degenerate sizes.
+#[test]
+fn product_into_a_new_buffer_equals_the_zeroed_one() {
+    use depthkit_kernels::gemm::{
+        gemm_prepacked_new, gemm_prepacked_with, Act, Bias, Epilogue, PackedB,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    for &(m, k, n) in &[(37, 2 * KC + 9, NC + 40), (1, 5, 3), (100, 64, 33), (0, 4, 5), (6, 0, 16)]
+    {
+        let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let bias: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let am = MatRef::row_major(&a, m, k).unwrap();
+        let packed = PackedB::new(MatRef::row_major(&b, k, n).unwrap());
+        for epi in [
+            Epilogue::NONE,
+            Epilogue { bias: Bias::Columns(&bias), act: Act::GeluErf, ..Epilogue::NONE },
+        ] {
+            for serial in [false, true] {
+                let mut want = vec![0f32; m * n];
+                let wm = MatMut::row_major(&mut want, m, n).unwrap();
+                gemm_prepacked_with(am, &packed, wm, false, serial, &epi).unwrap();
+                let got = gemm_prepacked_new(am, &packed, serial, &epi).unwrap();
+                assert_eq!(got, want, "m={m} k={k} n={n} serial={serial}");
+            }
+        }
+    }
+}

@@ -665,8 +665,40 @@ fn check_and_run<S: Source>(
         }
         return Ok(());
     }
-    run(kernel, a, b, c, accumulate, parallel, epi);
+    let ld = c.ld;
+    run(kernel, a, b, SharedOut::new(c.data), ld, accumulate, parallel, epi);
     Ok(())
+}
+
+/// `A · B` with B packed beforehand, followed by `epi`, into a new row-major `m × n` matrix
+/// that is never zero-filled (every value is written once by the product): as
+/// [`gemm_prepacked_with`] on a fresh zeroed buffer, one pass over the output less.
+///
+/// # Errors
+/// As [`gemm_prepacked_with`].
+pub fn gemm_prepacked_new(
+    a: MatRef<'_>,
+    b: &PackedB,
+    serial: bool,
+    epi: &Epilogue<'_>,
+) -> Result<Vec<f32>, GemmError> {
+    let (m, n) = (a.rows, b.n);
+    let plain = b.bf16.is_some() || a.cols != b.k || m * n == 0 || b.k == 0;
+    if plain || b.isa != cpu::isa() || !cpu::supported(b.isa) {
+        // The checked path reports the errors, and handles the degenerate and bf16 cases.
+        let mut c = vec![0f32; m * n];
+        gemm_prepacked_with(a, b, MatMut::row_major(&mut c, m, n)?, false, serial, epi)?;
+        return Ok(c);
+    }
+    epi.check(m, n)?;
+    let mut c: Vec<f32> = Vec::with_capacity(m * n);
+    run(kernel_for(b.isa), a, b, SharedOut::spare(&mut c), n, false, !serial, epi);
+    // SAFETY: without accumulation the driver writes every value of the m × n output: the
+    // first inner slab of each column block covers every row block and column panel, full
+    // tiles in place and partial ones through `write_tile`, before any value is read back
+    // (later slabs add to what the first wrote); k > 0 here.
+    unsafe { c.set_len(m * n) };
+    Ok(c)
 }
 
 fn kernel_for(isa: Isa) -> Kernel {
@@ -683,11 +715,14 @@ thread_local! {
     static PACK_A: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
+/// The driver: `C (+)= A·B` into `out` (an `m × n` matrix with row stride `ld`).
+#[allow(clippy::too_many_arguments)]
 fn run<S: Source>(
     kernel: Kernel,
     a: MatRef<'_>,
     b: &S,
-    c: MatMut<'_>,
+    out: SharedOut,
+    ld: usize,
     accumulate: bool,
     parallel: bool,
     epi: &Epilogue<'_>,
@@ -698,8 +733,6 @@ fn run<S: Source>(
     let mc = mr * MC_PANELS;
     let threads =
         if !parallel || m * n * k <= SERIAL_MACS { 1 } else { rayon::current_num_threads().max(1) };
-    let ld = c.ld;
-    let out = SharedOut::new(c.data);
     let mut packed_b: Vec<f32> = Vec::new();
 
     let mut block = 0;

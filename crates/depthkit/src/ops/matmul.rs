@@ -506,9 +506,7 @@ fn linear_fwd_packed(
         scale: post.map(|(s, _)| s),
         residual: post.map(|(_, r)| (r, out)),
     };
-    let mut y = vec![0f32; rows * out];
-    let ym = MatMut::row_major(&mut y, rows, out).map_err(err)?;
-    gemm::gemm_prepacked_with(xm, w, ym, false, false, &epi).map_err(err)?;
+    let y = gemm::gemm_prepacked_new(xm, w, false, &epi).map_err(err)?;
     Ok((y, Shape::from((rows, out))))
 }
 
