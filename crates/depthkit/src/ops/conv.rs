@@ -989,9 +989,13 @@ impl Padded {
 }
 
 /// `dst = src[..dst.len()]`, with the common short lengths as fixed-size moves (a call to
-/// `memcpy` for 4 or 8 values costs more than the copy).
+/// `memcpy` for 4, 8 or 16 values costs more than the copy).
 fn copy_short(dst: &mut [f32], src: &[f32]) {
     match dst.len() {
+        16 => {
+            let d: &mut [f32; 16] = dst.try_into().expect("16 values");
+            *d = src[..16].try_into().expect("16 values");
+        }
         8 => {
             let d: &mut [f32; 8] = dst.try_into().expect("8 values");
             *d = src[..8].try_into().expect("8 values");
@@ -1164,7 +1168,7 @@ impl depthkit_kernels::PackB for ImplicitCol<'_> {
                 if hi > lo {
                     if g.stride == 1 {
                         let ix0 = lo + kx - g.padding;
-                        seg[lo - ox0..hi - ox0].copy_from_slice(&srow[ix0..ix0 + (hi - lo)]);
+                        copy_short(&mut seg[lo - ox0..hi - ox0], &srow[ix0..]);
                     } else {
                         for (t, d) in seg[lo - ox0..hi - ox0].iter_mut().enumerate() {
                             *d = srow[(lo + t) * g.stride + kx - g.padding];
