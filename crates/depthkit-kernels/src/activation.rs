@@ -75,35 +75,8 @@ pub fn gelu_erf_in_place_with(isa: Isa, v: &mut [f32]) {
     }
 }
 
-/// `GELU(x + bias)` over a `rows × cols` tile of a larger matrix (rows `ld` apart), the bias
-/// one value per column or per row; `false` (nothing done) where no vector kernel fits (the
-/// CPU lacks AVX2, or `cols` is not a multiple of 8), so that the caller takes its own path.
-///
-/// # Safety
-/// `p` must point to a writable `rows × cols` tile with row stride `ld` that no other thread
-/// touches during the call; `col_bias` must hold `cols` values, `row_bias` `rows`.
-pub(crate) unsafe fn gelu_erf_tile(
-    p: *mut f32,
-    ld: usize,
-    rows: usize,
-    cols: usize,
-    col_bias: Option<&[f32]>,
-    row_bias: Option<&[f32]>,
-) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    if cols.is_multiple_of(8) && cpu::isa() == Isa::Avx2Fma {
-        debug_assert!(col_bias.is_none_or(|b| b.len() == cols));
-        debug_assert!(row_bias.is_none_or(|b| b.len() == rows));
-        // SAFETY: the CPU has AVX2 and FMA (the detected family); the rest is the caller's.
-        unsafe { x86::gelu_tile_avx2(p, ld, rows, cols, col_bias, row_bias) };
-        return true;
-    }
-    let _ = (p, ld, rows, cols, col_bias, row_bias);
-    false
-}
-
 #[cfg(target_arch = "x86_64")]
-mod x86 {
+pub(crate) mod x86 {
     use super::{FLUSH_BELOW, P, P_HIGH_FIRST};
     use crate::softmax::avx2::{estrin, exp8};
     use crate::softmax::x86::exp16;
@@ -166,7 +139,7 @@ mod x86 {
     /// The CPU must have AVX2 and FMA; the tile must be writable and the caller's alone;
     /// `col_bias` holds `cols` values and `row_bias` `rows` when given.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn gelu_tile_avx2(
+    pub(crate) unsafe fn gelu_tile_avx2(
         p: *mut f32,
         ld: usize,
         rows: usize,

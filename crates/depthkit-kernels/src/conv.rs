@@ -294,34 +294,58 @@ pub fn conv2d_s1_with(
 /// The input planes of `g` zero-padded by `g.pad` on every side into rows of `wp ≥ w + 2·pad`
 /// values (`[b, c_in, h + 2·pad, wp]`, the input at `(pad, pad)`), plus `slack` zeros at the end.
 pub(crate) fn pad_planes(x: &[f32], g: &Conv2dS1, wp: usize, slack: usize) -> Vec<f32> {
+    zero_pad(x, g.b * g.c_in, g.h, g.w, g.pad, wp, slack)
+}
+
+/// `planes` planes of `h × w` values (`x`) zero-padded by `pad` on every side into planes of
+/// `h + 2·pad` rows of `wp ≥ w + 2·pad` values (the input at `(pad, pad)`), plus `slack` zeros
+/// at the end. Every value is written once (zeros only in the borders): the buffer is never
+/// zero-filled first.
+///
+/// # Panics
+/// If `x` does not hold `planes · h · w` values or `wp < w + 2·pad`.
+pub fn zero_pad(
+    x: &[f32],
+    planes: usize,
+    h: usize,
+    w: usize,
+    pad: usize,
+    wp: usize,
+    slack: usize,
+) -> Vec<f32> {
     use std::mem::MaybeUninit;
-    let hp = g.h + 2 * g.pad;
-    let n = g.b * g.c_in * hp * wp;
-    // One input plane for every padded plane (the SAFETY argument below needs it).
-    assert!(x.len() == g.b * g.c_in * g.h * g.w && wp >= g.w + 2 * g.pad, "pad_planes: {g:?}");
+    assert!(
+        x.len() == planes * h * w && wp >= w + 2 * pad,
+        "zero_pad: {} values for {planes} planes of {h}×{w}, rows of {wp} for padding {pad}",
+        x.len()
+    );
+    let hp = h + 2 * pad;
+    let n = planes * hp * wp;
     let mut xp: Vec<f32> = Vec::with_capacity(n + slack);
-    // Each value written once (zeros only in the border), not zero-filled and then copied.
     let zero = |d: &mut [MaybeUninit<f32>]| d.iter_mut().for_each(|v| _ = v.write(0.0));
     let spare = &mut xp.spare_capacity_mut()[..n + slack];
-    let (planes, tail) = spare.split_at_mut(n);
+    let (dst, tail) = spare.split_at_mut(n);
     zero(tail);
-    if hp * wp > 0 {
-        planes.par_chunks_mut(hp * wp).zip(x.par_chunks(g.h * g.w)).for_each(|(dst, plane)| {
-            zero(&mut dst[..g.pad * wp]);
-            zero(&mut dst[(g.pad + g.h) * wp..]);
-            for (y, row) in plane.chunks_exact(g.w).enumerate() {
-                let line = &mut dst[(y + g.pad) * wp..(y + g.pad + 1) * wp];
-                let (left, rest) = line.split_at_mut(g.pad);
-                let (mid, right) = rest.split_at_mut(g.w);
+    if h * w == 0 {
+        zero(dst);
+    } else if n > 0 {
+        dst.par_chunks_mut(hp * wp).zip(x.par_chunks(h * w)).for_each(|(dst, plane)| {
+            zero(&mut dst[..pad * wp]);
+            zero(&mut dst[(pad + h) * wp..]);
+            for (y, row) in plane.chunks_exact(w).enumerate() {
+                let line = &mut dst[(y + pad) * wp..(y + pad + 1) * wp];
+                let (left, rest) = line.split_at_mut(pad);
+                let (mid, right) = rest.split_at_mut(w);
                 zero(left);
                 zero(right);
                 mid.iter_mut().zip(row).for_each(|(d, v)| _ = d.write(*v));
             }
         });
     }
-    // SAFETY: every one of the n + slack values was written above (top and bottom rows,
-    // left and right margins and the tail zeroed, the input rows copied); n + slack is the
-    // capacity asked for.
+    // SAFETY: every one of the n + slack values was written above: the tail zeroed, and each
+    // of the `planes` padded planes (one per input plane, asserted) got its top and bottom
+    // rows, left and right margins zeroed and its input rows copied (or was zeroed whole for
+    // empty inputs); n + slack is the capacity asked for.
     unsafe { xp.set_len(n + slack) };
     xp
 }
@@ -403,6 +427,7 @@ unsafe fn portable_4x8(
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::Micro;
+    use crate::gemm::kernels::x86::{store_tile_avx2, store_tile_avx512};
     use std::arch::x86_64::*;
 
     /// The AVX-512 kernel for panels of `mr` (1 to 14) output channels.
@@ -469,16 +494,7 @@ mod x86 {
                 }
                 ap = ap.add(MR);
             }
-            for i in 0..MR {
-                let row = c.add(i * ldc);
-                let (mut l, mut h) = (lo[i], hi[i]);
-                if accumulate {
-                    l = _mm256_add_ps(l, _mm256_loadu_ps(row));
-                    h = _mm256_add_ps(h, _mm256_loadu_ps(row.add(8)));
-                }
-                _mm256_storeu_ps(row, l);
-                _mm256_storeu_ps(row.add(8), h);
-            }
+            store_tile_avx2(c, ldc, &lo, &hi, accumulate);
         }
     }
 
@@ -513,16 +529,7 @@ mod x86 {
                 }
                 ap = ap.add(MR);
             }
-            for i in 0..MR {
-                let row = c.add(i * ldc);
-                let (mut l, mut h) = (lo[i], hi[i]);
-                if accumulate {
-                    l = _mm512_add_ps(l, _mm512_loadu_ps(row));
-                    h = _mm512_add_ps(h, _mm512_loadu_ps(row.add(16)));
-                }
-                _mm512_storeu_ps(row, l);
-                _mm512_storeu_ps(row.add(16), h);
-            }
+            store_tile_avx512(c, ldc, &lo, &hi, accumulate);
         }
     }
 }

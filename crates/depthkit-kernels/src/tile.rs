@@ -87,16 +87,21 @@ impl SharedOut {
         // SAFETY: forwarded from the caller.
         let row =
             |i: usize| unsafe { std::slice::from_raw_parts_mut(self.0.add(offset + i * ld), cols) };
-        if epi.act == Act::GeluErf {
+        #[cfg(target_arch = "x86_64")]
+        if epi.act == Act::GeluErf
+            && cols.is_multiple_of(8)
+            && crate::cpu::isa() == crate::cpu::Isa::Avx2Fma
+        {
             let (col_bias, row_bias) = match epi.bias {
                 Bias::None => (None, None),
                 Bias::Columns(b) => (Some(&b[col0..col0 + cols]), None),
                 Bias::Rows(b) => (None, Some(&b[row0..row0 + rows])),
             };
-            // SAFETY: the tile is inside the buffer and the caller's (forwarded); the bias
-            // slices have `cols` and `rows` values.
-            let done = unsafe {
-                crate::activation::gelu_erf_tile(
+            // SAFETY: the CPU has AVX2 and FMA (the detected family); the tile is inside the
+            // buffer and the caller's (forwarded); the bias slices have `cols` and `rows`
+            // values.
+            unsafe {
+                crate::activation::x86::gelu_tile_avx2(
                     self.0.add(offset),
                     ld,
                     rows,
@@ -105,14 +110,12 @@ impl SharedOut {
                     row_bias,
                 )
             };
-            if done {
-                if epi.scale.is_some() || epi.residual.is_some() {
-                    for i in 0..rows {
-                        epi.scale_and_add(row(i), row0 + i, col0);
-                    }
+            if epi.scale.is_some() || epi.residual.is_some() {
+                for i in 0..rows {
+                    epi.scale_and_add(row(i), row0 + i, col0);
                 }
-                return;
             }
+            return;
         }
         if epi.act == Act::GeluErf && rows * cols <= TILE_MAX {
             // GELU over the whole tile in one call: its constants are set up once per tile

@@ -185,16 +185,7 @@ pub(crate) mod x86 {
                 }
                 bp = bp.add(32);
             }
-            for i in 0..MR {
-                let row = c.add(i * ldc);
-                let (mut l, mut h) = (lo[i], hi[i]);
-                if accumulate {
-                    l = _mm512_add_ps(l, _mm512_loadu_ps(row));
-                    h = _mm512_add_ps(h, _mm512_loadu_ps(row.add(16)));
-                }
-                _mm512_storeu_ps(row, l);
-                _mm512_storeu_ps(row.add(16), h);
-            }
+            store_tile_avx512(c, ldc, &lo, &hi, accumulate);
         }
     }
 
@@ -258,7 +249,28 @@ pub(crate) mod x86 {
                 }
                 bp = bp.add(16);
             }
-            for i in 0..MR {
+            store_tile_avx2(c, ldc, &lo, &hi, accumulate);
+        }
+    }
+
+    /// Writes (or, with `accumulate`, adds) an `MR × 16` tile held in `lo` (columns 0..8) and
+    /// `hi` (8..16) to `c`, rows `ldc` apart. Shared by the GEMM and the direct convolution.
+    ///
+    /// # Safety
+    /// `c` must point to an `MR × 16` tile with row stride `ldc` that is the caller's alone;
+    /// the CPU must have AVX2.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub(crate) unsafe fn store_tile_avx2<const MR: usize>(
+        c: *mut f32,
+        ldc: usize,
+        lo: &[__m256; MR],
+        hi: &[__m256; MR],
+        accumulate: bool,
+    ) {
+        for i in 0..MR {
+            // SAFETY: row i of the caller's tile.
+            unsafe {
                 let row = c.add(i * ldc);
                 let (mut l, mut h) = (lo[i], hi[i]);
                 if accumulate {
@@ -267,6 +279,34 @@ pub(crate) mod x86 {
                 }
                 _mm256_storeu_ps(row, l);
                 _mm256_storeu_ps(row.add(8), h);
+            }
+        }
+    }
+
+    /// [`store_tile_avx2`] for an `MR × 32` tile of AVX-512 accumulators.
+    ///
+    /// # Safety
+    /// As [`store_tile_avx2`], for an `MR × 32` tile; the CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    pub(crate) unsafe fn store_tile_avx512<const MR: usize>(
+        c: *mut f32,
+        ldc: usize,
+        lo: &[__m512; MR],
+        hi: &[__m512; MR],
+        accumulate: bool,
+    ) {
+        for i in 0..MR {
+            // SAFETY: row i of the caller's tile.
+            unsafe {
+                let row = c.add(i * ldc);
+                let (mut l, mut h) = (lo[i], hi[i]);
+                if accumulate {
+                    l = _mm512_add_ps(l, _mm512_loadu_ps(row));
+                    h = _mm512_add_ps(h, _mm512_loadu_ps(row.add(16)));
+                }
+                _mm512_storeu_ps(row, l);
+                _mm512_storeu_ps(row.add(16), h);
             }
         }
     }

@@ -11,7 +11,7 @@
 //! Sums run over `k` in order within each slab of [`KC`], slab after slab, so results are
 //! deterministic for a given shape and thread count and do not depend on the thread count.
 
-mod kernels;
+pub(crate) mod kernels;
 
 use std::cell::RefCell;
 use std::fmt;

@@ -770,6 +770,20 @@ impl Conv2dIm2col {
     }
 }
 
+/// `gw (+)= rows · colᵀ` with the chunk's im2col matrix written out.
+fn weight_grad_explicit<T: ConvElement>(
+    rows: Mat<'_, T>,
+    x: &[T],
+    g: &ConvGeometry,
+    c: Chunk,
+    gw: &mut [T],
+    accumulate: bool,
+) -> candle::Result<()> {
+    let col = im2col(x, g, c);
+    let col = Mat::row_major(&col, g.k(), c.nb * c.m(g));
+    T::gemm(rows, col.t(), gw, accumulate, false)
+}
+
 /// Element types with a convolution-chunk product `y[c_out, nb·mc] = W · col(x)`.
 trait ConvElement: Element {
     /// The whole forward pass by the direct stride-1 kernel, where it applies (`None`: use
@@ -804,9 +818,7 @@ trait ConvElement: Element {
         gw: &mut [Self],
         accumulate: bool,
     ) -> candle::Result<()> {
-        let col = im2col(x, g, c);
-        let col = Mat::row_major(&col, g.k(), c.nb * c.m(g));
-        Self::gemm(rows, col.t(), gw, accumulate, false)
+        weight_grad_explicit(rows, x, g, c, gw, accumulate)
     }
 
     /// Writes the chunk's `W · col` into `y`, rows `ld` apart.
@@ -924,15 +936,13 @@ impl ConvElement for f32 {
     ) -> candle::Result<()> {
         use depthkit_kernels::gemm::{gemm_packed_b_with, MatMut, MatRef};
         let err = |e: depthkit_kernels::gemm::GemmError| candle::Error::Msg(e.to_string());
-        if g.kh * g.kw > 64 {
-            let col = im2col(x, g, c);
-            let col = Mat::row_major(&col, g.k(), c.nb * c.m(g));
-            return f32::gemm(rows, col.t(), gw, accumulate, false);
-        }
+        let Some(ok) = TapMasks::new(g) else {
+            return weight_grad_explicit(rows, x, g, c, gw, accumulate);
+        };
         let a = MatRef::new(rows.data, rows.rows, rows.cols, rows.rs, rows.cs).map_err(err)?;
         let out = MatMut::row_major(gw, g.c_out, g.k()).map_err(err)?;
         let isa = depthkit_kernels::cpu::isa();
-        let colt = ImplicitColT::new(x, *g, c);
+        let colt = ImplicitColT { x, g: *g, c, ok };
         gemm_packed_b_with(isa, a, &colt, out, accumulate).map_err(err)
     }
 
@@ -957,7 +967,8 @@ impl ConvElement for f32 {
         // Narrow stride-1 rows: pad the chunk's images once, so that every panel row is a
         // few whole-row copies with no border tests.
         let padded = (g.stride == 1 && g.wo < NARROW_ROWS).then(|| Padded::new(x, g, c));
-        let col = ImplicitCol { x, g: *g, c, padded };
+        let ok = if padded.is_none() { TapMasks::new(g) } else { None };
+        let col = ImplicitCol { x, g: *g, c, padded, ok };
         gemm_packed_b_with(isa, wm, &col, ym, false).map_err(err)
     }
 }
@@ -977,13 +988,9 @@ struct Padded {
 impl Padded {
     fn new(x: &[f32], g: &ConvGeometry, c: Chunk) -> Self {
         let (hp, wp, p) = (g.h + 2 * g.padding, g.w + 2 * g.padding, g.padding);
-        let planes = &x[c.n0 * g.c_in * g.h * g.w..(c.n0 + c.nb) * g.c_in * g.h * g.w];
-        let mut data = vec![0f32; c.nb * g.c_in * hp * wp];
-        for (dst, src) in data.chunks_exact_mut(hp * wp).zip(planes.chunks_exact(g.h * g.w)) {
-            for (y, row) in src.chunks_exact(g.w).enumerate() {
-                dst[(y + p) * wp + p..][..g.w].copy_from_slice(row);
-            }
-        }
+        let img = g.c_in * g.h * g.w;
+        let planes = &x[c.n0 * img..(c.n0 + c.nb) * img];
+        let data = depthkit_kernels::conv::zero_pad(planes, c.nb * g.c_in, g.h, g.w, p, wp, 0);
         Padded { data, hp, wp }
     }
 }
@@ -1065,6 +1072,9 @@ struct ImplicitCol<'a> {
     c: Chunk,
     /// The chunk's input zero-padded, for narrow stride-1 rows.
     padded: Option<Padded>,
+    /// Which taps land inside the image, for panels that span several output rows (at most
+    /// 64 taps).
+    ok: Option<TapMasks>,
 }
 
 impl depthkit_kernels::PackB for ImplicitCol<'_> {
@@ -1110,27 +1120,17 @@ impl depthkit_kernels::PackB for ImplicitCol<'_> {
             }
             return;
         }
-        if count > 1 && taps <= 64 && nr <= 32 {
+        if let Some(ok) = self.ok.as_ref().filter(|_| count > 1 && nr <= 32) {
             // Short runs (output rows narrower than a panel): a copy and two fills per run
             // and step cost more than the values they move. Gather instead: column `j`
-            // reads `x[base[j] + ci·plane + ky·w + kx − pad·(w + 1)]` where bit `ky·kw + kx`
-            // of `valid[j]` says that the tap lands inside the image.
+            // reads `x[base[j] + ci·plane + ky·w + kx − pad·(w + 1)]` when tap `ky·kw + kx`
+            // lands inside the image (bit of `valid[j]`).
             let (mut base, mut valid) = ([0usize; 32], [0u64; 32]);
             for &(img, oy, ox0, len, off) in &runs[..count] {
                 for t in 0..len {
-                    let (iy0, ix0) = (oy * g.stride, (ox0 + t) * g.stride);
-                    base[off + t] = img * g.c_in * plane + iy0 * g.w + ix0;
-                    let mut bits = 0u64;
-                    for ky in 0..g.kh {
-                        let iy = (iy0 + ky).checked_sub(g.padding).filter(|&iy| iy < g.h);
-                        for kx in 0..g.kw {
-                            let ix = (ix0 + kx).checked_sub(g.padding).filter(|&ix| ix < g.w);
-                            if iy.is_some() && ix.is_some() {
-                                bits |= 1 << (ky * g.kw + kx);
-                            }
-                        }
-                    }
-                    valid[off + t] = bits;
+                    let ox = ox0 + t;
+                    base[off + t] = img * g.c_in * plane + oy * g.stride * g.w + ox * g.stride;
+                    valid[off + t] = ok.at(oy, ox);
                 }
             }
             let shift = g.padding * (g.w + 1);
@@ -1180,23 +1180,21 @@ impl depthkit_kernels::PackB for ImplicitCol<'_> {
     }
 }
 
-/// The transpose of one chunk's im2col matrix (`[nb·mc, k]`: a row per output pixel, a column
-/// per `(ci, ky, kx)`), packed panel by panel straight from the input for the weight gradient
-/// `g · colᵀ`. Column `j` of pixel `p` is `x[base[p] + delta[j] − pad·(w + 1)]` when tap
-/// `ky·kw + kx` of `j` lands inside the image (bit of `rows_ok[oy] & cols_ok[ox]`), else 0.
-struct ImplicitColT<'a> {
-    x: &'a [f32],
-    g: ConvGeometry,
-    c: Chunk,
-    /// Per output row `oy`: the taps whose input row exists.
-    rows_ok: Vec<u64>,
-    /// Per output column `ox`: the taps whose input column exists.
-    cols_ok: Vec<u64>,
+/// Which kernel taps of each output pixel land inside the image (for at most 64 taps): bit
+/// `ky·kw + kx` of `rows[oy] & cols[ox]`.
+struct TapMasks {
+    /// Per output row: the taps whose input row exists.
+    rows: Vec<u64>,
+    /// Per output column: the taps whose input column exists.
+    cols: Vec<u64>,
 }
 
-impl<'a> ImplicitColT<'a> {
-    /// `g.kh · g.kw` must be at most 64.
-    fn new(x: &'a [f32], g: ConvGeometry, c: Chunk) -> Self {
+impl TapMasks {
+    /// `None` for kernels of more than 64 taps.
+    fn new(g: &ConvGeometry) -> Option<Self> {
+        if g.kh * g.kw > 64 {
+            return None;
+        }
         let mask = |out: usize, len: usize, along_y: bool| -> u64 {
             let mut bits = 0u64;
             for ky in 0..g.kh {
@@ -1210,10 +1208,26 @@ impl<'a> ImplicitColT<'a> {
             }
             bits
         };
-        let rows_ok = (0..g.ho).map(|oy| mask(oy, g.h, true)).collect();
-        let cols_ok = (0..g.wo).map(|ox| mask(ox, g.w, false)).collect();
-        ImplicitColT { x, g, c, rows_ok, cols_ok }
+        let rows = (0..g.ho).map(|oy| mask(oy, g.h, true)).collect();
+        let cols = (0..g.wo).map(|ox| mask(ox, g.w, false)).collect();
+        Some(TapMasks { rows, cols })
     }
+
+    /// The taps of output pixel `(oy, ox)` that land inside the image.
+    fn at(&self, oy: usize, ox: usize) -> u64 {
+        self.rows[oy] & self.cols[ox]
+    }
+}
+
+/// The transpose of one chunk's im2col matrix (`[nb·mc, k]`: a row per output pixel, a column
+/// per `(ci, ky, kx)`), packed panel by panel straight from the input for the weight gradient
+/// `g · colᵀ`. Column `j` of pixel `p` is `x[base[p] + delta[j] − pad·(w + 1)]` when tap
+/// `ky·kw + kx` of `j` lands inside the image, else 0.
+struct ImplicitColT<'a> {
+    x: &'a [f32],
+    g: ConvGeometry,
+    c: Chunk,
+    ok: TapMasks,
 }
 
 impl depthkit_kernels::PackB for ImplicitColT<'_> {
@@ -1240,7 +1254,7 @@ impl depthkit_kernels::PackB for ImplicitColT<'_> {
             let pixel = p0 + p;
             let (img, rem) = (pixel / mc, pixel % mc);
             let (oy, ox) = (c.oy0 + rem / g.wo, rem % g.wo);
-            let ok = self.rows_ok[oy] & self.cols_ok[ox];
+            let ok = self.ok.at(oy, ox);
             let base = (c.n0 + img) * g.c_in * plane + oy * g.stride * g.w + ox * g.stride;
             for ((o, &d), &t) in out[..live].iter_mut().zip(&delta).zip(&tap) {
                 // A valid tap has iy, ix ≥ 0: the index is at least 0.
