@@ -323,6 +323,8 @@ mod x86 {
 /// instead: the input with its padding made real and rows wide enough for whole 8-pixel
 /// vectors, and (when `wo` is not a multiple of 8) the output gradient with zeros past `wo`.
 /// Then every load is a plain vector load, and lanes past an output row meet zero gradient.
+/// Rows of up to 64 pixels are copied with one stride in both operands, so that the rows of a
+/// slab form one run (the last vector of a run reads the gradient through a lane mask).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{Conv2dS1, SLAB_BYTES};
@@ -345,17 +347,33 @@ mod avx2 {
         ldo: usize,
         /// Vectors per output row.
         nv: usize,
+        /// Rows run into one another (see [`Padded::new`]).
+        flat: bool,
     }
 
     impl Padded {
         pub(super) fn new(g: &Conv2dS1, x: &[f32], gy: &[f32]) -> Self {
             let (ho, wo) = g.out_hw();
-            let nv = wo.div_ceil(8);
-            let ldo = nv * 8;
             let hp = g.h + 2 * g.pad;
-            // Vector v of tap column kx reads columns v·8 + kx .. v·8 + kx + 8.
-            let wp = (g.w + 2 * g.pad).max(ldo + g.kw - 1);
-            let xp = crate::conv::pad_planes(x, g, wp, 0);
+            // Narrow rows (at most 8 vectors): the output gradient is copied with the padded
+            // input's row stride, zeros past wo (wo + kw − 1 = w + 2·pad = wp); then the rows
+            // of one image follow one another with the same stride in both operands, and a
+            // slab of rows is one run of vectors (see `block_flat`) instead of a few vectors a
+            // row, each row with its own loop set-up (Zen 2, two threads, with the reductions
+            // of `add_sums`: 192 → 64 channels at 32² 120 → 139 GFLOP/s, 384 → 128 at 16²
+            // 97 → 112).
+            let flat = wo <= 64;
+            let (nv, ldo, wp) = if flat {
+                let wp = g.w + 2 * g.pad;
+                (wo.div_ceil(8), wp, wp)
+            } else {
+                let nv = wo.div_ceil(8);
+                // Vector v of tap column kx reads columns v·8 + kx .. v·8 + kx + 8.
+                (nv, nv * 8, (g.w + 2 * g.pad).max(nv * 8 + g.kw - 1))
+            };
+            // A run's last vector may read up to 7 values past its end (those lanes meet a
+            // zero gradient): slack after the last plane.
+            let xp = crate::conv::pad_planes(x, g, wp, if flat { 8 } else { 0 });
             let gyp = if ldo == wo {
                 Vec::new()
             } else {
@@ -365,7 +383,7 @@ mod avx2 {
                 });
                 p
             };
-            Padded { x: xp, hp, wp, gy: gyp, ldo, nv }
+            Padded { x: xp, hp, wp, gy: gyp, ldo, nv, flat }
         }
 
         /// Output rows `r0..r1` added into `gw`, in slabs of rows and blocks of `MR` output
@@ -386,8 +404,17 @@ mod avx2 {
                 })
                 .collect();
             let (mut gy_rows, mut x_rows) = (Vec::new(), Vec::new());
-            for s0 in (r0..r1).step_by(slab_rows) {
-                let s1 = (s0 + slab_rows).min(r1);
+            let mut s0 = r0;
+            while s0 < r1 {
+                let mut s1 = (s0 + slab_rows).min(r1);
+                if self.flat {
+                    // A run stays inside one image, and the image's rows (those of this
+                    // range) are cut into runs of equal length rather than full ones and a
+                    // short rest (32 rows in slabs of 30: 30 + 2, then 16 + 16).
+                    let end = r1.min((s0 / ho + 1) * ho);
+                    let runs = (end - s0).div_ceil(slab_rows);
+                    s1 = s0 + (end - s0).div_ceil(runs);
+                }
                 gy_rows.clear();
                 gy_rows.extend((s0..s1).map(|r| ((r / ho) * g.c_out * ho + r % ho) * self.ldo));
                 x_rows.clear();
@@ -408,15 +435,22 @@ mod avx2 {
                             nv: self.nv,
                             ldg: k,
                         };
+                        // Rows of the slab, or (flat mode) values of its one run.
+                        let count = if self.flat { (s1 - s0) * self.ldo } else { s1 - s0 };
                         // SAFETY: AVX2 and FMA are present (the caller checked). Slab row r
                         // reads gy[co0 + i] row values gy_rows[r] + i·plane + 0..nv·8 for
                         // i < m: whole rows of the (padded) gradient, rows of width nv·8;
                         // and x_rows[r] + taps[j0 + j] + 0..nv·8 of the padded input, inside
                         // one of its rows (wp ≥ nv·8 + kw − 1 and y + ky < hp); it adds into
                         // gw[co0 + i, j0 + j] for i < m, j < nb, inside `out`.
-                        unsafe { micro(m, nb)(&blk, s1 - s0, out.as_mut_ptr()) };
+                        // In flat mode the slab's rows are one image's, consecutive: run
+                        // r of the block starts wp = ldo values after run r − 1 in both
+                        // operands, and the run of (s1 − s0)·ldo values ends inside the
+                        // (padded) gradient and, with the slack, the padded input.
+                        unsafe { micro(m, nb, self.flat)(&blk, count, out.as_mut_ptr()) };
                     }
                 }
+                s0 = s1;
             }
         }
     }
@@ -436,21 +470,114 @@ mod avx2 {
         ldg: usize,
     }
 
+    /// A block kernel: the block's operands, its slab rows ([`block`]) or run length
+    /// ([`block_flat`]), and where its sums go.
     type Micro = unsafe fn(&Block<'_>, usize, *mut f32);
 
-    fn micro(m: usize, n: usize) -> Micro {
+    /// The kernel for a block of `m ≤ 3` channels and `n ≤ 4` taps: [`block_flat`] over one
+    /// run (flat mode) or [`block`] row by row.
+    fn micro(m: usize, n: usize, flat: bool) -> Micro {
+        fn pick<const M: usize, const N: usize>(flat: bool) -> Micro {
+            if flat {
+                block_flat::<M, N>
+            } else {
+                block::<M, N>
+            }
+        }
         macro_rules! table {
             ($($m:literal),*) => {
                 match (m, n) {
-                    $(($m, 1) => block::<$m, 1>, ($m, 2) => block::<$m, 2>,
-                      ($m, 3) => block::<$m, 3>,)*
-                    (1, _) => block::<1, 4>,
-                    (2, _) => block::<2, 4>,
-                    _ => block::<3, 4>,
+                    $(($m, 1) => pick::<$m, 1>(flat), ($m, 2) => pick::<$m, 2>(flat),
+                      ($m, 3) => pick::<$m, 3>(flat),)*
+                    (1, _) => pick::<1, 4>(flat),
+                    (2, _) => pick::<2, 4>(flat),
+                    _ => pick::<3, 4>(flat),
                 }
             };
         }
         table!(1, 2, 3)
+    }
+
+    /// Adds the lane sum of each accumulator to `out[i · ldg + j]`: a row of four at once
+    /// (three horizontal adds and one 4-value add to the gradient, instead of four separate
+    /// reductions and scalar updates: a block call over a short slab spent as long reducing
+    /// as multiplying).
+    ///
+    /// # Safety
+    /// AVX2; `out[i · ldg + j]` writable for `i < M`, `j < N`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn add_sums<const M: usize, const N: usize>(
+        acc: &[[__m256; N]; M],
+        out: *mut f32,
+        ldg: usize,
+    ) {
+        for (i, row) in acc.iter().enumerate() {
+            // SAFETY (both branches): row i, columns 0..N of the caller's block.
+            unsafe {
+                let o = out.add(i * ldg);
+                if N == 4 {
+                    let h = _mm256_hadd_ps(
+                        _mm256_hadd_ps(row[0], row[1]),
+                        _mm256_hadd_ps(row[2], row[3]),
+                    );
+                    let s = _mm_add_ps(_mm256_castps256_ps128(h), _mm256_extractf128_ps::<1>(h));
+                    _mm_storeu_ps(o, _mm_add_ps(_mm_loadu_ps(o), s));
+                } else {
+                    for (j, &a) in row.iter().enumerate() {
+                        let s =
+                            _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
+                        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+                        let s = _mm_add_ss(s, _mm_shuffle_ps::<1>(s, s));
+                        *o.add(j) += _mm_cvtss_f32(s);
+                    }
+                }
+            }
+        }
+    }
+
+    /// [`block`] over one run of `len` values: the slab's first row and every row after it,
+    /// contiguous in both operands (flat mode). The last, partial vector reads the gradient
+    /// through a lane mask (what lies past the run belongs to other rows) and the input
+    /// unmasked (the lanes meet zeros).
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `gy_rows[0] + i·plane + 0..len` (for `i < M`) inside the gradient and
+    /// `x_rows[0] + taps[j] + 0..round_up(len, 8)` inside the padded input.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block_flat<const M: usize, const N: usize>(b: &Block<'_>, len: usize, out: *mut f32) {
+        let mut acc = [[_mm256_setzero_ps(); N]; M];
+        // SAFETY (whole body): forwarded from the caller.
+        unsafe {
+            let g0 = b.gy.add(b.gy_rows[0]);
+            let x0 = b.x.add(b.x_rows[0]);
+            let xr: [*const f32; N] = std::array::from_fn(|j| x0.add(b.taps[j]));
+            let full = len / 8 * 8;
+            let mut step = |v: usize, gv: [__m256; M]| {
+                for j in 0..N {
+                    let xv = _mm256_loadu_ps(xr[j].add(v));
+                    for i in 0..M {
+                        acc[i][j] = _mm256_fmadd_ps(gv[i], xv, acc[i][j]);
+                    }
+                }
+            };
+            let mut v = 0;
+            while v < full {
+                step(v, std::array::from_fn(|i| _mm256_loadu_ps(g0.add(i * b.plane + v))));
+                v += 8;
+            }
+            if full < len {
+                let live = _mm256_cmpgt_epi32(
+                    _mm256_set1_epi32((len - full) as i32),
+                    _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                );
+                step(
+                    full,
+                    std::array::from_fn(|i| _mm256_maskload_ps(g0.add(i * b.plane + full), live)),
+                );
+            }
+            add_sums(&acc, out, b.ldg);
+        }
     }
 
     /// An `M × N` block of the gradient (`M ≤ 3` channels, `N ≤ 4` taps: 12 accumulators, 3
@@ -479,14 +606,7 @@ mod avx2 {
                     }
                 }
             }
-            for (i, row) in acc.iter().enumerate() {
-                for (j, &a) in row.iter().enumerate() {
-                    let s = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
-                    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-                    let s = _mm_add_ss(s, _mm_shuffle_ps::<1>(s, s));
-                    *out.add(i * b.ldg + j) += _mm_cvtss_f32(s);
-                }
-            }
+            add_sums(&acc, out, b.ldg);
         }
     }
 }

@@ -32,6 +32,11 @@ fn weight_gradient_matches_an_f64_loop() {
         (2, 4, 9, 41, 7, 3, 1),
         (1, 8, 6, 64, 3, 3, 1),
         (2, 3, 7, 24, 5, 3, 0),
+        // AVX2 rows of more than 64 pixels (one row at a time; up to 64, the rows of an
+        // image run into one another).
+        (1, 3, 5, 70, 4, 3, 1),
+        (2, 2, 4, 130, 5, 3, 1),
+        (3, 5, 33, 8, 4, 3, 1),
     ];
     for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
     {
