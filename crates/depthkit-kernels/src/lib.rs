@@ -13,9 +13,12 @@
 //!   through a table of tap offsets: no im2col, no packing of B).
 //! - [`conv_grad`]: the weight gradient of a stride-1 convolution, vectorised along output rows
 //!   straight from the input and the output gradient (no im2col).
+//! - [`im2col`]: the im2col matrix of a stride-1 or stride-2 convolution and its transpose,
+//!   packed for the GEMM straight from a zero-padded input (implicit GEMM and weight gradient).
 //! - [`activation`]: the exact (erf) GELU, vectorised.
 //! - [`norm`]: two-pass LayerNorm over rows.
 //! - [`softmax`]: row softmax with a vectorised exponential.
+//! - [`pool`]: 3 × 3 / stride-2 max-pooling (ResNet's stem) with the winner of each window.
 //! - [`peak`]: the measured FMA peak, for reporting efficiency.
 //! - [`amx`]: bf16 GEMM on AMX tiles, or with AVX512-BF16 dot products on CPUs without AMX
 //!   (f32 accumulation), taken by every product when [`set_precision`]`(Precision::Bf16)` is in
@@ -35,8 +38,10 @@ pub mod conv;
 pub mod conv_grad;
 pub mod cpu;
 pub mod gemm;
+pub mod im2col;
 pub mod norm;
 pub mod peak;
+pub mod pool;
 pub mod softmax;
 mod tile;
 

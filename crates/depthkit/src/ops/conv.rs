@@ -28,6 +28,7 @@ use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Ten
 use rayon::prelude::*;
 
 use depthkit_kernels::gemm::{Act, Bias, Epilogue};
+use depthkit_kernels::im2col::{copy_short, PaddedColT};
 
 use super::matmul::{Element, Mat};
 use super::profile;
@@ -246,7 +247,7 @@ fn wgrad_choice() -> WgradChoice {
     })
 }
 
-fn forced_candle() -> bool {
+pub(crate) fn forced_candle() -> bool {
     static FORCED: OnceLock<bool> = OnceLock::new();
     *FORCED.get_or_init(|| {
         std::env::var("DEPTHKIT_CONV").map(|v| v.eq_ignore_ascii_case("candle")).unwrap_or(false)
@@ -924,8 +925,9 @@ impl ConvElement for f32 {
             .map_err(|e| candle::Error::Msg(e.to_string()))
     }
 
-    /// With `colᵀ` packed panel by panel straight from the input ([`ImplicitColT`]) where the
-    /// kernel has at most 64 taps; otherwise written out.
+    /// With `colᵀ` packed panel by panel: from a zero-padded copy of the chunk at strides 1
+    /// and 2, straight from the input ([`ImplicitColT`]) at other strides where the kernel has
+    /// at most 64 taps; otherwise written out.
     fn weight_grad_chunk(
         rows: Mat<'_, f32>,
         x: &[f32],
@@ -936,18 +938,28 @@ impl ConvElement for f32 {
     ) -> candle::Result<()> {
         use depthkit_kernels::gemm::{gemm_packed_b_with, MatMut, MatRef};
         let err = |e: depthkit_kernels::gemm::GemmError| candle::Error::Msg(e.to_string());
+        let a = MatRef::new(rows.data, rows.rows, rows.cols, rows.rs, rows.cs).map_err(err)?;
+        let isa = depthkit_kernels::cpu::isa();
+        if padded_packing(g) {
+            // Strides 1 and 2: `colᵀ` from a zero-padded copy of the chunk's images, packed by
+            // the kernels (no masks, eight pixels a step). R18/4 U-Net step on Zen 2: the
+            // weight gradient of the 8² and 4² layers 223 -> 187 ms.
+            let out = MatMut::row_major(gw, g.c_out, g.k()).map_err(err)?;
+            let pd = Padded::new(x, g, c);
+            let colt = pd.operand(g, c)?;
+            return gemm_packed_b_with(isa, a, &colt, out, accumulate).map_err(err);
+        }
         let Some(ok) = TapMasks::new(g) else {
             return weight_grad_explicit(rows, x, g, c, gw, accumulate);
         };
-        let a = MatRef::new(rows.data, rows.rows, rows.cols, rows.rs, rows.cs).map_err(err)?;
         let out = MatMut::row_major(gw, g.c_out, g.k()).map_err(err)?;
-        let isa = depthkit_kernels::cpu::isa();
         let colt = ImplicitColT { x, g: *g, c, ok };
         gemm_packed_b_with(isa, a, &colt, out, accumulate).map_err(err)
     }
 
-    /// Implicit GEMM: the kernels pack panels of the im2col matrix straight from the input
-    /// ([`ImplicitCol`]), so it never exists in memory.
+    /// Implicit GEMM: the kernels pack panels of the im2col matrix from a zero-padded copy of
+    /// the chunk (strides 1 and 2) or straight from the input ([`ImplicitCol`]), so it never
+    /// exists in memory.
     fn conv_chunk(
         w: Mat<'_, f32>,
         x: &[f32],
@@ -964,18 +976,28 @@ impl ConvElement for f32 {
         let ym = MatMut::new(&mut y[..len], g.c_out, n, ld).map_err(err)?;
         // f32 at every precision: bf16 is for the matrix products (see `ops::set_precision`).
         let isa = depthkit_kernels::cpu::isa();
-        // Narrow stride-1 rows: pad the chunk's images once, so that every panel row is a
-        // few whole-row copies with no border tests.
-        let padded = (g.stride == 1 && g.wo < NARROW_ROWS).then(|| Padded::new(x, g, c));
-        let ok = if padded.is_none() { TapMasks::new(g) } else { None };
-        let col = ImplicitCol { x, g: *g, c, padded, ok };
+        // Strides 1 and 2: pad the chunk's images once, so that every panel row is a few
+        // whole-row copies with no border tests, packed by the kernels (tap offsets advanced
+        // step by step, no division per tap). R18/4 U-Net step on Zen 2, the 8² and 4²
+        // layers: forward 118 -> 116 ms, input gradient 206 -> 199 ms.
+        if padded_packing(g) {
+            let pd = Padded::new(x, g, c);
+            let col = pd.operand(g, c)?.im2col();
+            return gemm_packed_b_with(isa, wm, &col, ym, false).map_err(err);
+        }
+        let col = ImplicitCol { x, g: *g, c, ok: TapMasks::new(g) };
         gemm_packed_b_with(isa, wm, &col, ym, false).map_err(err)
     }
 }
 
-/// Output rows narrower than this (a panel of the AVX2 kernel is 16 columns) are packed
-/// from a zero-padded copy of the input.
-const NARROW_ROWS: usize = 16;
+/// Whether the implicit GEMM packs its panels from a zero-padded copy of the chunk
+/// (`depthkit_kernels::im2col`): strides 1 and 2, whose gathers with border tests cost more
+/// than the product on Zen 2 for the narrow layers and the stem, and 10 % of the weight
+/// gradient of the tutorial decoder's wide 3×3 layers (ResNet50 /1 step 5067 -> 4847 ms).
+/// Other strides (DINOv2's 14×14/14 patch embedding) gather from the input.
+fn padded_packing(g: &ConvGeometry) -> bool {
+    g.stride == 1 || g.stride == 2
+}
 
 /// A chunk's images zero-padded by the convolution's padding: `[nb, c_in, hp, wp]`, image
 /// `n0 + i` at `i`, the input at `(padding, padding)`.
@@ -993,25 +1015,12 @@ impl Padded {
         let data = depthkit_kernels::conv::zero_pad(planes, c.nb * g.c_in, g.h, g.w, p, wp, 0);
         Padded { data, hp, wp }
     }
-}
 
-/// `dst = src[..dst.len()]`, with the common short lengths as fixed-size moves (a call to
-/// `memcpy` for 4, 8 or 16 values costs more than the copy).
-fn copy_short(dst: &mut [f32], src: &[f32]) {
-    match dst.len() {
-        16 => {
-            let d: &mut [f32; 16] = dst.try_into().expect("16 values");
-            *d = src[..16].try_into().expect("16 values");
-        }
-        8 => {
-            let d: &mut [f32; 8] = dst.try_into().expect("8 values");
-            *d = src[..8].try_into().expect("8 values");
-        }
-        4 => {
-            let d: &mut [f32; 4] = dst.try_into().expect("4 values");
-            *d = src[..4].try_into().expect("4 values");
-        }
-        n => dst.copy_from_slice(&src[..n]),
+    /// The chunk's `colᵀ` over the padded images (`.im2col()` for the im2col matrix).
+    fn operand(&self, g: &ConvGeometry, c: Chunk) -> candle::Result<PaddedColT<'_>> {
+        let (hw, k, rows) = ((self.hp, self.wp), (g.kh, g.kw), (c.oy0, c.oy1));
+        PaddedColT::new(&self.data, c.nb, g.c_in, hw, k, g.stride, rows, g.wo)
+            .map_err(|e| candle::Error::Msg(e.to_string()))
     }
 }
 
@@ -1070,8 +1079,6 @@ struct ImplicitCol<'a> {
     x: &'a [f32],
     g: ConvGeometry,
     c: Chunk,
-    /// The chunk's input zero-padded, for narrow stride-1 rows.
-    padded: Option<Padded>,
     /// Which taps land inside the image, for panels that span several output rows (at most
     /// 64 taps).
     ok: Option<TapMasks>,
@@ -1103,23 +1110,6 @@ impl depthkit_kernels::PackB for ImplicitCol<'_> {
             j += len;
         }
         let taps = g.kh * g.kw;
-        if let Some(pd) = self.padded.as_ref().filter(|_| count > 1) {
-            // Stride 1 on the padded copy: tap (ci, ky, kx) of output (oy, ox) is padded value
-            // (ci, oy + ky, ox + kx), so each run is one contiguous copy.
-            for p in 0..kc {
-                let r = p0 + p;
-                let (ci, t) = (r / taps, r % taps);
-                let (ky, kx) = (t / g.kw, t % g.kw);
-                let out = &mut dst[p * nr..(p + 1) * nr];
-                for &(img, oy, ox0, len, off) in &runs[..count] {
-                    let plane = ((img - c.n0) * g.c_in + ci) * pd.hp;
-                    let src = &pd.data[(plane + oy + ky) * pd.wp + ox0 + kx..];
-                    copy_short(&mut out[off..off + len], src);
-                }
-                out[live..].fill(0.0);
-            }
-            return;
-        }
         if let Some(ok) = self.ok.as_ref().filter(|_| count > 1 && nr <= 32) {
             // Short runs (output rows narrower than a panel): a copy and two fills per run
             // and step cost more than the values they move. Gather instead: column `j`
@@ -1583,7 +1573,14 @@ mod tests {
     /// against the f64 path, on every case above and on 8×8 and 4×4 maps with more channels.
     #[test]
     fn f32_gradients_match_f64_on_narrow_and_strided_convolutions() {
-        let extra: &[Case] = &[(4, 16, 8, 8, 24, 3, 1, 1, true), (3, 32, 4, 4, 20, 3, 1, 1, false)];
+        // Narrow rows, wide rows with more than 128 output channels (`g·colᵀ` from the
+        // padded copy on AVX2) and stride 3 (the masked-gather packers).
+        let extra: &[Case] = &[
+            (4, 16, 8, 8, 24, 3, 1, 1, true),
+            (3, 32, 4, 4, 20, 3, 1, 1, false),
+            (1, 8, 6, 40, 160, 3, 1, 1, false),
+            (2, 4, 11, 10, 5, 3, 3, 1, true),
+        ];
         for (i, &(b, ci, h, w, co, k, s, p, bias)) in CASES.iter().chain(extra).enumerate() {
             let seed = 300 + i as u64 * 10;
             let grads = |dtype: DType| {

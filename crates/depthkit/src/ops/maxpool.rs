@@ -12,6 +12,7 @@
 
 use candle::backend::BackendStorage;
 use candle::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor, WithDType};
+use depthkit_kernels::pool;
 use rayon::prelude::*;
 
 /// Max-pooling of an NCHW tensor with a square `kernel`, `stride` and zero-cost `-inf` padding.
@@ -81,69 +82,124 @@ impl MaxPool2d {
     fn geometry(&self, layout: &Layout) -> candle::Result<Geometry> {
         let (b, c, h, w) = layout.shape().dims4()?;
         let (ho, wo) = self.output_hw(h, w)?;
+        if u32::try_from(h * w).is_err() {
+            // Winners are indices within a plane, held as u32.
+            candle::bail!("max_pool2d: a {h}×{w} plane has more than 2³² values")
+        }
         Ok(Geometry { planes: b * c, h, w, ho, wo, shape: Shape::from((b, c, ho, wo)) })
     }
 
-    /// Index (within its `h × w` plane) of the winning input of output `(oy, ox)`.
+    /// The input rows (or columns) `lo..hi` that output row (or column) `o` sees, of `n`.
     ///
-    /// Every window holds at least one real input because `padding <= kernel / 2`.
+    /// Never empty because `padding <= kernel / 2`.
+    fn window(&self, o: usize, n: usize) -> (usize, usize) {
+        let start = (o * self.stride) as isize - self.padding as isize;
+        (start.max(0) as usize, ((start + self.kernel as isize) as usize).min(n))
+    }
+
+    /// Index (within its plane, rows `w` values long) of the winning input of the window
+    /// `rows × cols`: the first maximum in row-major order, a NaN replacing whatever came
+    /// before it (PyTorch's `val > maxval || isnan(val)`).
     #[inline]
-    fn argmax<T: WithDType>(&self, plane: &[T], g: &Geometry, oy: usize, ox: usize) -> usize {
-        let y0 = (oy * self.stride) as isize - self.padding as isize;
-        let x0 = (ox * self.stride) as isize - self.padding as isize;
-        let y_lo = y0.max(0) as usize;
-        let x_lo = x0.max(0) as usize;
-        let y_hi = ((y0 + self.kernel as isize) as usize).min(g.h);
-        let x_hi = ((x0 + self.kernel as isize) as usize).min(g.w);
-        let mut best = y_lo * g.w + x_lo;
-        let mut best_val: Option<T> = None;
+    fn argmax<T: WithDType>(
+        plane: &[T],
+        w: usize,
+        (y_lo, y_hi): (usize, usize),
+        (x_lo, x_hi): (usize, usize),
+    ) -> usize {
+        let mut best = y_lo * w + x_lo;
+        let mut best_val = plane[best];
         for y in y_lo..y_hi {
-            for x in x_lo..x_hi {
-                let idx = y * g.w + x;
-                let v = plane[idx];
-                let take = match best_val {
-                    None => true,
-                    // `v != v` is NaN: PyTorch lets NaN win (and propagate).
-                    Some(bv) => v > bv || v.to_f64().is_nan(),
-                };
-                if take {
-                    best = idx;
-                    best_val = Some(v);
+            let row = &plane[y * w + x_lo..y * w + x_hi];
+            for (i, &v) in row.iter().enumerate() {
+                // `v != v`: NaN. The first value compared with itself changes nothing.
+                #[allow(clippy::eq_op)]
+                if v > best_val || v != v {
+                    best = y * w + x_lo + i;
+                    best_val = v;
                 }
             }
         }
         best
     }
 
-    fn forward_slice<T: WithDType>(&self, x: &[T], g: &Geometry) -> Vec<T> {
+    /// The winning input (index within the plane) of every output of one plane, into `win`
+    /// (`ho · wo` values, row-major), window by window.
+    fn winners<T: WithDType>(&self, plane: &[T], g: &Geometry, win: &mut [u32]) {
+        let cols: Vec<(usize, usize)> = (0..g.wo).map(|ox| self.window(ox, g.w)).collect();
+        for oy in 0..g.ho {
+            let rows = self.window(oy, g.h);
+            for (o, &c) in win[oy * g.wo..(oy + 1) * g.wo].iter_mut().zip(&cols) {
+                *o = Self::argmax(plane, g.w, rows, c) as u32;
+            }
+        }
+    }
+
+    fn forward_slice<T: Pooled>(&self, x: &[T], g: &Geometry) -> Vec<T> {
+        let _s = super::profile::scope("maxpool.fwd", 0.0);
         let (in_plane, out_plane) = (g.h * g.w, g.ho * g.wo);
         let mut out = vec![T::zero(); g.planes * out_plane];
-        out.par_chunks_mut(out_plane.max(1)).zip(x.par_chunks(in_plane.max(1))).for_each(
-            |(o, p)| {
-                for oy in 0..g.ho {
-                    for ox in 0..g.wo {
-                        o[oy * g.wo + ox] = p[self.argmax(p, g, oy, ox)];
-                    }
-                }
-            },
+        out.par_chunks_mut(out_plane.max(1)).zip(x.par_chunks(in_plane.max(1))).for_each_init(
+            || vec![0u32; out_plane],
+            |win, (o, p)| T::pool_plane(self, p, g, o, win),
         );
         out
     }
 
-    fn backward_slice<T: WithDType>(&self, x: &[T], grad: &[T], g: &Geometry) -> Vec<T> {
+    fn backward_slice<T: Pooled>(&self, x: &[T], grad: &[T], g: &Geometry) -> Vec<T> {
+        let _s = super::profile::scope("maxpool.bwd", 0.0);
         let (in_plane, out_plane) = (g.h * g.w, g.ho * g.wo);
         let mut gx = vec![T::zero(); g.planes * in_plane];
         gx.par_chunks_mut(in_plane.max(1))
             .zip(x.par_chunks(in_plane.max(1)))
             .zip(grad.par_chunks(out_plane.max(1)))
-            .for_each(|((gp, p), go)| {
-                for oy in 0..g.ho {
-                    for ox in 0..g.wo {
-                        gp[self.argmax(p, g, oy, ox)] += go[oy * g.wo + ox];
-                    }
-                }
-            });
+            .for_each_init(
+                || (vec![0u32; out_plane], vec![T::zero(); out_plane]),
+                |(win, val), ((gp, p), go)| {
+                    T::pool_plane(self, p, g, val, win);
+                    win.iter().zip(go).for_each(|(&at, &d)| gp[at as usize] += d);
+                },
+            );
         gx
+    }
+}
+
+/// The element types the pool runs on, each with its way of pooling one plane.
+trait Pooled: WithDType {
+    /// The maxima of one plane into `val` and their winners into `win` (`ho · wo` values
+    /// each, row-major).
+    fn pool_plane(op: &MaxPool2d, plane: &[Self], g: &Geometry, val: &mut [Self], win: &mut [u32]) {
+        pool_by_scan(op, plane, g, val, win)
+    }
+}
+
+/// [`Pooled::pool_plane`] window by window, for any type and settings.
+fn pool_by_scan<T: WithDType>(
+    op: &MaxPool2d,
+    plane: &[T],
+    g: &Geometry,
+    val: &mut [T],
+    win: &mut [u32],
+) {
+    op.winners(plane, g, win);
+    val.iter_mut().zip(win.iter()).for_each(|(o, &at)| *o = plane[at as usize]);
+}
+
+impl Pooled for f64 {}
+impl Pooled for half::f16 {}
+impl Pooled for half::bf16 {}
+
+/// f32 with ResNet's stem settings (3 × 3, stride 2, padding 1) goes through the kernels'
+/// vectorised pool, which picks the same winners (tested there and below).
+impl Pooled for f32 {
+    fn pool_plane(op: &MaxPool2d, plane: &[f32], g: &Geometry, val: &mut [f32], win: &mut [u32]) {
+        if (op.kernel, op.stride, op.padding) != (3, 2, 1) {
+            return pool_by_scan(op, plane, g, val, win);
+        }
+        for oy in 0..g.ho {
+            let r = oy * g.wo..(oy + 1) * g.wo;
+            pool::max_pool_3x3_s2_row(plane, g.h, g.w, oy, &mut val[r.clone()], &mut win[r]);
+        }
     }
 }
 
@@ -312,6 +368,36 @@ mod tests {
         let y_ref = max_pool2d(&xt.contiguous().unwrap(), 3, 2, 1).unwrap();
         let d = (y - y_ref).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
         assert_eq!(d, 0.0);
+    }
+
+    /// The kernels' stem pool (f32, 3×3, stride 2, padding 1) picks the same winners and
+    /// maxima as the window-by-window scan of every other type, on inputs full of ties (few
+    /// distinct values, many zeros as after a ReLU) and NaNs, odd and even sizes.
+    #[test]
+    fn stem_kernel_picks_the_same_winners_as_the_scan() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let op = MaxPool2d { kernel: 3, stride: 2, padding: 1 };
+        for (h, w) in [(3, 3), (4, 4), (5, 8), (8, 5), (9, 10), (16, 17), (33, 64), (7, 130)] {
+            let plane: Vec<f32> = (0..h * w)
+                .map(|_| match rng.random_range(0..10) {
+                    0 => f32::NAN,
+                    1..=4 => 0.0,
+                    k => k as f32,
+                })
+                .collect();
+            let (ho, wo) = op.output_hw(h, w).unwrap();
+            let g = Geometry { planes: 1, h, w, ho, wo, shape: Shape::from((1, 1, ho, wo)) };
+            let (mut val, mut win) = (vec![0f32; ho * wo], vec![0u32; ho * wo]);
+            f32::pool_plane(&op, &plane, &g, &mut val, &mut win);
+            let mut want = vec![0u32; ho * wo];
+            op.winners(&plane, &g, &mut want);
+            assert_eq!(win, want, "{h}×{w}");
+            for (v, &at) in val.iter().zip(&want) {
+                let p = plane[at as usize];
+                assert!(*v == p || (v.is_nan() && p.is_nan()), "{h}×{w}");
+            }
+        }
     }
 
     /// Central finite differences in f64 on distinct random values (no ties), against the
