@@ -272,7 +272,7 @@ impl Block {
             Some(d) => d.forward_t(x, train)?,
             None => x.clone(),
         };
-        Ok((y + shortcut)?.relu()?)
+        Ok(crate::ops::add_relu(&y, &shortcut)?)
     }
 }
 

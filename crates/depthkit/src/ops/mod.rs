@@ -18,6 +18,8 @@
 //!   one writing pass forward, one of each backward) instead of candle's dozen.
 //! - [`upsample2x_cat`]: the U-Net decoder's nearest ×2 upsampling and skip concatenation in one
 //!   op (candle's upsampling backward is a grouped convolution, one per channel).
+//! - [`add_relu`]: a residual block's `relu(y + shortcut)` as one op (one pass forward, one
+//!   backward, instead of candle's two and about ten).
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
 pub mod attention;
@@ -26,6 +28,7 @@ pub mod conv;
 pub mod matmul;
 pub mod maxpool;
 pub mod profile;
+pub mod residual;
 pub mod upsample;
 
 /// The contiguous slice a layout describes, or an error naming the op and the operand for a
@@ -48,4 +51,5 @@ pub use conv::{conv2d, conv2d_fused, conv2d_module, conv2d_module_fused, conv_tr
 pub use depthkit_kernels::{precision, set_precision, Precision};
 pub use matmul::{linear, matmul, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};
+pub use residual::add_relu;
 pub use upsample::upsample2x_cat;
