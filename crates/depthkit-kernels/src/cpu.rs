@@ -82,3 +82,32 @@ pub fn supported(isa: Isa) -> bool {
         _ => false,
     }
 }
+
+/// Whether this CPU runs 512-bit vector instructions as two 256-bit halves (AMD Zen 4,
+/// CPUID family 19h with AVX-512): there AVX-512 brings no extra throughput, and a kernel's
+/// AVX2 form can be the faster one (its loads and shuffles are cheaper). Read once.
+pub fn splits_512() -> bool {
+    static SPLITS: OnceLock<bool> = OnceLock::new();
+    *SPLITS.get_or_init(detect_split)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn detect_split() -> bool {
+    use std::arch::x86_64::__cpuid;
+    if !supported(Isa::Avx512) {
+        return false;
+    }
+    // Leaf 0: the vendor string in EBX, EDX, ECX; leaf 1: the family in EAX (base family in
+    // bits 8..12, extended family added in bits 20..28 when the base is 0xF).
+    let v = __cpuid(0);
+    let vendor = [v.ebx, v.edx, v.ecx].map(u32::to_le_bytes).concat();
+    let eax = __cpuid(1).eax;
+    let base = (eax >> 8) & 0xF;
+    let family = if base == 0xF { base + ((eax >> 20) & 0xFF) } else { base };
+    vendor == b"AuthenticAMD" && family == 0x19
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn detect_split() -> bool {
+    false
+}

@@ -7,9 +7,9 @@
 //! Row `p` of `colᵀ` is one output pixel `(image, oy, ox)`, column `j` one tap `(ci, ky, kx)`;
 //! the value is the padded input at `(image, ci, oy·s + ky, ox·s + kx)` ([`PaddedCol`] is the
 //! matrix itself, for the forward). A panel holds 16 (AVX2)
-//! or 32 taps of a run of pixels: for eight pixels of one output row and one tap the eight
-//! values are consecutive in the input, so on AVX2 each group of eight pixels is sixteen
-//! vector loads and two 8 × 8 transposes in registers, instead of one bounds-checked,
+//! or 32 (AVX-512) taps of a run of pixels: for eight pixels of one output row and one tap
+//! the eight values are consecutive in the input, so each group of eight pixels is one
+//! vector load per tap and one 8 × 8 transpose in registers per eight taps, instead of one bounds-checked,
 //! masked gather per value (which made packing cost as much as the product on 8 × 8 maps).
 
 use crate::cpu::{self, Isa};
@@ -102,7 +102,8 @@ impl PackB for PaddedColT<'_> {
         }
         let mut p = 0;
         #[cfg(target_arch = "x86_64")]
-        if nr == 16 && live == 16 && cpu::isa() != Isa::Portable && cpu::supported(Isa::Avx2Fma) {
+        let wide = (nr == 16 || nr == 32) && live == nr;
+        if wide && cpu::isa() != Isa::Portable && cpu::supported(Isa::Avx2Fma) {
             while p + 8 <= kc {
                 let base = self.base(p0 + p);
                 // Eight pixels of one output row: their values for a tap are consecutive.
@@ -111,21 +112,22 @@ impl PackB for PaddedColT<'_> {
                     p += 1;
                     continue;
                 }
-                let rows = &mut dst[p * 16..(p + 8) * 16];
+                let rows = &mut dst[p * nr..(p + 8) * nr];
                 if self.stride == 1 {
                     // SAFETY: AVX2 is present (checked above); pixels p0 + p .. + 8 are in one
                     // output row, so base + offs[j] + 0..8 are the padded values of eight
                     // consecutive output columns < wo for a tap inside the kernel: inside
-                    // `xp` (checked by `new`); `rows` holds 8 rows of 16 values.
-                    unsafe { x86::pack8::<1>(self.xp, base, &offs, rows) };
-                } else if base + offs[15] + 16 <= self.xp.len() {
+                    // `xp` (checked by `new`); `rows` holds 8 rows of `nr` values, `live ==
+                    // nr` taps in `offs`.
+                    unsafe { x86::pack8::<1>(self.xp, base, &offs[..nr], rows) };
+                } else if base + offs[nr - 1] + 16 <= self.xp.len() {
                     // SAFETY: as above at stride 2: the eight values are base + offs[j] + 2i,
                     // read as the even lanes of the 16 values from base + offs[j], all inside
                     // `xp` (the last tap's offset is the largest; checked just above).
-                    unsafe { x86::pack8::<2>(self.xp, base, &offs, rows) };
+                    unsafe { x86::pack8::<2>(self.xp, base, &offs[..nr], rows) };
                 } else {
-                    for (i, row) in rows.chunks_exact_mut(16).enumerate() {
-                        self.pack_pixel(base + 2 * i, &offs[..16], row);
+                    for (i, row) in rows.chunks_exact_mut(nr).enumerate() {
+                        self.pack_pixel(base + 2 * i, &offs[..nr], row);
                     }
                 }
                 p += 8;
@@ -307,26 +309,28 @@ mod x86 {
         }
     }
 
-    /// Eight panel rows of 16 taps: `dst[i·16 + j] = xp[base + offs[j] + S·i]` (stride `S`
-    /// of 1 or 2: at 2, the even lanes of the 16 values from `base + offs[j]`).
+    /// Eight panel rows of `n = offs.len()` taps (16 or 32): `dst[i·n + j] = xp[base +
+    /// offs[j] + S·i]` (stride `S` of 1 or 2: at 2, the even lanes of the 16 values from
+    /// `base + offs[j]`).
     ///
     /// # Safety
-    /// AVX2; `xp[base + offs[j] .. base + offs[j] + 8·S]` inside `xp` for `j < 16`; `dst`
-    /// holds 128 values.
+    /// AVX2; `xp[base + offs[j] .. base + offs[j] + 8·S]` inside `xp` for `j < n`; `dst`
+    /// holds `8·n` values.
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn pack8<const S: usize>(
         xp: &[f32],
         base: usize,
-        offs: &[usize; 64],
+        offs: &[usize],
         dst: &mut [f32],
     ) {
-        debug_assert!(dst.len() == 128 && (S == 1 || S == 2));
+        let n = offs.len();
+        debug_assert!(n.is_multiple_of(8) && dst.len() == 8 * n && (S == 1 || S == 2));
         let (s, d) = (xp.as_ptr(), dst.as_mut_ptr());
-        for half in 0..2 {
-            // SAFETY: as the contract says, for taps 8·half .. 8·half + 8.
+        for group in 0..n / 8 {
+            // SAFETY: as the contract says, for taps 8·group .. 8·group + 8.
             unsafe {
                 let r: [__m256; 8] = std::array::from_fn(|j| {
-                    let at = s.add(base + offs[8 * half + j]);
+                    let at = s.add(base + offs[8 * group + j]);
                     if S == 1 {
                         _mm256_loadu_ps(at)
                     } else {
@@ -334,7 +338,7 @@ mod x86 {
                     }
                 });
                 for (i, v) in transpose8(r).into_iter().enumerate() {
-                    _mm256_storeu_ps(d.add(i * 16 + 8 * half), v);
+                    _mm256_storeu_ps(d.add(i * n + 8 * group), v);
                 }
             }
         }

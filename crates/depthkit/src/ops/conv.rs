@@ -898,12 +898,18 @@ impl ConvElement for f32 {
     /// Stride 1 with output rows of at least 16 pixels: `depthkit_kernels::conv_grad`
     /// (vectorised along output rows, no im2col). On AVX-512 up to 32 output channels: on the
     /// U-Net decoder's last stages (16 and 32 channels at 64² and 128², batch 32) it is 2–8×
-    /// faster than `g · colᵀ`, and from 64 channels on the product is as fast or faster. On
-    /// AVX2 up to 128 channels (76–113 GFLOP/s against about 50 for im2col + product on Zen 2).
+    /// faster than `g · colᵀ` on an Intel Xeon, and from 64 channels on the product is as fast
+    /// or faster. On AVX2 up to 128 channels (76–113 GFLOP/s against about 50 for im2col +
+    /// product on Zen 2). On Zen 4, which splits 512-bit operations in two, the AVX2 kernel
+    /// up to 128 channels: 1.0–3.5× faster than the AVX-512 kernel or the product on the
+    /// ResNet18 /4 U-Net's layers (R18/4 step: weight gradient 554 -> 396 ms).
     /// `DEPTHKIT_CONV_WGRAD=im2col|direct` overrides the choice (for measurements).
     fn weight_grad_s1(x: &[f32], gy: &[f32], g: &ConvGeometry) -> candle::Result<Option<Vec<f32>>> {
         use depthkit_kernels::cpu::{self, Isa};
-        let isa = cpu::isa();
+        let isa = match cpu::isa() {
+            Isa::Avx512 if cpu::splits_512() => Isa::Avx2Fma,
+            isa => isa,
+        };
         let auto = match isa {
             Isa::Avx512 => g.c_out <= 32,
             // Zen 2, ResNet U-Net steps: up to 128 channels 2-4 % faster than up to 64; with
@@ -920,7 +926,7 @@ impl ConvElement for f32 {
             return Ok(None);
         }
         let d = g.stride1();
-        depthkit_kernels::conv_grad::conv2d_s1_weight_grad(&d, x, gy)
+        depthkit_kernels::conv_grad::conv2d_s1_weight_grad_with(isa, &d, x, gy)
             .map(Some)
             .map_err(|e| candle::Error::Msg(e.to_string()))
     }
