@@ -259,8 +259,10 @@ pub(crate) mod x86 {
     /// # Safety
     /// `c` must point to an `MR × 16` tile with row stride `ldc` that is the caller's alone;
     /// the CPU must have AVX2.
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
+    // Always inlined, without a `target_feature` of its own (the two cannot go together):
+    // called only from kernels that enable the feature, into which it is inlined, so the
+    // accumulators stay in registers instead of going through memory.
+    #[inline(always)]
     pub(crate) unsafe fn store_tile_avx2<const MR: usize>(
         c: *mut f32,
         ldc: usize,
@@ -287,8 +289,10 @@ pub(crate) mod x86 {
     ///
     /// # Safety
     /// As [`store_tile_avx2`], for an `MR × 32` tile; the CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    #[inline]
+    // Always inlined, without a `target_feature` of its own (the two cannot go together):
+    // called only from kernels that enable the feature, into which it is inlined, so the
+    // accumulators stay in registers instead of going through memory.
+    #[inline(always)]
     pub(crate) unsafe fn store_tile_avx512<const MR: usize>(
         c: *mut f32,
         ldc: usize,
