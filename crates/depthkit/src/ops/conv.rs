@@ -1446,6 +1446,32 @@ mod tests {
     use super::*;
     use candle::Var;
 
+    /// The blocked copy against the definition, with channel counts across and inside the
+    /// 32-channel blocks and non-square kernels.
+    #[test]
+    fn flip_transpose_matches_the_definition() {
+        for (co, ci, kh, kw) in [(37, 70, 3, 3), (5, 3, 1, 1), (64, 32, 3, 2), (1, 33, 7, 7)] {
+            let g = ConvGeometry::new((1, ci, 9, 9), (co, ci, kh, kw), 1, 0).unwrap();
+            let w: Vec<f32> = (0..co * ci * kh * kw).map(|i| i as f32).collect();
+            let got = flip_transpose(&w, &g);
+            for (o, i, y, x) in indices4(co, ci, kh, kw) {
+                let want = w[((o * ci + i) * kh + (kh - 1 - y)) * kw + (kw - 1 - x)];
+                assert_eq!(got[((i * co + o) * kh + y) * kw + x], want, "{co} {ci} {kh}×{kw}");
+            }
+        }
+    }
+
+    fn indices4(
+        a: usize,
+        b: usize,
+        c: usize,
+        d: usize,
+    ) -> impl Iterator<Item = (usize, usize, usize, usize)> {
+        (0..a).flat_map(move |i| {
+            (0..b).flat_map(move |j| (0..c).flat_map(move |k| (0..d).map(move |l| (i, j, k, l))))
+        })
+    }
+
     fn rand(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
         // A small deterministic generator: tests must not depend on candle's RNG.
         let n: usize = shape.iter().product();
