@@ -588,15 +588,16 @@ mod x86 {
         }
     }
 
+    /// Taps ahead whose input strip `conv_x32` prefetches (three input channels of a 3 × 3
+    /// kernel): on the large DPT maps (64→32 at 259×343, 32→32 at 518×686, Zen 4) the
+    /// input is not in L1 when its tap comes, and the prefetch made the tiles ~10 % faster.
+    const PF: usize = 27;
+
     /// An `MR × 32` tile: two B vectors per tap, one broadcast per channel.
     ///
     /// # Safety
     /// As `portable_4x8` for an `MR × 32` tile (`a` holds `k·MR` values); the CPU must have
     /// AVX-512F.
-    /// Taps ahead whose input strip `conv_x32` prefetches (three input channels of a 3 × 3
-    /// kernel): on the large DPT maps (64→32 at 259×343, 32→32 at 518×686, Zen 4) the
-    /// input is not in L1 when its tap comes, and the prefetch made the tiles ~10 % faster.
-    const PF: usize = 27;
     #[target_feature(enable = "avx512f")]
     unsafe fn conv_x32<const MR: usize>(
         k: usize,
