@@ -252,6 +252,7 @@ impl PackB for PaddedCol<'_> {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
+    use crate::pool::x86::evens;
     use std::arch::x86_64::*;
 
     /// `r[i]` lane `l` to `o[l]` lane `i` (an 8 × 8 transpose).
@@ -283,13 +284,6 @@ mod x86 {
             _mm256_permute2f128_ps::<0x31>(u2, u6),
             _mm256_permute2f128_ps::<0x31>(u3, u7),
         ]
-    }
-
-    /// Even lanes of `a` then of `b`: `a0 a2 a4 a6 b0 b2 b4 b6`.
-    #[target_feature(enable = "avx2")]
-    fn evens(a: __m256, b: __m256) -> __m256 {
-        let s = _mm256_shuffle_ps::<0b10_00_10_00>(a, b); // a0 a2 b0 b2 | a4 a6 b4 b6
-        _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(s)))
     }
 
     /// `dst[i] = src[2i]` for `dst.len()` a multiple of 8 (`src` twice as long).

@@ -91,12 +91,13 @@ fn scan(
 }
 
 #[cfg(target_arch = "x86_64")]
-mod x86 {
+pub(crate) mod x86 {
     use std::arch::x86_64::*;
 
-    /// Even lanes of `a` then of `b`: `a0 a2 a4 a6 b0 b2 b4 b6`.
+    /// Even lanes of `a` then of `b`: `a0 a2 a4 a6 b0 b2 b4 b6` (also the stride-2 packing's,
+    /// in `im2col`).
     #[target_feature(enable = "avx2")]
-    fn evens(a: __m256, b: __m256) -> __m256 {
+    pub(crate) fn evens(a: __m256, b: __m256) -> __m256 {
         let s = _mm256_shuffle_ps::<0b10_00_10_00>(a, b); // a0 a2 b0 b2 | a4 a6 b4 b6
         _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(s)))
     }
