@@ -20,6 +20,10 @@ const SHAPES: &[(&str, usize, usize, usize, bool)] = &[
     ("conv 3×3 64→64 @ 128² (W·col)", 64, 576, 16384, false),
     ("conv 3×3 256→256 @ 74×98 (W·col)", 256, 2304, 7252, false),
     ("square 1024", 1024, 1024, 1024, false),
+    ("unet dW 1536→512 @32² b2 (g·colᵀ)", 512, 2048, 13824, false),
+    ("unet dW 3072→1024 @16² b2 (g·colᵀ)", 1024, 512, 27648, false),
+    ("unet dx 3072→1024 @16² b2 (Wᵀ·col)", 3072, 9216, 512, false),
+    ("unet 1024→1024 @16² b2 (W·col)", 1024, 9216, 512, false),
 ];
 
 /// Median seconds of `reps` calls (after one warm-up) of `product(A, B, C)` on one shape.

@@ -140,14 +140,23 @@ impl SharedOut {
     }
 }
 
-/// Blocks of `mc` rows × groups of B panels: enough tasks to keep every thread busy.
+/// Blocks of rows × groups of B panels, sized so that each thread gets the same work.
+///
+/// Rows are cut into blocks of at most `mc` rows, columns into groups of whole panels, both
+/// as evenly as whole panels allow, and rayon halves the task range between the threads. With
+/// several threads the work is split along the operand that is cheaper to read twice: when A's
+/// rows are fewer than the slab's columns (a weight gradient, 512 × 13 824) each thread takes
+/// all the rows of its own group of columns; otherwise (a linear layer, or a 3 072-row input
+/// gradient that streams 113 MB of weights) each thread takes its own rows, in a multiple of
+/// the thread count of blocks. (Blocks of exactly `mc` rows in order, 4 + 1 blocks of a
+/// 1024-row product say, had left one thread a block behind the other at every slab.)
 pub(crate) struct TaskGrid {
     m: usize,
-    mc: usize,
+    mr: usize,
+    row_panels: usize,
+    row_blocks: usize,
     panels: usize,
     col_groups: usize,
-    per_group: usize,
-    tasks: usize,
 }
 
 /// One task: rows `i0..i0 + rows`, B panels `q0..q1`.
@@ -159,28 +168,107 @@ pub(crate) struct Task {
 }
 
 impl TaskGrid {
-    pub(crate) fn new(m: usize, mc: usize, panels: usize, threads: usize) -> Self {
-        let row_blocks = m.div_ceil(mc);
-        let col_groups =
-            if threads <= 1 { 1 } else { (2 * threads).div_ceil(row_blocks).clamp(1, panels) };
-        let per_group = panels.div_ceil(col_groups);
-        TaskGrid { m, mc, panels, col_groups, per_group, tasks: row_blocks * col_groups }
+    /// Rows `0..m` in panels of `mr`, blocks of at most `mc` rows (a multiple of `mr`);
+    /// `panels` B panels of `nr` columns.
+    pub(crate) fn new(
+        m: usize,
+        mc: usize,
+        mr: usize,
+        panels: usize,
+        nr: usize,
+        threads: usize,
+    ) -> Self {
+        let threads = threads.max(1);
+        let row_panels = m.div_ceil(mr).max(1);
+        let mut row_blocks = m.div_ceil(mc).max(1);
+        let mut col_groups = 1;
+        if threads > 1 {
+            let by_columns = panels >= threads && (m < panels * nr || row_panels < threads);
+            if by_columns {
+                col_groups = threads;
+            } else {
+                row_blocks = row_blocks.div_ceil(threads) * threads;
+            }
+        }
+        let row_blocks = row_blocks.min(row_panels);
+        TaskGrid {
+            m,
+            mr,
+            row_panels,
+            row_blocks,
+            panels,
+            col_groups: col_groups.min(panels.max(1)),
+        }
     }
 
     /// Runs `f` on every non-empty task, on rayon's pool when `threads > 1`.
     pub(crate) fn run(&self, threads: usize, f: impl Fn(Task) + Sync) {
         let one = |t: usize| {
-            let (rb, cg) = (t / self.col_groups, t % self.col_groups);
-            let i0 = rb * self.mc;
-            let (q0, q1) = (cg * self.per_group, ((cg + 1) * self.per_group).min(self.panels));
-            if q0 < q1 {
-                f(Task { i0, rows: self.mc.min(self.m - i0), q0, q1 });
+            let (cg, rb) = (t / self.row_blocks, t % self.row_blocks);
+            let i0 = (rb * self.row_panels / self.row_blocks) * self.mr;
+            let i1 = ((rb + 1) * self.row_panels / self.row_blocks * self.mr).min(self.m);
+            let q0 = cg * self.panels / self.col_groups;
+            let q1 = (cg + 1) * self.panels / self.col_groups;
+            if q0 < q1 && i0 < i1 {
+                f(Task { i0, rows: i1 - i0, q0, q1 });
             }
         };
-        if threads <= 1 || self.tasks == 1 {
-            (0..self.tasks).for_each(one);
+        let tasks = self.row_blocks * self.col_groups;
+        if threads <= 1 || tasks == 1 {
+            (0..tasks).for_each(one);
         } else {
-            (0..self.tasks).into_par_iter().for_each(one);
+            (0..tasks).into_par_iter().for_each(one);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Task, TaskGrid};
+    use std::sync::Mutex;
+
+    /// Every (row, panel) pair in exactly one task; rows cut at panel boundaries and blocks of
+    /// at most `mc` rows plus one panel; with 2 threads, each half of the task range (rayon's
+    /// first split) holds half the work to within one row panel per block.
+    #[test]
+    fn tasks_cover_the_output_once_and_split_evenly() {
+        for &(m, mc, mr, panels, nr) in &[
+            (1, 224, 14, 1, 32),
+            (13, 224, 14, 3, 32),
+            (512, 224, 14, 64, 32),
+            (1024, 224, 14, 16, 32),
+            (1814, 224, 14, 12, 32),
+            (3072, 224, 14, 16, 32),
+            (256, 224, 14, 2, 32),
+            (100, 96, 6, 1, 16),
+            (37, 256, 32, 5, 32),
+        ] {
+            for threads in [1, 2, 3] {
+                let grid = TaskGrid::new(m, mc, mr, panels, nr, threads);
+                let tasks = Mutex::new(Vec::new());
+                grid.run(1, |t: Task| tasks.lock().unwrap().push((t.i0, t.rows, t.q0, t.q1)));
+                let tasks = tasks.into_inner().unwrap();
+                let mut seen = vec![0u8; m * panels];
+                for &(i0, rows, q0, q1) in &tasks {
+                    assert!(i0 % mr == 0 && rows <= mc + mr, "{m} {mc}: block {i0}+{rows}");
+                    assert!(rows % mr == 0 || i0 + rows == m, "{m}: block {i0}+{rows}");
+                    for i in i0..i0 + rows {
+                        for q in q0..q1 {
+                            seen[i * panels + q] += 1;
+                        }
+                    }
+                }
+                assert!(seen.iter().all(|&s| s == 1), "{m}×{panels}, {threads} threads");
+                if threads == 2 && tasks.len() >= 2 {
+                    let work = |ts: &[(usize, usize, usize, usize)]| -> usize {
+                        ts.iter().map(|&(_, rows, q0, q1)| rows * (q1 - q0)).sum()
+                    };
+                    let (a, b) = tasks.split_at(tasks.len() / 2);
+                    let (wa, wb) = (work(a), work(b));
+                    let slack = mr * panels * tasks.len();
+                    assert!(wa.abs_diff(wb) <= slack, "{m}×{panels}: halves {wa} and {wb}");
+                }
+            }
         }
     }
 }
