@@ -78,6 +78,7 @@ pub fn gelu_erf_in_place_with(isa: Isa, v: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x86 {
     use super::{FLUSH_BELOW, P, P_HIGH_FIRST};
+    use crate::gemm::Act;
     use crate::softmax::avx2::{estrin, exp8};
     use crate::softmax::x86::exp16;
     use std::arch::x86_64::*;
@@ -131,25 +132,34 @@ pub(crate) mod x86 {
         }
     }
 
-    /// `tile[i, j] = GELU(tile[i, j] + bias)` over a `rows × cols` tile at `p` (rows `ld`
-    /// apart, `cols` a multiple of 8), the bias one value per column (`col_bias[j]`) or per
-    /// row (`row_bias[i]`), four vectors a step as in [`gelu_avx2`].
+    /// The whole epilogue of one output tile with AVX2, in place: `tile[i, j] =
+    /// act(tile[i, j] + bias) · scale[j] + residual[i, j]`, each step where given, in the
+    /// order and with the roundings of [`crate::gemm::Epilogue`]'s scalar code (a product,
+    /// then a sum: no fused multiply-add). The tile is `rows × cols` at `p` (rows `ld` apart,
+    /// `cols` a multiple of 8); the bias has one value per column (`col_bias[j]`) or per row
+    /// (`row_bias[i]`); `residual` is the tile's own block of the residual with its row
+    /// stride. Four vectors a step, as in [`gelu_avx2`] (GELU is a long dependency chain).
     ///
     /// # Safety
     /// The CPU must have AVX2 and FMA; the tile must be writable and the caller's alone;
-    /// `col_bias` holds `cols` values and `row_bias` `rows` when given.
+    /// `col_bias` and `scale` hold `cols` values, `row_bias` `rows`, and `residual` reaches
+    /// `(rows − 1)·ld + cols` values.
+    #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx2,fma")]
-    pub(crate) unsafe fn gelu_tile_avx2(
+    pub(crate) unsafe fn epilogue_tile_avx2(
         p: *mut f32,
         ld: usize,
         rows: usize,
         cols: usize,
         col_bias: Option<&[f32]>,
         row_bias: Option<&[f32]>,
+        act: Act,
+        scale: Option<&[f32]>,
+        residual: Option<(&[f32], usize)>,
     ) {
         let per_row = cols / 8;
         let total = rows * per_row;
-        // The address and bias of vector `v` (row v / per_row, columns 8·(v % per_row)..).
+        // The address, row and column of vector `v`, and its value with the bias added.
         let at = |v: usize| {
             let (i, j) = (v / per_row, 8 * (v % per_row));
             // SAFETY: i < rows, j + 8 ≤ cols: inside the caller's tile and biases.
@@ -162,23 +172,39 @@ pub(crate) mod x86 {
                 if let Some(b) = row_bias {
                     x = _mm256_add_ps(x, _mm256_set1_ps(*b.get_unchecked(i)));
                 }
-                (ptr, x)
+                (ptr, i, j, x)
+            }
+        };
+        let act8 = |x: __m256| match act {
+            Act::None => x,
+            Act::Relu => _mm256_max_ps(x, _mm256_setzero_ps()),
+            Act::GeluErf => gelu8(x),
+        };
+        let store = |(ptr, i, j, _): (*mut f32, usize, usize, __m256), mut y: __m256| {
+            // SAFETY: `ptr` is one of the tile's vectors and (i, j) its place (see `at`);
+            // the scale holds `cols` values and the residual reaches row i, columns j..j+8.
+            unsafe {
+                if let Some(s) = scale {
+                    y = _mm256_mul_ps(y, _mm256_loadu_ps(s.as_ptr().add(j)));
+                }
+                if let Some((r, rld)) = residual {
+                    y = _mm256_add_ps(y, _mm256_loadu_ps(r.as_ptr().add(i * rld + j)));
+                }
+                _mm256_storeu_ps(ptr, y);
             }
         };
         let mut v = 0;
         while v + 4 <= total {
-            let (a, b, c, d) = (at(v), at(v + 1), at(v + 2), at(v + 3));
-            let y = [gelu8(a.1), gelu8(b.1), gelu8(c.1), gelu8(d.1)];
-            for (ptr, y) in [a.0, b.0, c.0, d.0].into_iter().zip(y) {
-                // SAFETY: `ptr` is one of the tile's vectors (see `at`).
-                unsafe { _mm256_storeu_ps(ptr, y) };
+            let x = [at(v), at(v + 1), at(v + 2), at(v + 3)];
+            let y = [act8(x[0].3), act8(x[1].3), act8(x[2].3), act8(x[3].3)];
+            for (x, y) in x.into_iter().zip(y) {
+                store(x, y);
             }
             v += 4;
         }
         while v < total {
-            let (ptr, x) = at(v);
-            // SAFETY: as above.
-            unsafe { _mm256_storeu_ps(ptr, gelu8(x)) };
+            let x = at(v);
+            store(x, act8(x.3));
             v += 1;
         }
     }

@@ -3,6 +3,7 @@
 
 use rayon::prelude::*;
 
+use crate::cpu::Isa;
 use crate::gemm::{Act, Bias, Epilogue};
 
 /// The largest tile any driver finishes at once (AMX: 32 × 32).
@@ -88,33 +89,39 @@ impl SharedOut {
         let row =
             |i: usize| unsafe { std::slice::from_raw_parts_mut(self.0.add(offset + i * ld), cols) };
         #[cfg(target_arch = "x86_64")]
-        if epi.act == Act::GeluErf
-            && cols.is_multiple_of(8)
-            && crate::cpu::isa() == crate::cpu::Isa::Avx2Fma
+        let isa = crate::cpu::isa();
+        if cols.is_multiple_of(8)
+            && (isa == Isa::Avx2Fma || (isa == Isa::Avx512 && epi.act != Act::GeluErf))
+            && crate::cpu::supported(Isa::Avx2Fma)
         {
+            // Every step in one pass over the tile with AVX2, also on AVX-512 CPUs (8 columns
+            // a vector fit every tile width) except for GELU, which must give the values of
+            // `gelu_erf_in_place`'s AVX-512 code there. Zen 4, the fc1 product of ViT-S with
+            // bias, LayerScale and residual: 15.95 -> 12.47 ms (the bare product: 11.3–11.7;
+            // the scalar code per row before).
             let (col_bias, row_bias) = match epi.bias {
                 Bias::None => (None, None),
                 Bias::Columns(b) => (Some(&b[col0..col0 + cols]), None),
                 Bias::Rows(b) => (None, Some(&b[row0..row0 + rows])),
             };
-            // SAFETY: the CPU has AVX2 and FMA (the detected family); the tile is inside the
-            // buffer and the caller's (forwarded); the bias slices have `cols` and `rows`
-            // values.
+            let scale = epi.scale.map(|s| &s[col0..col0 + cols]);
+            let residual = epi.residual.map(|(r, rld)| (&r[row0 * rld + col0..], rld));
+            // SAFETY: the CPU has AVX2 and FMA (checked); the tile is inside the buffer and the caller's (forwarded); the
+            // bias and scale slices have `cols` and `rows` values, and the residual (checked
+            // to cover the m × n output) reaches the tile's last row and column.
             unsafe {
-                crate::activation::x86::gelu_tile_avx2(
+                crate::activation::x86::epilogue_tile_avx2(
                     self.0.add(offset),
                     ld,
                     rows,
                     cols,
                     col_bias,
                     row_bias,
+                    epi.act,
+                    scale,
+                    residual,
                 )
             };
-            if epi.scale.is_some() || epi.residual.is_some() {
-                for i in 0..rows {
-                    epi.scale_and_add(row(i), row0 + i, col0);
-                }
-            }
             return;
         }
         if epi.act == Act::GeluErf && rows * cols <= TILE_MAX {
