@@ -678,16 +678,35 @@ fn col2im<T: WithDType>(gcol: &[T], g: &ConvGeometry, c: Chunk, gx: &mut [T]) {
 }
 
 /// One chunk of NCHW maps with `ch` channels and `m` pixels per plane (`src` is the whole
-/// tensor) → `[ch, nb·mc]` (channels first, the chunk's images side by side).
-fn images_to_rows<T: WithDType>(src: &[T], ch: usize, g: &ConvGeometry, c: Chunk) -> Vec<T> {
+/// tensor) → `[ch, nb·mc]` (channels first, the chunk's images side by side), rows `ld ≥
+/// nb·mc` apart (the values past `nb·mc` in each row are zero).
+fn images_to_rows<T: WithDType>(
+    src: &[T],
+    ch: usize,
+    g: &ConvGeometry,
+    c: Chunk,
+    ld: usize,
+) -> Vec<T> {
     let (m, mc, off) = (g.m(), c.m(g), c.oy0 * g.wo);
-    let mut dst = vec![T::zero(); ch * c.nb * mc];
-    dst.par_chunks_mut((c.nb * mc).max(1)).enumerate().for_each(|(k, row)| {
-        for (j, d) in row.chunks_mut(mc.max(1)).enumerate() {
+    let mut dst = vec![T::zero(); ch * ld];
+    dst.par_chunks_mut(ld.max(1)).enumerate().for_each(|(k, row)| {
+        for (j, d) in row[..c.nb * mc].chunks_mut(mc.max(1)).enumerate() {
             d.copy_from_slice(&src[((c.n0 + j) * ch + k) * m + off..][..mc]);
         }
     });
     dst
+}
+
+/// The row stride for `n` values a row that the GEMM reads in place as its A operand: `n`,
+/// or 16 more when `n` is a multiple of 1024 (rows 4 KiB apart alias in L1, so the kernels
+/// copy such an A into packed panels instead: for the weight gradient of a wide layer that
+/// copy was made once per 2048 output columns and thread, 3 % of a ResNet50 /1 step).
+fn a_row_stride(n: usize) -> usize {
+    if n.is_multiple_of(1024) {
+        n + 16
+    } else {
+        n
+    }
 }
 
 /// `[ch, nb·mc]` → the chunk's part of the whole NCHW tensor `dst`.
@@ -1349,7 +1368,10 @@ impl Conv2dBackwardInput {
             // output gradient with the flipped, transposed weights and padding k − 1 − p: the
             // forward's kernels (direct, or the implicit GEMM for narrow rows and large
             // weights), with no `Wᵀ·g` matrix written out and scattered back by col2im.
-            let flipped = flip_transpose(w, g);
+            let flipped = {
+                let _s = profile::scope("conv.bwd_input: flip weights (inside)", 0.0);
+                flip_transpose(w, g)
+            };
             let t = ConvGeometry::new(
                 (g.b, g.c_out, g.ho, g.wo),
                 (g.c_in, g.c_out, g.kh, g.kw),
@@ -1365,7 +1387,7 @@ impl Conv2dBackwardInput {
         let mut gcol = Vec::new();
         for c in g.chunks() {
             let n = c.nb * c.m(g);
-            let rows = images_to_rows(gy, g.c_out, g, c);
+            let rows = images_to_rows(gy, g.c_out, g, c, n);
             gcol.resize(k * n, T::zero());
             T::gemm(wt, Mat::row_major(&rows, g.c_out, n), &mut gcol, false, false)?;
             let gx_images = &mut gx[c.n0 * g.c_in * plane..(c.n0 + c.nb) * g.c_in * plane];
@@ -1413,8 +1435,10 @@ impl Conv2dBackwardWeight {
         let mut gw = vec![T::zero(); g.c_out * k];
         for (i, c) in g.chunks().into_iter().enumerate() {
             let n = c.nb * c.m(g);
-            let rows = images_to_rows(gy, g.c_out, g, c);
-            T::weight_grad_chunk(Mat::row_major(&rows, g.c_out, n), x, g, c, &mut gw, i > 0)?;
+            let ld = a_row_stride(n);
+            let rows = images_to_rows(gy, g.c_out, g, c, ld);
+            let a = Mat { data: &rows, rows: g.c_out, cols: n, rs: ld, cs: 1 };
+            T::weight_grad_chunk(a, x, g, c, &mut gw, i > 0)?;
         }
         Ok(gw)
     }
@@ -1618,11 +1642,13 @@ mod tests {
     #[test]
     fn f32_gradients_match_f64_on_narrow_and_strided_convolutions() {
         // Narrow rows, wide rows with more than 128 output channels (`g·colᵀ` from the
-        // padded copy on AVX2) and stride 3 (the masked-gather packers).
+        // padded copy on AVX2; 32² pixels: the gradient's rows padded to 1040 floats apart)
+        // and stride 3 (the masked-gather packers).
         let extra: &[Case] = &[
             (4, 16, 8, 8, 24, 3, 1, 1, true),
             (3, 32, 4, 4, 20, 3, 1, 1, false),
             (1, 8, 6, 40, 160, 3, 1, 1, false),
+            (1, 8, 32, 32, 136, 3, 1, 1, false),
             (2, 4, 11, 10, 5, 3, 3, 1, true),
         ];
         for (i, &(b, ci, h, w, co, k, s, p, bias)) in CASES.iter().chain(extra).enumerate() {
