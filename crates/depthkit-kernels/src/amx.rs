@@ -689,71 +689,59 @@ mod imp {
                 let last = p0 + kc == k;
                 let pb = b.slab(block, j0, nc, p0, kc, &mut packed_b, threads);
                 block += 1;
-                TaskGrid::new(m, MC, 32, panels, 32, threads).run(
-                    threads,
-                    |Task { i0, rows, q0, q1 }| {
-                        let row_panels = rows.div_ceil(32);
-                        PACK_A.with(|buf| {
-                            let mut buf = buf.borrow_mut();
-                            buf.resize(row_panels * kb * 1024, 0);
+                let grid = TaskGrid::new(m, MC, 32, panels, 32, threads);
+                grid.run(threads, |Task { i0, rows, q0, q1 }| {
+                    let row_panels = rows.div_ceil(32);
+                    PACK_A.with(|buf| {
+                        let mut buf = buf.borrow_mut();
+                        buf.resize(row_panels * kb * 1024, 0);
+                        for r in 0..row_panels {
+                            let dst = &mut buf[r * kb * 1024..(r + 1) * kb * 1024];
+                            pack_a_panel(a, i0 + r * 32, i0 + rows, p0, kc, kb, dst);
+                        }
+                        let _tiles = (engine == Engine::Amx).then(Tiles::configure);
+                        let mut tile = [0f32; 32 * 32];
+                        for q in q0..q1 {
+                            let col = j0 + q * 32;
+                            let cols = 32.min(j0 + nc - col);
+                            let bp = pb[q * kb * 1024..].as_ptr();
                             for r in 0..row_panels {
-                                let dst = &mut buf[r * kb * 1024..(r + 1) * kb * 1024];
-                                pack_a_panel(a, i0 + r * 32, i0 + rows, p0, kc, kb, dst);
-                            }
-                            let _tiles = (engine == Engine::Amx).then(Tiles::configure);
-                            let mut tile = [0f32; 32 * 32];
-                            for q in q0..q1 {
-                                let col = j0 + q * 32;
-                                let cols = 32.min(j0 + nc - col);
-                                let bp = pb[q * kb * 1024..].as_ptr();
-                                for r in 0..row_panels {
-                                    let row = i0 + r * 32;
-                                    let nrows = 32.min(i0 + rows - row);
-                                    let ap = buf[r * kb * 1024..].as_ptr();
-                                    if nrows == 32 && cols == 32 {
-                                        // SAFETY: tiles configured; the panels hold kb·1024 bf16;
-                                        // the 32 × 32 tile of C at (row, col) is inside C and this
-                                        // task's alone.
-                                        unsafe {
-                                            micro(kb, ap, bp, out.at(row * ld + col), ld, acc)
-                                        };
-                                    } else {
-                                        // SAFETY: as above, into the local 32 × 32 buffer.
-                                        unsafe { micro(kb, ap, bp, tile.as_mut_ptr(), 32, false) };
-                                        // SAFETY: row + nrows ≤ m, col + cols ≤ n: inside C, this
-                                        // task's tiles.
-                                        unsafe {
-                                            out.write_tile(
-                                                row * ld + col,
-                                                ld,
-                                                &tile,
-                                                32,
-                                                nrows,
-                                                cols,
-                                                acc,
-                                            )
-                                        };
-                                    }
-                                    if last {
-                                        // SAFETY: the same tile, inside C and this task's; the
-                                        // bias has n values (checked by the caller).
-                                        unsafe {
-                                            out.finish(
-                                                row * ld + col,
-                                                ld,
-                                                row,
-                                                nrows,
-                                                col,
-                                                cols,
-                                                epi,
-                                            )
-                                        };
-                                    }
+                                let row = i0 + r * 32;
+                                let nrows = 32.min(i0 + rows - row);
+                                let ap = buf[r * kb * 1024..].as_ptr();
+                                if nrows == 32 && cols == 32 {
+                                    // SAFETY: tiles configured; the panels hold kb·1024 bf16;
+                                    // the 32 × 32 tile of C at (row, col) is inside C and this
+                                    // task's alone.
+                                    unsafe { micro(kb, ap, bp, out.at(row * ld + col), ld, acc) };
+                                } else {
+                                    // SAFETY: as above, into the local 32 × 32 buffer.
+                                    unsafe { micro(kb, ap, bp, tile.as_mut_ptr(), 32, false) };
+                                    // SAFETY: row + nrows ≤ m, col + cols ≤ n: inside C, this
+                                    // task's tiles.
+                                    unsafe {
+                                        out.write_tile(
+                                            row * ld + col,
+                                            ld,
+                                            &tile,
+                                            32,
+                                            nrows,
+                                            cols,
+                                            acc,
+                                        )
+                                    };
+                                }
+                                if last {
+                                    // SAFETY: the same tile, inside C and this task's; the
+                                    // bias has n values (checked by the caller).
+                                    unsafe {
+                                        out.finish(row * ld + col, ld, row, nrows, col, cols, epi)
+                                    };
                                 }
                             }
-                        });
-                    },
-                );
+                        }
+                    });
+                });
             }
         }
         Ok(())

@@ -746,106 +746,88 @@ fn run<S: Source>(
             let pb = b.slab(block, j0, nc, p0, kc, nr, &mut packed_b, threads);
             block += 1;
 
-            TaskGrid::new(m, mc, mr, panels, nr, threads).run(
-                threads,
-                |Task { i0, rows, q0, q1 }| {
-                    PACK_A.with(|buf| {
-                        let mut buf = buf.borrow_mut();
-                        let row_panels = rows.div_ceil(mr);
-                        // A row-major A is read in place by the `run_rm` kernels, except for a
-                        // partial last panel (which must not read past the last row): only that
-                        // one is packed, at the start of `buf`.
-                        // Rows a multiple of 4 KiB apart (a [c, 2048] gradient, say) all map to
-                        // the same L1 sets and alias one another's loads: those are packed.
-                        let in_place = a.cs == 1 && !a.rs.is_multiple_of(1024);
-                        let full_panels = if in_place { rows / mr } else { 0 };
-                        if in_place {
-                            if full_panels < row_panels {
-                                buf.resize(kc * mr, 0.0);
-                                let first = i0 + full_panels * mr;
-                                pack_a(
-                                    a,
-                                    first,
-                                    i0 + rows - first,
-                                    p0,
-                                    kc,
-                                    mr,
-                                    &mut buf[..kc * mr],
-                                );
-                            }
-                        } else {
-                            buf.resize(row_panels * kc * mr, 0.0);
-                            pack_a(a, i0, rows, p0, kc, mr, &mut buf);
+            let grid = TaskGrid::new(m, mc, mr, panels, nr, threads);
+            grid.run(threads, |Task { i0, rows, q0, q1 }| {
+                PACK_A.with(|buf| {
+                    let mut buf = buf.borrow_mut();
+                    let row_panels = rows.div_ceil(mr);
+                    // A row-major A is read in place by the `run_rm` kernels, except for a
+                    // partial last panel (which must not read past the last row): only that
+                    // one is packed, at the start of `buf`.
+                    // Rows a multiple of 4 KiB apart (a [c, 2048] gradient, say) all map to
+                    // the same L1 sets and alias one another's loads: those are packed.
+                    let in_place = a.cs == 1 && !a.rs.is_multiple_of(1024);
+                    let full_panels = if in_place { rows / mr } else { 0 };
+                    if in_place {
+                        if full_panels < row_panels {
+                            buf.resize(kc * mr, 0.0);
+                            let first = i0 + full_panels * mr;
+                            pack_a(a, first, i0 + rows - first, p0, kc, mr, &mut buf[..kc * mr]);
                         }
-                        let mut tile = [0f32; 14 * 32];
-                        for q in q0..q1 {
-                            let col = j0 + q * nr;
-                            let cols = nr.min(j0 + nc - col);
-                            let bp = &pb[q * kc * nr..(q + 1) * kc * nr];
-                            for r in 0..row_panels {
-                                let row = i0 + r * mr;
-                                let nrows = mr.min(i0 + rows - row);
-                                // The micro-kernel for this panel, writing to (c, ldc, accumulate).
-                                let micro = |c: *mut f32, ldc: usize, acc: bool| {
-                                    if r < full_panels {
-                                        let ap = &a.data[row * a.rs + p0..];
-                                        // SAFETY: rows row..row+mr < m and columns p0..p0+kc ≤ k of
-                                        // a row-major A lie inside `a.data` (checked by
-                                        // MatRef::new); B's panel holds kc·nr floats; the tile at
-                                        // `c` is this task's; the ISA was checked by gemm_with.
-                                        unsafe {
-                                            (kernel.run_rm)(
-                                                kc,
-                                                ap.as_ptr(),
-                                                a.rs,
-                                                bp.as_ptr(),
-                                                c,
-                                                ldc,
-                                                acc,
-                                            )
-                                        }
-                                    } else {
-                                        let slot = if in_place { 0 } else { r };
-                                        let ap = &buf[slot * kc * mr..(slot + 1) * kc * mr];
-                                        // SAFETY: the panels hold kc·mr and kc·nr floats; the tile
-                                        // at `c` is this task's; the ISA was checked by gemm_with.
-                                        unsafe {
-                                            (kernel.run)(kc, ap.as_ptr(), bp.as_ptr(), c, ldc, acc)
-                                        }
-                                    }
-                                };
-                                if nrows == mr && cols == nr {
-                                    // The tile (row..row+mr, col..col+nr) lies inside C (checked
-                                    // by MatMut::new) and belongs to this task alone.
-                                    micro(out.at(row * ld + col), ld, acc);
-                                } else {
-                                    micro(tile.as_mut_ptr(), nr, false);
-                                    // SAFETY: row + nrows ≤ m and col + cols ≤ n: inside C and
-                                    // inside this task's tiles.
+                    } else {
+                        buf.resize(row_panels * kc * mr, 0.0);
+                        pack_a(a, i0, rows, p0, kc, mr, &mut buf);
+                    }
+                    let mut tile = [0f32; 14 * 32];
+                    for q in q0..q1 {
+                        let col = j0 + q * nr;
+                        let cols = nr.min(j0 + nc - col);
+                        let bp = &pb[q * kc * nr..(q + 1) * kc * nr];
+                        for r in 0..row_panels {
+                            let row = i0 + r * mr;
+                            let nrows = mr.min(i0 + rows - row);
+                            // The micro-kernel for this panel, writing to (c, ldc, accumulate).
+                            let micro = |c: *mut f32, ldc: usize, acc: bool| {
+                                if r < full_panels {
+                                    let ap = &a.data[row * a.rs + p0..];
+                                    // SAFETY: rows row..row+mr < m and columns p0..p0+kc ≤ k of
+                                    // a row-major A lie inside `a.data` (checked by
+                                    // MatRef::new); B's panel holds kc·nr floats; the tile at
+                                    // `c` is this task's; the ISA was checked by gemm_with.
                                     unsafe {
-                                        out.write_tile(
-                                            row * ld + col,
-                                            ld,
-                                            &tile,
-                                            nr,
-                                            nrows,
-                                            cols,
+                                        (kernel.run_rm)(
+                                            kc,
+                                            ap.as_ptr(),
+                                            a.rs,
+                                            bp.as_ptr(),
+                                            c,
+                                            ldc,
                                             acc,
                                         )
-                                    };
-                                }
-                                if last {
-                                    // SAFETY: the same tile, inside C and this task's; the bias
-                                    // has n values (checked by the caller).
+                                    }
+                                } else {
+                                    let slot = if in_place { 0 } else { r };
+                                    let ap = &buf[slot * kc * mr..(slot + 1) * kc * mr];
+                                    // SAFETY: the panels hold kc·mr and kc·nr floats; the tile
+                                    // at `c` is this task's; the ISA was checked by gemm_with.
                                     unsafe {
-                                        out.finish(row * ld + col, ld, row, nrows, col, cols, epi)
-                                    };
+                                        (kernel.run)(kc, ap.as_ptr(), bp.as_ptr(), c, ldc, acc)
+                                    }
                                 }
+                            };
+                            if nrows == mr && cols == nr {
+                                // The tile (row..row+mr, col..col+nr) lies inside C (checked
+                                // by MatMut::new) and belongs to this task alone.
+                                micro(out.at(row * ld + col), ld, acc);
+                            } else {
+                                micro(tile.as_mut_ptr(), nr, false);
+                                // SAFETY: row + nrows ≤ m and col + cols ≤ n: inside C and
+                                // inside this task's tiles.
+                                unsafe {
+                                    out.write_tile(row * ld + col, ld, &tile, nr, nrows, cols, acc)
+                                };
+                            }
+                            if last {
+                                // SAFETY: the same tile, inside C and this task's; the bias
+                                // has n values (checked by the caller).
+                                unsafe {
+                                    out.finish(row * ld + col, ld, row, nrows, col, cols, epi)
+                                };
                             }
                         }
-                    });
-                },
-            );
+                    }
+                });
+            });
         }
     }
 }
