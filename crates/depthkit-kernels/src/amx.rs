@@ -70,6 +70,7 @@ pub fn gemm_bf16<B: PackB>(
 }
 
 /// A right-hand operand rounded to bf16 and packed once for [`gemm_bf16_prepacked`].
+#[cfg_attr(not(all(target_arch = "x86_64", target_os = "linux")), allow(dead_code))]
 pub struct PackedBf16 {
     k: usize,
     n: usize,
@@ -156,7 +157,10 @@ mod imp {
         None
     }
 
+    // The operands are only read by the x86-64 engine.
+    #[allow(dead_code)]
     pub(super) struct OnTheFly<'a, B>(pub &'a B);
+    #[allow(dead_code)]
     pub(super) struct Prepacked<'a>(pub &'a PackedBf16);
 
     pub(super) fn run<S>(

@@ -89,7 +89,7 @@ fn kernel(isa: Isa, c_out: usize) -> (usize, usize, Micro) {
         }
         Isa::Portable => {}
     }
-    let _ = even;
+    let _ = (isa, even);
     (4, 8, portable_4x8)
 }
 

@@ -31,6 +31,7 @@ const PARTS_BUDGET: usize = 64 << 20;
 /// Bytes of one slab's output gradient and input rows, about one core's L2 (on the U-Net's
 /// shapes 1 MiB was up to 10 % faster than 384 KiB on Zen 4, whose L2 is 1 MiB: fewer
 /// reductions per block). The AVX2 kernel uses half (Zen 2 has 512 KiB per core).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const SLAB_BYTES: usize = 1 << 20;
 
 /// `gw = ∂L/∂weight` of `y = conv(x, weight)` (stride 1, [`Conv2dS1`] geometry), from the input

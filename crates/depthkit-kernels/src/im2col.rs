@@ -12,6 +12,7 @@
 //! vector load per tap and one 8 × 8 transpose in registers per eight taps, instead of one bounds-checked,
 //! masked gather per value (which made packing cost as much as the product on 8 × 8 maps).
 
+#[cfg(target_arch = "x86_64")]
 use crate::cpu::{self, Isa};
 use crate::gemm::{GemmError, PackB};
 
@@ -102,38 +103,39 @@ impl PackB for PaddedColT<'_> {
         }
         let mut p = 0;
         #[cfg(target_arch = "x86_64")]
-        let wide = (nr == 16 || nr == 32) && live == nr;
-        if wide && cpu::isa() != Isa::Portable && cpu::supported(Isa::Avx2Fma) {
-            while p + 8 <= kc {
-                let base = self.base(p0 + p);
-                // Eight pixels of one output row: their values for a tap are consecutive.
-                if (p0 + p) % self.wo + 8 > self.wo {
-                    self.pack_pixel(base, &offs[..live], &mut dst[p * nr..(p + 1) * nr]);
-                    p += 1;
-                    continue;
-                }
-                let rows = &mut dst[p * nr..(p + 8) * nr];
-                if self.stride == 1 {
-                    // SAFETY: AVX2 is present (checked above); pixels p0 + p .. + 8 are in one
-                    // output row, so base + offs[j] + 0..8 are the padded values of eight
-                    // consecutive output columns < wo for a tap inside the kernel: inside
-                    // `xp` (checked by `new`); `rows` holds 8 rows of `nr` values, `live ==
-                    // nr` taps in `offs`.
-                    unsafe { x86::pack8::<1>(self.xp, base, &offs[..nr], rows) };
-                } else if base + offs[nr - 1] + 16 <= self.xp.len() {
-                    // SAFETY: as above at stride 2: the eight values are base + offs[j] + 2i,
-                    // read as the even lanes of the 16 values from base + offs[j], all inside
-                    // `xp` (the last tap's offset is the largest; checked just above).
-                    unsafe { x86::pack8::<2>(self.xp, base, &offs[..nr], rows) };
-                } else {
-                    for (i, row) in rows.chunks_exact_mut(nr).enumerate() {
-                        self.pack_pixel(base + 2 * i, &offs[..nr], row);
+        {
+            let wide = (nr == 16 || nr == 32) && live == nr;
+            if wide && cpu::isa() != Isa::Portable && cpu::supported(Isa::Avx2Fma) {
+                while p + 8 <= kc {
+                    let base = self.base(p0 + p);
+                    // Eight pixels of one output row: their values for a tap are consecutive.
+                    if (p0 + p) % self.wo + 8 > self.wo {
+                        self.pack_pixel(base, &offs[..live], &mut dst[p * nr..(p + 1) * nr]);
+                        p += 1;
+                        continue;
                     }
+                    let rows = &mut dst[p * nr..(p + 8) * nr];
+                    if self.stride == 1 {
+                        // SAFETY: AVX2 is present (checked above); pixels p0 + p .. + 8 are in one
+                        // output row, so base + offs[j] + 0..8 are the padded values of eight
+                        // consecutive output columns < wo for a tap inside the kernel: inside
+                        // `xp` (checked by `new`); `rows` holds 8 rows of `nr` values, `live ==
+                        // nr` taps in `offs`.
+                        unsafe { x86::pack8::<1>(self.xp, base, &offs[..nr], rows) };
+                    } else if base + offs[nr - 1] + 16 <= self.xp.len() {
+                        // SAFETY: as above at stride 2: the eight values are base + offs[j] + 2i,
+                        // read as the even lanes of the 16 values from base + offs[j], all inside
+                        // `xp` (the last tap's offset is the largest; checked just above).
+                        unsafe { x86::pack8::<2>(self.xp, base, &offs[..nr], rows) };
+                    } else {
+                        for (i, row) in rows.chunks_exact_mut(nr).enumerate() {
+                            self.pack_pixel(base + 2 * i, &offs[..nr], row);
+                        }
+                    }
+                    p += 8;
                 }
-                p += 8;
             }
         }
-        let _ = Isa::Portable;
         while p < kc {
             let base = self.base(p0 + p);
             self.pack_pixel(base, &offs[..live], &mut dst[p * nr..(p + 1) * nr]);

@@ -4,7 +4,9 @@
 //! into AVX-512 code where the CPU has it (the same Rust is compiled twice, with and without
 //! `avx512f`, and picked at run time).
 
-use crate::cpu::{self, Isa};
+use crate::cpu;
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::Isa;
 
 /// `out = (x − mean) / √(var + eps) · gamma + beta` for each `gamma.len()`-long row of `x`.
 ///

@@ -14,6 +14,7 @@
 //! of a row (whose windows touch the padding), rows of fewer than eight interior outputs, and
 //! everything on other CPUs go through the scalar scan.
 
+#[cfg(target_arch = "x86_64")]
 use crate::cpu::{self, Isa};
 
 /// Input rows (or columns) `lo..hi` that output row (or column) `o` of an `n`-long dimension
@@ -51,17 +52,22 @@ pub fn max_pool_3x3_s2_row(
     );
     assert!(val.len() == wo && win.len() == wo, "max_pool_3x3_s2_row: {wo} outputs a row");
     let rows = window(oy, h);
-    // Outputs 1..=last see three real columns (2ox + 1 < w).
-    let last = (w.max(2) - 2) / 2;
-    let mut done = 0..0;
+    // The outputs written by the vector path: 1..=last, which see three real columns
+    // (2ox + 1 < w).
     #[cfg(target_arch = "x86_64")]
-    if last >= 8 && cpu::isa() != Isa::Portable && cpu::supported(Isa::Avx2Fma) {
-        // SAFETY: AVX2 is present (checked above); 1 ≤ first output, last ≤ (w − 2) / 2 and
-        // `val`/`win` hold wo > last values (see `x86::interior`).
-        unsafe { x86::interior(plane, w, rows, last, val, win) };
-        done = 1..last + 1;
-    }
-    let _ = Isa::Portable;
+    let done = {
+        let last = (w.max(2) - 2) / 2;
+        if last >= 8 && cpu::isa() != Isa::Portable && cpu::supported(Isa::Avx2Fma) {
+            // SAFETY: AVX2 is present (checked above); 1 ≤ first output, last ≤ (w − 2) / 2
+            // and `val`/`win` hold wo > last values (see `x86::interior`).
+            unsafe { x86::interior(plane, w, rows, last, val, win) };
+            1..last + 1
+        } else {
+            0..0
+        }
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0..0;
     for ox in (0..wo).filter(|ox| !done.contains(ox)) {
         let (v, i) = scan(plane, w, rows, window(ox, w));
         val[ox] = v;

@@ -13,12 +13,15 @@
 use crate::cpu::{self, Isa};
 
 /// Coefficients of `e^r` (degree 7 Taylor, highest first) for the vector exponentials.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const EXP_TAYLOR: [f32; 8] =
     [1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
 
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const LN2: f32 = std::f32::consts::LN_2;
 
 /// Coefficients of `2^f = e^(f·ln 2)` (degree 6 Taylor, highest first) for the softmax rows.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const EXP2_TAYLOR: [f32; 7] = [
     LN2 * LN2 * LN2 * LN2 * LN2 * LN2 / 720.0,
     LN2 * LN2 * LN2 * LN2 * LN2 / 120.0,

@@ -3,8 +3,7 @@
 
 use rayon::prelude::*;
 
-use crate::cpu::Isa;
-use crate::gemm::{Act, Bias, Epilogue};
+use crate::gemm::{Act, Epilogue};
 
 /// The largest tile any driver finishes at once (AMX: 32 × 32).
 const TILE_MAX: usize = 32 * 32;
@@ -89,40 +88,45 @@ impl SharedOut {
         let row =
             |i: usize| unsafe { std::slice::from_raw_parts_mut(self.0.add(offset + i * ld), cols) };
         #[cfg(target_arch = "x86_64")]
-        let isa = crate::cpu::isa();
-        if cols.is_multiple_of(8)
-            && (isa == Isa::Avx2Fma || (isa == Isa::Avx512 && epi.act != Act::GeluErf))
-            && crate::cpu::supported(Isa::Avx2Fma)
         {
-            // Every step in one pass over the tile with AVX2, also on AVX-512 CPUs (8 columns
-            // a vector fit every tile width) except for GELU, which must give the values of
-            // `gelu_erf_in_place`'s AVX-512 code there. Zen 4, the fc1 product of ViT-S with
-            // bias, LayerScale and residual: 15.95 -> 12.47 ms (the bare product: 11.3–11.7;
-            // the scalar code per row before).
-            let (col_bias, row_bias) = match epi.bias {
-                Bias::None => (None, None),
-                Bias::Columns(b) => (Some(&b[col0..col0 + cols]), None),
-                Bias::Rows(b) => (None, Some(&b[row0..row0 + rows])),
-            };
-            let scale = epi.scale.map(|s| &s[col0..col0 + cols]);
-            let residual = epi.residual.map(|(r, rld)| (&r[row0 * rld + col0..], rld));
-            // SAFETY: the CPU has AVX2 and FMA (checked); the tile is inside the buffer and the caller's (forwarded); the
-            // bias and scale slices have `cols` and `rows` values, and the residual (checked
-            // to cover the m × n output) reaches the tile's last row and column.
-            unsafe {
-                crate::activation::x86::epilogue_tile_avx2(
-                    self.0.add(offset),
-                    ld,
-                    rows,
-                    cols,
-                    col_bias,
-                    row_bias,
-                    epi.act,
-                    scale,
-                    residual,
-                )
-            };
-            return;
+            use crate::cpu::{self, Isa};
+            use crate::gemm::Bias;
+            let isa = cpu::isa();
+            if cols.is_multiple_of(8)
+                && (isa == Isa::Avx2Fma || (isa == Isa::Avx512 && epi.act != Act::GeluErf))
+                && cpu::supported(Isa::Avx2Fma)
+            {
+                // Every step in one pass over the tile with AVX2, also on AVX-512 CPUs (8
+                // columns a vector fit every tile width) except for GELU, which must give the
+                // values of `gelu_erf_in_place`'s AVX-512 code there. Zen 4, the fc1 product of
+                // ViT-S with bias, LayerScale and residual: 15.95 -> 12.47 ms (the bare
+                // product: 11.3–11.7; the scalar code per row before).
+                let (col_bias, row_bias) = match epi.bias {
+                    Bias::None => (None, None),
+                    Bias::Columns(b) => (Some(&b[col0..col0 + cols]), None),
+                    Bias::Rows(b) => (None, Some(&b[row0..row0 + rows])),
+                };
+                let scale = epi.scale.map(|s| &s[col0..col0 + cols]);
+                let residual = epi.residual.map(|(r, rld)| (&r[row0 * rld + col0..], rld));
+                // SAFETY: the CPU has AVX2 and FMA (checked); the tile is inside the buffer
+                // and the caller's (forwarded); the bias and scale slices have `cols` and
+                // `rows` values, and the residual (checked to cover the m × n output) reaches
+                // the tile's last row and column.
+                unsafe {
+                    crate::activation::x86::epilogue_tile_avx2(
+                        self.0.add(offset),
+                        ld,
+                        rows,
+                        cols,
+                        col_bias,
+                        row_bias,
+                        epi.act,
+                        scale,
+                        residual,
+                    )
+                };
+                return;
+            }
         }
         if epi.act == Act::GeluErf && rows * cols <= TILE_MAX {
             // GELU over the whole tile in one call: its constants are set up once per tile
@@ -198,14 +202,7 @@ impl TaskGrid {
             }
         }
         let row_blocks = row_blocks.min(row_panels);
-        TaskGrid {
-            m,
-            mr,
-            row_panels,
-            row_blocks,
-            panels,
-            col_groups: col_groups.min(panels.max(1)),
-        }
+        TaskGrid { m, mr, row_panels, row_blocks, panels, col_groups }
     }
 
     /// Runs `f` on every non-empty task, on rayon's pool when `threads > 1`.

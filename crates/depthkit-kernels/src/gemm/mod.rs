@@ -532,6 +532,7 @@ impl<'a> MatMut<'a> {
     }
 
     /// (rows, cols, row stride, data).
+    #[cfg_attr(not(all(target_arch = "x86_64", target_os = "linux")), allow(dead_code))]
     pub(crate) fn parts(self) -> (usize, usize, usize, &'a mut [f32]) {
         (self.rows, self.cols, self.ld, self.data)
     }
