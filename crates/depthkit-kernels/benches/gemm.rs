@@ -185,7 +185,10 @@ fn convs() {
     use depthkit_kernels::conv::{conv2d_s1, Conv2dS1};
     use depthkit_kernels::conv_grad::conv2d_s1_weight_grad;
     println!("\ndirect 3×3 convolutions ({}): forward and weight gradient", cpu::isa().name());
-    println!("{:<36} {:>9} {:>9} {:>9} {:>9}", "shape", "fwd ms", "GFLOP/s", "dW ms", "GFLOP/s");
+    println!(
+        "{:<36} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "shape", "fwd ms", "GFLOP/s", "dW ms", "GFLOP/s", "wino ms", "GFLOP/s"
+    );
     for (name, b, c_in, c_out, h, w) in [
         ("unet s5 16→16 @128² b32", 32, 16, 16, 128, 128),
         ("unet s4 128→32 @64² b32", 32, 128, 32, 64, 64),
@@ -193,8 +196,18 @@ fn convs() {
         ("unet s3 64→64 @32² b32", 32, 64, 64, 32, 32),
         ("unet s2 384→128 @16² b32", 32, 384, 128, 16, 16),
         ("resnet l1 64→64 @32² b32", 32, 64, 64, 32, 32),
+        ("r50 dec s2 768→256 @64² b2", 2, 768, 256, 64, 64),
+        ("  its dx 256→768 @64² b2", 2, 256, 768, 64, 64),
+        ("r50 dec s2 256→256 @64² b2", 2, 256, 256, 64, 64),
+        ("r50 dec s3 320→128 @128² b2", 2, 320, 128, 128, 128),
+        ("  its dx 128→320 @128² b2", 2, 128, 320, 128, 128),
+        ("r50 dec s4 128→64 @256² b2", 2, 128, 64, 256, 256),
+        ("r50 dec s4 64→64 @256² b2", 2, 64, 64, 256, 256),
         ("dpt fusion 64→64 @148×196", 1, 64, 64, 148, 196),
         ("dpt head 32→32 @518×686", 1, 32, 32, 518, 686),
+        ("dpt head 64→32 @296×392", 1, 64, 32, 296, 392),
+        ("dpt fusion 64→64 @74×98", 1, 64, 64, 74, 98),
+        ("dpt neck 48→64 @148×196", 1, 48, 64, 148, 196),
         ("1×1 dpt projection 64→64 @296×392", 1, 64, 64, 296, 392),
     ] {
         let kk = if name.starts_with("1×1") { 1 } else { 3 };
@@ -211,8 +224,20 @@ fn convs() {
         let dw = median_seconds(5, || {
             std::hint::black_box(conv2d_s1_weight_grad(&g, &x, &gy).unwrap());
         });
+        // Winograd F(4×4, 3×3) forward where it runs (GFLOP/s of the direct sum's FLOPs).
+        let wino = (kk == 3 && depthkit_kernels::winograd::available()).then(|| {
+            median_seconds(5, || {
+                let epi = depthkit_kernels::Epilogue::NONE;
+                std::hint::black_box(
+                    depthkit_kernels::winograd::conv3x3_winograd(&g, &x, &wt, &epi).unwrap(),
+                );
+            })
+        });
+        let wino = wino.map_or(format!("{:>9} {:>9}", "–", "–"), |t| {
+            format!("{:>9.2} {:>9.1}", t * 1e3, flops / t / 1e9)
+        });
         println!(
-            "{name:<36} {:>9.2} {:>9.1} {:>9.2} {:>9.1}",
+            "{name:<36} {:>9.2} {:>9.1} {:>9.2} {:>9.1} {wino}",
             fwd * 1e3,
             flops / fwd / 1e9,
             dw * 1e3,

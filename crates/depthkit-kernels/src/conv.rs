@@ -61,7 +61,7 @@ const KC_TAPS: usize = 256;
 
 /// The micro-kernel for tiles of `mr` output channels (`nr` = 32 pixels on AVX-512, 16 on
 /// AVX2, 8 on the portable path).
-type Micro = unsafe fn(
+pub(crate) type Micro = unsafe fn(
     k: usize,
     a: *const f32,
     b: *const f32,
@@ -444,7 +444,7 @@ unsafe fn portable_4x8(
 }
 
 #[cfg(target_arch = "x86_64")]
-mod x86 {
+pub(crate) mod x86 {
     use super::Micro;
     use std::mem::MaybeUninit;
 
@@ -521,7 +521,7 @@ mod x86 {
     use std::arch::x86_64::*;
 
     /// The AVX-512 kernel for panels of `mr` (1 to 14) output channels.
-    pub(super) fn for_rows(mr: usize) -> Micro {
+    pub(crate) fn for_rows(mr: usize) -> Micro {
         match mr {
             1 => conv_x32::<1>,
             2 => conv_x32::<2>,

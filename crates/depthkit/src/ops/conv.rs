@@ -247,6 +247,16 @@ fn wgrad_choice() -> WgradChoice {
     })
 }
 
+/// Whether 3×3 stride-1 convolutions may take the Winograd kernel (`DEPTHKIT_CONV_WINOGRAD=0`
+/// turns it off, for measurements and comparisons).
+fn winograd_allowed() -> bool {
+    static ALLOWED: OnceLock<bool> = OnceLock::new();
+    *ALLOWED.get_or_init(|| {
+        std::env::var("DEPTHKIT_CONV_WINOGRAD").map_or(true, |v| v != "0")
+            && depthkit_kernels::winograd::available()
+    })
+}
+
 pub(crate) fn forced_candle() -> bool {
     static FORCED: OnceLock<bool> = OnceLock::new();
     *FORCED.get_or_init(|| {
@@ -887,6 +897,20 @@ impl ConvElement for f32 {
             let mut y = planes_sum(x, w, g);
             apply_epilogue(&mut y, g, epi);
             return Ok(Some(y));
+        }
+        // 3×3 at stride 1 on AVX-512: Winograd F(4×4, 3×3), where its blocks of 32 tiles
+        // (128 output pixels) along a row are at least half used. Zen 4, DPT head layers:
+        // 2.2–2.4× the direct kernel's speed at 64 channels (148×196, 74×98), 1.75× at 32→32
+        // (518×686); at 32² (8 tiles a row) it is slower.
+        if g.kh == 3 && g.kw == 3 && g.stride == 1 && winograd_allowed() {
+            use depthkit_kernels::winograd;
+            let d = g.stride1();
+            let tiles = g.wo.div_ceil(4);
+            if winograd::supports(&d) && 2 * tiles >= tiles.div_ceil(32) * 32 {
+                return winograd::conv3x3_winograd(&d, x, w, epi)
+                    .map(Some)
+                    .map_err(|e| candle::Error::Msg(e.to_string()));
+            }
         }
         // Tiles run along output rows (32 pixels wide on AVX-512, 16 on AVX2): narrow outputs
         // (the deep layers of a small image) would waste most of each tile, and go to the

@@ -1,0 +1,556 @@
+//! 3 × 3 stride-1 convolution by Winograd's minimal filtering, F(4 × 4, 3 × 3).
+//!
+//! Each 4 × 4 block of output pixels ("tile") of one output channel is computed from the 6 × 6
+//! input window under it with 36 multiplications per input channel instead of 144:
+//! `Y = Aᵀ [Σ_c (G g_c Gᵀ) ⊙ (Bᵀ d_c B)] A` (Lavin and Gray, "Fast Algorithms for
+//! Convolutional Neural Networks", 2016; interpolation points 0, ±1, ±2, ∞). The sum over
+//! input channels is, for each of the 36 positions ξ of the transformed tile, a matrix product
+//! `M_ξ[c_out × tiles] = U_ξ[c_out × c_in] · V_ξ[c_in × tiles]`, run by the direct
+//! convolution's micro-kernel (`MR` output channels × 32 tiles).
+//!
+//! Work goes in blocks of 32 tiles along one row of tiles: a block's input windows are
+//! transformed into `V` (36 × c_in × 32 values), multiplied into `M` and transformed back into
+//! the output, bias and activation applied, all while they are in the core's L2 cache. The
+//! transforms are vectorised across the 16 tiles of a vector: the input row is de-interleaved
+//! into its four columns modulo 4 (the window of tile t starts at column 4t), and the output
+//! interleaved back the same way.
+//!
+//! Arithmetic: the transforms add and subtract inputs with weights up to 8 (output) and 5
+//! (input), so rounding errors are a few times those of the direct sum (tested against f64 at
+//! 1e-5 of the output's scale); the weights are transformed in f64.
+//!
+//! AVX-512 only ([`available`]); the callers use the direct kernel elsewhere.
+
+use crate::conv::Conv2dS1;
+use crate::cpu::{self, Isa};
+use crate::gemm::{Act, Bias, Epilogue, GemmError};
+
+/// Transformed positions per tile.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+const XI: usize = 36;
+
+/// `G` (6 × 3) of F(4, 3): `u = G g` for one kernel row or column.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+const G: [[f64; 3]; 6] = [
+    [0.25, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+
+/// Whether this process runs the Winograd kernel ([`cpu::isa`] is AVX-512).
+pub fn available() -> bool {
+    cfg!(target_arch = "x86_64") && cpu::available(cpu::isa()) == Isa::Avx512
+}
+
+/// Whether [`conv3x3_winograd`] takes geometry `g`: a 3 × 3 kernel, padding at most 2, and an
+/// output at least one tile (4 × 4) in size.
+pub fn supports(g: &Conv2dS1) -> bool {
+    let (ho, wo) = g.out_hw();
+    g.kh == 3 && g.kw == 3 && g.pad <= 2 && ho >= 4 && wo >= 4 && g.c_in > 0 && g.c_out > 0
+}
+
+/// `epi(conv(x, weight))`, stride 1, NCHW, for a geometry [`supports`] takes, by F(4 × 4, 3 × 3)
+/// Winograd; `epi` may hold a per-channel bias (`Bias::Rows`) and a ReLU.
+///
+/// # Errors
+/// If the kernel is not [`available`], the geometry not supported, the slices do not have the
+/// sizes the geometry gives, or `epi` holds more than a row bias and a ReLU.
+pub fn conv3x3_winograd(
+    g: &Conv2dS1,
+    x: &[f32],
+    weight: &[f32],
+    epi: &Epilogue<'_>,
+) -> Result<Vec<f32>, GemmError> {
+    if !available() || !supports(g) {
+        return Err(GemmError::new(format!(
+            "winograd: not available for {g:?} on {}",
+            cpu::available(cpu::isa()).name()
+        )));
+    }
+    if x.len() != g.b * g.c_in * g.h * g.w || weight.len() != g.c_out * g.c_in * 9 {
+        return Err(GemmError::new(format!(
+            "winograd: input of {} values and weight of {} for {g:?}",
+            x.len(),
+            weight.len()
+        )));
+    }
+    let bias = match epi.bias {
+        Bias::None => None,
+        Bias::Rows(b) => Some(b),
+        Bias::Columns(_) => None,
+    };
+    if matches!(epi.bias, Bias::Columns(_))
+        || !matches!(epi.act, Act::None | Act::Relu)
+        || epi.scale.is_some()
+        || epi.residual.is_some()
+    {
+        return Err(GemmError::new(
+            "winograd: only a per-channel bias and a ReLU can be fused".into(),
+        ));
+    }
+    epi.check(g.c_out, 0)?;
+    #[cfg(target_arch = "x86_64")]
+    {
+        Ok(x86::run(g, x, weight, bias, epi.act == Act::Relu))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = bias;
+        unreachable!("available() is false off x86-64")
+    }
+}
+
+/// Output channels per weight panel: the fewest panels of at most 14 that hold `c_out`, as
+/// even as possible (the direct kernel's rule).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+fn panel_rows(c_out: usize) -> usize {
+    c_out.div_ceil(c_out.div_ceil(14)).clamp(1, 14)
+}
+
+/// The transformed weights `U_ξ = G g Gᵀ` in the micro-kernel's panels: value
+/// `((ξ·panels + q)·c_in + c)·mr + i` is `U_ξ[q·mr + i, c]` (zero past `c_out`).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+fn transform_weights(weight: &[f32], c_out: usize, c_in: usize, mr: usize) -> Vec<f32> {
+    let panels = c_out.div_ceil(mr);
+    let mut u = vec![0f32; XI * panels * c_in * mr];
+    for k in 0..c_out {
+        let (q, i) = (k / mr, k % mr);
+        for c in 0..c_in {
+            let w = &weight[(k * c_in + c) * 9..][..9];
+            // t = G g (6 × 3), then t Gᵀ (6 × 6).
+            let mut t = [[0f64; 3]; 6];
+            for (a, row) in t.iter_mut().enumerate() {
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = (0..3).map(|r| G[a][r] * w[r * 3 + j] as f64).sum();
+                }
+            }
+            for a in 0..6 {
+                for b in 0..6 {
+                    let v: f64 = (0..3).map(|j| t[a][j] * G[b][j]).sum();
+                    u[(((a * 6 + b) * panels + q) * c_in + c) * mr + i] = v as f32;
+                }
+            }
+        }
+    }
+    u
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::*;
+    use crate::tile::SharedOut;
+    use rayon::prelude::*;
+    use std::arch::x86_64::*;
+
+    /// Tiles per block: the micro-kernel's width.
+    const NB: usize = 32;
+    /// Padded input columns a block reads: 4 per tile and the 2 more of the last window.
+    const ROW: usize = 4 * NB + 2;
+    /// Row stride of the padded input rows of a block (a multiple of 16 values).
+    const ROW_LD: usize = 144;
+
+    /// Per-thread buffers of one block.
+    struct Scratch {
+        /// Six padded input rows of one channel, `ROW_LD` apart.
+        rows: Vec<f32>,
+        /// `V`: position ξ at `ξ·vs`, then channel `c` at `c·NB`, one value per tile.
+        v: Vec<f32>,
+        /// `M`: position ξ at `ξ·ms`, then output channel `k` at `k·NB`.
+        m: Vec<f32>,
+    }
+
+    pub(super) fn run(
+        g: &Conv2dS1,
+        x: &[f32],
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        relu: bool,
+    ) -> Vec<f32> {
+        let (ho, wo) = g.out_hw();
+        let (c_in, c_out) = (g.c_in, g.c_out);
+        let mr = panel_rows(c_out);
+        let panels = c_out.div_ceil(mr);
+        let u = transform_weights(weight, c_out, c_in, mr);
+        let micro = crate::conv::x86::for_rows(mr);
+        // Position strides 16 values longer than the matrices, so that the 36 vectors of one
+        // tile group are not a multiple of 4 KiB apart.
+        let vs = c_in * NB + 16;
+        let ms = panels * mr * NB + 16;
+        let (tiles_y, tiles_x) = (ho.div_ceil(4), wo.div_ceil(4));
+        let blocks = tiles_x.div_ceil(NB);
+        let strip: Vec<usize> = (0..c_in).map(|c| c * NB).collect();
+        let len = g.b * c_out * ho * wo;
+        let mut out: Vec<f32> = Vec::with_capacity(len);
+        let out_ptr = SharedOut::spare(&mut out);
+        let (u, strip) = (&u, &strip);
+        let plane_in = g.h * g.w;
+        let plane_out = ho * wo;
+        (0..g.b * tiles_y * blocks).into_par_iter().for_each_init(
+            || Scratch {
+                rows: vec![0f32; 6 * ROW_LD],
+                v: vec![0f32; XI * vs],
+                m: vec![0f32; XI * ms],
+            },
+            |s, task| {
+                let (img, ty, blk) =
+                    (task / (tiles_y * blocks), (task / blocks) % tiles_y, task % blocks);
+                let tx0 = blk * NB;
+                let ntiles = NB.min(tiles_x - tx0);
+                let groups = ntiles.div_ceil(16);
+                // Padded window rows 4·ty .. 4·ty + 5, columns 4·tx0 .. 4·tx0 + ROW − 1.
+                let iy0 = (4 * ty) as isize - g.pad as isize;
+                let ix0 = (4 * tx0) as isize - g.pad as isize;
+                let j_lo = (-ix0).clamp(0, ROW as isize) as usize;
+                let j_hi = (g.w as isize - ix0).clamp(0, ROW as isize) as usize;
+                for c in 0..c_in {
+                    let plane = &x[(img * c_in + c) * plane_in..][..plane_in];
+                    for r in 0..6 {
+                        let dst = &mut s.rows[r * ROW_LD..][..ROW];
+                        let iy = iy0 + r as isize;
+                        if iy < 0 || iy >= g.h as isize || j_lo >= j_hi {
+                            dst.fill(0.0);
+                            continue;
+                        }
+                        let src = &plane[iy as usize * g.w..][..g.w];
+                        dst[..j_lo].fill(0.0);
+                        let from = (ix0 + j_lo as isize) as usize;
+                        dst[j_lo..j_hi].copy_from_slice(&src[from..from + (j_hi - j_lo)]);
+                        dst[j_hi..].fill(0.0);
+                    }
+                    for gi in 0..groups {
+                        // SAFETY: AVX-512F is present (`available`); the rows hold 6·ROW_LD
+                        // values and the group reads columns 64·gi .. 64·gi + 65 < ROW of
+                        // each; V holds XI·vs values and position ξ of channel c, group gi
+                        // ends at ξ·vs + c·NB + 16·gi + 16 ≤ XI·vs.
+                        unsafe {
+                            input_tf(
+                                s.rows.as_ptr().add(64 * gi),
+                                s.v.as_mut_ptr().add(c * NB + 16 * gi),
+                                vs,
+                            )
+                        };
+                    }
+                }
+                for xi in 0..XI {
+                    for q in 0..panels {
+                        // SAFETY: U's panel (ξ, q) holds c_in·mr values; V_ξ holds c_in rows
+                        // of NB values at the strip offsets; M_ξ has panels·mr rows of NB.
+                        unsafe {
+                            micro(
+                                c_in,
+                                u.as_ptr().add((xi * panels + q) * c_in * mr),
+                                s.v.as_ptr().add(xi * vs),
+                                strip.as_ptr(),
+                                s.m.as_mut_ptr().add(xi * ms + q * mr * NB),
+                                NB,
+                                false,
+                            )
+                        };
+                    }
+                }
+                let rows_out = 4.min(ho - 4 * ty);
+                for k in 0..c_out {
+                    let b = bias.map_or(0.0, |b| b[k]);
+                    let base = (img * c_out + k) * plane_out + 4 * ty * wo + 4 * tx0;
+                    for gi in 0..groups {
+                        let cols = (wo - 4 * tx0 - 64 * gi).min(64);
+                        // SAFETY: M holds XI·ms values, group gi of channel k ends at
+                        // 35·ms + k·NB + 16·gi + 16 ≤ XI·ms; the output rows 4·ty + a < ho,
+                        // columns 4·tx0 + 64·gi + j < wo (j < cols) of plane (img, k) are
+                        // this task's alone.
+                        unsafe {
+                            output_tf(
+                                s.m.as_ptr().add(k * NB + 16 * gi),
+                                ms,
+                                b,
+                                relu,
+                                out_ptr.at(base + 64 * gi),
+                                wo,
+                                rows_out,
+                                cols,
+                            )
+                        };
+                    }
+                }
+            },
+        );
+        // SAFETY: the tasks cover every (image, tile row, block of tiles); each wrote every
+        // output channel's rows 4·ty .. min(4·ty + 4, ho) over its columns, so every value of
+        // the output is written; `len` is the capacity asked for.
+        unsafe { out.set_len(len) };
+        out
+    }
+
+    /// `Bᵀ d` for one column of 6 values (per lane).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn bt(d: [__m512; 6]) -> [__m512; 6] {
+        let (four, five, two) = (_mm512_set1_ps(4.0), _mm512_set1_ps(-5.0), _mm512_set1_ps(2.0));
+        let m4 = _mm512_set1_ps(-4.0);
+        let a = _mm512_fmadd_ps(m4, d[2], d[4]);
+        let b = _mm512_fmadd_ps(m4, d[1], d[3]);
+        let c = _mm512_sub_ps(d[4], d[2]);
+        let e = _mm512_mul_ps(two, _mm512_sub_ps(d[3], d[1]));
+        [
+            _mm512_fmadd_ps(four, d[0], _mm512_fmadd_ps(five, d[2], d[4])),
+            _mm512_add_ps(a, b),
+            _mm512_sub_ps(a, b),
+            _mm512_add_ps(c, e),
+            _mm512_sub_ps(c, e),
+            _mm512_fmadd_ps(four, d[1], _mm512_fmadd_ps(five, d[3], d[5])),
+        ]
+    }
+
+    /// `Aᵀ m` for one column of 6 values (per lane).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn at(m: [__m512; 6]) -> [__m512; 4] {
+        let s12 = _mm512_add_ps(m[1], m[2]);
+        let d12 = _mm512_sub_ps(m[1], m[2]);
+        let s34 = _mm512_add_ps(m[3], m[4]);
+        let d34 = _mm512_sub_ps(m[3], m[4]);
+        [
+            _mm512_add_ps(_mm512_add_ps(m[0], s12), s34),
+            _mm512_fmadd_ps(_mm512_set1_ps(2.0), d34, d12),
+            _mm512_fmadd_ps(_mm512_set1_ps(4.0), s34, s12),
+            _mm512_add_ps(_mm512_fmadd_ps(_mm512_set1_ps(8.0), d34, d12), m[5]),
+        ]
+    }
+
+    /// Lane indices of the de-interleave (`evens`, `odds` of two vectors) and the interleave
+    /// (`lo`, `hi` halves).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn index(start: i32, step: i32) -> __m512i {
+        let v: [i32; 16] = std::array::from_fn(|i| start + step * i as i32);
+        // SAFETY: 16 i32 values, read unaligned.
+        unsafe { _mm512_loadu_si512(v.as_ptr().cast()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn interleave_index(hi: bool) -> __m512i {
+        let v: [i32; 16] = std::array::from_fn(|i| {
+            let base = (i / 2) as i32 + if hi { 8 } else { 0 };
+            base + if i % 2 == 1 { 16 } else { 0 }
+        });
+        // SAFETY: 16 i32 values, read unaligned.
+        unsafe { _mm512_loadu_si512(v.as_ptr().cast()) }
+    }
+
+    /// The input transform of 16 tiles of one channel: `rows` are the six padded window rows
+    /// (`ROW_LD` apart; tile t's window at columns 4t .. 4t + 5); writes `Bᵀ d B` position ξ
+    /// to `v[ξ·vs ..][..16]`.
+    ///
+    /// # Safety
+    /// AVX-512F; each row readable for 66 values; `v[ξ·vs + j]` writable for ξ < 36, j < 16.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn input_tf(rows: *const f32, v: *mut f32, vs: usize) {
+        let (ev, od) = (index(0, 2), index(1, 2));
+        let mut h = [[_mm512_setzero_ps(); 6]; 6];
+        for (r, hr) in h.iter_mut().enumerate() {
+            // SAFETY: row r holds 66 readable values (caller).
+            unsafe {
+                let p = rows.add(r * ROW_LD);
+                let z0 = _mm512_loadu_ps(p);
+                let z1 = _mm512_loadu_ps(p.add(16));
+                let z2 = _mm512_loadu_ps(p.add(32));
+                let z3 = _mm512_loadu_ps(p.add(48));
+                let e01 = _mm512_permutex2var_ps(z0, ev, z1);
+                let o01 = _mm512_permutex2var_ps(z0, od, z1);
+                let e23 = _mm512_permutex2var_ps(z2, ev, z3);
+                let o23 = _mm512_permutex2var_ps(z2, od, z3);
+                let d0 = _mm512_permutex2var_ps(e01, ev, e23);
+                let d2 = _mm512_permutex2var_ps(e01, od, e23);
+                let d1 = _mm512_permutex2var_ps(o01, ev, o23);
+                let d3 = _mm512_permutex2var_ps(o01, od, o23);
+                // Columns 4t + 4 and 4t + 5: d0, d1 one tile on, the last from 64 and 65.
+                let shift = |d: __m512, next: f32| {
+                    _mm512_castsi512_ps(_mm512_alignr_epi32::<1>(
+                        _mm512_castps_si512(_mm512_set1_ps(next)),
+                        _mm512_castps_si512(d),
+                    ))
+                };
+                let d4 = shift(d0, *p.add(64));
+                let d5 = shift(d1, *p.add(65));
+                *hr = bt([d0, d1, d2, d3, d4, d5]);
+            }
+        }
+        // Column j of h: the vertical transform of the horizontal one.
+        #[allow(clippy::needless_range_loop)]
+        for j in 0..6 {
+            let col = bt(std::array::from_fn(|r| h[r][j]));
+            for (i, c) in col.iter().enumerate() {
+                // SAFETY: ξ = 6i + j < 36 (caller).
+                unsafe { _mm512_storeu_ps(v.add((i * 6 + j) * vs), *c) };
+            }
+        }
+    }
+
+    /// The output transform of 16 tiles of one output channel: `m[ξ·ms ..][..16]` holds
+    /// position ξ; writes `Aᵀ M A` (+ `bias`, ReLU'd if `relu`) to the `rows × cols` pixels at
+    /// `out` (rows `ld` apart; tile t's pixels at columns 4t .. 4t + 3).
+    ///
+    /// # Safety
+    /// AVX-512F; `m` readable as above; the `rows ≤ 4` rows of `cols ≤ 64` values at `out`
+    /// writable by this caller alone.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn output_tf(
+        m: *const f32,
+        ms: usize,
+        bias: f32,
+        relu: bool,
+        out: *mut f32,
+        ld: usize,
+        rows: usize,
+        cols: usize,
+    ) {
+        // t[a][j] = (Aᵀ M)[a][j].
+        let mut t = [[_mm512_setzero_ps(); 6]; 4];
+        for j in 0..6 {
+            // SAFETY: ξ = 6i + j < 36 (caller).
+            let col: [__m512; 6] =
+                std::array::from_fn(|i| unsafe { _mm512_loadu_ps(m.add((i * 6 + j) * ms)) });
+            for (ta, r) in t.iter_mut().zip(at(col)) {
+                ta[j] = r;
+            }
+        }
+        let (lo, hi) = (interleave_index(false), interleave_index(true));
+        let b = _mm512_set1_ps(bias);
+        let zero = _mm512_setzero_ps();
+        for (a, ta) in t.iter().enumerate().take(rows) {
+            let mut y = at(*ta);
+            for v in &mut y {
+                *v = _mm512_add_ps(*v, b);
+                if relu {
+                    *v = _mm512_max_ps(*v, zero);
+                }
+            }
+            // y[c][t] is pixel 4t + c: interleave back into 64 consecutive pixels.
+            let e01 = _mm512_permutex2var_ps(y[0], lo, y[2]);
+            let e23 = _mm512_permutex2var_ps(y[0], hi, y[2]);
+            let o01 = _mm512_permutex2var_ps(y[1], lo, y[3]);
+            let o23 = _mm512_permutex2var_ps(y[1], hi, y[3]);
+            let z = [
+                _mm512_permutex2var_ps(e01, lo, o01),
+                _mm512_permutex2var_ps(e01, hi, o01),
+                _mm512_permutex2var_ps(e23, lo, o23),
+                _mm512_permutex2var_ps(e23, hi, o23),
+            ];
+            for (i, zi) in z.iter().enumerate() {
+                let n = cols.saturating_sub(16 * i).min(16);
+                if n == 0 {
+                    break;
+                }
+                let mask: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+                // SAFETY: the first n of the 16 values at out + a·ld + 16i are inside the
+                // caller's rows × cols region.
+                unsafe { _mm512_mask_storeu_ps(out.add(a * ld + 16 * i), mask, *zi) };
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Direct 3 × 3 convolution in f64.
+    fn reference(g: &Conv2dS1, x: &[f32], w: &[f32], bias: Option<&[f32]>, relu: bool) -> Vec<f64> {
+        let (ho, wo) = g.out_hw();
+        let mut y = vec![0f64; g.b * g.c_out * ho * wo];
+        for n in 0..g.b {
+            for k in 0..g.c_out {
+                for oy in 0..ho {
+                    for ox in 0..wo {
+                        let mut s = bias.map_or(0.0, |b| b[k] as f64);
+                        for c in 0..g.c_in {
+                            for ky in 0..3 {
+                                for kx in 0..3 {
+                                    let iy = (oy + ky) as isize - g.pad as isize;
+                                    let ix = (ox + kx) as isize - g.pad as isize;
+                                    if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize
+                                    {
+                                        continue;
+                                    }
+                                    let xv = x
+                                        [((n * g.c_in + c) * g.h + iy as usize) * g.w + ix as usize]
+                                        as f64;
+                                    s += xv * w[((k * g.c_in + c) * 3 + ky) * 3 + kx] as f64;
+                                }
+                            }
+                        }
+                        y[((n * g.c_out + k) * ho + oy) * wo + ox] =
+                            if relu { s.max(0.0) } else { s };
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    /// Against the f64 direct sum on odd sizes (partial tiles and blocks, one and two vector
+    /// groups, several blocks per row), paddings 0–2, partial weight panels, with and without
+    /// bias and ReLU: every value within 1e-5 of the output's largest magnitude.
+    #[test]
+    fn matches_the_direct_sum() {
+        if !available() {
+            eprintln!("winograd: no AVX-512 here, skipped");
+            return;
+        }
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        };
+        for (b, c_in, h, w, c_out, pad, relu) in [
+            (1, 1, 4, 4, 1, 1, false),
+            (1, 3, 7, 9, 5, 1, true),
+            (2, 8, 13, 70, 16, 1, false),
+            (1, 16, 9, 131, 32, 1, true),
+            (1, 5, 6, 300, 15, 0, false),
+            (1, 4, 11, 20, 29, 2, true),
+            (1, 64, 10, 69, 64, 1, false),
+            (1, 2, 5, 258, 3, 1, false),
+        ] {
+            let g = Conv2dS1 { b, c_in, h, w, c_out, kh: 3, kw: 3, pad };
+            let x: Vec<f32> = (0..b * c_in * h * w).map(|_| rnd()).collect();
+            let wt: Vec<f32> = (0..c_out * c_in * 9).map(|_| rnd()).collect();
+            let bias: Vec<f32> = (0..c_out).map(|_| rnd()).collect();
+            let epi = Epilogue {
+                bias: Bias::Rows(&bias),
+                act: if relu { Act::Relu } else { Act::None },
+                ..Epilogue::NONE
+            };
+            let got = conv3x3_winograd(&g, &x, &wt, &epi).unwrap();
+            let want = reference(&g, &x, &wt, Some(&bias), relu);
+            assert_eq!(got.len(), want.len());
+            let scale = want.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-30);
+            let worst = got
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (*a as f64 - b).abs() / scale)
+                .fold(0f64, f64::max);
+            assert!(worst < 1e-5, "{g:?}: worst error {worst:e} of the scale");
+        }
+    }
+
+    #[test]
+    fn refuses_what_it_cannot_do() {
+        let g = Conv2dS1 { b: 1, c_in: 1, h: 8, w: 8, c_out: 1, kh: 3, kw: 3, pad: 1 };
+        assert!(supports(&g));
+        assert!(!supports(&Conv2dS1 { kh: 5, kw: 5, ..g }));
+        assert!(!supports(&Conv2dS1 { h: 3, pad: 0, ..g }));
+        let x = vec![0f32; 64];
+        assert!(conv3x3_winograd(&g, &x, &[0.0; 8], &Epilogue::NONE).is_err());
+        let scale = [1.0f32];
+        let epi = Epilogue { scale: Some(&scale), ..Epilogue::NONE };
+        assert!(conv3x3_winograd(&g, &x, &[0.0; 9], &epi).is_err());
+    }
+}
