@@ -29,16 +29,15 @@ use crate::gemm::{Act, Bias, Epilogue, GemmError};
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const XI: usize = 36;
 
-/// `G` (6 × 3) of F(4, 3): `u = G g` for one kernel row or column.
+/// `G g` for one kernel column `g` (3 values) of F(4, 3): `G` is
+/// `[[1/4, 0, 0], [−1/6, −1/6, −1/6], [−1/6, 1/6, −1/6], [1/24, 1/12, 1/6], [1/24, −1/12, 1/6],
+/// [0, 0, 1]]`.
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-const G: [[f64; 3]; 6] = [
-    [0.25, 0.0, 0.0],
-    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
-    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
-    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
-    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
-    [0.0, 0.0, 1.0],
-];
+fn g_times(g: [f64; 3]) -> [f64; 6] {
+    let (even, odd) = (g[0] + g[2], g[1]);
+    let (a, b) = (g[0] / 24.0 + g[2] / 6.0, g[1] / 12.0);
+    [g[0] / 4.0, -(even + odd) / 6.0, -(even - odd) / 6.0, a + b, a - b, g[2]]
+}
 
 /// Whether this process runs the Winograd kernel ([`cpu::isa`] is AVX-512).
 pub fn available() -> bool {
@@ -110,31 +109,32 @@ fn panel_rows(c_out: usize) -> usize {
     c_out.div_ceil(c_out.div_ceil(14)).clamp(1, 14)
 }
 
-/// The transformed weights `U_ξ = G g Gᵀ` in the micro-kernel's panels: value
-/// `((ξ·panels + q)·c_in + c)·mr + i` is `U_ξ[q·mr + i, c]` (zero past `c_out`).
+/// The transformed weights `U_ξ = G g Gᵀ` (in f64) in the micro-kernel's panels: value
+/// `((q·36 + ξ)·c_in + c)·mr + i` is `U_ξ[q·mr + i, c]` (zero past `c_out`). Panels in
+/// parallel.
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn transform_weights(weight: &[f32], c_out: usize, c_in: usize, mr: usize) -> Vec<f32> {
+    use rayon::prelude::*;
     let panels = c_out.div_ceil(mr);
     let mut u = vec![0f32; XI * panels * c_in * mr];
-    for k in 0..c_out {
-        let (q, i) = (k / mr, k % mr);
-        for c in 0..c_in {
-            let w = &weight[(k * c_in + c) * 9..][..9];
-            // t = G g (6 × 3), then t Gᵀ (6 × 6).
-            let mut t = [[0f64; 3]; 6];
-            for (a, row) in t.iter_mut().enumerate() {
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v = (0..3).map(|r| G[a][r] * w[r * 3 + j] as f64).sum();
-                }
-            }
-            for a in 0..6 {
-                for b in 0..6 {
-                    let v: f64 = (0..3).map(|j| t[a][j] * G[b][j]).sum();
-                    u[(((a * 6 + b) * panels + q) * c_in + c) * mr + i] = v as f32;
+    u.par_chunks_mut(XI * c_in * mr).enumerate().for_each(|(q, panel)| {
+        for i in 0..mr.min(c_out - q * mr) {
+            let k = q * mr + i;
+            for c in 0..c_in {
+                let w = &weight[(k * c_in + c) * 9..][..9];
+                // Columns: t[·][j] = G g[·][j] (6 × 3); then rows: U[a] = G t[a]ᵀ.
+                let cols: [[f64; 6]; 3] = std::array::from_fn(|j| {
+                    g_times(std::array::from_fn(|r| w[r * 3 + j] as f64))
+                });
+                for a in 0..6 {
+                    let row = g_times([cols[0][a], cols[1][a], cols[2][a]]);
+                    for (b, v) in row.iter().enumerate() {
+                        panel[((a * 6 + b) * c_in + c) * mr + i] = *v as f32;
+                    }
                 }
             }
         }
-    }
+    });
     u
 }
 
@@ -145,21 +145,39 @@ mod x86 {
     use rayon::prelude::*;
     use std::arch::x86_64::*;
 
-    /// Tiles per block: the micro-kernel's width.
+    /// Tiles per block: the micro-kernel's width, two groups of 16.
     const NB: usize = 32;
-    /// Padded input columns a block reads: 4 per tile and the 2 more of the last window.
-    const ROW: usize = 4 * NB + 2;
-    /// Row stride of the padded input rows of a block (a multiple of 16 values).
-    const ROW_LD: usize = 144;
+    /// Padded input columns a group of 16 tiles reads: 4 per tile and the 2 more of the
+    /// last window.
+    const ROW: usize = 4 * 16 + 2;
+    /// Row stride of the packed window rows of a group.
+    const ROW_LD: usize = 80;
+    /// Input channels per slab: a slab's `V` (36 × 64 × 32 values, 288 KiB) and a chunk's `M`
+    /// stay in the core's L2 cache together.
+    const SLAB: usize = 64;
+    /// Output channels per chunk (rounded to whole weight panels): `M` of 36 × 128 × 32
+    /// values (576 KiB).
+    const CHUNK: usize = 128;
 
     /// Per-thread buffers of one block.
     struct Scratch {
-        /// Six padded input rows of one channel, `ROW_LD` apart.
+        /// Six packed window rows of one channel and group, `ROW_LD` apart.
         rows: Vec<f32>,
-        /// `V`: position ξ at `ξ·vs`, then channel `c` at `c·NB`, one value per tile.
+        /// `V`: position ξ at `ξ·vs`, then the slab's channel `c` at `c·NB`, one value per
+        /// tile (group `s` at `16·s`).
         v: Vec<f32>,
-        /// `M`: position ξ at `ξ·ms`, then output channel `k` at `k·NB`.
+        /// `M`: position ξ at `ξ·ms`, then the chunk's output channel `k` at `k·NB`.
         m: Vec<f32>,
+    }
+
+    /// One group of up to 16 consecutive tiles of one row of tiles.
+    #[derive(Clone, Copy)]
+    struct Group {
+        img: usize,
+        /// Row of tiles.
+        ty: usize,
+        /// First tile.
+        tx0: usize,
     }
 
     pub(super) fn run(
@@ -175,113 +193,146 @@ mod x86 {
         let panels = c_out.div_ceil(mr);
         let u = transform_weights(weight, c_out, c_in, mr);
         let micro = crate::conv::x86::for_rows(mr);
+        // Slabs and chunks as even as possible.
+        let slab = c_in.div_ceil(c_in.div_ceil(SLAB));
+        let chunk_panels = {
+            let max = CHUNK.div_ceil(mr);
+            panels.div_ceil(panels.div_ceil(max))
+        };
         // Position strides 16 values longer than the matrices, so that the 36 vectors of one
-        // tile group are not a multiple of 4 KiB apart.
-        let vs = c_in * NB + 16;
-        let ms = panels * mr * NB + 16;
+        // group are not a multiple of 4 KiB apart.
+        let vs = slab * NB + 16;
+        let ms = chunk_panels * mr * NB + 16;
         let (tiles_y, tiles_x) = (ho.div_ceil(4), wo.div_ceil(4));
-        let blocks = tiles_x.div_ceil(NB);
-        let strip: Vec<usize> = (0..c_in).map(|c| c * NB).collect();
+        // Groups of 16 tiles along each row of tiles, in order over images and rows; a block
+        // is two consecutive groups (possibly of different rows), so that narrow maps still
+        // fill the micro-kernel's 32 columns.
+        let groups_x = tiles_x.div_ceil(16);
+        let n_groups = g.b * tiles_y * groups_x;
+        let group = |i: usize| Group {
+            img: i / (tiles_y * groups_x),
+            ty: (i / groups_x) % tiles_y,
+            tx0: 16 * (i % groups_x),
+        };
+        let strip: Vec<usize> = (0..slab).map(|c| c * NB).collect();
         let len = g.b * c_out * ho * wo;
         let mut out: Vec<f32> = Vec::with_capacity(len);
         let out_ptr = SharedOut::spare(&mut out);
         let (u, strip) = (&u, &strip);
-        let plane_in = g.h * g.w;
-        let plane_out = ho * wo;
-        (0..g.b * tiles_y * blocks).into_par_iter().for_each_init(
+        let (plane_in, plane_out) = (g.h * g.w, ho * wo);
+        (0..n_groups.div_ceil(2)).into_par_iter().for_each_init(
             || Scratch {
                 rows: vec![0f32; 6 * ROW_LD],
                 v: vec![0f32; XI * vs],
                 m: vec![0f32; XI * ms],
             },
-            |s, task| {
-                let (img, ty, blk) =
-                    (task / (tiles_y * blocks), (task / blocks) % tiles_y, task % blocks);
-                let tx0 = blk * NB;
-                let ntiles = NB.min(tiles_x - tx0);
-                let groups = ntiles.div_ceil(16);
-                // Padded window rows 4·ty .. 4·ty + 5, columns 4·tx0 .. 4·tx0 + ROW − 1.
-                let iy0 = (4 * ty) as isize - g.pad as isize;
-                let ix0 = (4 * tx0) as isize - g.pad as isize;
-                let j_lo = (-ix0).clamp(0, ROW as isize) as usize;
-                let j_hi = (g.w as isize - ix0).clamp(0, ROW as isize) as usize;
-                for c in 0..c_in {
-                    let plane = &x[(img * c_in + c) * plane_in..][..plane_in];
-                    for r in 0..6 {
-                        let dst = &mut s.rows[r * ROW_LD..][..ROW];
-                        let iy = iy0 + r as isize;
-                        if iy < 0 || iy >= g.h as isize || j_lo >= j_hi {
-                            dst.fill(0.0);
-                            continue;
+            |s, blk| {
+                let groups: Vec<Group> =
+                    (2 * blk..(2 * blk + 2).min(n_groups)).map(group).collect();
+                for q0 in (0..panels).step_by(chunk_panels) {
+                    let qn = chunk_panels.min(panels - q0);
+                    for c0 in (0..c_in).step_by(slab) {
+                        let cs = slab.min(c_in - c0);
+                        for (si, gr) in groups.iter().enumerate() {
+                            for c in 0..cs {
+                                let plane = &x[(gr.img * c_in + c0 + c) * plane_in..][..plane_in];
+                                window(g, plane, gr, &mut s.rows);
+                                // SAFETY: AVX-512F is present (`available`); the rows hold six
+                                // rows of ROW = 66 values, ROW_LD apart; V holds XI·vs values
+                                // and position ξ of channel c, group si ends at
+                                // ξ·vs + c·NB + 16·si + 16 ≤ XI·vs.
+                                unsafe {
+                                    input_tf(
+                                        s.rows.as_ptr(),
+                                        ROW_LD,
+                                        s.v.as_mut_ptr().add(c * NB + 16 * si),
+                                        vs,
+                                    )
+                                };
+                            }
                         }
-                        let src = &plane[iy as usize * g.w..][..g.w];
-                        dst[..j_lo].fill(0.0);
-                        let from = (ix0 + j_lo as isize) as usize;
-                        dst[j_lo..j_hi].copy_from_slice(&src[from..from + (j_hi - j_lo)]);
-                        dst[j_hi..].fill(0.0);
+                        for xi in 0..XI {
+                            for q in 0..qn {
+                                let a = (((q0 + q) * XI + xi) * c_in + c0) * mr;
+                                // SAFETY: U's panel (q0 + q, ξ) holds c_in·mr values from
+                                // channel 0, so cs·mr from c0; V_ξ holds cs rows of NB values
+                                // at the strip offsets; M_ξ has qn·mr rows of NB.
+                                unsafe {
+                                    micro(
+                                        cs,
+                                        u.as_ptr().add(a),
+                                        s.v.as_ptr().add(xi * vs),
+                                        strip.as_ptr(),
+                                        s.m.as_mut_ptr().add(xi * ms + q * mr * NB),
+                                        NB,
+                                        c0 > 0,
+                                    )
+                                };
+                            }
+                        }
                     }
-                    for gi in 0..groups {
-                        // SAFETY: AVX-512F is present (`available`); the rows hold 6·ROW_LD
-                        // values and the group reads columns 64·gi .. 64·gi + 65 < ROW of
-                        // each; V holds XI·vs values and position ξ of channel c, group gi
-                        // ends at ξ·vs + c·NB + 16·gi + 16 ≤ XI·vs.
-                        unsafe {
-                            input_tf(
-                                s.rows.as_ptr().add(64 * gi),
-                                s.v.as_mut_ptr().add(c * NB + 16 * gi),
-                                vs,
-                            )
-                        };
-                    }
-                }
-                for xi in 0..XI {
-                    for q in 0..panels {
-                        // SAFETY: U's panel (ξ, q) holds c_in·mr values; V_ξ holds c_in rows
-                        // of NB values at the strip offsets; M_ξ has panels·mr rows of NB.
-                        unsafe {
-                            micro(
-                                c_in,
-                                u.as_ptr().add((xi * panels + q) * c_in * mr),
-                                s.v.as_ptr().add(xi * vs),
-                                strip.as_ptr(),
-                                s.m.as_mut_ptr().add(xi * ms + q * mr * NB),
-                                NB,
-                                false,
-                            )
-                        };
-                    }
-                }
-                let rows_out = 4.min(ho - 4 * ty);
-                for k in 0..c_out {
-                    let b = bias.map_or(0.0, |b| b[k]);
-                    let base = (img * c_out + k) * plane_out + 4 * ty * wo + 4 * tx0;
-                    for gi in 0..groups {
-                        let cols = (wo - 4 * tx0 - 64 * gi).min(64);
-                        // SAFETY: M holds XI·ms values, group gi of channel k ends at
-                        // 35·ms + k·NB + 16·gi + 16 ≤ XI·ms; the output rows 4·ty + a < ho,
-                        // columns 4·tx0 + 64·gi + j < wo (j < cols) of plane (img, k) are
-                        // this task's alone.
-                        unsafe {
-                            output_tf(
-                                s.m.as_ptr().add(k * NB + 16 * gi),
-                                ms,
-                                b,
-                                relu,
-                                out_ptr.at(base + 64 * gi),
-                                wo,
-                                rows_out,
-                                cols,
-                            )
-                        };
+                    for (si, gr) in groups.iter().enumerate() {
+                        let rows_out = 4.min(ho - 4 * gr.ty);
+                        let cols = (wo - 4 * gr.tx0).min(64);
+                        for k in q0 * mr..(q0 + qn) * mr {
+                            if k >= c_out {
+                                break;
+                            }
+                            let b = bias.map_or(0.0, |b| b[k]);
+                            let base =
+                                (gr.img * c_out + k) * plane_out + 4 * gr.ty * wo + 4 * gr.tx0;
+                            // SAFETY: M holds XI·ms values; group si of the chunk's channel
+                            // k − q0·mr ends at 35·ms + (qn·mr − 1)·NB + 16·si + 16 ≤ XI·ms;
+                            // the output rows 4·ty + a < ho, columns 4·tx0 + j < wo (j < cols)
+                            // of plane (img, k) belong to this block's group alone.
+                            unsafe {
+                                output_tf(
+                                    s.m.as_ptr().add((k - q0 * mr) * NB + 16 * si),
+                                    ms,
+                                    b,
+                                    relu,
+                                    out_ptr.at(base),
+                                    wo,
+                                    rows_out,
+                                    cols,
+                                )
+                            };
+                        }
                     }
                 }
             },
         );
-        // SAFETY: the tasks cover every (image, tile row, block of tiles); each wrote every
-        // output channel's rows 4·ty .. min(4·ty + 4, ho) over its columns, so every value of
-        // the output is written; `len` is the capacity asked for.
+        // SAFETY: the blocks cover every group of every row of tiles of every image; each
+        // wrote every output channel's rows 4·ty .. min(4·ty + 4, ho) over its columns
+        // 4·tx0 .. min(4·tx0 + 64, wo), so every value of the output is written; `len` is
+        // the capacity asked for.
         unsafe { out.set_len(len) };
         out
+    }
+
+    /// Packs the six window rows of group `gr` in channel plane `plane` (padded rows 4·ty ..
+    /// 4·ty + 5, columns 4·tx0 .. 4·tx0 + 65) into `buf`, `ROW_LD` apart, with zeros for the
+    /// padding. (Reading the rows in place when they lie inside the image was slower: on the
+    /// DPT head's 64-channel maps, 5.3 against 4.7 ms.)
+    fn window(g: &Conv2dS1, plane: &[f32], gr: &Group, buf: &mut [f32]) {
+        let iy0 = (4 * gr.ty) as isize - g.pad as isize;
+        let ix0 = (4 * gr.tx0) as isize - g.pad as isize;
+        let (h, w) = (g.h as isize, g.w as isize);
+        let j_lo = (-ix0).clamp(0, ROW as isize) as usize;
+        let j_hi = (w - ix0).clamp(0, ROW as isize) as usize;
+        for r in 0..6 {
+            let dst = &mut buf[r * ROW_LD..][..ROW];
+            let iy = iy0 + r as isize;
+            if iy < 0 || iy >= h || j_lo >= j_hi {
+                dst.fill(0.0);
+                continue;
+            }
+            let src = &plane[iy as usize * g.w..][..g.w];
+            dst[..j_lo].fill(0.0);
+            let from = (ix0 + j_lo as isize) as usize;
+            dst[j_lo..j_hi].copy_from_slice(&src[from..from + (j_hi - j_lo)]);
+            dst[j_hi..].fill(0.0);
+        }
     }
 
     /// `Bᵀ d` for one column of 6 values (per lane).
@@ -342,19 +393,19 @@ mod x86 {
     }
 
     /// The input transform of 16 tiles of one channel: `rows` are the six padded window rows
-    /// (`ROW_LD` apart; tile t's window at columns 4t .. 4t + 5); writes `Bᵀ d B` position ξ
-    /// to `v[ξ·vs ..][..16]`.
+    /// (`ld` apart; tile t's window at columns 4t .. 4t + 5); writes `Bᵀ d B` position ξ to
+    /// `v[ξ·vs ..][..16]`.
     ///
     /// # Safety
     /// AVX-512F; each row readable for 66 values; `v[ξ·vs + j]` writable for ξ < 36, j < 16.
     #[target_feature(enable = "avx512f")]
-    unsafe fn input_tf(rows: *const f32, v: *mut f32, vs: usize) {
+    unsafe fn input_tf(rows: *const f32, ld: usize, v: *mut f32, vs: usize) {
         let (ev, od) = (index(0, 2), index(1, 2));
         let mut h = [[_mm512_setzero_ps(); 6]; 6];
         for (r, hr) in h.iter_mut().enumerate() {
             // SAFETY: row r holds 66 readable values (caller).
             unsafe {
-                let p = rows.add(r * ROW_LD);
+                let p = rows.add(r * ld);
                 let z0 = _mm512_loadu_ps(p);
                 let z1 = _mm512_loadu_ps(p.add(16));
                 let z2 = _mm512_loadu_ps(p.add(32));
@@ -493,9 +544,10 @@ mod tests {
         y
     }
 
-    /// Against the f64 direct sum on odd sizes (partial tiles and blocks, one and two vector
-    /// groups, several blocks per row), paddings 0–2, partial weight panels, with and without
-    /// bias and ReLU: every value within 1e-5 of the output's largest magnitude.
+    /// Against the f64 direct sum on odd sizes (partial tiles and groups, blocks across rows
+    /// and images, several groups per row), paddings 0–2, partial weight panels, several input
+    /// slabs and output chunks, with and without bias and ReLU: every value within 1e-5 of the
+    /// output's largest magnitude.
     #[test]
     fn matches_the_direct_sum() {
         if !available() {
@@ -518,6 +570,7 @@ mod tests {
             (1, 4, 11, 20, 29, 2, true),
             (1, 64, 10, 69, 64, 1, false),
             (1, 2, 5, 258, 3, 1, false),
+            (2, 150, 6, 37, 150, 1, true),
         ] {
             let g = Conv2dS1 { b, c_in, h, w, c_out, kh: 3, kw: 3, pad };
             let x: Vec<f32> = (0..b * c_in * h * w).map(|_| rnd()).collect();

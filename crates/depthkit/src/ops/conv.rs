@@ -898,20 +898,6 @@ impl ConvElement for f32 {
             apply_epilogue(&mut y, g, epi);
             return Ok(Some(y));
         }
-        // 3×3 at stride 1 on AVX-512: Winograd F(4×4, 3×3), where its blocks of 32 tiles
-        // (128 output pixels) along a row are at least half used. Zen 4, DPT head layers:
-        // 2.2–2.4× the direct kernel's speed at 64 channels (148×196, 74×98), 1.75× at 32→32
-        // (518×686); at 32² (8 tiles a row) it is slower.
-        if g.kh == 3 && g.kw == 3 && g.stride == 1 && winograd_allowed() {
-            use depthkit_kernels::winograd;
-            let d = g.stride1();
-            let tiles = g.wo.div_ceil(4);
-            if winograd::supports(&d) && 2 * tiles >= tiles.div_ceil(32) * 32 {
-                return winograd::conv3x3_winograd(&d, x, w, epi)
-                    .map(Some)
-                    .map_err(|e| candle::Error::Msg(e.to_string()));
-            }
-        }
         // Tiles run along output rows (32 pixels wide on AVX-512, 16 on AVX2): narrow outputs
         // (the deep layers of a small image) would waste most of each tile, and go to the
         // implicit GEMM instead, whose tiles run across rows and images.
@@ -923,6 +909,27 @@ impl ConvElement for f32 {
         // GEMM, which blocks them. ResNet50 /1 step on Zen 2 (16 MiB L3): no limit 5953 ms,
         // 2 MiB 5876, 8 MiB 5584–5637, 16 MiB 5476, 32 MiB 5521.
         const DIRECT_MAX_WEIGHT_BYTES: usize = 16 << 20;
+        // 3×3 at stride 1 on AVX-512, under the same weight limit (its transformed weights
+        // are 4× as large): Winograd F(4×4, 3×3), where its groups of 16 tiles (64 output
+        // pixels) along a row are at least a quarter used. Zen 4, kernel bench (ms, direct
+        // -> Winograd): DPT fusion 64→64 @148×196 12.0 -> 4.7-5.8, head 32→32 @518×686
+        // 51-64 -> 33, R50 decoder 320→128 @128² b2 131 -> 41, 768→256 @64² b2 151-169 -> 87,
+        // U-Net 384→128 @16² b32 69-73 -> 45-49.
+        if g.kh == 3
+            && g.kw == 3
+            && g.stride == 1
+            && 4 * g.c_out * g.k() <= DIRECT_MAX_WEIGHT_BYTES
+            && winograd_allowed()
+        {
+            use depthkit_kernels::winograd;
+            let d = g.stride1();
+            let tiles = g.wo.div_ceil(4);
+            if winograd::supports(&d) && 4 * tiles >= tiles.div_ceil(16) * 16 {
+                return winograd::conv3x3_winograd(&d, x, w, epi)
+                    .map(Some)
+                    .map_err(|e| candle::Error::Msg(e.to_string()));
+            }
+        }
         if g.stride != 1
             || g.kh != g.kw
             || 4 * g.wo < 3 * tiles
