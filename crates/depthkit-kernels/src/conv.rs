@@ -541,7 +541,7 @@ pub(crate) mod x86 {
     }
 
     /// The AVX2 kernel for panels of `mr` (1 to 6) output channels.
-    pub(super) fn for_rows_avx2(mr: usize) -> Micro {
+    pub(crate) fn for_rows_avx2(mr: usize) -> Micro {
         match mr {
             1 => conv_avx2_x16::<1>,
             2 => conv_avx2_x16::<2>,

@@ -39,9 +39,37 @@ fn g_times(g: [f64; 3]) -> [f64; 6] {
     [g[0] / 4.0, -(even + odd) / 6.0, -(even - odd) / 6.0, a + b, a - b, g[2]]
 }
 
-/// Whether this process runs the Winograd kernel ([`cpu::isa`] is AVX-512).
+/// Whether this process runs the Winograd kernel ([`cpu::isa`] is AVX-512 or AVX2 + FMA).
 pub fn available() -> bool {
-    cfg!(target_arch = "x86_64") && cpu::available(cpu::isa()) == Isa::Avx512
+    group_tiles() > 0
+}
+
+/// Tiles per vector group of the widest kernel this process runs: 16 with AVX-512, 8 with
+/// AVX2, 0 where there is none.
+pub fn group_tiles() -> usize {
+    if !cfg!(target_arch = "x86_64") {
+        return 0;
+    }
+    match cpu::available(cpu::isa()) {
+        Isa::Avx512 => 16,
+        Isa::Avx2Fma => 8,
+        Isa::Portable => 0,
+    }
+}
+
+/// Tiles per group of the kernel [`conv3x3_winograd`] runs for outputs `wo` pixels wide: 16
+/// (AVX-512) where rows of tiles fill at least ¾ of their groups of 16, else 8 (AVX2, which
+/// every AVX-512 CPU has), so that narrow maps waste less of each group. Zen 4, kernel
+/// bench: U-Net 64→64 @32² b32 (8 tiles a row) 7.9–8.7 ms with 16 lanes, 5.2 with 8;
+/// 384→128 @16² b32 45–49 against 32. The callers judge how well the rows fill the groups.
+pub fn group_tiles_for(wo: usize) -> usize {
+    let widest = group_tiles();
+    let tiles = wo.div_ceil(4);
+    if widest == 16 && 4 * tiles < 3 * 16 * tiles.div_ceil(16) {
+        8
+    } else {
+        widest
+    }
 }
 
 /// Whether [`conv3x3_winograd`] takes geometry `g`: a 3 × 3 kernel, padding at most 2, and an
@@ -102,11 +130,11 @@ pub fn conv3x3_winograd(
     }
 }
 
-/// Output channels per weight panel: the fewest panels of at most 14 that hold `c_out`, as
-/// even as possible (the direct kernel's rule).
+/// Output channels per weight panel: the fewest panels of at most `max` that hold `c_out`,
+/// as even as possible (the direct kernel's rule).
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-fn panel_rows(c_out: usize) -> usize {
-    c_out.div_ceil(c_out.div_ceil(14)).clamp(1, 14)
+fn panel_rows(c_out: usize, max: usize) -> usize {
+    c_out.div_ceil(c_out.div_ceil(max)).clamp(1, max)
 }
 
 /// The transformed weights `U_ξ = G g Gᵀ` (in f64) in the micro-kernel's panels: value
@@ -123,9 +151,8 @@ fn transform_weights(weight: &[f32], c_out: usize, c_in: usize, mr: usize) -> Ve
             for c in 0..c_in {
                 let w = &weight[(k * c_in + c) * 9..][..9];
                 // Columns: t[·][j] = G g[·][j] (6 × 3); then rows: U[a] = G t[a]ᵀ.
-                let cols: [[f64; 6]; 3] = std::array::from_fn(|j| {
-                    g_times(std::array::from_fn(|r| w[r * 3 + j] as f64))
-                });
+                let cols: [[f64; 6]; 3] =
+                    std::array::from_fn(|j| g_times(std::array::from_fn(|r| w[r * 3 + j] as f64)));
                 for a in 0..6 {
                     let row = g_times([cols[0][a], cols[1][a], cols[2][a]]);
                     for (b, v) in row.iter().enumerate() {
@@ -141,16 +168,13 @@ fn transform_weights(weight: &[f32], c_out: usize, c_in: usize, mr: usize) -> Ve
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::*;
+    use crate::conv::Micro;
     use crate::tile::SharedOut;
     use rayon::prelude::*;
     use std::arch::x86_64::*;
 
-    /// Tiles per block: the micro-kernel's width, two groups of 16.
-    const NB: usize = 32;
-    /// Padded input columns a group of 16 tiles reads: 4 per tile and the 2 more of the
-    /// last window.
-    const ROW: usize = 4 * 16 + 2;
-    /// Row stride of the packed window rows of a group.
+    /// Row stride of the packed window rows of a group (at least the 4·16 + 2 values that a
+    /// group of 16 tiles reads).
     const ROW_LD: usize = 80;
     /// Input channels per slab: a slab's `V` (36 × 64 × 32 values, 288 KiB) and a chunk's `M`
     /// stay in the core's L2 cache together.
@@ -163,14 +187,59 @@ mod x86 {
     struct Scratch {
         /// Six packed window rows of one channel and group, `ROW_LD` apart.
         rows: Vec<f32>,
-        /// `V`: position ξ at `ξ·vs`, then the slab's channel `c` at `c·NB`, one value per
-        /// tile (group `s` at `16·s`).
+        /// `V`: position ξ at `ξ·vs`, then the slab's channel `c` at `c·nb`, one value per
+        /// tile (group `s` at `lanes·s`).
         v: Vec<f32>,
-        /// `M`: position ξ at `ξ·ms`, then the chunk's output channel `k` at `k·NB`.
+        /// `M`: position ξ at `ξ·ms`, then the chunk's output channel `k` at `k·nb`.
         m: Vec<f32>,
     }
 
-    /// One group of up to 16 consecutive tiles of one row of tiles.
+    /// An input transform: six window rows (`ld` apart) of one group and channel to the 36
+    /// positions of `V` (`vs` apart).
+    type InputTf = unsafe fn(rows: *const f32, ld: usize, v: *mut f32, vs: usize);
+    /// An output transform: the 36 positions of `M` (`ms` apart) of one group and output
+    /// channel to `rows × cols` output pixels (rows `ld` apart), with bias and ReLU.
+    type OutputTf = unsafe fn(
+        m: *const f32,
+        ms: usize,
+        bias: f32,
+        relu: bool,
+        out: *mut f32,
+        ld: usize,
+        rows: usize,
+        cols: usize,
+    );
+
+    /// The pieces of one vector width: tiles per group (lanes), the largest weight panel
+    /// and the micro-kernel for a panel height, and the transforms. A block is two groups:
+    /// the micro-kernel's width.
+    struct Family {
+        lanes: usize,
+        mr_max: usize,
+        micro: fn(usize) -> Micro,
+        input_tf: InputTf,
+        output_tf: OutputTf,
+    }
+
+    /// AVX-512: groups of 16 tiles, 14 × 32 micro-kernel.
+    const AVX512: Family = Family {
+        lanes: 16,
+        mr_max: 14,
+        micro: crate::conv::x86::for_rows,
+        input_tf,
+        output_tf,
+    };
+
+    /// AVX2 + FMA: groups of 8 tiles, 6 × 16 micro-kernel.
+    const AVX2: Family = Family {
+        lanes: 8,
+        mr_max: 6,
+        micro: crate::conv::x86::for_rows_avx2,
+        input_tf: input_tf_avx2,
+        output_tf: output_tf_avx2,
+    };
+
+    /// One group of consecutive tiles (up to the family's lanes) of one row of tiles.
     #[derive(Clone, Copy)]
     struct Group {
         img: usize,
@@ -187,12 +256,14 @@ mod x86 {
         bias: Option<&[f32]>,
         relu: bool,
     ) -> Vec<f32> {
+        let fam = if group_tiles_for(g.out_hw().1) == 16 { &AVX512 } else { &AVX2 };
+        let (lanes, nb) = (fam.lanes, 2 * fam.lanes);
         let (ho, wo) = g.out_hw();
         let (c_in, c_out) = (g.c_in, g.c_out);
-        let mr = panel_rows(c_out);
+        let mr = panel_rows(c_out, fam.mr_max);
         let panels = c_out.div_ceil(mr);
         let u = transform_weights(weight, c_out, c_in, mr);
-        let micro = crate::conv::x86::for_rows(mr);
+        let micro = (fam.micro)(mr);
         // Slabs and chunks as even as possible.
         let slab = c_in.div_ceil(c_in.div_ceil(SLAB));
         let chunk_panels = {
@@ -201,20 +272,20 @@ mod x86 {
         };
         // Position strides 16 values longer than the matrices, so that the 36 vectors of one
         // group are not a multiple of 4 KiB apart.
-        let vs = slab * NB + 16;
-        let ms = chunk_panels * mr * NB + 16;
+        let vs = slab * nb + 16;
+        let ms = chunk_panels * mr * nb + 16;
         let (tiles_y, tiles_x) = (ho.div_ceil(4), wo.div_ceil(4));
-        // Groups of 16 tiles along each row of tiles, in order over images and rows; a block
-        // is two consecutive groups (possibly of different rows), so that narrow maps still
-        // fill the micro-kernel's 32 columns.
-        let groups_x = tiles_x.div_ceil(16);
+        // Groups of `lanes` tiles along each row of tiles, in order over images and rows; a
+        // block is two consecutive groups (possibly of different rows), so that narrow maps
+        // still fill the micro-kernel's 2·lanes columns.
+        let groups_x = tiles_x.div_ceil(lanes);
         let n_groups = g.b * tiles_y * groups_x;
         let group = |i: usize| Group {
             img: i / (tiles_y * groups_x),
             ty: (i / groups_x) % tiles_y,
-            tx0: 16 * (i % groups_x),
+            tx0: lanes * (i % groups_x),
         };
-        let strip: Vec<usize> = (0..slab).map(|c| c * NB).collect();
+        let strip: Vec<usize> = (0..slab).map(|c| c * nb).collect();
         let len = g.b * c_out * ho * wo;
         let mut out: Vec<f32> = Vec::with_capacity(len);
         let out_ptr = SharedOut::spare(&mut out);
@@ -236,16 +307,16 @@ mod x86 {
                         for (si, gr) in groups.iter().enumerate() {
                             for c in 0..cs {
                                 let plane = &x[(gr.img * c_in + c0 + c) * plane_in..][..plane_in];
-                                window(g, plane, gr, &mut s.rows);
-                                // SAFETY: AVX-512F is present (`available`); the rows hold six
-                                // rows of ROW = 66 values, ROW_LD apart; V holds XI·vs values
-                                // and position ξ of channel c, group si ends at
-                                // ξ·vs + c·NB + 16·si + 16 ≤ XI·vs.
+                                window(g, plane, gr, 4 * lanes + 2, &mut s.rows);
+                                // SAFETY: the family's ISA is present (`group_tiles`); the
+                                // rows hold six rows of 4·lanes + 2 values, ROW_LD apart; V
+                                // holds XI·vs values and position ξ of channel c, group si
+                                // ends at ξ·vs + c·nb + lanes·si + lanes ≤ XI·vs.
                                 unsafe {
-                                    input_tf(
+                                    (fam.input_tf)(
                                         s.rows.as_ptr(),
                                         ROW_LD,
-                                        s.v.as_mut_ptr().add(c * NB + 16 * si),
+                                        s.v.as_mut_ptr().add(c * nb + lanes * si),
                                         vs,
                                     )
                                 };
@@ -255,16 +326,16 @@ mod x86 {
                             for q in 0..qn {
                                 let a = (((q0 + q) * XI + xi) * c_in + c0) * mr;
                                 // SAFETY: U's panel (q0 + q, ξ) holds c_in·mr values from
-                                // channel 0, so cs·mr from c0; V_ξ holds cs rows of NB values
-                                // at the strip offsets; M_ξ has qn·mr rows of NB.
+                                // channel 0, so cs·mr from c0; V_ξ holds cs rows of nb values
+                                // at the strip offsets; M_ξ has qn·mr rows of nb.
                                 unsafe {
                                     micro(
                                         cs,
                                         u.as_ptr().add(a),
                                         s.v.as_ptr().add(xi * vs),
                                         strip.as_ptr(),
-                                        s.m.as_mut_ptr().add(xi * ms + q * mr * NB),
-                                        NB,
+                                        s.m.as_mut_ptr().add(xi * ms + q * mr * nb),
+                                        nb,
                                         c0 > 0,
                                     )
                                 };
@@ -273,7 +344,7 @@ mod x86 {
                     }
                     for (si, gr) in groups.iter().enumerate() {
                         let rows_out = 4.min(ho - 4 * gr.ty);
-                        let cols = (wo - 4 * gr.tx0).min(64);
+                        let cols = (wo - 4 * gr.tx0).min(4 * lanes);
                         for k in q0 * mr..(q0 + qn) * mr {
                             if k >= c_out {
                                 break;
@@ -282,12 +353,12 @@ mod x86 {
                             let base =
                                 (gr.img * c_out + k) * plane_out + 4 * gr.ty * wo + 4 * gr.tx0;
                             // SAFETY: M holds XI·ms values; group si of the chunk's channel
-                            // k − q0·mr ends at 35·ms + (qn·mr − 1)·NB + 16·si + 16 ≤ XI·ms;
-                            // the output rows 4·ty + a < ho, columns 4·tx0 + j < wo (j < cols)
-                            // of plane (img, k) belong to this block's group alone.
+                            // k − q0·mr ends at 35·ms + (qn·mr − 1)·nb + lanes·(si + 1) ≤
+                            // XI·ms; the output rows 4·ty + a < ho, columns 4·tx0 + j < wo
+                            // (j < cols) of plane (img, k) belong to this block's group alone.
                             unsafe {
-                                output_tf(
-                                    s.m.as_ptr().add((k - q0 * mr) * NB + 16 * si),
+                                (fam.output_tf)(
+                                    s.m.as_ptr().add((k - q0 * mr) * nb + lanes * si),
                                     ms,
                                     b,
                                     relu,
@@ -304,24 +375,24 @@ mod x86 {
         );
         // SAFETY: the blocks cover every group of every row of tiles of every image; each
         // wrote every output channel's rows 4·ty .. min(4·ty + 4, ho) over its columns
-        // 4·tx0 .. min(4·tx0 + 64, wo), so every value of the output is written; `len` is
+        // 4·tx0 .. min(4·tx0 + 4·lanes, wo), so every value of the output is written; `len` is
         // the capacity asked for.
         unsafe { out.set_len(len) };
         out
     }
 
     /// Packs the six window rows of group `gr` in channel plane `plane` (padded rows 4·ty ..
-    /// 4·ty + 5, columns 4·tx0 .. 4·tx0 + 65) into `buf`, `ROW_LD` apart, with zeros for the
+    /// 4·ty + 5, `row` columns from 4·tx0) into `buf`, `ROW_LD` apart, with zeros for the
     /// padding. (Reading the rows in place when they lie inside the image was slower: on the
     /// DPT head's 64-channel maps, 5.3 against 4.7 ms.)
-    fn window(g: &Conv2dS1, plane: &[f32], gr: &Group, buf: &mut [f32]) {
+    fn window(g: &Conv2dS1, plane: &[f32], gr: &Group, row: usize, buf: &mut [f32]) {
         let iy0 = (4 * gr.ty) as isize - g.pad as isize;
         let ix0 = (4 * gr.tx0) as isize - g.pad as isize;
         let (h, w) = (g.h as isize, g.w as isize);
-        let j_lo = (-ix0).clamp(0, ROW as isize) as usize;
-        let j_hi = (w - ix0).clamp(0, ROW as isize) as usize;
+        let j_lo = (-ix0).clamp(0, row as isize) as usize;
+        let j_hi = (w - ix0).clamp(0, row as isize) as usize;
         for r in 0..6 {
-            let dst = &mut buf[r * ROW_LD..][..ROW];
+            let dst = &mut buf[r * ROW_LD..][..row];
             let iy = iy0 + r as isize;
             if iy < 0 || iy >= h || j_lo >= j_hi {
                 dst.fill(0.0);
@@ -504,6 +575,169 @@ mod x86 {
             }
         }
     }
+
+    /// [`bt`] on 8 lanes.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn bt8(d: [__m256; 6]) -> [__m256; 6] {
+        let (four, five, two) = (_mm256_set1_ps(4.0), _mm256_set1_ps(-5.0), _mm256_set1_ps(2.0));
+        let m4 = _mm256_set1_ps(-4.0);
+        let a = _mm256_fmadd_ps(m4, d[2], d[4]);
+        let b = _mm256_fmadd_ps(m4, d[1], d[3]);
+        let c = _mm256_sub_ps(d[4], d[2]);
+        let e = _mm256_mul_ps(two, _mm256_sub_ps(d[3], d[1]));
+        [
+            _mm256_fmadd_ps(four, d[0], _mm256_fmadd_ps(five, d[2], d[4])),
+            _mm256_add_ps(a, b),
+            _mm256_sub_ps(a, b),
+            _mm256_add_ps(c, e),
+            _mm256_sub_ps(c, e),
+            _mm256_fmadd_ps(four, d[1], _mm256_fmadd_ps(five, d[3], d[5])),
+        ]
+    }
+
+    /// [`at`] on 8 lanes.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn at8(m: [__m256; 6]) -> [__m256; 4] {
+        let s12 = _mm256_add_ps(m[1], m[2]);
+        let d12 = _mm256_sub_ps(m[1], m[2]);
+        let s34 = _mm256_add_ps(m[3], m[4]);
+        let d34 = _mm256_sub_ps(m[3], m[4]);
+        [
+            _mm256_add_ps(_mm256_add_ps(m[0], s12), s34),
+            _mm256_fmadd_ps(_mm256_set1_ps(2.0), d34, d12),
+            _mm256_fmadd_ps(_mm256_set1_ps(4.0), s34, s12),
+            _mm256_add_ps(_mm256_fmadd_ps(_mm256_set1_ps(8.0), d34, d12), m[5]),
+        ]
+    }
+
+    /// The 4 × 4 transpose within each 128-bit half of `(r0, r1, r2, r3)`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn transpose4(r: [__m256; 4]) -> [__m256; 4] {
+        let lo01 = _mm256_unpacklo_ps(r[0], r[1]);
+        let hi01 = _mm256_unpackhi_ps(r[0], r[1]);
+        let lo23 = _mm256_unpacklo_ps(r[2], r[3]);
+        let hi23 = _mm256_unpackhi_ps(r[2], r[3]);
+        [
+            _mm256_shuffle_ps::<0x44>(lo01, lo23),
+            _mm256_shuffle_ps::<0xEE>(lo01, lo23),
+            _mm256_shuffle_ps::<0x44>(hi01, hi23),
+            _mm256_shuffle_ps::<0xEE>(hi01, hi23),
+        ]
+    }
+
+    /// [`input_tf`] for 8 tiles with AVX2: the 32 values of a row (tile t's 4 at 4t) are
+    /// de-interleaved as an 8 × 4 transpose (halves swapped across registers, then 4 × 4
+    /// within halves).
+    ///
+    /// # Safety
+    /// AVX2 and FMA; each row readable for 34 values; `v[ξ·vs + j]` writable for ξ < 36,
+    /// j < 8.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn input_tf_avx2(rows: *const f32, ld: usize, v: *mut f32, vs: usize) {
+        // SAFETY: 8 i32 values, read unaligned.
+        let rot = unsafe { _mm256_loadu_si256([1i32, 2, 3, 4, 5, 6, 7, 0].as_ptr().cast()) };
+        let mut h = [[_mm256_setzero_ps(); 6]; 6];
+        for (r, hr) in h.iter_mut().enumerate() {
+            // SAFETY: row r holds 34 readable values (caller).
+            unsafe {
+                let p = rows.add(r * ld);
+                let z = [0, 8, 16, 24].map(|o| _mm256_loadu_ps(p.add(o)));
+                // z[k] holds tiles 2k and 2k + 1; halves regrouped: tiles (0, 4), (1, 5),
+                // (2, 6), (3, 7).
+                let d = transpose4([
+                    _mm256_permute2f128_ps::<0x20>(z[0], z[2]),
+                    _mm256_permute2f128_ps::<0x31>(z[0], z[2]),
+                    _mm256_permute2f128_ps::<0x20>(z[1], z[3]),
+                    _mm256_permute2f128_ps::<0x31>(z[1], z[3]),
+                ]);
+                // Columns 4t + 4 and 4t + 5: d0, d1 one tile on, the last from 32 and 33.
+                let shift = |d: __m256, next: f32| {
+                    _mm256_blend_ps::<0x80>(_mm256_permutevar8x32_ps(d, rot), _mm256_set1_ps(next))
+                };
+                let d4 = shift(d[0], *p.add(32));
+                let d5 = shift(d[1], *p.add(33));
+                *hr = bt8([d[0], d[1], d[2], d[3], d4, d5]);
+            }
+        }
+        // Column j of h: the vertical transform of the horizontal one.
+        #[allow(clippy::needless_range_loop)]
+        for j in 0..6 {
+            let col = bt8(std::array::from_fn(|r| h[r][j]));
+            for (i, c) in col.iter().enumerate() {
+                // SAFETY: ξ = 6i + j < 36 (caller).
+                unsafe { _mm256_storeu_ps(v.add((i * 6 + j) * vs), *c) };
+            }
+        }
+    }
+
+    /// [`output_tf`] for 8 tiles with AVX2 (the inverse of [`input_tf_avx2`]'s transpose).
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `m[ξ·ms ..][..8]` readable for ξ < 36; the `rows ≤ 4` rows of
+    /// `cols ≤ 32` values at `out` writable by this caller alone.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn output_tf_avx2(
+        m: *const f32,
+        ms: usize,
+        bias: f32,
+        relu: bool,
+        out: *mut f32,
+        ld: usize,
+        rows: usize,
+        cols: usize,
+    ) {
+        let mut t = [[_mm256_setzero_ps(); 6]; 4];
+        for j in 0..6 {
+            // SAFETY: ξ = 6i + j < 36 (caller).
+            let col: [__m256; 6] =
+                std::array::from_fn(|i| unsafe { _mm256_loadu_ps(m.add((i * 6 + j) * ms)) });
+            for (ta, r) in t.iter_mut().zip(at8(col)) {
+                ta[j] = r;
+            }
+        }
+        let b = _mm256_set1_ps(bias);
+        let zero = _mm256_setzero_ps();
+        // SAFETY: 8 i32 values, read unaligned.
+        let lane = unsafe { _mm256_loadu_si256([0i32, 1, 2, 3, 4, 5, 6, 7].as_ptr().cast()) };
+        for (a, ta) in t.iter().enumerate().take(rows) {
+            let mut y = at8(*ta);
+            for v in &mut y {
+                *v = _mm256_add_ps(*v, b);
+                if relu {
+                    *v = _mm256_max_ps(*v, zero);
+                }
+            }
+            // r[k] holds tiles k and k + 4 (their 4 pixels each); z[k] tiles 2k and 2k + 1.
+            let r = transpose4(y);
+            let z = [
+                _mm256_permute2f128_ps::<0x20>(r[0], r[1]),
+                _mm256_permute2f128_ps::<0x20>(r[2], r[3]),
+                _mm256_permute2f128_ps::<0x31>(r[0], r[1]),
+                _mm256_permute2f128_ps::<0x31>(r[2], r[3]),
+            ];
+            for (i, zi) in z.iter().enumerate() {
+                let n = cols.saturating_sub(8 * i).min(8);
+                if n == 0 {
+                    break;
+                }
+                // SAFETY: the first n of the 8 values at out + a·ld + 8i are inside the
+                // caller's rows × cols region (the masked store writes only those).
+                unsafe {
+                    let ptr = out.add(a * ld + 8 * i);
+                    if n == 8 {
+                        _mm256_storeu_ps(ptr, *zi);
+                    } else {
+                        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lane);
+                        _mm256_maskstore_ps(ptr, mask, *zi);
+                    }
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -551,7 +785,7 @@ mod tests {
     #[test]
     fn matches_the_direct_sum() {
         if !available() {
-            eprintln!("winograd: no AVX-512 here, skipped");
+            eprintln!("winograd: no AVX2 or AVX-512 here, skipped");
             return;
         }
         let mut seed = 0x9e37_79b9_7f4a_7c15u64;

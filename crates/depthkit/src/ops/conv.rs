@@ -923,8 +923,8 @@ impl ConvElement for f32 {
         {
             use depthkit_kernels::winograd;
             let d = g.stride1();
-            let tiles = g.wo.div_ceil(4);
-            if winograd::supports(&d) && 4 * tiles >= tiles.div_ceil(16) * 16 {
+            let (tiles, lanes) = (g.wo.div_ceil(4), winograd::group_tiles_for(g.wo));
+            if winograd::supports(&d) && tiles >= 4 && 4 * tiles >= tiles.div_ceil(lanes) * lanes {
                 return winograd::conv3x3_winograd(&d, x, w, epi)
                     .map(Some)
                     .map_err(|e| candle::Error::Msg(e.to_string()));
