@@ -11,7 +11,7 @@
 //!   work is split over rayon's current thread pool.
 //! - [`conv`]: direct stride-1 convolution (the GEMM micro-kernel reading the padded input
 //!   through a table of tap offsets: no im2col, no packing of B).
-//! - [`winograd`]: 3 × 3 stride-1 convolution by Winograd F(4 × 4, 3 × 3) (AVX-512).
+//! - [`winograd`]: 3 × 3 stride-1 convolution by Winograd F(4 × 4, 3 × 3) (AVX-512 and AVX2).
 //! - [`conv_grad`]: the weight gradient of a stride-1 convolution, vectorised along output rows
 //!   straight from the input and the output gradient (no im2col).
 //! - [`im2col`]: the im2col matrix of a stride-1 or stride-2 convolution and its transpose,

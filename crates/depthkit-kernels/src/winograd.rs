@@ -6,20 +6,26 @@
 //! Convolutional Neural Networks", 2016; interpolation points 0, ±1, ±2, ∞). The sum over
 //! input channels is, for each of the 36 positions ξ of the transformed tile, a matrix product
 //! `M_ξ[c_out × tiles] = U_ξ[c_out × c_in] · V_ξ[c_in × tiles]`, run by the direct
-//! convolution's micro-kernel (`MR` output channels × 32 tiles).
+//! convolution's micro-kernel (`MR` output channels × one block of tiles).
 //!
-//! Work goes in blocks of 32 tiles along one row of tiles: a block's input windows are
-//! transformed into `V` (36 × c_in × 32 values), multiplied into `M` and transformed back into
-//! the output, bias and activation applied, all while they are in the core's L2 cache. The
-//! transforms are vectorised across the 16 tiles of a vector: the input row is de-interleaved
-//! into its four columns modulo 4 (the window of tile t starts at column 4t), and the output
-//! interleaved back the same way.
+//! Work goes in blocks of two groups of tiles (a group: up to one vector's lanes of
+//! consecutive tiles of one row of tiles; the two groups may lie on different rows, so narrow
+//! maps still fill a block): a block's input windows are transformed into `V` (36 × a slab of
+//! input channels × the block's tiles), multiplied into `M` (36 × a chunk of output channels
+//! × the tiles) and transformed back into the output, bias and activation applied, all while
+//! they are in the core's L2 cache. The transforms are vectorised across a group's tiles: the
+//! input row is de-interleaved into its four columns modulo 4 (the window of tile t starts at
+//! column 4t), and the output interleaved back the same way.
 //!
 //! Arithmetic: the transforms add and subtract inputs with weights up to 8 (output) and 5
 //! (input), so rounding errors are a few times those of the direct sum (tested against f64 at
-//! 1e-5 of the output's scale); the weights are transformed in f64.
+//! 1e-5 of the output's scale); the weights are transformed in f64. A NaN or infinity in an
+//! input window reaches all 16 outputs of its tile (the direct sum confines it to the outputs
+//! whose 3 × 3 window holds it).
 //!
-//! AVX-512 only ([`available`]); the callers use the direct kernel elsewhere.
+//! AVX-512 (groups of 16 tiles) and AVX2 + FMA (groups of 8, also chosen on AVX-512 CPUs for
+//! narrow maps, see [`group_tiles_for`]); [`available`] is false elsewhere, where the callers
+//! use the direct kernel.
 
 use crate::conv::Conv2dS1;
 use crate::cpu::{self, Isa};
@@ -183,6 +189,14 @@ mod x86 {
     /// values (576 KiB).
     const CHUNK: usize = 128;
 
+    thread_local! {
+        /// Each thread's buffers, kept between calls: allocating and zeroing them per rayon
+        /// job (about 1 MiB) faulted fresh pages in every convolution.
+        static SCRATCH: std::cell::RefCell<Scratch> = const {
+            std::cell::RefCell::new(Scratch { rows: Vec::new(), v: Vec::new(), m: Vec::new() })
+        };
+    }
+
     /// Per-thread buffers of one block.
     struct Scratch {
         /// Six packed window rows of one channel and group, `ROW_LD` apart.
@@ -222,13 +236,8 @@ mod x86 {
     }
 
     /// AVX-512: groups of 16 tiles, 14 × 32 micro-kernel.
-    const AVX512: Family = Family {
-        lanes: 16,
-        mr_max: 14,
-        micro: crate::conv::x86::for_rows,
-        input_tf,
-        output_tf,
-    };
+    const AVX512: Family =
+        Family { lanes: 16, mr_max: 14, micro: crate::conv::x86::for_rows, input_tf, output_tf };
 
     /// AVX2 + FMA: groups of 8 tiles, 6 × 16 micro-kernel.
     const AVX2: Family = Family {
@@ -238,6 +247,20 @@ mod x86 {
         input_tf: input_tf_avx2,
         output_tf: output_tf_avx2,
     };
+
+    impl Scratch {
+        /// Grows the buffers to hold `v` and `m` values (they never shrink; new values are
+        /// zero, stale ones finite or not, only ever read into discarded columns).
+        fn fit(&mut self, v: usize, m: usize) {
+            self.rows.resize(6 * ROW_LD, 0.0);
+            if self.v.len() < v {
+                self.v.resize(v, 0.0);
+            }
+            if self.m.len() < m {
+                self.m.resize(m, 0.0);
+            }
+        }
+    }
 
     /// One group of consecutive tiles (up to the family's lanes) of one row of tiles.
     #[derive(Clone, Copy)]
@@ -291,13 +314,9 @@ mod x86 {
         let out_ptr = SharedOut::spare(&mut out);
         let (u, strip) = (&u, &strip);
         let (plane_in, plane_out) = (g.h * g.w, ho * wo);
-        (0..n_groups.div_ceil(2)).into_par_iter().for_each_init(
-            || Scratch {
-                rows: vec![0f32; 6 * ROW_LD],
-                v: vec![0f32; XI * vs],
-                m: vec![0f32; XI * ms],
-            },
-            |s, blk| {
+        (0..n_groups.div_ceil(2)).into_par_iter().for_each(|blk| {
+            SCRATCH.with_borrow_mut(|s| {
+                s.fit(XI * vs, XI * ms);
                 let groups: Vec<Group> =
                     (2 * blk..(2 * blk + 2).min(n_groups)).map(group).collect();
                 for q0 in (0..panels).step_by(chunk_panels) {
@@ -371,8 +390,8 @@ mod x86 {
                         }
                     }
                 }
-            },
-        );
+            })
+        });
         // SAFETY: the blocks cover every group of every row of tiles of every image; each
         // wrote every output channel's rows 4·ty .. min(4·ty + 4, ho) over its columns
         // 4·tx0 .. min(4·tx0 + 4·lanes, wo), so every value of the output is written; `len` is

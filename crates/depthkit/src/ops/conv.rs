@@ -909,12 +909,13 @@ impl ConvElement for f32 {
         // GEMM, which blocks them. ResNet50 /1 step on Zen 2 (16 MiB L3): no limit 5953 ms,
         // 2 MiB 5876, 8 MiB 5584–5637, 16 MiB 5476, 32 MiB 5521.
         const DIRECT_MAX_WEIGHT_BYTES: usize = 16 << 20;
-        // 3×3 at stride 1 on AVX-512, under the same weight limit (its transformed weights
-        // are 4× as large): Winograd F(4×4, 3×3), where its groups of 16 tiles (64 output
-        // pixels) along a row are at least a quarter used. Zen 4, kernel bench (ms, direct
-        // -> Winograd): DPT fusion 64→64 @148×196 12.0 -> 4.7-5.8, head 32→32 @518×686
-        // 51-64 -> 33, R50 decoder 320→128 @128² b2 131 -> 41, 768→256 @64² b2 151-169 -> 87,
-        // U-Net 384→128 @16² b32 69-73 -> 45-49.
+        // 3×3 at stride 1 with AVX-512 or AVX2, under the same weight limit (its transformed
+        // weights are 4× as large): Winograd F(4×4, 3×3), for rows of at least 4 tiles (16
+        // pixels) that fill at least a quarter of its groups of tiles (16 or 8). Zen 4,
+        // kernel bench (ms, direct -> Winograd): DPT fusion 64→64 @148×196 12.0 -> 4.7-5.9,
+        // head 32→32 @518×686 51-64 -> 33, R50 decoder 320→128 @128² b2 128-131 -> 38-41,
+        // 768→256 @64² b2 143-169 -> 74-87, U-Net 64→64 @32² b32 12.1 -> 5.0, 384→128 @16²
+        // b32 68-73 -> 30 (the model runs that one as an implicit GEMM otherwise).
         if g.kh == 3
             && g.kw == 3
             && g.stride == 1
