@@ -19,9 +19,10 @@
 //!
 //! Arithmetic: the transforms add and subtract inputs with weights up to 8 (output) and 5
 //! (input), so rounding errors are a few times those of the direct sum (tested against f64 at
-//! 1e-5 of the output's scale); the weights are transformed in f64. A NaN or infinity in an
-//! input window reaches all 16 outputs of its tile (the direct sum confines it to the outputs
-//! whose 3 × 3 window holds it).
+//! 1e-5 of the output's scale); the weights are transformed in f64. A NaN or infinity in the
+//! input reaches every output of the tiles whose 6 × 6 windows hold it (up to 2 × 2 tiles;
+//! an infinity comes out as NaN), where the direct sum confines it to the outputs whose 3 × 3
+//! window holds it.
 //!
 //! AVX-512 (groups of 16 tiles) and AVX2 + FMA (groups of 8, also chosen on AVX-512 CPUs for
 //! narrow maps, see [`group_tiles_for`]); [`available`] is false elsewhere, where the callers
@@ -71,7 +72,8 @@ pub fn group_tiles() -> usize {
 pub fn group_tiles_for(wo: usize) -> usize {
     let widest = group_tiles();
     let tiles = wo.div_ceil(4);
-    if widest == 16 && 4 * tiles < 3 * 16 * tiles.div_ceil(16) {
+    // (Every AVX-512F CPU has AVX2 and FMA, but a virtual machine may hide them: checked.)
+    if widest == 16 && 4 * tiles < 3 * 16 * tiles.div_ceil(16) && cpu::supported(Isa::Avx2Fma) {
         8
     } else {
         widest
@@ -843,6 +845,8 @@ mod tests {
                 .zip(&want)
                 .map(|(a, b)| (*a as f64 - b).abs() / scale)
                 .fold(0f64, f64::max);
+            // (`f64::max` would drop a NaN: every value must be finite first.)
+            assert!(got.iter().all(|v| v.is_finite()), "{g:?}: a non-finite output");
             assert!(worst < 1e-5, "{g:?}: worst error {worst:e} of the scale");
         }
     }

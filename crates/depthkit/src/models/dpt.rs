@@ -184,8 +184,9 @@ impl FusionLayer {
         let (oh, ow) = out_hw.unwrap_or((2 * hh, 2 * hw));
         // The reference projects after upsampling. The two commute: the 1×1 convolution mixes
         // channels pixel by pixel, the upsampling mixes pixels channel by channel with weights
-        // that sum to 1 (so the bias passes through), hence projecting first, at a quarter of
-        // the pixels, gives the same map up to rounding (parity tests unchanged).
+        // that sum to 1 (so the bias passes through), hence projecting first (at a quarter of
+        // the pixels when the upsampling doubles the size) gives the same map up to rounding
+        // (parity tests unchanged).
         let h = conv_fwd(&self.projection, &h, "dpt.fusion.projection (conv 1x1)")?;
         let _s = profile::scope("dpt.fusion.upsample (bilinear)", 0.0);
         interp::upsample_bilinear_ac(&h, oh, ow)

@@ -910,8 +910,10 @@ impl ConvElement for f32 {
         // 2 MiB 5876, 8 MiB 5584–5637, 16 MiB 5476, 32 MiB 5521.
         const DIRECT_MAX_WEIGHT_BYTES: usize = 16 << 20;
         // 3×3 at stride 1 with AVX-512 or AVX2, under the same weight limit (its transformed
-        // weights are 4× as large): Winograd F(4×4, 3×3), for rows of at least 4 tiles (16
-        // pixels) that fill at least a quarter of its groups of tiles (16 or 8). Zen 4,
+        // weights are 4× as large): Winograd F(4×4, 3×3), for rows of at least 4 tiles (13
+        // pixels) that fill at least a quarter of its groups of tiles (16 or 8), and with the
+        // AVX2 family at least 8 output channels (32→1 and 32→3 at 256² were slower than the
+        // direct kernel there; with AVX-512 it won on every shape tried). Zen 4,
         // kernel bench (ms, direct -> Winograd): DPT fusion 64→64 @148×196 12.0 -> 4.7-5.9,
         // head 32→32 @518×686 51-64 -> 33, R50 decoder 320→128 @128² b2 128-131 -> 38-41,
         // 768→256 @64² b2 143-169 -> 74-87, U-Net 64→64 @32² b32 12.1 -> 5.0, 384→128 @16²
@@ -925,7 +927,11 @@ impl ConvElement for f32 {
             use depthkit_kernels::winograd;
             let d = g.stride1();
             let (tiles, lanes) = (g.wo.div_ceil(4), winograd::group_tiles_for(g.wo));
-            if winograd::supports(&d) && tiles >= 4 && 4 * tiles >= tiles.div_ceil(lanes) * lanes {
+            if winograd::supports(&d)
+                && tiles >= 4
+                && 4 * tiles >= tiles.div_ceil(lanes) * lanes
+                && (lanes == 16 || g.c_out >= 8)
+            {
                 return winograd::conv3x3_winograd(&d, x, w, epi)
                     .map(Some)
                     .map_err(|e| candle::Error::Msg(e.to_string()));
