@@ -427,41 +427,71 @@ mod x86 {
         }
     }
 
-    /// `Bᵀ d` for one column of 6 values (per lane).
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn bt(d: [__m512; 6]) -> [__m512; 6] {
-        let (four, five, two) = (_mm512_set1_ps(4.0), _mm512_set1_ps(-5.0), _mm512_set1_ps(2.0));
-        let m4 = _mm512_set1_ps(-4.0);
-        let a = _mm512_fmadd_ps(m4, d[2], d[4]);
-        let b = _mm512_fmadd_ps(m4, d[1], d[3]);
-        let c = _mm512_sub_ps(d[4], d[2]);
-        let e = _mm512_mul_ps(two, _mm512_sub_ps(d[3], d[1]));
-        [
-            _mm512_fmadd_ps(four, d[0], _mm512_fmadd_ps(five, d[2], d[4])),
-            _mm512_add_ps(a, b),
-            _mm512_sub_ps(a, b),
-            _mm512_add_ps(c, e),
-            _mm512_sub_ps(c, e),
-            _mm512_fmadd_ps(four, d[1], _mm512_fmadd_ps(five, d[3], d[5])),
-        ]
+    /// `Bᵀ d` and `Aᵀ m` for one column of 6 values per lane, for one vector type: the same
+    /// arithmetic, operation for operation, with AVX-512 and with AVX2.
+    macro_rules! transforms {
+        ($bt:ident, $at:ident, $v:ty, $feature:literal, $set1:ident, $add:ident, $sub:ident,
+         $mul:ident, $fmadd:ident) => {
+            /// `Bᵀ d` for one column of 6 values (per lane).
+            #[inline]
+            #[target_feature(enable = $feature)]
+            fn $bt(d: [$v; 6]) -> [$v; 6] {
+                let (four, five, two) = ($set1(4.0), $set1(-5.0), $set1(2.0));
+                let m4 = $set1(-4.0);
+                let a = $fmadd(m4, d[2], d[4]);
+                let b = $fmadd(m4, d[1], d[3]);
+                let c = $sub(d[4], d[2]);
+                let e = $mul(two, $sub(d[3], d[1]));
+                [
+                    $fmadd(four, d[0], $fmadd(five, d[2], d[4])),
+                    $add(a, b),
+                    $sub(a, b),
+                    $add(c, e),
+                    $sub(c, e),
+                    $fmadd(four, d[1], $fmadd(five, d[3], d[5])),
+                ]
+            }
+
+            /// `Aᵀ m` for one column of 6 values (per lane).
+            #[inline]
+            #[target_feature(enable = $feature)]
+            fn $at(m: [$v; 6]) -> [$v; 4] {
+                let s12 = $add(m[1], m[2]);
+                let d12 = $sub(m[1], m[2]);
+                let s34 = $add(m[3], m[4]);
+                let d34 = $sub(m[3], m[4]);
+                [
+                    $add($add(m[0], s12), s34),
+                    $fmadd($set1(2.0), d34, d12),
+                    $fmadd($set1(4.0), s34, s12),
+                    $add($fmadd($set1(8.0), d34, d12), m[5]),
+                ]
+            }
+        };
     }
 
-    /// `Aᵀ m` for one column of 6 values (per lane).
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn at(m: [__m512; 6]) -> [__m512; 4] {
-        let s12 = _mm512_add_ps(m[1], m[2]);
-        let d12 = _mm512_sub_ps(m[1], m[2]);
-        let s34 = _mm512_add_ps(m[3], m[4]);
-        let d34 = _mm512_sub_ps(m[3], m[4]);
-        [
-            _mm512_add_ps(_mm512_add_ps(m[0], s12), s34),
-            _mm512_fmadd_ps(_mm512_set1_ps(2.0), d34, d12),
-            _mm512_fmadd_ps(_mm512_set1_ps(4.0), s34, s12),
-            _mm512_add_ps(_mm512_fmadd_ps(_mm512_set1_ps(8.0), d34, d12), m[5]),
-        ]
-    }
+    transforms!(
+        bt,
+        at,
+        __m512,
+        "avx512f",
+        _mm512_set1_ps,
+        _mm512_add_ps,
+        _mm512_sub_ps,
+        _mm512_mul_ps,
+        _mm512_fmadd_ps
+    );
+    transforms!(
+        bt8,
+        at8,
+        __m256,
+        "avx2,fma",
+        _mm256_set1_ps,
+        _mm256_add_ps,
+        _mm256_sub_ps,
+        _mm256_mul_ps,
+        _mm256_fmadd_ps
+    );
 
     /// Lane indices of the de-interleave (`evens`, `odds` of two vectors) and the interleave
     /// (`lo`, `hi` halves).
@@ -595,42 +625,6 @@ mod x86 {
                 unsafe { _mm512_mask_storeu_ps(out.add(a * ld + 16 * i), mask, *zi) };
             }
         }
-    }
-
-    /// [`bt`] on 8 lanes.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn bt8(d: [__m256; 6]) -> [__m256; 6] {
-        let (four, five, two) = (_mm256_set1_ps(4.0), _mm256_set1_ps(-5.0), _mm256_set1_ps(2.0));
-        let m4 = _mm256_set1_ps(-4.0);
-        let a = _mm256_fmadd_ps(m4, d[2], d[4]);
-        let b = _mm256_fmadd_ps(m4, d[1], d[3]);
-        let c = _mm256_sub_ps(d[4], d[2]);
-        let e = _mm256_mul_ps(two, _mm256_sub_ps(d[3], d[1]));
-        [
-            _mm256_fmadd_ps(four, d[0], _mm256_fmadd_ps(five, d[2], d[4])),
-            _mm256_add_ps(a, b),
-            _mm256_sub_ps(a, b),
-            _mm256_add_ps(c, e),
-            _mm256_sub_ps(c, e),
-            _mm256_fmadd_ps(four, d[1], _mm256_fmadd_ps(five, d[3], d[5])),
-        ]
-    }
-
-    /// [`at`] on 8 lanes.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn at8(m: [__m256; 6]) -> [__m256; 4] {
-        let s12 = _mm256_add_ps(m[1], m[2]);
-        let d12 = _mm256_sub_ps(m[1], m[2]);
-        let s34 = _mm256_add_ps(m[3], m[4]);
-        let d34 = _mm256_sub_ps(m[3], m[4]);
-        [
-            _mm256_add_ps(_mm256_add_ps(m[0], s12), s34),
-            _mm256_fmadd_ps(_mm256_set1_ps(2.0), d34, d12),
-            _mm256_fmadd_ps(_mm256_set1_ps(4.0), s34, s12),
-            _mm256_add_ps(_mm256_fmadd_ps(_mm256_set1_ps(8.0), d34, d12), m[5]),
-        ]
     }
 
     /// The 4 × 4 transpose within each 128-bit half of `(r0, r1, r2, r3)`.
