@@ -112,20 +112,17 @@ pub fn conv3x3_winograd(
             weight.len()
         )));
     }
+    let only_bias_and_relu =
+        matches!(epi.act, Act::None | Act::Relu) && epi.scale.is_none() && epi.residual.is_none();
     let bias = match epi.bias {
-        Bias::None => None,
-        Bias::Rows(b) => Some(b),
-        Bias::Columns(_) => None,
+        Bias::None if only_bias_and_relu => None,
+        Bias::Rows(b) if only_bias_and_relu => Some(b),
+        _ => {
+            return Err(GemmError::new(
+                "winograd: only a per-channel bias and a ReLU can be fused".into(),
+            ))
+        }
     };
-    if matches!(epi.bias, Bias::Columns(_))
-        || !matches!(epi.act, Act::None | Act::Relu)
-        || epi.scale.is_some()
-        || epi.residual.is_some()
-    {
-        return Err(GemmError::new(
-            "winograd: only a per-channel bias and a ReLU can be fused".into(),
-        ));
-    }
     epi.check(g.c_out, 0)?;
     #[cfg(target_arch = "x86_64")]
     {
@@ -281,9 +278,9 @@ mod x86 {
         bias: Option<&[f32]>,
         relu: bool,
     ) -> Vec<f32> {
-        let fam = if group_tiles_for(g.out_hw().1) == 16 { &AVX512 } else { &AVX2 };
-        let (lanes, nb) = (fam.lanes, 2 * fam.lanes);
         let (ho, wo) = g.out_hw();
+        let fam = if group_tiles_for(wo) == 16 { &AVX512 } else { &AVX2 };
+        let (lanes, nb) = (fam.lanes, 2 * fam.lanes);
         let (c_in, c_out) = (g.c_in, g.c_out);
         let mr = panel_rows(c_out, fam.mr_max);
         let panels = c_out.div_ceil(mr);
@@ -319,8 +316,10 @@ mod x86 {
         (0..n_groups.div_ceil(2)).into_par_iter().for_each(|blk| {
             SCRATCH.with_borrow_mut(|s| {
                 s.fit(XI * vs, XI * ms);
-                let groups: Vec<Group> =
-                    (2 * blk..(2 * blk + 2).min(n_groups)).map(group).collect();
+                // The block's one or two groups (no allocation per block).
+                let (first, count) = (2 * blk, 2.min(n_groups - 2 * blk));
+                let groups = [group(first), group(first + count - 1)];
+                let groups = &groups[..count];
                 for q0 in (0..panels).step_by(chunk_panels) {
                     let qn = chunk_panels.min(panels - q0);
                     for c0 in (0..c_in).step_by(slab) {
