@@ -264,3 +264,49 @@ fn a_broken_training_run_is_a_clear_error() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("run.json"), "{}", stderr(&o));
 }
+
+#[test]
+fn non_finite_predictions_are_an_error_or_masked_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let data = synth(d, "indoors", 2);
+    let preds = d.join("preds");
+    let stems = gt_predictions(&data, &preds);
+    // One prediction with a NaN and an infinity, on pixels the mask scores.
+    let (index, _) = depthkit::data::DiodeIndex::scan(&data).unwrap();
+    let sample = index.samples().iter().find(|s| s.stem == stems[0]).unwrap();
+    let raw = depthkit::data::load_raw(sample).unwrap();
+    let valid: Vec<usize> = (0..raw.mask.len())
+        .filter(|&i| raw.mask[i] && (0.6..=350.0).contains(&raw.depth[i]))
+        .take(2)
+        .collect();
+    assert_eq!(valid.len(), 2);
+    let path = preds.join(format!("{}.npy", stems[0]));
+    let mut arr = depthkit::npy::read_npy(&path).unwrap();
+    arr.data[valid[0]] = f32::NAN;
+    arr.data[valid[1]] = f32::INFINITY;
+    depthkit::npy::write_npy_f32(&path, &arr.shape, &arr.data).unwrap();
+
+    let o = depthkit_in(d, args!["eval", "--data", data, "--pred-dir", preds, "--quiet"]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("2 non-finite value(s)") && err.contains(&stems[0]), "{err}");
+    assert!(!d.join("report.json").exists());
+
+    let o = depthkit_in(
+        d,
+        args!["eval", "--data", data, "--pred-dir", preds, "--quiet", "--nonfinite", "mask"],
+    );
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("2 valid pixel(s) in 1 image(s)"), "{err}");
+    let report = read_report(&d.join("report.json"));
+    let masked: Vec<u64> = report["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|i| i["nonfinite_pixels"].as_u64())
+        .collect();
+    assert_eq!(masked, [2], "{report}");
+    assert!(report["overall"]["abs_rel"].as_f64().unwrap().is_finite(), "{report}");
+}

@@ -15,28 +15,28 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 pub enum Error {
     /// An operating-system error while reading or writing `path`. (The I/O error is part of the
     /// message, not a separate `source`, so that an error chain prints it once.)
-    #[error("{}: {cause}", path.display())]
+    #[error("{}: {cause}", crate::fsutil::shown(path))]
     Io { path: PathBuf, cause: std::io::Error },
 
     /// An image file that cannot be decoded, is truncated, or is too large.
-    #[error("{}: {message}", path.display())]
+    #[error("{}: {message}", crate::fsutil::shown(path))]
     Image { path: PathBuf, message: String },
 
     /// A `.npy` file that cannot be read or has the wrong dtype or shape.
-    #[error("{}: {message}", path.display())]
+    #[error("{}: {message}", crate::fsutil::shown(path))]
     Npy { path: PathBuf, message: String },
 
     /// A model configuration (`config.json`, `preprocessor_config.json`) that is missing,
     /// malformed or inconsistent.
-    #[error("{}: {message}", path.display())]
+    #[error("{}: {message}", crate::fsutil::shown(path))]
     Config { path: PathBuf, message: String },
 
     /// A checkpoint that does not match the model: missing, unused or mis-shaped tensors.
-    #[error("{}: {message}", path.display())]
+    #[error("{}: {message}", crate::fsutil::shown(path))]
     Checkpoint { path: PathBuf, message: String },
 
     /// A dataset problem: empty dataset, corrupt sample, inconsistent files.
-    #[error("{}: {message}", path.display())]
+    #[error("{}: {message}", crate::fsutil::shown(path))]
     Dataset { path: PathBuf, message: String },
 
     /// A problem with the model hub (download failure, offline mode without a cached copy).

@@ -22,13 +22,14 @@ where
     };
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}-{}", std::process::id(), unique()));
+    let tmp = dir.join(format!(".{name}{TMP_MARK}{}-{}", std::process::id(), unique()));
+    // Errors name the output, not the temporary file the user never asked for.
     let result = (|| {
-        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(path, e))?;
         let mut w = std::io::BufWriter::new(file);
         fill(&mut w)?;
-        let file = w.into_inner().map_err(|e| Error::io(&tmp, e.into_error()))?;
-        file.sync_all().map_err(|e| Error::io(&tmp, e))?;
+        let file = w.into_inner().map_err(|e| Error::io(path, e.into_error()))?;
+        file.sync_all().map_err(|e| Error::io(path, e))?;
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     })();
     if result.is_err() {
@@ -37,9 +38,70 @@ where
     result
 }
 
+/// What [`write_atomic`]'s temporary names carry between the file name and `<pid>-<n>`.
+const TMP_MARK: &str = ".tmp-";
+
+/// Removes the temporary files that [`write_atomic`] left in `dir` when its process was
+/// killed (those whose process no longer runs); returns how many it removed.
+///
+/// Only names of the form `.<name>.tmp-<pid>-<n>` are touched. Where processes cannot be
+/// looked up (no `/proc`), nothing is removed.
+pub fn remove_stale_temporaries(dir: &Path) -> Result<usize> {
+    if !Path::new("/proc/self").exists() {
+        return Ok(0);
+    }
+    let mut removed = 0;
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let Ok(entry) = entry else { continue };
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = temporary_pid(&name) else { continue };
+        let alive = Path::new("/proc").join(pid.to_string()).exists();
+        if !alive && entry.file_type().is_ok_and(|t| t.is_file()) {
+            if std::fs::remove_file(entry.path()).is_ok() {
+                removed += 1;
+            }
+        }
+    }
+    Ok(removed)
+}
+
+/// The process id in a [`write_atomic`] temporary name, or `None` for any other name.
+fn temporary_pid(name: &str) -> Option<u32> {
+    let rest = name.strip_prefix('.')?;
+    let (_, tail) = rest.rsplit_once(TMP_MARK)?;
+    let (pid, n) = tail.split_once('-')?;
+    n.parse::<u64>().ok()?;
+    pid.parse().ok()
+}
+
+/// Checks that files can be created in `dir`, by creating and removing a temporary one, so
+/// that a read-only output folder is refused before any work.
+pub fn check_writable(dir: &Path) -> Result<()> {
+    let probe = dir.join(format!(".depthkit-probe{TMP_MARK}{}-{}", std::process::id(), unique()));
+    std::fs::File::create(&probe).map_err(|e| Error::io(dir, e))?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
 /// Writes `bytes` to `path` atomically.
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomic(path, |w| w.write_all(bytes).map_err(|e| Error::io(path, e)))
+}
+
+/// A path as shown in messages: lossy UTF-8 with control characters escaped (`\n`, `\u{1b}`),
+/// so that a file name cannot forge a line of the log or move the terminal's cursor.
+pub fn shown(path: &Path) -> String {
+    escape(&path.to_string_lossy())
+}
+
+/// `s` with its control characters escaped as Rust escapes them; everything else as it is.
+pub fn escape(s: &str) -> String {
+    if !s.chars().any(char::is_control) {
+        return s.to_string();
+    }
+    s.chars()
+        .map(|c| if c.is_control() { c.escape_default().to_string() } else { c.to_string() })
+        .collect()
 }
 
 fn unique() -> u64 {
@@ -63,6 +125,31 @@ mod tests {
         assert!(err.is_err());
         assert!(!path.exists());
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn stale_temporaries_are_removed_live_ones_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        // A pid that cannot exist (above the kernel's maximum) and our own.
+        let dead = dir.path().join(".x.npy.tmp-4194305-0");
+        let live = dir.path().join(format!(".x.png.tmp-{}-7", std::process::id()));
+        let other = dir.path().join(".notes.tmp-1-x");
+        for p in [&dead, &live, &other] {
+            std::fs::write(p, b"partial").unwrap();
+        }
+        assert_eq!(temporary_pid(".x.npy.tmp-4194305-0"), Some(4194305));
+        if Path::new("/proc/self").exists() {
+            assert_eq!(remove_stale_temporaries(dir.path()).unwrap(), 1);
+            assert!(!dead.exists());
+        }
+        assert!(live.exists() && other.exists());
+    }
+
+    #[test]
+    fn control_characters_are_escaped() {
+        assert_eq!(shown(Path::new("a/b c.png")), "a/b c.png");
+        assert_eq!(shown(Path::new("x\nerror: forged.png")), "x\\nerror: forged.png");
+        assert_eq!(escape("\u{1b}[2Jé"), "\\u{1b}[2Jé");
     }
 
     #[test]

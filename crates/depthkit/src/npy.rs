@@ -33,14 +33,49 @@ impl NpyArray {
     }
 }
 
-/// Reads a `.npy` file.
+/// Reads a `.npy` file. A FIFO or device is refused before anything is read, and so is a
+/// file whose header does not match its length, so that no read blocks or grows without end.
 pub fn read_npy(path: &Path) -> Result<NpyArray> {
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if !meta.is_file() {
+        return Err(Error::npy(path, "not a regular file"));
+    }
+    let (dtype, shape) = read_header(path)?;
+    let size = dtype_size(&dtype).map_err(|m| Error::npy(path, m))?;
+    let need = shape.iter().try_fold(size, |a, &d| a.checked_mul(d));
+    // The header takes at most a few KiB; a body much longer than the shape needs is refused.
+    if need.is_none_or(|n| meta.len() > (n as u64).saturating_add(1 << 20)) {
+        return Err(Error::npy(
+            path,
+            format!("file is {} bytes, far more than its shape {shape:?} needs", meta.len()),
+        ));
+    }
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     parse_npy(&bytes).map_err(|m| Error::npy(path, m))
 }
 
-/// Parses the bytes of a `.npy` file. The error is a message without the path.
-pub fn parse_npy(bytes: &[u8]) -> std::result::Result<NpyArray, String> {
+/// The dtype string and shape of a `.npy` file, reading only its header.
+pub fn read_header(path: &Path) -> Result<(String, Vec<usize>)> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut head = Vec::new();
+    file.take(64 << 10).read_to_end(&mut head).map_err(|e| Error::io(path, e))?;
+    let (dtype, shape, _) = parse_header(&head).map_err(|m| Error::npy(path, m))?;
+    Ok((dtype, shape))
+}
+
+fn dtype_size(dtype: &str) -> std::result::Result<usize, String> {
+    match dtype {
+        "<f8" | "<i8" => Ok(8),
+        "<f4" | ">f4" | "<i4" => Ok(4),
+        "<f2" => Ok(2),
+        "|u1" | "<u1" | "|b1" => Ok(1),
+        other => Err(format!("unsupported dtype {other:?}")),
+    }
+}
+
+/// Parses a `.npy` header: the dtype string, the shape and where the data starts.
+fn parse_header(bytes: &[u8]) -> std::result::Result<(String, Vec<usize>, usize), String> {
     if bytes.len() < 10 || &bytes[..6] != MAGIC {
         return Err("not a .npy file (bad magic bytes)".into());
     }
@@ -68,6 +103,12 @@ pub fn parse_npy(bytes: &[u8]) -> std::result::Result<NpyArray, String> {
     }
     let shape_text = dict_value(header, "shape").ok_or("header has no 'shape'")?;
     let shape = parse_shape(&shape_text)?;
+    Ok((dtype, shape, end))
+}
+
+/// Parses the bytes of a `.npy` file. The error is a message without the path.
+pub fn parse_npy(bytes: &[u8]) -> std::result::Result<NpyArray, String> {
+    let (dtype, shape, end) = parse_header(bytes)?;
     let count = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).ok_or("shape overflows")?;
     let body = &bytes[end..];
     let (size, convert): (usize, fn(&[u8]) -> f32) = match dtype.as_str() {

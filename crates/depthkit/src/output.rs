@@ -19,8 +19,11 @@ pub fn write_npy(map: &DepthMap, path: &Path) -> Result<()> {
     npy::write_npy_f32(path, &[map.height, map.width], &map.data)
 }
 
-/// Encodes an image to PNG bytes in memory.
-fn encode_png(
+/// The `Software` text chunk of every PNG depthkit writes; [`is_own_output`] looks for it.
+const SOFTWARE: &str = "depthkit";
+
+/// Encodes an image to PNG bytes in memory, marked as depthkit's (a `Software` text chunk).
+pub(crate) fn encode_png(
     width: u32,
     height: u32,
     color: png::ColorType,
@@ -33,6 +36,8 @@ fn encode_png(
         let mut enc = png::Encoder::new(&mut bytes, width, height);
         enc.set_color(color);
         enc.set_depth(depth);
+        enc.add_text_chunk("Software".to_string(), SOFTWARE.to_string())
+            .map_err(|e| e.to_string())?;
         for (k, v) in text {
             enc.add_text_chunk(k.to_string(), v.clone()).map_err(|e| e.to_string())?;
         }
@@ -90,6 +95,45 @@ pub fn write_png16(map: &DepthMap, path: &Path) -> Result<()> {
     )
     .map_err(|e| Error::image(path, e))?;
     fsutil::write_atomic(path, |w| w.write_all(&bytes).map_err(|e| Error::io(path, e)))
+}
+
+/// True when `path` is a file depthkit writes as an output: a PNG carrying depthkit's
+/// `Software` chunk, or a 2-D float32 `.npy`. `--overwrite` replaces only such files, so that a
+/// user's own image that happens to sit where an output goes is never lost.
+pub fn is_own_output(path: &Path) -> bool {
+    let is_npy = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+    if is_npy {
+        return npy::read_header(path)
+            .is_ok_and(|(dtype, shape)| dtype == "<f4" && shape.len() == 2);
+    }
+    png_software(path).is_some_and(|s| s == SOFTWARE)
+}
+
+/// The `Software` text of a PNG, read from the chunks before its image data.
+fn png_software(path: &Path) -> Option<String> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).ok()?;
+    let mut sig = [0u8; 8];
+    f.read_exact(&mut sig).ok()?;
+    if sig != *b"\x89PNG\r\n\x1a\n" {
+        return None;
+    }
+    loop {
+        let mut head = [0u8; 8];
+        f.read_exact(&mut head).ok()?;
+        let len = u32::from_be_bytes([head[0], head[1], head[2], head[3]]) as usize;
+        let kind = &head[4..8];
+        if kind == b"IDAT" || kind == b"IEND" || len > 1 << 20 {
+            return None;
+        }
+        let mut body = vec![0u8; len + 4];
+        f.read_exact(&mut body).ok()?;
+        if kind == b"tEXt" {
+            if let Some(text) = body[..len].strip_prefix(b"Software\0") {
+                return Some(String::from_utf8_lossy(text).into_owned());
+            }
+        }
+    }
 }
 
 /// Reads a 16-bit depth PNG written by [`write_png16`] back to float values.

@@ -525,3 +525,35 @@ fn synth_writes_diode_layout_deterministically() {
     let err = generate(&cfg(a.clone(), 5)).unwrap_err().to_string();
     assert!(err.contains("not empty"), "{err}");
 }
+
+/// A symlinked folder is read once, under its first name: no sample counted twice, none filed
+/// under the link's domain, none on both sides of the split.
+#[cfg(unix)]
+#[test]
+fn symlinked_folders_and_duplicate_stems_never_double_count() {
+    let tmp = tempfile::tempdir().unwrap();
+    tree(tmp.path(), 6);
+    let val = tmp.path().join("val");
+    std::fs::rename(val.join("outdoor"), tmp.path().join("outdoor-moved")).unwrap();
+    std::os::unix::fs::symlink("indoors", val.join("outdoor")).unwrap();
+    std::os::unix::fs::symlink("..", val.join("indoors/scene_00000/loop")).unwrap();
+    let (idx, warnings) = DiodeIndex::scan(tmp.path()).unwrap();
+    assert_eq!(idx.len(), 6, "{warnings:?}");
+    assert!(idx.samples().iter().all(|s| s.domain == Domain::Indoors));
+    assert!(warnings.iter().any(|w| w.message.contains("symbolic link")), "{warnings:?}");
+
+    // Copies of the same views under train/: kept, reported, and split as one unit each.
+    let copy = tmp.path().join("train/indoors/scene_00000/scan_00000");
+    for s in idx.samples().iter().take(3) {
+        write_sample(&copy, &s.stem, 12, 8, ramp, all);
+    }
+    let (idx, warnings) = DiodeIndex::scan(tmp.path()).unwrap();
+    assert_eq!(idx.len(), 9);
+    let dups = warnings.iter().filter(|w| w.message.contains("other sample")).count();
+    assert_eq!(dups, 3, "{warnings:?}");
+    for seed in 0..20 {
+        let (train, val) = split(idx.samples(), 0.3, seed).unwrap();
+        assert_eq!(train.len() + val.len(), 9);
+        assert!(train.iter().all(|t| val.iter().all(|v| v.stem != t.stem)), "seed {seed}");
+    }
+}

@@ -91,6 +91,32 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
 
 pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
+    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
+    // Sizes are checked against the memory they need before anything is allocated: a failed
+    // allocation aborts the process instead of returning an error.
+    if args.train_step {
+        let s = args.img_size;
+        anyhow::ensure!(
+            s >= 32 && s % 32 == 0 && s <= 4096,
+            "--img-size must be a multiple of 32 from 32 to 4096, got {s}"
+        );
+        anyhow::ensure!(args.width_scale > 0, "--width-scale must be at least 1");
+        // Measured peaks: 17.7 KiB per pixel of the batch for ResNet50 /1, 2.2 for ResNet18 /4.
+        let per_pixel = 18u64 << 10;
+        let need = (args.batch as u64)
+            .saturating_mul((s * s) as u64)
+            .saturating_mul(per_pixel / args.width_scale as u64);
+        common::check_memory("--train-step with this --batch and --img-size", need)?;
+    } else if args.image.is_none() {
+        let (h, w) = args.size;
+        anyhow::ensure!(
+            h <= 8192 && w <= 8192,
+            "--size {h}x{w}: each side must be at most 8192 pixels"
+        );
+        // About 2.5 KiB per input pixel for V2-Small at 518x686, more for larger models.
+        let need = (args.batch as u64).saturating_mul((h * w) as u64).saturating_mul(2560);
+        common::check_memory("a forward at this --size and --batch", need)?;
+    }
     let device = args.device.device()?;
     let dtype = args.dtype.apply();
     if args.train_step {
@@ -227,7 +253,6 @@ fn peak_rss_mib() -> Option<f64> {
 /// `--train-step`: forward (train mode), masked loss, backward, Adam, on seeded random data.
 fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> {
     let (b, s) = (args.batch, args.img_size);
-    anyhow::ensure!(b > 0, "--batch must be at least 1");
     let config = UNetConfig { encoder: args.encoder, width_scale: args.width_scale };
     let varmap = VarMap::new();
     let source = init::ParamSource { seed: 42, ..Default::default() };

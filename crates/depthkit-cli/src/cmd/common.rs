@@ -1,5 +1,8 @@
 //! Flags and helpers shared by several subcommands.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+
 use clap::Args;
 use depthkit::device::DeviceChoice;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -58,8 +61,15 @@ fn parse_device(s: &str) -> Result<DeviceChoice, String> {
 impl DeviceArgs {
     /// Applies `--threads` (once, before any parallel work) and returns the device.
     pub fn device(&self) -> anyhow::Result<candle::Device> {
-        if let Some(n) = self.threads {
+        if let Some(mut n) = self.threads {
             anyhow::ensure!(n > 0, "--threads must be at least 1");
+            // More threads than cores only makes the kernels' threads wait for each other
+            // (--threads 1000 made no progress); thousands would exhaust the process.
+            let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+            if n > cores {
+                eprintln!("warning: --threads {n} is more than this machine's {cores} cores; using {cores}");
+                n = cores;
+            }
             // candle's CPU kernels size their pools from RAYON_NUM_THREADS; set it before
             // they start, and size rayon's global pool the same.
             std::env::set_var("RAYON_NUM_THREADS", n.to_string());
@@ -86,4 +96,47 @@ pub fn progress_bar(len: u64, what: &str, quiet: bool) -> ProgressBar {
     .unwrap_or_else(|_| ProgressStyle::default_bar());
     bar.set_style(style);
     bar
+}
+
+/// A flag set by the first Ctrl-C or SIGTERM (`doing` says what happens next); a second one
+/// exits at once with status 130. Installed once per process.
+pub fn interrupt_flag(doing: &str) -> Arc<AtomicBool> {
+    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+    let doing = doing.to_string();
+    FLAG.get_or_init(|| {
+        let flag = Arc::new(AtomicBool::new(false));
+        let f = flag.clone();
+        let installed = ctrlc::set_handler(move || {
+            if f.swap(true, Ordering::SeqCst) {
+                eprintln!("\ninterrupted again: exiting now");
+                std::process::exit(130);
+            }
+            eprintln!("\ninterrupt: {doing} (Ctrl-C again to quit now)");
+        });
+        if let Err(e) = installed {
+            eprintln!("warning: cannot install the Ctrl-C handler: {e}");
+        }
+        flag
+    })
+    .clone()
+}
+
+/// Refuses work that needs about `need` bytes when the machine has less memory available
+/// (`MemAvailable` in `/proc/meminfo`; where that is unknown, nothing is refused).
+pub fn check_memory(what: &str, need: u64) -> anyhow::Result<()> {
+    let available = std::fs::read_to_string("/proc/meminfo").ok().and_then(|m| {
+        let line = m.lines().find(|l| l.starts_with("MemAvailable:"))?;
+        let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kib.saturating_mul(1024))
+    });
+    if let Some(available) = available {
+        let gib = |b: u64| b as f64 / f64::from(1u32 << 30);
+        anyhow::ensure!(
+            need <= available,
+            "{what} needs about {:.1} GiB of memory; this machine has {:.1} GiB available",
+            gib(need),
+            gib(available)
+        );
+    }
+    Ok(())
 }

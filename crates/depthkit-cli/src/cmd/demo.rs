@@ -77,16 +77,36 @@ fn write_text(path: &Path, text: &str) -> anyhow::Result<()> {
 
 pub fn run(args: DemoArgs) -> anyhow::Result<Outcome> {
     let t0 = Instant::now();
-    if let Ok(mut rd) = std::fs::read_dir(&args.out) {
-        anyhow::ensure!(
-            rd.next().is_none(),
-            "{} exists and is not empty; choose a new --out (the demo never overwrites)",
-            args.out.display()
-        );
+    // Every flag is checked before anything is written, so that a refused run leaves nothing
+    // behind that would block the next one.
+    match std::fs::metadata(&args.out) {
+        Ok(m) if !m.is_dir() => {
+            anyhow::bail!("--out {} is a file, not a folder", fsutil::shown(&args.out))
+        }
+        Ok(_) => {
+            let mut rd = std::fs::read_dir(&args.out)
+                .with_context(|| format!("reading --out {}", fsutil::shown(&args.out)))?;
+            anyhow::ensure!(
+                rd.next().is_none(),
+                "{} exists and is not empty; choose a new --out (the demo never overwrites)",
+                fsutil::shown(&args.out)
+            );
+        }
+        Err(_) => {}
     }
-    let device = args.device.device()?;
     let out = &args.out;
     let data = out.join("data");
+    let mut cfg = TrainConfig { data: data.clone(), ..TrainConfig::preset(Preset::Tiny) };
+    if let Some(e) = args.epochs {
+        cfg.epochs = e;
+    }
+    cfg.validate().context("--epochs")?;
+    anyhow::ensure!(
+        (1..=4096).contains(&args.scenes),
+        "--scenes must be from 1 to 4096, got {}",
+        args.scenes
+    );
+    let device = args.device.device()?;
 
     // 1. A synthetic DIODE-format dataset.
     let synth = SynthConfig {
@@ -100,6 +120,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<Outcome> {
         height: 96,
         seed: 42,
     };
+    synth.validate().context("--scenes")?;
     eprintln!(
         "[1/5] synthesising {} DIODE-format samples into {}",
         synth.sample_count(),
@@ -119,11 +140,6 @@ pub fn run(args: DemoArgs) -> anyhow::Result<Outcome> {
     })?;
 
     // 3. Train the tiny preset.
-    let mut cfg = TrainConfig { data: data.clone(), ..TrainConfig::preset(Preset::Tiny) };
-    if let Some(e) = args.epochs {
-        cfg.epochs = e;
-    }
-    cfg.validate()?;
     let run_dir = out.join("run");
     eprintln!(
         "[3/5] training the tiny preset ({} + U-Net widths/{}, {}², batch {}, {} epochs) into {}",

@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::Args;
 use depthkit::data::Domain;
 use depthkit::eval::runner::{self, Selection, SourceSpec, Subset};
-use depthkit::eval::{worst, AlignMode, DepthRange, EvalOptions, PredKind};
+use depthkit::eval::{worst, AlignMode, DepthRange, EvalOptions, NonFinite, PredKind};
 use depthkit::pipeline::LoadOptions;
 
 use crate::cmd::common::{self, DeviceArgs};
@@ -74,6 +74,11 @@ pub struct EvalArgs {
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
     pub worst: Option<u64>,
 
+    /// NaN or infinite predicted values: error (the image fails, naming the file), or mask
+    /// (those pixels are left out of the score; the report counts them per image).
+    #[arg(long, value_enum, default_value = "error")]
+    pub nonfinite: NonFiniteArg,
+
     /// Replace an existing report (and worst.png).
     #[arg(long)]
     pub overwrite: bool,
@@ -96,6 +101,15 @@ pub enum PredKindArg {
     Depth,
     /// Disparity-like: larger is nearer.
     Disparity,
+}
+
+/// `--nonfinite`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum NonFiniteArg {
+    /// A NaN or infinite prediction is an error.
+    Error,
+    /// Leave such pixels out and count them.
+    Mask,
 }
 
 /// `--subset`.
@@ -218,6 +232,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
     opts.range = range;
     opts.align = args.align.into();
     opts.subset = subset.as_str().to_string();
+    opts.nonfinite = match args.nonfinite {
+        NonFiniteArg::Error => NonFinite::Error,
+        NonFiniteArg::Mask => NonFinite::Mask,
+    };
     opts.domains = selection.domains.iter().map(|d| d.as_str().to_string()).collect();
     if subset != Subset::All {
         opts.val_split = Some(selection.val_split);
@@ -235,6 +253,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
 
     report.write_json(&args.report)?;
     print!("{}", report.format_table());
+    let masked: u64 = report.images.iter().map(|i| i.nonfinite_pixels).sum();
+    if masked > 0 {
+        let images = report.images.iter().filter(|i| i.nonfinite_pixels > 0).count();
+        eprintln!(
+            "warning: {masked} valid pixel(s) in {images} image(s) had NaN or infinite \
+             predictions and were left out (--nonfinite mask)"
+        );
+    }
     eprintln!(
         "{} image(s) scored in {:.2} s ({}{}); report written to {}",
         report.overall.n_images,

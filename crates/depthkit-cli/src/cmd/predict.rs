@@ -1,11 +1,13 @@
 //! `depthkit predict`: depth maps for images and folders of images.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
+use depthkit::fsutil::{self, shown};
 use depthkit::image_io::{self, ImageLimits};
 use depthkit::pipeline::{DepthAnything, DepthMap};
 use depthkit::train::{trained, TrainedModel};
@@ -51,9 +53,14 @@ pub struct PredictArgs {
     #[arg(long)]
     pub side_by_side: bool,
 
-    /// Replace output files that already exist (otherwise such an input fails).
-    #[arg(long)]
+    /// Replace output files that already exist (otherwise such an input fails). Only files
+    /// that depthkit wrote are replaced; any other file in the way fails its input.
+    #[arg(long, conflicts_with = "skip_existing")]
     pub overwrite: bool,
+
+    /// Skip inputs whose outputs all exist already (to continue an interrupted run).
+    #[arg(long)]
+    pub skip_existing: bool,
 
     /// Refuse images with more pixels than this (decompression-bomb guard).
     #[arg(long, default_value_t = ImageLimits::default().max_pixels, value_name = "N")]
@@ -70,66 +77,233 @@ pub struct PredictArgs {
     pub quiet: bool,
 }
 
-/// One input image and where its outputs go (without extension).
+/// One input image and where its outputs go.
 struct Job {
     input: PathBuf,
-    base: PathBuf,
+    /// The folder of its outputs, relative to `--out`.
+    rel_dir: PathBuf,
+    /// The input's file name, and its stem: outputs are named `<stem><suffix>`, or
+    /// `<file name><suffix>` when the stem alone would collide (see [`name_outputs`]).
+    file_name: String,
+    stem: String,
+    full_name: bool,
 }
 
-/// Expands folders into their images and gives every image a distinct output base name.
+impl Job {
+    fn base(&self, out: &Path) -> PathBuf {
+        out.join(&self.rel_dir).join(if self.full_name { &self.file_name } else { &self.stem })
+    }
+}
+
+/// What the input scan found besides images: lines to report as failures and as warnings.
+#[derive(Default)]
+struct Scan {
+    jobs: Vec<Job>,
+    problems: Vec<String>,
+    warnings: Vec<String>,
+    own_outputs_skipped: usize,
+}
+
+/// Expands folders into their images.
 ///
 /// Images found under a folder keep their relative sub-folders inside `out`, so `a/x.png` and
-/// `b/x.png` never collide; remaining collisions (two direct inputs named alike, `x.png` and
-/// `x.jpg`) get `-2`, `-3`, ... suffixes in input order.
-fn plan_jobs(inputs: &[PathBuf], out: &Path) -> anyhow::Result<(Vec<Job>, Vec<String>)> {
-    let mut jobs = Vec::new();
-    let mut problems = Vec::new();
+/// `b/x.png` never collide. The `--out` folder is never scanned when it lies inside an input
+/// folder, files depthkit wrote are skipped, every folder is read once (symbolic-link loops),
+/// and FIFOs, sockets and devices are skipped with a warning (reading one could block forever).
+fn scan_inputs(inputs: &[PathBuf], out_canon: &Path) -> Scan {
+    let mut scan = Scan::default();
+    let mut visited = HashSet::new();
     for input in inputs {
-        if input.is_dir() {
-            let mut found = Vec::new();
-            collect_images(input, &mut found)
-                .with_context(|| format!("reading folder {}", input.display()))?;
-            found.sort();
-            if found.is_empty() {
-                problems.push(format!("{}: folder contains no images", input.display()));
+        match std::fs::metadata(input) {
+            Ok(m) if m.is_dir() => {
+                let before = scan.jobs.len();
+                let is_out = std::fs::canonicalize(input).is_ok_and(|c| c == out_canon);
+                walk(input, Path::new(""), !is_out, out_canon, &mut visited, &mut scan);
+                if scan.jobs.len() == before {
+                    scan.problems.push(format!("{}: no images found in this folder", shown(input)));
+                }
             }
-            for f in found {
-                let rel = f.strip_prefix(input).unwrap_or(&f).with_extension("");
-                jobs.push(Job { base: out.join(rel), input: f });
-            }
-        } else {
-            let stem = input.file_stem().map(PathBuf::from).unwrap_or_else(|| "image".into());
-            jobs.push(Job { base: out.join(stem), input: input.clone() });
+            Ok(m) if !m.is_file() => scan.problems.push(format!(
+                "{}: not a regular file (a FIFO, socket or device), skipped",
+                shown(input)
+            )),
+            // Missing or unreadable files are reported when they are loaded, one line each.
+            _ => scan.jobs.push(job(input.clone(), PathBuf::new())),
         }
     }
-    let mut seen: HashMap<PathBuf, usize> = HashMap::new();
-    for job in &mut jobs {
-        let n = seen.entry(job.base.clone()).or_insert(0);
-        *n += 1;
-        if *n > 1 {
-            let name =
-                job.base.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-            job.base.set_file_name(format!("{name}-{n}"));
-        }
-    }
-    Ok((jobs, problems))
+    scan
 }
 
-fn collect_images(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
-    for entry in std::fs::read_dir(dir)? {
-        let path = entry?.path();
-        if path.is_dir() {
-            collect_images(&path, out)?;
-        } else if image_io::is_image_path(&path) {
-            out.push(path);
+fn job(input: PathBuf, rel_dir: PathBuf) -> Job {
+    let file_name =
+        input.file_name().map_or_else(|| "image".into(), |n| n.to_string_lossy().into_owned());
+    let stem =
+        input.file_stem().map_or_else(|| "image".into(), |n| n.to_string_lossy().into_owned());
+    Job { input, rel_dir, file_name, stem, full_name: false }
+}
+
+fn walk(
+    dir: &Path,
+    rel: &Path,
+    skip_out: bool,
+    out_canon: &Path,
+    visited: &mut HashSet<PathBuf>,
+    scan: &mut Scan,
+) {
+    let canonical = match std::fs::canonicalize(dir) {
+        Ok(c) => c,
+        Err(e) => return scan.problems.push(format!("{}: cannot read folder: {e}", shown(dir))),
+    };
+    if skip_out && canonical == out_canon {
+        return; // the output folder inside an input folder: our own results, not inputs
+    }
+    if !visited.insert(canonical) {
+        return scan
+            .warnings
+            .push(format!("{}: folder already scanned (a symbolic link), skipped", shown(dir)));
+    }
+    let mut entries: Vec<PathBuf> = match std::fs::read_dir(dir) {
+        Ok(rd) => rd.filter_map(|e| e.ok().map(|e| e.path())).collect(),
+        Err(e) => return scan.problems.push(format!("{}: cannot read folder: {e}", shown(dir))),
+    };
+    entries.sort();
+    for path in entries {
+        let Some(name) = path.file_name().map(PathBuf::from) else { continue };
+        let meta = std::fs::metadata(&path);
+        if meta.as_ref().is_ok_and(|m| m.is_dir()) {
+            walk(&path, &rel.join(&name), true, out_canon, visited, scan);
+        } else if !image_io::is_image_path(&path) {
+            continue;
+        } else if !meta.as_ref().is_ok_and(|m| m.is_file()) {
+            scan.warnings.push(format!(
+                "{}: not a regular file (a FIFO, socket, device or broken link), skipped",
+                shown(&path)
+            ));
+        } else if output::is_own_output(&path) {
+            scan.own_outputs_skipped += 1;
+        } else {
+            scan.jobs.push(job(path, rel.to_path_buf()));
         }
     }
-    Ok(())
+}
+
+/// The output files of a job: `.npy` and `.png` always, the others as asked.
+fn targets(base: &Path, args: &PredictArgs) -> Vec<PathBuf> {
+    let mut suffixes = vec![".npy", ".png"];
+    if args.color.is_some() {
+        suffixes.push("_color.png");
+    }
+    if args.png16 {
+        suffixes.push("_16bit.png");
+    }
+    if args.side_by_side {
+        suffixes.push("_side.png");
+    }
+    suffixes.into_iter().map(|s| with_suffix(base, s)).collect()
+}
+
+/// Gives every job output names that no other job's outputs, and no input, share.
+///
+/// A job's outputs are `<stem>.npy`, `<stem>.png`, ... in its folder. Where one of those names is
+/// also another job's output or an input file, every job involved uses its whole file name
+/// instead (`x.jpg.npy`, `x.png.npy`); file names in one folder are distinct and all end in an
+/// image extension, so those names cannot collide. What still collides (the same file name from
+/// two input arguments) is an error before anything runs.
+fn name_outputs(jobs: &mut [Job], out: &Path, args: &PredictArgs) -> anyhow::Result<()> {
+    let inputs: HashSet<PathBuf> =
+        jobs.iter().filter_map(|j| std::fs::canonicalize(&j.input).ok()).collect();
+    let canonical_target = |p: &Path| -> PathBuf {
+        match (p.parent().and_then(|d| std::fs::canonicalize(d).ok()), p.file_name()) {
+            (Some(dir), Some(name)) => dir.join(name),
+            _ => p.to_path_buf(),
+        }
+    };
+    loop {
+        let mut owners: HashMap<PathBuf, Vec<usize>> = HashMap::new();
+        for (i, j) in jobs.iter().enumerate() {
+            for t in targets(&j.base(out), args) {
+                owners.entry(t).or_default().push(i);
+            }
+        }
+        let mut clash: Vec<(PathBuf, Vec<usize>)> = owners
+            .into_iter()
+            .filter(|(t, o)| o.len() > 1 || inputs.contains(&canonical_target(t)))
+            .collect();
+        clash.sort();
+        let renames: HashSet<usize> = clash
+            .iter()
+            .flat_map(|(_, o)| o.iter().copied())
+            .filter(|&i| !jobs[i].full_name)
+            .collect();
+        if renames.is_empty() {
+            if let Some((target, o)) = clash.first() {
+                let who: Vec<String> = o.iter().map(|&i| shown(&jobs[i].input)).collect();
+                anyhow::bail!(
+                    "{} would be written for {}: give these inputs in separate runs or with \
+                     different --out folders",
+                    shown(target),
+                    if who.len() > 1 {
+                        who.join(" and ")
+                    } else {
+                        format!("{} and is an input", who[0])
+                    }
+                );
+            }
+            return Ok(());
+        }
+        for i in renames {
+            jobs[i].full_name = true;
+        }
+    }
+}
+
+fn collect_out_dirs(jobs: &[Job], out: &Path) -> Vec<PathBuf> {
+    let dirs: std::collections::BTreeSet<PathBuf> =
+        jobs.iter().map(|j| out.join(&j.rel_dir)).collect();
+    dirs.into_iter().collect()
 }
 
 fn with_suffix(base: &Path, suffix: &str) -> PathBuf {
     let name = base.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     base.with_file_name(format!("{name}{suffix}"))
+}
+
+/// Checks `--out` before any work: a folder we can write into, or a path where one can be
+/// created (it is created only once the model has loaded, so that a run refused early leaves
+/// nothing behind). Returns its canonical path.
+fn check_out(out: &Path) -> anyhow::Result<PathBuf> {
+    match std::fs::metadata(out) {
+        Ok(m) if !m.is_dir() => anyhow::bail!("--out {} is a file, not a folder", shown(out)),
+        Ok(_) => {
+            fsutil::check_writable(out)
+                .with_context(|| format!("cannot write into --out {}", shown(out)))?;
+            Ok(std::fs::canonicalize(out)?)
+        }
+        Err(_) => {
+            let mut missing = Vec::new();
+            let mut at = out;
+            loop {
+                missing.push(at.file_name().map(PathBuf::from).unwrap_or_default());
+                at = match at.parent() {
+                    Some(p) if !p.as_os_str().is_empty() => p,
+                    _ => Path::new("."),
+                };
+                match std::fs::metadata(at) {
+                    Ok(m) if m.is_dir() => break,
+                    Ok(_) => {
+                        anyhow::bail!("cannot create --out {}: {} is a file", shown(out), shown(at))
+                    }
+                    Err(_) if at == Path::new(".") || at == Path::new("/") => {
+                        anyhow::bail!("cannot create --out {}", shown(out))
+                    }
+                    Err(_) => {}
+                }
+            }
+            fsutil::check_writable(at)
+                .with_context(|| format!("cannot create --out {}", shown(out)))?;
+            Ok(missing.iter().rev().fold(std::fs::canonicalize(at)?, |p, c| p.join(c)))
+        }
+    }
 }
 
 /// Depth Anything, or a trained depthkit run.
@@ -157,7 +331,29 @@ impl Predictor {
 pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let device = args.device.device()?;
     args.dtype.apply();
-    let (jobs, problems) = plan_jobs(&args.inputs, &args.out)?;
+    let out_canon = check_out(&args.out)?;
+    let mut scan = scan_inputs(&args.inputs, &out_canon);
+    for w in &scan.warnings {
+        eprintln!("warning: {w}");
+    }
+    if scan.own_outputs_skipped > 0 {
+        eprintln!(
+            "note: {} file(s) written by depthkit (earlier outputs) were not taken as inputs",
+            scan.own_outputs_skipped
+        );
+    }
+    if scan.jobs.is_empty() {
+        let names: Vec<String> = args.inputs.iter().map(|p| shown(p)).collect();
+        for p in &scan.problems {
+            eprintln!("error: {p}");
+        }
+        anyhow::bail!("no images found in {}", names.join(", "));
+    }
+    name_outputs(&mut scan.jobs, &args.out, &args)?;
+    for dir in collect_out_dirs(&scan.jobs, &args.out) {
+        // Left by a run that was killed: nothing else could have written them.
+        let _ = fsutil::remove_stale_temporaries(&dir);
+    }
     let load_start = Instant::now();
     let model = if trained::is_run_dir(Path::new(&args.model)) {
         let which = trained::WhichCheckpoint::BestOrLast;
@@ -173,16 +369,27 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
         ))
     };
     let load_time = load_start.elapsed();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", shown(&args.out)))?;
     let limits = ImageLimits { max_pixels: args.max_image_pixels, ..ImageLimits::default() };
+    let stop = common::interrupt_flag("finishing the current image, then stopping");
 
-    let progress = common::progress_bar(jobs.len() as u64, "predict", args.quiet);
-    let mut failures: Vec<String> = problems;
-    let mut done = 0usize;
+    for p in &scan.problems {
+        eprintln!("error: {p}");
+    }
+    let progress = common::progress_bar(scan.jobs.len() as u64, "predict", args.quiet);
+    let mut failures: Vec<String> = scan.problems;
+    let (mut done, mut skipped, mut interrupted) = (0usize, 0usize, false);
     let start = Instant::now();
-    for job in &jobs {
-        progress.set_message(job.input.display().to_string());
-        match predict_one(&model, job, &args, &limits) {
-            Ok(()) => done += 1,
+    for job in &scan.jobs {
+        if stop.load(Ordering::SeqCst) {
+            interrupted = true;
+            break;
+        }
+        progress.set_message(shown(&job.input));
+        match predict_one(&model, job, &args, &out_canon, &limits) {
+            Ok(true) => done += 1,
+            Ok(false) => skipped += 1,
             Err(e) => {
                 let msg = format!("{e:#}");
                 progress.suspend(|| eprintln!("error: {msg}"));
@@ -194,74 +401,97 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     progress.finish_and_clear();
     let elapsed = start.elapsed();
     let per = if done > 0 { elapsed.as_secs_f64() * 1000.0 / done as f64 } else { 0.0 };
+    let mut tail = String::new();
+    if skipped > 0 {
+        tail += &format!(", {skipped} skipped (outputs exist)");
+    }
+    if !failures.is_empty() {
+        tail += &format!(", {} failed", failures.len());
+    }
     eprintln!(
-        "{done} image(s) written to {} in {:.2} s ({per:.0} ms per image; model {} loaded in {:.2} s){}",
-        args.out.display(),
+        "{done} image(s) written to {} in {:.2} s ({per:.0} ms per image; model {} loaded in {:.2} s){tail}",
+        shown(&args.out),
         elapsed.as_secs_f64(),
         model.source(),
         load_time.as_secs_f64(),
-        if failures.is_empty() { String::new() } else { format!(", {} failed", failures.len()) }
     );
+    if interrupted {
+        eprintln!("interrupted: rerun the same command with --skip-existing to continue");
+        return Ok(Outcome::Interrupted);
+    }
     Ok(if failures.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }
 
+/// Predicts one image and writes its outputs; false when it was skipped (`--skip-existing`).
 fn predict_one(
     model: &Predictor,
     job: &Job,
     args: &PredictArgs,
+    out_canon: &Path,
     limits: &ImageLimits,
-) -> anyhow::Result<()> {
-    let npy_path = with_suffix(&job.base, ".npy");
-    let png_path = with_suffix(&job.base, ".png");
-    let color_path = with_suffix(&job.base, "_color.png");
-    let png16_path = with_suffix(&job.base, "_16bit.png");
-    let side_path = with_suffix(&job.base, "_side.png");
-    let mut targets = vec![&npy_path, &png_path];
-    if args.color.is_some() {
-        targets.push(&color_path);
+) -> anyhow::Result<bool> {
+    let base = job.base(&args.out);
+    let targets = targets(&base, args);
+    let existing: Vec<&PathBuf> = targets.iter().filter(|p| p.symlink_metadata().is_ok()).collect();
+    if args.skip_existing && existing.len() == targets.len() {
+        return Ok(false);
     }
-    if args.png16 {
-        targets.push(&png16_path);
-    }
-    if args.side_by_side {
-        targets.push(&side_path);
-    }
-    if !args.overwrite {
-        if let Some(existing) = targets.iter().find(|p| p.exists()) {
+    if let Some(first) = existing.first() {
+        if !args.overwrite {
             anyhow::bail!(
-                "{}: output {} already exists (pass --overwrite to replace it)",
-                job.input.display(),
-                existing.display()
+                "{}: output {} already exists (pass --overwrite to replace it, or \
+                 --skip-existing to keep it)",
+                shown(&job.input),
+                shown(first)
             );
         }
+        let is_link = |p: &Path| p.symlink_metadata().is_ok_and(|m| m.file_type().is_symlink());
+        if let Some(foreign) = existing.iter().find(|p| is_link(p) || !output::is_own_output(p)) {
+            anyhow::bail!(
+                "{}: {} exists and was not written by depthkit; it is not replaced, even with \
+                 --overwrite",
+                shown(&job.input),
+                shown(foreign)
+            );
+        }
+    }
+    let dir = base.parent().unwrap_or(&args.out);
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", shown(dir)))?;
+    if !std::fs::canonicalize(dir).is_ok_and(|d| d.starts_with(out_canon)) {
+        anyhow::bail!(
+            "{}: output folder {} leads outside --out (a symbolic link); refused",
+            shown(&job.input),
+            shown(dir)
+        );
     }
     let image = image_io::load_rgb(&job.input, limits)?;
     let depth = model
         .predict(&image)
-        .with_context(|| format!("{}: prediction failed", job.input.display()))?;
+        .with_context(|| format!("{}: prediction failed", shown(&job.input)))?;
     // Encode everything before writing anything, so that a failure leaves no partial set.
     let gray = depth.to_gray()?;
     let colored = match (args.color, args.side_by_side) {
         (None, false) => None,
         (c, _) => Some(colorize(&depth, c.unwrap_or(Colormap::Spectral))?),
     };
-    output::write_npy(&depth, &npy_path)?;
-    output::write_gray_png(&gray, &png_path)?;
+    let path = |suffix: &str| with_suffix(&base, suffix);
+    output::write_npy(&depth, &path(".npy"))?;
+    output::write_gray_png(&gray, &path(".png"))?;
     if let (Some(_), Some(img)) = (args.color, &colored) {
-        viz::save_rgb(img, &color_path)?;
+        viz::save_rgb(img, &path("_color.png"))?;
     }
     if args.png16 {
-        output::write_png16(&depth, &png16_path)?;
+        output::write_png16(&depth, &path("_16bit.png"))?;
     }
     if let (true, Predictor::Run(_)) = (args.side_by_side, model) {
         // The tutorial's figure: "Original Image" | "Predicted Depth Map" (jet).
-        crate::cmd::demo::prediction_figure(&image, &depth)?.save(&side_path)?;
+        crate::cmd::demo::prediction_figure(&image, &depth)?.save(&path("_side.png"))?;
     } else if let (true, Some(img)) = (args.side_by_side, &colored) {
         // Input | colour map with a white gap, as the Depth Anything V2 repository's run.py does.
         let side = viz::side_by_side(&[&image, img], 50);
-        viz::save_rgb(&side, &side_path)?;
+        viz::save_rgb(&side, &path("_side.png"))?;
     }
-    Ok(())
+    Ok(true)
 }
 
 fn colorize(depth: &DepthMap, cmap: Colormap) -> anyhow::Result<RgbImage> {

@@ -1,5 +1,6 @@
 //! `depthkit show`: the tutorial's figure for a few DIODE samples.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -45,12 +46,23 @@ pub fn run(args: ShowArgs) -> anyhow::Result<Outcome> {
     let opts = ScanOptions { seed: args.seed, ..ScanOptions::default() };
     let (index, warnings) = DiodeIndex::scan_with(&args.data, &opts)?;
     for w in &warnings {
-        eprintln!("warning: {}: {}", w.path.display(), w.message);
+        eprintln!("warning: {w}");
     }
     let mut failed = 0;
-    for sample in index.samples().iter().take(args.n) {
+    let drawn = &index.samples()[..args.n.min(index.len())];
+    let mut stem_count: HashMap<&str, usize> = HashMap::new();
+    for s in drawn {
+        *stem_count.entry(s.stem.as_str()).or_default() += 1;
+    }
+    for sample in drawn {
         let ext = if args.jpeg { "jpg" } else { "png" };
-        let path = args.out.join(format!("{}.{ext}", sample.stem));
+        // A stem drawn twice (copies in two folders) keeps its folder below --out, so that
+        // one figure never replaces the other.
+        let dir = match sample.image.parent().and_then(|d| d.strip_prefix(index.root()).ok()) {
+            Some(rel) if stem_count[sample.stem.as_str()] > 1 => args.out.join(rel),
+            _ => args.out.clone(),
+        };
+        let path = dir.join(format!("{}.{ext}", sample.stem));
         if path.exists() && !args.overwrite {
             eprintln!("error: {} already exists (pass --overwrite to replace it)", path.display());
             failed += 1;

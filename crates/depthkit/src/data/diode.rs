@@ -17,7 +17,7 @@
 //! draws a seeded train/validation partition. Neither depends on the machine, the file system's
 //! listing order or the number of threads.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::fmt;
 use std::path::{Path, PathBuf};
 
@@ -115,7 +115,7 @@ pub struct Warning {
 
 impl fmt::Display for Warning {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}: {}", self.path.display(), self.message)
+        write!(f, "{}: {}", crate::fsutil::shown(&self.path), self.message)
     }
 }
 
@@ -198,12 +198,19 @@ impl DiodeIndex {
         let mut warnings = Vec::new();
         let mut samples = Vec::new();
         let mut orphans = 0usize;
+        // Folders already walked, by canonical path: a symlinked folder (`outdoor -> indoors`,
+        // a loop back to the root) is read once, under the first name met in walk order.
+        let mut visited: HashMap<PathBuf, PathBuf> = HashMap::new();
+        // Image files already taken, by canonical path, so that no file is two samples.
+        let mut taken: HashMap<PathBuf, PathBuf> = HashMap::new();
         for group in &groups {
             let mut found: BTreeMap<(PathBuf, String), Found> = BTreeMap::new();
-            walk(&group.dir, 0, &mut found, &mut warnings);
+            walk(&group.dir, 0, &mut found, &mut visited, &mut warnings);
             let mut items = Vec::new();
             for ((dir, stem), f) in found {
                 match (f.image, f.depth, f.mask) {
+                    (Some(image), Some(_), Some(_))
+                        if !claim(&mut taken, &image, &mut warnings) => {}
                     (Some(image), Some(depth), Some(mask)) => items.push(Sample {
                         stem,
                         split: group.split.clone(),
@@ -224,6 +231,7 @@ impl DiodeIndex {
             }
             samples.extend(items);
         }
+        warn_duplicate_stems(&samples, &mut warnings);
         if samples.is_empty() {
             let dirs: Vec<String> = groups.iter().map(|g| g.dir.display().to_string()).collect();
             return Err(Error::dataset(
@@ -280,6 +288,7 @@ impl DiodeIndex {
 
 /// A seeded train/validation split: `round(val_fraction · n)` samples go to validation, chosen
 /// by a ChaCha8 permutation of the indices seeded with `seed`; both parts keep the input order.
+/// Samples that share a stem count as one (n counts stems) and go to the same side.
 ///
 /// The tutorial uses an 80/20 split (`val_fraction = 0.2`). The same inputs and seed give the
 /// same split on every machine. `val_fraction` must lie in `[0, 1]`.
@@ -293,18 +302,27 @@ pub fn split(
             "validation fraction must be in [0, 1], got {val_fraction}"
         )));
     }
-    let n = samples.len();
-    let n_val = ((n as f64) * val_fraction).round() as usize;
+    // Samples that share a stem (copies of one view) are drawn as one unit, so that a view is
+    // never on both sides. With unique stems, as in DIODE, the units are the samples.
+    let mut unit_of_stem: HashMap<&str, usize> = HashMap::new();
+    let unit: Vec<usize> = samples
+        .iter()
+        .map(|s| {
+            let next = unit_of_stem.len();
+            *unit_of_stem.entry(s.stem.as_str()).or_insert(next)
+        })
+        .collect();
+    let n = unit_of_stem.len();
+    let n_val = (((n as f64) * val_fraction).round() as usize).min(n);
     let mut perm: Vec<usize> = (0..n).collect();
     rng::shuffle(&mut rng::seeded(rng::mix(&[seed, SPLIT_STREAM])), &mut perm);
     let mut is_val = vec![false; n];
-    for &i in perm.iter().take(n_val.min(n)) {
+    for &i in perm.iter().take(n_val) {
         is_val[i] = true;
     }
-    let mut train = Vec::with_capacity(n - n_val.min(n));
-    let mut val = Vec::with_capacity(n_val.min(n));
-    for (s, v) in samples.iter().zip(is_val) {
-        if v {
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    for (s, u) in samples.iter().zip(unit) {
+        if is_val[u] {
             val.push(s.clone());
         } else {
             train.push(s.clone());
@@ -364,13 +382,72 @@ fn read_dir_sorted(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// Records `image` as taken; false (with a warning) when the same file, reached through
+/// another path (a symlink), is a sample already.
+fn claim(taken: &mut HashMap<PathBuf, PathBuf>, image: &Path, warnings: &mut Vec<Warning>) -> bool {
+    let key = std::fs::canonicalize(image).unwrap_or_else(|_| image.to_path_buf());
+    match taken.get(&key) {
+        Some(first) => {
+            warnings.push(Warning {
+                path: image.to_path_buf(),
+                message: format!(
+                    "skipped: the same file as {} (reached through a symbolic link)",
+                    crate::fsutil::shown(first)
+                ),
+            });
+            false
+        }
+        None => {
+            taken.insert(key, image.to_path_buf());
+            true
+        }
+    }
+}
+
+/// Warns once per stem that names more than one sample (copies under `train/` and `val/`, say):
+/// they are kept, but a score over both counts that view twice.
+fn warn_duplicate_stems(samples: &[Sample], warnings: &mut Vec<Warning>) {
+    let mut by_stem: BTreeMap<&str, Vec<&Path>> = BTreeMap::new();
+    for s in samples {
+        by_stem.entry(&s.stem).or_default().push(&s.image);
+    }
+    for (stem, mut paths) in by_stem.into_iter().filter(|(_, p)| p.len() > 1) {
+        paths.sort();
+        let others: Vec<String> = paths[1..].iter().map(|p| crate::fsutil::shown(p)).collect();
+        warnings.push(Warning {
+            path: paths[0].to_path_buf(),
+            message: format!(
+                "stem {} also names {} other sample(s): {} (kept; they stay on one side of a \
+                 train/validation split)",
+                crate::fsutil::escape(stem),
+                others.len(),
+                others.join(", ")
+            ),
+        });
+    }
+}
+
 /// Collects the DIODE files below `dir` by `(folder, stem)`.
 fn walk(
     dir: &Path,
     depth: usize,
     found: &mut BTreeMap<(PathBuf, String), Found>,
+    visited: &mut HashMap<PathBuf, PathBuf>,
     warnings: &mut Vec<Warning>,
 ) {
+    if let Ok(canonical) = std::fs::canonicalize(dir) {
+        if let Some(first) = visited.get(&canonical) {
+            warnings.push(Warning {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "skipped: the same folder as {} (a symbolic link)",
+                    crate::fsutil::shown(first)
+                ),
+            });
+            return;
+        }
+        visited.insert(canonical, dir.to_path_buf());
+    }
     let entries = match read_dir_sorted(dir) {
         Ok(e) => e,
         Err(e) => {
@@ -387,8 +464,15 @@ fn walk(
         }
         if path.is_dir() {
             if depth < MAX_WALK_DEPTH {
-                walk(&path, depth + 1, found, warnings);
+                walk(&path, depth + 1, found, visited, warnings);
             }
+            continue;
+        }
+        if !path.is_file() {
+            warnings.push(Warning {
+                path: path.clone(),
+                message: "skipped: not a regular file (a FIFO, socket or device)".into(),
+            });
             continue;
         }
         let key = |stem: &str| (dir.to_path_buf(), stem.to_string());

@@ -113,6 +113,21 @@ pub struct EvalOptions {
     /// as a likely mismatch (wrong or transposed file) when its aspect ratio `h/w` differs from
     /// the ground truth's by more than this fraction. Default 0.1; `None` accepts any.
     pub max_aspect_change: Option<f64>,
+    /// What a NaN or infinite predicted value does (default: it is an error).
+    #[serde(default)]
+    pub nonfinite: NonFinite,
+}
+
+/// What [`evaluate`] does with NaN or infinite predictions.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NonFinite {
+    /// The image is an error naming the prediction and how many values are not finite.
+    #[default]
+    Error,
+    /// Those pixels are left out of the score and counted per image
+    /// ([`ImageResult::nonfinite_pixels`]).
+    Mask,
 }
 
 impl EvalOptions {
@@ -131,6 +146,7 @@ impl EvalOptions {
             val_split: None,
             seed: None,
             max_aspect_change: Some(0.1),
+            nonfinite: NonFinite::Error,
         }
     }
 
@@ -205,6 +221,44 @@ fn prediction_at_gt_size<'a>(s: &'a EvalSample, opts: &EvalOptions) -> Result<Co
     resize_bilinear(&s.pred, ph, pw, h, w).map(Cow::Owned)
 }
 
+/// The sample's validity mask, less the pixels where the prediction (at the ground truth's
+/// size) is not finite, and how many valid pixels that removed. Non-finite values are an error
+/// unless [`EvalOptions::nonfinite`] is [`NonFinite::Mask`]: scored silently they would turn
+/// every metric into NaN, or vanish from a sum.
+fn finite_mask<'a>(
+    s: &'a EvalSample,
+    pred: &[f32],
+    opts: &EvalOptions,
+) -> Result<(Cow<'a, [bool]>, u64)> {
+    let bad = s.pred.iter().filter(|v| !v.is_finite()).count();
+    if bad == 0 {
+        return Ok((Cow::Borrowed(&s.valid_mask), 0));
+    }
+    if opts.nonfinite == NonFinite::Error {
+        return Err(sample_error(
+            &prediction_path(opts, &s.stem),
+            s,
+            format!(
+                "prediction has {bad} non-finite value(s) (NaN or infinity) of {}; pass \
+                 --nonfinite mask to leave those pixels out of the score and count them",
+                s.pred.len()
+            ),
+        ));
+    }
+    let mut removed = 0;
+    let mask = s
+        .valid_mask
+        .iter()
+        .zip(pred)
+        .map(|(&valid, v)| {
+            let keep = valid && v.is_finite();
+            removed += u64::from(valid && !keep);
+            keep
+        })
+        .collect();
+    Ok((Cow::Owned(mask), removed))
+}
+
 fn sample_error(path: &Path, s: &EvalSample, message: String) -> Error {
     Error::dataset(path, format!("image {} ({}): {message}", s.stem, s.domain))
 }
@@ -240,8 +294,9 @@ where
     for sample in samples {
         let s = sample?;
         let pred = prediction_at_gt_size(&s, opts)?;
-        let aligned = align(&pred, &s.gt, &s.valid_mask, alignment, opts.pred_kind, opts.range)?;
-        let sums = PixelSums::from_pixels(&aligned.depth, &s.gt, &s.valid_mask, opts.range);
+        let (valid_mask, nonfinite_pixels) = finite_mask(&s, &pred, opts)?;
+        let aligned = align(&pred, &s.gt, &valid_mask, alignment, opts.pred_kind, opts.range)?;
+        let sums = PixelSums::from_pixels(&aligned.depth, &s.gt, &valid_mask, opts.range);
         match overall.add_sums(&sums) {
             Some(metrics) => {
                 domains.entry(s.domain.clone()).or_default().add_sums(&sums);
@@ -251,6 +306,7 @@ where
                     n_pixels: sums.n,
                     scale: aligned.scale,
                     shift: aligned.shift,
+                    nonfinite_pixels,
                     metrics,
                 });
             }

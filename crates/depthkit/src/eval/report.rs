@@ -65,8 +65,16 @@ pub struct ImageResult {
     pub scale: f64,
     /// The fitted shift (0 without alignment and for median scaling).
     pub shift: f64,
+    /// Pixels left out because the prediction was NaN or infinite there (only with
+    /// [`NonFinite::Mask`](super::NonFinite::Mask); otherwise such a prediction is an error).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub nonfinite_pixels: u64,
     /// This image's metrics.
     pub metrics: DepthMetrics,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 /// An image that was not scored.

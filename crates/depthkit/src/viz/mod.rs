@@ -54,12 +54,17 @@ fn encode(img: &RgbImage, format: Format, path: &Path) -> Result<Vec<u8>> {
     use image::ImageEncoder;
     let mut bytes = Vec::new();
     let result = match format {
-        Format::Png => image::codecs::png::PngEncoder::new(&mut bytes).write_image(
-            img.as_raw(),
-            img.width(),
-            img.height(),
-            image::ExtendedColorType::Rgb8,
-        ),
+        Format::Png => {
+            return crate::output::encode_png(
+                img.width(),
+                img.height(),
+                png::ColorType::Rgb,
+                png::BitDepth::Eight,
+                &[],
+                img.as_raw(),
+            )
+            .map_err(|e| Error::image(path, format!("cannot encode image: {e}")));
+        }
         Format::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 95)
             .write_image(img.as_raw(), img.width(), img.height(), image::ExtendedColorType::Rgb8),
     };
