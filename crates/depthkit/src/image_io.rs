@@ -11,6 +11,11 @@
 //! image, truncated data, an unsupported format, a header that claims enormous dimensions)
 //! is an [`Error`] naming the file; nothing here panics on bad input.
 //!
+//! JPEG is decoded by libjpeg-turbo's decoder (the `mozjpeg` crate, built from C) with Pillow's
+//! settings and its handling of grayscale, CMYK/YCCK and Adobe files, so the RGB bytes are
+//! Pillow's to the bit (see `image_io/jpeg.rs`, checked by `tests/jpeg.rs`); the other formats
+//! go through the `image` crate.
+//!
 //! 16-bit sources are converted by the `image` crate's rounding (`v * 255 / 65535`); PIL's
 //! semantics for them were not checked, so parity tests use 8-bit sources only.
 
@@ -20,6 +25,8 @@ use std::path::Path;
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, RgbImage};
 
 use crate::{Error, Result};
+
+mod jpeg;
 
 /// Upper bounds checked against an image's header *before* its pixels are allocated.
 ///
@@ -107,6 +114,10 @@ pub fn load_rgb_from_memory(bytes: &[u8], name: &Path, limits: &ImageLimits) -> 
     if let Ok((width, height)) = header_reader(bytes, reader.format()).into_dimensions() {
         check_limits(name, width, height, 0, limits)?;
     }
+    if reader.format() == Some(ImageFormat::Jpeg) {
+        // libjpeg-turbo's decoder, so that the pixels are Pillow's to the bit.
+        return jpeg::load_rgb(bytes, name, limits);
+    }
     let mut decoder_limits = image::Limits::default();
     decoder_limits.max_alloc = Some(limits.max_alloc_bytes);
     reader.limits(decoder_limits);
@@ -136,8 +147,8 @@ fn header_reader(bytes: &[u8], format: Option<ImageFormat>) -> ImageReader<Curso
 }
 
 /// Checks that a JPEG stream is complete: it walks the marker segments and the entropy-coded
-/// data after each SOS and requires an EOI marker. The `image` crate's JPEG decoder fills a
-/// truncated file with grey without complaint; PIL raises "image file is truncated".
+/// data after each SOS and requires an EOI marker. libjpeg only warns about a truncated file
+/// and fills the rest with grey; PIL raises "image file is truncated".
 /// Data after the EOI (e.g. an appended video) is ignored.
 fn check_jpeg_complete(b: &[u8]) -> std::result::Result<(), String> {
     const TRUNCATED: &str = "truncated JPEG file (no end-of-image marker)";

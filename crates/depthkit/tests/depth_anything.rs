@@ -12,6 +12,7 @@ use depthkit::image_io::{load_rgb, ImageLimits};
 use depthkit::models::DepthKind;
 use depthkit::npy::read_npy;
 use depthkit::pipeline::{DepthAnything, LoadOptions};
+use depthkit::transform::{resize_antialias_u8, Filter};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/depth_anything")
@@ -137,15 +138,9 @@ fn pipeline_matches_transformers_on_images() {
             if !expected.is_dir() {
                 continue;
             }
-            // JPEG decoders are not bit-identical to Pillow's libjpeg-turbo; for JPEG inputs the
-            // fixture also holds Pillow's decoded pixels, so the pipeline is checked from there
-            // (our own decode is compared with Pillow's in `jpeg_decoding_is_close_to_pillow`).
-            let pillow = root().join("expected/preprocess").join(&stem).join("oriented_rgb.png");
-            let image = if pillow.is_file() {
-                image::open(&pillow).unwrap().to_rgb8()
-            } else {
-                load_rgb(&path, &ImageLimits::default()).unwrap()
-            };
+            // From the file, JPEGs included: the decode is Pillow's to the bit
+            // (`decoding_and_resizing_are_bit_identical`).
+            let image = load_rgb(&path, &ImageLimits::default()).unwrap();
             let want = read_npy(&expected.join("predicted_depth.npy")).unwrap();
             assert_eq!(want.shape, vec![image.height() as usize, image.width() as usize], "{stem}");
 
@@ -179,27 +174,38 @@ fn pipeline_matches_transformers_on_images() {
 }
 
 #[test]
-fn jpeg_decoding_is_close_to_pillow() {
+fn decoding_and_resizing_are_bit_identical() {
+    // Every image, JPEG or PNG: our decode is Pillow's where the fixture holds Pillow's decoded
+    // pixels (the JPEGs), and our uint8 resize of our decode is the processor's resized image,
+    // so `pixel_values` (a per-value normalisation of it) is bit-identical.
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root().join("manifest.json")).unwrap())
+            .unwrap();
+    let mut jpegs = 0;
     for (stem, path) in image_cases() {
-        let pillow = root().join("expected/preprocess").join(&stem).join("oriented_rgb.png");
-        if !pillow.is_file() {
+        let case = &manifest["cases"]["preprocess"][&stem];
+        let Some(shape) = case["pixel_values_shape"].as_array() else {
             continue;
-        }
+        };
         let ours = load_rgb(&path, &ImageLimits::default()).unwrap();
-        let theirs = image::open(&pillow).unwrap().to_rgb8();
-        assert_eq!(ours.dimensions(), theirs.dimensions(), "{stem}: EXIF orientation");
-        let diffs: Vec<i32> = ours
-            .as_raw()
-            .iter()
-            .zip(theirs.as_raw())
-            .map(|(a, b)| (*a as i32 - *b as i32).abs())
-            .collect();
-        let max = diffs.iter().copied().max().unwrap_or(0);
-        let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
-        println!("{stem}: decoded pixels vs Pillow: max |Δ| {max}, mean |Δ| {mean:.3}");
-        assert!(
-            max <= 8 && mean < 1.0,
-            "{stem}: our JPEG decode is far from Pillow's (max {max}, mean {mean})"
-        );
+        let dir = root().join("expected/preprocess").join(&stem);
+        let pillow = dir.join("oriented_rgb.png");
+        if pillow.is_file() {
+            let theirs = image::open(&pillow).unwrap().to_rgb8();
+            assert_eq!(ours.dimensions(), theirs.dimensions(), "{stem}: EXIF orientation");
+            let diffs: Vec<u8> =
+                ours.as_raw().iter().zip(theirs.as_raw()).map(|(a, b)| a.abs_diff(*b)).collect();
+            let n = diffs.iter().filter(|&&d| d > 0).count();
+            let max = diffs.iter().copied().max().unwrap_or(0);
+            assert_eq!(n, 0, "{stem}: {n} decoded values differ from Pillow's, by up to {max}");
+            jpegs += 1;
+        }
+        let (h, w) = (shape[2].as_u64().unwrap() as usize, shape[3].as_u64().unwrap() as usize);
+        let resized = resize_antialias_u8(&ours, h, w, Filter::Bicubic);
+        let want = image::open(dir.join(case["resized_rgb"].as_str().unwrap())).unwrap().to_rgb8();
+        assert_eq!(resized.dimensions(), want.dimensions(), "{stem}: resized size");
+        let n = resized.as_raw().iter().zip(want.as_raw()).filter(|(a, b)| a != b).count();
+        assert_eq!(n, 0, "{stem}: {n} resized values differ from the processor's");
     }
+    assert!(jpegs >= 2, "{jpegs} JPEG cases");
 }

@@ -115,16 +115,9 @@ fn decoding_matches_pil_load_image() {
             "{}: size (after EXIF orientation)",
             file.display()
         );
+        // JPEGs included: the decoder is libjpeg-turbo's, as Pillow's.
         let (n, worst) = count_diff(&got, &want);
-        if s(&c["format"]) == "JPEG" {
-            // zune-jpeg and libjpeg-turbo may round the IDCT / chroma upsampling differently.
-            eprintln!("{}: {n} of {} values differ from PIL, max {worst}", c["file"], got.len());
-            // Measured: up to 7 levels on 25-40 % of values with 4:2:0 chroma, up to 3 on
-            // 3.6 % for 4:4:4. Not bit-exact: a known decoder difference (see the report).
-            assert!(worst <= 8, "{}: JPEG decode differs from PIL by {worst}", file.display());
-        } else {
-            assert_eq!(n, 0, "{}: {n} values differ from PIL, by up to {worst}", file.display());
-        }
+        assert_eq!(n, 0, "{}: {n} values differ from PIL, by up to {worst}", file.display());
     }
 }
 
@@ -137,7 +130,8 @@ fn pixel_values_are_bit_identical_to_the_processor() {
         let cfg = ProcessorConfig::from_file(&fixtures().join(s(&c["config"]))).unwrap();
         let image = s(&c["image"]);
         let decoded = images.iter().find(|i| s(&i["file"]) == image).unwrap();
-        // Start from PIL's decoded pixels, so that JPEG decoder differences stay out of this test.
+        // Start from PIL's decoded pixels: preprocessing alone (`pixel_values_from_files` adds
+        // the decode).
         let img = read_rgb(s(&decoded["decoded"]));
         let pv = preprocess(&img, &cfg).unwrap();
         let what = format!("{} with {}", image, s(&c["config"]));
@@ -161,17 +155,12 @@ fn pixel_values_are_bit_identical_to_the_processor() {
 }
 
 #[test]
-fn pixel_values_from_files_for_lossless_inputs() {
-    // End to end from the file for PNG inputs (no decoder ambiguity): load_rgb + preprocess.
+fn pixel_values_from_files() {
+    // End to end from the file, PNG and JPEG inputs alike: load_rgb + preprocess.
     let m = manifest();
-    let images = entries(&m, "images");
     let mut checked = 0;
     for c in entries(&m, "pipeline") {
         let image = s(&c["image"]);
-        let info = images.iter().find(|i| s(&i["file"]) == image).unwrap();
-        if s(&info["format"]) != "PNG" {
-            continue;
-        }
         let cfg = ProcessorConfig::from_file(&fixtures().join(s(&c["config"]))).unwrap();
         let img = load_rgb(&fixtures().join(image), &ImageLimits::default()).unwrap();
         let pv = preprocess(&img, &cfg).unwrap();
