@@ -358,3 +358,26 @@ fn count_suffix(dir: &Path, suffix: &str, n: &mut usize) {
         }
     }
 }
+
+#[test]
+fn other_commands_check_their_outputs_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let o = depthkit(args!["synth", "--out", data, "--scenes", "1", "--size", "16x12"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    let report = file.join("report.json");
+    for (a, want) in [
+        (&args!["show", "--data", data, "--out", file][..], "is a file, not a folder"),
+        (args!["show", "--data", data, "--n", "0"], "--n must be at least 1"),
+        (args!["eval", "--data", data, "--pred-dir", data, "--report", report], "is a file"),
+        (args!["eval", "--data", data, "--pred-dir", data, "--report", data], "is a folder"),
+    ] {
+        let o = depthkit(a);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{a:?}: {err}");
+        assert_eq!(err.lines().count(), 1, "{a:?}: one message, not one per sample: {err}");
+        assert!(err.contains(want), "{a:?}: {err}");
+    }
+}

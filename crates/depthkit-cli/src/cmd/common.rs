@@ -3,8 +3,12 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
 use clap::Args;
 use depthkit::device::DeviceChoice;
+use depthkit::fsutil::{self, shown};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 /// The model `predict`, `bench` and `eval` use when none is named.
@@ -139,4 +143,46 @@ pub fn check_memory(what: &str, need: u64) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Checks an output folder (`flag` names it in messages) before any work: a folder we can
+/// write into, or a path where one can be created. Nothing is created, so that a run refused
+/// early leaves nothing behind. Returns its canonical path.
+pub fn check_out_dir(out: &Path, flag: &str) -> anyhow::Result<PathBuf> {
+    match std::fs::metadata(out) {
+        Ok(m) if !m.is_dir() => anyhow::bail!("{flag} {} is a file, not a folder", shown(out)),
+        Ok(_) => {
+            fsutil::check_writable(out)
+                .with_context(|| format!("cannot write into {flag} {}", shown(out)))?;
+            Ok(std::fs::canonicalize(out)?)
+        }
+        Err(_) => {
+            let mut missing = Vec::new();
+            let mut at = out;
+            loop {
+                missing.push(at.file_name().map(PathBuf::from).unwrap_or_default());
+                at = match at.parent() {
+                    Some(p) if !p.as_os_str().is_empty() => p,
+                    _ => Path::new("."),
+                };
+                match std::fs::metadata(at) {
+                    Ok(m) if m.is_dir() => break,
+                    Ok(_) => {
+                        anyhow::bail!(
+                            "cannot create {flag} {}: {} is a file",
+                            shown(out),
+                            shown(at)
+                        )
+                    }
+                    Err(_) if at == Path::new(".") || at == Path::new("/") => {
+                        anyhow::bail!("cannot create {flag} {}", shown(out))
+                    }
+                    Err(_) => {}
+                }
+            }
+            fsutil::check_writable(at)
+                .with_context(|| format!("cannot create {flag} {}", shown(out)))?;
+            Ok(missing.iter().rev().fold(std::fs::canonicalize(at)?, |p, c| p.join(c)))
+        }
+    }
 }

@@ -173,6 +173,16 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
     if let Some(f) = args.val_split {
         anyhow::ensure!((0.0..=1.0).contains(&f), "--val-split must be in [0, 1], got {f}");
     }
+    let report_dir = match args.report.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    common::check_out_dir(&report_dir, "the --report folder")?;
+    anyhow::ensure!(
+        !args.report.is_dir(),
+        "--report {} is a folder; name a file",
+        depthkit::fsutil::shown(&args.report)
+    );
     let worst_file = args.worst.map(|_| worst_path(&args.report));
     if !args.overwrite {
         for path in std::iter::once(&args.report).chain(worst_file.as_ref()) {

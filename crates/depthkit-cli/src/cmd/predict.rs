@@ -268,44 +268,6 @@ fn with_suffix(base: &Path, suffix: &str) -> PathBuf {
     base.with_file_name(format!("{name}{suffix}"))
 }
 
-/// Checks `--out` before any work: a folder we can write into, or a path where one can be
-/// created (it is created only once the model has loaded, so that a run refused early leaves
-/// nothing behind). Returns its canonical path.
-fn check_out(out: &Path) -> anyhow::Result<PathBuf> {
-    match std::fs::metadata(out) {
-        Ok(m) if !m.is_dir() => anyhow::bail!("--out {} is a file, not a folder", shown(out)),
-        Ok(_) => {
-            fsutil::check_writable(out)
-                .with_context(|| format!("cannot write into --out {}", shown(out)))?;
-            Ok(std::fs::canonicalize(out)?)
-        }
-        Err(_) => {
-            let mut missing = Vec::new();
-            let mut at = out;
-            loop {
-                missing.push(at.file_name().map(PathBuf::from).unwrap_or_default());
-                at = match at.parent() {
-                    Some(p) if !p.as_os_str().is_empty() => p,
-                    _ => Path::new("."),
-                };
-                match std::fs::metadata(at) {
-                    Ok(m) if m.is_dir() => break,
-                    Ok(_) => {
-                        anyhow::bail!("cannot create --out {}: {} is a file", shown(out), shown(at))
-                    }
-                    Err(_) if at == Path::new(".") || at == Path::new("/") => {
-                        anyhow::bail!("cannot create --out {}", shown(out))
-                    }
-                    Err(_) => {}
-                }
-            }
-            fsutil::check_writable(at)
-                .with_context(|| format!("cannot create --out {}", shown(out)))?;
-            Ok(missing.iter().rev().fold(std::fs::canonicalize(at)?, |p, c| p.join(c)))
-        }
-    }
-}
-
 /// Depth Anything, or a trained depthkit run.
 enum Predictor {
     DepthAnything(Box<DepthAnything>),
@@ -331,7 +293,7 @@ impl Predictor {
 pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let device = args.device.device()?;
     args.dtype.apply();
-    let out_canon = check_out(&args.out)?;
+    let out_canon = common::check_out_dir(&args.out, "--out")?;
     let mut scan = scan_inputs(&args.inputs, &out_canon);
     for w in &scan.warnings {
         eprintln!("warning: {w}");

@@ -43,6 +43,8 @@ pub struct ShowArgs {
 }
 
 pub fn run(args: ShowArgs) -> anyhow::Result<Outcome> {
+    anyhow::ensure!(args.n > 0, "--n must be at least 1");
+    crate::cmd::common::check_out_dir(&args.out, "--out")?;
     let opts = ScanOptions { seed: args.seed, ..ScanOptions::default() };
     let (index, warnings) = DiodeIndex::scan_with(&args.data, &opts)?;
     for w in &warnings {
