@@ -20,27 +20,32 @@ use crate::Outcome;
 /// Train the tutorial's model (ResNet encoder + U-Net decoder, log-depth, MSE + 0.1·Huber on
 /// valid pixels, Keras Adam) on a DIODE-format dataset.
 ///
-/// RUN_DIR receives run.json (the resolved configuration, before the first step), last/ and
-/// best/ checkpoints, metrics.csv and loss.png (updated every epoch). An existing RUN_DIR is
-/// refused unless --resume. Ctrl-C saves last/ after the current step and exits; --resume
-/// continues exactly where it stopped.
+/// The configuration is layered: the preset, then --config FILE, then the other flags.
+/// RUN_DIR receives run.json (the configuration used, before the first step), last/ and
+/// best/ checkpoints (each replaced as a whole, so a kill at any moment leaves a run that
+/// resumes), metrics.csv and loss.png (updated every epoch). An existing RUN_DIR is refused
+/// unless --resume. Ctrl-C or SIGTERM saves last/ after the current step and exits (130);
+/// --resume continues exactly where it stopped.
 #[derive(Debug, Args)]
 pub struct TrainArgs {
-    /// Dataset folder: the DIODE root, a split (train/) or one domain (train/indoors).
-    #[arg(long, required_unless_present = "resume")]
+    /// Dataset folder: the DIODE root, a split (train/) or one domain (train/indoors). With
+    /// --resume: the run's dataset at a new location (it must give the same samples).
+    #[arg(long)]
     pub data: Option<PathBuf>,
 
     /// The run folder.
     #[arg(long)]
     pub out: PathBuf,
 
-    /// Defaults for every other flag: tutorial (ResNet50, ImageNet, 256², batch 32, 60 epochs),
+    /// Defaults for everything else: tutorial (ResNet50, ImageNet, 256², batch 32, 60 epochs),
     /// small (ResNet18, widths/4, 128², 6 epochs), tiny (ResNet18, widths/8, 64², batch 4,
     /// 16 epochs); small and tiny add flips, colour augmentation and a cosine learning rate.
-    #[arg(long, default_value = "tutorial", value_parser = ["tutorial", "small", "tiny"])]
-    pub preset: String,
+    /// Default: the "preset" of --config, else tutorial.
+    #[arg(long, value_parser = ["tutorial", "small", "tiny"])]
+    pub preset: Option<String>,
 
-    /// A JSON configuration file (TrainConfig); flags given on the command line override it.
+    /// A JSON configuration file (an object of TrainConfig fields) over the preset; flags
+    /// given on the command line override it.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
 
@@ -106,7 +111,8 @@ pub struct TrainArgs {
     #[arg(long)]
     pub workers: Option<usize>,
 
-    /// Continue the run in --out (its run.json gives the configuration; only --epochs may change).
+    /// Continue the run in --out (its run.json gives the configuration; only --epochs,
+    /// --workers and --data may be given).
     #[arg(long)]
     pub resume: bool,
 
@@ -122,12 +128,14 @@ fn encoder(name: &str) -> anyhow::Result<ResNetDepth> {
     Ok(serde_json::from_value(serde_json::Value::String(name.to_string()))?)
 }
 
-/// The configuration: run.json when resuming, else preset ← --config ← flags.
+/// The configuration: run.json when resuming, else preset ← --config ← flags. Everything is
+/// checked here, before any work.
 pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
-    if args.resume && args.out.join(train::run::RUN_FILE).is_file() {
+    if args.resume {
+        train::run::check_resumable(&args.out)?;
         let mut cfg = train::run::run_config(&args.out)?;
         let ignored = [
-            ("--data", args.data.is_some()),
+            ("--preset", args.preset.is_some()),
             ("--config", args.config.is_some()),
             ("--batch-size", args.batch_size.is_some()),
             ("--img-size", args.img_size.is_some()),
@@ -145,8 +153,8 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         let given: Vec<&str> = ignored.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
         anyhow::ensure!(
             given.is_empty(),
-            "--resume takes the configuration from {}; only --epochs (and --workers) may be \
-             given, not {}",
+            "--resume takes the configuration from {}; only --epochs, --workers and --data may \
+             be given, not {}",
             args.out.join(train::run::RUN_FILE).display(),
             given.join(", ")
         );
@@ -156,16 +164,17 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         if let Some(w) = args.workers {
             cfg.workers = w;
         }
+        if let Some(d) = &args.data {
+            cfg.data = d.clone();
+        }
+        cfg.validate()?;
         return Ok(cfg);
     }
-    let preset = Preset::parse(&args.preset)?;
+    let preset = args.preset.as_deref().map(Preset::parse).transpose()?;
     let mut cfg = match &args.config {
-        Some(path) => TrainConfig::from_json_file(path)?,
-        None => TrainConfig::preset(preset),
+        Some(path) => TrainConfig::from_json_file_with(path, preset)?,
+        None => TrainConfig::preset(preset.unwrap_or_default()),
     };
-    if args.config.is_none() {
-        cfg.preset = preset;
-    }
     if let Some(d) = &args.data {
         cfg.data = d.clone();
     }
@@ -200,7 +209,10 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     if args.no_color_aug {
         cfg.color = depthkit::data::ColorAugment::OFF;
     }
-    anyhow::ensure!(!cfg.data.as_os_str().is_empty(), "--data is required");
+    anyhow::ensure!(
+        !cfg.data.as_os_str().is_empty(),
+        "--data is required (or \"data\" in the --config file)"
+    );
     cfg.validate()?;
     Ok(cfg)
 }
@@ -294,7 +306,9 @@ impl Progress for Bars {
     }
 }
 
-/// The process-wide stop flag, set by the first Ctrl-C (a second one exits at once).
+/// The process-wide stop flag, set by the first Ctrl-C, SIGTERM or SIGHUP (ctrlc's
+/// `termination` feature; schedulers stop jobs with SIGTERM); a second one exits at once,
+/// which loses only the current step: checkpoints are replaced as a whole.
 pub fn stop_flag() -> Arc<AtomicBool> {
     static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
     FLAG.get_or_init(|| {
@@ -302,10 +316,13 @@ pub fn stop_flag() -> Arc<AtomicBool> {
         let f = flag.clone();
         let installed = ctrlc::set_handler(move || {
             if f.swap(true, Ordering::SeqCst) {
-                eprintln!("\ninterrupted again: exiting without saving");
+                eprintln!("\ninterrupted again: exiting now; the last complete checkpoint is kept");
                 std::process::exit(130);
             }
-            eprintln!("\ninterrupt: finishing the current step, then saving a checkpoint (Ctrl-C again to quit now)");
+            eprintln!(
+                "\ninterrupt: finishing the current step, then saving a checkpoint (Ctrl-C again \
+                 to quit now)"
+            );
         });
         if let Err(e) = installed {
             eprintln!("warning: cannot install the Ctrl-C handler: {e}");
@@ -331,8 +348,8 @@ pub fn run_training(
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<Outcome> {
-    let device = args.device.device()?;
     let cfg = resolve_config(&args)?;
+    let device = args.device.device()?;
     eprintln!(
         "training {} + U-Net (widths / {}) at {}², batch {}, {} epochs, pretrained: {} → {}",
         cfg.model.encoder.name(),

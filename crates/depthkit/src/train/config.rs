@@ -13,8 +13,12 @@
 //! permutation, which keep a small set's colour coincidences from becoming depth cues) and a
 //! cosine learning-rate decay over the whole run (to 5% of the base rate), which steadies the
 //! last epochs of such short runs; the tutorial preset keeps Keras's constant rate and has no
-//! augmentation. Every field has a default (the tutorial preset), so a partial JSON file is a
-//! valid configuration.
+//! augmentation.
+//!
+//! A configuration file ([`TrainConfig::from_json_file_with`]) is layered: the preset (the one
+//! asked for, else the file's own `"preset"`, else `tutorial`), then the file's keys over it,
+//! then (in the CLI) the command-line flags. So a partial file is a valid configuration; it
+//! must be a JSON object, and a key that is no field (at any depth) is an error naming it.
 
 use std::path::{Path, PathBuf};
 
@@ -26,6 +30,9 @@ use crate::data::{ColorAugment, PreprocessConfig};
 use crate::models::resnet::ResNetDepth;
 use crate::models::unet::UNetConfig;
 use crate::{Error, Result};
+
+/// The most loader threads a configuration may ask for.
+pub const MAX_WORKERS: usize = 1024;
 
 /// The ImageNet weights of the tutorial preset (torchvision's ResNet50 V1 weights on the hub).
 pub const TUTORIAL_PRETRAINED: &str = "timm/resnet50.tv_in1k";
@@ -198,6 +205,32 @@ impl TrainConfig {
             ));
         }
         self.model.decoder_widths()?;
+        match self.schedule {
+            LrSchedule::Constant => {}
+            LrSchedule::Cosine { alpha, .. } => {
+                if !(alpha.is_finite() && (0.0..=1.0).contains(&alpha)) {
+                    return bad(format!(
+                        "schedule.alpha (the final rate as a fraction of lr) must lie in [0, 1], \
+                         got {alpha}"
+                    ));
+                }
+            }
+            LrSchedule::Step { every, gamma } => {
+                if every == 0 {
+                    return bad("schedule.every must be at least 1 step".into());
+                }
+                if !(gamma.is_finite() && gamma > 0.0) {
+                    return bad(format!("schedule.gamma must be positive, got {gamma}"));
+                }
+            }
+        }
+        if self.workers > MAX_WORKERS {
+            return bad(format!(
+                "workers must be at most {MAX_WORKERS} (0 = one per core), got {}",
+                self.workers
+            ));
+        }
+        self.check_memory()?;
         let a = &self.adam;
         let finite_pos = |v: f64| v.is_finite() && v > 0.0;
         if !finite_pos(a.lr) || !finite_pos(a.eps) {
@@ -219,11 +252,184 @@ impl TrainConfig {
         Ok(())
     }
 
-    /// Reads a configuration from a JSON file (missing fields take the tutorial's defaults).
-    pub fn from_json_file(path: &Path) -> Result<TrainConfig> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        serde_json::from_str(&text).map_err(|e| Error::config(path, e.to_string()))
+    /// A lower bound of the memory one training step needs: the batch's images, targets and
+    /// masks (5 floats a pixel) and the encoder's first feature map (64 channels at half the
+    /// resolution, 16 floats a pixel), in bytes.
+    pub fn step_memory_floor(&self) -> u128 {
+        let pixels = (self.img_size as u128).pow(2);
+        self.batch_size as u128 * pixels * 21 * 4
     }
+
+    /// Refuses a batch that cannot fit in this machine's memory (RAM and swap) before anything
+    /// is allocated: an allocation failure aborts the process without a message.
+    fn check_memory(&self) -> Result<()> {
+        // Without /proc/meminfo, 1 TiB stands for "more than any machine has".
+        let limit = physical_memory().unwrap_or(1 << 40);
+        let need = self.step_memory_floor();
+        if need > u128::from(limit) {
+            let gib = |b: u128| b as f64 / f64::from(1u32 << 30);
+            return Err(Error::bad_input(format!(
+                "batch size {} at {}×{} needs at least {:.1} GiB for one training step, more \
+                 than this machine's {:.1} GiB; lower the batch size or the image size",
+                self.batch_size,
+                self.img_size,
+                self.img_size,
+                gib(need),
+                gib(u128::from(limit))
+            )));
+        }
+        Ok(())
+    }
+
+    /// Reads a configuration file over the preset the file names (else the tutorial); see
+    /// [`TrainConfig::from_json_file_with`].
+    pub fn from_json_file(path: &Path) -> Result<TrainConfig> {
+        Self::from_json_file_with(path, None)
+    }
+
+    /// Reads a configuration file layered over a preset: `preset` when given (a command-line
+    /// choice), else the file's `"preset"`, else the tutorial. The file's keys replace the
+    /// preset's values; `model`, `adam` and `color` key by key, `schedule` as a whole. The
+    /// result records the preset used. Not validated ([`TrainConfig::validate`]).
+    ///
+    /// # Errors
+    /// [`Error::Config`] naming the file: unreadable, not JSON, not an object, a key that is no
+    /// field (named, with its path, e.g. `model.widths`), or a value of the wrong type (named).
+    pub fn from_json_file_with(path: &Path, preset: Option<Preset>) -> Result<TrainConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let value: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| Error::config(path, e.to_string()))?;
+        layered(&value, preset).map_err(|m| Error::config(path, m))
+    }
+}
+
+/// The fields that a file sets key by key rather than as a whole.
+const NESTED: [&str; 3] = ["model", "adam", "color"];
+
+fn json_kind(v: &serde_json::Value) -> &'static str {
+    match v {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "an array",
+        serde_json::Value::Object(_) => "an object",
+    }
+}
+
+/// The keys of `file` that `template` (a serialised value of the same type) lacks, as
+/// `prefix.key`, descending into the nested objects.
+fn unknown_keys(
+    file: &serde_json::Map<String, serde_json::Value>,
+    template: &serde_json::Map<String, serde_json::Value>,
+    prefix: &str,
+    out: &mut Vec<String>,
+) {
+    for (k, v) in file {
+        let name = format!("{prefix}{k}");
+        match (template.get(k), v) {
+            (None, _) => out.push(name),
+            (Some(serde_json::Value::Object(t)), serde_json::Value::Object(f))
+                if prefix.is_empty() && NESTED.contains(&k.as_str()) =>
+            {
+                unknown_keys(f, t, &format!("{name}."), out)
+            }
+            _ => {}
+        }
+    }
+}
+
+/// The schedule's keys: those of its `kind` (an unknown kind is left to serde's message).
+fn schedule_unknown_keys(file: &serde_json::Value, out: &mut Vec<String>) {
+    let serde_json::Value::Object(f) = file else { return };
+    let kind = f.get("kind").and_then(|k| k.as_str()).unwrap_or("");
+    let templates = [
+        LrSchedule::Constant,
+        LrSchedule::Cosine { decay_steps: 0, alpha: 0.0 },
+        LrSchedule::Step { every: 1, gamma: 1.0 },
+    ];
+    for t in templates {
+        if let Ok(serde_json::Value::Object(t)) = serde_json::to_value(t) {
+            if t.get("kind").and_then(|k| k.as_str()) == Some(kind) {
+                unknown_keys(f, &t, "schedule.", out);
+            }
+        }
+    }
+}
+
+/// The preset, then the file's keys (see [`TrainConfig::from_json_file_with`]).
+fn layered(
+    value: &serde_json::Value,
+    preset: Option<Preset>,
+) -> std::result::Result<TrainConfig, String> {
+    use serde_json::Value;
+    let Value::Object(file) = value else {
+        return Err(format!(
+            "a training configuration must be a JSON object such as {{\"epochs\": 10}}, not {}",
+            json_kind(value)
+        ));
+    };
+    let own = match file.get("preset") {
+        Some(v) => Some(
+            serde_json::from_value::<Preset>(v.clone())
+                .map_err(|e| format!("key \"preset\": {e}"))?,
+        ),
+        None => None,
+    };
+    let preset = preset.or(own).unwrap_or_default();
+    let Ok(Value::Object(mut merged)) = serde_json::to_value(TrainConfig::preset(preset)) else {
+        return Err("cannot serialise the preset".into());
+    };
+    let mut unknown = Vec::new();
+    unknown_keys(file, &merged, "", &mut unknown);
+    if let Some(s) = file.get("schedule") {
+        schedule_unknown_keys(s, &mut unknown);
+    }
+    if !unknown.is_empty() {
+        let known: Vec<&str> = merged.keys().map(String::as_str).collect();
+        return Err(format!(
+            "unknown key{} {} (the fields are {})",
+            if unknown.len() > 1 { "s" } else { "" },
+            unknown.iter().map(|k| format!("\"{k}\"")).collect::<Vec<_>>().join(", "),
+            known.join(", ")
+        ));
+    }
+    for (k, v) in file {
+        match (merged.get_mut(k), v) {
+            (Some(Value::Object(base)), Value::Object(over)) if NESTED.contains(&k.as_str()) => {
+                for (ik, iv) in over {
+                    base.insert(ik.clone(), iv.clone());
+                }
+            }
+            _ => {
+                merged.insert(k.clone(), v.clone());
+            }
+        }
+    }
+    merged.insert("preset".into(), Value::String(preset.name().into()));
+    let merged = Value::Object(merged);
+    serde_json::from_value::<TrainConfig>(merged.clone()).map_err(|e| {
+        // serde_json's value errors do not say where; find the key whose value is refused.
+        let culprit = file.keys().find(|k| {
+            let mut one = serde_json::Map::new();
+            one.insert((*k).clone(), merged[k.as_str()].clone());
+            serde_json::from_value::<TrainConfig>(Value::Object(one)).is_err()
+        });
+        match culprit {
+            Some(k) => format!("key \"{k}\": {e}"),
+            None => e.to_string(),
+        }
+    })
+}
+
+/// RAM plus swap in bytes, from `/proc/meminfo` (Linux); `None` elsewhere.
+fn physical_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib = |key: &str| -> Option<u64> {
+        let line = text.lines().find(|l| l.starts_with(key))?;
+        line.split_whitespace().nth(1)?.parse().ok()
+    };
+    Some(kib("MemTotal:")?.saturating_add(kib("SwapTotal:").unwrap_or(0)).saturating_mul(1024))
 }
 
 #[cfg(test)]
@@ -276,5 +482,102 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("color.probability"), "{e}");
+    }
+
+    fn from_text(text: &str, preset: Option<Preset>) -> Result<TrainConfig> {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("cfg.json");
+        std::fs::write(&path, text).unwrap();
+        TrainConfig::from_json_file_with(&path, preset)
+    }
+
+    #[test]
+    fn a_config_file_is_layered_over_the_preset_it_names_or_is_given() {
+        // The command line's preset, then the file.
+        let c = from_text(r#"{"epochs": 3, "model": {"width_scale": 16}}"#, Some(Preset::Tiny))
+            .unwrap();
+        let tiny = TrainConfig::preset(Preset::Tiny);
+        assert_eq!(c.preset, Preset::Tiny);
+        assert_eq!((c.epochs, c.img_size, c.batch_size), (3, tiny.img_size, tiny.batch_size));
+        assert_eq!(c.model, UNetConfig { width_scale: 16, ..tiny.model });
+        assert_eq!(
+            (c.pretrained.as_str(), c.schedule, c.color),
+            ("none", tiny.schedule, tiny.color)
+        );
+        // The file's own preset applies when none is given, and the flag's wins over it.
+        let c = from_text(r#"{"preset": "small", "seed": 5}"#, None).unwrap();
+        assert_eq!(c, TrainConfig { seed: 5, ..TrainConfig::preset(Preset::Small) });
+        let c = from_text(r#"{"preset": "small"}"#, Some(Preset::Tiny)).unwrap();
+        assert_eq!(c, TrainConfig::preset(Preset::Tiny));
+        let c = from_text("{}", None).unwrap();
+        assert_eq!(c, TrainConfig::preset(Preset::Tutorial));
+        // A schedule is replaced as a whole.
+        let c = from_text(r#"{"schedule": {"kind": "constant"}}"#, Some(Preset::Tiny)).unwrap();
+        assert_eq!(c.schedule, LrSchedule::Constant);
+    }
+
+    #[test]
+    fn a_config_file_must_be_an_object_of_known_keys() {
+        for (text, want) in [
+            ("[]", "must be a JSON object"),
+            ("3", "must be a JSON object"),
+            (r#"{"epoch": 3}"#, "\"epoch\""),
+            (r#"{"model": {"widht_scale": 4}}"#, "\"model.widht_scale\""),
+            (r#"{"adam": {"learning_rate": 0.1}}"#, "\"adam.learning_rate\""),
+            (
+                r#"{"schedule": {"kind": "cosine", "decay_steps": 0, "alpha": 0.1, "a": 1}}"#,
+                "\"schedule.a\"",
+            ),
+            (r#"{"epochs": "ten"}"#, "key \"epochs\""),
+            (r#"{"preset": "huge"}"#, "key \"preset\""),
+        ] {
+            let e = from_text(text, None).unwrap_err().to_string();
+            assert!(e.contains(want) && e.contains("cfg.json"), "{text}: {e}");
+            assert!(!e.contains('\n'), "one line: {e}");
+        }
+    }
+
+    #[test]
+    fn every_field_is_range_checked() {
+        let ok = TrainConfig::preset(Preset::Tiny);
+        ok.validate().unwrap();
+        let cosine = |alpha| LrSchedule::Cosine { decay_steps: 0, alpha };
+        let bad = [
+            (TrainConfig { schedule: cosine(-0.5), ..ok.clone() }, "schedule.alpha"),
+            (TrainConfig { schedule: cosine(1.5), ..ok.clone() }, "schedule.alpha"),
+            (TrainConfig { schedule: cosine(f64::NAN), ..ok.clone() }, "schedule.alpha"),
+            (
+                TrainConfig { schedule: LrSchedule::Step { every: 0, gamma: 0.5 }, ..ok.clone() },
+                "schedule.every",
+            ),
+            (
+                TrainConfig { schedule: LrSchedule::Step { every: 2, gamma: -1.0 }, ..ok.clone() },
+                "schedule.gamma",
+            ),
+            (
+                TrainConfig { adam: AdamConfig { lr: -1e-3, ..ok.adam }, ..ok.clone() },
+                "learning rate",
+            ),
+            (
+                TrainConfig { adam: AdamConfig { lr: f64::INFINITY, ..ok.adam }, ..ok.clone() },
+                "learning rate",
+            ),
+            (TrainConfig { epochs: 0, ..ok.clone() }, "epochs"),
+            (TrainConfig { img_size: 0, ..ok.clone() }, "image size"),
+            (TrainConfig { img_size: 100_000, ..ok.clone() }, "image size"),
+            (TrainConfig { val_split: 0.0, ..ok.clone() }, "validation split"),
+            (
+                TrainConfig { model: UNetConfig { width_scale: 0, ..ok.model }, ..ok.clone() },
+                "width_scale",
+            ),
+            (TrainConfig { workers: 1 << 20, ..ok.clone() }, "workers"),
+            // Refused before anything is allocated (at 4096² one sample alone needs 1.3 GiB).
+            (TrainConfig { batch_size: 100_000, img_size: 4096, ..ok.clone() }, "GiB"),
+        ];
+        for (c, want) in bad {
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(want), "{want}: {e}");
+        }
+        assert!(ok.step_memory_floor() < 1 << 30);
     }
 }

@@ -21,7 +21,14 @@
 //!
 //! **Failures keep the last good state.** A non-finite loss stops the run before the optimiser
 //! step with an error naming the epoch and step; nothing is written, so `last` is the last good
-//! checkpoint. An existing, non-empty `RUN_DIR` is refused unless resuming.
+//! checkpoint. An existing, non-empty `RUN_DIR` is refused unless resuming. Each checkpoint
+//! is replaced as a whole (see [`checkpoint`]), `best` before `last`, so a kill at any instant
+//! leaves a run that resumes; resuming first repairs what such a kill left.
+//!
+//! **A resumed run reads the same data.** `run.json` holds the dataset's canonical path and a
+//! hash of the train and validation sample lists; a resume may point `data` at a moved copy,
+//! but a dataset that no longer gives the recorded split is refused. One process at a time
+//! trains a run (a lock on `RUN_DIR/.lock`).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -41,7 +48,7 @@ use super::optim::{Adam, LrSchedule};
 use super::trainable_vars;
 use super::trained::load_pretrained;
 use crate::data::diode::{self, DiodeIndex, ScanOptions};
-use crate::data::{BadSamplePolicy, Batch, ColorAugment, Loader, LoaderConfig};
+use crate::data::{BadSamplePolicy, Batch, ColorAugment, Loader, LoaderConfig, Sample};
 use crate::fsutil::write_atomic;
 use crate::models::unet::ResNetUNet;
 use crate::{Error, Result};
@@ -52,6 +59,8 @@ pub const RUN_FILE: &str = "run.json";
 pub const LAST_DIR: &str = "last";
 /// The best checkpoint's folder.
 pub const BEST_DIR: &str = "best";
+/// The lock a training holds on its run folder.
+pub const LOCK_FILE: &str = ".lock";
 /// The metrics file.
 pub const METRICS_FILE: &str = "metrics.csv";
 /// The curves.
@@ -76,6 +85,9 @@ pub struct RunInfo {
     pub val_samples: usize,
     /// The pretrained weights file used, if any.
     pub pretrained_file: Option<PathBuf>,
+    /// [`split_hash`] of the train and validation samples (absent in runs of older versions).
+    #[serde(default)]
+    pub split_hash: Option<String>,
 }
 
 impl RunInfo {
@@ -209,6 +221,8 @@ struct Progressed {
 
 /// The data of a run: the index, split and loaders.
 pub struct RunData {
+    /// [`split_hash`] of the two sample lists.
+    pub split_hash: String,
     /// The training loader (shuffled, seeded).
     pub train: Loader,
     /// The validation loader (fixed order).
@@ -263,10 +277,99 @@ impl RunData {
             ..base.clone()
         };
         Ok(RunData {
+            split_hash: split_hash(&train, &val),
             train: Loader::new(train, base, device)?,
             val: Loader::new(val, val_cfg, device)?,
         })
     }
+
+    /// Loads samples until `train` holds two usable ones (BatchNorm) and `val` one, so that a
+    /// dataset whose every sample would be skipped (e.g. all masks empty) is refused before the
+    /// first step, not found out as a NaN validation loss.
+    pub fn check_usable(&self, config: &TrainConfig) -> Result<()> {
+        let pre = config.preprocess();
+        for (loader, need, what) in
+            [(&self.train, 2usize, "training"), (&self.val, 1usize, "validation")]
+        {
+            let (mut good, mut first_error) = (0usize, None);
+            for s in loader.samples() {
+                match crate::data::load_sample(s, &pre) {
+                    Ok(_) => good += 1,
+                    Err(e) => {
+                        first_error.get_or_insert(e.to_string());
+                    }
+                }
+                if good >= need {
+                    break;
+                }
+            }
+            if good < need {
+                let n = loader.samples().len();
+                let why = first_error.map(|e| format!("; the first: {e}")).unwrap_or_default();
+                let head = if good == 0 {
+                    format!("no usable {what} samples")
+                } else {
+                    format!("only {good} usable {what} sample, {need} needed")
+                };
+                return Err(Error::dataset(
+                    &config.data,
+                    format!("{head}: {} of the {n} cannot be used{why}", n - good),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A hash of the sorted train and validation sample lists (`split/domain/stem`, which do not
+/// change when the dataset moves): what a resume checks that the dataset still gives.
+pub fn split_hash(train: &[Sample], val: &[Sample]) -> String {
+    let mut text = String::new();
+    for (tag, list) in [("train", train), ("val", val)] {
+        let mut names: Vec<String> =
+            list.iter().map(|s| format!("{}/{}/{}", s.split, s.domain.as_str(), s.stem)).collect();
+        names.sort();
+        text.push_str(tag);
+        text.push('\n');
+        for n in names {
+            text.push_str(&n);
+            text.push('\n');
+        }
+    }
+    format!("fnv1a64:{:016x}", checkpoint::fnv1a64(text.as_bytes()))
+}
+
+/// Holds [`LOCK_FILE`] of `run_dir` (released when the file is dropped).
+fn lock_run(run_dir: &Path) -> Result<std::fs::File> {
+    let path = run_dir.join(LOCK_FILE);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| Error::io(&path, e))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(Error::config(
+            run_dir,
+            "another depthkit process is training this run; wait until it stops",
+        )),
+        // A file system without locks: train unguarded, as before locks existed.
+        Err(std::fs::TryLockError::Error(_)) => Ok(file),
+    }
+}
+
+/// Removes the temporary files that a killed `fsutil::write_atomic` left in `run_dir`.
+fn remove_stale_temporaries(run_dir: &Path) -> Result<()> {
+    let entries = std::fs::read_dir(run_dir).map_err(|e| Error::io(run_dir, e))?;
+    for e in entries.filter_map(|e| e.ok()) {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let is_file = e.file_type().is_ok_and(|t| t.is_file());
+        if is_file && name.starts_with('.') && name.contains(".tmp-") {
+            std::fs::remove_file(e.path()).map_err(|err| Error::io(e.path(), err))?;
+        }
+    }
+    Ok(())
 }
 
 fn is_empty_dir(dir: &Path) -> Result<bool> {
@@ -277,7 +380,9 @@ fn is_empty_dir(dir: &Path) -> Result<bool> {
     }
 }
 
-/// The fields of `a` and `b` that differ (by their JSON names), `epochs` excluded.
+/// The fields of `a` and `b` that differ (by their JSON names), except those a resume may
+/// change: `epochs`, `workers` (the batches do not depend on it) and `data` (a moved dataset,
+/// checked by the split hash instead).
 fn differing_fields(a: &TrainConfig, b: &TrainConfig) -> Vec<String> {
     let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) =
         (serde_json::to_value(a), serde_json::to_value(b))
@@ -285,7 +390,9 @@ fn differing_fields(a: &TrainConfig, b: &TrainConfig) -> Vec<String> {
         return vec!["(unserialisable configuration)".into()];
     };
     a.iter()
-        .filter(|(k, v)| k.as_str() != "epochs" && b.get(k.as_str()) != Some(v))
+        .filter(|(k, v)| {
+            !matches!(k.as_str(), "epochs" | "workers" | "data") && b.get(k.as_str()) != Some(v)
+        })
         .map(|(k, v)| {
             format!(
                 "{k}: run has {}, asked {v}",
@@ -293,6 +400,25 @@ fn differing_fields(a: &TrainConfig, b: &TrainConfig) -> Vec<String> {
             )
         })
         .collect()
+}
+
+/// Whether `run_dir` is a run that can be resumed (a folder with `run.json`).
+///
+/// # Errors
+/// [`Error::Config`] naming the folder: it does not exist, is empty (the run never started),
+/// or has no `run.json`.
+pub fn check_resumable(run_dir: &Path) -> Result<()> {
+    if run_dir.join(RUN_FILE).is_file() {
+        return Ok(());
+    }
+    let why = if !run_dir.exists() {
+        "cannot resume: no such run folder"
+    } else if is_empty_dir(run_dir)? {
+        "cannot resume: the folder is empty (the run never started; start it without --resume)"
+    } else {
+        "cannot resume: the folder has no run.json (not a depthkit run)"
+    };
+    Err(Error::config(run_dir, why))
 }
 
 /// The configuration of the run in `run_dir` (for `--resume`).
@@ -329,9 +455,12 @@ fn scalar(t: &Tensor) -> Result<f64> {
 /// Trains the model of `config` into `run_dir` (see the [module docs](self)).
 ///
 /// # Errors
-/// A bad configuration or dataset, an existing `run_dir` without `opts.resume`, a resumed run
-/// whose configuration differs (other than `epochs`), unreadable pretrained weights, a
-/// non-finite loss (the last good checkpoint is kept), or a failed write.
+/// A bad configuration or dataset (none of whose samples can be used, or, when resuming, one
+/// that no longer gives the run's split), an existing `run_dir` without `opts.resume`, a
+/// `run_dir` that is no run with it, a resumed run whose configuration differs (other than
+/// `epochs`, `workers` and `data`), another process training the run, unreadable pretrained
+/// weights, an incomplete checkpoint, a non-finite loss (the last good checkpoint is kept), or
+/// a failed write.
 pub fn train(
     config: &TrainConfig,
     run_dir: &Path,
@@ -340,21 +469,30 @@ pub fn train(
 ) -> Result<TrainSummary> {
     config.validate()?;
     let run_file = run_dir.join(RUN_FILE);
-    let resuming = opts.resume && run_file.is_file();
-    if opts.resume && !resuming && !is_empty_dir(run_dir)? {
-        return Err(Error::config(
-            run_dir,
-            "cannot resume: the folder exists but has no run.json (not a depthkit run)",
-        ));
+    let resuming = opts.resume;
+    if resuming {
+        check_resumable(run_dir)?;
     }
-    if !opts.resume && !is_empty_dir(run_dir)? {
+    if !resuming && !is_empty_dir(run_dir)? {
         return Err(Error::config(
             run_dir,
             "run folder already exists and is not empty; pass --resume to continue that run, \
              or choose a new folder (a run is never overwritten)",
         ));
     }
+    // Held until the function returns; a fresh run takes it once its folder exists.
+    let mut _lock = if resuming { Some(lock_run(run_dir)?) } else { None };
     let previous = if resuming { Some(RunInfo::read(run_dir)?) } else { None };
+    // The canonical path, so that the run resumes from any working directory.
+    let data_path = std::fs::canonicalize(&config.data).map_err(|e| {
+        let hint = if resuming {
+            "; if the dataset moved, resume with its new location (--data)"
+        } else {
+            ""
+        };
+        Error::dataset(&config.data, format!("cannot open the dataset: {e}{hint}"))
+    })?;
+    let config = &TrainConfig { data: data_path, ..config.clone() };
     if let Some(prev) = &previous {
         let diff = differing_fields(config, &prev.config);
         if !diff.is_empty() {
@@ -368,11 +506,37 @@ pub fn train(
             ));
         }
     }
-    std::fs::create_dir_all(run_dir).map_err(|e| Error::io(run_dir, e))?;
 
     let data = RunData::new(config, &opts.device, progress)?;
+    if let Some(recorded) = previous.as_ref().and_then(|p| p.split_hash.as_deref()) {
+        if recorded != data.split_hash {
+            let prev = previous.as_ref().map_or((0, 0), |p| (p.train_samples, p.val_samples));
+            return Err(Error::dataset(
+                &config.data,
+                format!(
+                    "the dataset no longer gives the split of the run in {} ({} train / {} val \
+                     samples now, {} / {} recorded, or the same counts of other samples): \
+                     samples were added, removed or renamed; resume with the run's dataset",
+                    run_dir.display(),
+                    data.train.samples().len(),
+                    data.val.samples().len(),
+                    prev.0,
+                    prev.1
+                ),
+            ));
+        }
+    }
+    data.check_usable(config)?;
     let last_dir = run_dir.join(LAST_DIR);
-    let has_checkpoint = resuming && last_dir.join(checkpoint::STATE_FILE).is_file();
+    let best_dir = run_dir.join(BEST_DIR);
+    if resuming {
+        // Whatever a kill during a save left: the complete checkpoint back in place, the rest
+        // removed.
+        checkpoint::recover(&best_dir)?;
+        checkpoint::recover(&last_dir)?;
+        remove_stale_temporaries(run_dir)?;
+    }
+    let has_checkpoint = resuming && last_dir.is_dir();
 
     // The model: pretrained encoder (fresh runs only; a checkpoint replaces every value).
     let mut source = ParamSource { seed: config.seed, ..Default::default() };
@@ -413,9 +577,15 @@ pub fn train(
         train_samples: data.train.samples().len(),
         val_samples: data.val.samples().len(),
         pretrained_file,
+        split_hash: Some(data.split_hash.clone()),
     };
+    // A fresh run's folder appears only now, after every check and the slow set-up.
+    std::fs::create_dir_all(run_dir).map_err(|e| Error::io(run_dir, e))?;
     if previous.as_ref() != Some(&info) {
         info.write(run_dir)?;
+    }
+    if _lock.is_none() {
+        _lock = Some(lock_run(run_dir)?);
     }
 
     let mut state = CheckpointState {
@@ -436,6 +606,11 @@ pub fn train(
             "resuming after epoch {} (+{} batches), step {}",
             state.epoch, prog.batches_done, state.step
         ));
+        // A kill after the checkpoint but before these were rewritten left them behind it.
+        if !prog.history.is_empty() {
+            metrics::write_csv(&run_dir.join(METRICS_FILE), &prog.history)?;
+            metrics::write_plot(&run_dir.join(PLOT_FILE), &prog.history)?;
+        }
     }
 
     let steps_per_epoch = data.train.batches_per_epoch();
@@ -463,6 +638,24 @@ pub fn train(
             };
             checkpoint::save(dir, &varmap, adam, &st)
         };
+    let summary =
+        |stop: StopReason, epochs_done: u64, adam: &Adam, prog: &Progressed| TrainSummary {
+            run_dir: run_dir.to_path_buf(),
+            stop,
+            epochs_done,
+            steps: adam.iterations(),
+            history: prog.history.clone(),
+            best: prog.best,
+            train_samples: info.train_samples,
+            val_samples: info.val_samples,
+        };
+    let kept = |last_dir: &Path| {
+        if last_dir.is_dir() {
+            format!("the last good checkpoint is kept in {}", last_dir.display())
+        } else {
+            "no checkpoint had been written yet".to_string()
+        }
+    };
 
     for epoch in state.epoch..config.epochs {
         let start = Instant::now();
@@ -485,17 +678,13 @@ pub fn train(
             let loss = depth_loss(&pred, &batch.targets, &batch.masks, config.loss)?;
             let value = scalar(&loss)?;
             if !value.is_finite() {
-                let kept = if last_dir.join(checkpoint::STATE_FILE).is_file() {
-                    format!("the last good checkpoint is kept in {}", last_dir.display())
-                } else {
-                    "no checkpoint had been written yet".to_string()
-                };
                 return Err(Error::bad_input(format!(
                     "training diverged: the loss is {value} at epoch {}, step {i} (optimiser step \
-                     {}); stopped before updating the weights, {kept}. Try a lower learning rate \
+                     {}); stopped before updating the weights, {}. Try a lower learning rate \
                      (--lr), or check the data.",
                     epoch + 1,
-                    adam.iterations() + 1
+                    adam.iterations() + 1,
+                    kept(&last_dir)
                 )));
             }
             adam.step(&loss.backward()?)?;
@@ -523,44 +712,76 @@ pub fn train(
                 };
                 drop(it);
                 save(&last_dir, &adam, epoch, &partial, prog.history.last())?;
-                return Ok(TrainSummary {
-                    run_dir: run_dir.to_path_buf(),
-                    stop: StopReason::Interrupted,
-                    epochs_done: epoch,
-                    steps: adam.iterations(),
-                    history: prog.history,
-                    best: prog.best,
-                    train_samples: info.train_samples,
-                    val_samples: info.val_samples,
-                });
+                return Ok(summary(StopReason::Interrupted, epoch, &adam, &prog));
             }
         }
         for s in it.skipped() {
             progress.message(&format!("skipped sample {}: {}", s.stem, s.message));
         }
+        let first_skip =
+            it.skipped().first().map(|s| format!("; the first: {}: {}", s.stem, s.message));
         drop(it);
+        if samples == 0 {
+            return Err(Error::dataset(
+                &config.data,
+                format!(
+                    "no usable training samples in epoch {}: every sample was skipped{}",
+                    epoch + 1,
+                    first_skip.unwrap_or_default()
+                ),
+            ));
+        }
         let train_secs = start.elapsed().as_secs_f64();
 
         // Validation, BatchNorm in evaluation mode.
         progress.validation_start(data.val.batches_per_epoch());
         let mut acc = ValidationAccumulator::new();
         let mut vit = data.val.epoch(0);
+        let mut val_batches = 0usize;
         for batch in vit.by_ref() {
             let batch = batch?;
             let pred = model.forward_t(&batch.images, false)?;
             let loss = scalar(&depth_loss(&pred, &batch.targets, &batch.masks, config.loss)?)?;
             acc.add_batch(loss, &rows(&pred)?, &rows(&batch.targets)?, &rows(&batch.masks)?)?;
+            val_batches += 1;
+            if stop_requested(opts) {
+                // Saved as "every batch of the epoch trained": a resume validates again.
+                let partial = Progressed {
+                    history: prog.history.clone(),
+                    best: prog.best,
+                    batches_done: i,
+                    loss_sum,
+                    samples_done: samples,
+                };
+                drop(vit);
+                save(&last_dir, &adam, epoch, &partial, prog.history.last())?;
+                return Ok(summary(StopReason::Interrupted, epoch, &adam, &prog));
+            }
         }
+        for s in vit.skipped() {
+            progress.message(&format!("skipped validation sample {}: {}", s.stem, s.message));
+        }
+        let first_skip =
+            vit.skipped().first().map(|s| format!("; the first: {}: {}", s.stem, s.message));
         drop(vit);
+        if val_batches == 0 {
+            return Err(Error::dataset(
+                &config.data,
+                format!(
+                    "no usable validation samples after epoch {}: every sample was skipped{}",
+                    epoch + 1,
+                    first_skip.unwrap_or_default()
+                ),
+            ));
+        }
         let v = acc.finish();
         if !v.loss.is_finite() {
             return Err(Error::bad_input(format!(
-                "training diverged: the validation loss is {} after epoch {}; the checkpoint of \
-                 epoch {} is kept in {}. Try a lower learning rate (--lr).",
+                "training diverged: the validation loss is {} after epoch {}; {}. Try a lower \
+                 learning rate (--lr).",
                 v.loss,
                 epoch + 1,
-                epoch,
-                last_dir.display()
+                kept(&last_dir)
             )));
         }
         let record = EpochRecord {
@@ -581,34 +802,19 @@ pub fn train(
         }
         let done =
             Progressed { history: prog.history.clone(), best: prog.best, ..Default::default() };
-        save(&last_dir, &adam, epoch + 1, &done, Some(&record))?;
+        // `best` first: a kill between the two saves resumes from the previous `last`, redoes
+        // this epoch exactly and saves both again; the other order could leave a `best` older
+        // than the best epoch `last` records.
         if improved {
-            save(&run_dir.join(BEST_DIR), &adam, epoch + 1, &done, Some(&record))?;
+            save(&best_dir, &adam, epoch + 1, &done, Some(&record))?;
         }
+        save(&last_dir, &adam, epoch + 1, &done, Some(&record))?;
         metrics::write_csv(&run_dir.join(METRICS_FILE), &prog.history)?;
         metrics::write_plot(&run_dir.join(PLOT_FILE), &prog.history)?;
         progress.epoch_end(&record, improved);
         if stop_requested(opts) && epoch + 1 < config.epochs {
-            return Ok(TrainSummary {
-                run_dir: run_dir.to_path_buf(),
-                stop: StopReason::Interrupted,
-                epochs_done: epoch + 1,
-                steps: adam.iterations(),
-                history: prog.history,
-                best: prog.best,
-                train_samples: info.train_samples,
-                val_samples: info.val_samples,
-            });
+            return Ok(summary(StopReason::Interrupted, epoch + 1, &adam, &prog));
         }
     }
-    Ok(TrainSummary {
-        run_dir: run_dir.to_path_buf(),
-        stop: StopReason::Finished,
-        epochs_done: config.epochs.max(state.epoch),
-        steps: adam.iterations(),
-        history: prog.history,
-        best: prog.best,
-        train_samples: info.train_samples,
-        val_samples: info.val_samples,
-    })
+    Ok(summary(StopReason::Finished, config.epochs.max(state.epoch), &adam, &prog))
 }

@@ -64,27 +64,27 @@ impl TrainedModel {
         let info = RunInfo::read(run_dir)?;
         let best = run_dir.join(BEST_DIR);
         let last = run_dir.join(LAST_DIR);
-        let dir = match which {
-            WhichCheckpoint::Best => best,
-            WhichCheckpoint::Last => last,
-            WhichCheckpoint::BestOrLast => {
-                if best.join(checkpoint::STATE_FILE).is_file() {
-                    best
-                } else {
-                    last
-                }
-            }
+        // `locate` also finds the checkpoint an interrupted save left beside its folder; the
+        // run itself is not changed (a training may be writing it).
+        let found = match which {
+            WhichCheckpoint::Best => checkpoint::locate(&best)?.ok_or(best),
+            WhichCheckpoint::Last => checkpoint::locate(&last)?.ok_or(last),
+            WhichCheckpoint::BestOrLast => match checkpoint::locate(&best)? {
+                Some(dir) => Ok(dir),
+                None => checkpoint::locate(&last)?.ok_or(last),
+            },
         };
-        let state_path = dir.join(checkpoint::STATE_FILE);
-        if !state_path.is_file() {
-            return Err(Error::checkpoint(
-                &dir,
+        let dir = found.map_err(|missing| {
+            Error::checkpoint(
+                missing,
                 "the run has no checkpoint yet (it stopped before its first save)",
-            ));
-        }
-        let state = checkpoint::read_state(&dir)?;
+            )
+        })?;
+        // Size, hash and id checks before a single value is used.
+        let verified = checkpoint::read_verified(&dir, &[WEIGHTS_FILE])?;
         let path = dir.join(WEIGHTS_FILE);
-        let tensors = weights::read_tensors(&path)?;
+        let tensors = candle::safetensors::load_buffer(&verified.files[WEIGHTS_FILE], &Device::Cpu)
+            .map_err(|e| Error::checkpoint(&path, format!("cannot read checkpoint: {e}")))?;
         let cfg = info.config.model;
         let model = weights::build_audited(&path, tensors, DType::F32, device, |vb| {
             ResNetUNet::new(cfg, vb).map_err(|e| match e {
@@ -92,6 +92,7 @@ impl TrainedModel {
                 other => candle::Error::Msg(other.to_string()),
             })
         })?;
+        let state = verified.state;
         Ok(TrainedModel {
             model,
             config: info.config,
