@@ -56,10 +56,9 @@ pub fn remove_stale_temporaries(dir: &Path) -> Result<usize> {
         let name = entry.file_name().to_string_lossy().into_owned();
         let Some(pid) = temporary_pid(&name) else { continue };
         let alive = Path::new("/proc").join(pid.to_string()).exists();
-        if !alive && entry.file_type().is_ok_and(|t| t.is_file()) {
-            if std::fs::remove_file(entry.path()).is_ok() {
-                removed += 1;
-            }
+        let is_file = entry.file_type().is_ok_and(|t| t.is_file());
+        if !alive && is_file && std::fs::remove_file(entry.path()).is_ok() {
+            removed += 1;
         }
     }
     Ok(removed)

@@ -69,22 +69,73 @@ pub fn is_image_path(path: &Path) -> bool {
 /// [`Error::Io`] when the file cannot be read, [`Error::Image`] when it is not a decodable
 /// image or exceeds `limits`.
 pub fn load_rgb(path: &Path, limits: &ImageLimits) -> Result<RgbImage> {
+    let bytes = read_image_file(path, limits)?;
+    load_rgb_from_memory(&bytes, path, limits)
+}
+
+/// How many bytes of a file are read to tell its format and dimensions before the rest.
+const HEAD_BYTES: usize = 64 << 10;
+
+/// Reads an image file, refusing before the body is read what cannot be one: a folder, a FIFO
+/// or device (which would block or never end), content with no image signature, or a file far
+/// larger than its header's pixel count could need.
+fn read_image_file(path: &Path, limits: &ImageLimits) -> Result<Vec<u8>> {
+    use std::io::Read;
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
     if meta.is_dir() {
         return Err(Error::image(path, "is a directory, not an image file"));
     }
-    if meta.len() > limits.max_alloc_bytes {
+    if !meta.is_file() {
+        return Err(Error::image(path, "not a regular file (a FIFO, socket or device)"));
+    }
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut head = Vec::with_capacity(HEAD_BYTES.min(meta.len() as usize));
+    (&mut file).take(HEAD_BYTES as u64).read_to_end(&mut head).map_err(|e| Error::io(path, e))?;
+    if head.is_empty() {
+        return Err(Error::image(path, "empty file, not an image"));
+    }
+    // Every format we accept starts with a signature, so the rest of a file without one is
+    // never read (a 3 GB file of zeros is refused after 64 KiB).
+    let Ok(format) = image::guess_format(&head) else {
+        return Err(Error::image(
+            path,
+            "not an image: no known image signature at the start of the file",
+        ));
+    };
+    let cap = match header_reader(&head, Some(format)).into_dimensions() {
+        Ok((w, h)) => {
+            check_limits(path, w, h, 0, limits)?;
+            body_cap(u64::from(w) * u64::from(h))
+        }
+        // A header that does not fit in the first bytes (large EXIF blocks): the decoder
+        // checks the limits once the whole file is in memory.
+        Err(_) => limits.max_alloc_bytes,
+    }
+    .min(limits.max_alloc_bytes);
+    if meta.len() > cap {
         return Err(Error::image(
             path,
             format!(
-                "file is {} bytes, more than the {} byte allocation limit",
-                meta.len(),
-                limits.max_alloc_bytes
+                "file is {} bytes, far more than an image of its header's size can hold \
+                 (at most {cap} bytes are read)",
+                meta.len()
             ),
         ));
     }
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    load_rgb_from_memory(&bytes, path, limits)
+    let mut bytes = head;
+    file.take(cap.saturating_sub(bytes.len() as u64).saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| Error::io(path, e))?;
+    if bytes.len() as u64 > cap {
+        return Err(Error::image(path, format!("file grew past {cap} bytes while being read")));
+    }
+    Ok(bytes)
+}
+
+/// The most bytes an image of `pixels` pixels is read for: four times 16-bit RGBA, raw, plus
+/// 64 MiB for metadata and data after the image (an appended video in a motion photo).
+fn body_cap(pixels: u64) -> u64 {
+    pixels.saturating_mul(32).saturating_add(64 << 20)
 }
 
 /// Decodes an image held in memory as upright RGB8; `name` is used for error messages and, when
