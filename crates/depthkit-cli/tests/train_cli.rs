@@ -383,6 +383,11 @@ fn resume_names_a_missing_run_reads_canonical_paths_takes_data_and_checks_the_sp
     let recorded = run_json(&root.join("run"))["config"]["data"].as_str().unwrap().to_string();
     assert_eq!(Path::new(&recorded), root.join("moved").canonicalize().unwrap());
 
+    // Fewer epochs than the run has done would train nothing: refused, not a silent success.
+    let o = train_cmd(root, args!["--out", "run", "--resume", "--epochs", "2"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("already trained 3 epochs"), "{}", stderr(&o));
+
     // A dataset that gained a sample would split differently: refused, not re-split.
     let image = walk(&root.join("moved"))
         .into_iter()
@@ -401,7 +406,7 @@ fn resume_names_a_missing_run_reads_canonical_paths_takes_data_and_checks_the_sp
         .unwrap();
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("split") && err.contains("5 train") || err.contains("split"), "{err}");
+    assert!(err.contains("no longer gives the split") && err.contains("recorded"), "{err}");
     assert_eq!(last_epoch(&root.join("run")), 3);
 
     // predict verifies the checkpoint before using it.

@@ -537,6 +537,19 @@ pub fn train(
         remove_stale_temporaries(run_dir)?;
     }
     let has_checkpoint = resuming && last_dir.is_dir();
+    if has_checkpoint {
+        let done = checkpoint::read_state(&last_dir)?.epoch;
+        if done > config.epochs {
+            return Err(Error::config(
+                &run_file,
+                format!(
+                    "the run has already trained {done} epochs; {} epochs would train none \
+                     (ask for more than {done} to continue)",
+                    config.epochs
+                ),
+            ));
+        }
+    }
 
     // The model: pretrained encoder (fresh runs only; a checkpoint replaces every value).
     let mut source = ParamSource { seed: config.seed, ..Default::default() };
