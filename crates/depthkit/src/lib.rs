@@ -35,6 +35,7 @@
 //! - [`device`]: CPU / CUDA / Metal choice.
 //! - [`fsutil`]: atomic writes; no output is ever half-written.
 //! - [`error`]: the typed [`Error`] every fallible function returns.
+//! - [`predictor`]: [`Predictor`], Depth Anything or a training run behind one `predict`.
 
 pub mod data;
 pub mod device;
@@ -48,9 +49,11 @@ pub mod npy;
 pub mod ops;
 pub mod output;
 pub mod pipeline;
+pub mod predictor;
 pub mod train;
 pub mod transform;
 pub mod viz;
 pub mod weights;
 
 pub use error::{Error, Result};
+pub use predictor::Predictor;

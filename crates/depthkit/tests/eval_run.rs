@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use depthkit::data::diode::{self, DiodeIndex, Domain, Sample, ScanOptions};
 use depthkit::data::{load_raw, SynthConfig};
 use depthkit::eval::runner::{
-    self, DepthAnythingSource, DepthSource, PredDirSource, Selection, SourceSpec, Subset,
+    self, ModelSource, DepthSource, PredDirSource, Selection, SourceSpec, Subset,
 };
 use depthkit::eval::{worst, AlignMode, EvalOptions, PredKind};
 use depthkit::npy::write_npy_f32;
@@ -294,7 +294,7 @@ fn tiny_depth_anything_runs_with_lsq_disparity() {
     .unwrap();
     let raw = load_raw(&samples[0]).unwrap();
     let want = model.predict(&raw.image).unwrap();
-    let src = DepthAnythingSource::new(model, "tiny");
+    let src = ModelSource::new(model, "tiny");
     let got = src.predict(&samples[0], &raw.image).unwrap();
     assert_eq!((got.height, got.width), (H, W));
     assert_eq!(got.values, want.data);

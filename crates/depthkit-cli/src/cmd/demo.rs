@@ -17,7 +17,7 @@ use depthkit::viz::{self, ColorBar, Colormap, Figure, Panel, RgbImage};
 use depthkit::{fsutil, output};
 
 use crate::cmd::common::DeviceArgs;
-use crate::cmd::{show, train};
+use crate::cmd::train;
 use crate::Outcome;
 
 /// Run the tutorial end to end with no network and no dataset: synthesise a small DIODE-format
@@ -130,14 +130,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<Outcome> {
 
     // 2. Three samples, as the tutorial shows them.
     eprintln!("[2/5] drawing three samples into {}", out.join("samples").display());
-    show::run(show::ShowArgs {
-        data: data.clone(),
-        n: 3,
-        out: out.join("samples"),
-        seed: 42,
-        jpeg: false,
-        overwrite: false,
-    })?;
+    let (index, _) = DiodeIndex::scan_with(&data, &ScanOptions { seed: 42, ..Default::default() })?;
+    for sample in index.samples().iter().take(3) {
+        let figure = depthkit::data::sample_figure(&diode::load_raw(sample)?)?;
+        figure.save(&out.join("samples").join(format!("{}.png", sample.stem)))?;
+    }
 
     // 3. Train the tiny preset.
     let run_dir = out.join("run");

@@ -9,10 +9,9 @@ use anyhow::Context;
 use clap::Args;
 use depthkit::fsutil::{self, shown};
 use depthkit::image_io::{self, ImageLimits};
-use depthkit::pipeline::{DepthAnything, DepthMap};
-use depthkit::train::{trained, TrainedModel};
+use depthkit::pipeline::DepthMap;
 use depthkit::viz::Colormap;
-use depthkit::{output, viz};
+use depthkit::{output, viz, Predictor};
 use image::RgbImage;
 
 use crate::cmd::common::{self, DeviceArgs};
@@ -268,28 +267,6 @@ fn with_suffix(base: &Path, suffix: &str) -> PathBuf {
     base.with_file_name(format!("{name}{suffix}"))
 }
 
-/// Depth Anything, or a trained depthkit run.
-enum Predictor {
-    DepthAnything(Box<DepthAnything>),
-    Run(Box<TrainedModel>),
-}
-
-impl Predictor {
-    fn predict(&self, image: &RgbImage) -> depthkit::Result<DepthMap> {
-        match self {
-            Predictor::DepthAnything(m) => m.predict(image),
-            Predictor::Run(m) => m.predict(image),
-        }
-    }
-
-    fn source(&self) -> String {
-        match self {
-            Predictor::DepthAnything(m) => m.source().to_string(),
-            Predictor::Run(m) => m.checkpoint().display().to_string(),
-        }
-    }
-}
-
 pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let device = args.device.device()?;
     args.dtype.apply();
@@ -317,19 +294,9 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
         let _ = fsutil::remove_stale_temporaries(&dir);
     }
     let load_start = Instant::now();
-    let model = if trained::is_run_dir(Path::new(&args.model)) {
-        let which = trained::WhichCheckpoint::BestOrLast;
-        Predictor::Run(Box::new(
-            TrainedModel::load_with(Path::new(&args.model), which, &device)
-                .with_context(|| format!("loading run {}", args.model))?,
-        ))
-    } else {
-        let opts = depthkit::pipeline::LoadOptions { device, ..Default::default() };
-        Predictor::DepthAnything(Box::new(
-            DepthAnything::from_pretrained(&args.model, &opts)
-                .with_context(|| format!("loading model {}", args.model))?,
-        ))
-    };
+    let opts = depthkit::pipeline::LoadOptions { device, ..Default::default() };
+    let model = Predictor::open(&args.model, &opts)
+        .with_context(|| format!("loading model {}", args.model))?;
     let load_time = load_start.elapsed();
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", shown(&args.out)))?;

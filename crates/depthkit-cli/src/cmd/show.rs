@@ -6,7 +6,6 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use depthkit::data::diode::{self, DiodeIndex, ScanOptions};
-use depthkit::viz::{self, ColorBar, Colormap, Figure, Panel};
 
 use crate::Outcome;
 
@@ -72,26 +71,7 @@ pub fn run(args: ShowArgs) -> anyhow::Result<Outcome> {
         }
         let result = (|| -> anyhow::Result<()> {
             let raw = diode::load_raw(sample)?;
-            let (w, h) = (raw.width, raw.height);
-            let raw_map = viz::colorize(&raw.depth, w, h, Colormap::Jet, None, None)?;
-            let valid: Vec<f32> =
-                raw.depth.iter().zip(&raw.mask).filter(|(_, &m)| m).map(|(&d, _)| d).collect();
-            let (lo, hi) = valid
-                .iter()
-                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
-            let range = (lo.is_finite() && hi.is_finite()).then_some((lo, hi));
-            let masked =
-                viz::colorize(&raw.depth, w, h, Colormap::Jet, range, Some(raw.mask.as_slice()))?;
-            let (lo, hi) = range.unwrap_or((0.0, 1.0));
-            let figure = Figure::new()
-                .panel(Panel::new(raw.image.clone()).title("Image"))
-                .panel(Panel::new(raw_map).title("Raw Depth Map"))
-                .panel(
-                    Panel::new(masked)
-                        .title("Masked Depth Map")
-                        .colorbar(ColorBar::new(Colormap::Jet, lo, hi).unit("m").label("depth")),
-                )
-                .panel_height(h.min(384) as u32);
+            let figure = depthkit::data::sample_figure(&raw)?;
             figure.save(&path).with_context(|| format!("writing {}", path.display()))?;
             Ok(())
         })();

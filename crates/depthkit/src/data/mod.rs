@@ -10,6 +10,7 @@
 //!   colour augmentation, a bad-sample policy; yields [`Batch`]es of candle tensors.
 //! - [`augment`]: the colour augmentation (Monodepth2's colour jitter and an RGB channel
 //!   permutation), drawn per sample from the loader's seed.
+//! - [`figure`]: the tutorial's three-panel figure of a sample (`depthkit show`).
 //! - [`synth`]: a ray-cast renderer that writes DIODE-format data (`depthkit synth`).
 //! - [`bench`]: samples per second of the preprocessing path (for `depthkit bench`).
 //!
@@ -40,11 +41,13 @@
 pub mod augment;
 pub mod bench;
 pub mod diode;
+pub mod figure;
 pub mod loader;
 pub mod synth;
 pub mod target;
 
 pub use augment::{ColorAugment, ColorParams};
+pub use figure::sample_figure;
 pub use diode::{load_raw, split, DiodeIndex, Domain, RawSample, Sample, ScanOptions, Warning};
 pub use loader::{BadSamplePolicy, Batch, Epoch, Loader, LoaderConfig, SkippedSample};
 pub use synth::{generate, SynthConfig, SynthReport};

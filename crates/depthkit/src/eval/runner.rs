@@ -25,11 +25,11 @@
 //! seed validated on, whatever domains are scored.
 //!
 //! # Where the predictions come from
-//! A [`DepthSource`]: [`DepthAnythingSource`] runs a Depth Anything V2 model through the
-//! `predict` pipeline (same preprocessing, prediction resized back to the image's size, which is
-//! the ground truth's in DIODE); [`PredDirSource`] reads `<stem>.npy` files saved by `predict`
-//! or by any other tool. [`open_source`] picks one from a [`SourceSpec`]; a depthkit training run
-//! directory is scored through [`RunSource`] (see [`is_run_dir`]).
+//! A [`DepthSource`]: [`ModelSource`] runs a [`Predictor`] (a Depth Anything V2 model through
+//! the `predict` pipeline, same preprocessing, prediction resized back to the image's size,
+//! which is the ground truth's in DIODE; or a depthkit training run); [`PredDirSource`] reads
+//! `<stem>.npy` files saved by `predict` or by any other tool. [`open_source`] picks one from a
+//! [`SourceSpec`].
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -39,7 +39,8 @@ use image::RgbImage;
 use super::{evaluate, EvalOptions, EvalReport, EvalSample, PredKind};
 use crate::data::diode::{self, load_raw, DiodeIndex, Domain, Sample, ScanOptions, Warning};
 use crate::models::DepthKind;
-use crate::pipeline::{DepthAnything, LoadOptions};
+use crate::pipeline::LoadOptions;
+use crate::predictor::Predictor;
 use crate::{Error, Result};
 
 /// The marker file of a depthkit training run directory (`depthkit train --out RUN_DIR`).
@@ -105,36 +106,37 @@ pub trait DepthSource {
     }
 }
 
-/// Depth Anything V2 as a [`DepthSource`]: [`DepthAnything::predict`], the `predict` pipeline.
+/// A model as a [`DepthSource`]: a [`Predictor`] (Depth Anything V2 through the `predict`
+/// pipeline, or a depthkit training run).
 ///
 /// Relative models give disparity-like values ([`PredKind::Disparity`], not metric, so `auto`
-/// aligns them with `lsq-disparity`); metric models give depth in metres ([`PredKind::Depth`],
-/// metric, `auto` = `none`).
+/// aligns them with `lsq-disparity`); metric models and training runs give depth in metres
+/// ([`PredKind::Depth`], metric, `auto` = `none`).
 #[derive(Debug)]
-pub struct DepthAnythingSource {
-    model: DepthAnything,
+pub struct ModelSource {
+    model: Predictor,
     id: String,
 }
 
-impl DepthAnythingSource {
-    /// Loads the model named by `spec` (hub id, local folder or original checkpoint), as
-    /// `depthkit predict --model` does.
+impl ModelSource {
+    /// Opens the model named by `spec` (hub id, local folder, original checkpoint or training
+    /// run folder), as `depthkit predict --model` does.
     pub fn load(spec: &str, opts: &LoadOptions) -> Result<Self> {
-        Ok(Self::new(DepthAnything::from_pretrained(spec, opts)?, spec))
+        Ok(Self::new(Predictor::open(spec, opts)?, spec))
     }
 
     /// Wraps a loaded model; `id` is what the report calls it.
-    pub fn new(model: DepthAnything, id: impl Into<String>) -> Self {
-        DepthAnythingSource { model, id: id.into() }
+    pub fn new(model: impl Into<Predictor>, id: impl Into<String>) -> Self {
+        ModelSource { model: model.into(), id: id.into() }
     }
 
     /// The model.
-    pub fn model(&self) -> &DepthAnything {
+    pub fn model(&self) -> &Predictor {
         &self.model
     }
 }
 
-impl DepthSource for DepthAnythingSource {
+impl DepthSource for ModelSource {
     fn predict(&self, _sample: &Sample, image: &RgbImage) -> Result<SourcePrediction> {
         let depth = self.model.predict(image)?;
         Ok(SourcePrediction { values: depth.data, height: depth.height, width: depth.width })
@@ -153,6 +155,11 @@ impl DepthSource for DepthAnythingSource {
 
     fn id(&self) -> String {
         self.id.clone()
+    }
+
+    fn split_defaults(&self) -> Option<(f64, u64)> {
+        let c = self.model.run()?.config();
+        Some((c.val_split, c.seed))
     }
 }
 
@@ -336,45 +343,6 @@ pub enum SourceSpec {
 
 pub use crate::train::trained::is_run_dir;
 
-/// A depthkit training run (the tutorial's ResNet U-Net): predicts log-depth at the run's
-/// training size, returned as metric depth at the image's size.
-pub struct RunSource {
-    model: crate::train::trained::TrainedModel,
-    id: String,
-}
-
-impl RunSource {
-    /// Loads the best (else last) checkpoint of the run in `dir`.
-    pub fn load(dir: &Path) -> Result<Self> {
-        let model = crate::train::trained::TrainedModel::load(dir)?;
-        Ok(Self { model, id: dir.display().to_string() })
-    }
-}
-
-impl DepthSource for RunSource {
-    fn predict(&self, _sample: &Sample, image: &RgbImage) -> Result<SourcePrediction> {
-        let d = self.model.predict(image)?;
-        Ok(SourcePrediction { values: d.data, height: d.height, width: d.width })
-    }
-
-    fn kind(&self) -> PredKind {
-        PredKind::Depth
-    }
-
-    fn is_metric(&self) -> Option<bool> {
-        Some(true)
-    }
-
-    fn id(&self) -> String {
-        self.id.clone()
-    }
-
-    fn split_defaults(&self) -> Option<(f64, u64)> {
-        let c = self.model.config();
-        Some((c.val_split, c.seed))
-    }
-}
-
 /// Opens the [`DepthSource`] a [`SourceSpec`] names.
 ///
 /// # Errors
@@ -383,13 +351,7 @@ impl DepthSource for RunSource {
 pub fn open_source(spec: &SourceSpec) -> Result<Box<dyn DepthSource>> {
     match spec {
         SourceSpec::PredDir { dir, kind } => Ok(Box::new(PredDirSource::open(dir.clone(), *kind)?)),
-        SourceSpec::Model { spec, load } => {
-            let path = Path::new(spec);
-            if is_run_dir(path) {
-                return Ok(Box::new(RunSource::load(path)?));
-            }
-            Ok(Box::new(DepthAnythingSource::load(spec, load)?))
-        }
+        SourceSpec::Model { spec, load } => Ok(Box::new(ModelSource::load(spec, load)?)),
     }
 }
 

@@ -1,0 +1,86 @@
+//! One front door for "a model that turns an image into a depth map": a Depth Anything V2
+//! model or a depthkit training run. `depthkit predict` and `depthkit eval` both open their
+//! `--model` here, so the choice between the two is made in one place.
+
+use std::path::Path;
+
+use image::RgbImage;
+
+use crate::models::DepthKind;
+use crate::pipeline::{DepthAnything, DepthMap, LoadOptions};
+use crate::train::trained::{self, TrainedModel, WhichCheckpoint};
+use crate::Result;
+
+/// A loaded model that predicts a [`DepthMap`] at an image's own size.
+#[derive(Debug)]
+pub enum Predictor {
+    /// Depth Anything V2 through the transformers `depth-estimation` pipeline's steps:
+    /// disparity-like values for relative models, metres for metric ones.
+    DepthAnything(Box<DepthAnything>),
+    /// The tutorial's ResNet U-Net from a `depthkit train` run folder: metres.
+    Run(Box<TrainedModel>),
+}
+
+impl Predictor {
+    /// Opens `spec`: a `depthkit train` run folder (its best, else last, checkpoint, verified),
+    /// or a Depth Anything V2 model (hub id with an optional `@revision`, local folder, or an
+    /// original `.pth` / `.safetensors` checkpoint), on `opts.device`.
+    ///
+    /// # Errors
+    /// Whatever [`TrainedModel::load_with`] or [`DepthAnything::from_pretrained`] reports.
+    pub fn open(spec: &str, opts: &LoadOptions) -> Result<Self> {
+        let path = Path::new(spec);
+        if trained::is_run_dir(path) {
+            let model = TrainedModel::load_with(path, WhichCheckpoint::BestOrLast, &opts.device)?;
+            return Ok(Predictor::Run(Box::new(model)));
+        }
+        Ok(Predictor::DepthAnything(Box::new(DepthAnything::from_pretrained(spec, opts)?)))
+    }
+
+    /// The depth map of `image`, at its size.
+    ///
+    /// # Errors
+    /// The image is too elongated for the model's size rule, or the forward fails.
+    pub fn predict(&self, image: &RgbImage) -> Result<DepthMap> {
+        match self {
+            Predictor::DepthAnything(m) => m.predict(image),
+            Predictor::Run(m) => m.predict(image),
+        }
+    }
+
+    /// What the values are: relative (disparity-like, larger = nearer) or metric (metres).
+    pub fn kind(&self) -> DepthKind {
+        match self {
+            Predictor::DepthAnything(m) => m.kind(),
+            Predictor::Run(_) => DepthKind::Metric,
+        }
+    }
+
+    /// Where the weights came from: the model's source, or the run's checkpoint folder.
+    pub fn source(&self) -> String {
+        match self {
+            Predictor::DepthAnything(m) => m.source().to_string(),
+            Predictor::Run(m) => m.checkpoint().display().to_string(),
+        }
+    }
+
+    /// The training run, when this is one.
+    pub fn run(&self) -> Option<&TrainedModel> {
+        match self {
+            Predictor::Run(m) => Some(m),
+            Predictor::DepthAnything(_) => None,
+        }
+    }
+}
+
+impl From<DepthAnything> for Predictor {
+    fn from(m: DepthAnything) -> Self {
+        Predictor::DepthAnything(Box::new(m))
+    }
+}
+
+impl From<TrainedModel> for Predictor {
+    fn from(m: TrainedModel) -> Self {
+        Predictor::Run(Box::new(m))
+    }
+}
