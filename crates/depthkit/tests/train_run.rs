@@ -158,6 +158,68 @@ fn a_diverging_run_stops_with_a_clear_error_and_keeps_its_checkpoint() {
     assert!(model.predict(&img).unwrap().data.iter().all(|v| v.is_finite()));
 }
 
+/// Sets the stop flag when validation starts, as a Ctrl-C then would.
+struct StopAtValidation(Arc<AtomicBool>);
+
+impl depthkit::train::Progress for StopAtValidation {
+    fn validation_start(&mut self, _batches: usize) {
+        self.0.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
+#[test]
+fn a_stop_during_validation_saves_at_once_and_the_resume_is_still_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth(dir.path(), 1, 64, 48);
+    let straight = dir.path().join("straight");
+    let s = train(&tiny_config(&data, 1), &straight, &TrainOptions::default(), &mut NoProgress)
+        .unwrap();
+    let split = dir.path().join("split");
+    let flag = Arc::new(AtomicBool::new(false));
+    let opts = TrainOptions { stop: Some(flag.clone()), ..TrainOptions::default() };
+    let s1 = train(&tiny_config(&data, 1), &split, &opts, &mut StopAtValidation(flag)).unwrap();
+    // Both steps done, the epoch not: no metrics row yet, `last` saved mid-epoch.
+    assert_eq!((s1.stop, s1.epochs_done, s1.steps), (StopReason::Interrupted, 0, 2));
+    assert!(!split.join("metrics.csv").exists());
+    assert_eq!(checkpoint::read_state(&split.join("last")).unwrap().epoch, 0);
+    let resume = TrainOptions { resume: true, ..TrainOptions::default() };
+    let s2 = train(&tiny_config(&data, 1), &split, &resume, &mut NoProgress).unwrap();
+    assert_eq!((s2.stop, s2.epochs_done, s2.steps), (StopReason::Finished, 1, 2));
+    assert_eq!(s.history[0].train_loss, s2.history[0].train_loss);
+    assert_eq!(s.history[0].val_loss, s2.history[0].val_loss);
+    assert_identical(&weights(&straight), &weights(&split), "stopped in validation + resume");
+}
+
+#[test]
+fn resume_needs_a_run_and_the_dataset_it_was_split_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth(dir.path(), 1, 64, 48);
+    let resume = TrainOptions { resume: true, ..TrainOptions::default() };
+    let missing = dir.path().join("missing");
+    let err = train(&tiny_config(&data, 1), &missing, &resume, &mut NoProgress).unwrap_err();
+    assert!(err.to_string().contains("missing: cannot resume: no such run folder"), "{err}");
+    assert!(!missing.exists(), "no new run was started");
+
+    let run = dir.path().join("run");
+    train(&tiny_config(&data, 1), &run, &TrainOptions::default(), &mut NoProgress).unwrap();
+    let info = RunInfo::read(&run).unwrap();
+    assert_eq!(info.config.data, data.canonicalize().unwrap());
+    assert!(info.split_hash.as_deref().is_some_and(|h| h.starts_with("fnv1a64:")));
+    // One more sample: the same seed would split the set differently.
+    let (index, _) = DiodeIndex::scan(&data).unwrap();
+    let s = &index.samples()[0];
+    let copy = |from: &Path, suffix: &str| {
+        std::fs::copy(from, from.with_file_name(format!("{}x{suffix}", s.stem))).unwrap();
+    };
+    copy(&s.image, ".png");
+    copy(&s.depth, "_depth.npy");
+    copy(&s.mask, "_depth_mask.npy");
+    let err = train(&tiny_config(&data, 2), &run, &resume, &mut NoProgress).unwrap_err();
+    let e = err.to_string();
+    assert!(e.contains("no longer gives the split") && e.contains("7 train / 2 val"), "{e}");
+    assert_eq!(checkpoint::read_state(&run.join("last")).unwrap().epoch, 1);
+}
+
 /// The learning check: the tiny preset on a synthetic set beats the mean-log-depth baseline's
 /// validation AbsRel by at least 2×. Minutes on two cores:
 /// `cargo test --release -p depthkit --test train_run -- --ignored --nocapture`.

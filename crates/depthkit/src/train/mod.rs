@@ -3,7 +3,8 @@
 //! - [`init`]: a `VarBuilder` that fills a `VarMap` from pretrained tensors or seeded init.
 //! - [`loss`]: MSE + 0.1·Huber on valid pixels (and the tutorial's unmasked variant).
 //! - [`optim`]: Adam with Keras's defaults and update formula; LR schedules.
-//! - [`checkpoint`]: weights, optimiser state and progress, written atomically.
+//! - [`checkpoint`]: weights, optimiser state and progress, replaced as a whole and verified
+//!   against a manifest before use.
 //! - [`config`]: [`TrainConfig`] (serde, presets `tutorial`, `small`, `tiny`).
 //! - [`run`]: the training loop ([`train`]): run folder, progress, validation, resume.
 //! - [`metrics`]: validation metrics, `metrics.csv` and `loss.png`.
