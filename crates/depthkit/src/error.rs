@@ -39,6 +39,34 @@ pub enum Error {
     #[error("{}: {message}", crate::fsutil::shown(path))]
     Dataset { path: PathBuf, message: String },
 
+    /// No sample of the training (or validation) part of a dataset can be used: each would be
+    /// skipped (unreadable, or a mask without a valid pixel). `path` is the dataset.
+    #[error("{}: {message}", crate::fsutil::shown(path))]
+    NoUsableSamples {
+        path: PathBuf,
+        /// `training` or `validation`.
+        part: String,
+        /// Usable samples found (fewer than needed).
+        usable: usize,
+        /// Samples of that part.
+        total: usize,
+        message: String,
+    },
+
+    /// A resumed run's dataset (`path`) no longer gives the train/validation split recorded in
+    /// the run's `run.json`: samples were added, removed or renamed.
+    #[error("{}: {message}", crate::fsutil::shown(path))]
+    SplitMismatch {
+        path: PathBuf,
+        /// The run folder.
+        run_dir: PathBuf,
+        /// Train and validation samples now.
+        now: (usize, usize),
+        /// Train and validation samples when the run started.
+        recorded: (usize, usize),
+        message: String,
+    },
+
     /// A problem with the model hub (download failure, offline mode without a cached copy).
     #[error("{0}")]
     Hub(String),

@@ -217,7 +217,32 @@ fn resume_needs_a_run_and_the_dataset_it_was_split_from() {
     let err = train(&tiny_config(&data, 2), &run, &resume, &mut NoProgress).unwrap_err();
     let e = err.to_string();
     assert!(e.contains("no longer gives the split") && e.contains("7 train / 2 val"), "{e}");
+    assert!(
+        matches!(err, depthkit::Error::SplitMismatch { now: (7, 2), recorded: (6, 2), .. }),
+        "{err:?}"
+    );
     assert_eq!(checkpoint::read_state(&run.join("last")).unwrap().epoch, 1);
+}
+
+#[test]
+fn a_dataset_whose_every_mask_is_empty_is_refused_before_the_first_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth(dir.path(), 1, 64, 48);
+    let (index, _) = DiodeIndex::scan(&data).unwrap();
+    for s in index.samples() {
+        let m = depthkit::npy::read_npy(&s.mask).unwrap();
+        depthkit::npy::write_npy_f32(&s.mask, &m.shape, &vec![0.0; m.data.len()]).unwrap();
+    }
+    let run = dir.path().join("run");
+    let err =
+        train(&tiny_config(&data, 1), &run, &TrainOptions::default(), &mut NoProgress).unwrap_err();
+    assert!(
+        matches!(&err, depthkit::Error::NoUsableSamples { part, usable: 0, total: 6, .. }
+            if part == "training"),
+        "{err:?}"
+    );
+    assert!(err.to_string().contains("no usable training samples"), "{err}");
+    assert!(!run.exists(), "no run folder for a run that never started");
 }
 
 /// The learning check: the tiny preset on a synthetic set beats the mean-log-depth baseline's

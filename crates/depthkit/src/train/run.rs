@@ -311,10 +311,13 @@ impl RunData {
                 } else {
                     format!("only {good} usable {what} sample, {need} needed")
                 };
-                return Err(Error::dataset(
-                    &config.data,
-                    format!("{head}: {} of the {n} cannot be used{why}", n - good),
-                ));
+                return Err(Error::NoUsableSamples {
+                    path: config.data.clone(),
+                    part: what.into(),
+                    usable: good,
+                    total: n,
+                    message: format!("{head}: {} of the {n} cannot be used{why}", n - good),
+                });
             }
         }
         Ok(())
@@ -511,19 +514,23 @@ pub fn train(
     if let Some(recorded) = previous.as_ref().and_then(|p| p.split_hash.as_deref()) {
         if recorded != data.split_hash {
             let prev = previous.as_ref().map_or((0, 0), |p| (p.train_samples, p.val_samples));
-            return Err(Error::dataset(
-                &config.data,
-                format!(
+            let now = (data.train.samples().len(), data.val.samples().len());
+            return Err(Error::SplitMismatch {
+                path: config.data.clone(),
+                run_dir: run_dir.to_path_buf(),
+                now,
+                recorded: prev,
+                message: format!(
                     "the dataset no longer gives the split of the run in {} ({} train / {} val \
                      samples now, {} / {} recorded, or the same counts of other samples): \
                      samples were added, removed or renamed; resume with the run's dataset",
                     run_dir.display(),
-                    data.train.samples().len(),
-                    data.val.samples().len(),
+                    now.0,
+                    now.1,
                     prev.0,
                     prev.1
                 ),
-            ));
+            });
         }
     }
     data.check_usable(config)?;
@@ -735,14 +742,17 @@ pub fn train(
             it.skipped().first().map(|s| format!("; the first: {}: {}", s.stem, s.message));
         drop(it);
         if samples == 0 {
-            return Err(Error::dataset(
-                &config.data,
-                format!(
+            return Err(Error::NoUsableSamples {
+                path: config.data.clone(),
+                part: "training".into(),
+                usable: 0,
+                total: data.train.samples().len(),
+                message: format!(
                     "no usable training samples in epoch {}: every sample was skipped{}",
                     epoch + 1,
                     first_skip.unwrap_or_default()
                 ),
-            ));
+            });
         }
         let train_secs = start.elapsed().as_secs_f64();
 
@@ -778,14 +788,17 @@ pub fn train(
             vit.skipped().first().map(|s| format!("; the first: {}: {}", s.stem, s.message));
         drop(vit);
         if val_batches == 0 {
-            return Err(Error::dataset(
-                &config.data,
-                format!(
+            return Err(Error::NoUsableSamples {
+                path: config.data.clone(),
+                part: "validation".into(),
+                usable: 0,
+                total: data.val.samples().len(),
+                message: format!(
                     "no usable validation samples after epoch {}: every sample was skipped{}",
                     epoch + 1,
                     first_skip.unwrap_or_default()
                 ),
-            ));
+            });
         }
         let v = acc.finish();
         if !v.loss.is_finite() {
