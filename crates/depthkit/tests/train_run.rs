@@ -222,6 +222,15 @@ fn resume_needs_a_run_and_the_dataset_it_was_split_from() {
         "{err:?}"
     );
     assert_eq!(checkpoint::read_state(&run.join("last")).unwrap().epoch, 1);
+
+    // An edited run.json cannot make prediction allocate an absurd input.
+    let path = run.join("run.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    v["config"]["img_size"] = serde_json::json!(1u64 << 40);
+    std::fs::write(&path, v.to_string()).unwrap();
+    let e = TrainedModel::load(&run).unwrap_err().to_string();
+    assert!(e.contains("run.json") && e.contains("image size"), "{e}");
 }
 
 #[test]

@@ -191,20 +191,13 @@ impl TrainConfig {
             // BatchNorm in training mode needs more than one value per channel at layer4.
             return bad(format!("batch size must be at least 2, got {}", self.batch_size));
         }
-        if self.img_size == 0 || !self.img_size.is_multiple_of(32) || self.img_size > 4096 {
-            return bad(format!(
-                "image size must be a positive multiple of 32 (the encoder's stride), at most \
-                 4096, got {}",
-                self.img_size
-            ));
-        }
+        self.validate_model()?;
         if !(self.val_split > 0.0 && self.val_split < 1.0) {
             return bad(format!(
                 "validation split must be strictly between 0 and 1, got {}",
                 self.val_split
             ));
         }
-        self.model.decoder_widths()?;
         match self.schedule {
             LrSchedule::Constant => {}
             LrSchedule::Cosine { alpha, .. } => {
@@ -249,6 +242,19 @@ impl TrainConfig {
         if self.max_train_samples == Some(0) {
             return bad("max_train_samples must be at least 1".into());
         }
+        Ok(())
+    }
+
+    /// Checks what prediction with a trained run depends on: the image size and the network.
+    pub fn validate_model(&self) -> Result<()> {
+        if self.img_size == 0 || !self.img_size.is_multiple_of(32) || self.img_size > 4096 {
+            return Err(Error::bad_input(format!(
+                "image size must be a positive multiple of 32 (the encoder's stride), at most \
+                 4096, got {}",
+                self.img_size
+            )));
+        }
+        self.model.decoder_widths()?;
         Ok(())
     }
 

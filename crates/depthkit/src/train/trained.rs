@@ -62,6 +62,10 @@ impl TrainedModel {
     /// audit ([`weights::build_audited`]): a missing, unused or mis-shaped tensor is an error.
     pub fn load_with(run_dir: &Path, which: WhichCheckpoint, device: &Device) -> Result<Self> {
         let info = RunInfo::read(run_dir)?;
+        // An edited run.json must not make the input tensor's size (img_size²) abort.
+        info.config
+            .validate_model()
+            .map_err(|e| Error::config(run_dir.join(RUN_FILE), e.to_string()))?;
         let best = run_dir.join(BEST_DIR);
         let last = run_dir.join(LAST_DIR);
         // `locate` also finds the checkpoint an interrupted save left beside its folder; the
