@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-# Real V2 -hf geometry (spec section 1.1).
+# Real V2 -hf geometry (docs/reference/depth-anything-v2.md §2.1).
 VARIANTS = {
     "small": dict(hidden=384, layers=12, heads=6, out_indices=[3, 6, 9, 12], neck=[48, 96, 192, 384], fusion=64),
     "base": dict(hidden=768, layers=12, heads=12, out_indices=[3, 6, 9, 12], neck=[96, 192, 384, 768], fusion=128),

@@ -60,7 +60,7 @@ SEED_FORWARD = 1234
 SEED_SIZE_RULE = 99
 TORCH_THREADS = 1
 
-# The real V2 -hf preprocessor config (spec section 1.3), identical for every V2 repo.
+# The real V2 -hf preprocessor config (docs/reference/depth-anything-v2.md §2.3), identical for every V2 repo.
 PREPROCESSOR_CONFIG = {
     "do_normalize": True,
     "do_pad": False,
@@ -184,7 +184,7 @@ def sparse_relative_config_json() -> dict:
 
     The real file was written as a diff against the defaults of the time: no
     `depth_estimation_type`, no `max_depth`, and a backbone_config with only a few keys
-    (spec section 1.2). The Rust loader must apply the same defaults.
+    (docs/reference/depth-anything-v2.md §2.2). The Rust loader must apply the same defaults.
     """
     spec = TINY["tiny-relative"]
     return {
@@ -312,7 +312,7 @@ def activation_report(model, x: torch.Tensor) -> dict:
     return report
 
 
-# Original Depth-Anything-V2 layout (spec section 2.3), as a map from original to -hf names.
+# Original Depth-Anything-V2 layout (docs/reference/depth-anything-v2.md §7.3), as a map from original to -hf names.
 def hf_to_original(sd: dict[str, torch.Tensor], num_layers: int) -> dict[str, torch.Tensor]:
     out: dict[str, torch.Tensor] = {}
     used = set()
@@ -706,7 +706,7 @@ def run_pipeline_cases(out: Path, img_dir: Path, log: list) -> dict:
             with torch.inference_mode():
                 raw2 = model(pixel_values=pv2).predicted_depth
             assert torch.equal(raw, raw2), f"{name}: model output not reproducible"
-            # Post-processing as the spec describes it.
+            # Post-processing as docs/reference/depth-anything-v2.md §5 describes it.
             H, W = image.size[1], image.size[0]
             pd = result["predicted_depth"].detach()
             pd2 = torch.nn.functional.interpolate(

@@ -46,7 +46,7 @@ from transformers.models.dpt.image_processing_dpt import get_resize_output_image
 SEED = 20240611
 OUT = Path(__file__).resolve().parents[2] / "crates/depthkit/tests/fixtures/transform"
 
-# The Depth Anything V2 preprocessor_config.json (spec §1.3).
+# The Depth Anything V2 preprocessor_config.json (docs/reference/depth-anything-v2.md §2.3).
 DAV2_CONFIG = {
     "image_processor_type": "DPTImageProcessor",
     "do_resize": True,
@@ -208,8 +208,8 @@ def make_images(rng):
     exif[0x0112] = 5
     mir.save(d / "exif_rot5.jpg", quality=92, exif=exif.tobytes())
     imgs["exif_rot5.jpg"] = None
-    # Larger than 518 on both sides (downscale path of the pipeline, spec §4.5 A); noise-free so
-    # that it compresses.
+    # Larger than 518 on both sides (downscale path of the pipeline,
+    # docs/reference/depth-anything-v2.md §3.5 A); noise-free so that it compresses.
     Image.fromarray(structured(rng, 560, 640, 0.0)).save(d / "large.png", optimize=True)
     imgs["large.png"] = None
     # A PNG whose extension lies (it is a PNG named .jpg).

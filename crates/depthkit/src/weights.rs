@@ -10,7 +10,9 @@
 //! [`canonical_depth_anything_names`] maps the two other layouts onto them:
 //! - transformers 5's in-memory spelling (`q_proj`, `k_proj`, `v_proj`, `o_proj`);
 //! - the original Depth-Anything-V2 checkpoints (`pretrained.*`, fused `attn.qkv`,
-//!   `depth_head.*` with the refinenet order reversed), spec §2.3.
+//!   `depth_head.*` with the refinenet order reversed).
+//!
+//! All three layouts are described in `docs/reference/depth-anything-v2.md` §7.
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::Path;

@@ -1,5 +1,5 @@
 //! `F.interpolate(mode="bicubic", align_corners=False)` without antialias, as torch computes it on
-//! CPU in float32 (spec §3.11 b/c).
+//! CPU in float32 (`docs/reference/depth-anything-v2.md` §6.2 and §6.3).
 //!
 //! Per axis: `scale = in/out` (f32), `src = scale·(dst + 0.5) − 0.5` with one fused multiply-add,
 //! `x0 = min(floor(src), in − 1)`, `t = clamp(src − x0, 0, 1)`, Keys cubic weights with

@@ -1,11 +1,11 @@
 //! Preprocessing and post-processing of the transformers `depth-estimation` pipeline, bit-exact.
 //!
 //! Reproduces `DPTImageProcessor` (transformers 5.27.1, torchvision backend, CPU) and the
-//! pipeline's post-processing (spec `depth_anything_v2.md` §4 and §5):
+//! pipeline's post-processing (`docs/reference/depth-anything-v2.md` §3 and §5):
 //!
-//! 1. [`target_size`]: the keep-aspect, multiple-of-14 size rule (§4.2).
-//! 2. [`resize_antialias_u8`]: torch's uint8 antialiased bicubic resize (§4.3).
-//! 3. [`preprocess`]: size rule, resize, fused rescale + normalise (§4.4), optional padding, into
+//! 1. [`target_size`]: the keep-aspect, multiple-of-14 size rule (§3.2).
+//! 2. [`resize_antialias_u8`]: torch's uint8 antialiased bicubic resize (§3.3).
+//! 3. [`preprocess`]: size rule, resize, fused rescale + normalise (§3.4), optional padding, into
 //!    CHW float32 [`PixelValues`] that are bit-identical to the pipeline's `pixel_values`.
 //! 4. [`resize_bicubic`]: `F.interpolate(mode="bicubic", align_corners=False)` in f32, for
 //!    resizing `predicted_depth` back to the image size and for the position-embedding table.
@@ -38,7 +38,8 @@ pub struct ImageSize {
     pub width: usize,
 }
 
-/// The keys of a `DPTImageProcessor` `preprocessor_config.json` (spec §1.3).
+/// The keys of a `DPTImageProcessor` `preprocessor_config.json`
+/// (`docs/reference/depth-anything-v2.md` §2.3).
 ///
 /// Missing keys take the Depth Anything V2 values ([`ProcessorConfig::default`]); unknown keys
 /// (`image_processor_type`, `_valid_processor_keys`, ...) are ignored. Upstream:
@@ -182,7 +183,8 @@ impl ProcessorConfig {
 }
 
 /// The output size `(height, width)` of the processor for an image of `height × width`
-/// (spec §4.2), computed in f64 in the processor's order with ties-to-even rounding.
+/// (`docs/reference/depth-anything-v2.md` §3.2), computed in f64 in the processor's order with
+/// ties-to-even rounding.
 ///
 /// With `keep_aspect_ratio`, the side whose scale to `size` is closest to 1 is fitted (a tie
 /// fits the height) and the other keeps the same scale; each side is then rounded to a multiple
@@ -327,8 +329,8 @@ fn pad_center(pv: PixelValues, divisor: usize) -> PixelValues {
     PixelValues { height: nh, width: nw, data }
 }
 
-/// The pipeline's `depth` image (spec §5.4): `(d − min) / (max − min)`, then `× 255`, in f32,
-/// then truncated toward zero to u8.
+/// The pipeline's `depth` image (`docs/reference/depth-anything-v2.md` §5.2):
+/// `(d − min) / (max − min)`, then `× 255`, in f32, then truncated toward zero to u8.
 ///
 /// NaN values are ignored for the min and max and give 0. When every value is equal, or the
 /// range is not finite (±∞, overflow, no finite value), the result is all zeros (numpy yields
@@ -371,7 +373,7 @@ mod tests {
     #[test]
     fn size_rule_examples() {
         let cfg = ProcessorConfig::default();
-        // (W, H) -> (H, W), spec §4.5.
+        // (W, H) -> (H, W), `docs/reference/depth-anything-v2.md` §3.5.
         let cases = [
             ((1024, 768), (518, 686)),
             ((640, 480), (518, 686)),

@@ -1,8 +1,8 @@
 //! torch's uint8 antialiased resize (`interpolate(uint8, antialias=True)` on CPU), bit-exact.
 //!
 //! This is the kernel torchvision's `resize(uint8 tensor, BICUBIC | BILINEAR, antialias=True)`
-//! runs on CPU, and therefore what `DPTImageProcessor` (torchvision backend) uses. Spec:
-//! `depth_anything_v2.md` §4.3.
+//! runs on CPU, and therefore what `DPTImageProcessor` (torchvision backend) uses. See
+//! `docs/reference/depth-anything-v2.md` §3.3.
 //!
 //! Two separable passes, **horizontal first**, with a **uint8 intermediate** (rounded and
 //! clamped). Each axis has its own filter weights, computed in f64, normalised, then converted to
@@ -202,7 +202,8 @@ fn vertical(src: &[u8], row_len: usize, h_out: usize, aw: &AxisWeights) -> Vec<u
 
 /// Resizes an RGB8 image to `out_h × out_w` exactly as torch's uint8 antialiased
 /// `interpolate(..., mode="bicubic"|"bilinear", antialias=True, align_corners=False)` does on
-/// CPU (spec §4.3): horizontal pass first, uint8 intermediate, int16 weights. Bit-exact.
+/// CPU (`docs/reference/depth-anything-v2.md` §3.3): horizontal pass first, uint8 intermediate,
+/// int16 weights. Bit-exact.
 ///
 /// Returns a copy when the size is unchanged. A zero-sized input or output gives an all-black
 /// (or empty) image of the requested size; sizes beyond `u32::MAX` saturate.
@@ -242,7 +243,8 @@ mod tests {
     /// `(output index, xmin, int16 weights)`.
     type Taps = &'static [(usize, usize, &'static [i16])];
 
-    /// The test vectors of spec §4.3 (xmin and int16 weights measured on torch 2.15).
+    /// The test vectors of `docs/reference/depth-anything-v2.md` §3.3 (xmin and int16 weights
+    /// measured on torch 2.15).
     #[test]
     fn int16_weight_vectors() {
         let cases: &[(usize, usize, u32, Taps)] = &[
