@@ -2,7 +2,7 @@
 //!
 //! Paper: Oquab et al., "DINOv2: Learning Robust Visual Features without Supervision" (2023).
 //! Reference: transformers 5.27.1 `models/dinov2/modeling_dinov2.py`; the exact behaviour is
-//! written up in `shared/reference/depth_anything_v2.md` §3.1–§3.5.
+//! written up in `docs/reference/depth-anything-v2.md` §4.1–§4.5.
 //!
 //! Tensor names mirror the checkpoint: `embeddings.{cls_token, mask_token, position_embeddings,
 //! patch_embeddings.projection}`, `encoder.layer.{i}.{norm1, attention.attention.{query,key,value},
@@ -13,7 +13,7 @@
 use candle::{DType, Module, Tensor, D};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
-use super::depth_anything_v2::BackboneConfig;
+use super::config::BackboneConfig;
 use super::interp;
 use super::layers::LayerNorm;
 use crate::ops::{attention_qkv, conv2d_module, profile, Activation, Linear};
@@ -56,7 +56,8 @@ impl Embeddings {
         let cls_token = vb.get((1, 1, d), "cls_token")?;
         let mask_token = vb.get((1, d), "mask_token")?;
         // The number of rows decides the grid; the config's image_size defaults to 224 and is
-        // not to be trusted (spec §1.2), so read the table's own shape.
+        // not to be trusted (`docs/reference/depth-anything-v2.md` §2.2), so read the table's own
+        // shape.
         let rows = vb.get_unchecked("position_embeddings")?.dim(1)?;
         let grid = isqrt(rows.saturating_sub(1));
         if rows == 0 || grid * grid + 1 != rows {
@@ -69,8 +70,9 @@ impl Embeddings {
         Ok(Self { cls_token, _mask_token: mask_token, position_embeddings, patch_embeddings, grid })
     }
 
-    /// The position table for a `gh × gw` grid (spec §3.3): unchanged when the input is the
-    /// square training size, otherwise bicubic-resized (A = −0.75, align_corners = False).
+    /// The position table for a `gh × gw` grid (`docs/reference/depth-anything-v2.md` §4.3):
+    /// unchanged when the input is the square training size, otherwise bicubic-resized
+    /// (A = −0.75, align_corners = False).
     fn interpolated_positions(&self, gh: usize, gw: usize, square: bool) -> candle::Result<Tensor> {
         let n0 = self.grid * self.grid;
         if gh * gw == n0 && square {

@@ -3,7 +3,7 @@
 //! Paper: Ranftl et al., "Vision Transformers for Dense Prediction" (2021); Yang et al.,
 //! "Depth Anything V2" (2024). Reference: transformers 5.27.1
 //! `models/depth_anything/modeling_depth_anything.py`, restated in
-//! `shared/reference/depth_anything_v2.md` §3.6–§3.9.
+//! `docs/reference/depth-anything-v2.md` §4.6–§4.9.
 //!
 //! Names: `neck.reassemble_stage.layers.{j}.{projection,resize}`, `neck.convs.{j}`,
 //! `neck.fusion_stage.layers.{k}.{projection,residual_layer1,residual_layer2}.convolution{1,2}`,
@@ -12,7 +12,7 @@
 use candle::{Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, VarBuilder};
 
-use super::depth_anything_v2::{DepthAnythingConfig, DepthKind};
+use super::config::{DepthAnythingConfig, DepthKind};
 use super::interp;
 use crate::ops::{conv2d_fused, conv2d_module, conv_transpose2d_k_eq_s, profile};
 

@@ -1,8 +1,10 @@
 //! Neural network models.
 //!
-//! - [`depth_anything_v2`]: Depth Anything V2 ([`dinov2`] backbone + [`dpt`] neck and head).
+//! - [`depth_anything_v2`]: Depth Anything V2 ([`dinov2`] backbone + [`dpt`] neck and head),
+//!   built from a [`config`] (`config.json`), which both parts read.
 //! - [`resnet`] + [`unet`]: the tutorial's ResNet encoder with a U-Net decoder.
 
+pub mod config;
 pub mod depth_anything_v2;
 pub mod dinov2;
 pub mod dpt;
@@ -11,6 +13,5 @@ pub mod layers;
 pub mod resnet;
 pub mod unet;
 
-pub use depth_anything_v2::{
-    BackboneConfig, DepthAnythingConfig, DepthAnythingV2, DepthKind, Variant,
-};
+pub use config::{BackboneConfig, DepthAnythingConfig, DepthKind, Variant};
+pub use depth_anything_v2::DepthAnythingV2;
