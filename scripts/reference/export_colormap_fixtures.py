@@ -102,8 +102,6 @@ def write_font():
         "// (matplotlib's mpl-data/fonts/ttf/LICENSE_DEJAVU); these bitmaps are a derived,",
         "// renamed font (\"depthkit bitmap sans\"), as that licence requires of modified versions.",
         "",
-        "use super::font::Glyph;",
-        "",
         "/// Pixels per em the glyphs were rasterised at.",
         f"pub(crate) const FONT_PX: u32 = {FONT_PX};",
         "/// Pixels from the top of a line to the baseline.",
@@ -111,13 +109,14 @@ def write_font():
         "/// Pixels from the baseline to the bottom of a line.",
         f"pub(crate) const DESCENT: u32 = {descent};",
         "",
-        "/// Glyphs for code points 32..=126, in order.",
-        f"pub(crate) const GLYPHS: [Glyph; {len(glyphs)}] = [",
+        "/// Glyphs for code points 32..=126, in order, as `(advance_64, left, top, width, height,",
+        "/// offset)`: the advance in 1/64 pixel, the bitmap's offset from the pen position and from",
+        "/// the top of the line, its size, and where it starts in `ALPHA`. Plain numbers, so that",
+        "/// this data does not depend on the code that reads it (`font.rs`).",
+        f"pub(crate) const GLYPHS: [(u16, i8, i8, u8, u8, u32); {len(glyphs)}] = [",
     ]
     for code, adv, left, top, w, h, off in glyphs:
-        lines.append(
-            f"    Glyph {{ advance_64: {adv}, left: {left}, top: {top}, width: {w}, height: {h}, offset: {off} }}, // {chr(code)!r}"
-        )
+        lines.append(f"    ({adv}, {left}, {top}, {w}, {h}, {off}), // {chr(code)!r}")
     lines.append("];")
     lines.append("")
     lines.append("/// Coverage bytes (0 = background, 255 = ink), row-major per glyph.")

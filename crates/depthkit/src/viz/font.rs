@@ -13,7 +13,7 @@ use super::font_data::{ALPHA, ASCENT, DESCENT, FONT_PX, GLYPHS};
 /// Pixels per em of the font at scale 1 (about matplotlib's 10 pt at 100 dpi).
 pub const BASE_FONT_PX: u32 = FONT_PX;
 
-/// One rasterised glyph (generated data; see `font_data.rs`).
+/// One rasterised glyph, built from a row of the generated `font_data.rs` table.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Glyph {
     /// Horizontal advance in 1/64 pixel.
@@ -40,13 +40,13 @@ pub fn ascent(scale: u32) -> u32 {
     ASCENT * scale.clamp(1, 64)
 }
 
-fn glyph(c: char) -> Option<&'static Glyph> {
+fn glyph(c: char) -> Option<Glyph> {
     let code = c as u32;
-    if (32..=126).contains(&code) {
-        GLYPHS.get((code - 32) as usize)
-    } else {
-        None
+    if !(32..=126).contains(&code) {
+        return None;
     }
+    let &(advance_64, left, top, width, height, offset) = GLYPHS.get((code - 32) as usize)?;
+    Some(Glyph { advance_64, left, top, width, height, offset })
 }
 
 /// Advance of the placeholder box drawn for characters the font lacks (that of `'M'`'s box).
