@@ -47,25 +47,9 @@ pub enum Outcome {
     Interrupted,
 }
 
-/// How long candle's CPU worker threads spin after an op before they sleep, unless the user
-/// set `CANDLE_BARRIER_POOL_SPIN_LIMIT`. candle's default (25 000 spins, about half a
-/// millisecond) keeps its worker busy-waiting while depthkit's kernels run on rayon's threads,
-/// one thread too many on the cores: a ResNet18 /4 training step on two Zen 2 cores took
-/// 3130–3167 ms with it and 3033–3093 ms with 200 (three interleaved runs); inference did not
-/// change measurably.
-const CANDLE_SPIN_LIMIT: &str = "200";
-
 fn main() -> ExitCode {
-    // Before any thread exists (candle reads it when its pool starts).
-    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
-        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT);
-    }
-    // Freed tensors' memory stays in the process for the next ones (fewer page faults; see
-    // `depthkit_kernels::alloc`), unless the user tunes glibc's malloc themselves.
-    let tuned = ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES"];
-    if tuned.iter().all(|v| std::env::var_os(v).is_none()) {
-        depthkit_kernels::alloc::retain_freed_memory();
-    }
+    // Before any thread exists.
+    depthkit::process::tune_for_kernels();
     let cli = Cli::parse();
     let result: anyhow::Result<Outcome> = match cli.command {
         Command::Predict(args) => cmd::predict::run(args),

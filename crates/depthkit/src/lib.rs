@@ -37,6 +37,9 @@
 //! - [`error`]: the typed [`Error`] every fallible function returns.
 //! - [`predictor`]: [`Predictor`], Depth Anything or a training run behind one `predict`.
 
+// SIMD and raw pointers live in depthkit-kernels, behind safe functions (ARCHITECTURE.md).
+#![forbid(unsafe_code)]
+
 pub mod data;
 pub mod device;
 pub mod error;
@@ -50,6 +53,7 @@ pub mod ops;
 pub mod output;
 pub mod pipeline;
 pub mod predictor;
+pub mod process;
 pub mod train;
 pub mod transform;
 pub mod viz;
@@ -57,3 +61,12 @@ pub mod weights;
 
 pub use error::{Error, Result};
 pub use predictor::Predictor;
+
+// The everyday names, flat: `use depthkit::{DepthAnything, DepthMap, LoadOptions};`.
+pub use data::{DiodeIndex, Domain, Sample};
+pub use eval::{EvalOptions, EvalReport};
+pub use image_io::{load_rgb, ImageLimits};
+pub use models::DepthKind;
+pub use pipeline::{DepthAnything, DepthMap, LoadOptions};
+pub use train::{TrainConfig, TrainedModel};
+pub use viz::Colormap;

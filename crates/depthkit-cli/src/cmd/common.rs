@@ -33,15 +33,27 @@ pub struct DtypeArgs {
     /// bf16 and accumulate in f32, on the CPU's AMX tiles or else with its AVX512-BF16 dot
     /// products, like PyTorch's bf16 autocast; convolutions, normalisation and activations stay
     /// f32. Where the CPU has neither, bf16 falls back to f32 with a warning.
-    #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
-    pub dtype: String,
+    #[arg(long, value_enum, default_value = "f32")]
+    pub dtype: Dtype,
+}
+
+/// `--dtype`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Dtype {
+    /// Full f32 arithmetic.
+    F32,
+    /// bf16 inputs to the matrix products, f32 accumulation.
+    Bf16,
 }
 
 impl DtypeArgs {
     /// Applies the precision to the whole process; returns the name of the one in force.
     pub fn apply(&self) -> &'static str {
         use depthkit::ops::Precision;
-        let want = if self.dtype == "bf16" { Precision::Bf16 } else { Precision::F32 };
+        let want = match self.dtype {
+            Dtype::Bf16 => Precision::Bf16,
+            Dtype::F32 => Precision::F32,
+        };
         depthkit::ops::set_precision(want);
         match depthkit::ops::precision() {
             Precision::Bf16 => "bf16",
