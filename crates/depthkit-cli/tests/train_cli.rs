@@ -497,7 +497,7 @@ fn sigkill_at_random_moments_always_leaves_a_run_that_resumes() {
         seed ^= seed << 17;
         seed
     };
-    for round in 0..6 {
+    for round in 0..8 {
         let mut cmd = if round == 0 {
             let mut c = train_cmd(dir.path(), args!["--data", data, "--out", run]);
             c.args(TINY);
@@ -508,7 +508,19 @@ fn sigkill_at_random_moments_always_leaves_a_run_that_resumes() {
         let mut child =
             cmd.args(["--epochs", "1000"]).stderr(std::process::Stdio::piped()).spawn().unwrap();
         wait_for(&mut child, &run.join("run.json"));
-        let delay = 200 + next() % 2500;
+        // Odd rounds aim inside a save: from the moment this process's temporary folder appears.
+        if round % 2 == 1 {
+            let t0 = std::time::Instant::now();
+            let own = format!(".tmp-{}", child.id());
+            while !leftovers(&run).iter().any(|n| n.ends_with(&own)) && t0.elapsed().as_secs() < 60
+            {
+                if child.try_wait().unwrap().is_some() {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+        }
+        let delay = if round % 2 == 1 { next() % 400 } else { 200 + next() % 2500 };
         eprintln!("round {round}: SIGKILL after {delay} ms");
         std::thread::sleep(std::time::Duration::from_millis(delay));
         if let Some(status) = child.try_wait().unwrap() {
@@ -517,6 +529,8 @@ fn sigkill_at_random_moments_always_leaves_a_run_that_resumes() {
         }
         child.kill().unwrap();
         child.wait().unwrap();
+        // What the kill interrupted (a save, when leftovers are listed), for the log.
+        eprintln!("round {round}: left {:?}", leftovers(&run));
     }
     // Then a resume trains at least one more epoch and stops cleanly on Ctrl-C.
     let mut child =
