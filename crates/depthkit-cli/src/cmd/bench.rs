@@ -97,7 +97,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     if args.train_step {
         let s = args.img_size;
         anyhow::ensure!(
-            s >= 32 && s % 32 == 0 && s <= 4096,
+            s >= 32 && s.is_multiple_of(32) && s <= 4096,
             "--img-size must be a multiple of 32 from 32 to 4096, got {s}"
         );
         anyhow::ensure!(args.width_scale > 0, "--width-scale must be at least 1");
