@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use depthkit::data::diode::{self, DiodeIndex, Domain, Sample, ScanOptions};
 use depthkit::data::{load_raw, SynthConfig};
 use depthkit::eval::runner::{
-    self, ModelSource, DepthSource, PredDirSource, Selection, SourceSpec, Subset,
+    self, DepthSource, ModelSource, PredDirSource, Selection, SourceSpec, Subset,
 };
 use depthkit::eval::{worst, AlignMode, EvalOptions, PredKind};
 use depthkit::npy::write_npy_f32;

@@ -47,8 +47,8 @@ pub mod synth;
 pub mod target;
 
 pub use augment::{ColorAugment, ColorParams};
-pub use figure::sample_figure;
 pub use diode::{load_raw, split, DiodeIndex, Domain, RawSample, Sample, ScanOptions, Warning};
+pub use figure::sample_figure;
 pub use loader::{BadSamplePolicy, Batch, Epoch, Loader, LoaderConfig, SkippedSample};
 pub use synth::{generate, SynthConfig, SynthReport};
 pub use target::{load_sample, preprocess, Example, PreprocessConfig};
