@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 
 /// LayerNorm over the last dimension with a two-pass (mean, then centred variance) computation.
 ///
-/// candle-nn's fused `layer_norm` computes the variance as E[x²] − E[x]² in f32, which loses
+/// candle-nn's fused `layer_norm` computes the variance as `E[x²] − E[x]²` in f32, which loses
 /// precision when the mean is large against the spread (as in a ViT's residual stream); PyTorch
 /// does not. This version matches PyTorch to f32 rounding. Names: `weight`, `bias`. f32 on the
 /// CPU without gradients runs `depthkit_kernels::norm` (the same arithmetic, one pass per row).
