@@ -9,14 +9,26 @@ use depthkit_kernels::cpu::{self, Isa};
 use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef};
 use depthkit_kernels::peak::fma_peak_gflops;
 
-/// (name, m, k, n, B transposed): the DINOv2-S linears at 518×686 (1 815 tokens), one attention
-/// head's QKᵀ and PV, and conv im2col products of the U-Net and DPT head.
+/// Tokens of Depth Anything V2-Small at 518×686: the class token and 37 × 49 patches.
+const TOKENS: usize = 1 + 37 * 49;
+
+/// (name, m, k, n, B transposed, times per forward): the products of one V2-Small forward at
+/// 518×686 (12 layers; attention per head, 6 heads), B transposed for the linears as in
+/// `x·Wᵀ`.
+const MODEL: &[(&str, usize, usize, usize, bool, usize)] = &[
+    ("qkv 1814×384·384×1152", TOKENS, 384, 1152, true, 12),
+    ("attn out 1814×384·384×384", TOKENS, 384, 384, true, 12),
+    ("fc1 1814×384·384×1536", TOKENS, 384, 1536, true, 12),
+    ("fc2 1814×1536·1536×384", TOKENS, 1536, 384, true, 12),
+    ("head q·kᵀ 1814×64·64×1814", TOKENS, 64, TOKENS, true, 72),
+    ("head p·v 1814×1814·1814×64", TOKENS, TOKENS, 64, false, 72),
+];
+
+/// (name, m, k, n, B transposed): other products, the conv im2col ones of the U-Net and the
+/// DPT head, one 256-row block of attention, a square one.
 const SHAPES: &[(&str, usize, usize, usize, bool)] = &[
-    ("vit-s fc1 1815×384·384×1536", 1815, 384, 1536, true),
-    ("vit-s fc2 1815×1536·1536×384", 1815, 1536, 384, true),
-    ("vit-s qkv 1815×384·384×384", 1815, 384, 384, true),
-    ("attn qkᵀ 256×64·64×1815", 256, 64, 1815, true),
-    ("attn pv 256×1815·1815×64", 256, 1815, 64, false),
+    ("attn block qkᵀ 256×64·64×1814", 256, 64, TOKENS, true),
+    ("attn block pv 256×1814·1814×64", 256, TOKENS, 64, false),
     ("conv 3×3 64→64 @ 128² (W·col)", 64, 576, 16384, false),
     ("conv 3×3 256→256 @ 74×98 (W·col)", 256, 2304, 7252, false),
     ("square 1024", 1024, 1024, 1024, false),
@@ -68,6 +80,15 @@ fn main() {
     let wanted = |name: &str| only.is_empty() || only.iter().any(|o| name.starts_with(o.as_str()));
     let threads = rayon::current_num_threads();
     println!("threads: {threads}; detected: {}", cpu::isa().name());
+    let c = cpu::caches();
+    println!(
+        "caches ({}): L1d {} KiB {}-way, L2 {} KiB, L3 {:.1} MiB per core",
+        c.source,
+        c.l1d >> 10,
+        c.l1d_ways,
+        c.l2 >> 10,
+        c.l3_per_core as f64 / (1 << 20) as f64
+    );
     if let Some(engine) =
         depthkit_kernels::amx::engine().filter(|_| wanted("amx") || wanted("bf16"))
     {
@@ -94,8 +115,44 @@ fn main() {
             continue;
         }
         let peak = fma_peak_gflops(isa, 400);
-        println!("\n{} (FMA peak {peak:.0} GFLOP/s)", isa.name());
-        println!("{:<36} {:>9} {:>9} {:>7}", "shape", "ms", "GFLOP/s", "% peak");
+        let bl = depthkit_kernels::gemm::blocking(isa);
+        println!(
+            "\n{} (FMA peak {peak:.0} GFLOP/s; {}×{} tile, KC {} MC {} NC {})",
+            isa.name(),
+            bl.mr,
+            bl.nr,
+            bl.kc,
+            bl.mc,
+            bl.nc
+        );
+        println!(
+            "{:<36} {:>9} {:>9} {:>7}",
+            "V2-Small 518×686 (B packed per call)", "ms", "GFLOP/s", "% peak"
+        );
+        let (mut total_s, mut total_flops) = (0.0, 0.0);
+        let mut family = [(0.0, 0.0); 2];
+        for (i, &(name, m, k, n, bt, times)) in MODEL.iter().enumerate() {
+            let reps = if isa == Isa::Portable { 2 } else { 7 };
+            let med =
+                time_shape((m, k, n, bt), reps, |a, b, c| gemm_with(isa, a, b, c, false).unwrap());
+            let flops = 2.0 * (m * k * n) as f64;
+            let gf = flops / med / 1e9;
+            println!("{name:<36} {:>9.2} {gf:>9.1} {:>6.0}%", med * 1e3, 100.0 * gf / peak);
+            total_s += med * times as f64;
+            total_flops += flops * times as f64;
+            let f = &mut family[usize::from(i >= 4)];
+            f.0 += med * times as f64;
+            f.1 += flops * times as f64;
+        }
+        for (what, (t, f)) in [
+            ("linears per forward", family[0]),
+            ("attention per forward", family[1]),
+            ("all per forward", (total_s, total_flops)),
+        ] {
+            let gf = f / t / 1e9;
+            println!("{what:<36} {:>9.1} {gf:>9.1} {:>6.0}%", t * 1e3, 100.0 * gf / peak);
+        }
+        println!("{:<36} {:>9} {:>9} {:>7}", "other shapes", "ms", "GFLOP/s", "% peak");
         for &(name, m, k, n, bt) in SHAPES {
             let reps = if isa == Isa::Portable { 2 } else { 7 };
             let med =
@@ -160,10 +217,10 @@ fn linears() {
     use depthkit_kernels::gemm::{gemm_prepacked, PackedB};
     println!("\nprepacked ViT-S linears ({})", cpu::isa().name());
     for (name, m, k, n) in [
-        ("fc1", 1815, 384, 1536),
-        ("fc2", 1815, 1536, 384),
-        ("qkv", 1815, 384, 1152),
-        ("dense", 1815, 384, 384),
+        ("fc1", TOKENS, 384, 1536),
+        ("fc2", TOKENS, 1536, 384),
+        ("qkv", TOKENS, 384, 1152),
+        ("dense", TOKENS, 384, 384),
     ] {
         let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
         let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();

@@ -3,7 +3,7 @@
 //! blocking.
 
 use depthkit_kernels::cpu::{self, Isa};
-use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef, KC, NC};
+use depthkit_kernels::gemm::{blocking, gemm_with, MatMut, MatRef};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -103,9 +103,12 @@ fn every_kernel_matches_the_reference_on_odd_shapes() {
 #[test]
 fn blocking_boundaries_in_k_and_n_and_many_row_blocks() {
     for isa in ISAS.into_iter().filter(|&i| cpu::supported(i)) {
-        check(isa, 37, KC + 1, 40, false, false, true, 1);
-        check(isa, 9, 2 * KC + 5, NC + 19, false, true, false, 2);
+        // The blocking this CPU derives for the family (slabs, column blocks, row blocks).
+        let bl = blocking(isa);
+        check(isa, 37, bl.kc + 1, 40, false, false, true, 1);
+        check(isa, 9, 2 * bl.kc + 5, bl.nc + 19, false, true, false, 2);
         check(isa, 500, 70, 33, true, false, false, 3);
+        check(isa, 2 * bl.mc + 7, 70, 33, false, false, true, 4);
     }
 }
 
@@ -259,7 +262,10 @@ fn direct_stride1_convolution_matches_the_reference() {
 fn prepacked_b_gives_the_same_product() {
     use depthkit_kernels::gemm::{gemm, gemm_prepacked, PackedB};
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    for &(m, k, n, bt) in &[(37, KC + 9, NC + 40, true), (5, 3, 7, false), (300, 64, 100, true)] {
+    let bl = blocking(cpu::isa());
+    for &(m, k, n, bt) in
+        &[(37, bl.kc + 9, bl.nc + 40, true), (5, 3, 7, false), (300, 64, 100, true)]
+    {
         let a = random(m * k, &mut rng);
         let b = random(k * n, &mut rng);
         let am = MatRef::row_major(&a, m, k).unwrap();
@@ -302,7 +308,9 @@ fn product_into_a_new_buffer_equals_the_zeroed_one() {
         gemm_prepacked_new, gemm_prepacked_with, Act, Bias, Epilogue, PackedB,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(77);
-    for &(m, k, n) in &[(37, 2 * KC + 9, NC + 40), (1, 5, 3), (100, 64, 33), (0, 4, 5), (6, 0, 16)]
+    let bl = blocking(cpu::isa());
+    for &(m, k, n) in
+        &[(37, 2 * bl.kc + 9, bl.nc + 40), (1, 5, 3), (100, 64, 33), (0, 4, 5), (6, 0, 16)]
     {
         let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0f32..1.0)).collect();
         let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0f32..1.0)).collect();

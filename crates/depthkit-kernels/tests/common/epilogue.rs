@@ -2,7 +2,7 @@
 //! the product, shared by the f32 and AMX tests.
 
 use depthkit_kernels::activation::gelu_erf_in_place;
-use depthkit_kernels::gemm::{Act, Bias, Epilogue, GemmError, MatMut, MatRef, KC, NC};
+use depthkit_kernels::gemm::{blocking, Act, Bias, Epilogue, GemmError, MatMut, MatRef};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -10,7 +10,7 @@ fn random(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
 }
 
-/// On shapes with several KC slabs (the epilogue must run once, after the last) and NC blocks,
+/// On shapes with several inner slabs (the epilogue must run once, after the last) and NC blocks,
 /// with and without accumulation, row and column biases, and every activation: the fused
 /// product equals the plain one followed by the ops, exactly; sizes that do not fit are errors.
 pub fn check<P>(
@@ -19,7 +19,12 @@ pub fn check<P>(
     fused: impl Fn(MatRef<'_>, &P, MatMut<'_>, bool, &Epilogue<'_>) -> Result<(), GemmError>,
 ) {
     let mut rng = ChaCha8Rng::seed_from_u64(12);
-    for &(m, k, n) in &[(37, 2 * KC + 9, NC + 40), (5, 3, 7), (100, 64, 33)] {
+    // Several slabs and column blocks of the f32 blocking, and at least 2·256 + 9 and
+    // 2048 + 40, which also cross the AMX driver's fixed slab (512) and column block (2048).
+    let bl = blocking(depthkit_kernels::cpu::isa());
+    for &(m, k, n) in
+        &[(37, 2 * bl.kc.max(256) + 9, bl.nc.max(2048) + 40), (5, 3, 7), (100, 64, 33)]
+    {
         let a = random(m * k, &mut rng);
         let b = random(k * n, &mut rng);
         let (bias, row_bias, scale) =
