@@ -4,7 +4,7 @@
 //! detection and the raw pointers that let threads write disjoint tiles of one output. The
 //! `depthkit` library itself stays free of `unsafe`; it calls the safe functions exported here.
 //!
-//! - [`gemm`]: `C (+)= A · B` for f32 matrices with arbitrary row and column strides (so
+//! - [`gemm`](mod@gemm): `C (+)= A · B` for f32 matrices with arbitrary row and column strides (so
 //!   transposed operands need no copy). Operands are packed into cache-sized panels and
 //!   multiplied by a register-blocked micro-kernel: AVX-512F (14 × 32) where the CPU has it,
 //!   AVX2 + FMA (6 × 16) next, portable Rust (4 × 8) everywhere else (and on aarch64). The

@@ -12,7 +12,7 @@
 //!   permutation), drawn per sample from the loader's seed.
 //! - [`figure`]: the tutorial's three-panel figure of a sample (`depthkit show`).
 //! - [`synth`]: a ray-cast renderer that writes DIODE-format data (`depthkit synth`).
-//! - [`bench`]: samples per second of the preprocessing path (for `depthkit bench`).
+//! - [`bench`](mod@bench): samples per second of the preprocessing path (for `depthkit bench`).
 //!
 //! # The training definition, in one place
 //! For a sample with image `I` (RGB8, `h × w`), depth `d` (float32 metres, `[h, w, 1]`) and mask

@@ -20,7 +20,7 @@
 //! # Which images
 //! [`select_samples`] scans the tree exactly as training does: [`DiodeIndex::scan_with`] with
 //! the seed (all domains, each domain sorted and shuffled), then for `train`/`val` the seeded
-//! [`split`] of the whole index with `val_split` and the seed, and only then the `--domains`
+//! [`split`](crate::data::diode::split) of the whole index with `val_split` and the seed, and only then the `--domains`
 //! filter. So `--subset val` is the very set a training run with the same data, `val_split` and
 //! seed validated on, whatever domains are scored.
 //!

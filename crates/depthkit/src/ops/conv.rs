@@ -13,7 +13,7 @@
 //!   is kept alive between forward and backward).
 //!
 //! The images are processed in chunks so that a `col` matrix stays around [`COL_BUDGET`]
-//! elements; the matrix products are depthkit's own ([`super::matmul`]: packed AVX-512/AVX2
+//! elements; the matrix products are depthkit's own ([`super::matmul()`]: packed AVX-512/AVX2
 //! GEMM from `depthkit-kernels`, threaded). Gradients are only
 //! computed for the operands that need one (the network input gets none).
 //!

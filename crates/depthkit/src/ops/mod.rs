@@ -8,11 +8,11 @@
 //!   backward is a naive transposed convolution); candle's op on other devices.
 //! - [`conv_transpose2d_k_eq_s`]: a transposed convolution whose kernel equals its stride (DPT's
 //!   reassemble upsampling) as one matmul and a reshuffle.
-//! - [`matmul`], [`linear`]: matrix products on `depthkit-kernels` (AVX-512 / AVX2 GEMM).
+//! - [`matmul()`], [`linear()`]: matrix products on `depthkit-kernels` (AVX-512 / AVX2 GEMM).
 //! - [`set_precision`]: f32 or bf16 (AMX or AVX512-BF16) arithmetic for the matrix products of the process
 //!   (linear layers, attention; convolutions stay f32), like PyTorch's
 //!   `set_float32_matmul_precision`.
-//! - [`attention`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores;
+//! - [`attention()`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores;
 //!   [`attention_qkv`] the same straight from a fused q/k/v projection, heads merged.
 //! - [`batch_norm_train`]: BatchNorm with batch statistics as one op (two reading passes and
 //!   one writing pass forward, one of each backward) instead of candle's dozen.
