@@ -50,6 +50,9 @@ pub enum Outcome {
 fn main() -> ExitCode {
     // Before any thread exists.
     depthkit::process::tune_for_kernels();
+    for problem in depthkit::switches::problems() {
+        eprintln!("warning: {problem}");
+    }
     let cli = Cli::parse();
     let result: anyhow::Result<Outcome> = match cli.command {
         Command::Predict(args) => cmd::predict::run(args),

@@ -203,8 +203,7 @@ mod imp {
             let dp = std::arch::is_x86_feature_detected!("avx512f")
                 && std::arch::is_x86_feature_detected!("avx512bw")
                 && std::arch::is_x86_feature_detected!("avx512bf16");
-            let forced = std::env::var("DEPTHKIT_BF16_ENGINE")
-                .is_ok_and(|v| v.eq_ignore_ascii_case("avx512bf16"));
+            let forced = crate::switches::switches().bf16_dot_products;
             if amx_available() && !forced {
                 Some(Engine::Amx)
             } else if dp {

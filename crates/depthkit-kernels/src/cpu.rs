@@ -29,11 +29,11 @@ impl Isa {
 pub fn isa() -> Isa {
     static ISA: OnceLock<Isa> = OnceLock::new();
     *ISA.get_or_init(|| {
-        let cap = std::env::var("DEPTHKIT_ISA").unwrap_or_default().to_ascii_lowercase();
+        use crate::switches::{switches, IsaCap};
         let detected = detect();
-        match cap.as_str() {
-            "portable" => Isa::Portable,
-            "avx2" if detected != Isa::Portable => Isa::Avx2Fma,
+        match switches().isa_cap {
+            Some(IsaCap::Portable) => Isa::Portable,
+            Some(IsaCap::Avx2) if detected != Isa::Portable => Isa::Avx2Fma,
             _ => detected,
         }
     })

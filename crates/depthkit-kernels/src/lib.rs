@@ -26,6 +26,7 @@
 //!   force and the CPU has either.
 //! - [`cpu`]: which kernel family this process uses.
 //! - [`alloc`]: malloc settings that keep freed tensor memory for reuse.
+//! - [`switches`]: every `DEPTHKIT_*` environment switch, read once into one typed struct.
 //!
 //! Every kernel is checked against a straightforward triple loop on random shapes, odd sizes
 //! and tails included (`tests/gemm.rs`).
@@ -44,6 +45,7 @@ pub mod norm;
 pub mod peak;
 pub mod pool;
 pub mod softmax;
+pub mod switches;
 mod tile;
 pub mod winograd;
 

@@ -59,6 +59,8 @@ pub mod transform;
 pub mod viz;
 pub mod weights;
 
+/// Every `DEPTHKIT_*` environment switch (they live with the kernels, the lowest layer).
+pub use depthkit_kernels::switches;
 pub use error::{Error, Result};
 pub use predictor::Predictor;
 

@@ -57,15 +57,17 @@ impl Blocking {
     ///   loads: A gets `⌊(W − 1)·mr / (mr + nr)⌋` ways (at least one), so
     ///   `kc = ways_A · (L1d / W) / (4·mr)`. `kc_max`: both panels in `W − 1` ways without
     ///   rounding to whole ways, the bound a slab may stretch to.
-    /// - `mc`: the task's `mc × kc` block of A, reused by every B panel, fills half of L2
-    ///   (the other half: the B panels and C tiles streaming through).
+    /// - `mc`: the task's `mc × kc` block of A, reused by every B panel, fills a quarter of
+    ///   L2 (the rest: the B panels and C tiles streaming through; A is mostly read in place
+    ///   from row-major activations, rows `lda` apart, so it does not sit in L2 as compactly
+    ///   as a packed block, and smaller blocks give the task grid more tasks per thread).
     /// - `nc`: the `kc × nc` slab of packed B fills half of this core's share of the L3.
     pub fn derive(c: &cpu::Caches, mr: usize, nr: usize) -> Blocking {
         let ways = c.l1d_ways.max(2);
         let ways_a = ((ways - 1) * mr / (mr + nr)).max(1);
         let kc = (ways_a * (c.l1d / ways) / (4 * mr)).clamp(32, 1024);
         let kc_max = ((ways - 1) * (c.l1d / ways) / (4 * (mr + nr))).clamp(kc, 1024);
-        let mc = (c.l2 / 2 / (4 * kc) / mr).max(1) * mr;
+        let mc = (c.l2 / 4 / (4 * kc) / mr).max(1) * mr;
         let nc = (c.l3_per_core / 2 / (4 * kc) / nr).clamp(1, 8192 / nr) * nr;
         Blocking { mr, nr, kc, kc_max, mc, nc, balanced: true }
     }
@@ -111,7 +113,7 @@ pub fn blocking(isa: Isa) -> Blocking {
     static BLOCKING: OnceLock<[Blocking; 3]> = OnceLock::new();
     let all = BLOCKING.get_or_init(|| {
         let caches = cpu::caches();
-        let spec = std::env::var("DEPTHKIT_GEMM_BLOCKING").ok();
+        let spec = crate::switches::switches().gemm_blocking.clone();
         [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].map(|isa| {
             let k = kernel_shape(isa);
             let b = Blocking::derive(&caches, k.0, k.1);
@@ -1035,7 +1037,7 @@ mod tests {
                 let b = Blocking::derive(&c, mr, nr);
                 assert_eq!((b.mr, b.nr), (mr, nr));
                 assert!(4 * b.kc_max * (mr + nr) <= c.l1d && b.kc <= b.kc_max, "{c:?} {b:?}");
-                assert!(4 * b.kc * b.mc <= c.l2 / 2 + 4 * b.kc * mr, "{c:?} {b:?}");
+                assert!(4 * b.kc * b.mc <= c.l2 / 4 + 4 * b.kc * mr, "{c:?} {b:?}");
                 assert!(b.mc.is_multiple_of(mr) && b.nc.is_multiple_of(nr), "{b:?}");
             }
             let small = Blocking::derive(&caches(32, 8, 1024, 2), mr, nr);
@@ -1045,7 +1047,7 @@ mod tests {
         // The AVX2 tile on 32 KiB 8-way L1d, 512 KiB L2 (AMD Zen 2 and Zen 3): one way of
         // L1 for A's 6 rows, 4096 / 24 = 170 steps.
         let zen3 = Blocking::derive(&caches(32, 8, 512, 2), 6, 16);
-        assert_eq!((zen3.kc, zen3.kc_max, zen3.mc), (170, 325, 384));
+        assert_eq!((zen3.kc, zen3.kc_max, zen3.mc), (170, 325, 192));
     }
 
     #[test]

@@ -82,10 +82,7 @@ pub fn batch_norm_train(
 }
 
 fn forced_candle() -> bool {
-    static FORCED: OnceLock<bool> = OnceLock::new();
-    *FORCED.get_or_init(|| {
-        std::env::var("DEPTHKIT_BATCHNORM").is_ok_and(|v| v.eq_ignore_ascii_case("candle"))
-    })
+    depthkit_kernels::switches::switches().candle_batchnorm
 }
 
 /// What the forward pass leaves for the backward.

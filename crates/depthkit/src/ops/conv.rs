@@ -228,23 +228,10 @@ impl Chunk {
 
 /// Whether the fast path is switched off by `DEPTHKIT_CONV=candle`.
 /// `DEPTHKIT_CONV_WGRAD`: how stride-1 weight gradients are computed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum WgradChoice {
-    /// The direct kernel where it is the faster one (the default).
-    Auto,
-    /// Always `g · colᵀ`.
-    Im2col,
-    /// The direct kernel wherever it applies (AVX-512 or AVX2, rows of ≥ 16 pixels).
-    Direct,
-}
+use depthkit_kernels::switches::ConvWgrad as WgradChoice;
 
 fn wgrad_choice() -> WgradChoice {
-    static CHOICE: OnceLock<WgradChoice> = OnceLock::new();
-    *CHOICE.get_or_init(|| match std::env::var("DEPTHKIT_CONV_WGRAD").as_deref() {
-        Ok("im2col") => WgradChoice::Im2col,
-        Ok("direct") => WgradChoice::Direct,
-        _ => WgradChoice::Auto,
-    })
+    depthkit_kernels::switches::switches().conv_wgrad
 }
 
 /// Whether 3×3 stride-1 convolutions may take the Winograd kernel (`DEPTHKIT_CONV_WINOGRAD=0`
@@ -252,16 +239,12 @@ fn wgrad_choice() -> WgradChoice {
 fn winograd_allowed() -> bool {
     static ALLOWED: OnceLock<bool> = OnceLock::new();
     *ALLOWED.get_or_init(|| {
-        std::env::var("DEPTHKIT_CONV_WINOGRAD").map_or(true, |v| v != "0")
-            && depthkit_kernels::winograd::available()
+        depthkit_kernels::switches::switches().winograd && depthkit_kernels::winograd::available()
     })
 }
 
 pub(crate) fn forced_candle() -> bool {
-    static FORCED: OnceLock<bool> = OnceLock::new();
-    *FORCED.get_or_init(|| {
-        std::env::var("DEPTHKIT_CONV").map(|v| v.eq_ignore_ascii_case("candle")).unwrap_or(false)
-    })
+    depthkit_kernels::switches::switches().candle_conv
 }
 
 /// Whether [`conv2d`] takes the im2col + matmul path for these operands.

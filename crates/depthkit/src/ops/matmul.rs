@@ -118,8 +118,7 @@ pub(crate) fn with_cpu_slice<T: WithDType, R>(
 }
 
 fn forced_candle() -> bool {
-    static FORCED: OnceLock<bool> = OnceLock::new();
-    *FORCED.get_or_init(|| std::env::var("DEPTHKIT_MATMUL").is_ok_and(|v| v == "candle"))
+    depthkit_kernels::switches::switches().candle_matmul
 }
 
 /// Whether the own kernels take tensors of this device and dtype.

@@ -32,9 +32,7 @@ pub fn enabled() -> bool {
         1 => false,
         2 => true,
         _ => {
-            let on = std::env::var("DEPTHKIT_PROFILE")
-                .map(|v| !v.is_empty() && v != "0")
-                .unwrap_or(false);
+            let on = depthkit_kernels::switches::switches().profile;
             STATE.store(if on { 2 } else { 1 }, Ordering::Relaxed);
             on
         }
