@@ -381,3 +381,33 @@ fn other_commands_check_their_outputs_before_any_work() {
         assert!(err.contains(want), "{a:?}: {err}");
     }
 }
+
+#[test]
+fn train_refuses_device_configs_and_file_run_folders_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let o = depthkit(args!["synth", "--out", data, "--scenes", "1", "--size", "16x12"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    let run = dir.path().join("run");
+    let start = Instant::now();
+    for (a, want) in [
+        (
+            &args!["train", "--data", data, "--out", run, "--config", "/dev/zero"][..],
+            "not a regular file",
+        ),
+        (args!["train", "--data", data, "--out", run, "--config", dir.path()], "a folder"),
+        (
+            args!["train", "--data", data, "--out", file, "--preset", "tiny"],
+            "is a file, not a folder",
+        ),
+    ] {
+        let o = depthkit(a);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{a:?}: {err}");
+        assert!(err.contains(want), "{a:?}: {err}");
+        assert!(!run.exists(), "{a:?} created the run folder");
+    }
+    assert!(start.elapsed() < Duration::from_secs(30), "took {:?}", start.elapsed());
+}

@@ -38,6 +38,40 @@ where
     result
 }
 
+/// The largest JSON file depthkit reads (configurations, run records, manifests).
+pub const MAX_JSON_BYTES: u64 = 16 << 20;
+
+/// Reads a file of at most `max` bytes, refusing folders, FIFOs and devices first (reading one
+/// could block forever or never end) and larger files without reading them.
+pub fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>> {
+    use std::io::{ErrorKind, Read};
+    let bad = |kind: ErrorKind, msg: String| Error::io(path, std::io::Error::new(kind, msg));
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if !meta.is_file() {
+        let what = if meta.is_dir() { "a folder" } else { "not a regular file" };
+        return Err(bad(ErrorKind::InvalidInput, format!("{what}, expected a file")));
+    }
+    let too_big = |n: u64| format!("file is {n} bytes, more than the {max} expected here");
+    if meta.len() > max {
+        return Err(bad(ErrorKind::InvalidData, too_big(meta.len())));
+    }
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    file.take(max + 1).read_to_end(&mut bytes).map_err(|e| Error::io(path, e))?;
+    if bytes.len() as u64 > max {
+        return Err(bad(ErrorKind::InvalidData, too_big(bytes.len() as u64)));
+    }
+    Ok(bytes)
+}
+
+/// [`read_bounded`] for a UTF-8 JSON or text file of at most [`MAX_JSON_BYTES`].
+pub fn read_json_text(path: &Path) -> Result<String> {
+    let bytes = read_bounded(path, MAX_JSON_BYTES)?;
+    String::from_utf8(bytes).map_err(|_| {
+        Error::io(path, std::io::Error::new(std::io::ErrorKind::InvalidData, "not UTF-8 text"))
+    })
+}
+
 /// What [`write_atomic`]'s temporary names carry between the file name and `<pid>-<n>`.
 const TMP_MARK: &str = ".tmp-";
 
@@ -142,6 +176,20 @@ mod tests {
             assert!(!dead.exists());
         }
         assert!(live.exists() && other.exists());
+    }
+
+    #[test]
+    fn bounded_reads_refuse_devices_folders_and_large_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let small = dir.path().join("a.json");
+        std::fs::write(&small, b"{}").unwrap();
+        assert_eq!(read_json_text(&small).unwrap(), "{}");
+        assert!(read_bounded(&small, 1).unwrap_err().to_string().contains("more than the 1"));
+        assert!(read_json_text(dir.path()).unwrap_err().to_string().contains("a folder"));
+        if Path::new("/dev/zero").exists() {
+            let e = read_json_text(Path::new("/dev/zero")).unwrap_err().to_string();
+            assert!(e.contains("not a regular file"), "{e}");
+        }
     }
 
     #[test]

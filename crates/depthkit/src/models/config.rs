@@ -212,7 +212,7 @@ impl DepthAnythingConfig {
 
     /// Reads and validates `config.json`.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::fsutil::read_json_text(path)?;
         Self::from_json(&text).map_err(|m| Error::config(path, m))
     }
 

@@ -475,7 +475,7 @@ pub fn recover(dir: &Path) -> Result<bool> {
 /// Reads only the progress of a checkpoint.
 pub fn read_state(dir: &Path) -> Result<CheckpointState> {
     let path = dir.join(STATE_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    let text = crate::fsutil::read_json_text(&path)?;
     serde_json::from_str(&text).map_err(|e| Error::checkpoint(&path, e.to_string()))
 }
 

@@ -302,7 +302,7 @@ impl TrainConfig {
     /// [`Error::Config`] naming the file: unreadable, not JSON, not an object, a key that is no
     /// field (named, with its path, e.g. `model.widths`), or a value of the wrong type (named).
     pub fn from_json_file_with(path: &Path, preset: Option<Preset>) -> Result<TrainConfig> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::fsutil::read_json_text(path)?;
         let value: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| Error::config(path, e.to_string()))?;
         layered(&value, preset).map_err(|m| Error::config(path, m))

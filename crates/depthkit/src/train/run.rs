@@ -94,7 +94,7 @@ impl RunInfo {
     /// Reads `run_dir/run.json`.
     pub fn read(run_dir: &Path) -> Result<RunInfo> {
         let path = run_dir.join(RUN_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let text = crate::fsutil::read_json_text(&path)?;
         let info: RunInfo =
             serde_json::from_str(&text).map_err(|e| Error::config(&path, e.to_string()))?;
         if info.format != RUN_FORMAT {
@@ -376,6 +376,9 @@ fn remove_stale_temporaries(run_dir: &Path) -> Result<()> {
 }
 
 fn is_empty_dir(dir: &Path) -> Result<bool> {
+    if dir.metadata().is_ok_and(|m| !m.is_dir()) {
+        return Err(Error::config(dir, "the run folder is a file, not a folder"));
+    }
     match std::fs::read_dir(dir) {
         Ok(mut rd) => Ok(rd.next().is_none()),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(true),

@@ -115,7 +115,7 @@ impl ProcessorConfig {
     /// [`Error::Io`] when the file cannot be read, [`Error::Config`] (naming the file) when it
     /// is not valid JSON, has a key of the wrong type, or fails [`ProcessorConfig::validate`].
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::fsutil::read_json_text(path)?;
         Self::from_json(&text).map_err(|m| Error::config(path, m))
     }
 
