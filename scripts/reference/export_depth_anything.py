@@ -142,6 +142,82 @@ def stats(a: np.ndarray) -> dict:
     }
 
 
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+# Model outputs are not stored whole. A sample of them is: SAMPLE_ROWS and SAMPLE_COLS (full rows
+# and columns, the borders included) plus every SAMPLE_STRIDE-th row and column's crossings. The
+# stride is coprime with the patch size 14, so the grid meets every position within a patch.
+SAMPLE_STRIDE = 5
+
+
+def sample_lines(n: int) -> list[int]:
+    """The full rows (or columns) of a side of length n: both borders, their neighbours, the middle."""
+    return sorted({0, 1, n // 2, n - 2, n - 1} & set(range(n)))
+
+
+def sample_mask(h: int, w: int) -> np.ndarray:
+    """[h, w] bool: the positions whose values are stored (tests/common computes the same)."""
+    mask = np.zeros((h, w), dtype=bool)
+    mask[sample_lines(h), :] = True
+    mask[:, sample_lines(w)] = True
+    mask[::SAMPLE_STRIDE, ::SAMPLE_STRIDE] = True
+    return mask
+
+
+def save_sample(path: Path, array: np.ndarray) -> dict:
+    """Save the sampled values of a [..., h, w] float32 array (leading indices outermost, then
+    row-major over the mask) and return its manifest entry: the whole array's shape and
+    statistics, and how the sample was taken."""
+    array = np.ascontiguousarray(array)
+    assert array.dtype == np.float32 and array.ndim >= 2
+    h, w = array.shape[-2:]
+    mask = sample_mask(h, w)
+    values = array.reshape(-1, h, w)[:, mask].reshape(-1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.save(path, values, allow_pickle=False)
+    assert np.array_equal(np.load(path), values)
+    return {
+        "shape": list(array.shape),
+        "dtype": array.dtype.str,
+        **stats(array),
+        "abs_max": float(np.abs(array).max()),
+        "sample": {
+            "file": path.name,
+            "rows": sample_lines(h),
+            "cols": sample_lines(w),
+            "stride": SAMPLE_STRIDE,
+            "count": int(values.size),
+        },
+    }
+
+
+def mix32(x: np.ndarray) -> np.ndarray:
+    """An integer hash of uint32 values (xor-shift / multiply rounds), wrapping like u32 in Rust."""
+    x = np.asarray(x, dtype=np.uint32).copy()
+    x ^= x >> np.uint32(16)
+    x *= np.uint32(0x7FEB352D)
+    x ^= x >> np.uint32(15)
+    x *= np.uint32(0x846CA68B)
+    x ^= x >> np.uint32(16)
+    return x
+
+
+def input_pattern(shape: list[int], seed: int) -> np.ndarray:
+    """Model-only inputs, computed, not stored: element i (row-major) is (b0+b1+b2+b3 - 510) / 128
+    with b0..b3 the bytes of mix32(i ^ mix32(seed)). A sum of four uniform bytes, so close to a
+    normal distribution (mean 0, std 1.155, within +-3.99); every value is exact in f16 and f32.
+    `tests/common` computes the same values; the manifest holds the sha256 of their f32 bytes."""
+    n = int(np.prod(shape))
+    key = mix32(np.array([seed], dtype=np.uint32))[0]
+    h = mix32(np.arange(n, dtype=np.uint32) ^ key)
+    s = (h & 0xFF) + ((h >> 8) & 0xFF) + ((h >> 16) & 0xFF) + (h >> 24)
+    x = ((s.astype(np.int32) - 510).astype(np.float32) / np.float32(128)).reshape(shape)
+    assert np.array_equal(x.astype(np.float16).astype(np.float32), x)
+    return x
+
+
 def save_npy(path: Path, array: np.ndarray) -> dict:
     """Save a C-ordered little-endian array and return its manifest entry."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -628,6 +704,15 @@ def make_images(img_dir: Path) -> dict:
 # 3. pipeline cases
 
 
+def probes(hwc: np.ndarray) -> dict:
+    """A few pixels of an H x W x 3 uint8 image, to tell where a hash mismatch comes from."""
+    h, w = hwc.shape[:2]
+    at = {"0,0": (0, 0), "0,last": (0, w - 1), "mid": (h // 2, w // 2), "last,0": (h - 1, 0), "last": (h - 1, w - 1)}
+    out = {k: [int(y), int(x), *map(int, hwc[y, x])] for k, (y, x) in at.items()}
+    out["row0"] = hwc[0, : min(w, 16)].astype(int).tolist()
+    return out
+
+
 MEAN_255 = (torch.tensor(PREPROCESSOR_CONFIG["image_mean"], dtype=torch.float32) * 255).view(1, 3, 1, 1)
 STD_255 = (torch.tensor(PREPROCESSOR_CONFIG["image_std"], dtype=torch.float32) * 255).view(1, 3, 1, 1)
 
@@ -671,6 +756,7 @@ def run_pipeline_cases(out: Path, img_dir: Path, log: list) -> dict:
     pre_dir = out / "expected" / "preprocess"
     if pre_dir.exists():
         shutil.rmtree(pre_dir)
+    pre_dir.mkdir(parents=True)
     first_pv = {}
     for model_name, images in (("tiny-relative", IMAGES), ("tiny-metric", METRIC_IMAGES)):
         mdir = out / "models" / model_name
@@ -720,25 +806,29 @@ def run_pipeline_cases(out: Path, img_dir: Path, log: list) -> dict:
             assert result["depth"].mode == "L" and result["depth"].size == (W, H)
             assert np.array_equal(np.asarray(result["depth"]), np.asarray(depth_img))
 
-            # Preprocessing outputs are model-independent: written once.
-            pre_case = pre_dir / stem
-            if not pre_case.exists():
-                pre_case.mkdir(parents=True)
+            # Preprocessing outputs are model-independent: recorded once.
+            if stem not in cases.get("preprocess", {}):
                 u8 = recover_u8(pv)  # [1, 3, H, W]; asserts normalize_u8(u8) == pv bit for bit
-                Image.fromarray(u8[0].permute(1, 2, 0).numpy(), "RGB").save(pre_case / "resized_rgb.png")
-                back = torch.from_numpy(np.asarray(Image.open(pre_case / "resized_rgb.png"))).permute(2, 0, 1)
-                assert torch.equal(back[None], u8)
+                hwc = np.ascontiguousarray(u8[0].permute(1, 2, 0).numpy())
+                pv_bytes = np.ascontiguousarray(pv.numpy()).astype("<f4").tobytes()
                 pre = {
-                    "resized_rgb": "resized_rgb.png",
+                    # Exactness is the claim, so hashes instead of the arrays: the resized uint8
+                    # RGB image (H x W x 3, row-major) and pixel_values (f32 little-endian, NCHW).
+                    "resized_rgb_shape": list(hwc.shape),
+                    "resized_rgb_sha256": sha256_bytes(hwc.tobytes()),
+                    "resized_rgb_probes": probes(hwc),
                     "pixel_values_shape": list(pv.shape),
                     "pixel_values_stats": stats(pv.numpy()),
-                    "resized_rgb_sha256": sha256(pre_case / "resized_rgb.png"),
+                    "pixel_values_sha256": sha256_bytes(pv_bytes),
                 }
                 if name.endswith(".jpg"):
                     # Decoded + oriented RGB as PIL/libjpeg produced it, so that JPEG decoder
                     # differences can be told apart from preprocessing differences.
-                    image.save(pre_case / "oriented_rgb.png")
-                    pre["oriented_rgb"] = "oriented_rgb.png"
+                    oriented = np.ascontiguousarray(np.asarray(image.convert("RGB")))
+                    assert image.mode == "RGB" and oriented.dtype == np.uint8
+                    pre["oriented_rgb_shape"] = list(oriented.shape)
+                    pre["oriented_rgb_sha256"] = sha256_bytes(oriented.tobytes())
+                    pre["oriented_rgb_probes"] = probes(oriented)
                 cases.setdefault("preprocess", {})[stem] = {
                     "image": f"images/{name}",
                     "oriented_size_wh": [W, H],
@@ -752,8 +842,8 @@ def run_pipeline_cases(out: Path, img_dir: Path, log: list) -> dict:
                 "image": f"images/{name}",
                 "preprocess": f"expected/preprocess/{stem}",
                 "pixel_values_shape": list(pv.shape),
-                "raw_depth": save_npy(case_dir / "raw_depth.npy", raw.numpy()),
-                "predicted_depth": save_npy(case_dir / "predicted_depth.npy", pd.numpy()),
+                "raw_depth": save_sample(case_dir / "raw_depth.sample.npy", raw.numpy()),
+                "predicted_depth": save_sample(case_dir / "predicted_depth.sample.npy", pd.numpy()),
             }
             result["depth"].save(case_dir / "depth.png")
             entry["depth_png"] = {"size_wh": [W, H], "mode": "L", **stats(np.asarray(result["depth"]))}
@@ -777,16 +867,21 @@ def run_forward_cases(out: Path, log: list) -> dict:
     cases = {}
     inp_dir = out / "expected" / "forward_inputs"
     if inp_dir.exists():
-        shutil.rmtree(inp_dir)
+        shutil.rmtree(inp_dir)  # inputs were stored here before they were computed
     inputs = {}
     for n, (case, shape) in enumerate(FORWARD_CASES.items()):
-        g = torch.Generator().manual_seed(SEED_FORWARD + 100 * n)
-        x16 = torch.randn(shape, generator=g).to(torch.float16)
-        inputs[case] = x16.to(torch.float32)  # exact: every f16 value is an f32 value
+        seed = SEED_FORWARD + 100 * n
+        x = input_pattern(shape, seed)
+        inputs[case] = torch.from_numpy(x)
         cases.setdefault("forward_inputs", {})[case] = {
-            "seed": SEED_FORWARD + 100 * n,
-            "pixel_values": save_npy(inp_dir / case / "pixel_values.npy", x16.numpy()),
-            "note": "N(0,1) rounded to float16 and stored as <f2; the model input is its exact f32 value",
+            "seed": seed,
+            "shape": list(shape),
+            "pixel_values_sha256": sha256_bytes(x.astype("<f4").tobytes()),
+            "first": x.reshape(-1)[:8].tolist(),
+            **stats(x),
+            "formula": "x[i] = (b0+b1+b2+b3 - 510) / 128, b0..b3 = bytes of mix32(i ^ mix32(seed)), "
+            "i the row-major index; mix32: x ^= x>>16; x *= 0x7feb352d; x ^= x>>15; x *= 0x846ca68b; "
+            "x ^= x>>16 (u32, wrapping)",
         }
     for model_name in TINY:
         model = DepthAnythingForDepthEstimation.from_pretrained(out / "models" / model_name).eval()
@@ -799,9 +894,9 @@ def run_forward_cases(out: Path, log: list) -> dict:
             if d.exists():
                 shutil.rmtree(d)
             entry = {
-                "pixel_values": f"expected/forward_inputs/{case}/pixel_values.npy",
+                "pixel_values": f"cases.forward_inputs.{case}",
                 "pixel_values_shape": list(x.shape),
-                "raw_depth": save_npy(d / "raw_depth.npy", raw.numpy()),
+                "raw_depth": save_sample(d / "raw_depth.sample.npy", raw.numpy()),
                 "raw_positive_fraction": float((raw > 0).float().mean()),
             }
             cases.setdefault(model_name, {})[case] = entry

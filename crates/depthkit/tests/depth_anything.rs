@@ -3,72 +3,74 @@
 //! Fixtures: `tests/fixtures/depth_anything/`, made by `scripts/reference/export_depth_anything.py`
 //! (transformers 5.27.1, torch 2.15.0, torchvision 0.29.2, Pillow 13.0.0; seeds and versions in
 //! its `manifest.json`): random-weight tiny models in the `-hf` layout, their outputs on images
-//! through the real pipeline, and model-only outputs on fixed `pixel_values`.
+//! through the real pipeline, and model-only outputs on computed `pixel_values`.
+//!
+//! The fixture stores model outputs as a sample (full border and middle rows and columns, and a
+//! strided grid) with the whole output's statistics (`common::Sampled`), and exact results
+//! (decoded and resized images, `pixel_values`) as sha256 hashes.
+
+mod common;
 
 use std::path::{Path, PathBuf};
 
-use candle::{DType, Device, Tensor};
+use candle::{DType, Device};
+use common::{depth_anything as root, f32_le_bytes, forward_input, sha256_hex, usizes, Sampled};
 use depthkit::image_io::{load_rgb, ImageLimits};
 use depthkit::models::DepthKind;
-use depthkit::npy::read_npy;
 use depthkit::pipeline::{DepthAnything, LoadOptions};
 use depthkit::transform::{resize_antialias_u8, Filter};
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/depth_anything")
-}
+use image::RgbImage;
+use serde_json::Value;
 
 fn load(model: &str) -> DepthAnything {
-    let dir = root().join("models").join(model);
+    let dir = common::tiny_model(model);
     DepthAnything::from_pretrained(dir.to_str().unwrap(), &LoadOptions::default())
         .unwrap_or_else(|e| panic!("loading {model}: {e}"))
 }
 
-/// max |a − b| / max |b|.
-fn rel_err(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len(), "length mismatch");
-    let num = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
-    let den = b.iter().map(|y| y.abs()).fold(0f32, f32::max);
-    num / den
+fn manifest() -> Value {
+    common::read_json(&root().join("manifest.json"))
 }
 
-fn forward_case(model: &DepthAnything, case: &str) -> (Vec<f32>, Vec<f32>, Vec<usize>) {
-    let input =
-        read_npy(&root().join("expected/forward_inputs").join(case).join("pixel_values.npy"))
-            .unwrap();
-    let x = Tensor::from_vec(input.data, input.shape.clone(), &Device::Cpu).unwrap();
+/// The model's output on the computed input of `case`, and the recorded one.
+fn forward_case(model: &DepthAnything, m: &Value, case: &str) -> (Vec<f32>, Sampled) {
+    let x = forward_input(m, case);
     let y = model.model().forward(&x).unwrap();
     let got = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let model_name =
         if model.kind() == DepthKind::Metric { "tiny-metric" } else { "tiny-relative" };
-    let want = read_npy(&root().join("expected").join(model_name).join(case).join("raw_depth.npy"))
-        .unwrap();
+    let want = Sampled::read(
+        &root().join("expected").join(model_name).join(case),
+        &m["cases"][model_name][case]["raw_depth"],
+    );
     assert_eq!(y.dims(), want.shape.as_slice(), "{case}: output shape");
-    (got, want.data, want.shape)
+    (got, want)
 }
 
 #[test]
 fn model_forward_matches_transformers() {
+    let m = manifest();
     let relative = load("tiny-relative");
     for case in ["forward_b2_364x518", "forward_518x518", "forward_532x518"] {
-        let (got, want, _) = forward_case(&relative, case);
-        let e = rel_err(&got, &want);
+        let (got, want) = forward_case(&relative, &m, case);
+        let e = want.rel_err(&got);
         println!("tiny-relative {case}: max rel err {e:.2e}");
         assert!(e <= 1e-5, "tiny-relative {case}: relative error {e:e}");
     }
     let metric = load("tiny-metric");
     assert_eq!(metric.kind(), DepthKind::Metric);
-    let (got, want, _) = forward_case(&metric, "forward_b2_364x518");
-    let e = rel_err(&got, &want);
+    let (got, want) = forward_case(&metric, &m, "forward_b2_364x518");
+    let e = want.rel_err(&got);
     println!("tiny-metric forward_b2_364x518: max rel err {e:.2e}");
     assert!(e <= 1e-5, "tiny-metric: relative error {e:e}");
 }
 
 #[test]
 fn every_checkpoint_layout_gives_the_same_model() {
+    let m = manifest();
     let reference = load("tiny-relative");
-    let (want, _, _) = forward_case(&reference, "forward_532x518");
-    let dir = root().join("models/tiny-relative");
+    let (want, _) = forward_case(&reference, &m, "forward_532x518");
+    let dir = common::tiny_model("tiny-relative");
     let variants = [
         root().join("models/tiny-relative-newnames"),
         root().join("original/tiny-relative.safetensors"),
@@ -88,14 +90,14 @@ fn every_checkpoint_layout_gives_the_same_model() {
             DepthAnything::from_files(&files, &LoadOptions::default())
         }
         .unwrap_or_else(|e| panic!("{}: {e}", v.display()));
-        let (got, _, _) = forward_case(&model, "forward_532x518");
+        let (got, _) = forward_case(&model, &m, "forward_532x518");
         assert_eq!(got, want, "{} differs from the -hf layout", v.display());
     }
 }
 
 #[test]
 fn key_audit_names_the_tensor() {
-    let dir = root().join("models/tiny-relative");
+    let dir = common::tiny_model("tiny-relative");
     let mut tensors = depthkit::weights::read_tensors(&dir.join("model.safetensors")).unwrap();
     let cfg = depthkit::models::DepthAnythingConfig::from_file(&dir.join("config.json")).unwrap();
     let build = |t| {
@@ -131,28 +133,40 @@ fn image_cases() -> Vec<(String, PathBuf)> {
 
 #[test]
 fn pipeline_matches_transformers_on_images() {
+    let m = manifest();
     for model_name in ["tiny-relative", "tiny-metric"] {
         let model = load(model_name);
         for (stem, path) in image_cases() {
-            let expected = root().join("expected").join(model_name).join(&stem);
-            if !expected.is_dir() {
+            let Some(case) = m["cases"][model_name].get(&stem) else {
                 continue;
-            }
+            };
+            let expected = root().join("expected").join(model_name).join(&stem);
             // From the file, JPEGs included: the decode is Pillow's to the bit
             // (`decoding_and_resizing_are_bit_identical`).
             let image = load_rgb(&path, &ImageLimits::default()).unwrap();
-            let want = read_npy(&expected.join("predicted_depth.npy")).unwrap();
+            let want = Sampled::read(&expected, &case["predicted_depth"]);
             assert_eq!(want.shape, vec![image.height() as usize, image.width() as usize], "{stem}");
 
-            // The raw model output on our pixel_values.
+            // Our pixel_values are the processor's, bit for bit.
             let x = model.pixel_values(&image).unwrap();
-            let raw =
-                model.model().forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let raw_want = read_npy(&expected.join("raw_depth.npy")).unwrap();
-            let e_raw = rel_err(&raw, &raw_want.data);
+            let pre = &m["cases"]["preprocess"][&stem];
+            assert_eq!(x.dims(), usizes(&pre["pixel_values_shape"]).as_slice(), "{stem}");
+            let pv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(
+                sha256_hex(&f32_le_bytes(&pv)),
+                pre["pixel_values_sha256"].as_str().unwrap(),
+                "{stem}: pixel_values differ from the processor's"
+            );
+
+            // The raw model output on our pixel_values.
+            let y = model.model().forward(&x).unwrap();
+            let raw_want = Sampled::read(&expected, &case["raw_depth"]);
+            assert_eq!(y.dims(), raw_want.shape.as_slice(), "{model_name}/{stem}: raw shape");
+            let raw = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let e_raw = raw_want.rel_err(&raw);
 
             let depth = model.predict(&image).unwrap();
-            let e = rel_err(&depth.data, &want.data);
+            let e = want.rel_err(&depth.data);
             let gray = depth.to_gray().unwrap();
             let gray_want = image::open(expected.join("depth.png")).unwrap().to_luma8();
             let mut off = 0usize;
@@ -178,9 +192,7 @@ fn decoding_and_resizing_are_bit_identical() {
     // Every image, JPEG or PNG: our decode is Pillow's where the fixture holds Pillow's decoded
     // pixels (the JPEGs), and our uint8 resize of our decode is the processor's resized image,
     // so `pixel_values` (a per-value normalisation of it) is bit-identical.
-    let manifest: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(root().join("manifest.json")).unwrap())
-            .unwrap();
+    let manifest = manifest();
     let mut jpegs = 0;
     for (stem, path) in image_cases() {
         let case = &manifest["cases"]["preprocess"][&stem];
@@ -188,24 +200,56 @@ fn decoding_and_resizing_are_bit_identical() {
             continue;
         };
         let ours = load_rgb(&path, &ImageLimits::default()).unwrap();
-        let dir = root().join("expected/preprocess").join(&stem);
-        let pillow = dir.join("oriented_rgb.png");
-        if pillow.is_file() {
-            let theirs = image::open(&pillow).unwrap().to_rgb8();
-            assert_eq!(ours.dimensions(), theirs.dimensions(), "{stem}: EXIF orientation");
-            let diffs: Vec<u8> =
-                ours.as_raw().iter().zip(theirs.as_raw()).map(|(a, b)| a.abs_diff(*b)).collect();
-            let n = diffs.iter().filter(|&&d| d > 0).count();
-            let max = diffs.iter().copied().max().unwrap_or(0);
-            assert_eq!(n, 0, "{stem}: {n} decoded values differ from Pillow's, by up to {max}");
+        if let Some(hash) = case["oriented_rgb_sha256"].as_str() {
+            let what = format!("{stem}: decoded image vs Pillow's");
+            assert_same_image(
+                &ours,
+                &case["oriented_rgb_shape"],
+                hash,
+                &case["oriented_rgb_probes"],
+                &what,
+            );
             jpegs += 1;
         }
         let (h, w) = (shape[2].as_u64().unwrap() as usize, shape[3].as_u64().unwrap() as usize);
         let resized = resize_antialias_u8(&ours, h, w, Filter::Bicubic);
-        let want = image::open(dir.join(case["resized_rgb"].as_str().unwrap())).unwrap().to_rgb8();
-        assert_eq!(resized.dimensions(), want.dimensions(), "{stem}: resized size");
-        let n = resized.as_raw().iter().zip(want.as_raw()).filter(|(a, b)| a != b).count();
-        assert_eq!(n, 0, "{stem}: {n} resized values differ from the processor's");
+        let what = format!("{stem}: resized image vs the processor's");
+        let hash = case["resized_rgb_sha256"].as_str().unwrap();
+        assert_same_image(
+            &resized,
+            &case["resized_rgb_shape"],
+            hash,
+            &case["resized_rgb_probes"],
+            &what,
+        );
     }
     assert!(jpegs >= 2, "{jpegs} JPEG cases");
+}
+
+/// `img` has the H x W x 3 `shape` and the sha256 `hash` of its bytes; on a mismatch, the
+/// message names the recorded pixels (`probes`: `[y, x, r, g, b]` and `row0`) that differ.
+fn assert_same_image(img: &RgbImage, shape: &Value, hash: &str, probes: &Value, what: &str) {
+    let dims = [img.height() as usize, img.width() as usize, 3];
+    assert_eq!(dims.as_slice(), usizes(shape).as_slice(), "{what}: size");
+    let mut differ = Vec::new();
+    for (key, p) in probes.as_object().unwrap() {
+        let at: Vec<[usize; 5]> = if key == "row0" {
+            let row = p.as_array().unwrap().iter().map(usizes);
+            row.enumerate().map(|(x, c)| [0, x, c[0], c[1], c[2]]).collect()
+        } else {
+            let want = usizes(p);
+            vec![[want[0], want[1], want[2], want[3], want[4]]]
+        };
+        for [y, x, r, g, b] in at {
+            let got = img.get_pixel(x as u32, y as u32).0.map(usize::from);
+            if got != [r, g, b] {
+                differ.push(format!("({y},{x}): {got:?} vs {:?}", [r, g, b]));
+            }
+        }
+    }
+    assert_eq!(
+        sha256_hex(img.as_raw()),
+        hash,
+        "{what}: bytes differ; recorded pixels that differ: {differ:?}"
+    );
 }
