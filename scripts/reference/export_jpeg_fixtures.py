@@ -9,12 +9,15 @@ pixels. The decoded images themselves are not stored (the folder stays small).
 Pillow makes the JPEGs with 4:4:4 / 4:2:2 / 4:2:0 chroma, progressive, restart markers,
 optimised Huffman tables, grayscale, CMYK (Adobe marker, inverted), RGB (`keep_rgb`), odd sizes
 and every EXIF orientation. Pillow cannot write other sampling factors (4:4:0, 4:1:1, mixed) or
-YCCK: such files, made beforehand with another encoder, are listed in EXTERNAL and are only
-decoded here (they are inputs, kept in the folder; see scripts/reference/README.md).
+YCCK: those (EXTERNAL) are made by libjpeg-turbo's `cjpeg` and by TurboJPEG's `tjCompress2` on
+CMYK pixels (which it stores as YCCK), from Debian's libjpeg-turbo-progs and libturbojpeg0
+(`apt-get install -y libjpeg-turbo-progs`; versions in the manifest).
 
     /work/pyref/bin/python scripts/reference/export_jpeg_fixtures.py
 """
 
+import ctypes
+import ctypes.util
 import hashlib
 import io
 import json
@@ -31,13 +34,94 @@ from PIL import Image, ImageOps, features
 SEED = 20261218
 OUT = Path(__file__).resolve().parents[2] / "crates/depthkit/tests/fixtures/jpeg"
 
-# Made outside this script (Pillow cannot write them); decoded only. name -> how it was made.
+# Pillow cannot write these: other sampling factors (cjpeg, from Debian's libjpeg-turbo-progs)
+# and YCCK (TurboJPEG's tjCompress2 on CMYK pixels, which it stores as YCCK with Adobe transform 2;
+# Debian's libturbojpeg0, called through ctypes). name -> (width, height, how).
 EXTERNAL = {
-    "s440_37x29.jpg": "mozjpeg 4 (mozjpeg crate 0.10.13), chroma 1x2 (4:4:0), quality 85",
-    "s411_53x21.jpg": "mozjpeg 4 (mozjpeg crate 0.10.13), chroma 4x1 (4:1:1), quality 85",
-    "mixed_cb22_cr21_40x30.jpg": "mozjpeg 4 (mozjpeg crate 0.10.13), Cb 2x2, Cr 2x1, quality 85",
-    "ycck_s420_40x30.jpg": "mozjpeg 4 (mozjpeg crate 0.10.13), YCCK (Adobe transform 2), 4:2:0",
+    "s440_37x29.jpg": (37, 29, "cjpeg -quality 85 -progressive -sample 1x2,1x1,1x1 (4:4:0)"),
+    "s411_53x21.jpg": (53, 21, "cjpeg -quality 85 -progressive -sample 4x1,1x1,1x1 (4:1:1)"),
+    "mixed_cb22_cr21_40x30.jpg": (40, 30, "cjpeg -quality 85 -progressive -sample 2x2,1x1,1x2 (Cb 2x2, Cr 2x1)"),
+    "ycck_s420_40x30.jpg": (40, 30, "tjCompress2 TJPF_CMYK, TJSAMP_420, quality 85, TJFLAG_PROGRESSIVE (YCCK)"),
 }
+
+
+def cjpeg(img, args):
+    """JPEG bytes of an RGB image from libjpeg-turbo's cjpeg (PPM on stdin)."""
+    ppm = io.BytesIO()
+    img.save(ppm, "PPM")
+    cmd = ["cjpeg", *args]
+    return subprocess.run(cmd, input=ppm.getvalue(), check=True, capture_output=True).stdout
+
+
+def turbojpeg_cmyk(cmyk):
+    """JPEG bytes of a CMYK image (H x W x 4 uint8) from TurboJPEG, which encodes CMYK as YCCK."""
+    tj = ctypes.CDLL(ctypes.util.find_library("turbojpeg") or "libturbojpeg.so.0")
+    tj.tjInitCompress.restype = ctypes.c_void_p
+    tj.tjCompress2.argtypes = [
+        ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int,
+        ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_ulong), ctypes.c_int, ctypes.c_int,
+        ctypes.c_int,
+    ]
+    tj.tjFree.argtypes = [ctypes.c_void_p]
+    tj.tjDestroy.argtypes = [ctypes.c_void_p]
+    TJPF_CMYK, TJSAMP_420, TJFLAG_PROGRESSIVE = 11, 2, 16384
+    h, w, _ = cmyk.shape
+    handle = tj.tjInitCompress()
+    assert handle
+    buf, size = ctypes.c_void_p(), ctypes.c_ulong(0)
+    src = np.ascontiguousarray(cmyk).tobytes()
+    rc = tj.tjCompress2(handle, src, w, w * 4, h, TJPF_CMYK, ctypes.byref(buf), ctypes.byref(size),
+                        TJSAMP_420, 85, TJFLAG_PROGRESSIVE)
+    assert rc == 0, "tjCompress2 failed"
+    data = ctypes.string_at(buf, size.value)
+    tj.tjFree(buf)
+    tj.tjDestroy(handle)
+    return data
+
+
+def sof_and_adobe(data):
+    """(sampling factors per component [(id, h, v)], Adobe APP14 transform or None)."""
+    i, comps, transform = 2, None, None
+    while i < len(data) and comps is None:
+        marker, length = data[i + 1], int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker == 0xEE and data[i + 4 : i + 9] == b"Adobe":
+            transform = data[i + 15]
+        if marker in (0xC0, 0xC1, 0xC2):
+            n = data[i + 9]
+            comps = [(data[i + 10 + 3 * k], data[i + 11 + 3 * k] >> 4, data[i + 11 + 3 * k] & 15) for k in range(n)]
+        i += 2 + length
+    return comps, transform
+
+
+def external_files(rng):
+    """Writes the EXTERNAL files and checks their sampling factors and colour transform."""
+    want = {
+        "s440_37x29.jpg": ([(1, 1, 2), (2, 1, 1), (3, 1, 1)], None),
+        "s411_53x21.jpg": ([(1, 4, 1), (2, 1, 1), (3, 1, 1)], None),
+        "mixed_cb22_cr21_40x30.jpg": ([(1, 2, 2), (2, 1, 1), (3, 1, 2)], None),
+        "ycck_s420_40x30.jpg": ([(1, 2, 2), (2, 1, 1), (3, 1, 1), (4, 2, 2)], 2),
+    }
+    for name, (w, h, how) in EXTERNAL.items():
+        rgb = pattern(h, w, rng)
+        if name.startswith("ycck"):
+            k = np.clip(np.rint(np.linspace(0, 200, w))[None, :].repeat(h, 0), 0, 255).astype(np.uint8)
+            data = turbojpeg_cmyk(np.dstack([255 - rgb, k]))
+        else:
+            args = how.split(" (")[0].split()[1:]
+            data = cjpeg(Image.fromarray(rgb, "RGB"), args)
+        assert sof_and_adobe(data) == want[name], (name, sof_and_adobe(data))
+        (OUT / name).write_bytes(data)
+
+
+def tool_versions():
+    """cjpeg's banner and the Debian package versions of the external encoders."""
+    banner = subprocess.run(["cjpeg", "-version"], capture_output=True, text=True).stderr.strip()
+
+    def deb(pkg):
+        out = subprocess.run(["dpkg-query", "-W", "-f", "${Version}", pkg], capture_output=True, text=True)
+        return out.stdout.strip() or None
+
+    return {"cjpeg": banner, "libjpeg-turbo-progs": deb("libjpeg-turbo-progs"), "libturbojpeg0": deb("libturbojpeg0")}
 
 
 def pattern(h, w, rng):
@@ -181,11 +265,9 @@ def main():
     (OUT / "corrupt_scan_s420_64x48.jpg").write_bytes(bytes(data))
     entries.append({**describe(OUT / "corrupt_scan_s420_64x48.jpg"), "made_by": "Pillow, "
                     "then 40 bytes of its scan data XOR 0x5A (never making or breaking a marker)"})
-    for name, how in EXTERNAL.items():
-        path = OUT / name
-        if not path.is_file():
-            sys.exit(f"missing external input {path} ({how})")
-        entries.append({**describe(path), "made_by": how})
+    external_files(np.random.default_rng(SEED + 1))
+    for name, (_, _, how) in EXTERNAL.items():
+        entries.append({**describe(OUT / name), "made_by": how})
     for entry, c_path in zip(entries, sha256_without_simd([OUT / e["file"] for e in entries])):
         entry["sha256_without_simd"] = c_path
     manifest = {
@@ -199,6 +281,7 @@ def main():
             "libjpeg_turbo": features.version("libjpeg_turbo"),
             "numpy": np.__version__,
             "machine": platform.machine(),
+            "external_encoders": tool_versions(),
         },
         "files": entries,
     }
