@@ -54,7 +54,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = REPO_ROOT / "crates/depthkit/tests/fixtures/depth_anything"
 
 # Seeds. Each consumer gets its own generator so that adding a case does not shift the others.
-SEED_WEIGHTS = {"tiny-relative": 20240601, "tiny-metric": 20240602}
+SEED_WEIGHTS = {"tiny-relative": 20240601, "tiny-metric": 20240602, "micro-relative": 20240603}
 SEED_IMAGES = 7
 SEED_FORWARD = 1234
 SEED_SIZE_RULE = 99
@@ -81,14 +81,21 @@ PREPROCESSOR_CONFIG = {
 TINY = {
     "tiny-relative": dict(layers=4, out_indices=[1, 2, 3, 4], metric=False),
     "tiny-metric": dict(layers=6, out_indices=[2, 3, 5, 6], metric=True, max_depth=20),
+    # The checkpoint-layout model: its weights are also written with the transformers-5 names and
+    # in the original layout, so it is small (about 0.2 MB a file); same real V2 embedding geometry.
+    "micro-relative": dict(
+        layers=4, out_indices=[1, 2, 3, 4], metric=False, hidden=12, neck=[4, 6, 8, 12], fusion=8, head_hidden=4
+    ),
 }
+# The model whose weights are written in the other checkpoint layouts.
+LAYOUT_MODEL = "micro-relative"
 HIDDEN, HEADS, MLP_RATIO = 48, 3, 4
 NECK = [16, 24, 32, 48]
 FUSION, HEAD_HIDDEN = 32, 16
 
 # Target statistics of the head's last conv (pre-activation) used to calibrate head.conv3.
 # Relative: mostly positive with a few ReLU-clipped pixels; metric: sigmoid well inside (0, 1).
-HEAD_TARGET = {"tiny-relative": (2.5, 1.0), "tiny-metric": (0.0, 0.8)}
+HEAD_TARGET = {"tiny-relative": (2.5, 1.0), "tiny-metric": (0.0, 0.8), "micro-relative": (2.5, 1.0)}
 
 # Images: (file name, width, height) as PIL reports the *oriented* image; see make_images().
 IMAGES = [
@@ -111,6 +118,7 @@ FORWARD_CASES = {
     "forward_532x518": [1, 3, 532, 518],
 }
 METRIC_FORWARD_CASES = ["forward_b2_364x518"]
+MICRO_FORWARD_CASES = ["forward_532x518"]
 
 SIZE_RULE_FIXED = [
     (1024, 768), (640, 480), (1920, 1080), (320, 240), (4032, 3024), (3024, 4032), (700, 518),
@@ -232,8 +240,9 @@ def save_npy(path: Path, array: np.ndarray) -> dict:
 
 def tiny_config(name: str) -> DepthAnythingConfig:
     spec = TINY[name]
+    hidden = spec.get("hidden", HIDDEN)
     backbone = Dinov2Config(
-        hidden_size=HIDDEN,
+        hidden_size=hidden,
         num_hidden_layers=spec["layers"],
         num_attention_heads=HEADS,
         mlp_ratio=MLP_RATIO,
@@ -245,10 +254,10 @@ def tiny_config(name: str) -> DepthAnythingConfig:
     )
     kwargs = dict(
         backbone_config=backbone,
-        reassemble_hidden_size=HIDDEN,
-        neck_hidden_sizes=NECK,
-        fusion_hidden_size=FUSION,
-        head_hidden_size=HEAD_HIDDEN,
+        reassemble_hidden_size=hidden,
+        neck_hidden_sizes=spec.get("neck", NECK),
+        fusion_hidden_size=spec.get("fusion", FUSION),
+        head_hidden_size=spec.get("head_hidden", HEAD_HIDDEN),
     )
     if spec["metric"]:
         kwargs.update(depth_estimation_type="metric", max_depth=spec["max_depth"])
@@ -507,6 +516,8 @@ def original_to_hf(orig: dict[str, torch.Tensor], legacy: bool) -> dict[str, tor
 
 def build_models(out: Path, log: list) -> dict:
     info = {}
+    if (out / "models").exists():
+        shutil.rmtree(out / "models")  # everything in it is written below
     calib_gen = torch.Generator().manual_seed(SEED_FORWARD + 1)
     calib_x = torch.randn(1, 3, 518, 686, generator=calib_gen)
     # A smooth, larger-amplitude variant stands in for natural images.
@@ -552,17 +563,17 @@ def build_models(out: Path, log: list) -> dict:
         log.append(f"[{name}] {len(disk_keys)} tensors, {info[name]['num_params']} params, calib {calib}")
         log.append(f"[{name}] activation std: {act}")
 
-        if name == "tiny-relative":
-            info.update(write_alternative_layouts(out, d, model, cfg))
+        if name == LAYOUT_MODEL:
+            info.update(write_alternative_layouts(out, d, model, cfg, name))
     return info
 
 
-def write_alternative_layouts(out: Path, d: Path, model, cfg) -> dict:
+def write_alternative_layouts(out: Path, d: Path, model, cfg, name: str) -> dict:
     info = {}
     sd = {k: v.contiguous() for k, v in model.state_dict().items()}
     assert any(k.endswith("attention.q_proj.weight") for k in sd), "expected transformers-5 in-memory names"
     # -hf layout with the transformers-5 in-memory names.
-    nd = out / "models" / "tiny-relative-newnames"
+    nd = out / "models" / f"{name}-newnames"
     if nd.exists():
         shutil.rmtree(nd)
     nd.mkdir(parents=True)
@@ -571,9 +582,9 @@ def write_alternative_layouts(out: Path, d: Path, model, cfg) -> dict:
     shutil.copy(d / "preprocessor_config.json", nd / "preprocessor_config.json")
     again = DepthAnythingForDepthEstimation.from_pretrained(nd).eval()
     assert all(torch.equal(again.state_dict()[k], sd[k]) for k in sd)
-    info["tiny-relative-newnames"] = {
-        "dir": "models/tiny-relative-newnames",
-        "same_weights_as": "tiny-relative",
+    info[f"{name}-newnames"] = {
+        "dir": f"models/{name}-newnames",
+        "same_weights_as": name,
         "note": "attention tensors named attention.{q,k,v,o}_proj (transformers 5 in memory)",
         "weights_sha256": sha256(nd / "model.safetensors"),
     }
@@ -587,18 +598,20 @@ def write_alternative_layouts(out: Path, d: Path, model, cfg) -> dict:
     assert back_legacy.keys() == legacy.keys(), set(back_legacy) ^ set(legacy)
     assert all(torch.equal(back_legacy[k], legacy[k]) for k in legacy)
     od = out / "original"
-    od.mkdir(parents=True, exist_ok=True)
-    safetensors.torch.save_file(orig, str(od / "tiny-relative.safetensors"), metadata={"format": "pt"})
-    torch.save(orig, od / "tiny-relative.pth")
-    reloaded = torch.load(od / "tiny-relative.pth", map_location="cpu", weights_only=True)
+    if od.exists():
+        shutil.rmtree(od)
+    od.mkdir(parents=True)
+    safetensors.torch.save_file(orig, str(od / f"{name}.safetensors"), metadata={"format": "pt"})
+    torch.save(orig, od / f"{name}.pth")
+    reloaded = torch.load(od / f"{name}.pth", map_location="cpu", weights_only=True)
     assert reloaded.keys() == orig.keys() and all(torch.equal(reloaded[k], orig[k]) for k in orig)
-    info["original/tiny-relative"] = {
-        "files": ["original/tiny-relative.safetensors", "original/tiny-relative.pth"],
-        "same_weights_as": "tiny-relative",
+    info[f"original/{name}"] = {
+        "files": [f"original/{name}.safetensors", f"original/{name}.pth"],
+        "same_weights_as": name,
         "num_tensors": len(orig),
         "note": "Depth-Anything-V2 layout: pretrained.*, fused attn.qkv (q,k,v rows), depth_head.*, "
         "refinenet{n} = fusion_stage.layers.{4-n}; verified to map back to the -hf state dict exactly",
-        "safetensors_sha256": sha256(od / "tiny-relative.safetensors"),
+        "safetensors_sha256": sha256(od / f"{name}.safetensors"),
     }
     return info
 
@@ -888,6 +901,8 @@ def run_forward_cases(out: Path, log: list) -> dict:
         for case, x in inputs.items():
             if model_name == "tiny-metric" and case not in METRIC_FORWARD_CASES:
                 continue
+            if model_name == "micro-relative" and case not in MICRO_FORWARD_CASES:
+                continue
             with torch.inference_mode():
                 raw = model(pixel_values=x).predicted_depth
             d = out / "expected" / model_name / case
@@ -1004,7 +1019,7 @@ def main() -> None:
     for line in log:
         print(line)
     # Checks on output ranges (printed above, asserted loosely so that a bad seed cannot slip through).
-    for k, v in cases["tiny-relative"].items():
+    for k, v in [*cases["tiny-relative"].items(), *cases["micro-relative"].items()]:
         assert v["raw_positive_fraction"] > 0.9, (k, v["raw_positive_fraction"])
         assert v["raw_depth"]["std"] > 0.2, (k, v["raw_depth"])
     for k, v in cases["tiny-metric"].items():

@@ -28,17 +28,17 @@ fn load(model: &str) -> DepthAnything {
         .unwrap_or_else(|e| panic!("loading {model}: {e}"))
 }
 
-fn manifest() -> Value {
-    common::read_json(&root().join("manifest.json"))
-}
-
-/// The model's output on the computed input of `case`, and the recorded one.
-fn forward_case(model: &DepthAnything, m: &Value, case: &str) -> (Vec<f32>, Sampled) {
+/// The output of `model` (loaded from fixture model `model_name`, or from another layout of
+/// its weights) on the computed input of `case`, and the recorded one.
+fn forward_case(
+    model: &DepthAnything,
+    model_name: &str,
+    m: &Value,
+    case: &str,
+) -> (Vec<f32>, Sampled) {
     let x = forward_input(m, case);
     let y = model.model().forward(&x).unwrap();
     let got = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let model_name =
-        if model.kind() == DepthKind::Metric { "tiny-metric" } else { "tiny-relative" };
     let want = Sampled::read(
         &root().join("expected").join(model_name).join(case),
         &m["cases"][model_name][case]["raw_depth"],
@@ -49,32 +49,40 @@ fn forward_case(model: &DepthAnything, m: &Value, case: &str) -> (Vec<f32>, Samp
 
 #[test]
 fn model_forward_matches_transformers() {
-    let m = manifest();
+    let m = common::manifest("depth_anything");
     let relative = load("tiny-relative");
     for case in ["forward_b2_364x518", "forward_518x518", "forward_532x518"] {
-        let (got, want) = forward_case(&relative, &m, case);
+        let (got, want) = forward_case(&relative, "tiny-relative", &m, case);
         let e = want.rel_err(&got);
         println!("tiny-relative {case}: max rel err {e:.2e}");
         assert!(e <= 1e-5, "tiny-relative {case}: relative error {e:e}");
     }
     let metric = load("tiny-metric");
     assert_eq!(metric.kind(), DepthKind::Metric);
-    let (got, want) = forward_case(&metric, &m, "forward_b2_364x518");
+    let (got, want) = forward_case(&metric, "tiny-metric", &m, "forward_b2_364x518");
     let e = want.rel_err(&got);
     println!("tiny-metric forward_b2_364x518: max rel err {e:.2e}");
     assert!(e <= 1e-5, "tiny-metric: relative error {e:e}");
+    // The model whose weights the other checkpoint layouts hold.
+    let micro = load("micro-relative");
+    let (got, want) = forward_case(&micro, "micro-relative", &m, "forward_532x518");
+    let e = want.rel_err(&got);
+    println!("micro-relative forward_532x518: max rel err {e:.2e}");
+    assert!(e <= 1e-5, "micro-relative: relative error {e:e}");
 }
 
 #[test]
 fn every_checkpoint_layout_gives_the_same_model() {
-    let m = manifest();
-    let reference = load("tiny-relative");
-    let (want, _) = forward_case(&reference, &m, "forward_532x518");
-    let dir = common::tiny_model("tiny-relative");
+    let m = common::manifest("depth_anything");
+    // `micro-relative` (-hf layout, legacy attention names) matches transformers
+    // (`model_forward_matches_transformers`); the script wrote the same weights in the others.
+    let reference = load("micro-relative");
+    let (want, _) = forward_case(&reference, "micro-relative", &m, "forward_532x518");
+    let dir = common::tiny_model("micro-relative");
     let variants = [
-        root().join("models/tiny-relative-newnames"),
-        root().join("original/tiny-relative.safetensors"),
-        root().join("original/tiny-relative.pth"),
+        root().join("models/micro-relative-newnames"),
+        root().join("original/micro-relative.safetensors"),
+        root().join("original/micro-relative.pth"),
     ];
     for v in variants {
         let model = if v.is_dir() {
@@ -90,7 +98,7 @@ fn every_checkpoint_layout_gives_the_same_model() {
             DepthAnything::from_files(&files, &LoadOptions::default())
         }
         .unwrap_or_else(|e| panic!("{}: {e}", v.display()));
-        let (got, _) = forward_case(&model, &m, "forward_532x518");
+        let (got, _) = forward_case(&model, "micro-relative", &m, "forward_532x518");
         assert_eq!(got, want, "{} differs from the -hf layout", v.display());
     }
 }
@@ -133,7 +141,7 @@ fn image_cases() -> Vec<(String, PathBuf)> {
 
 #[test]
 fn pipeline_matches_transformers_on_images() {
-    let m = manifest();
+    let m = common::manifest("depth_anything");
     for model_name in ["tiny-relative", "tiny-metric"] {
         let model = load(model_name);
         for (stem, path) in image_cases() {
@@ -192,7 +200,7 @@ fn decoding_and_resizing_are_bit_identical() {
     // Every image, JPEG or PNG: our decode is Pillow's where the fixture holds Pillow's decoded
     // pixels (the JPEGs), and our uint8 resize of our decode is the processor's resized image,
     // so `pixel_values` (a per-value normalisation of it) is bit-identical.
-    let manifest = manifest();
+    let manifest = common::manifest("depth_anything");
     let mut jpegs = 0;
     for (stem, path) in image_cases() {
         let case = &manifest["cases"]["preprocess"][&stem];
