@@ -281,12 +281,16 @@ pub fn build_audited<M>(
     tensors: HashMap<String, Tensor>,
     dtype: DType,
     device: &Device,
-    build: impl FnOnce(VarBuilder) -> candle::Result<M>,
+    build: impl FnOnce(VarBuilder) -> Result<M>,
 ) -> Result<M> {
     let backend = Arc::new(AuditBackend { tensors, used: Mutex::new(BTreeSet::new()) });
     let vb =
         VarBuilder::from_backend(Box::new(AuditHandle(backend.clone())), dtype, device.clone());
-    let model = build(vb).map_err(|e| Error::checkpoint(path, e.to_string()))?;
+    // A tensor the builder cannot get (missing, mis-shaped) is the checkpoint's fault.
+    let model = build(vb).map_err(|e| match e {
+        Error::Candle(e) => Error::checkpoint(path, e.to_string()),
+        other => other,
+    })?;
     let used = backend.used.lock().map(|u| u.clone()).unwrap_or_default();
     let mut unused: Vec<&String> = backend.tensors.keys().filter(|k| !used.contains(*k)).collect();
     if !unused.is_empty() {
@@ -364,16 +368,17 @@ mod tests {
             Ok((vb.get(2, "a")?, vb.get(3, "b")?))
         });
         assert!(ok.is_ok());
-        let err = build_audited(p, map.clone(), DType::F32, &dev, |vb| vb.get(2, "a"))
+        let err = build_audited(p, map.clone(), DType::F32, &dev, |vb| Ok(vb.get(2, "a")?))
             .unwrap_err()
             .to_string();
         assert!(err.contains("ckpt.safetensors") && err.contains(": b"), "{err}");
-        let err = build_audited(p, map.clone(), DType::F32, &dev, |vb| vb.get(2, "c"))
+        let err = build_audited(p, map.clone(), DType::F32, &dev, |vb| Ok(vb.get(2, "c")?))
             .unwrap_err()
             .to_string();
         assert!(err.contains("missing tensor c"), "{err}");
-        let err =
-            build_audited(p, map, DType::F32, &dev, |vb| vb.get(5, "b")).unwrap_err().to_string();
+        let err = build_audited(p, map, DType::F32, &dev, |vb| Ok(vb.get(5, "b")?))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("tensor b has shape [3]"), "{err}");
     }
 }

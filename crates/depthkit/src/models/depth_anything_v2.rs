@@ -7,6 +7,7 @@
 //!
 //! Command line: `depthkit predict --model depth-anything/Depth-Anything-V2-Small-hf image.jpg`.
 
+use crate::Result;
 use candle::{Module, Tensor};
 use candle_nn::VarBuilder;
 
@@ -26,7 +27,7 @@ pub struct DepthAnythingV2 {
 
 impl DepthAnythingV2 {
     /// Builds the model from `config` with weights from `vb` (root of the `-hf` names).
-    pub fn new(config: &DepthAnythingConfig, vb: VarBuilder) -> candle::Result<Self> {
+    pub fn new(config: &DepthAnythingConfig, vb: VarBuilder) -> Result<Self> {
         let backbone = Dinov2::new(&config.backbone(), vb.pp("backbone"))?;
         let neck = Neck::new(config, vb.pp("neck"))?;
         let head = Head::new(config, vb.pp("head"))?;

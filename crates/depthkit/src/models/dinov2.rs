@@ -10,6 +10,7 @@
 //! `layernorm`. (The transformers-5 spellings `q_proj/k_proj/v_proj/o_proj` are renamed to these at
 //! load time, in [`crate::weights`].)
 
+use crate::Result;
 use candle::{DType, Module, Tensor, D};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
@@ -25,7 +26,7 @@ struct PatchEmbeddings {
 }
 
 impl PatchEmbeddings {
-    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> Result<Self> {
         let conv_cfg = Conv2dConfig { stride: cfg.patch_size, ..Default::default() };
         let projection = candle_nn::conv2d(
             cfg.num_channels,
@@ -51,7 +52,7 @@ struct Embeddings {
 }
 
 impl Embeddings {
-    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.hidden_size;
         let cls_token = vb.get((1, 1, d), "cls_token")?;
         let mask_token = vb.get((1, d), "mask_token")?;
@@ -61,9 +62,9 @@ impl Embeddings {
         let rows = vb.get_unchecked("position_embeddings")?.dim(1)?;
         let grid = isqrt(rows.saturating_sub(1));
         if rows == 0 || grid * grid + 1 != rows {
-            candle::bail!(
+            return Err(crate::Error::bad_input(format!(
                 "position_embeddings has {rows} rows; expected 1 + n² for a square grid of patches"
-            );
+            )));
         }
         let position_embeddings = vb.get((1, rows, d), "position_embeddings")?;
         let patch_embeddings = PatchEmbeddings::new(cfg, vb.pp("patch_embeddings"))?;
@@ -130,13 +131,13 @@ struct Attention {
 }
 
 impl Attention {
-    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.hidden_size;
         if cfg.num_attention_heads == 0 || !d.is_multiple_of(cfg.num_attention_heads) {
-            candle::bail!(
+            return Err(crate::Error::bad_input(format!(
                 "hidden_size {d} is not a multiple of num_attention_heads {}",
                 cfg.num_attention_heads
-            );
+            )));
         }
         let att = vb.pp("attention");
         let linear = |name: &str, vb: &VarBuilder| {
@@ -190,7 +191,7 @@ struct Mlp {
 }
 
 impl Mlp {
-    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> Result<Self> {
         let hidden = (cfg.hidden_size as f64 * cfg.mlp_ratio) as usize;
         Ok(Self {
             fc1: packed(candle_nn::linear(cfg.hidden_size, hidden, vb.pp("fc1"))?),
@@ -224,7 +225,7 @@ struct Layer {
 }
 
 impl Layer {
-    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+    fn new(cfg: &BackboneConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.hidden_size;
         let ln = |name: &str| LayerNorm::new(d, cfg.layer_norm_eps, vb.pp(name));
         Ok(Self {
@@ -260,12 +261,12 @@ pub struct Dinov2 {
 
 impl Dinov2 {
     /// Builds the backbone under `vb` (the `backbone.` prefix).
-    pub fn new(cfg: &BackboneConfig, vb: VarBuilder) -> candle::Result<Self> {
+    pub fn new(cfg: &BackboneConfig, vb: VarBuilder) -> Result<Self> {
         let out_indices = cfg.resolved_out_indices().map_err(candle::Error::msg)?;
         let embeddings = Embeddings::new(cfg, vb.pp("embeddings"))?;
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| Layer::new(cfg, vb.pp(format!("encoder.layer.{i}"))))
-            .collect::<candle::Result<Vec<_>>>()?;
+            .collect::<Result<Vec<_>>>()?;
         let layernorm = LayerNorm::new(cfg.hidden_size, cfg.layer_norm_eps, vb.pp("layernorm"))?;
         Ok(Self {
             embeddings,

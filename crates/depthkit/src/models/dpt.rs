@@ -9,6 +9,7 @@
 //! `neck.fusion_stage.layers.{k}.{projection,residual_layer1,residual_layer2}.convolution{1,2}`,
 //! `head.conv{1,2,3}`. All sizes come from the input's patch grid, never from constants.
 
+use crate::Result;
 use candle::{Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, VarBuilder};
 
@@ -79,7 +80,7 @@ struct ReassembleLayer {
 }
 
 impl ReassembleLayer {
-    fn new(d: usize, channels: usize, factor: f64, vb: VarBuilder) -> candle::Result<Self> {
+    fn new(d: usize, channels: usize, factor: f64, vb: VarBuilder) -> Result<Self> {
         let projection = conv(d, channels, 1, 1, 0, true, vb.pp("projection"))?;
         let resize = if factor > 1.0 {
             let k = factor.round() as usize;
@@ -91,7 +92,9 @@ impl ReassembleLayer {
             let stride = (1.0 / factor).round() as usize;
             Resize::Down(conv(channels, channels, 3, stride, 1, true, vb.pp("resize"))?)
         } else {
-            candle::bail!("reassemble factor {factor} must be positive");
+            return Err(crate::Error::bad_input(format!(
+                "reassemble factor {factor} must be positive"
+            )));
         };
         Ok(Self { projection, resize })
     }
@@ -133,7 +136,7 @@ struct ResidualUnit {
 }
 
 impl ResidualUnit {
-    fn new(f: usize, vb: VarBuilder) -> candle::Result<Self> {
+    fn new(f: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             convolution1: conv(f, f, 3, 1, 1, true, vb.pp("convolution1"))?,
             convolution2: conv(f, f, 3, 1, 1, true, vb.pp("convolution2"))?,
@@ -157,7 +160,7 @@ struct FusionLayer {
 }
 
 impl FusionLayer {
-    fn new(f: usize, vb: VarBuilder) -> candle::Result<Self> {
+    fn new(f: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             projection: conv(f, f, 1, 1, 0, true, vb.pp("projection"))?,
             residual_layer1: ResidualUnit::new(f, vb.pp("residual_layer1"))?,
@@ -203,13 +206,13 @@ pub struct Neck {
 
 impl Neck {
     /// Builds the neck under `vb` (the `neck.` prefix).
-    pub fn new(cfg: &DepthAnythingConfig, vb: VarBuilder) -> candle::Result<Self> {
+    pub fn new(cfg: &DepthAnythingConfig, vb: VarBuilder) -> Result<Self> {
         let n = cfg.neck_hidden_sizes.len();
         if cfg.reassemble_factors.len() != n {
-            candle::bail!(
+            return Err(crate::Error::bad_input(format!(
                 "reassemble_factors has {} entries but neck_hidden_sizes has {n}",
                 cfg.reassemble_factors.len()
-            );
+            )));
         }
         let d = cfg.reassemble_hidden_size;
         let f = cfg.fusion_hidden_size;
@@ -220,7 +223,7 @@ impl Neck {
             .zip(&cfg.reassemble_factors)
             .enumerate()
             .map(|(j, (&c, &factor))| ReassembleLayer::new(d, c, factor, rvb.pp(j)))
-            .collect::<candle::Result<Vec<_>>>()?;
+            .collect::<Result<Vec<_>>>()?;
         let convs = cfg
             .neck_hidden_sizes
             .iter()
@@ -229,7 +232,7 @@ impl Neck {
             .collect::<candle::Result<Vec<_>>>()?;
         let fusion = (0..n)
             .map(|k| FusionLayer::new(f, vb.pp(format!("fusion_stage.layers.{k}"))))
-            .collect::<candle::Result<Vec<_>>>()?;
+            .collect::<Result<Vec<_>>>()?;
         Ok(Self { reassemble, convs, fusion })
     }
 
@@ -284,7 +287,7 @@ pub struct Head {
 
 impl Head {
     /// Builds the head under `vb` (the `head.` prefix).
-    pub fn new(cfg: &DepthAnythingConfig, vb: VarBuilder) -> candle::Result<Self> {
+    pub fn new(cfg: &DepthAnythingConfig, vb: VarBuilder) -> Result<Self> {
         let f = cfg.fusion_hidden_size;
         let half = f / 2;
         Ok(Self {

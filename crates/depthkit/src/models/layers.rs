@@ -1,5 +1,6 @@
 //! Small building blocks shared by the models.
 
+use crate::Result;
 use candle::{DType, Module, Tensor, D};
 use candle_nn::VarBuilder;
 
@@ -18,7 +19,7 @@ pub struct LayerNorm {
 
 impl LayerNorm {
     /// Loads `weight` and `bias` of size `dim` under `vb`.
-    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> candle::Result<Self> {
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
         Ok(Self { weight: vb.get(dim, "weight")?, bias: vb.get(dim, "bias")?, eps })
     }
 }

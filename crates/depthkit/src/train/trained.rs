@@ -91,10 +91,7 @@ impl TrainedModel {
             .map_err(|e| Error::checkpoint(&path, format!("cannot read checkpoint: {e}")))?;
         let cfg = info.config.model;
         let model = weights::build_audited(&path, tensors, DType::F32, device, |vb| {
-            ResNetUNet::new(cfg, vb).map_err(|e| match e {
-                Error::Candle(e) => e,
-                other => candle::Error::Msg(other.to_string()),
-            })
+            ResNetUNet::new(cfg, vb)
         })?;
         let state = verified.state;
         Ok(TrainedModel {
