@@ -320,14 +320,17 @@ fn read_verified_with(dir: &Path, names: &[&str], legacy: bool) -> Result<Verifi
         })
     };
     let manifest_path = dir.join(MANIFEST_FILE);
-    let manifest =
-        match std::fs::read(&manifest_path) {
-            Ok(bytes) => Some(serde_json::from_slice::<Manifest>(&bytes).map_err(|e| {
+    // Bounded and refusing FIFOs and devices: a manifest is a small JSON file.
+    let manifest = match std::fs::symlink_metadata(&manifest_path) {
+        Ok(_) => {
+            let text = crate::fsutil::read_json_text(&manifest_path)?;
+            Some(serde_json::from_str::<Manifest>(&text).map_err(|e| {
                 incomplete(dir, format_args!("{MANIFEST_FILE} cannot be read ({e})"))
-            })?),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-            Err(e) => return Err(Error::io(&manifest_path, e)),
-        };
+            })?)
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => return Err(Error::io(&manifest_path, e)),
+    };
     let mut wanted: Vec<&str> = names.to_vec();
     if !wanted.contains(&STATE_FILE) {
         wanted.push(STATE_FILE);
@@ -460,15 +463,9 @@ pub fn recover(dir: &Path) -> Result<bool> {
     if !dir.is_dir() {
         return Ok(false);
     }
-    // `fsutil::write_atomic`'s temporaries (`.<name>.tmp-…`) of the file-by-file checkpoints
-    // older versions wrote in place.
-    let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
-    for e in entries.filter_map(|e| e.ok()) {
-        let name = e.file_name().to_string_lossy().into_owned();
-        if name.starts_with('.') && name.contains(".tmp-") {
-            let _ = std::fs::remove_file(e.path());
-        }
-    }
+    // `fsutil::write_atomic`'s temporaries of the file-by-file checkpoints older versions
+    // wrote in place (the 100 MB `.weights.safetensors.tmp-…` a kill left).
+    crate::fsutil::remove_stale_temporaries(dir)?;
     Ok(true)
 }
 
@@ -621,7 +618,7 @@ mod tests {
         // Killed while removing `last.old`, or with a stale temporary file inside: cleaned.
         saved(p, "last.old", 1);
         saved(p, "last.tmp-5", 9);
-        std::fs::write(last.join(".weights.safetensors.tmp-5-0"), b"100 MB").unwrap();
+        std::fs::write(last.join(".weights.safetensors.tmp-4294967294-0"), b"100 MB").unwrap();
         assert!(recover(&last).unwrap());
         assert_eq!(names(p), ["last"]);
         assert!(!names(&last).iter().any(|n| n.contains(".tmp-")));

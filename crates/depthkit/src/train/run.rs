@@ -362,19 +362,6 @@ fn lock_run(run_dir: &Path) -> Result<std::fs::File> {
     }
 }
 
-/// Removes the temporary files that a killed `fsutil::write_atomic` left in `run_dir`.
-fn remove_stale_temporaries(run_dir: &Path) -> Result<()> {
-    let entries = std::fs::read_dir(run_dir).map_err(|e| Error::io(run_dir, e))?;
-    for e in entries.filter_map(|e| e.ok()) {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let is_file = e.file_type().is_ok_and(|t| t.is_file());
-        if is_file && name.starts_with('.') && name.contains(".tmp-") {
-            std::fs::remove_file(e.path()).map_err(|err| Error::io(e.path(), err))?;
-        }
-    }
-    Ok(())
-}
-
 fn is_empty_dir(dir: &Path) -> Result<bool> {
     if dir.metadata().is_ok_and(|m| !m.is_dir()) {
         return Err(Error::config(dir, "the run folder is a file, not a folder"));
@@ -544,7 +531,7 @@ pub fn train(
         // removed.
         checkpoint::recover(&best_dir)?;
         checkpoint::recover(&last_dir)?;
-        remove_stale_temporaries(run_dir)?;
+        crate::fsutil::remove_stale_temporaries(run_dir)?;
     }
     let has_checkpoint = resuming && last_dir.is_dir();
     if has_checkpoint {
