@@ -16,7 +16,7 @@ fn forward(model: &DepthAnything, m: &Value, case: &str) -> Vec<f32> {
 
 #[test]
 fn bf16_forward_is_within_1e_2_of_f32() {
-    let m = common::read_json(&common::depth_anything().join("manifest.json"));
+    let m = common::manifest("depth_anything");
     for name in ["tiny-relative", "tiny-metric"] {
         let dir = common::tiny_model(name);
         let model =

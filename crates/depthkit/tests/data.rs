@@ -1,6 +1,8 @@
 //! DIODE data pipeline: pairing, orphans, empty datasets, split reproducibility, target parity
 //! against numpy/cv2, mask handling, bad samples, the loader, and the synthetic generator.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use candle::Device;
@@ -10,10 +12,6 @@ use depthkit::data::{
     LoaderConfig, Sample, ScanOptions, SynthConfig,
 };
 use depthkit::npy::{read_npy, write_npy_f32};
-
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/diode")
-}
 
 /// Writes one DIODE sample of `w × h` into `dir`: a gradient image, `depth(x, y)` and
 /// `valid(x, y)`.
@@ -54,17 +52,12 @@ fn tree(root: &Path, n: usize) {
     }
 }
 
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
-}
-
 #[test]
 fn target_parity_with_numpy_cv2_reference() {
-    let (index, warnings) = DiodeIndex::scan(fixtures().join("data")).unwrap();
+    let (index, warnings) = DiodeIndex::scan(common::fixtures("diode").join("data")).unwrap();
     assert!(warnings.is_empty(), "{warnings:?}");
     assert_eq!(index.len(), 3);
-    let refs = fixtures().join("reference");
+    let refs = common::fixtures("diode").join("reference");
     let mut cases = 0;
     let (mut worst_img, mut worst_t) = (0f32, 0f32);
     for entry in std::fs::read_dir(&refs).unwrap() {
@@ -81,8 +74,8 @@ fn target_parity_with_numpy_cv2_reference() {
         assert_eq!(image.shape, vec![3, cfg.height, cfg.width]);
         // The resized mask is a threshold of exactly computed bilinear weights: bit-identical.
         assert_eq!(ex.mask, mask.data, "{base}: mask differs");
-        let ei = max_abs(&ex.image, &image.data);
-        let et = max_abs(&ex.target, &target.data);
+        let ei = common::max_abs_diff(&ex.image, &image.data);
+        let et = common::max_abs_diff(&ex.target, &target.data);
         eprintln!(
             "{base}: image max |diff| {ei:e}, target max |diff| {et:e}, valid {}",
             ex.valid_count()
@@ -100,7 +93,7 @@ fn target_parity_with_numpy_cv2_reference() {
 
 #[test]
 fn max_depth_is_capped_and_targets_are_in_range() {
-    let (index, _) = DiodeIndex::scan(fixtures().join("data")).unwrap();
+    let (index, _) = DiodeIndex::scan(common::fixtures("diode").join("data")).unwrap();
     let cfg = PreprocessConfig { width: 16, height: 16 };
     for s in index.samples() {
         let ex = load_sample(s, &cfg).unwrap();

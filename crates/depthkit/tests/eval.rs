@@ -9,7 +9,7 @@
 //! f64 from the same f32 inputs; aligned depths are rounded to f32 on both sides, so a depth may
 //! differ by one f32 ulp (6e-8 relative).
 
-use std::path::{Path, PathBuf};
+mod common;
 
 use depthkit::eval::{
     align, compute_metrics, evaluate, resize_bilinear, AlignMode, Alignment, DepthMetrics,
@@ -21,17 +21,12 @@ use serde_json::Value;
 const REL: f64 = 1e-6;
 const ABS: f64 = 1e-12;
 
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/eval")
-}
-
 fn load_json(name: &str) -> Value {
-    let text = std::fs::read_to_string(fixtures().join(name)).unwrap();
-    serde_json::from_str(&text).unwrap()
+    common::read_json(&common::fixtures("eval").join(name))
 }
 
 fn load(name: &Value) -> Vec<f32> {
-    read_npy(&fixtures().join(name.as_str().unwrap())).unwrap().data
+    read_npy(&common::fixtures("eval").join(name.as_str().unwrap())).unwrap().data
 }
 
 fn mask(name: &Value) -> Vec<bool> {

@@ -3,6 +3,8 @@
 //! truth, the subset split, every error the issue names, the tiny Depth Anything fixture model
 //! and the worst-images figure.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use depthkit::data::diode::{self, DiodeIndex, Domain, Sample, ScanOptions};
@@ -16,10 +18,6 @@ use depthkit::pipeline::LoadOptions;
 
 const W: usize = 16;
 const H: usize = 12;
-
-fn tiny_model() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/depth_anything/models/tiny-relative")
-}
 
 /// A synthetic DIODE tree under `root/data`: `scenes × 2 scans × 2 views` per domain.
 fn synth(root: &Path, domains: &[Domain], scenes: usize) -> PathBuf {
@@ -270,7 +268,7 @@ fn tiny_depth_anything_runs_with_lsq_disparity() {
     let data = synth(dir.path(), &[Domain::Indoors], 1);
     let samples = &all_samples(&data)[..1];
     let spec = SourceSpec::Model {
-        spec: tiny_model().display().to_string(),
+        spec: common::tiny_model("tiny-relative").display().to_string(),
         load: LoadOptions::default(),
     };
     let source = runner::open_source(&spec).unwrap();
@@ -281,14 +279,17 @@ fn tiny_depth_anything_runs_with_lsq_disparity() {
             .unwrap();
     assert_eq!(report.alignment.as_str(), "lsq-disparity");
     assert_eq!(report.requested_alignment, AlignMode::Auto);
-    assert_eq!(report.model.as_deref(), Some(tiny_model().display().to_string().as_str()));
+    assert_eq!(
+        report.model.as_deref(),
+        Some(common::tiny_model("tiny-relative").display().to_string().as_str())
+    );
     assert_eq!(report.options.metric_model, Some(false));
     let m = report.overall.metrics;
     assert!(m.abs_rel.is_finite() && m.abs_rel > 0.0 && (0.0..=1.0).contains(&m.d1), "{m:?}");
 
     // The source is the predict pipeline: values at the image's size.
     let model = depthkit::pipeline::DepthAnything::from_pretrained(
-        &tiny_model().display().to_string(),
+        &common::tiny_model("tiny-relative").display().to_string(),
         &LoadOptions::default(),
     )
     .unwrap();

@@ -3,6 +3,8 @@
 //! the offline mode's error message.
 #![cfg(feature = "hub")]
 
+mod common;
+
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
@@ -11,10 +13,6 @@ use std::sync::Arc;
 
 const REPO: &str = "depthkit-test/tiny-relative";
 const COMMIT: &str = "0123456789abcdef0123456789abcdef01234567";
-
-fn fixture_model() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/depth_anything/models/tiny-relative")
-}
 
 /// A minimal hub: answers GET (with an optional `Range: bytes=a-b`) for files of `root`.
 fn serve(root: PathBuf, hits: Arc<AtomicUsize>) -> String {
@@ -91,7 +89,7 @@ fn handle(mut stream: TcpStream, root: &Path, hits: &AtomicUsize) {
 #[test]
 fn downloads_into_the_standard_cache_and_honours_offline_mode() {
     let hits = Arc::new(AtomicUsize::new(0));
-    let endpoint = serve(fixture_model(), hits.clone());
+    let endpoint = serve(common::tiny_model("tiny-relative"), hits.clone());
     let home = tempfile::tempdir().expect("tempdir");
     std::env::set_var("HF_HOME", home.path());
     std::env::set_var("HF_ENDPOINT", &endpoint);
@@ -111,7 +109,8 @@ fn downloads_into_the_standard_cache_and_honours_offline_mode() {
     assert_eq!(files.config.as_deref(), Some(snapshot.join("config.json").as_path()));
     assert_eq!(files.weights, snapshot.join("model.safetensors"));
     assert!(files.preprocessor.is_some());
-    let original = std::fs::read(fixture_model().join("model.safetensors")).expect("read");
+    let original =
+        std::fs::read(common::tiny_model("tiny-relative").join("model.safetensors")).expect("read");
     assert_eq!(std::fs::read(&files.weights).expect("read cached"), original);
     let model = depthkit::pipeline::DepthAnything::from_files(&files, &Default::default())
         .expect("the downloaded model loads");

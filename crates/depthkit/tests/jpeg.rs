@@ -5,24 +5,13 @@
 //! (Pillow 13.0.0 with libjpeg-turbo 3.2.0; versions and seed in its `manifest.json`). The
 //! manifest holds the sha256 of Pillow's RGB bytes and a few pixels per file, not the images.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 
 use depthkit::image_io::{load_rgb, load_rgb_from_memory, ImageLimits};
 use image::RgbImage;
 use serde_json::Value;
-use sha2::{Digest, Sha256};
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/jpeg")
-}
-
-fn manifest() -> Value {
-    serde_json::from_str(&std::fs::read_to_string(root().join("manifest.json")).unwrap()).unwrap()
-}
-
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
 
 fn pixel(img: &RgbImage, y: u32, x: u32) -> Vec<u64> {
     img.get_pixel(x, y).0.iter().map(|&v| u64::from(v)).collect()
@@ -55,7 +44,7 @@ fn describe_mismatch(img: &RgbImage, case: &Value) -> String {
 
 #[test]
 fn every_fixture_decodes_bit_identically_to_pillow() {
-    let m = manifest();
+    let m = common::manifest("jpeg");
     assert_eq!(m["versions"]["pillow"], "13.0.0");
     let files = m["files"].as_array().unwrap();
     assert!(files.len() >= 30, "{} fixture files", files.len());
@@ -63,7 +52,7 @@ fn every_fixture_decodes_bit_identically_to_pillow() {
     let mut simd_dependent = 0;
     for case in files {
         let name = case["file"].as_str().unwrap();
-        let img = load_rgb(&root().join(name), &ImageLimits::default())
+        let img = load_rgb(&common::fixtures("jpeg").join(name), &ImageLimits::default())
             .unwrap_or_else(|e| panic!("{name}: {e}"));
         let want = (case["width"].as_u64().unwrap(), case["height"].as_u64().unwrap());
         assert_eq!(
@@ -71,7 +60,7 @@ fn every_fixture_decodes_bit_identically_to_pillow() {
             want,
             "{name}: size after EXIF orientation"
         );
-        let got = hex(&Sha256::digest(img.as_raw()));
+        let got = common::sha256_hex(img.as_raw());
         let pillow = case["sha256"].as_str().unwrap();
         let pillow_c = case["sha256_without_simd"].as_str().unwrap();
         if pillow != pillow_c {
@@ -98,7 +87,7 @@ fn every_fixture_decodes_bit_identically_to_pillow() {
 
 #[test]
 fn corrupt_jpegs_are_errors_not_aborts() {
-    let good = std::fs::read(root().join("s420_64x48.jpg")).unwrap();
+    let good = std::fs::read(common::fixtures("jpeg").join("s420_64x48.jpg")).unwrap();
     let sof = good.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
     let dqt = good.windows(2).position(|w| w == [0xFF, 0xDB]).unwrap();
     let sos = good.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap();
@@ -134,7 +123,7 @@ fn corrupt_jpegs_are_errors_not_aborts() {
 
 #[test]
 fn jpeg_limits_are_checked_before_decoding() {
-    let good = std::fs::read(root().join("s420_64x48.jpg")).unwrap();
+    let good = std::fs::read(common::fixtures("jpeg").join("s420_64x48.jpg")).unwrap();
     let limits = ImageLimits { max_pixels: 64 * 48 - 1, ..ImageLimits::default() };
     let err = load_rgb_from_memory(&good, Path::new("x.jpg"), &limits).unwrap_err().to_string();
     assert!(err.contains("decompression bomb"), "{err}");

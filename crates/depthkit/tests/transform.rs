@@ -5,7 +5,9 @@
 //! torchvision's uint8 antialiased resize, `DPTImageProcessor(**config)(load_image(path))`,
 //! `F.interpolate(mode="bicubic")`, the processor's size rule and the pipeline's `depth` formula.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 
 use depthkit::image_io::{is_image_path, load_rgb, load_rgb_from_memory, ImageLimits};
 use depthkit::npy::read_npy;
@@ -16,15 +18,6 @@ use depthkit::transform::{
 use depthkit::Error;
 use image::RgbImage;
 use serde_json::Value;
-
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/transform")
-}
-
-fn manifest() -> Value {
-    let text = std::fs::read_to_string(fixtures().join("manifest.json")).unwrap();
-    serde_json::from_str(&text).unwrap()
-}
 
 fn entries<'a>(m: &'a Value, key: &str) -> &'a Vec<Value> {
     m[key].as_array().unwrap_or_else(|| panic!("manifest has no {key}"))
@@ -40,7 +33,7 @@ fn u(v: &Value) -> usize {
 
 /// Reads an HWC uint8 `.npy` or a PNG as an RGB image.
 fn read_rgb(rel: &str) -> RgbImage {
-    let path = fixtures().join(rel);
+    let path = common::fixtures("transform").join(rel);
     if rel.ends_with(".npy") {
         let a = read_npy(&path).unwrap();
         assert_eq!(a.shape.len(), 3, "{rel}");
@@ -72,20 +65,9 @@ fn count_diff(a: &RgbImage, b: &RgbImage) -> (usize, u8) {
     (n, worst)
 }
 
-fn fnv1a64(data: &[f32]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for v in data {
-        for b in v.to_le_bytes() {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x0100_0000_01b3);
-        }
-    }
-    format!("{h:016x}")
-}
-
 #[test]
 fn resize_is_bit_identical_to_torchvision() {
-    let m = manifest();
+    let m = common::manifest("transform");
     let cases = entries(&m, "resize");
     assert!(cases.len() >= 15);
     for c in cases {
@@ -104,9 +86,9 @@ fn resize_is_bit_identical_to_torchvision() {
 
 #[test]
 fn decoding_matches_pil_load_image() {
-    let m = manifest();
+    let m = common::manifest("transform");
     for c in entries(&m, "images") {
-        let file = fixtures().join(s(&c["file"]));
+        let file = common::fixtures("transform").join(s(&c["file"]));
         let got = load_rgb(&file, &ImageLimits::default()).unwrap();
         let want = read_rgb(s(&c["decoded"]));
         assert_eq!(
@@ -123,11 +105,12 @@ fn decoding_matches_pil_load_image() {
 
 #[test]
 fn pixel_values_are_bit_identical_to_the_processor() {
-    let m = manifest();
+    let m = common::manifest("transform");
     let cases = entries(&m, "pipeline");
     let images = entries(&m, "images");
     for c in cases {
-        let cfg = ProcessorConfig::from_file(&fixtures().join(s(&c["config"]))).unwrap();
+        let cfg = ProcessorConfig::from_file(&common::fixtures("transform").join(s(&c["config"])))
+            .unwrap();
         let image = s(&c["image"]);
         let decoded = images.iter().find(|i| s(&i["file"]) == image).unwrap();
         // Start from PIL's decoded pixels: preprocessing alone (`pixel_values_from_files` adds
@@ -138,7 +121,7 @@ fn pixel_values_are_bit_identical_to_the_processor() {
         assert_eq!((pv.height, pv.width), (u(&c["height"]), u(&c["width"])), "{what}: size");
         assert_eq!(pv.data.len(), 3 * pv.height * pv.width);
         if let Some(rel) = c["pixel_values"].as_str() {
-            let want = read_npy(&fixtures().join(rel)).unwrap();
+            let want = read_npy(&common::fixtures("transform").join(rel)).unwrap();
             assert_eq!(want.shape, vec![3, pv.height, pv.width], "{what}");
             let diff =
                 pv.data.iter().zip(&want.data).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
@@ -150,21 +133,32 @@ fn pixel_values_are_bit_identical_to_the_processor() {
             let (n, worst) = count_diff(&mine, &resized);
             assert_eq!(n, 0, "{what}: resized image differs in {n} values, by up to {worst}");
         }
-        assert_eq!(fnv1a64(&pv.data), s(&c["fnv1a64"]), "{what}: pixel_values hash");
+        assert_eq!(
+            common::fnv1a64_f32_hex(&pv.data),
+            s(&c["fnv1a64"]),
+            "{what}: pixel_values hash"
+        );
     }
 }
 
 #[test]
 fn pixel_values_from_files() {
     // End to end from the file, PNG and JPEG inputs alike: load_rgb + preprocess.
-    let m = manifest();
+    let m = common::manifest("transform");
     let mut checked = 0;
     for c in entries(&m, "pipeline") {
         let image = s(&c["image"]);
-        let cfg = ProcessorConfig::from_file(&fixtures().join(s(&c["config"]))).unwrap();
-        let img = load_rgb(&fixtures().join(image), &ImageLimits::default()).unwrap();
+        let cfg = ProcessorConfig::from_file(&common::fixtures("transform").join(s(&c["config"])))
+            .unwrap();
+        let img =
+            load_rgb(&common::fixtures("transform").join(image), &ImageLimits::default()).unwrap();
         let pv = preprocess(&img, &cfg).unwrap();
-        assert_eq!(fnv1a64(&pv.data), s(&c["fnv1a64"]), "{image} with {}", s(&c["config"]));
+        assert_eq!(
+            common::fnv1a64_f32_hex(&pv.data),
+            s(&c["fnv1a64"]),
+            "{image} with {}",
+            s(&c["config"])
+        );
         checked += 1;
     }
     assert!(checked >= 10, "{checked}");
@@ -172,14 +166,14 @@ fn pixel_values_from_files() {
 
 #[test]
 fn bicubic_matches_f_interpolate() {
-    let m = manifest();
+    let m = common::manifest("transform");
     let mut worst_rel = 0f64;
     let mut worst_abs = 0f64;
     let mut exact = 0usize;
     let mut total = 0usize;
     for c in entries(&m, "bicubic") {
-        let x = read_npy(&fixtures().join(s(&c["input"]))).unwrap();
-        let want = read_npy(&fixtures().join(s(&c["output"]))).unwrap();
+        let x = read_npy(&common::fixtures("transform").join(s(&c["input"]))).unwrap();
+        let want = read_npy(&common::fixtures("transform").join(s(&c["output"]))).unwrap();
         let (p, ih, iw) = (x.shape[0], x.shape[1], x.shape[2]);
         let (oh, ow) = (u(&c["out_h"]), u(&c["out_w"]));
         assert_eq!(want.shape, vec![p, oh, ow]);
@@ -207,7 +201,7 @@ fn bicubic_matches_f_interpolate() {
 
 #[test]
 fn size_rule_matches_the_processor() {
-    let text = std::fs::read_to_string(fixtures().join("sizes.json")).unwrap();
+    let text = std::fs::read_to_string(common::fixtures("transform").join("sizes.json")).unwrap();
     let cases: Vec<Value> = serde_json::from_str(&text).unwrap();
     assert!(cases.len() > 200);
     let mut zero = 0;
@@ -229,15 +223,15 @@ fn size_rule_matches_the_processor() {
         }
     }
     assert!(zero >= 2, "the 0-side cases must be errors");
-    assert_eq!(manifest()["sizes"]["zero_side_raises"], Value::Bool(true));
+    assert_eq!(common::manifest("transform")["sizes"]["zero_side_raises"], Value::Bool(true));
 }
 
 #[test]
 fn depth_image_matches_the_pipeline_formula() {
-    let m = manifest();
+    let m = common::manifest("transform");
     for c in entries(&m, "depth") {
-        let x = read_npy(&fixtures().join(s(&c["input"]))).unwrap();
-        let want = read_npy(&fixtures().join(s(&c["output"]))).unwrap();
+        let x = read_npy(&common::fixtures("transform").join(s(&c["input"]))).unwrap();
+        let want = read_npy(&common::fixtures("transform").join(s(&c["output"]))).unwrap();
         let want: Vec<u8> = want.data.iter().map(|&v| v as u8).collect();
         assert_eq!(depth_to_u8(&x.data), want, "{}", s(&c["input"]));
     }
@@ -255,8 +249,8 @@ fn image_err(bytes: &[u8], name: &str) -> String {
 
 #[test]
 fn truncated_random_and_empty_inputs_are_errors() {
-    let png = std::fs::read(fixtures().join("images/rgb.png")).unwrap();
-    let jpg = std::fs::read(fixtures().join("images/photo.jpg")).unwrap();
+    let png = std::fs::read(common::fixtures("transform").join("images/rgb.png")).unwrap();
+    let jpg = std::fs::read(common::fixtures("transform").join("images/photo.jpg")).unwrap();
     for cut in [8, 40, png.len() / 2, png.len() - 20] {
         let msg = image_err(&png[..cut], "cut.png");
         assert!(msg.starts_with("cut.png: "), "{msg}");
@@ -265,7 +259,7 @@ fn truncated_random_and_empty_inputs_are_errors() {
         let msg = image_err(&jpg[..cut], "cut.jpg");
         assert!(msg.starts_with("cut.jpg: "), "{msg}");
     }
-    let prog = std::fs::read(fixtures().join("images/progressive.jpg")).unwrap();
+    let prog = std::fs::read(common::fixtures("transform").join("images/progressive.jpg")).unwrap();
     let msg = image_err(&prog[..prog.len() * 2 / 3], "cut-progressive.jpg");
     assert!(msg.contains("truncated"), "{msg}");
     let noise: Vec<u8> =
@@ -306,7 +300,7 @@ fn decompression_bomb_is_rejected_before_allocating() {
     let msg = image_err(&bytes, "bomb.png");
     assert!(msg.contains("100000x100000") && msg.contains("limit"), "{msg}");
     // A stricter limit rejects a normal image too.
-    let png = std::fs::read(fixtures().join("images/rgb.png")).unwrap();
+    let png = std::fs::read(common::fixtures("transform").join("images/rgb.png")).unwrap();
     let tight = ImageLimits { max_pixels: 1000, ..ImageLimits::default() };
     let err = load_rgb_from_memory(&png, Path::new("rgb.png"), &tight).unwrap_err();
     assert!(err.to_string().contains("limit"), "{err}");
@@ -317,12 +311,12 @@ fn decompression_bomb_is_rejected_before_allocating() {
 #[test]
 fn missing_files_and_directories_are_errors() {
     let limits = ImageLimits::default();
-    let missing = fixtures().join("images/does-not-exist.png");
+    let missing = common::fixtures("transform").join("images/does-not-exist.png");
     match load_rgb(&missing, &limits) {
         Err(e @ Error::Io { .. }) => assert!(e.to_string().contains("does-not-exist.png")),
         other => panic!("{other:?}"),
     }
-    assert!(matches!(load_rgb(&fixtures(), &limits), Err(Error::Image { .. })));
+    assert!(matches!(load_rgb(&common::fixtures("transform"), &limits), Err(Error::Image { .. })));
     let dir = tempfile::tempdir().unwrap();
     let empty = dir.path().join("empty.jpg");
     std::fs::write(&empty, b"").unwrap();
@@ -333,7 +327,11 @@ fn missing_files_and_directories_are_errors() {
 #[test]
 fn content_decides_the_format() {
     // A PNG named .jpg loads; the extension only helps when the content is unknown.
-    let img = load_rgb(&fixtures().join("images/png_named.jpg"), &ImageLimits::default()).unwrap();
+    let img = load_rgb(
+        &common::fixtures("transform").join("images/png_named.jpg"),
+        &ImageLimits::default(),
+    )
+    .unwrap();
     assert_eq!(img.dimensions(), (50, 40));
     assert!(is_image_path(Path::new("x/y.JPEG")));
     assert!(!is_image_path(Path::new("x/y.npy")));
@@ -358,7 +356,8 @@ fn config_errors_name_the_file() {
         Err(Error::Io { .. })
     ));
     // The committed Depth Anything V2 config is the default.
-    let dav2 = ProcessorConfig::from_file(&fixtures().join("configs/dav2.json")).unwrap();
+    let dav2 = ProcessorConfig::from_file(&common::fixtures("transform").join("configs/dav2.json"))
+        .unwrap();
     assert_eq!(dav2, ProcessorConfig::default());
 }
 

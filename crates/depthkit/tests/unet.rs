@@ -8,8 +8,9 @@
 //!
 //! "Relative error" below is `max |rust - torch| / max |torch|` over a tensor.
 
+mod common;
+
 use std::collections::HashMap;
-use std::path::PathBuf;
 
 use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
@@ -25,12 +26,8 @@ use serde_json::Value;
 
 const TOL: f64 = 1e-4;
 
-fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/unet")
-}
-
 fn load(name: &str) -> HashMap<String, Tensor> {
-    candle::safetensors::load(fixtures().join(name), &Device::Cpu).unwrap()
+    candle::safetensors::load(common::fixtures("unet").join(name), &Device::Cpu).unwrap()
 }
 
 /// images, targets, masks (stored in float32) in `dtype`.
@@ -38,18 +35,9 @@ fn batch(dtype: DType) -> HashMap<String, Tensor> {
     load("batch.safetensors").into_iter().map(|(k, v)| (k, v.to_dtype(dtype).unwrap())).collect()
 }
 
-fn manifest() -> Value {
-    serde_json::from_str(&std::fs::read_to_string(fixtures().join("manifest.json")).unwrap())
-        .unwrap()
-}
-
-fn fnv1a64(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
-}
-
 /// The script's `hash_uniform`: u in [0, 1).
 fn hash_uniform(name: &str, seed: u64, n: usize) -> impl Iterator<Item = f64> {
-    let key = fnv1a64(name) ^ seed;
+    let key = common::fnv1a64(name.as_bytes()) ^ seed;
     (1..=n as u64).map(move |i| {
         let mut z = key.wrapping_add(i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -107,27 +95,6 @@ fn parity_model(m: &Value, dtype: DType) -> (ResNetUNet, VarMap, HashMap<String,
     (model, varmap, init)
 }
 
-fn max_abs(t: &Tensor) -> f64 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_dtype(DType::F64)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
-}
-
-fn rel_err(ours: &Tensor, theirs: &Tensor) -> f64 {
-    assert_eq!(ours.dims(), theirs.dims());
-    let d = max_abs(
-        &(ours.to_dtype(DType::F64).unwrap() - theirs.to_dtype(DType::F64).unwrap()).unwrap(),
-    );
-    d / max_abs(theirs).max(f64::MIN_POSITIVE)
-}
-
 fn var_tensor(varmap: &VarMap, name: &str) -> Tensor {
     varmap
         .data()
@@ -143,22 +110,22 @@ fn maxpool_matches_pytorch_with_ties() {
     let e = load("expected.safetensors");
     let x = candle::Var::from_tensor(&e["maxpool.x"]).unwrap();
     let y = max_pool2d(x.as_tensor(), 3, 2, 1).unwrap();
-    assert_eq!(rel_err(&y, &e["maxpool.y"]), 0.0);
+    assert_eq!(common::tensor_rel_err(&y, &e["maxpool.y"]), 0.0);
     let grads = (y * &e["maxpool.upstream"]).unwrap().sum_all().unwrap().backward().unwrap();
     let dx = grads.get(x.as_tensor()).unwrap();
-    let err = rel_err(dx, &e["maxpool.dx"]);
+    let err = common::tensor_rel_err(dx, &e["maxpool.dx"]);
     eprintln!("maxpool dx relative error {err:e}");
     assert!(err < 1e-6, "maxpool dx relative error {err}");
 }
 
 #[test]
 fn eval_forward_matches_pytorch() {
-    let m = manifest();
+    let m = common::manifest("unet");
     let e = load("expected.safetensors");
     for (dtype, key) in [(DType::F64, "eval_pred"), (DType::F32, "eval_pred_f32")] {
         let (model, _, _) = parity_model(&m, dtype);
         let pred = model.forward_t(&batch(dtype)["images"], false).unwrap();
-        let err = rel_err(&pred, &e[key]);
+        let err = common::tensor_rel_err(&pred, &e[key]);
         eprintln!("eval forward {dtype:?}: relative error {err:e}");
         assert!(err <= TOL, "eval forward {dtype:?} relative error {err}");
     }
@@ -168,12 +135,12 @@ fn eval_forward_matches_pytorch() {
 /// the script's docstring for why the step itself is checked in float64).
 #[test]
 fn f32_train_forward_and_losses_match_pytorch() {
-    let m = manifest();
+    let m = common::manifest("unet");
     let e = load("expected.safetensors");
     let (model, varmap, _) = parity_model(&m, DType::F32);
     let b = batch(DType::F32);
     let pred = model.forward_t(&b["images"], true).unwrap();
-    let err = rel_err(&pred, &e["train_pred_f32"]);
+    let err = common::tensor_rel_err(&pred, &e["train_pred_f32"]);
     eprintln!("train forward F32: relative error {err:e}");
     assert!(err <= TOL);
     // The running statistics the train-mode forward leaves (in f32 by the fused BatchNorm op)
@@ -182,7 +149,7 @@ fn f32_train_forward_and_losses_match_pytorch() {
     let mut n = 0;
     for (key, expected) in e.iter().filter(|(k, _)| k.starts_with("buffers_after.")) {
         let name = key.trim_start_matches("buffers_after.");
-        let err = rel_err(&var_tensor(&varmap, name), expected);
+        let err = common::tensor_rel_err(&var_tensor(&varmap, name), expected);
         n += 1;
         if err > worst.0 {
             worst = (err, name.to_string());
@@ -206,13 +173,13 @@ fn f32_train_forward_and_losses_match_pytorch() {
 
 #[test]
 fn one_training_step_matches_pytorch() {
-    let m = manifest();
+    let m = common::manifest("unet");
     let (model, varmap, init) = parity_model(&m, DType::F64);
     let batch = batch(DType::F64);
     let e = load("expected.safetensors");
 
     let pred = model.forward_t(&batch["images"], true).unwrap();
-    let err = rel_err(&pred, &e["train_pred"]);
+    let err = common::tensor_rel_err(&pred, &e["train_pred"]);
     eprintln!("train forward relative error {err:e}");
     assert!(err <= TOL, "train forward relative error {err}");
 
@@ -235,7 +202,10 @@ fn one_training_step_matches_pytorch() {
     let mut worst = (0f64, String::new());
     for name in m["selected"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()) {
         let var = &vars.iter().find(|(n, _)| n == name).unwrap().1;
-        let err = rel_err(grads.get(var.as_tensor()).unwrap(), &e[&format!("grad.{name}")]);
+        let err = common::tensor_rel_err(
+            grads.get(var.as_tensor()).unwrap(),
+            &e[&format!("grad.{name}")],
+        );
         if err > worst.0 {
             worst = (err, name.to_string());
         }
@@ -280,7 +250,7 @@ fn one_training_step_matches_pytorch() {
     let mut worst = (0f64, String::new());
     for name in m["selected"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()) {
         let Some(expected) = e.get(&format!("updated.{name}")) else { continue };
-        let err = rel_err(&var_tensor(&varmap, name), expected);
+        let err = common::tensor_rel_err(&var_tensor(&varmap, name), expected);
         if err > worst.0 {
             worst = (err, name.to_string());
         }
@@ -315,7 +285,7 @@ fn one_training_step_matches_pytorch() {
     let mut n = 0;
     for (key, expected) in e.iter().filter(|(k, _)| k.starts_with("buffers_after.")) {
         let name = key.trim_start_matches("buffers_after.");
-        let err = rel_err(&var_tensor(&varmap, name), expected);
+        let err = common::tensor_rel_err(&var_tensor(&varmap, name), expected);
         n += 1;
         if err > worst.0 {
             worst = (err, name.to_string());
@@ -331,7 +301,9 @@ fn one_training_step_matches_pytorch() {
 
 /// The torchvision layouts (names and shapes) from the script, as zero tensors.
 fn torchvision_layout(which: &str) -> HashMap<String, Tensor> {
-    let text = std::fs::read_to_string(fixtures().join("torchvision_resnet_keys.json")).unwrap();
+    let text =
+        std::fs::read_to_string(common::fixtures("unet").join("torchvision_resnet_keys.json"))
+            .unwrap();
     let v: Value = serde_json::from_str(&text).unwrap();
     v[which]
         .as_object()

@@ -4,6 +4,8 @@
 //! The fixtures in `tests/fixtures/viz/` come from `scripts/reference/export_colormap_fixtures.py`
 //! (matplotlib 3.11.2, seed 20240607; see `manifest.json`).
 
+mod common;
+
 use std::path::Path;
 
 use depthkit::viz::font::{draw_text_aligned, line_height, text_mask, Align};
@@ -14,7 +16,7 @@ use depthkit::viz::{
 use image::Rgb;
 
 fn fixture(name: &str) -> String {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/viz").join(name);
+    let path = common::fixtures("viz").join(name);
     std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 

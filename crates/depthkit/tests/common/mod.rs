@@ -23,7 +23,7 @@ pub fn depth_anything() -> PathBuf {
     fixtures("depth_anything")
 }
 
-/// A tiny Depth Anything model folder (`tiny-relative`, `tiny-metric`, `tiny-relative-newnames`).
+/// A tiny Depth Anything model folder (`tiny-relative`, `tiny-metric`, `micro-relative`, ...).
 pub fn tiny_model(name: &str) -> PathBuf {
     depth_anything().join("models").join(name)
 }
@@ -31,6 +31,11 @@ pub fn tiny_model(name: &str) -> PathBuf {
 pub fn read_json(path: &Path) -> Value {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// `tests/fixtures/<sub>/manifest.json`.
+pub fn manifest(sub: &str) -> Value {
+    read_json(&fixtures(sub).join("manifest.json"))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -94,6 +99,11 @@ pub fn fnv1a64(bytes: &[u8]) -> u64 {
     bytes
         .iter()
         .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// FNV-1a of the little-endian bytes of f32 values, as 16 hex digits.
+pub fn fnv1a64_f32_hex(values: &[f32]) -> String {
+    format!("{:016x}", fnv1a64(&f32_le_bytes(values)))
 }
 
 // ---------------------------------------------------------------------------------------------
