@@ -6,15 +6,17 @@ layout). Everything is deterministic: fixed seeds, one torch thread, and the che
 assertions, so a run either reproduces the committed fixtures or fails loudly.
 
 What it does:
-1. builds two tiny random-weight `DepthAnythingForDepthEstimation` models (relative and metric)
-   with the real V2 geometry (DINOv2, patch 14, 37x37+1 position table), saves them in the -hf
-   layout (`save_pretrained`, legacy attention names on disk) with the real V2
-   `preprocessor_config.json`; also the same relative weights with the transformers-5 in-memory
-   names and in the original Depth-Anything-V2 layout (`.safetensors` and `.pth`);
+1. builds three tiny random-weight `DepthAnythingForDepthEstimation` models (relative, metric,
+   and a smaller "micro" relative one) with the real V2 geometry (DINOv2, patch 14, 37x37+1
+   position table), saves them in the -hf layout (`save_pretrained`, legacy attention names on
+   disk) with the real V2 `preprocessor_config.json`; also the micro weights with the
+   transformers-5 in-memory names and in the original Depth-Anything-V2 layout (`.safetensors`
+   and `.pth`);
 2. creates synthetic test images (PNG/JPEG, modes RGB/L/RGBA/P, one with EXIF orientation 6);
-3. runs the real pipeline on each image and records preprocessing, raw model output,
-   post-processed depth and the 8-bit depth image;
-4. runs the models on seeded random inputs (batch 2, square, non-square);
+3. runs the real pipeline on each image and records preprocessing (as sha256 hashes), raw model
+   output and post-processed depth (as samples with whole-output statistics) and the 8-bit depth
+   image;
+4. runs the models on computed inputs (`input_pattern`; batch 2, square, non-square);
 5. records the processor's output size for many input sizes (`size_rule.json`);
 6. writes `manifest.json` (versions, seeds, configs, every case with shapes and value ranges).
 
