@@ -17,20 +17,20 @@ use super::matmul::with_cpu_slice;
 /// `T = 1815`.
 pub const ROWS: usize = 256;
 
-/// Query rows per block on the f32 kernel path: 8 panels of the AVX-512 kernel's 14 rows; the
-/// scores (0.8 MB for `T = 1815`) and their packed copy stay in L2.
-pub const FUSED_ROWS: usize = 112;
-
-/// Query rows per block of [`attention_qkv`]'s kernel path: [`FUSED_ROWS`] for the AVX-512
-/// kernels (whose CPUs here had 1–2 MB of L2 per core), 24 (4 panels of the AVX2 kernel's 6
-/// rows, 174 KB of scores at `T = 1815`) for AVX2, where the L2 is 512 KB: on Zen 2 the
-/// attention core took 420 ms per forward with 24 rows against 440 with 112 (12–72 rows
-/// measured).
-fn fused_rows() -> usize {
-    match depthkit_kernels::cpu::isa() {
-        depthkit_kernels::cpu::Isa::Avx2Fma => 24,
-        _ => FUSED_ROWS,
-    }
+/// Query rows per block of the f32 kernel path for `t` keys. A block's `rows × t` scores are
+/// written by `Q·Kᵀ`, exponentiated in place and read back by `P·V`; they get a third of the
+/// L2 the CPU reports (the rest: the packed keys and values streaming through, the queries
+/// and the output rows), so they stay there across the three passes. Rounded to the nearest
+/// whole panels of the micro-kernel's rows, and at most a quarter of the rows per thread, so
+/// that short sequences still give every thread blocks. With 512 KiB of L2 and `t = 1814`:
+/// 24 rows (the best of 12–72 measured on Zen 2), with 2 MiB: 98.
+fn fused_rows(t: usize) -> usize {
+    use depthkit_kernels::{cpu, gemm};
+    let mr = gemm::blocking(cpu::isa()).mr;
+    let by_cache = cpu::caches().l2 / 3 / (4 * t.max(1));
+    let per_thread = t.div_ceil(4 * rayon::current_num_threads().max(1));
+    let rows = by_cache.min(per_thread);
+    ((rows + mr / 2) / mr).max(1) * mr
 }
 
 /// `softmax(q · kᵀ · scale) · v` over the last two dimensions.
@@ -106,7 +106,7 @@ fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<T
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
     let err = |e: GemmError| candle::Error::Msg(e.to_string());
     let mut out = vec![0f32; b * h * t * e];
-    let fr = fused_rows();
+    let fr = fused_rows(s);
     with_cpu_slice(&q, |q: &[f32]| {
         with_cpu_slice(&k, |k: &[f32]| {
             with_cpu_slice(&v, |v: &[f32]| -> candle::Result<()> {
@@ -187,7 +187,7 @@ fn fused_qkv_f32(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<Tenso
     let qkv = qkv.contiguous()?;
     let err = |e: GemmError| candle::Error::Msg(e.to_string());
     let mut out = vec![0f32; b * t * d];
-    let fr = fused_rows();
+    let fr = fused_rows(t);
     with_cpu_slice(&qkv, |x: &[f32]| -> candle::Result<()> {
         // Kᵀ and V of every (batch element, head), packed once; column offsets into qkv.
         let packed: Vec<(PackedB, PackedB)> = (0..b * heads)
@@ -260,7 +260,9 @@ mod tests {
     #[test]
     fn fused_projection_equals_split_heads() {
         let dev = Device::Cpu;
-        let (b, t, heads, hd) = (2, FUSED_ROWS + 37, 3, 16);
+        // Several blocks of query rows, the last one partial.
+        let t = (150..400).find(|&t| t > fused_rows(t) && t % fused_rows(t) != 0).unwrap();
+        let (b, heads, hd) = (2, 3, 16);
         let d = heads * hd;
         let qkv = Tensor::randn(0f32, 1.0, (b, t, 3 * d), &dev).unwrap();
         let scale = (hd as f64).powf(-0.5);
