@@ -67,6 +67,38 @@ pub enum Error {
         message: String,
     },
 
+    /// Training stopped on a non-finite loss: at `epoch` (1-based) and `step` (the batch
+    /// within the epoch; `None` for the validation loss after the epoch).
+    #[error("{message}")]
+    Diverged {
+        /// The epoch, from 1.
+        epoch: u64,
+        /// The batch within the epoch, from 0; `None` when the validation loss diverged.
+        step: Option<usize>,
+        /// The loss (NaN or infinite).
+        loss: f64,
+        /// The whole message: what was kept and what to try.
+        message: String,
+    },
+
+    /// An array or tensor whose shape does not fit the operation `op`.
+    #[error("{op}: expected {expected}, got {got}")]
+    Shape {
+        /// The operation, e.g. `colorize` or `loss`.
+        op: String,
+        /// What it needs.
+        expected: String,
+        /// What it was given.
+        got: String,
+    },
+
+    /// Something depthkit does not implement, e.g. a resampling filter of a preprocessor config.
+    #[error("unsupported {what}")]
+    Unsupported {
+        /// What is not supported, with the alternatives when there are some.
+        what: String,
+    },
+
     /// A problem with the model hub (download failure, offline mode without a cached copy).
     #[error("{0}")]
     Hub(String),
@@ -109,6 +141,20 @@ impl Error {
     /// An [`Error::Dataset`] for `path`.
     pub fn dataset(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
         Error::Dataset { path: path.as_ref().to_path_buf(), message: message.into() }
+    }
+
+    /// An [`Error::Shape`] for `op`.
+    pub fn shape(
+        op: impl Into<String>,
+        expected: impl Into<String>,
+        got: impl Into<String>,
+    ) -> Self {
+        Error::Shape { op: op.into(), expected: expected.into(), got: got.into() }
+    }
+
+    /// An [`Error::Unsupported`].
+    pub fn unsupported(what: impl Into<String>) -> Self {
+        Error::Unsupported { what: what.into() }
     }
 
     /// An [`Error::BadInput`].

@@ -169,10 +169,11 @@ fn parse_shape(text: &str) -> std::result::Result<Vec<usize>, String> {
 pub fn encode_npy_f32(shape: &[usize], data: &[f32]) -> Result<Vec<u8>> {
     let count: usize = shape.iter().product();
     if count != data.len() {
-        return Err(Error::bad_input(format!(
-            "npy: shape {shape:?} has {count} elements, data has {}",
-            data.len()
-        )));
+        return Err(Error::shape(
+            "npy",
+            format!("{count} values for shape {shape:?}"),
+            format!("{}", data.len()),
+        ));
     }
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let shape_text = match dims.len() {

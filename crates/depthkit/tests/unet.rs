@@ -452,6 +452,11 @@ fn torn_or_mismatched_checkpoints_are_refused() {
     std::fs::copy(b.join(checkpoint::WEIGHTS_FILE), a.join(checkpoint::WEIGHTS_FILE)).unwrap();
     let (_m2, varmap2, mut adam2) = tiny_model(2);
     let err = checkpoint::load(&a, &varmap2, &mut adam2).unwrap_err().to_string();
+    // The manifest written last catches it first ...
+    assert!(err.contains("does not match its hash in manifest.json"), "{err}");
+    // ... and without one (a run of an older depthkit), the ids inside the files do.
+    std::fs::remove_file(a.join(checkpoint::MANIFEST_FILE)).unwrap();
+    let err = checkpoint::load(&a, &varmap2, &mut adam2).unwrap_err().to_string();
     assert!(err.contains("another checkpoint"), "{err}");
     // A checkpoint of a different architecture.
     let varmap3 = VarMap::new();

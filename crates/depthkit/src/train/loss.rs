@@ -45,12 +45,11 @@ pub fn depth_loss(pred: &Tensor, target: &Tensor, mask: &Tensor, mode: LossMode)
 
 fn check_same_shape(pred: &Tensor, target: &Tensor, mask: &Tensor) -> Result<()> {
     if pred.dims() != target.dims() || pred.dims() != mask.dims() {
-        return Err(Error::bad_input(format!(
-            "loss: prediction {:?}, target {:?} and mask {:?} must have the same shape",
-            pred.dims(),
-            target.dims(),
-            mask.dims()
-        )));
+        return Err(Error::shape(
+            "loss",
+            format!("target and mask of the prediction's shape {:?}", pred.dims()),
+            format!("target {:?} and mask {:?}", target.dims(), mask.dims()),
+        ));
     }
     Ok(())
 }
@@ -88,11 +87,11 @@ pub fn masked_loss(pred: &Tensor, target: &Tensor, mask: &Tensor) -> Result<Tens
 /// `pred`, `target`: the same shape → scalar.
 pub fn unmasked_loss(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     if pred.dims() != target.dims() {
-        return Err(Error::bad_input(format!(
-            "loss: prediction {:?} and target {:?} must have the same shape",
-            pred.dims(),
-            target.dims()
-        )));
+        return Err(Error::shape(
+            "loss",
+            format!("a target of the prediction's shape {:?}", pred.dims()),
+            format!("{:?}", target.dims()),
+        ));
     }
     let d = (pred - target.to_dtype(pred.dtype())?)?;
     let mse = d.sqr()?.mean_all()?;

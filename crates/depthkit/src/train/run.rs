@@ -688,14 +688,19 @@ pub fn train(
             let loss = depth_loss(&pred, &batch.targets, &batch.masks, config.loss)?;
             let value = scalar(&loss)?;
             if !value.is_finite() {
-                return Err(Error::bad_input(format!(
-                    "training diverged: the loss is {value} at epoch {}, step {i} (optimiser step \
-                     {}); stopped before updating the weights, {}. Try a lower learning rate \
-                     (--lr), or check the data.",
-                    epoch + 1,
-                    adam.iterations() + 1,
-                    kept(&last_dir)
-                )));
+                return Err(Error::Diverged {
+                    epoch: epoch + 1,
+                    step: Some(i),
+                    loss: value,
+                    message: format!(
+                        "training diverged: the loss is {value} at epoch {}, step {i} (optimiser \
+                         step {}); stopped before updating the weights, {}. Try a lower \
+                         learning rate (--lr), or check the data.",
+                        epoch + 1,
+                        adam.iterations() + 1,
+                        kept(&last_dir)
+                    ),
+                });
             }
             adam.step(&loss.backward()?)?;
             let n = batch.stems.len();
@@ -792,13 +797,18 @@ pub fn train(
         }
         let v = acc.finish();
         if !v.loss.is_finite() {
-            return Err(Error::bad_input(format!(
-                "training diverged: the validation loss is {} after epoch {}; {}. Try a lower \
-                 learning rate (--lr).",
-                v.loss,
-                epoch + 1,
-                kept(&last_dir)
-            )));
+            return Err(Error::Diverged {
+                epoch: epoch + 1,
+                step: None,
+                loss: v.loss,
+                message: format!(
+                    "training diverged: the validation loss is {} after epoch {}; {}. Try a \
+                     lower learning rate (--lr).",
+                    v.loss,
+                    epoch + 1,
+                    kept(&last_dir)
+                ),
+            });
         }
         let record = EpochRecord {
             epoch: epoch + 1,

@@ -106,11 +106,14 @@ pub fn resize_bicubic(
         in_h.checked_mul(in_w).ok_or_else(|| Error::bad_input("resize_bicubic: size overflows"))?;
     let expected = planes.checked_mul(in_plane);
     if expected != Some(src.len()) {
-        return Err(Error::bad_input(format!(
-            "resize_bicubic: expected {planes} planes of {in_h}x{in_w} = {} values, got {}",
-            expected.map(|e| e.to_string()).unwrap_or_else(|| "too many".into()),
-            src.len()
-        )));
+        return Err(Error::shape(
+            "resize_bicubic",
+            format!(
+                "{planes} planes of {in_h}x{in_w} = {} values",
+                expected.map(|e| e.to_string()).unwrap_or_else(|| "too many".into())
+            ),
+            format!("{} values", src.len()),
+        ));
     }
     let out_plane = out_h
         .checked_mul(out_w)

@@ -174,8 +174,8 @@ impl ProcessorConfig {
     /// The resampling filter named by `resample`.
     pub fn filter(&self) -> Result<Filter> {
         Filter::from_pil(self.resample).ok_or_else(|| {
-            Error::bad_input(format!(
-                "unsupported resample {} (2 and 3 are implemented)",
+            Error::unsupported(format!(
+                "resample {} (2, bilinear, and 3, bicubic, are implemented)",
                 self.resample
             ))
         })

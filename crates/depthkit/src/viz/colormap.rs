@@ -148,17 +148,19 @@ pub fn colorize(
         Error::bad_input(format!("colorize: {width}x{height} overflows the pixel count"))
     })?;
     if values.len() != n {
-        return Err(Error::bad_input(format!(
-            "colorize: {} values for a {width}x{height} image (expected {n})",
-            values.len()
-        )));
+        return Err(Error::shape(
+            "colorize",
+            format!("{n} values for a {width}x{height} image"),
+            format!("{}", values.len()),
+        ));
     }
     if let Some(mask) = valid {
         if mask.len() != n {
-            return Err(Error::bad_input(format!(
-                "colorize: mask has {} elements for a {width}x{height} image (expected {n})",
-                mask.len()
-            )));
+            return Err(Error::shape(
+                "colorize",
+                format!("a mask of {n} values for a {width}x{height} image"),
+                format!("{}", mask.len()),
+            ));
         }
     }
     let (w32, h32) = match (u32::try_from(width), u32::try_from(height)) {
