@@ -1,8 +1,8 @@
 //! `depthkit train`: train the tutorial's ResNet U-Net on a DIODE-format dataset.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -306,30 +306,9 @@ impl Progress for Bars {
     }
 }
 
-/// The process-wide stop flag, set by the first Ctrl-C, SIGTERM or SIGHUP (ctrlc's
-/// `termination` feature; schedulers stop jobs with SIGTERM); a second one exits at once,
-/// which loses only the current step: checkpoints are replaced as a whole.
+/// The process-wide stop flag, set by the first Ctrl-C or SIGTERM (a second one exits at once).
 pub fn stop_flag() -> Arc<AtomicBool> {
-    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
-    FLAG.get_or_init(|| {
-        let flag = Arc::new(AtomicBool::new(false));
-        let f = flag.clone();
-        let installed = ctrlc::set_handler(move || {
-            if f.swap(true, Ordering::SeqCst) {
-                eprintln!("\ninterrupted again: exiting now; the last complete checkpoint is kept");
-                std::process::exit(130);
-            }
-            eprintln!(
-                "\ninterrupt: finishing the current step, then saving a checkpoint (Ctrl-C again \
-                 to quit now)"
-            );
-        });
-        if let Err(e) = installed {
-            eprintln!("warning: cannot install the Ctrl-C handler: {e}");
-        }
-        flag
-    })
-    .clone()
+    crate::cmd::common::interrupt_flag("finishing the current step, then saving a checkpoint")
 }
 
 /// Runs the training with progress bars and the Ctrl-C handler.
