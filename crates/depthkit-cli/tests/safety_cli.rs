@@ -27,6 +27,16 @@ fn names(dir: &Path) -> Vec<String> {
     v
 }
 
+/// `<dir>/in/` holding `n` copies of the fixture image `name`, called `<prefix>00.png`, ...
+fn copies(dir: &Path, name: &str, prefix: &str, n: usize) -> PathBuf {
+    let input = dir.join("in");
+    std::fs::create_dir_all(&input).unwrap();
+    for i in 0..n {
+        std::fs::copy(image(name), input.join(format!("{prefix}{i:02}.png"))).unwrap();
+    }
+    input
+}
+
 fn predict(out: &Path, extra: &[&std::ffi::OsStr]) -> std::process::Output {
     let model = tiny_model();
     let mut a: Vec<&std::ffi::OsStr> =
@@ -122,18 +132,14 @@ fn overwrite_replaces_only_depthkits_own_files() {
 #[test]
 fn stale_temporaries_are_cleaned_and_skip_existing_continues() {
     let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("in");
-    std::fs::create_dir_all(&input).unwrap();
-    for i in 0..3 {
-        std::fs::copy(image("gray_300x200.png"), input.join(format!("g{i}.png"))).unwrap();
-    }
+    let input = copies(dir.path(), "gray_300x200.png", "g", 3);
     let out = dir.path().join("out");
     std::fs::create_dir_all(&out).unwrap();
     // What a killed run leaves: a temporary of a process that no longer exists.
-    std::fs::write(out.join(".g0.npy.tmp-4194305-0"), vec![0u8; 1000]).unwrap();
-    let o = predict(&out, args![input.join("g0.png")]);
+    std::fs::write(out.join(".g00.npy.tmp-4194305-0"), vec![0u8; 1000]).unwrap();
+    let o = predict(&out, args![input.join("g00.png")]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert_eq!(names(&out), ["g0.npy", "g0.png"]);
+    assert_eq!(names(&out), ["g00.npy", "g00.png"]);
     let o = predict(&out, args!["--skip-existing", input]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("1 skipped"), "{}", stderr(&o));
@@ -143,11 +149,7 @@ fn stale_temporaries_are_cleaned_and_skip_existing_continues() {
 #[test]
 fn sigterm_stops_after_the_current_image_and_leaves_no_temporaries() {
     let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("in");
-    std::fs::create_dir_all(&input).unwrap();
-    for i in 0..60 {
-        std::fs::copy(image("rgb_640x480.png"), input.join(format!("p{i:02}.png"))).unwrap();
-    }
+    let input = copies(dir.path(), "rgb_640x480.png", "p", 60);
     let out = dir.path().join("out");
     let child = Command::new(env!("CARGO_BIN_EXE_depthkit"))
         .args(args!["predict", "--model", tiny_model(), "--quiet", "--out", out, input])
