@@ -274,6 +274,15 @@ fn empty_folders_missing_outs_and_control_characters_get_clear_messages() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("is a file, not a folder"), "{}", stderr(&o));
 
+    // A folder nobody may create files in, root included: refused before the model loads.
+    if Path::new("/sys/kernel").is_dir() && std::fs::File::create("/sys/kernel/dk-probe").is_err() {
+        let o = predict(Path::new("/sys/kernel"), args![image("gray_300x200.png")]);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        let err = stderr(&o);
+        assert!(err.contains("cannot write into --out /sys/kernel"), "{err}");
+        assert!(!err.contains(".tmp-") && !err.contains("probe"), "names a temporary: {err}");
+    }
+
     let forged = dir.path().join("x\nerror: forged.png");
     std::fs::write(&forged, b"not an image").unwrap();
     let o = predict(&dir.path().join("out3"), args![forged]);
