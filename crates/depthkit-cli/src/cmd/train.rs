@@ -41,8 +41,8 @@ pub struct TrainArgs {
     /// small (ResNet18, widths/4, 128², 6 epochs), tiny (ResNet18, widths/8, 64², batch 4,
     /// 16 epochs); small and tiny add flips, colour augmentation and a cosine learning rate.
     /// Default: the "preset" of --config, else tutorial.
-    #[arg(long, value_parser = ["tutorial", "small", "tiny"])]
-    pub preset: Option<String>,
+    #[arg(long, value_enum)]
+    pub preset: Option<PresetArg>,
 
     /// A JSON configuration file (an object of TrainConfig fields) over the preset; flags
     /// given on the command line override it.
@@ -70,8 +70,8 @@ pub struct TrainArgs {
     pub seed: Option<u64>,
 
     /// Encoder: resnet18, resnet34 or resnet50.
-    #[arg(long, value_parser = ["resnet18", "resnet34", "resnet50"])]
-    pub encoder: Option<String>,
+    #[arg(long, value_enum)]
+    pub encoder: Option<EncoderArg>,
 
     /// Encoder weights: a hub id (timm/resnet50.tv_in1k), a .safetensors/.pth file or folder,
     /// or none (random initialisation).
@@ -124,8 +124,46 @@ pub struct TrainArgs {
     pub quiet: bool,
 }
 
-fn encoder(name: &str) -> anyhow::Result<ResNetDepth> {
-    Ok(serde_json::from_value(serde_json::Value::String(name.to_string()))?)
+/// `--preset`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PresetArg {
+    /// ResNet50 (ImageNet), full widths, 256², batch 32, 60 epochs.
+    Tutorial,
+    /// ResNet18 from scratch, widths / 4, 128², 6 epochs.
+    Small,
+    /// ResNet18 from scratch, widths / 8, 64², batch 4, 16 epochs.
+    Tiny,
+}
+
+impl From<PresetArg> for Preset {
+    fn from(p: PresetArg) -> Self {
+        match p {
+            PresetArg::Tutorial => Preset::Tutorial,
+            PresetArg::Small => Preset::Small,
+            PresetArg::Tiny => Preset::Tiny,
+        }
+    }
+}
+
+/// `--encoder`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EncoderArg {
+    /// ResNet18.
+    Resnet18,
+    /// ResNet34.
+    Resnet34,
+    /// ResNet50 (the tutorial's).
+    Resnet50,
+}
+
+impl From<EncoderArg> for ResNetDepth {
+    fn from(e: EncoderArg) -> Self {
+        match e {
+            EncoderArg::Resnet18 => ResNetDepth::Resnet18,
+            EncoderArg::Resnet34 => ResNetDepth::Resnet34,
+            EncoderArg::Resnet50 => ResNetDepth::Resnet50,
+        }
+    }
 }
 
 /// The configuration: run.json when resuming, else preset ← --config ← flags. Everything is
@@ -170,7 +208,7 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         cfg.validate()?;
         return Ok(cfg);
     }
-    let preset = args.preset.as_deref().map(Preset::parse).transpose()?;
+    let preset = args.preset.map(Preset::from);
     let mut cfg = match &args.config {
         Some(path) => TrainConfig::from_json_file_with(path, preset)?,
         None => TrainConfig::preset(preset.unwrap_or_default()),
@@ -194,8 +232,8 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     set!(cfg.model.width_scale, args.width_scale);
     set!(cfg.adam.lr, args.lr);
     set!(cfg.workers, args.workers);
-    if let Some(e) = &args.encoder {
-        cfg.model.encoder = encoder(e)?;
+    if let Some(e) = args.encoder {
+        cfg.model.encoder = e.into();
     }
     if args.loss_all_pixels {
         cfg.loss = depthkit::train::loss::LossMode::AllPixels;
