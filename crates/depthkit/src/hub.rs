@@ -125,64 +125,105 @@ fn split_revision(spec: &str) -> (&str, Option<&str>) {
     }
 }
 
+/// One repository on the hub, reached through the standard cache: with `HF_HUB_OFFLINE` only
+/// the cache is read, otherwise missing files are downloaded into it. Both the Depth Anything
+/// models and the training's pretrained encoders are fetched through this.
+#[cfg(feature = "hub")]
+pub(crate) struct HubRepo {
+    id: String,
+    cache: hf_hub::Cache,
+    cached: hf_hub::CacheRepo,
+    api: Option<hf_hub::api::sync::ApiRepo>,
+}
+
+#[cfg(feature = "hub")]
+impl HubRepo {
+    /// Opens `spec` (`org/name[@revision]`); no file is fetched yet.
+    pub(crate) fn open(spec: &str) -> Result<Self> {
+        use hf_hub::{Repo, RepoType};
+        let (id, revision) = split_revision(spec);
+        let repo = match revision {
+            Some(r) => Repo::with_revision(id.to_string(), RepoType::Model, r.to_string()),
+            None => Repo::model(id.to_string()),
+        };
+        let cache = hf_hub::Cache::from_env();
+        let cached = cache.repo(repo.clone());
+        let api = if offline() {
+            None
+        } else {
+            let api = hf_hub::api::sync::ApiBuilder::from_env()
+                .with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+                .build()
+                .map_err(|e| Error::Hub(format!("cannot set up the hub client: {e}")))?;
+            Some(api.repo(repo))
+        };
+        Ok(HubRepo { id: id.to_string(), cache, cached, api })
+    }
+
+    /// The repository id, without the revision.
+    pub(crate) fn id(&self) -> &str {
+        &self.id
+    }
+
+    /// True when only the cache is read (`HF_HUB_OFFLINE`).
+    pub(crate) fn is_offline(&self) -> bool {
+        self.api.is_none()
+    }
+
+    /// The local cache folder, for messages.
+    pub(crate) fn cache_path(&self) -> &Path {
+        self.cache.path()
+    }
+
+    /// The hub's address, for messages.
+    pub(crate) fn endpoint() -> String {
+        std::env::var("HF_ENDPOINT").unwrap_or_else(|_| "https://huggingface.co".into())
+    }
+
+    /// The file `name` of the repository: `Ok(None)` when it is not in the cache (offline) or
+    /// the repository has no such file (a 404); any other failure is the download's message.
+    pub(crate) fn get(&self, name: &str) -> std::result::Result<Option<PathBuf>, String> {
+        match &self.api {
+            None => Ok(self.cached.get(name)),
+            Some(api) => match api.get(name) {
+                Ok(p) => Ok(Some(p)),
+                Err(e) if e.to_string().contains("404") => Ok(None),
+                Err(e) => Err(e.to_string()),
+            },
+        }
+    }
+}
+
 #[cfg(feature = "hub")]
 fn resolve_hub(spec: &str) -> Result<ModelFiles> {
-    use hf_hub::{Repo, RepoType};
-
-    let (id, revision) = split_revision(spec);
-    let repo = match revision {
-        Some(r) => Repo::with_revision(id.to_string(), RepoType::Model, r.to_string()),
-        None => Repo::model(id.to_string()),
-    };
-    let cache = hf_hub::Cache::from_env();
-    if offline() {
-        let cached = cache.repo(repo.clone());
-        let get = |name: &str| cached.get(name);
-        let config = get("config.json").ok_or_else(|| {
-            Error::Hub(format!(
-                "model {id:?} is not in the local cache {} and HF_HUB_OFFLINE is set; \
+    let repo = HubRepo::open(spec)?;
+    let id = repo.id();
+    let fetch = |name: &str| -> Result<PathBuf> {
+        match repo.get(name) {
+            Ok(Some(p)) => Ok(p),
+            Ok(None) if repo.is_offline() => Err(Error::Hub(format!(
+                "model {id:?}: {name} is not in the local cache {} and HF_HUB_OFFLINE is set; \
                  download it once online, or pass a local directory to --model",
-                cache.path().display()
-            ))
-        })?;
-        let weights = get("model.safetensors").ok_or_else(|| {
-            Error::Hub(format!(
-                "model {id:?}: model.safetensors is not in the local cache {} and HF_HUB_OFFLINE is set",
-                cache.path().display()
-            ))
-        })?;
-        return Ok(ModelFiles {
-            source: spec.to_string(),
-            config: Some(config),
-            weights,
-            preprocessor: get("preprocessor_config.json"),
-        });
-    }
-    let api = hf_hub::api::sync::ApiBuilder::from_env()
-        .with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .build()
-        .map_err(|e| Error::Hub(format!("cannot set up the hub client: {e}")))?;
-    let api_repo = api.repo(repo);
-    let endpoint = std::env::var("HF_ENDPOINT").unwrap_or_else(|_| "https://huggingface.co".into());
-    let fetch = |name: &str| {
-        api_repo.get(name).map_err(|e| {
-            Error::Hub(format!(
-                "cannot download {name} of model {id:?} from {endpoint}: {e} \
-                 (no network? set HF_HUB_OFFLINE=1 to use the cache only, or pass a local directory)"
-            ))
-        })
+                repo.cache_path().display()
+            ))),
+            Ok(None) => {
+                Err(Error::Hub(format!("model {id:?} on {} has no {name}", HubRepo::endpoint())))
+            }
+            Err(e) => Err(Error::Hub(format!(
+                "cannot download {name} of model {id:?} from {}: {e} (no network? set \
+                 HF_HUB_OFFLINE=1 to use the cache only, or pass a local directory)",
+                HubRepo::endpoint()
+            ))),
+        }
     };
     let config = fetch("config.json")?;
     let weights = fetch("model.safetensors")?;
-    let preprocessor = match api_repo.get("preprocessor_config.json") {
-        Ok(p) => Some(p),
-        Err(e) if e.to_string().contains("404") => None,
-        Err(e) => {
-            return Err(Error::Hub(format!(
-                "cannot download preprocessor_config.json of model {id:?} from {endpoint}: {e}"
-            )))
-        }
-    };
+    let preprocessor = repo.get("preprocessor_config.json").map_err(|e| {
+        Error::Hub(format!(
+            "cannot download preprocessor_config.json of model {id:?} from {}: {e}",
+            HubRepo::endpoint()
+        ))
+    })?;
     Ok(ModelFiles { source: spec.to_string(), config: Some(config), weights, preprocessor })
 }
 

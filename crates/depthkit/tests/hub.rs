@@ -127,4 +127,17 @@ fn downloads_into_the_standard_cache_and_honours_offline_mode() {
     // A repository the server does not have: an error naming it and the endpoint.
     let err = depthkit::hub::resolve("depthkit-test/missing").unwrap_err().to_string();
     assert!(err.contains("depthkit-test/missing") && err.contains(&endpoint), "{err}");
+
+    // The training's pretrained encoder weights come through the same door: from the cache
+    // offline, a clear error for a repository without weights.
+    use depthkit::train::trained::resolve_pretrained;
+    std::env::set_var("HF_HUB_OFFLINE", "1");
+    let before = hits.load(Ordering::SeqCst);
+    assert_eq!(resolve_pretrained(REPO).expect("pretrained from the cache"), files.weights);
+    assert_eq!(hits.load(Ordering::SeqCst), before);
+    let err = resolve_pretrained("depthkit-test/missing").unwrap_err().to_string();
+    assert!(err.contains("HF_HUB_OFFLINE") && err.contains("--pretrained none"), "{err}");
+    std::env::remove_var("HF_HUB_OFFLINE");
+    let err = resolve_pretrained("depthkit-test/missing").unwrap_err().to_string();
+    assert!(err.contains("cannot download the pretrained weights"), "{err}");
 }

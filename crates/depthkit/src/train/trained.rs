@@ -262,37 +262,22 @@ pub fn resolve_pretrained(spec: &str) -> Result<PathBuf> {
 
 #[cfg(feature = "hub")]
 fn fetch_hub_weights(spec: &str) -> Result<PathBuf> {
-    use hf_hub::{Repo, RepoType};
-    let (id, revision) = match spec.split_once('@') {
-        Some((id, rev)) if !rev.is_empty() => (id, Some(rev)),
-        _ => (spec, None),
-    };
-    let repo = match revision {
-        Some(r) => Repo::with_revision(id.to_string(), RepoType::Model, r.to_string()),
-        None => Repo::model(id.to_string()),
-    };
-    if crate::hub::offline() {
-        let cache = hf_hub::Cache::from_env();
-        let cached = cache.repo(repo);
-        return PRETRAINED_NAMES.iter().find_map(|n| cached.get(n)).ok_or_else(|| {
-            Error::Hub(format!(
-                "pretrained weights {id:?} are not in the local cache {} and HF_HUB_OFFLINE is \
-                 set; download them once online, pass a local file, or use --pretrained none",
-                cache.path().display()
-            ))
-        });
-    }
-    let api = hf_hub::api::sync::ApiBuilder::from_env()
-        .with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .build()
-        .map_err(|e| Error::Hub(format!("cannot set up the hub client: {e}")))?;
-    let api_repo = api.repo(repo);
+    let repo = crate::hub::HubRepo::open(spec)?;
+    let id = repo.id();
     let mut last = String::new();
     for name in PRETRAINED_NAMES {
-        match api_repo.get(name) {
-            Ok(p) => return Ok(p),
+        match repo.get(name) {
+            Ok(Some(p)) => return Ok(p),
+            Ok(None) => last = format!("{name}: not found"),
             Err(e) => last = format!("{name}: {e}"),
         }
+    }
+    if repo.is_offline() {
+        return Err(Error::Hub(format!(
+            "pretrained weights {id:?} are not in the local cache {} and HF_HUB_OFFLINE is \
+             set; download them once online, pass a local file, or use --pretrained none",
+            repo.cache_path().display()
+        )));
     }
     Err(Error::Hub(format!(
         "cannot download the pretrained weights {id:?} ({last}); no network? pass a local \
