@@ -54,6 +54,7 @@ pub mod output;
 pub mod pipeline;
 pub mod predictor;
 pub mod process;
+pub mod run_dir;
 pub mod train;
 pub mod transform;
 pub mod viz;

@@ -8,7 +8,7 @@ use image::RgbImage;
 
 use crate::models::DepthKind;
 use crate::pipeline::{DepthAnything, DepthMap, LoadOptions};
-use crate::train::trained::{self, TrainedModel, WhichCheckpoint};
+use crate::train::trained::{TrainedModel, WhichCheckpoint};
 use crate::Result;
 
 /// A loaded model that predicts a [`DepthMap`] at an image's own size.
@@ -30,7 +30,7 @@ impl Predictor {
     /// Whatever [`TrainedModel::load_with`] or [`DepthAnything::from_pretrained`] reports.
     pub fn open(spec: &str, opts: &LoadOptions) -> Result<Self> {
         let path = Path::new(spec);
-        if trained::is_run_dir(path) {
+        if crate::run_dir::is_run_dir(path) {
             let model = TrainedModel::load_with(path, WhichCheckpoint::BestOrLast, &opts.device)?;
             return Ok(Predictor::Run(Box::new(model)));
         }

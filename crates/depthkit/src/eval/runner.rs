@@ -44,7 +44,7 @@ use crate::predictor::Predictor;
 use crate::{Error, Result};
 
 /// The marker file of a depthkit training run directory (`depthkit train --out RUN_DIR`).
-pub const RUN_MARKER: &str = "run.json";
+pub const RUN_MARKER: &str = crate::run_dir::RUN_FILE;
 
 /// How deep [`PredDirSource::open`] looks for `.npy` files below the prediction folder.
 const MAX_PRED_DEPTH: usize = 8;
@@ -341,7 +341,7 @@ pub enum SourceSpec {
     },
 }
 
-pub use crate::train::trained::is_run_dir;
+pub use crate::run_dir::is_run_dir;
 
 /// Opens the [`DepthSource`] a [`SourceSpec`] names.
 ///

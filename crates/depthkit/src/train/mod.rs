@@ -37,6 +37,7 @@ pub mod init;
 pub mod loss;
 pub mod metrics;
 pub mod optim;
+pub mod pretrained;
 pub mod run;
 pub mod trained;
 

@@ -45,76 +45,16 @@ use super::init::{trainable_var_builder, ParamSource};
 use super::loss::depth_loss;
 use super::metrics::{self, EpochRecord, ValidationAccumulator};
 use super::optim::{Adam, LrSchedule};
+use super::pretrained::load_pretrained;
 use super::trainable_vars;
-use super::trained::load_pretrained;
 use crate::data::diode::{self, DiodeIndex, ScanOptions};
 use crate::data::{BadSamplePolicy, Batch, ColorAugment, Loader, LoaderConfig, Sample};
-use crate::fsutil::write_atomic;
 use crate::models::unet::ResNetUNet;
 use crate::{Error, Result};
 
-/// The configuration file of a run.
-pub const RUN_FILE: &str = "run.json";
-/// The latest checkpoint's folder.
-pub const LAST_DIR: &str = "last";
-/// The best checkpoint's folder.
-pub const BEST_DIR: &str = "best";
-/// The lock a training holds on its run folder.
-pub const LOCK_FILE: &str = ".lock";
-/// The metrics file.
-pub const METRICS_FILE: &str = "metrics.csv";
-/// The curves.
-pub const PLOT_FILE: &str = "loss.png";
-/// The `format` value of `run.json`.
-pub const RUN_FORMAT: &str = "depthkit-run";
-
-/// `RUN_DIR/run.json`: what marks a folder as a depthkit run, and its configuration.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RunInfo {
-    /// Always [`RUN_FORMAT`].
-    pub format: String,
-    /// Format version (1).
-    pub version: u32,
-    /// The depthkit version that started the run.
-    pub depthkit: String,
-    /// The resolved configuration.
-    pub config: TrainConfig,
-    /// Training samples after the split.
-    pub train_samples: usize,
-    /// Validation samples.
-    pub val_samples: usize,
-    /// The pretrained weights file used, if any.
-    pub pretrained_file: Option<PathBuf>,
-    /// [`split_hash`] of the train and validation samples (absent in runs of older versions).
-    #[serde(default)]
-    pub split_hash: Option<String>,
-}
-
-impl RunInfo {
-    /// Reads `run_dir/run.json`.
-    pub fn read(run_dir: &Path) -> Result<RunInfo> {
-        let path = run_dir.join(RUN_FILE);
-        let text = crate::fsutil::read_json_text(&path)?;
-        let info: RunInfo =
-            serde_json::from_str(&text).map_err(|e| Error::config(&path, e.to_string()))?;
-        if info.format != RUN_FORMAT {
-            return Err(Error::config(
-                &path,
-                format!("not a depthkit run (format {:?})", info.format),
-            ));
-        }
-        Ok(info)
-    }
-
-    fn write(&self, run_dir: &Path) -> Result<()> {
-        let path = run_dir.join(RUN_FILE);
-        write_atomic(&path, |w| {
-            serde_json::to_writer_pretty(&mut *w, self)
-                .map_err(|e| Error::config(&path, e.to_string()))?;
-            w.write_all(b"\n").map_err(|e| Error::io(&path, e))
-        })
-    }
-}
+pub use crate::run_dir::{
+    RunInfo, BEST_DIR, LAST_DIR, LOCK_FILE, METRICS_FILE, PLOT_FILE, RUN_FILE, RUN_FORMAT,
+};
 
 /// One optimiser step, for progress reports.
 #[derive(Debug, Clone, Copy, PartialEq)]
