@@ -159,6 +159,19 @@ struct Progressed {
     samples_done: usize,
 }
 
+impl Progressed {
+    /// This progress, `batches_done` batches into the current epoch (for a stop mid-epoch).
+    fn mid_epoch(&self, batches_done: usize, loss_sum: f64, samples_done: usize) -> Progressed {
+        Progressed {
+            history: self.history.clone(),
+            best: self.best,
+            batches_done,
+            loss_sum,
+            samples_done,
+        }
+    }
+}
+
 /// The data of a run: the index, split and loaders.
 pub struct RunData {
     /// [`split_hash`] of the two sample lists.
@@ -658,13 +671,7 @@ pub fn train(
                 images_per_s: trained_images as f64 / secs,
             });
             if stop_requested(opts) {
-                let partial = Progressed {
-                    history: prog.history.clone(),
-                    best: prog.best,
-                    batches_done: i,
-                    loss_sum,
-                    samples_done: samples,
-                };
+                let partial = prog.mid_epoch(i, loss_sum, samples);
                 drop(it);
                 save(&last_dir, &adam, epoch, &partial, prog.history.last())?;
                 return Ok(summary(StopReason::Interrupted, epoch, &adam, &prog));
@@ -704,13 +711,7 @@ pub fn train(
             val_batches += 1;
             if stop_requested(opts) {
                 // Saved as "every batch of the epoch trained": a resume validates again.
-                let partial = Progressed {
-                    history: prog.history.clone(),
-                    best: prog.best,
-                    batches_done: i,
-                    loss_sum,
-                    samples_done: samples,
-                };
+                let partial = prog.mid_epoch(i, loss_sum, samples);
                 drop(vit);
                 save(&last_dir, &adam, epoch, &partial, prog.history.last())?;
                 return Ok(summary(StopReason::Interrupted, epoch, &adam, &prog));
