@@ -37,6 +37,13 @@ fn copies(dir: &Path, name: &str, prefix: &str, n: usize) -> PathBuf {
     input
 }
 
+/// Asserts that `o` exited with `code` and that its messages contain `want`.
+fn fails_with(o: &std::process::Output, code: i32, want: &str) {
+    let err = stderr(o);
+    assert_eq!(o.status.code(), Some(code), "{err}");
+    assert!(err.contains(want), "expected {want:?} in: {err}");
+}
+
 fn predict(out: &Path, extra: &[&std::ffi::OsStr]) -> std::process::Output {
     let model = tiny_model();
     let mut a: Vec<&std::ffi::OsStr> =
@@ -108,8 +115,7 @@ fn output_names_are_unique_by_construction() {
     std::fs::copy(image("gray_300x200.png"), other.join("x.png")).unwrap();
     let out2 = dir.path().join("out2");
     let o = predict(&out2, args![input.join("x.png"), other.join("x.png")]);
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("separate runs"), "{}", stderr(&o));
+    fails_with(&o, 2, "separate runs");
     assert!(names(&out2).is_empty());
 }
 
@@ -124,8 +130,7 @@ fn overwrite_replaces_only_depthkits_own_files() {
     let input = dir.path().join("photo.jpg");
     std::fs::copy(image("rgb_800x600.jpg"), &input).unwrap();
     let o = predict(&out, args!["--overwrite", input]);
-    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
-    assert!(stderr(&o).contains("not written by depthkit"), "{}", stderr(&o));
+    fails_with(&o, 1, "not written by depthkit");
     assert_eq!(std::fs::read(out.join("photo.png")).unwrap(), theirs);
 }
 
@@ -229,8 +234,7 @@ fn symlink_loops_are_read_once_and_links_in_out_cannot_lead_outside() {
     std::fs::create_dir_all(&out2).unwrap();
     symlink(&elsewhere, out2.join("a")).unwrap();
     let o = predict(&out2, args![input]);
-    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
-    assert!(stderr(&o).contains("leads outside --out"), "{}", stderr(&o));
+    fails_with(&o, 1, "leads outside --out");
     assert!(names(&elsewhere).is_empty());
 }
 
@@ -265,14 +269,12 @@ fn empty_folders_missing_outs_and_control_characters_get_clear_messages() {
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     let o = predict(&dir.path().join("out"), args![empty]);
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("no images found in"), "{}", stderr(&o));
+    fails_with(&o, 2, "no images found in");
 
     let file = dir.path().join("a-file");
     std::fs::write(&file, b"x").unwrap();
     let o = predict(&file, args![image("gray_300x200.png")]);
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("is a file, not a folder"), "{}", stderr(&o));
+    fails_with(&o, 2, "is a file, not a folder");
 
     // A folder nobody may create files in, root included: refused before the model loads.
     if Path::new("/sys/kernel").is_dir() && std::fs::File::create("/sys/kernel/dk-probe").is_err() {

@@ -46,23 +46,8 @@ fn train_resume_refuse_and_predict_with_the_run() {
             .unwrap()
     };
     let data_s = data.to_str().unwrap();
-    let flags = [
-        "--data",
-        data_s,
-        "--preset",
-        "tiny",
-        "--epochs",
-        "1",
-        "--img-size",
-        "32",
-        "--batch-size",
-        "3",
-        "--width-scale",
-        "32",
-        "--workers",
-        "1",
-        "--quiet",
-    ];
+    let mut flags = vec!["--data", data_s, "--epochs", "1"];
+    flags.extend(TINY);
     let o = train(&flags);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("epoch   1: train loss"), "{}", stderr(&o));
