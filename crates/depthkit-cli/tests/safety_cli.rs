@@ -37,6 +37,16 @@ fn copies(dir: &Path, name: &str, prefix: &str, n: usize) -> PathBuf {
     input
 }
 
+/// A 16-sample synthetic dataset `<dir>/data` and a plain file `<dir>/a-file`.
+fn dataset_and_file(dir: &Path) -> (PathBuf, PathBuf) {
+    let data = dir.join("data");
+    let o = depthkit(args!["synth", "--out", data, "--scenes", "1", "--size", "16x12"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let file = dir.join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    (data, file)
+}
+
 /// Asserts that `o` exited with `code` and that its messages contain `want`.
 fn fails_with(o: &std::process::Output, code: i32, want: &str) {
     let err = stderr(o);
@@ -375,11 +385,7 @@ fn count_suffix(dir: &Path, suffix: &str, n: &mut usize) {
 #[test]
 fn other_commands_check_their_outputs_before_any_work() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
-    let o = depthkit(args!["synth", "--out", data, "--scenes", "1", "--size", "16x12"]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let file = dir.path().join("a-file");
-    std::fs::write(&file, b"x").unwrap();
+    let (data, file) = dataset_and_file(dir.path());
     let report = file.join("report.json");
     for (a, want) in [
         (&args!["show", "--data", data, "--out", file][..], "is a file, not a folder"),
@@ -398,11 +404,7 @@ fn other_commands_check_their_outputs_before_any_work() {
 #[test]
 fn train_refuses_device_configs_and_file_run_folders_at_once() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
-    let o = depthkit(args!["synth", "--out", data, "--scenes", "1", "--size", "16x12"]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let file = dir.path().join("a-file");
-    std::fs::write(&file, b"x").unwrap();
+    let (data, file) = dataset_and_file(dir.path());
     let run = dir.path().join("run");
     let start = Instant::now();
     for (a, want) in [
