@@ -15,33 +15,33 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 pub enum Error {
     /// An operating-system error while reading or writing `path`. (The I/O error is part of the
     /// message, not a separate `source`, so that an error chain prints it once.)
-    #[error("{}: {cause}", crate::fsutil::shown(path))]
+    #[error("{}: {cause}", shown(path))]
     Io { path: PathBuf, cause: std::io::Error },
 
     /// An image file that cannot be decoded, is truncated, or is too large.
-    #[error("{}: {message}", crate::fsutil::shown(path))]
+    #[error("{}: {message}", shown(path))]
     Image { path: PathBuf, message: String },
 
     /// A `.npy` file that cannot be read or has the wrong dtype or shape.
-    #[error("{}: {message}", crate::fsutil::shown(path))]
+    #[error("{}: {message}", shown(path))]
     Npy { path: PathBuf, message: String },
 
     /// A model configuration (`config.json`, `preprocessor_config.json`) that is missing,
     /// malformed or inconsistent.
-    #[error("{}: {message}", crate::fsutil::shown(path))]
+    #[error("{}: {message}", shown(path))]
     Config { path: PathBuf, message: String },
 
     /// A checkpoint that does not match the model: missing, unused or mis-shaped tensors.
-    #[error("{}: {message}", crate::fsutil::shown(path))]
+    #[error("{}: {message}", shown(path))]
     Checkpoint { path: PathBuf, message: String },
 
     /// A dataset problem: empty dataset, corrupt sample, inconsistent files.
-    #[error("{}: {message}", crate::fsutil::shown(path))]
+    #[error("{}: {message}", shown(path))]
     Dataset { path: PathBuf, message: String },
 
     /// No sample of the training (or validation) part of a dataset can be used: each would be
     /// skipped (unreadable, or a mask without a valid pixel). `path` is the dataset.
-    #[error("{}: {message}", crate::fsutil::shown(path))]
+    #[error("{}: {message}", shown(path))]
     NoUsableSamples {
         path: PathBuf,
         /// `training` or `validation`.
@@ -55,7 +55,7 @@ pub enum Error {
 
     /// A resumed run's dataset (`path`) no longer gives the train/validation split recorded in
     /// the run's `run.json`: samples were added, removed or renamed.
-    #[error("{}: {message}", crate::fsutil::shown(path))]
+    #[error("{}: {message}", shown(path))]
     SplitMismatch {
         path: PathBuf,
         /// The run folder.
@@ -161,4 +161,20 @@ impl Error {
     pub fn bad_input(message: impl Into<String>) -> Self {
         Error::BadInput(message.into())
     }
+}
+
+/// A path as shown in messages: lossy UTF-8 with control characters escaped (`\n`, `\u{1b}`),
+/// so that a file name cannot forge a line of the log or move the terminal's cursor.
+pub fn shown(path: &Path) -> String {
+    escape(&path.to_string_lossy())
+}
+
+/// `s` with its control characters escaped as Rust escapes them; everything else as it is.
+pub fn escape(s: &str) -> String {
+    if !s.chars().any(char::is_control) {
+        return s.to_string();
+    }
+    s.chars()
+        .map(|c| if c.is_control() { c.escape_default().to_string() } else { c.to_string() })
+        .collect()
 }

@@ -7,6 +7,8 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+// In `error` (below this module), since every error message shows its path with it.
+pub use crate::error::{escape, shown};
 use crate::{Error, Result};
 
 /// Writes a file atomically: `fill` writes into a temporary file next to `path`, which is then
@@ -119,22 +121,6 @@ pub fn check_writable(dir: &Path) -> Result<()> {
 /// Writes `bytes` to `path` atomically.
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomic(path, |w| w.write_all(bytes).map_err(|e| Error::io(path, e)))
-}
-
-/// A path as shown in messages: lossy UTF-8 with control characters escaped (`\n`, `\u{1b}`),
-/// so that a file name cannot forge a line of the log or move the terminal's cursor.
-pub fn shown(path: &Path) -> String {
-    escape(&path.to_string_lossy())
-}
-
-/// `s` with its control characters escaped as Rust escapes them; everything else as it is.
-pub fn escape(s: &str) -> String {
-    if !s.chars().any(char::is_control) {
-        return s.to_string();
-    }
-    s.chars()
-        .map(|c| if c.is_control() { c.escape_default().to_string() } else { c.to_string() })
-        .collect()
 }
 
 fn unique() -> u64 {
