@@ -10,7 +10,7 @@
 //! top-level fields of `LC_CFG` replaced, trains into `LC_DIR/LC_RUN` (which must not exist).
 use depthkit::data::synth::{generate, SynthConfig};
 use depthkit::data::{diode, DiodeIndex, Domain, ScanOptions};
-use depthkit::train::trained::{evaluate_samples, mean_log_depth};
+use depthkit::eval::{evaluate_samples, mean_log_depth};
 use depthkit::train::{train, NoProgress, Preset, TrainConfig, TrainOptions, TrainedModel};
 
 fn main() {

@@ -26,7 +26,8 @@
 //! - [`weights`]: checkpoint reading, the rename table, the key audit.
 //! - [`hub`]: resolving a hub id, directory or checkpoint file to files.
 //! - [`data`]: the DIODE dataset: index, targets, loader, synthetic generator.
-//! - [`eval`]: depth metrics, alignment protocols and evaluation reports.
+//! - [`metrics`]: the standard depth metrics and their accumulation (evaluation and training).
+//! - [`eval`]: alignment protocols, evaluation runs and reports.
 //! - [`viz`]: colormaps, figures with titles and colour bars, line plots.
 //! - [`train`]: loss, Adam, seeded parameters and checkpoints for the ResNet U-Net.
 //! - [`ops`]: custom tensor ops with gradients (padded max-pool).
@@ -47,6 +48,7 @@ pub mod eval;
 pub mod fsutil;
 pub mod hub;
 pub mod image_io;
+pub mod metrics;
 pub mod models;
 pub mod npy;
 pub mod ops;

@@ -1,13 +1,11 @@
-//! A depthkit run folder (`depthkit train --out RUN_DIR`): the names of what it holds and its
-//! record, `run.json`. Both training (which writes runs) and prediction and evaluation (which
-//! read them) build on this module, so neither reaches into the other for it.
+//! A depthkit run folder (`depthkit train --out RUN_DIR`): the names of what it holds, and
+//! what tells a run from another folder. Both training (which writes runs) and prediction and
+//! evaluation (which read them) build on this module. Its record, `run.json`, holds a
+//! [`TrainConfig`](crate::train::TrainConfig) and so lives with training
+//! ([`RunInfo`](crate::train::RunInfo)).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use serde::{Deserialize, Serialize};
-
-use crate::fsutil::write_atomic;
-use crate::train::TrainConfig;
 use crate::{Error, Result};
 
 /// Whether `path` is a depthkit training run (a folder with `run.json`).
@@ -30,51 +28,17 @@ pub const PLOT_FILE: &str = "loss.png";
 /// The `format` value of `run.json`.
 pub const RUN_FORMAT: &str = "depthkit-run";
 
-/// `RUN_DIR/run.json`: what marks a folder as a depthkit run, and its configuration.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RunInfo {
-    /// Always [`RUN_FORMAT`].
-    pub format: String,
-    /// Format version (1).
-    pub version: u32,
-    /// The depthkit version that started the run.
-    pub depthkit: String,
-    /// The resolved configuration.
-    pub config: TrainConfig,
-    /// Training samples after the split.
-    pub train_samples: usize,
-    /// Validation samples.
-    pub val_samples: usize,
-    /// The pretrained weights file used, if any.
-    pub pretrained_file: Option<PathBuf>,
-    /// [`split_hash`](crate::train::run::split_hash) of the train and validation samples
-    /// (absent in runs of older versions).
-    #[serde(default)]
-    pub split_hash: Option<String>,
-}
-
-impl RunInfo {
-    /// Reads `run_dir/run.json`.
-    pub fn read(run_dir: &Path) -> Result<RunInfo> {
-        let path = run_dir.join(RUN_FILE);
-        let text = crate::fsutil::read_json_text(&path)?;
-        let info: RunInfo =
-            serde_json::from_str(&text).map_err(|e| Error::config(&path, e.to_string()))?;
-        if info.format != RUN_FORMAT {
-            return Err(Error::config(
-                &path,
-                format!("not a depthkit run (format {:?})", info.format),
-            ));
-        }
-        Ok(info)
+/// Whether `dir` is missing or an empty folder.
+///
+/// # Errors
+/// [`Error::Config`] when `dir` is a file; [`Error::Io`] when it cannot be read.
+pub(crate) fn is_empty_dir(dir: &Path) -> Result<bool> {
+    if dir.metadata().is_ok_and(|m| !m.is_dir()) {
+        return Err(Error::config(dir, "the run folder is a file, not a folder"));
     }
-
-    pub(crate) fn write(&self, run_dir: &Path) -> Result<()> {
-        let path = run_dir.join(RUN_FILE);
-        write_atomic(&path, |w| {
-            serde_json::to_writer_pretty(&mut *w, self)
-                .map_err(|e| Error::config(&path, e.to_string()))?;
-            w.write_all(b"\n").map_err(|e| Error::io(&path, e))
-        })
+    match std::fs::read_dir(dir) {
+        Ok(mut rd) => Ok(rd.next().is_none()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(true),
+        Err(e) => Err(Error::io(dir, e)),
     }
 }

@@ -130,7 +130,7 @@ fn downloads_into_the_standard_cache_and_honours_offline_mode() {
 
     // The training's pretrained encoder weights come through the same door: from the cache
     // offline, a clear error for a repository without weights.
-    use depthkit::train::trained::resolve_pretrained;
+    use depthkit::train::pretrained::resolve_pretrained;
     std::env::set_var("HF_HUB_OFFLINE", "1");
     let before = hits.load(Ordering::SeqCst);
     assert_eq!(resolve_pretrained(REPO).expect("pretrained from the cache"), files.weights);

@@ -10,16 +10,16 @@ use std::sync::Arc;
 use candle::{Device, Tensor};
 use depthkit::data::synth::{generate, SynthConfig};
 use depthkit::data::{diode, DiodeIndex, Domain, ScanOptions};
+use depthkit::eval::{evaluate_samples, mean_log_depth};
 use depthkit::models::resnet::ResNetDepth;
 use depthkit::models::unet::UNetConfig;
 use depthkit::models::DepthKind;
 use depthkit::train::checkpoint;
 use depthkit::train::metrics::CSV_HEADER;
 use depthkit::train::optim::LrSchedule;
-use depthkit::train::run::RunInfo;
-use depthkit::train::trained::{evaluate_samples, mean_log_depth, WhichCheckpoint};
 use depthkit::train::{
-    train, NoProgress, Preset, StopReason, TrainConfig, TrainOptions, TrainedModel,
+    train, NoProgress, Preset, RunInfo, StopReason, TrainConfig, TrainOptions, TrainedModel,
+    WhichCheckpoint,
 };
 
 /// A synthetic DIODE set of `2 · scenes · 4` samples of `w × h` in `dir/data`.

@@ -37,7 +37,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::metrics::DepthRange;
+use crate::metrics::DepthRange;
 use crate::{Error, Result};
 
 /// What a prediction's values are.

@@ -18,8 +18,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::align::{AlignMode, Alignment, PredKind};
-use super::metrics::{AccumulatedMetrics, DepthMetrics, DepthRange, SILOG_LAMBDA};
-use super::EvalOptions;
+use super::options::EvalOptions;
+use crate::metrics::{AccumulatedMetrics, DepthMetrics, DepthRange, SILOG_LAMBDA};
 use crate::{Error, Result};
 
 /// The metrics of a set of images (all of them, or one domain).

@@ -6,7 +6,7 @@
 //! - `val_mae_log`: mean absolute error of the predicted log-depth, pooled over valid pixels
 //!   (the tutorial's metric, restricted to valid pixels);
 //! - `val_abs_rel`, `val_delta1`: depth-space AbsRel and δ < 1.25 of `exp(pred)` against
-//!   `exp(target)`, as [`crate::eval::compute_metrics`] computes them (mean over images, DIODE's
+//!   `exp(target)`, as [`crate::metrics::compute_metrics`] computes them (mean over images, DIODE's
 //!   depth range).
 
 use std::fmt::Write as _;
@@ -14,8 +14,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{DepthRange, MetricAccumulator};
 use crate::fsutil::write_atomic;
+use crate::metrics::{DepthRange, MetricAccumulator};
 use crate::viz::{self, PlotOptions, Series};
 use crate::{Error, Result};
 

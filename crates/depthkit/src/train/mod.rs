@@ -8,8 +8,8 @@
 //! - [`config`]: [`TrainConfig`] (serde, presets `tutorial`, `small`, `tiny`).
 //! - [`run`]: the training loop ([`train`]): run folder, progress, validation, resume.
 //! - [`metrics`]: validation metrics, `metrics.csv` and `loss.png`.
-//! - [`trained`]: [`TrainedModel`] (predict with a run), pretrained encoder weights, the
-//!   mean-log-depth baseline.
+//! - [`run_info`]: `run.json` ([`RunInfo`]) and the checks a resume makes.
+//! - [`trained`]: [`TrainedModel`], predicting with a run.
 //!
 //! One training step, in outline:
 //! ```no_run
@@ -39,11 +39,13 @@ pub mod metrics;
 pub mod optim;
 pub mod pretrained;
 pub mod run;
+pub mod run_info;
 pub mod trained;
 
 pub use config::{Preset, TrainConfig};
 pub use run::{train, NoProgress, Progress, StepInfo, StopReason, TrainOptions, TrainSummary};
-pub use trained::TrainedModel;
+pub use run_info::{check_resumable, run_config, RunInfo};
+pub use trained::{TrainedModel, WhichCheckpoint};
 
 use candle::Var;
 use candle_nn::VarMap;

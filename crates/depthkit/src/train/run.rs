@@ -46,14 +46,18 @@ use super::loss::depth_loss;
 use super::metrics::{self, EpochRecord, ValidationAccumulator};
 use super::optim::{Adam, LrSchedule};
 use super::pretrained::load_pretrained;
+use super::run_info::differing_fields;
 use super::trainable_vars;
 use crate::data::diode::{self, DiodeIndex, ScanOptions};
 use crate::data::{BadSamplePolicy, Batch, ColorAugment, Loader, LoaderConfig, Sample};
 use crate::models::unet::ResNetUNet;
+use crate::run_dir::is_empty_dir;
 use crate::{Error, Result};
 
+// Kept at their old paths for the CLI.
+pub use super::run_info::{check_resumable, run_config, RunInfo};
 pub use crate::run_dir::{
-    RunInfo, BEST_DIR, LAST_DIR, LOCK_FILE, METRICS_FILE, PLOT_FILE, RUN_FILE, RUN_FORMAT,
+    BEST_DIR, LAST_DIR, LOCK_FILE, METRICS_FILE, PLOT_FILE, RUN_FILE, RUN_FORMAT,
 };
 
 /// One optimiser step, for progress reports.
@@ -313,63 +317,6 @@ fn lock_run(run_dir: &Path) -> Result<std::fs::File> {
         // A file system without locks: train unguarded, as before locks existed.
         Err(std::fs::TryLockError::Error(_)) => Ok(file),
     }
-}
-
-fn is_empty_dir(dir: &Path) -> Result<bool> {
-    if dir.metadata().is_ok_and(|m| !m.is_dir()) {
-        return Err(Error::config(dir, "the run folder is a file, not a folder"));
-    }
-    match std::fs::read_dir(dir) {
-        Ok(mut rd) => Ok(rd.next().is_none()),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(true),
-        Err(e) => Err(Error::io(dir, e)),
-    }
-}
-
-/// The fields of `a` and `b` that differ (by their JSON names), except those a resume may
-/// change: `epochs`, `workers` (the batches do not depend on it) and `data` (a moved dataset,
-/// checked by the split hash instead).
-fn differing_fields(a: &TrainConfig, b: &TrainConfig) -> Vec<String> {
-    let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) =
-        (serde_json::to_value(a), serde_json::to_value(b))
-    else {
-        return vec!["(unserialisable configuration)".into()];
-    };
-    a.iter()
-        .filter(|(k, v)| {
-            !matches!(k.as_str(), "epochs" | "workers" | "data") && b.get(k.as_str()) != Some(v)
-        })
-        .map(|(k, v)| {
-            format!(
-                "{k}: run has {}, asked {v}",
-                b.get(k.as_str()).unwrap_or(&serde_json::Value::Null)
-            )
-        })
-        .collect()
-}
-
-/// Whether `run_dir` is a run that can be resumed (a folder with `run.json`).
-///
-/// # Errors
-/// [`Error::Config`] naming the folder: it does not exist, is empty (the run never started),
-/// or has no `run.json`.
-pub fn check_resumable(run_dir: &Path) -> Result<()> {
-    if run_dir.join(RUN_FILE).is_file() {
-        return Ok(());
-    }
-    let why = if !run_dir.exists() {
-        "cannot resume: no such run folder"
-    } else if is_empty_dir(run_dir)? {
-        "cannot resume: the folder is empty (the run never started; start it without --resume)"
-    } else {
-        "cannot resume: the folder has no run.json (not a depthkit run)"
-    };
-    Err(Error::config(run_dir, why))
-}
-
-/// The configuration of the run in `run_dir` (for `--resume`).
-pub fn run_config(run_dir: &Path) -> Result<TrainConfig> {
-    Ok(RunInfo::read(run_dir)?.config)
 }
 
 /// The schedule with a cosine `decay_steps` of 0 resolved to the whole run

@@ -197,7 +197,7 @@ impl PixelSums {
     /// # Shapes
     /// `pred`, `gt` and `valid` are the same image, flattened, of equal length. If the lengths
     /// differ, the result is empty (`n == 0`); callers check shapes first, as
-    /// [`evaluate`](super::evaluate) does.
+    /// [`evaluate`](crate::eval::evaluate) does.
     pub fn from_pixels(pred: &[f32], gt: &[f32], valid: &[bool], range: DepthRange) -> Self {
         let mut s = PixelSums::default();
         if pred.len() != gt.len() || gt.len() != valid.len() {
