@@ -29,7 +29,9 @@
 //! - [`metrics`]: the standard depth metrics and their accumulation (evaluation and training).
 //! - [`eval`]: alignment protocols, evaluation runs and reports.
 //! - [`viz`]: colormaps, figures with titles and colour bars, line plots.
-//! - [`train`]: loss, Adam, seeded parameters and checkpoints for the ResNet U-Net.
+//! - [`train`]: the [`Trainer`] (ResNet U-Net, loss, Adam behind small traits), checkpoints,
+//!   exact resume.
+//! - [`run_dir`]: the names of a training run's folder (below training, prediction, evaluation).
 //! - [`ops`]: custom tensor ops with gradients (padded max-pool).
 //! - [`output`]: depth maps to `.npy`, 8-bit and 16-bit PNG.
 //! - [`npy`]: NumPy `.npy` reading and writing.
@@ -71,7 +73,8 @@ pub use predictor::Predictor;
 pub use data::{DiodeIndex, Domain, Sample};
 pub use eval::{EvalOptions, EvalReport};
 pub use image_io::{load_rgb, ImageLimits};
+pub use metrics::DepthMetrics;
 pub use models::DepthKind;
 pub use pipeline::{DepthAnything, DepthMap, LoadOptions};
-pub use train::{TrainConfig, TrainedModel};
+pub use train::{TrainConfig, TrainedModel, Trainer};
 pub use viz::Colormap;

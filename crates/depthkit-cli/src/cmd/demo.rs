@@ -11,12 +11,14 @@ use depthkit::data::synth::{generate, SynthConfig};
 use depthkit::data::Domain;
 use depthkit::eval::{evaluate_samples, mean_log_depth, AccumulatedMetrics, DepthMetrics};
 use depthkit::pipeline::DepthMap;
-use depthkit::train::{Preset, StopReason, TrainConfig, TrainedModel};
+use depthkit::train::{
+    Preset, StopReason, TrainConfig, TrainOptions, TrainedModel, WhichCheckpoint,
+};
 use depthkit::viz::{self, ColorBar, Colormap, Figure, Panel, RgbImage};
 use depthkit::{fsutil, output};
 
 use crate::cmd::common::DeviceArgs;
-use crate::cmd::train;
+use crate::cmd::train_progress;
 use crate::Outcome;
 
 /// Run the tutorial end to end with no network and no dataset: synthesise a small DIODE-format
@@ -147,10 +149,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<Outcome> {
         run_dir.display()
     );
     let train_start = Instant::now();
-    let summary = train::run_training(&cfg, &run_dir, false, device.clone(), args.quiet)?;
+    let opts = TrainOptions {
+        device: device.clone(),
+        resume: false,
+        stop: Some(train_progress::stop_flag()),
+    };
+    let summary = train_progress::train_with_progress(&cfg, &run_dir, &opts, args.quiet)?;
     let train_secs = train_start.elapsed().as_secs_f64();
     if summary.stop == StopReason::Interrupted {
-        train::report(&summary);
+        train_progress::report(&summary);
         return Ok(Outcome::Interrupted);
     }
 
@@ -160,11 +167,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<Outcome> {
         DiodeIndex::scan_with(&data, &ScanOptions { seed: cfg.seed, ..Default::default() })?;
     let (train_s, val_s) = diode::split(index.samples(), cfg.val_split, cfg.seed)?;
     let baseline = mean_log_depth(&train_s, &cfg.preprocess())?;
-    let model = TrainedModel::load_with(
-        &run_dir,
-        depthkit::train::trained::WhichCheckpoint::BestOrLast,
-        &device,
-    )?;
+    let model = TrainedModel::load_with(&run_dir, WhichCheckpoint::BestOrLast, &device)?;
     let eval = evaluate_samples(&model, &val_s, baseline)?;
     #[derive(serde::Serialize)]
     struct EvalJson<'a> {

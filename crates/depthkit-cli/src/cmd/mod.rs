@@ -1,4 +1,6 @@
-//! One module per subcommand. Each exposes a clap `Args` struct and `run(args) -> Result<Outcome>`.
+//! One module per subcommand. Each exposes a clap `Args` struct and `run(args) -> Result<Outcome>`;
+//! commands do not call each other. What several share: `common` (device flags, progress bars,
+//! interrupts, output checks) and `train_progress` (what `train` and `demo` show of a training).
 
 pub mod bench;
 pub mod common;
@@ -8,3 +10,4 @@ pub mod predict;
 pub mod show;
 pub mod synth;
 pub mod train;
+pub mod train_progress;

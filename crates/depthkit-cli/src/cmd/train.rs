@@ -1,20 +1,14 @@
 //! `depthkit train`: train the tutorial's ResNet U-Net on a DIODE-format dataset.
 
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
-use std::time::Duration;
 
-use anyhow::Context;
 use clap::Args;
 use depthkit::models::resnet::ResNetDepth;
-use depthkit::train::metrics::EpochRecord;
-use depthkit::train::{
-    self, Preset, Progress, StepInfo, StopReason, TrainConfig, TrainOptions, TrainSummary,
-};
-use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use depthkit::run_dir::RUN_FILE;
+use depthkit::train::{self, Preset, StopReason, TrainConfig, TrainOptions};
 
 use crate::cmd::common::DeviceArgs;
+use crate::cmd::train_progress;
 use crate::Outcome;
 
 /// Train the tutorial's model (ResNet encoder + U-Net decoder, log-depth, MSE + 0.1·Huber on
@@ -170,8 +164,8 @@ impl From<EncoderArg> for ResNetDepth {
 /// checked here, before any work.
 pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     if args.resume {
-        train::run::check_resumable(&args.out)?;
-        let mut cfg = train::run::run_config(&args.out)?;
+        train::check_resumable(&args.out)?;
+        let mut cfg = train::run_config(&args.out)?;
         let ignored = [
             ("--preset", args.preset.is_some()),
             ("--config", args.config.is_some()),
@@ -193,7 +187,7 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
             given.is_empty(),
             "--resume takes the configuration from {}; only --epochs, --workers and --data may \
              be given, not {}",
-            args.out.join(train::run::RUN_FILE).display(),
+            args.out.join(RUN_FILE).display(),
             given.join(", ")
         );
         if let Some(e) = args.epochs {
@@ -255,115 +249,6 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     Ok(cfg)
 }
 
-/// Progress bars: one for the epochs, one for the steps of the current epoch.
-pub struct Bars {
-    epochs: ProgressBar,
-    steps: ProgressBar,
-    _multi: MultiProgress,
-}
-
-impl Bars {
-    /// Bars on stderr, hidden with `quiet` or when stderr is not a terminal.
-    pub fn new(quiet: bool) -> Self {
-        let multi = MultiProgress::new();
-        if quiet {
-            multi.set_draw_target(ProgressDrawTarget::hidden());
-        }
-        let style = |t: &str| {
-            ProgressStyle::with_template(t).unwrap_or_else(|_| ProgressStyle::default_bar())
-        };
-        let epochs = multi.add(ProgressBar::new(0));
-        epochs
-            .set_style(style("epoch {pos}/{len} {bar:30} [{elapsed_precise}<{eta_precise}] {msg}"));
-        let steps = multi.add(ProgressBar::new(0));
-        steps.set_style(style(
-            "  step {pos}/{len} {bar:30} [{elapsed_precise}<{eta_precise}] {msg}",
-        ));
-        epochs.enable_steady_tick(Duration::from_millis(500));
-        Bars { epochs, steps, _multi: multi }
-    }
-
-    /// Prints a line above the bars.
-    pub fn println(&self, line: &str) {
-        self.epochs.suspend(|| eprintln!("{line}"));
-    }
-
-    /// Removes the bars.
-    pub fn finish(&self) {
-        self.steps.finish_and_clear();
-        self.epochs.finish_and_clear();
-    }
-}
-
-impl Progress for Bars {
-    fn start(&mut self, first_epoch: u64, epochs: u64, _steps: usize) {
-        self.epochs.set_length(epochs);
-        self.epochs.set_position(first_epoch);
-        self.epochs.reset_eta();
-    }
-
-    fn epoch_start(&mut self, epoch: u64, _epochs: u64, steps: usize) {
-        self.epochs.set_position(epoch);
-        self.steps.reset();
-        self.steps.set_length(steps as u64);
-        self.steps.set_message("");
-    }
-
-    fn step(&mut self, i: &StepInfo) {
-        self.steps.set_position(i.step as u64);
-        self.steps.set_message(format!(
-            "loss {:.4} (mean {:.4}) · {:.1} img/s",
-            i.loss, i.mean_loss, i.images_per_s
-        ));
-    }
-
-    fn validation_start(&mut self, batches: usize) {
-        self.steps.set_message(format!("validating ({batches} batches)"));
-    }
-
-    fn epoch_end(&mut self, r: &EpochRecord, best: bool) {
-        self.epochs.set_position(r.epoch);
-        self.epochs.set_message(format!("val loss {:.4}", r.val_loss));
-        self.println(&format!(
-            "epoch {:>3}: train loss {:.4}  val loss {:.4}  val MAE(log) {:.4}  AbsRel {:.4}  \
-             δ1 {:.3}  ({:.1} s, {:.1} img/s){}",
-            r.epoch,
-            r.train_loss,
-            r.val_loss,
-            r.val_mae_log,
-            r.val_abs_rel,
-            r.val_delta1,
-            r.seconds,
-            r.images_per_s,
-            if best { "  * best" } else { "" }
-        ));
-    }
-
-    fn message(&mut self, text: &str) {
-        self.println(text);
-    }
-}
-
-/// The process-wide stop flag, set by the first Ctrl-C or SIGTERM (a second one exits at once).
-pub fn stop_flag() -> Arc<AtomicBool> {
-    crate::cmd::common::interrupt_flag("finishing the current step, then saving a checkpoint")
-}
-
-/// Runs the training with progress bars and the Ctrl-C handler.
-pub fn run_training(
-    cfg: &TrainConfig,
-    out: &std::path::Path,
-    resume: bool,
-    device: candle::Device,
-    quiet: bool,
-) -> anyhow::Result<TrainSummary> {
-    let opts = TrainOptions { device, resume, stop: Some(stop_flag()) };
-    let mut bars = Bars::new(quiet);
-    let result = train::train(cfg, out, &opts, &mut bars);
-    bars.finish();
-    result.with_context(|| format!("training into {}", out.display()))
-}
-
 pub fn run(args: TrainArgs) -> anyhow::Result<Outcome> {
     let cfg = resolve_config(&args)?;
     let device = args.device.device()?;
@@ -377,42 +262,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<Outcome> {
         cfg.pretrained,
         args.out.display()
     );
-    let summary = run_training(&cfg, &args.out, args.resume, device, args.quiet)?;
-    report(&summary);
+    let opts =
+        TrainOptions { device, resume: args.resume, stop: Some(train_progress::stop_flag()) };
+    let summary = train_progress::train_with_progress(&cfg, &args.out, &opts, args.quiet)?;
+    train_progress::report(&summary);
     Ok(match summary.stop {
         StopReason::Finished => Outcome::Success,
         StopReason::Interrupted => Outcome::Interrupted,
     })
-}
-
-/// Prints how the run ended.
-pub fn report(s: &TrainSummary) {
-    match s.stop {
-        StopReason::Finished => eprintln!(
-            "done: {} epoch(s), {} steps ({} train / {} val samples); run in {}",
-            s.epochs_done,
-            s.steps,
-            s.train_samples,
-            s.val_samples,
-            s.run_dir.display()
-        ),
-        StopReason::Interrupted => eprintln!(
-            "interrupted after {} step(s) ({} complete epoch(s)); checkpoint saved in {}; \
-             continue with: depthkit train --out {} --resume",
-            s.steps,
-            s.epochs_done,
-            s.run_dir.join(train::run::LAST_DIR).display(),
-            s.run_dir.display()
-        ),
-    }
-    if let Some(b) = s.best {
-        eprintln!(
-            "best epoch {}: val loss {:.4}, AbsRel {:.4}, δ1 {:.3} (checkpoint {})",
-            b.epoch,
-            b.val_loss,
-            b.val_abs_rel,
-            b.val_delta1,
-            s.run_dir.join(train::run::BEST_DIR).display()
-        );
-    }
 }

@@ -24,7 +24,7 @@ use candle::{Device, Tensor};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
-use super::optim::Adam;
+use super::optim::Optimizer;
 use crate::fsutil::write_bytes_atomic;
 use crate::{Error, Result};
 
@@ -204,10 +204,15 @@ fn sync_dir(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Writes a checkpoint of `varmap` and `adam` as `dir`, replacing any previous one there as a
-/// whole (see the [module docs](self)): a crash at any point leaves either the previous or
-/// the new checkpoint complete. `state.checkpoint_id` is overwritten.
-pub fn save(dir: &Path, varmap: &VarMap, adam: &Adam, state: &CheckpointState) -> Result<()> {
+/// Writes a checkpoint of `varmap` and the optimiser `adam` as `dir`, replacing any previous
+/// one there as a whole (see the [module docs](self)): a crash at any point leaves either the
+/// previous or the new checkpoint complete. `state.checkpoint_id` is overwritten.
+pub fn save(
+    dir: &Path,
+    varmap: &VarMap,
+    adam: &dyn Optimizer,
+    state: &CheckpointState,
+) -> Result<()> {
     let (parent, _) = parent_and_name(dir)?;
     std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
     let tmp = temporary_dir(dir)?;
@@ -222,7 +227,12 @@ pub fn save(dir: &Path, varmap: &VarMap, adam: &Adam, state: &CheckpointState) -
 }
 
 /// Fills a fresh folder with a complete checkpoint, `manifest.json` last.
-fn write_folder(tmp: &Path, varmap: &VarMap, adam: &Adam, state: &CheckpointState) -> Result<()> {
+fn write_folder(
+    tmp: &Path,
+    varmap: &VarMap,
+    adam: &dyn Optimizer,
+    state: &CheckpointState,
+) -> Result<()> {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_nanos())
@@ -479,7 +489,7 @@ pub fn read_state(dir: &Path) -> Result<CheckpointState> {
 /// Restores a checkpoint into an existing model (`varmap`, built with the same config) and
 /// optimiser (built over the same variables), after [`read_verified`]. Every variable must be
 /// present with its shape; tensors of the file that the model lacks are an error too.
-pub fn load(dir: &Path, varmap: &VarMap, adam: &mut Adam) -> Result<CheckpointState> {
+pub fn load(dir: &Path, varmap: &VarMap, adam: &mut dyn Optimizer) -> Result<CheckpointState> {
     let verified = read_verified(dir, &[WEIGHTS_FILE, OPTIMIZER_FILE])?;
     let state = verified.state;
     let device = {
@@ -527,7 +537,7 @@ pub fn load(dir: &Path, varmap: &VarMap, adam: &mut Adam) -> Result<CheckpointSt
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::train::optim::AdamConfig;
+    use crate::train::optim::{Adam, AdamConfig};
     use candle::DType;
 
     fn model(value: f64) -> (VarMap, Adam) {

@@ -43,6 +43,23 @@ pub fn depth_loss(pred: &Tensor, target: &Tensor, mask: &Tensor, mode: LossMode)
     }
 }
 
+/// The loss a [`Trainer`](super::Trainer) minimises on a batch: a scalar from the prediction,
+/// the target and the validity mask. The tutorial's loss ([`LossMode`]) is one; a SiLog or
+/// scale-and-shift-invariant loss for Depth Anything would be another.
+pub trait Objective {
+    /// The batch's loss.
+    ///
+    /// # Shapes
+    /// `pred`, `target`, `mask`: the same shape, e.g. `[b, 1, h, w]` → scalar.
+    fn loss(&self, pred: &Tensor, target: &Tensor, mask: &Tensor) -> Result<Tensor>;
+}
+
+impl Objective for LossMode {
+    fn loss(&self, pred: &Tensor, target: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        depth_loss(pred, target, mask, *self)
+    }
+}
+
 fn check_same_shape(pred: &Tensor, target: &Tensor, mask: &Tensor) -> Result<()> {
     if pred.dims() != target.dims() || pred.dims() != mask.dims() {
         return Err(Error::shape(

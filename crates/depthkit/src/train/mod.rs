@@ -1,14 +1,20 @@
-//! Training the ResNet U-Net: parameters, loss, optimiser, checkpoints.
+//! Training: a [`Trainer`] with named steps over parts behind small traits, checkpoints, and
+//! the run folder's record.
 //!
-//! - [`init`]: a `VarBuilder` that fills a `VarMap` from pretrained tensors or seeded init.
+//! - [`run`]: the [`Trainer`] (open or resume, epochs, validation, checkpoints, summary) and
+//!   [`train`], all of it in one call; [`progress`]: what it reports ([`Progress`]).
+//! - [`parts`]: what it trains with ([`Parts`]): a [`TrainModel`], an [`Objective`] and an
+//!   [`Optimizer`]; the one place that knows the network is the ResNet U-Net.
+//! - [`init`]: a `VarBuilder` that fills a `VarMap` from pretrained tensors or seeded init;
+//!   [`pretrained`]: ImageNet encoder weights from a file, folder or hub id.
 //! - [`loss`]: MSE + 0.1·Huber on valid pixels (and the tutorial's unmasked variant).
 //! - [`optim`]: Adam with Keras's defaults and update formula; LR schedules.
 //! - [`checkpoint`]: weights, optimiser state and progress, replaced as a whole and verified
 //!   against a manifest before use.
-//! - [`config`]: [`TrainConfig`] (serde, presets `tutorial`, `small`, `tiny`).
-//! - [`run`]: the training loop ([`train`]): run folder, progress, validation, resume.
+//! - [`config`]: [`TrainConfig`] (serde, presets `tutorial`, `small`, `tiny`);
+//!   [`run_info`]: `run.json` ([`RunInfo`]) and the checks a resume makes;
+//!   `run_data`: the split and loaders of a run (internal).
 //! - [`metrics`]: validation metrics, `metrics.csv` and `loss.png`.
-//! - [`run_info`]: `run.json` ([`RunInfo`]) and the checks a resume makes.
 //! - [`trained`]: [`TrainedModel`], predicting with a run.
 //!
 //! One training step, in outline:
@@ -37,13 +43,21 @@ pub mod init;
 pub mod loss;
 pub mod metrics;
 pub mod optim;
+pub mod parts;
 pub mod pretrained;
+pub mod progress;
 pub mod run;
+pub(crate) mod run_data;
 pub mod run_info;
 pub mod trained;
 
 pub use config::{Preset, TrainConfig};
-pub use run::{train, NoProgress, Progress, StepInfo, StopReason, TrainOptions, TrainSummary};
+pub use loss::Objective;
+pub use metrics::EpochRecord;
+pub use optim::Optimizer;
+pub use parts::{Parts, TrainModel};
+pub use progress::{NoProgress, Progress, StepInfo};
+pub use run::{train, StopReason, TrainOptions, TrainSummary, Trainer};
 pub use run_info::{check_resumable, run_config, RunInfo};
 pub use trained::{TrainedModel, WhichCheckpoint};
 

@@ -223,6 +223,51 @@ impl Adam {
     }
 }
 
+/// What a [`Trainer`](super::Trainer) needs of an optimiser: a step at the scheduled learning
+/// rate, and a state that a checkpoint holds and a resume restores. Keras [`Adam`] is one; AdamW
+/// with parameter groups (an encoder rate and a decoder rate a multiple of it) would be another,
+/// scaling the scheduled rate per group.
+pub trait Optimizer {
+    /// Steps taken so far (the schedule's position).
+    fn iterations(&self) -> u64;
+    /// The (base) learning rate of the next step.
+    fn learning_rate(&self) -> f64;
+    /// Sets the (base) learning rate of the next steps; the schedule calls this before each.
+    fn set_learning_rate(&mut self, lr: f64);
+    /// One step from the gradients in `grads`.
+    fn step(&mut self, grads: &GradStore) -> Result<()>;
+    /// The state as named tensors, for a checkpoint (the step count is [`Self::iterations`]).
+    fn state_tensors(&self) -> HashMap<String, Tensor>;
+    /// Restores a state saved by [`Self::state_tensors`] and the step count.
+    fn load_state(&mut self, tensors: &HashMap<String, Tensor>, iterations: u64) -> Result<()>;
+}
+
+impl Optimizer for Adam {
+    fn iterations(&self) -> u64 {
+        Adam::iterations(self)
+    }
+
+    fn learning_rate(&self) -> f64 {
+        Adam::learning_rate(self)
+    }
+
+    fn set_learning_rate(&mut self, lr: f64) {
+        Adam::set_learning_rate(self, lr);
+    }
+
+    fn step(&mut self, grads: &GradStore) -> Result<()> {
+        Adam::step(self, grads)
+    }
+
+    fn state_tensors(&self) -> HashMap<String, Tensor> {
+        Adam::state_tensors(self)
+    }
+
+    fn load_state(&mut self, tensors: &HashMap<String, Tensor>, iterations: u64) -> Result<()> {
+        Adam::load_state(self, tensors, iterations)
+    }
+}
+
 /// The same update as [`Adam::step`]'s tensor ops, element by element in one pass, for f32
 /// tensors on the CPU (`None` elsewhere): three allocations per parameter instead of a dozen.
 fn fused_f32(

@@ -1,0 +1,107 @@
+//! What a [`Trainer`](super::Trainer) trains with ([`Parts`]): the network, the loss and the
+//! optimiser, each behind a small trait ([`TrainModel`], [`Objective`], [`Optimizer`]), over
+//! one `VarMap` that checkpoints hold. The loop, validation, checkpoints and exact resume do not
+//! depend on which network it is; [`Parts::build`] is the one place that knows (today the
+//! tutorial's ResNet U-Net, MSE + 0.1·Huber and Keras Adam).
+
+use std::path::{Path, PathBuf};
+
+use candle::{DType, Device, Tensor};
+use candle_nn::VarMap;
+
+use super::config::TrainConfig;
+use super::init::{trainable_var_builder, ParamSource};
+use super::loss::Objective;
+use super::optim::{Adam, Optimizer};
+use super::pretrained::load_pretrained;
+use super::progress::Progress;
+use super::trainable_vars;
+use crate::models::unet::ResNetUNet;
+use crate::{Error, Result};
+
+/// A network a [`Trainer`](super::Trainer) trains: images in, a prediction of the target's
+/// shape out.
+pub trait TrainModel {
+    /// The forward pass; `train` selects training mode (BatchNorm batch statistics, running
+    /// statistics updated) over evaluation mode.
+    ///
+    /// # Shapes
+    /// `images`: `[b, 3, h, w]` → `[b, 1, h, w]`.
+    fn forward_t(&self, images: &Tensor, train: bool) -> Result<Tensor>;
+}
+
+impl TrainModel for ResNetUNet {
+    fn forward_t(&self, images: &Tensor, train: bool) -> Result<Tensor> {
+        ResNetUNet::forward_t(self, images, train)
+    }
+}
+
+/// The network, loss and optimiser of a run.
+pub struct Parts {
+    /// Every variable of the network (parameters and BatchNorm statistics), by its checkpoint
+    /// name: what a checkpoint saves and a resume restores.
+    pub varmap: VarMap,
+    /// The network.
+    pub model: Box<dyn TrainModel>,
+    /// The loss.
+    pub objective: Box<dyn Objective>,
+    /// The optimiser over the trainable variables of `varmap`.
+    pub optimizer: Box<dyn Optimizer>,
+    /// The pretrained weights file the network started from, if any.
+    pub pretrained_file: Option<PathBuf>,
+}
+
+impl Parts {
+    /// The parts `config` describes, on `device`. A fresh run (`fresh`) starts the encoder
+    /// from `config.pretrained` when it names weights (reported to `progress`); a resumed one
+    /// starts from seeded values that its checkpoint then replaces, and keeps
+    /// `pretrained_file`, the file its `run.json` records.
+    ///
+    /// # Errors
+    /// Unreadable pretrained weights, or weights with tensors the encoder does not use.
+    pub fn build(
+        config: &TrainConfig,
+        device: &Device,
+        fresh: bool,
+        pretrained_file: Option<PathBuf>,
+        progress: &mut dyn Progress,
+    ) -> Result<Parts> {
+        let mut source = ParamSource { seed: config.seed, ..Default::default() };
+        let mut pretrained_file = pretrained_file;
+        if config.uses_pretrained() && fresh {
+            let (tensors, path) = load_pretrained(&config.pretrained)?;
+            progress.message(&format!("encoder weights from {}", path.display()));
+            source.tensors = tensors;
+            source.require_prefix = Some("encoder.".into());
+            pretrained_file = Some(path);
+        }
+        let varmap = VarMap::new();
+        let (vb, report) = trainable_var_builder(&varmap, source.clone(), DType::F32, device);
+        let model = ResNetUNet::new(config.model, vb)?;
+        if !source.tensors.is_empty() {
+            let report =
+                report.lock().map_err(|_| Error::bad_input("init report lock poisoned"))?;
+            let unused = report.unused(&source);
+            if !unused.is_empty() {
+                let shown: Vec<&str> = unused.iter().take(8).copied().collect();
+                return Err(Error::checkpoint(
+                    pretrained_file.as_deref().unwrap_or(Path::new(&config.pretrained)),
+                    format!(
+                        "{} tensor(s) are not used by a {} encoder: {} (another architecture?)",
+                        unused.len(),
+                        config.model.encoder.name(),
+                        shown.join(", ")
+                    ),
+                ));
+            }
+        }
+        let optimizer = Adam::new(trainable_vars(&varmap)?, config.adam)?;
+        Ok(Parts {
+            varmap,
+            model: Box::new(model),
+            objective: Box::new(config.loss),
+            optimizer: Box::new(optimizer),
+            pretrained_file,
+        })
+    }
+}
