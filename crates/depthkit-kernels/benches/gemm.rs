@@ -1,13 +1,25 @@
 //! GFLOP/s of each micro-kernel family on the shapes depthkit's models run, against the
 //! machine's measured FMA peak. `cargo bench -p depthkit-kernels --bench gemm [FAMILY...]`
-//! (families: amx, avx512, avx2, portable; all by default). Set RAYON_NUM_THREADS to compare
-//! thread counts.
-
-use std::time::Instant;
+//! (families: amx, avx512, avx2, portable; all by default; `model`: only V2-Small's products).
+//! Set RAYON_NUM_THREADS to compare thread counts. With one thread every time is the calling
+//! thread's CPU time (`peak::thread_seconds`), so that other processes on a shared machine do
+//! not count; with more, wall-clock time.
 
 use depthkit_kernels::cpu::{self, Isa};
 use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef};
-use depthkit_kernels::peak::fma_peak_gflops;
+use depthkit_kernels::peak::{fma_peak_gflops, thread_seconds};
+
+/// Seconds on the clock the bench times with: the thread's CPU time on one thread, wall-clock
+/// time on several.
+fn clock() -> f64 {
+    use std::sync::OnceLock;
+    static ORIGIN: OnceLock<std::time::Instant> = OnceLock::new();
+    if rayon::current_num_threads() == 1 {
+        thread_seconds()
+    } else {
+        ORIGIN.get_or_init(std::time::Instant::now).elapsed().as_secs_f64()
+    }
+}
 
 /// Tokens of Depth Anything V2-Small at 518×686: the class token and 37 × 49 patches.
 const TOKENS: usize = 1 + 37 * 49;
@@ -61,9 +73,9 @@ fn median_seconds(reps: usize, mut run: impl FnMut()) -> f64 {
     run();
     let mut times: Vec<f64> = (0..reps)
         .map(|_| {
-            let t = Instant::now();
+            let t = clock();
             run();
-            t.elapsed().as_secs_f64()
+            clock() - t
         })
         .collect();
     times.sort_by(f64::total_cmp);
@@ -76,10 +88,21 @@ fn main() {
     // `epilogue` (the cost of fused bias/GELU/residual on a prepacked ViT-S fc1), `linears`
     // (the prepacked ViT-S linears), `conv` (the direct stride-1 convolution and its weight
     // gradient on the U-Net's and the DPT head's 3×3 layers).
-    let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let mut only: Vec<String> =
+        std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let model_only = only.iter().any(|a| a == "model");
+    only.retain(|a| a != "model");
+    if model_only && only.is_empty() {
+        only = ["avx512", "avx2", "portable"].map(String::from).to_vec();
+    }
     let wanted = |name: &str| only.is_empty() || only.iter().any(|o| name.starts_with(o.as_str()));
     let threads = rayon::current_num_threads();
-    println!("threads: {threads}; detected: {}", cpu::isa().name());
+    let timing = if threads == 1 { "CPU time of the thread" } else { "wall-clock" };
+    println!(
+        "threads: {threads} ({timing}); detected: {}; splits 512-bit: {}",
+        cpu::isa().name(),
+        cpu::splits_512()
+    );
     let c = cpu::caches();
     println!(
         "caches ({}): L1d {} KiB {}-way, L2 {} KiB, L3 {:.1} MiB per core",
@@ -151,6 +174,9 @@ fn main() {
         ] {
             let gf = f / t / 1e9;
             println!("{what:<36} {:>9.1} {gf:>9.1} {:>6.0}%", t * 1e3, 100.0 * gf / peak);
+        }
+        if model_only {
+            continue;
         }
         println!("{:<36} {:>9} {:>9} {:>7}", "other shapes", "ms", "GFLOP/s", "% peak");
         for &(name, m, k, n, bt) in SHAPES {

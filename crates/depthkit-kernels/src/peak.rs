@@ -1,32 +1,66 @@
-//! The machine's measured f32 FMA peak, the yardstick for the kernels' GFLOP/s.
+//! The machine's measured f32 FMA peak, the yardstick for the kernels' GFLOP/s, and the
+//! thread CPU clock the benchmarks time single-threaded kernels with.
 
 use std::time::Instant;
 
-use rayon::prelude::*;
-
 use crate::cpu::Isa;
 
-/// GFLOP/s (a multiply-add counts 2) of independent register-only FMAs of one family, on every
-/// thread of rayon's current pool at once, over about `millis` milliseconds. Returns 0 for a
-/// family this CPU lacks.
+/// Seconds of CPU time the calling thread has run (Linux: `CLOCK_THREAD_CPUTIME_ID`), or of
+/// wall-clock time since an arbitrary origin elsewhere. Time the thread spent preempted by
+/// other processes is not counted, so a single-threaded kernel timed with it reads the same
+/// on a shared machine as on a quiet one (caches aside).
+pub fn thread_seconds() -> f64 {
+    #[cfg(target_os = "linux")]
+    {
+        let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: `ts` is a valid, writable timespec; the call only writes it.
+        if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) } == 0 {
+            return ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9;
+        }
+    }
+    wall_seconds()
+}
+
+fn wall_seconds() -> f64 {
+    use std::sync::OnceLock;
+    static ORIGIN: OnceLock<Instant> = OnceLock::new();
+    ORIGIN.get_or_init(Instant::now).elapsed().as_secs_f64()
+}
+
+/// GFLOP/s (a multiply-add counts 2) of independent register-only FMAs of one family, summed
+/// over the threads of rayon's current pool, each running about `millis` milliseconds at the
+/// same time and timed by its own CPU clock ([`thread_seconds`]): the peak of the cores this
+/// process may use, not lowered by other processes sharing them. Returns 0 for a family this
+/// CPU lacks.
+///
+/// Both x86 families keep more independent accumulators than latency × throughput needs (4
+/// cycles × 2 FMAs a cycle for 256-bit vectors), so the loop is bound by the FMA ports alone;
+/// on CPUs that split 512-bit operations in two halves (AMD Zen 4) both read the same.
 pub fn fma_peak_gflops(isa: Isa, millis: u64) -> f64 {
     if !crate::cpu::supported(isa) {
         return 0.0;
     }
-    let threads = rayon::current_num_threads().max(1);
-    // Calibrate the iteration count on one thread, then time all of them together.
+    // Calibrate the iteration count on one thread, then run it on every thread at once.
     let mut iters = 1u64 << 16;
     loop {
-        let t = Instant::now();
+        let t = thread_seconds();
         std::hint::black_box(fma_loop(isa, iters));
-        if t.elapsed().as_millis() as u64 * 4 >= millis || iters >= 1 << 34 {
+        if (thread_seconds() - t) * 4000.0 >= millis as f64 || iters >= 1 << 34 {
             break;
         }
         iters *= 2;
     }
-    let t = Instant::now();
-    let flops: f64 = (0..threads).into_par_iter().map(|_| fma_loop(isa, iters)).sum();
-    flops / t.elapsed().as_secs_f64() / 1e9
+    let rates = rayon::broadcast(|_| {
+        // The best of three, so a preemption's cold caches and pipeline refill do not count.
+        (0..3)
+            .map(|_| {
+                let t = thread_seconds();
+                let flops = fma_loop(isa, iters);
+                flops / (thread_seconds() - t).max(1e-9)
+            })
+            .fold(0.0, f64::max)
+    });
+    rates.iter().sum::<f64>() / 1e9
 }
 
 /// Runs `iters` steps of 24 independent vector FMAs; returns the FLOPs done.
