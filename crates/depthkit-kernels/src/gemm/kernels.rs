@@ -174,6 +174,7 @@ pub(crate) mod x86 {
         // SAFETY (whole body): the caller guarantees the A values (k·14 packed, or
         // a[i·lda + p] for i < 14, p < k), k·32 floats at `b` and a 14 × 32 tile at `c`.
         unsafe {
+            prefetch_tile::<MR, 32>(c, ldc);
             for p in 0..k {
                 let b0 = _mm512_loadu_ps(bp);
                 let b1 = _mm512_loadu_ps(bp.add(16));
@@ -238,6 +239,7 @@ pub(crate) mod x86 {
         let mut bp = b;
         // SAFETY (whole body): as in `avx512_14x32_impl`, for a 6 × 16 tile.
         unsafe {
+            prefetch_tile::<MR, 16>(c, ldc);
             for p in 0..k {
                 let b0 = _mm256_loadu_ps(bp);
                 let b1 = _mm256_loadu_ps(bp.add(8));
@@ -250,6 +252,25 @@ pub(crate) mod x86 {
                 bp = bp.add(16);
             }
             store_tile_avx2(c, ldc, &lo, &hi, accumulate);
+        }
+    }
+
+    /// Asks for the cache lines of an `MR × NR` tile of C (rows `ldc` apart) before the k
+    /// loop, so that its loads and stores at the end do not wait for them: C is swept once
+    /// per inner slab, and between two slabs of a large product its tiles leave the L2.
+    ///
+    /// # Safety
+    /// None beyond x86-64's SSE: a prefetch never faults, and `c`, `ldc` only enter address
+    /// arithmetic.
+    #[inline(always)]
+    unsafe fn prefetch_tile<const MR: usize, const NR: usize>(c: *const f32, ldc: usize) {
+        for i in 0..MR {
+            let row = c.wrapping_add(i * ldc);
+            // A row of NR floats spans at most NR / 16 + 1 lines of 64 bytes.
+            for j in (0..NR).step_by(16).chain([NR - 1]) {
+                // SAFETY: a prefetch is a hint; any address is allowed.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(j).cast()) };
+            }
         }
     }
 
