@@ -2,12 +2,13 @@
 """Interleaved A/B of kernel-bench binaries (``cargo bench -p depthkit-kernels --bench gemm``).
 
     python scripts/bench/ab_gemm.py --rounds 5 [--threads 1] [--args "model avx512 avx2"] \\
-        NAME=PATH[:ENV=VALUE,...] NAME=PATH ...
+        NAME=PATH[:ENV=VALUE:...] NAME=PATH ...
 
 Each round runs every binary once (the order rotating from round to round) with the bench
 arguments ``--args`` and ``RAYON_NUM_THREADS=--threads``, plus the binary's own environment
 (``old=/tmp/gemm:DEPTHKIT_GEMM_BLOCKING=256,224,2048,fixed``), and reads its table lines
-(``shape  ms  GFLOP/s  % peak``). The report gives, per kernel family and shape, the median ms
+(``shape  ms  GFLOP/s  % peak``; rows of the "as the model runs it" table
+prefixed "as run:"). Add ``best`` to ``--args`` for each round's fastest call of each kernel. The report gives, per kernel family and shape, the median ms
 and median % of peak of each binary over the rounds, and the ratio of each binary's median to
 the first one's. With one thread the bench times the thread's CPU time, which other
 processes on a shared machine do not inflate (their cache traffic still does: quote medians).
@@ -27,16 +28,17 @@ FAMILY = re.compile(r"^(\S+) \(FMA peak ([\d.]+) GFLOP/s")
 def run_once(path, env_extra, args, threads):
     env = dict(os.environ, RAYON_NUM_THREADS=str(threads), **env_extra)
     out = subprocess.run([path, *args], env=env, capture_output=True, text=True, check=True).stdout
-    rows, family = {}, None
+    rows, family, table = {}, None, ""
     for line in out.splitlines():
         m = FAMILY.match(line)
         if m:
             family = m.group(1)
-            rows[(family, "FMA peak GFLOP/s")] = (float(m.group(2)), 100.0)
+            table = "as run: " if "as the model runs it" in line else ""
+            rows[(family, table + "FMA peak GFLOP/s")] = (float(m.group(2)), 100.0)
             continue
         m = ROW.match(line.strip())
         if m and family:
-            rows[(family, m.group(1).strip())] = (float(m.group(2)), float(m.group(4)))
+            rows[(family, table + m.group(1).strip())] = (float(m.group(2)), float(m.group(4)))
     return rows
 
 
@@ -45,13 +47,13 @@ def main():
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--args", default="model avx512 avx2")
-    p.add_argument("binaries", nargs="+", help="NAME=PATH[:ENV=VALUE,...]")
+    p.add_argument("binaries", nargs="+", help="NAME=PATH[:ENV=VALUE:...]")
     a = p.parse_args()
     bins = []
     for spec in a.binaries:
         name, rest = spec.split("=", 1)
-        path, _, envs = rest.partition(":")
-        env = dict(e.split("=", 1) for e in envs.split(",") if e)
+        path, *envs = rest.split(":")
+        env = dict(e.split("=", 1) for e in envs if e)
         bins.append((name, path, env))
     results = {name: [] for name, _, _ in bins}
     for r in range(a.rounds):

@@ -1,13 +1,15 @@
 //! GFLOP/s of each micro-kernel family on the shapes depthkit's models run, against the
 //! machine's measured FMA peak. `cargo bench -p depthkit-kernels --bench gemm [FAMILY...]`
-//! (families: amx, avx512, avx2, portable; all by default; `model`: only V2-Small's products).
+//! (families: amx, avx512, avx2, portable; all by default; `model`: only V2-Small's products;
+//! `best`: each kernel's fastest call instead of the median).
 //! Set RAYON_NUM_THREADS to compare thread counts. With one thread every time is the calling
 //! thread's CPU time (`peak::thread_seconds`), so that other processes on a shared machine do
-//! not count; with more, wall-clock time.
+//! not count; with more, wall-clock time. The share of peak of each timed call is against a
+//! short FMA-peak probe run right before it (`peak::PeakProbe`), and the tables give medians.
 
 use depthkit_kernels::cpu::{self, Isa};
 use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef};
-use depthkit_kernels::peak::{fma_peak_gflops, thread_seconds};
+use depthkit_kernels::peak::{thread_seconds, PeakProbe};
 
 /// Seconds on the clock the bench times with: the thread's CPU time on one thread, wall-clock
 /// time on several.
@@ -50,12 +52,72 @@ const SHAPES: &[(&str, usize, usize, usize, bool)] = &[
     ("unet 1024→1024 @16² b2 (W·col)", 1024, 9216, 512, false),
 ];
 
-/// Median seconds of `reps` calls (after one warm-up) of `product(A, B, C)` on one shape.
+/// Whether the tables give each kernel's fastest call instead of the median (argument `best`).
+static BEST: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Medians over the timed calls of one kernel: seconds, the FLOPs of a call, and the share
+/// of the FMA peak measured right before each call.
+#[derive(Clone, Copy)]
+struct Timed {
+    secs: f64,
+    flops: f64,
+    share: f64,
+}
+
+impl Timed {
+    /// `parts` run `times` times each: the seconds and FLOPs add up, and the share is the
+    /// FLOPs over the time each part would take at its own share.
+    fn total(parts: &[(Timed, usize)]) -> Timed {
+        let secs = parts.iter().map(|(t, n)| t.secs * *n as f64).sum();
+        let flops: f64 = parts.iter().map(|(t, n)| t.flops * *n as f64).sum();
+        let at_peak: f64 = parts.iter().map(|(t, n)| t.flops * *n as f64 / t.share).sum();
+        Timed { secs, flops, share: flops / at_peak }
+    }
+
+    fn print(&self, name: &str) {
+        let gf = self.flops / self.secs / 1e9;
+        println!("{name:<40} {:>9.2} {gf:>9.1} {:>6.0}%", self.secs * 1e3, 100.0 * self.share);
+    }
+}
+
+fn header(title: &str) {
+    println!("{title:<40} {:>9} {:>9} {:>7}", "ms", "GFLOP/s", "% peak");
+}
+
+/// One warm-up call, then `reps` timed calls of `run` (`flops` each), each right after a run
+/// of `probe`.
+fn measure(reps: usize, flops: f64, probe: &PeakProbe, mut run: impl FnMut()) -> Timed {
+    run();
+    let (mut secs, mut shares) = (Vec::new(), Vec::new());
+    for _ in 0..reps {
+        let peak = probe.gflops();
+        let t = clock();
+        run();
+        let dt = clock() - t;
+        secs.push(dt);
+        shares.push(flops / dt / 1e9 / peak.max(1e-9));
+    }
+    // The median, or with `best` the fastest call (other processes only ever slow one down).
+    let best = BEST.load(std::sync::atomic::Ordering::Relaxed);
+    let pick = |v: &mut Vec<f64>, low: bool| {
+        v.sort_by(f64::total_cmp);
+        match (best, low) {
+            (false, _) => v[v.len() / 2],
+            (true, true) => v[0],
+            (true, false) => v[v.len() - 1],
+        }
+    };
+    Timed { secs: pick(&mut secs, true), flops, share: pick(&mut shares, false) }
+}
+
+/// [`measure`] of `product(A, B, C)` on one `m × k · k × n` shape (B given transposed with
+/// `bt`).
 fn time_shape(
     (m, k, n, bt): (usize, usize, usize, bool),
     reps: usize,
+    probe: &PeakProbe,
     product: impl Fn(MatRef<'_>, MatRef<'_>, MatMut<'_>),
-) -> f64 {
+) -> Timed {
     let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
     let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
     let mut c = vec![0f32; m * n];
@@ -65,7 +127,8 @@ fn time_shape(
     } else {
         MatRef::row_major(&b, k, n).unwrap()
     };
-    median_seconds(reps, || product(am, bm, MatMut::row_major(&mut c, m, n).unwrap()))
+    let flops = 2.0 * (m * k * n) as f64;
+    measure(reps, flops, probe, || product(am, bm, MatMut::row_major(&mut c, m, n).unwrap()))
 }
 
 /// One warm-up call, then the median of `reps` timed calls, in seconds.
@@ -88,10 +151,10 @@ fn main() {
     // `epilogue` (the cost of fused bias/GELU/residual on a prepacked ViT-S fc1), `linears`
     // (the prepacked ViT-S linears), `conv` (the direct stride-1 convolution and its weight
     // gradient on the U-Net's and the DPT head's 3×3 layers).
-    let mut only: Vec<String> =
-        std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let mut only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
     let model_only = only.iter().any(|a| a == "model");
-    only.retain(|a| a != "model");
+    BEST.store(only.iter().any(|a| a == "best"), std::sync::atomic::Ordering::Relaxed);
+    only.retain(|a| a != "model" && a != "best");
     if model_only && only.is_empty() {
         only = ["avx512", "avx2", "portable"].map(String::from).to_vec();
     }
@@ -116,13 +179,17 @@ fn main() {
         depthkit_kernels::amx::engine().filter(|_| wanted("amx") || wanted("bf16"))
     {
         println!("\nbf16 on {} (inputs rounded to bf16, f32 accumulation)", engine.name());
-        println!("{:<36} {:>9} {:>9}", "shape", "ms", "GFLOP/s");
+        header("shape (% of the f32 FMA peak)");
+        let probe = PeakProbe::new(cpu::isa(), 10);
         for &(name, m, k, n, bt) in SHAPES {
-            let med = time_shape((m, k, n, bt), 7, |a, b, c| {
+            time_shape((m, k, n, bt), 7, &probe, |a, b, c| {
                 depthkit_kernels::amx::gemm_bf16(a, &b, c, false, true).unwrap()
-            });
-            println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
+            })
+            .print(name);
         }
+    }
+    if wanted(cpu::isa().name()) {
+        model_as_run();
     }
     if wanted("epilogue") {
         epilogues();
@@ -137,56 +204,169 @@ fn main() {
         if !cpu::supported(isa) || !wanted(isa.name()) {
             continue;
         }
-        let peak = fma_peak_gflops(isa, 400);
+        let probe = PeakProbe::new(isa, 10);
         let bl = depthkit_kernels::gemm::blocking(isa);
         println!(
-            "\n{} (FMA peak {peak:.0} GFLOP/s; {}×{} tile, KC {} MC {} NC {})",
+            "\n{} (FMA peak {:.0} GFLOP/s; {}×{} tile, KC {} MC {} NC {})",
             isa.name(),
+            depthkit_kernels::peak::fma_peak_gflops(isa, 300),
             bl.mr,
             bl.nr,
             bl.kc,
             bl.mc,
             bl.nc
         );
-        println!(
-            "{:<36} {:>9} {:>9} {:>7}",
-            "V2-Small 518×686 (B packed per call)", "ms", "GFLOP/s", "% peak"
-        );
-        let (mut total_s, mut total_flops) = (0.0, 0.0);
-        let mut family = [(0.0, 0.0); 2];
-        for (i, &(name, m, k, n, bt, times)) in MODEL.iter().enumerate() {
-            let reps = if isa == Isa::Portable { 2 } else { 7 };
-            let med =
-                time_shape((m, k, n, bt), reps, |a, b, c| gemm_with(isa, a, b, c, false).unwrap());
-            let flops = 2.0 * (m * k * n) as f64;
-            let gf = flops / med / 1e9;
-            println!("{name:<36} {:>9.2} {gf:>9.1} {:>6.0}%", med * 1e3, 100.0 * gf / peak);
-            total_s += med * times as f64;
-            total_flops += flops * times as f64;
-            let f = &mut family[usize::from(i >= 4)];
-            f.0 += med * times as f64;
-            f.1 += flops * times as f64;
+        header("V2-Small 518×686 (B packed per call)");
+        let reps = if isa == Isa::Portable { 3 } else { 7 };
+        let product =
+            |a: MatRef<'_>, b: MatRef<'_>, c: MatMut<'_>| gemm_with(isa, a, b, c, false).unwrap();
+        let mut parts = Vec::new();
+        for &(name, m, k, n, bt, times) in MODEL {
+            let t = time_shape((m, k, n, bt), reps, &probe, product);
+            t.print(name);
+            parts.push((t, times));
         }
-        for (what, (t, f)) in [
-            ("linears per forward", family[0]),
-            ("attention per forward", family[1]),
-            ("all per forward", (total_s, total_flops)),
-        ] {
-            let gf = f / t / 1e9;
-            println!("{what:<36} {:>9.1} {gf:>9.1} {:>6.0}%", t * 1e3, 100.0 * gf / peak);
-        }
+        Timed::total(&parts[..4]).print("linears per forward");
+        Timed::total(&parts[4..]).print("attention per forward");
+        Timed::total(&parts).print("all per forward");
         if model_only {
             continue;
         }
-        println!("{:<36} {:>9} {:>9} {:>7}", "other shapes", "ms", "GFLOP/s", "% peak");
+        header("other shapes");
         for &(name, m, k, n, bt) in SHAPES {
-            let reps = if isa == Isa::Portable { 2 } else { 7 };
-            let med =
-                time_shape((m, k, n, bt), reps, |a, b, c| gemm_with(isa, a, b, c, false).unwrap());
-            let gf = 2.0 * (m * k * n) as f64 / med / 1e9;
-            println!("{name:<36} {:>9.2} {gf:>9.1} {:>6.0}%", med * 1e3, 100.0 * gf / peak);
+            time_shape((m, k, n, bt), reps, &probe, product).print(name);
         }
     }
+}
+
+/// Query rows per attention block as `depthkit::ops::attention::fused_rows` picks them: the
+/// `rows × t` scores in a third of L2, at most a quarter of the rows per thread, rounded to
+/// whole panels of `mr` rows.
+fn attention_rows(t: usize, mr: usize) -> usize {
+    let by_cache = cpu::caches().l2 / 3 / (4 * t.max(1));
+    let per_thread = t.div_ceil(4 * rayon::current_num_threads().max(1));
+    ((by_cache.min(per_thread) + mr / 2) / mr).max(1) * mr
+}
+
+/// Which products of an attention layer [`attention_layer`] runs.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Stage {
+    /// The scores `Q·Kᵀ` only.
+    Scores,
+    /// `P·V` only (on whatever the scores buffer holds).
+    Values,
+    /// Both, with the softmax exponentials and the rows' normalisation between and after.
+    All,
+}
+
+thread_local! {
+    static SCORES: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// One V2-Small attention layer as `ops::attention::fused_qkv_f32` runs it: for each block of
+/// `rows` query rows (blocks spread over the pool), every head's scores against Kᵀ packed
+/// once, exponentials, `P·V` against V packed once into the merged output.
+fn attention_layer(
+    stage: Stage,
+    x: &[f32],
+    heads: &[(depthkit_kernels::PackedB, depthkit_kernels::PackedB)],
+    rows: usize,
+    out: &mut [f32],
+) {
+    use depthkit_kernels::gemm::gemm_prepacked;
+    use rayon::prelude::*;
+    let (t, d, hd) = (TOKENS, 384, 64);
+    let block = |(blk, o): (usize, &mut [f32])| {
+        SCORES.with(|buf| {
+            let (scores, inv) = &mut *buf.borrow_mut();
+            let (r0, n) = (blk * rows, rows.min(t - blk * rows));
+            scores.resize(n * t, 0.0);
+            inv.resize(n, 1.0);
+            for (h, (kt, v)) in heads.iter().enumerate() {
+                if stage != Stage::Values {
+                    let q = MatRef::new(&x[r0 * 3 * d + h * hd..], n, hd, 3 * d, 1).unwrap();
+                    let s = MatMut::row_major(&mut scores[..n * t], n, t).unwrap();
+                    gemm_prepacked(q, kt, s, false, true).unwrap();
+                }
+                if stage == Stage::All {
+                    depthkit_kernels::softmax::exp_rows(scores, t, 0.125, inv);
+                }
+                if stage != Stage::Scores {
+                    let p = MatRef::row_major(&scores[..n * t], n, t).unwrap();
+                    let om = MatMut::new(&mut o[h * hd..], n, hd, d).unwrap();
+                    gemm_prepacked(p, v, om, false, true).unwrap();
+                }
+                if stage == Stage::All {
+                    for (row, s) in o.chunks_mut(d).zip(inv.iter()) {
+                        row[h * hd..(h + 1) * hd].iter_mut().for_each(|v| *v *= s);
+                    }
+                }
+            }
+        })
+    };
+    // On one thread, the calling thread's (whose CPU clock times it), not the pool's.
+    if rayon::current_num_threads() == 1 {
+        out.chunks_mut(rows * d).enumerate().for_each(block);
+    } else {
+        out.par_chunks_mut(rows * d).enumerate().for_each(block);
+    }
+}
+
+/// V2-Small's products as the model runs them, on this process's family ([`cpu::isa`];
+/// `DEPTHKIT_ISA` picks another): the linears on weights packed once, attention in blocks of
+/// query rows on Kᵀ and V packed once per head ([`attention_layer`]).
+fn model_as_run() {
+    use depthkit_kernels::gemm::{gemm_prepacked, PackedB};
+    let isa = cpu::isa();
+    let probe = PeakProbe::new(isa, 10);
+    let mr = depthkit_kernels::gemm::blocking(isa).mr;
+    let rows = attention_rows(TOKENS, mr);
+    println!(
+        "\n{} (FMA peak {:.0} GFLOP/s): V2-Small 518×686 as the model runs it",
+        isa.name(),
+        depthkit_kernels::peak::fma_peak_gflops(isa, 300)
+    );
+    header("weights, Kᵀ and V packed once");
+    let mut linears = Vec::new();
+    for &(name, m, k, n, _, times) in &MODEL[..4] {
+        let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
+        let am = MatRef::row_major(&a, m, k).unwrap();
+        let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t());
+        let mut c = vec![0f32; m * n];
+        let t = measure(9, 2.0 * (m * k * n) as f64, &probe, || {
+            gemm_prepacked(am, &packed, MatMut::row_major(&mut c, m, n).unwrap(), false, false)
+                .unwrap()
+        });
+        t.print(name);
+        linears.push((t, times));
+    }
+    let (t, d, hd) = (TOKENS, 384, 64);
+    let x: Vec<f32> = (0..t * 3 * d).map(|i| ((i % 97) as f32 - 48.0) / 388.0).collect();
+    let heads: Vec<(PackedB, PackedB)> = (0..d / hd)
+        .map(|h| {
+            let k = MatRef::new(&x[d + h * hd..], t, hd, 3 * d, 1).unwrap();
+            let v = MatRef::new(&x[2 * d + h * hd..], t, hd, 3 * d, 1).unwrap();
+            (PackedB::new(k.t()), PackedB::new(v))
+        })
+        .collect();
+    let mut out = vec![0f32; t * d];
+    let flops = 2.0 * (t * t * d) as f64;
+    let mut time = |stage, flops| {
+        measure(7, flops, &probe, || attention_layer(stage, &x, &heads, rows, &mut out))
+    };
+    let qk = time(Stage::Scores, flops);
+    let pv = time(Stage::Values, flops);
+    let all = time(Stage::All, 2.0 * flops);
+    qk.print(&format!("attn q·kᵀ, 6 heads, {rows}-row blocks"));
+    pv.print(&format!("attn p·v, 6 heads, {rows}-row blocks"));
+    all.print("attn q·kᵀ, softmax, p·v, 6 heads");
+    let attention = [(qk, 12), (pv, 12)];
+    Timed::total(&linears).print("linears per forward");
+    Timed::total(&attention).print("attention products per forward");
+    Timed::total(&[(all, 12)]).print("attention + softmax per forward");
+    Timed::total(&[linears.as_slice(), &attention].concat()).print("all products per forward");
 }
 
 /// The prepacked fc1 product of ViT-S (1815 × 384 · 384 × 1536) with each fused epilogue, and

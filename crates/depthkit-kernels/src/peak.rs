@@ -37,37 +37,54 @@ fn wall_seconds() -> f64 {
 /// cycles × 2 FMAs a cycle for 256-bit vectors), so the loop is bound by the FMA ports alone;
 /// on CPUs that split 512-bit operations in two halves (AMD Zen 4) both read the same.
 pub fn fma_peak_gflops(isa: Isa, millis: u64) -> f64 {
-    if !crate::cpu::supported(isa) {
-        return 0.0;
-    }
-    // Calibrate the iteration count on one thread, then run it on every thread at once.
-    let mut iters = 1u64 << 16;
-    loop {
-        let t = thread_seconds();
-        std::hint::black_box(fma_loop(isa, iters));
-        if (thread_seconds() - t) * 4000.0 >= millis as f64 || iters >= 1 << 34 {
-            break;
+    let probe = PeakProbe::new(isa, millis / 3);
+    (0..3).map(|_| probe.gflops()).fold(0.0, f64::max)
+}
+
+/// A short FMA-peak measurement to repeat next to each timed kernel call, so that a kernel's
+/// share of peak compares it with the machine as it ran at that moment (a shared or virtual
+/// machine's cores slow down and speed up with their neighbours' load).
+#[derive(Debug, Clone, Copy)]
+pub struct PeakProbe {
+    isa: Isa,
+    iters: u64,
+}
+
+impl PeakProbe {
+    /// A probe of about `millis` milliseconds per thread (calibrated on the calling thread).
+    pub fn new(isa: Isa, millis: u64) -> PeakProbe {
+        let mut iters = 1u64 << 12;
+        while crate::cpu::supported(isa) && iters < 1 << 34 {
+            let t = thread_seconds();
+            std::hint::black_box(fma_loop(isa, iters));
+            if (thread_seconds() - t) * 1000.0 >= millis as f64 {
+                break;
+            }
+            iters *= 2;
         }
-        iters *= 2;
+        PeakProbe { isa, iters }
     }
-    let rates = rayon::broadcast(|_| {
-        // The best of three, so a preemption's cold caches and pipeline refill do not count.
-        (0..3)
-            .map(|_| {
-                let t = thread_seconds();
-                let flops = fma_loop(isa, iters);
-                flops / (thread_seconds() - t).max(1e-9)
-            })
-            .fold(0.0, f64::max)
-    });
-    rates.iter().sum::<f64>() / 1e9
+
+    /// GFLOP/s of one run on every thread of rayon's current pool at once (the sum of each
+    /// thread's rate on its own CPU clock); 0 for a family this CPU lacks.
+    pub fn gflops(&self) -> f64 {
+        if !crate::cpu::supported(self.isa) {
+            return 0.0;
+        }
+        let rates = rayon::broadcast(|_| {
+            let t = thread_seconds();
+            let flops = fma_loop(self.isa, self.iters);
+            flops / (thread_seconds() - t).max(1e-9)
+        });
+        rates.iter().sum::<f64>() / 1e9
+    }
 }
 
 /// Runs `iters` steps of 24 independent vector FMAs; returns the FLOPs done.
 fn fma_loop(isa: Isa, iters: u64) -> f64 {
     match isa {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: `fma_peak_gflops` checked that the CPU supports the family.
+        // SAFETY: the callers checked that the CPU supports the family.
         Isa::Avx512 => unsafe { x86::avx512(iters) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
