@@ -1,39 +1,90 @@
-//! The machine's measured f32 FMA peak, the yardstick for the kernels' GFLOP/s.
+//! The machine's measured f32 FMA peak, the yardstick for the kernels' GFLOP/s, and the
+//! thread CPU clock the benchmarks time single-threaded kernels with.
 
 use std::time::Instant;
 
-use rayon::prelude::*;
-
 use crate::cpu::Isa;
 
-/// GFLOP/s (a multiply-add counts 2) of independent register-only FMAs of one family, on every
-/// thread of rayon's current pool at once, over about `millis` milliseconds. Returns 0 for a
-/// family this CPU lacks.
-pub fn fma_peak_gflops(isa: Isa, millis: u64) -> f64 {
-    if !crate::cpu::supported(isa) {
-        return 0.0;
-    }
-    let threads = rayon::current_num_threads().max(1);
-    // Calibrate the iteration count on one thread, then time all of them together.
-    let mut iters = 1u64 << 16;
-    loop {
-        let t = Instant::now();
-        std::hint::black_box(fma_loop(isa, iters));
-        if t.elapsed().as_millis() as u64 * 4 >= millis || iters >= 1 << 34 {
-            break;
+/// Seconds of CPU time the calling thread has run (Linux: `CLOCK_THREAD_CPUTIME_ID`), or of
+/// wall-clock time since an arbitrary origin elsewhere. Time the thread spent preempted by
+/// other processes is not counted, so a single-threaded kernel timed with it reads the same
+/// on a shared machine as on a quiet one (caches aside).
+pub fn thread_seconds() -> f64 {
+    #[cfg(target_os = "linux")]
+    {
+        let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: `ts` is a valid, writable timespec; the call only writes it.
+        if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) } == 0 {
+            return ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9;
         }
-        iters *= 2;
     }
-    let t = Instant::now();
-    let flops: f64 = (0..threads).into_par_iter().map(|_| fma_loop(isa, iters)).sum();
-    flops / t.elapsed().as_secs_f64() / 1e9
+    wall_seconds()
+}
+
+fn wall_seconds() -> f64 {
+    use std::sync::OnceLock;
+    static ORIGIN: OnceLock<Instant> = OnceLock::new();
+    ORIGIN.get_or_init(Instant::now).elapsed().as_secs_f64()
+}
+
+/// GFLOP/s (a multiply-add counts 2) of independent register-only FMAs of one family, summed
+/// over the threads of rayon's current pool, each running about `millis` milliseconds at the
+/// same time and timed by its own CPU clock ([`thread_seconds`]): the peak of the cores this
+/// process may use, not lowered by other processes sharing them. Returns 0 for a family this
+/// CPU lacks.
+///
+/// Both x86 families keep more independent accumulators than latency × throughput needs (4
+/// cycles × 2 FMAs a cycle for 256-bit vectors), so the loop is bound by the FMA ports alone;
+/// on CPUs that split 512-bit operations in two halves (AMD Zen 4) both read the same.
+pub fn fma_peak_gflops(isa: Isa, millis: u64) -> f64 {
+    let probe = PeakProbe::new(isa, millis / 3);
+    (0..3).map(|_| probe.gflops()).fold(0.0, f64::max)
+}
+
+/// A short FMA-peak measurement to repeat next to each timed kernel call, so that a kernel's
+/// share of peak compares it with the machine as it ran at that moment (a shared or virtual
+/// machine's cores slow down and speed up with their neighbours' load).
+#[derive(Debug, Clone, Copy)]
+pub struct PeakProbe {
+    isa: Isa,
+    iters: u64,
+}
+
+impl PeakProbe {
+    /// A probe of about `millis` milliseconds per thread (calibrated on the calling thread).
+    pub fn new(isa: Isa, millis: u64) -> PeakProbe {
+        let mut iters = 1u64 << 12;
+        while crate::cpu::supported(isa) && iters < 1 << 34 {
+            let t = thread_seconds();
+            std::hint::black_box(fma_loop(isa, iters));
+            if (thread_seconds() - t) * 1000.0 >= millis as f64 {
+                break;
+            }
+            iters *= 2;
+        }
+        PeakProbe { isa, iters }
+    }
+
+    /// GFLOP/s of one run on every thread of rayon's current pool at once (the sum of each
+    /// thread's rate on its own CPU clock); 0 for a family this CPU lacks.
+    pub fn gflops(&self) -> f64 {
+        if !crate::cpu::supported(self.isa) {
+            return 0.0;
+        }
+        let rates = rayon::broadcast(|_| {
+            let t = thread_seconds();
+            let flops = fma_loop(self.isa, self.iters);
+            flops / (thread_seconds() - t).max(1e-9)
+        });
+        rates.iter().sum::<f64>() / 1e9
+    }
 }
 
 /// Runs `iters` steps of 24 independent vector FMAs; returns the FLOPs done.
 fn fma_loop(isa: Isa, iters: u64) -> f64 {
     match isa {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: `fma_peak_gflops` checked that the CPU supports the family.
+        // SAFETY: the callers checked that the CPU supports the family.
         Isa::Avx512 => unsafe { x86::avx512(iters) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
