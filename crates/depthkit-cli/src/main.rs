@@ -24,6 +24,7 @@ enum Command {
     Bench(cmd::bench::BenchArgs),
     Synth(cmd::synth::SynthArgs),
     Show(cmd::show::ShowArgs),
+    Stereo(cmd::stereo::StereoArgs),
     /// Score a model or saved predictions on DIODE: standard metrics, alignment, JSON report.
     ///
     /// AbsRel, SqRel, RMSE, RMSE(log), log10, SILog (λ = 0.5, not ×100) and δ < 1.25, 1.25²,
@@ -59,6 +60,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => cmd::bench::run(args),
         Command::Synth(args) => cmd::synth::run(args),
         Command::Show(args) => cmd::show::run(args),
+        Command::Stereo(args) => cmd::stereo::run(args),
         Command::Eval(args) => cmd::eval::run(args),
         Command::Train(args) => cmd::train::run(args),
         Command::Demo(args) => cmd::demo::run(args),

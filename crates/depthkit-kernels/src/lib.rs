@@ -44,6 +44,7 @@ pub mod im2col;
 pub mod norm;
 pub mod peak;
 pub mod pool;
+pub mod sgm;
 pub mod softmax;
 pub mod switches;
 mod tile;

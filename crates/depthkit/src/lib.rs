@@ -35,6 +35,7 @@
 //! - [`device`]: CPU / CUDA / Metal choice.
 //! - [`fsutil`]: atomic writes; no output is ever half-written.
 //! - [`error`]: the typed [`Error`] every fallible function returns.
+//! - [`stereo`]: stereo matching (semi-global matching), calibration, PFM, Middlebury metrics.
 //! - [`predictor`]: [`Predictor`], Depth Anything or a training run behind one `predict`.
 
 // SIMD and raw pointers live in depthkit-kernels, behind safe functions (ARCHITECTURE.md).
@@ -55,6 +56,7 @@ pub mod pipeline;
 pub mod predictor;
 pub mod process;
 pub mod run_dir;
+pub mod stereo;
 pub mod train;
 pub mod transform;
 pub mod viz;

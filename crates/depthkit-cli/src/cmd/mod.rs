@@ -6,5 +6,6 @@ pub mod demo;
 pub mod eval;
 pub mod predict;
 pub mod show;
+pub mod stereo;
 pub mod synth;
 pub mod train;

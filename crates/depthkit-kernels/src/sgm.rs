@@ -1,0 +1,749 @@
+//! Semi-global matching on census costs: the loops over every pixel and disparity.
+//!
+//! H. Hirschmüller, "Stereo Processing by Semiglobal Matching and Mutual Information", IEEE
+//! TPAMI 30(2), 2008; census costs as in Zabih & Woodfill, ECCV 1994.
+//!
+//! - [`census`]: the 9 × 7 census transform (62 bits per pixel, replicated borders).
+//! - [`census_costs`]: the matching-cost volume, Hamming distances of census signatures.
+//! - [`aggregate`]: path-wise aggregation with P1/P2 penalties over 4 or 8 directions, as
+//!   two passes (top-down and bottom-up) that run at the same time.
+//! - [`winners`]: winner-take-all over the aggregated costs with a parabola through the
+//!   neighbours for sub-pixel disparities, an optional uniqueness test, and the right view's
+//!   integer disparities from the same volume (for the left-right check).
+//!
+//! Volumes are `[y][x][d]`, disparity fastest, `nd` disparities `0..nd` (a multiple of 16).
+//! The vector paths (AVX2, AVX-512BW) compute the same integer arithmetic as the portable
+//! path, with saturating adds in both, and take minima and sums in the same order, so every
+//! result is the portable path's to the bit (`tests/sgm.rs`). `cpu::isa()` picks the path;
+//! `DEPTHKIT_ISA=avx2|portable` caps it.
+
+use rayon::prelude::*;
+
+use crate::cpu::{self, Isa};
+
+/// Bits of a census signature: the 9 × 7 window without its centre.
+pub const CENSUS_BITS: u32 = 62;
+
+/// The cost of a disparity whose match would lie left of the right image (`x < d`): the
+/// largest census distance, so that such a disparity never beats a seen one.
+pub const OUT_OF_VIEW: u8 = CENSUS_BITS as u8;
+
+/// The largest P2 [`aggregate`] accepts: a path's cost stays below `62 + P2`, so eight
+/// paths summed stay far below `u16::MAX` and no addition saturates.
+pub const MAX_P2: u16 = 2048;
+
+/// Path costs beyond either end of the disparity range: never the minimum.
+const SENTINEL: u16 = 0x7FFF;
+
+/// Which vector code runs for a requested ISA on this CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Level {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+fn level(isa: Isa) -> Level {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        let avx2 = cpu::supported(Isa::Avx2Fma) && has!("popcnt") && has!("sse4.1");
+        let avx512 = avx2
+            && cpu::supported(Isa::Avx512)
+            && has!("avx512bw")
+            && has!("avx512vl")
+            && has!("avx512vpopcntdq");
+        match isa {
+            Isa::Avx512 if avx512 => Level::Avx512,
+            Isa::Avx512 | Isa::Avx2Fma if avx2 => Level::Avx2,
+            _ => Level::Portable,
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = isa;
+        Level::Portable
+    }
+}
+
+/// The name of the code [`aggregate`] and [`winners`] run for `isa` on this CPU (for logs).
+pub fn path_name(isa: Isa) -> &'static str {
+    match level(isa) {
+        Level::Portable => "portable",
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2 => "avx2",
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx512 => "avx512bw",
+    }
+}
+
+/// The 9 × 7 census transform of a `h × w` grey image into `out` (`h · w` signatures).
+///
+/// Bit `k` (from the most significant of the 62) is set when the `k`-th neighbour in
+/// row-major window order is darker than the centre. Pixels outside the image take the value
+/// of the nearest border pixel.
+///
+/// # Panics
+/// If `w` or `h` is 0 or a length is not `w · h`.
+pub fn census(img: &[u8], w: usize, h: usize, out: &mut [u64]) {
+    assert!(
+        w >= 1 && h >= 1 && img.len() == w * h && out.len() == w * h,
+        "census: {} pixels in, {} out, for {w}×{h}",
+        img.len(),
+        out.len()
+    );
+    const RX: usize = 4;
+    const RY: usize = 3;
+    let pw = w + 2 * RX;
+    let mut pad = vec![0u8; pw * (h + 2 * RY)];
+    for (py, row) in pad.chunks_exact_mut(pw).enumerate() {
+        let src = &img[py.saturating_sub(RY).min(h - 1) * w..][..w];
+        for (px, v) in row.iter_mut().enumerate() {
+            *v = src[px.saturating_sub(RX).min(w - 1)];
+        }
+    }
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        row.fill(0);
+        let centre = &pad[(y + RY) * pw + RX..][..w];
+        for dy in 0..=2 * RY {
+            for dx in 0..=2 * RX {
+                if (dy, dx) == (RY, RX) {
+                    continue;
+                }
+                let nb = &pad[(y + dy) * pw + dx..][..w];
+                for ((o, &n), &c) in row.iter_mut().zip(nb).zip(centre) {
+                    *o = (*o << 1) | u64::from(n < c);
+                }
+            }
+        }
+    });
+}
+
+/// The census matching costs of a rectified pair: `out[(y·w + x)·nd + d]` is the Hamming
+/// distance between `left[y·w + x]` and `right[y·w + x − d]`, or [`OUT_OF_VIEW`] for `x < d`.
+///
+/// # Panics
+/// If a length does not match `w · h` (`w · h · nd` for `out`) or `nd` is 0.
+pub fn census_costs(left: &[u64], right: &[u64], w: usize, h: usize, nd: usize, out: &mut [u8]) {
+    census_costs_with(cpu::isa(), left, right, w, h, nd, out)
+}
+
+/// [`census_costs`] on the code for `isa` (or the next one down that this CPU runs).
+pub fn census_costs_with(
+    isa: Isa,
+    left: &[u64],
+    right: &[u64],
+    w: usize,
+    h: usize,
+    nd: usize,
+    out: &mut [u8],
+) {
+    let n = w.checked_mul(h).and_then(|n| n.checked_mul(nd));
+    assert!(
+        nd >= 1 && left.len() == w * h && right.len() == w * h && n == Some(out.len()),
+        "census_costs: {} and {} signatures, {} costs, for {w}×{h}×{nd}",
+        left.len(),
+        right.len(),
+        out.len()
+    );
+    if out.is_empty() {
+        return;
+    }
+    let level = level(isa);
+    out.par_chunks_mut(w * nd).enumerate().for_each(|(y, row)| {
+        let l = &left[y * w..][..w];
+        let r = &right[y * w..][..w];
+        // rev[w − 1 − x + d] = right[x − d]: contiguous in d for each x. Entries past w stand
+        // for x < d and are overwritten below.
+        let mut rev = vec![0u64; w + nd];
+        for (j, v) in rev[..w].iter_mut().enumerate() {
+            *v = r[w - 1 - j];
+        }
+        match level {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `level` found AVX-512F/BW/VL and VPOPCNTDQ on this CPU.
+            Level::Avx512 => unsafe { x86::costs_row_avx512(l, &rev, nd, row) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `level` found AVX2 and POPCNT on this CPU.
+            Level::Avx2 => unsafe { x86::costs_row_avx2(l, &rev, nd, row) },
+            Level::Portable => costs_row(l, &rev, nd, row),
+        }
+        for (x, c) in row.chunks_exact_mut(nd).take(nd.min(w)).enumerate() {
+            c[x + 1..].fill(OUT_OF_VIEW);
+        }
+    });
+}
+
+/// One row of costs (see [`census_costs`]); `rev` is the right row reversed, `w + nd` long.
+#[inline(always)]
+fn costs_row(l: &[u64], rev: &[u64], nd: usize, row: &mut [u8]) {
+    let w = l.len();
+    for (x, (c, &lx)) in row.chunks_exact_mut(nd).zip(l).enumerate() {
+        for (c, &rv) in c.iter_mut().zip(&rev[w - 1 - x..][..nd]) {
+            *c = (lx ^ rv).count_ones() as u8;
+        }
+    }
+}
+
+/// Aggregation directions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Paths {
+    /// Left, right, up, down.
+    Four,
+    /// The four and the diagonals (Hirschmüller's recommended minimum).
+    Eight,
+}
+
+/// Aggregates a cost volume along `paths` with penalties `p1` (a disparity change of one) and
+/// `p2` (a larger change): the top-down pass (→, ↓, ↘, ↙) into `down`, the bottom-up pass
+/// (←, ↑, ↖, ↗) into `up`, run at the same time. The aggregated cost of `(x, y, d)` is
+/// `down + up` (as [`winners`] adds them).
+///
+/// Along a path `r`, `L(p, d) = C(p, d) + min(L(p−r, d), L(p−r, d±1) + P1, min L(p−r) + P2)
+/// − min L(p−r)`, starting with `L = C` where the path enters the image.
+///
+/// # Panics
+/// If `nd` is not a positive multiple of 16, a length is not `w · h · nd`, or not
+/// `p1 ≤ p2 ≤ MAX_P2`.
+#[allow(clippy::too_many_arguments)]
+pub fn aggregate(
+    costs: &[u8],
+    w: usize,
+    h: usize,
+    nd: usize,
+    (p1, p2): (u16, u16),
+    paths: Paths,
+    down: &mut [u16],
+    up: &mut [u16],
+) {
+    aggregate_with(cpu::isa(), costs, w, h, nd, (p1, p2), paths, down, up)
+}
+
+/// [`aggregate`] on the code for `isa` (or the next one down that this CPU runs).
+#[allow(clippy::too_many_arguments)]
+pub fn aggregate_with(
+    isa: Isa,
+    costs: &[u8],
+    w: usize,
+    h: usize,
+    nd: usize,
+    (p1, p2): (u16, u16),
+    paths: Paths,
+    down: &mut [u16],
+    up: &mut [u16],
+) {
+    let n = w.checked_mul(h).and_then(|n| n.checked_mul(nd));
+    assert!(nd >= 16 && nd.is_multiple_of(16), "aggregate: {nd} disparities, not a multiple of 16");
+    assert!(
+        n == Some(costs.len()) && down.len() == costs.len() && up.len() == costs.len(),
+        "aggregate: {} costs, {} and {} outputs, for {w}×{h}×{nd}",
+        costs.len(),
+        down.len(),
+        up.len()
+    );
+    assert!(p1 <= p2 && p2 <= MAX_P2, "aggregate: penalties P1 = {p1}, P2 = {p2}");
+    if costs.is_empty() {
+        return;
+    }
+    let g = Geometry { w, h, nd, p1, p2, paths };
+    let level = level(isa);
+    rayon::join(|| run_pass(level, costs, g, false, down), || run_pass(level, costs, g, true, up));
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Geometry {
+    w: usize,
+    h: usize,
+    nd: usize,
+    p1: u16,
+    p2: u16,
+    paths: Paths,
+}
+
+fn run_pass(level: Level, costs: &[u8], g: Geometry, reverse: bool, out: &mut [u16]) {
+    match level {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `level` found AVX-512F/BW/VL on this CPU.
+        Level::Avx512 => unsafe { x86::pass_avx512(costs, g, reverse, out) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `level` found AVX2 and SSE4.1 on this CPU.
+        Level::Avx2 => unsafe { x86::pass_avx2(costs, g, reverse, out) },
+        Level::Portable => pass::<Portable>(costs, g, reverse, out),
+    }
+}
+
+/// The path update of one pixel for `N` directions at once.
+trait Step {
+    /// For each direction `k`: `cur[k][1 + d] = L(d)` from the previous pixel's path costs
+    /// `prev[k][1 + d]` (whose minimum is `pmin[k]`; `prev[k][0]` and `prev[k][nd + 1]` are
+    /// sentinels), and `out[d] = Σ_k L_k(d)`. Returns each direction's minimum.
+    ///
+    /// `c` and `out` hold `nd` values, `prev[k]` and `cur[k]` `nd + 2`, `nd` a multiple of 16.
+    fn pixel<const N: usize>(
+        c: &[u8],
+        prev: [&[u16]; N],
+        pmin: [u16; N],
+        cur: [&mut [u16]; N],
+        out: &mut [u16],
+        p1: u16,
+        p2: u16,
+    ) -> [u16; N];
+}
+
+struct Portable;
+
+impl Step for Portable {
+    #[inline(always)]
+    fn pixel<const N: usize>(
+        c: &[u8],
+        prev: [&[u16]; N],
+        pmin: [u16; N],
+        cur: [&mut [u16]; N],
+        out: &mut [u16],
+        p1: u16,
+        p2: u16,
+    ) -> [u16; N] {
+        let nd = c.len();
+        out[..nd].fill(0);
+        let mut mins = [u16::MAX; N];
+        for (k, q) in cur.into_iter().enumerate() {
+            let p = prev[k];
+            let jump = pmin[k].saturating_add(p2);
+            let mut mn = u16::MAX;
+            for d in 0..nd {
+                let m = p[d + 1].min(jump).min(p[d].min(p[d + 2]).saturating_add(p1));
+                let l = u16::from(c[d]).saturating_add(m.saturating_sub(pmin[k]));
+                q[d + 1] = l;
+                mn = mn.min(l);
+                out[d] = out[d].saturating_add(l);
+            }
+            mins[k] = mn;
+        }
+        mins
+    }
+}
+
+/// One aggregation pass over the image: top-down and left to right, or (`reverse`) bottom-up
+/// and right to left. Directions: the previous pixel of the row (H), and for eight paths the
+/// previous row at `x` (V), at the previous column (D1) and at the next column (D2); for four
+/// paths H and V.
+#[inline(always)]
+fn pass<S: Step>(costs: &[u8], g: Geometry, reverse: bool, out: &mut [u16]) {
+    let Geometry { w, h, nd, p1, p2, paths } = g;
+    let dp = nd + 2;
+    let rows_dirs = if paths == Paths::Eight { 3 } else { 1 };
+    let fresh = || {
+        let mut b = vec![0u16; dp];
+        b[0] = SENTINEL;
+        b[nd + 1] = SENTINEL;
+        b
+    };
+    let zero = fresh();
+    let fresh_rows = || fresh().repeat(rows_dirs * w);
+    // Path costs of the previous and the current row, direction-major ([k][x][1 + d]), and
+    // their minima ([k][x]). The virtual row before the first holds zeros: L = C there.
+    let (mut prev, mut cur) = (fresh_rows(), fresh_rows());
+    let (mut prev_min, mut cur_min) = (vec![0u16; rows_dirs * w], vec![0u16; rows_dirs * w]);
+    let (mut h_prev, mut h_cur) = (fresh(), fresh());
+    let plane = w * dp;
+    for step_y in 0..h {
+        let y = if reverse { h - 1 - step_y } else { step_y };
+        let mut h_min = 0u16;
+        for step_x in 0..w {
+            let x = if reverse { w - 1 - step_x } else { step_x };
+            let c = &costs[(y * w + x) * nd..][..nd];
+            let o = &mut out[(y * w + x) * nd..][..nd];
+            let first = step_x == 0;
+            let (hp, hm) = if first { (&zero[..], 0) } else { (&h_prev[..], h_min) };
+            let vp = &prev[x * dp..][..dp];
+            let vm = prev_min[x];
+            if paths == Paths::Four {
+                let (cv, _) = cur.split_at_mut(plane);
+                let [m_h, m_v] = S::pixel(
+                    c,
+                    [hp, vp],
+                    [hm, vm],
+                    [&mut h_cur[..], &mut cv[x * dp..][..dp]],
+                    o,
+                    p1,
+                    p2,
+                );
+                h_min = m_h;
+                cur_min[x] = m_v;
+            } else {
+                // The previous column in scan order (x − 1 top-down, x + 1 bottom-up) and the
+                // next one, where they exist.
+                let back = (!first).then(|| if reverse { x + 1 } else { x - 1 });
+                let last = step_x == w - 1;
+                let ahead = (!last).then(|| if reverse { x - 1 } else { x + 1 });
+                let (d1p, d1m) = match back {
+                    Some(b) => (&prev[plane + b * dp..][..dp], prev_min[w + b]),
+                    None => (&zero[..], 0),
+                };
+                let (d2p, d2m) = match ahead {
+                    Some(a) => (&prev[2 * plane + a * dp..][..dp], prev_min[2 * w + a]),
+                    None => (&zero[..], 0),
+                };
+                let (cv, rest) = cur.split_at_mut(plane);
+                let (c1, c2) = rest.split_at_mut(plane);
+                let [m_h, m_v, m_1, m_2] = S::pixel(
+                    c,
+                    [hp, vp, d1p, d2p],
+                    [hm, vm, d1m, d2m],
+                    [
+                        &mut h_cur[..],
+                        &mut cv[x * dp..][..dp],
+                        &mut c1[x * dp..][..dp],
+                        &mut c2[x * dp..][..dp],
+                    ],
+                    o,
+                    p1,
+                    p2,
+                );
+                h_min = m_h;
+                cur_min[x] = m_v;
+                cur_min[w + x] = m_1;
+                cur_min[2 * w + x] = m_2;
+            }
+            std::mem::swap(&mut h_prev, &mut h_cur);
+        }
+        std::mem::swap(&mut prev, &mut cur);
+        std::mem::swap(&mut prev_min, &mut cur_min);
+    }
+}
+
+/// Winner-take-all over the aggregated costs `down + up` (see [`aggregate`]).
+///
+/// - `left[y·w + x]`: the disparity of least cost (the smallest on ties), refined by the
+///   parabola through its neighbours' costs, `d + (S(d−1) − S(d+1)) / (2·max(S(d−1) − 2S(d)
+///   + S(d+1), 1))` (the integer `d` at either end of the range); `f32::INFINITY` when
+///   `uniqueness > 0` and some disparity more than one away costs less than
+///   `S(d) · 100 / (100 − uniqueness)` (OpenCV's `uniquenessRatio`).
+/// - `right[y·w + x]`: the right view's integer disparity, the `d` of least `S(x + d, y, d)`
+///   (the smallest on ties).
+///
+/// # Panics
+/// If the lengths do not match `w · h · nd` and `w · h`, `nd` is not a positive multiple of
+/// 16, or `uniqueness ≥ 100`.
+#[allow(clippy::too_many_arguments)]
+pub fn winners(
+    down: &[u16],
+    up: &[u16],
+    w: usize,
+    h: usize,
+    nd: usize,
+    uniqueness: u8,
+    left: &mut [f32],
+    right: &mut [u16],
+) {
+    winners_with(cpu::isa(), down, up, w, h, nd, uniqueness, left, right)
+}
+
+/// [`winners`] on the code for `isa` (or the next one down that this CPU runs).
+#[allow(clippy::too_many_arguments)]
+pub fn winners_with(
+    isa: Isa,
+    down: &[u16],
+    up: &[u16],
+    w: usize,
+    h: usize,
+    nd: usize,
+    uniqueness: u8,
+    left: &mut [f32],
+    right: &mut [u16],
+) {
+    let n = w.checked_mul(h).and_then(|n| n.checked_mul(nd));
+    assert!(
+        nd >= 16 && nd.is_multiple_of(16) && uniqueness < 100,
+        "winners: {nd} disparities (a multiple of 16), uniqueness {uniqueness}"
+    );
+    assert!(
+        n == Some(down.len())
+            && up.len() == down.len()
+            && left.len() == w * h
+            && right.len() == w * h,
+        "winners: volumes of {} and {}, maps of {} and {}, for {w}×{h}×{nd}",
+        down.len(),
+        up.len(),
+        left.len(),
+        right.len()
+    );
+    if left.is_empty() {
+        return;
+    }
+    let level = level(isa);
+    let rows = down.par_chunks(w * nd).zip(up.par_chunks(w * nd));
+    rows.zip(left.par_chunks_mut(w).zip(right.par_chunks_mut(w))).for_each_init(
+        || (vec![0u16; w * nd], vec![u16::MAX; w]),
+        |(sum, best), ((a, b), (lrow, rrow))| {
+            for ((s, &a), &b) in sum.iter_mut().zip(a).zip(b) {
+                *s = a.saturating_add(b);
+            }
+            for (s, l) in sum.chunks_exact(nd).zip(lrow.iter_mut()) {
+                let (d, m) = argmin(level, s);
+                *l = refine(s, d, m, uniqueness);
+            }
+            // Right view: pixel x − d sees left pixel x at disparity d.
+            best.fill(u16::MAX);
+            rrow.fill(0);
+            for (x, s) in sum.chunks_exact(nd).enumerate() {
+                for (d, &v) in s.iter().enumerate().take(x + 1) {
+                    let xr = x - d;
+                    if v < best[xr] {
+                        best[xr] = v;
+                        rrow[xr] = d as u16;
+                    }
+                }
+            }
+        },
+    );
+}
+
+/// The sub-pixel disparity at the integer minimum `d` (cost `m`), or infinity when it is not
+/// unique enough.
+fn refine(s: &[u16], d: usize, m: u16, uniqueness: u8) -> f32 {
+    if uniqueness > 0 {
+        let limit = u32::from(m) * 100;
+        let keep = u32::from(100 - uniqueness);
+        let rival =
+            s.iter().enumerate().any(|(k, &v)| k.abs_diff(d) > 1 && u32::from(v) * keep < limit);
+        if rival {
+            return f32::INFINITY;
+        }
+    }
+    if d == 0 || d + 1 == s.len() {
+        return d as f32;
+    }
+    let (a, b, c) = (i32::from(s[d - 1]), i32::from(s[d]), i32::from(s[d + 1]));
+    let denom = (a + c - 2 * b).max(1);
+    d as f32 + (a - c) as f32 / (2 * denom) as f32
+}
+
+/// The first index of the least value of `s` (`nd` values, a multiple of 16) and that value.
+fn argmin(level: Level, s: &[u16]) -> (usize, u16) {
+    match level {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `level` found AVX2 (and, for AVX-512, AVX-512BW) on this CPU; the length
+        // is a multiple of 16 (checked by `winners_with`).
+        Level::Avx2 | Level::Avx512 => unsafe { x86::argmin_avx2(s) },
+        Level::Portable => {
+            let mut best = (0, s[0]);
+            for (d, &v) in s.iter().enumerate() {
+                if v < best.1 {
+                    best = (d, v);
+                }
+            }
+            best
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    use super::{costs_row, pass, Geometry, Step};
+
+    #[target_feature(enable = "avx2,popcnt")]
+    pub(super) fn costs_row_avx2(l: &[u64], rev: &[u64], nd: usize, row: &mut [u8]) {
+        // The portable loop, compiled for AVX2: LLVM vectorises the population counts.
+        costs_row(l, rev, nd, row)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vpopcntdq,popcnt")]
+    pub(super) fn costs_row_avx512(l: &[u64], rev: &[u64], nd: usize, row: &mut [u8]) {
+        // The portable loop, compiled with VPOPCNTQ.
+        costs_row(l, rev, nd, row)
+    }
+
+    #[target_feature(enable = "avx2,sse4.1")]
+    pub(super) fn pass_avx2(costs: &[u8], g: Geometry, reverse: bool, out: &mut [u16]) {
+        pass::<Avx2>(costs, g, reverse, out)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,sse4.1")]
+    pub(super) fn pass_avx512(costs: &[u8], g: Geometry, reverse: bool, out: &mut [u16]) {
+        pass::<Avx512>(costs, g, reverse, out)
+    }
+
+    /// The least of 16 u16 lanes.
+    #[inline(always)]
+    unsafe fn hmin256(v: __m256i) -> u16 {
+        // SAFETY: AVX2 and SSE4.1 (the caller's contract).
+        unsafe {
+            let m = _mm_min_epu16(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+            _mm_extract_epi16::<0>(_mm_minpos_epu16(m)) as u16
+        }
+    }
+
+    /// One 16-disparity chunk of one direction (see [`Step::pixel`]): the new path costs,
+    /// stored at `q`, from the previous ones around `p` (`p` = `prev + i`, so `p + 1` is
+    /// disparity `i`).
+    ///
+    /// # Safety
+    /// AVX2; `p ..= p + 17` readable, `q .. q + 16` writable.
+    #[inline(always)]
+    unsafe fn chunk256(
+        cv: __m256i,
+        p: *const u16,
+        q: *mut u16,
+        jump: __m256i,
+        pm: __m256i,
+        p1v: __m256i,
+    ) -> __m256i {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let lft = _mm256_loadu_si256(p.cast());
+            let mid = _mm256_loadu_si256(p.add(1).cast());
+            let rgt = _mm256_loadu_si256(p.add(2).cast());
+            let m = _mm256_min_epu16(
+                _mm256_min_epu16(mid, jump),
+                _mm256_adds_epu16(_mm256_min_epu16(lft, rgt), p1v),
+            );
+            let l = _mm256_adds_epu16(cv, _mm256_subs_epu16(m, pm));
+            _mm256_storeu_si256(q.cast(), l);
+            l
+        }
+    }
+
+    struct Avx2;
+
+    impl Step for Avx2 {
+        #[inline(always)]
+        fn pixel<const N: usize>(
+            c: &[u8],
+            prev: [&[u16]; N],
+            pmin: [u16; N],
+            cur: [&mut [u16]; N],
+            out: &mut [u16],
+            p1: u16,
+            p2: u16,
+        ) -> [u16; N] {
+            let nd = c.len();
+            assert!(nd.is_multiple_of(16) && out.len() == nd);
+            assert!((0..N).all(|k| prev[k].len() == nd + 2 && cur[k].len() == nd + 2));
+            // SAFETY: only reached from `pass_avx2` / `pass_avx512` (AVX2 and SSE4.1
+            // present); chunk i reads prev[k][i ..= i + 17] < nd + 2 and writes
+            // cur[k][i + 1 .. i + 17], out[i .. i + 16], c[i .. i + 16] (lengths above).
+            unsafe {
+                let p1v = _mm256_set1_epi16(p1 as i16);
+                let jump: [__m256i; N] =
+                    std::array::from_fn(|k| _mm256_set1_epi16(pmin[k].saturating_add(p2) as i16));
+                let pm: [__m256i; N] = std::array::from_fn(|k| _mm256_set1_epi16(pmin[k] as i16));
+                let mut mv = [_mm256_set1_epi16(-1); N];
+                for i in (0..nd).step_by(16) {
+                    let cv = _mm256_cvtepu8_epi16(_mm_loadu_si128(c.as_ptr().add(i).cast()));
+                    let mut sum = _mm256_setzero_si256();
+                    for k in 0..N {
+                        let q = cur[k].as_mut_ptr().add(1 + i);
+                        let l = chunk256(cv, prev[k].as_ptr().add(i), q, jump[k], pm[k], p1v);
+                        mv[k] = _mm256_min_epu16(mv[k], l);
+                        sum = _mm256_adds_epu16(sum, l);
+                    }
+                    _mm256_storeu_si256(out.as_mut_ptr().add(i).cast(), sum);
+                }
+                std::array::from_fn(|k| hmin256(mv[k]))
+            }
+        }
+    }
+
+    struct Avx512;
+
+    impl Step for Avx512 {
+        #[inline(always)]
+        fn pixel<const N: usize>(
+            c: &[u8],
+            prev: [&[u16]; N],
+            pmin: [u16; N],
+            cur: [&mut [u16]; N],
+            out: &mut [u16],
+            p1: u16,
+            p2: u16,
+        ) -> [u16; N] {
+            let nd = c.len();
+            assert!(nd.is_multiple_of(16) && out.len() == nd);
+            assert!((0..N).all(|k| prev[k].len() == nd + 2 && cur[k].len() == nd + 2));
+            // SAFETY: only reached from `pass_avx512` (AVX-512F/BW/VL, AVX2, SSE4.1
+            // present); a 32-wide chunk at i (i + 32 ≤ nd) reads prev[k][i ..= i + 33],
+            // writes cur[k][i + 1 .. i + 33], out and c at i .. i + 32; the 16-wide tail as
+            // in `Avx2` (lengths checked above).
+            unsafe {
+                let p1w = _mm512_set1_epi16(p1 as i16);
+                let jw: [__m512i; N] =
+                    std::array::from_fn(|k| _mm512_set1_epi16(pmin[k].saturating_add(p2) as i16));
+                let pw: [__m512i; N] = std::array::from_fn(|k| _mm512_set1_epi16(pmin[k] as i16));
+                let mut mw = [_mm512_set1_epi16(-1); N];
+                let wide = nd - nd % 32;
+                for i in (0..wide).step_by(32) {
+                    let cv = _mm512_cvtepu8_epi16(_mm256_loadu_si256(c.as_ptr().add(i).cast()));
+                    let mut sum = _mm512_setzero_si512();
+                    for k in 0..N {
+                        let p = prev[k].as_ptr().add(i);
+                        let lft = _mm512_loadu_si512(p.cast());
+                        let mid = _mm512_loadu_si512(p.add(1).cast());
+                        let rgt = _mm512_loadu_si512(p.add(2).cast());
+                        let m = _mm512_min_epu16(
+                            _mm512_min_epu16(mid, jw[k]),
+                            _mm512_adds_epu16(_mm512_min_epu16(lft, rgt), p1w),
+                        );
+                        let l = _mm512_adds_epu16(cv, _mm512_subs_epu16(m, pw[k]));
+                        _mm512_storeu_si512(cur[k].as_mut_ptr().add(1 + i).cast(), l);
+                        mw[k] = _mm512_min_epu16(mw[k], l);
+                        sum = _mm512_adds_epu16(sum, l);
+                    }
+                    _mm512_storeu_si512(out.as_mut_ptr().add(i).cast(), sum);
+                }
+                let mut mv: [__m256i; N] = std::array::from_fn(|k| {
+                    _mm256_min_epu16(
+                        _mm512_castsi512_si256(mw[k]),
+                        _mm512_extracti64x4_epi64::<1>(mw[k]),
+                    )
+                });
+                if wide < nd {
+                    let i = wide;
+                    let p1v = _mm256_set1_epi16(p1 as i16);
+                    let cv = _mm256_cvtepu8_epi16(_mm_loadu_si128(c.as_ptr().add(i).cast()));
+                    let mut sum = _mm256_setzero_si256();
+                    for k in 0..N {
+                        let jump = _mm512_castsi512_si256(jw[k]);
+                        let pm = _mm512_castsi512_si256(pw[k]);
+                        let q = cur[k].as_mut_ptr().add(1 + i);
+                        let l = chunk256(cv, prev[k].as_ptr().add(i), q, jump, pm, p1v);
+                        mv[k] = _mm256_min_epu16(mv[k], l);
+                        sum = _mm256_adds_epu16(sum, l);
+                    }
+                    _mm256_storeu_si256(out.as_mut_ptr().add(i).cast(), sum);
+                }
+                std::array::from_fn(|k| hmin256(mv[k]))
+            }
+        }
+    }
+
+    /// The first index of the least of `s` (a multiple of 16 values) and that value.
+    ///
+    /// # Safety
+    /// AVX2 and SSE4.1; `s.len()` a positive multiple of 16.
+    #[target_feature(enable = "avx2,sse4.1")]
+    pub(super) unsafe fn argmin_avx2(s: &[u16]) -> (usize, u16) {
+        let p = s.as_ptr();
+        // SAFETY: every chunk i + 16 ≤ s.len() (the contract).
+        unsafe {
+            let mut mv = _mm256_loadu_si256(p.cast());
+            for i in (16..s.len()).step_by(16) {
+                mv = _mm256_min_epu16(mv, _mm256_loadu_si256(p.add(i).cast()));
+            }
+            let m = hmin256(mv);
+            let target = _mm256_set1_epi16(m as i16);
+            for i in (0..s.len()).step_by(16) {
+                let eq = _mm256_cmpeq_epi16(_mm256_loadu_si256(p.add(i).cast()), target);
+                let bits = _mm256_movemask_epi8(eq) as u32;
+                if bits != 0 {
+                    return (i + bits.trailing_zeros() as usize / 2, m);
+                }
+            }
+            (0, m) // unreachable: m is one of the values
+        }
+    }
+}

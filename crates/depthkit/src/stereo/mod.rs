@@ -1,0 +1,153 @@
+//! Classical stereo: disparity from a rectified image pair by semi-global matching, depth
+//! from the calibration, and the Middlebury formats and metrics.
+//!
+//! ```
+//! use depthkit::stereo::{match_stereo, SgmParams};
+//! // A random texture seen 8 pixels further left by the right camera.
+//! let (w, h) = (96u32, 40u32);
+//! let tex = |x: u32, y: u32| ((x.wrapping_mul(2654435761) ^ y.wrapping_mul(40503)) >> 7) as u8;
+//! let left = image::GrayImage::from_fn(w, h, |x, y| image::Luma([tex(x, y)]));
+//! let right = image::GrayImage::from_fn(w, h, |x, y| image::Luma([tex(x + 8, y)]));
+//! let params = SgmParams { num_disp: 32, ..SgmParams::default() };
+//! let disp = match_stereo(&left, &right, &params)?;
+//! assert!((disp.data[20 * 96 + 60] - 8.0).abs() < 0.5);
+//! # Ok::<(), depthkit::Error>(())
+//! ```
+//!
+//! - [`sgm`]: [`match_stereo`] (Hirschmüller's semi-global matching on census costs; the
+//!   loops run in `depthkit_kernels::sgm`, vectorised and parallel) and its [`SgmParams`].
+//! - [`calib`]: [`Calibration`], Middlebury's `calib.txt`, `Z = f · B / (d + doffs)`.
+//! - [`pfm`]: PFM reading and writing (Middlebury's disparity files).
+//! - [`metrics`]: [`StereoMetrics`], bad-1/2/4, average and RMS error as Middlebury reports
+//!   them.
+//!
+//! The algorithm, its parameters and measurements: `docs/stereo.md`.
+
+pub mod calib;
+pub mod metrics;
+pub mod pfm;
+pub mod sgm;
+
+use std::path::{Path, PathBuf};
+
+use image::GrayImage;
+
+pub use calib::Calibration;
+pub use metrics::{read_mask, stereo_metrics, StereoMetrics};
+pub use pfm::{read_pfm, write_pfm};
+pub use sgm::{match_stereo, match_stereo_with, to_gray, SgmParams, SgmPaths, Stage};
+
+use crate::image_io::{self, ImageLimits};
+use crate::{fsutil, Error, Result};
+
+/// A disparity map (pixels, row-major `height × width`); `+∞` marks pixels without a value
+/// (Middlebury's convention).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DisparityMap {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// `height × width` disparities.
+    pub data: Vec<f32>,
+}
+
+impl DisparityMap {
+    pub(crate) fn check(&self) -> Result<()> {
+        if self.width == 0 || self.height == 0 || self.data.len() != self.width * self.height {
+            return Err(Error::shape(
+                "disparity map",
+                format!("{} values for {}×{}", self.width * self.height, self.width, self.height),
+                format!("{}", self.data.len()),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Depth in metres of every pixel, `f · B / (d + doffs)`; NaN where the disparity is
+    /// invalid or `d + doffs ≤ 0`.
+    pub fn depth(&self, calib: &Calibration) -> Vec<f32> {
+        self.data.iter().map(|&d| calib.depth(d).unwrap_or(f32::NAN)).collect()
+    }
+
+    /// Whether each pixel has a disparity.
+    pub fn valid(&self) -> Vec<bool> {
+        self.data.iter().map(|d| d.is_finite()).collect()
+    }
+
+    /// The share of pixels with a disparity, in [0, 1].
+    pub fn density(&self) -> f64 {
+        let n = self.data.iter().filter(|d| d.is_finite()).count();
+        n as f64 / self.data.len().max(1) as f64
+    }
+}
+
+/// A Middlebury scene folder: `im0.png` (left), `im1.png` (right), `calib.txt`, and when
+/// present the ground truth `disp0.pfm` and the mask `mask0nocc.png`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MiddleburyScene {
+    /// The left image.
+    pub left: PathBuf,
+    /// The right image.
+    pub right: PathBuf,
+    /// The calibration.
+    pub calib: PathBuf,
+    /// The left view's ground-truth disparities, when the folder has them.
+    pub gt: Option<PathBuf>,
+    /// The non-occlusion mask, when the folder has one.
+    pub mask: Option<PathBuf>,
+}
+
+impl MiddleburyScene {
+    /// The files of the scene in `dir`.
+    ///
+    /// # Errors
+    /// [`Error::Dataset`] naming the folder when `im0.png`, `im1.png` or `calib.txt` is
+    /// missing.
+    pub fn open(dir: &Path) -> Result<Self> {
+        let need = |name: &str| -> Result<PathBuf> {
+            let p = dir.join(name);
+            if p.is_file() {
+                Ok(p)
+            } else {
+                Err(Error::dataset(dir, format!("not a Middlebury scene folder: no {name}")))
+            }
+        };
+        let maybe = |name: &str| Some(dir.join(name)).filter(|p| p.is_file());
+        Ok(MiddleburyScene {
+            left: need("im0.png")?,
+            right: need("im1.png")?,
+            calib: need("calib.txt")?,
+            gt: maybe("disp0.pfm"),
+            mask: maybe("mask0nocc.png"),
+        })
+    }
+}
+
+/// Loads a rectified pair as grey images (Pillow's `convert("L")` of colour ones).
+///
+/// # Errors
+/// [`Error::Image`] or [`Error::Io`] naming the file that cannot be read, and
+/// [`Error::Image`] naming the right image when it is not the left image's size.
+pub fn load_pair(
+    left: &Path,
+    right: &Path,
+    limits: &ImageLimits,
+) -> Result<(GrayImage, GrayImage)> {
+    let l = image_io::load_rgb(left, limits)?;
+    let r = image_io::load_rgb(right, limits)?;
+    if l.dimensions() != r.dimensions() {
+        return Err(Error::image(
+            right,
+            format!(
+                "is {}×{}, but the left image {} is {}×{}: a rectified pair has one size",
+                r.width(),
+                r.height(),
+                fsutil::shown(left),
+                l.width(),
+                l.height()
+            ),
+        ));
+    }
+    Ok((to_gray(&l), to_gray(&r)))
+}
