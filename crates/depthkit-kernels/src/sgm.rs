@@ -35,6 +35,29 @@ pub const MAX_P2: u16 = 2048;
 /// Path costs beyond either end of the disparity range: never the minimum.
 const SENTINEL: u16 = 0x7FFF;
 
+/// A zero-filled buffer of `n` values for a cost volume. On Linux its pages are first marked
+/// for transparent huge pages (`madvise(MADV_HUGEPAGE)`, the mode most distributions ship):
+/// a fresh 60 MB volume then costs 30 page faults instead of 15 000, which made filling it
+/// about 4× faster in a virtual machine (docs/stereo.md).
+pub fn volume<T: Copy + Default>(n: usize) -> Vec<T> {
+    let mut v: Vec<T> = Vec::with_capacity(n);
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let p = v.as_mut_ptr() as usize;
+        let start = p.next_multiple_of(HUGE);
+        let end = (p + n * std::mem::size_of::<T>()) & !(HUGE - 1);
+        if end > start {
+            // SAFETY: [start, end) lies inside the allocation `v` owns; MADV_HUGEPAGE only
+            // changes how the kernel backs the pages, never their contents (its failure, e.g.
+            // on kernels without THP, is harmless and ignored).
+            unsafe { libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE) };
+        }
+    }
+    v.resize(n, T::default());
+    v
+}
+
 /// Which vector code runs for a requested ISA on this CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Level {
@@ -81,44 +104,73 @@ pub fn path_name(isa: Isa) -> &'static str {
 
 /// The 9 × 7 census transform of a `h × w` grey image into `out` (`h · w` signatures).
 ///
-/// Bit `k` (from the most significant of the 62) is set when the `k`-th neighbour in
-/// row-major window order is darker than the centre. Pixels outside the image take the value
-/// of the nearest border pixel.
+/// Each of the 62 neighbours of the window (the centre left out) gives one bit, set when the
+/// neighbour is darker than the centre; the bit order is fixed, so signatures of two images
+/// compare bit by bit. Pixels outside the image take the value of the nearest border pixel.
 ///
 /// # Panics
 /// If `w` or `h` is 0 or a length is not `w · h`.
 pub fn census(img: &[u8], w: usize, h: usize, out: &mut [u64]) {
+    census_with(cpu::isa(), img, w, h, out)
+}
+
+/// [`census`] on the code for `isa` (or the next one down that this CPU runs).
+pub fn census_with(isa: Isa, img: &[u8], w: usize, h: usize, out: &mut [u64]) {
     assert!(
         w >= 1 && h >= 1 && img.len() == w * h && out.len() == w * h,
         "census: {} pixels in, {} out, for {w}×{h}",
         img.len(),
         out.len()
     );
-    const RX: usize = 4;
-    const RY: usize = 3;
-    let pw = w + 2 * RX;
-    let mut pad = vec![0u8; pw * (h + 2 * RY)];
+    let pw = w + 2 * CENSUS_RX;
+    let mut pad = vec![0u8; pw * (h + 2 * CENSUS_RY)];
     for (py, row) in pad.chunks_exact_mut(pw).enumerate() {
-        let src = &img[py.saturating_sub(RY).min(h - 1) * w..][..w];
+        let src = &img[py.saturating_sub(CENSUS_RY).min(h - 1) * w..][..w];
         for (px, v) in row.iter_mut().enumerate() {
-            *v = src[px.saturating_sub(RX).min(w - 1)];
+            *v = src[px.saturating_sub(CENSUS_RX).min(w - 1)];
         }
     }
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        row.fill(0);
-        let centre = &pad[(y + RY) * pw + RX..][..w];
-        for dy in 0..=2 * RY {
-            for dx in 0..=2 * RX {
-                if (dy, dx) == (RY, RX) {
-                    continue;
-                }
-                let nb = &pad[(y + dy) * pw + dx..][..w];
-                for ((o, &n), &c) in row.iter_mut().zip(nb).zip(centre) {
-                    *o = (*o << 1) | u64::from(n < c);
-                }
+    let level = level(isa);
+    out.par_chunks_mut(w).enumerate().for_each_init(
+        || vec![0u8; w],
+        |bytes, (y, row)| match level {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `level` found AVX-512F/BW/VL on this CPU.
+            Level::Avx512 => unsafe { x86::census_row_avx512(&pad, pw, y, row, bytes) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `level` found AVX2 on this CPU.
+            Level::Avx2 => unsafe { x86::census_row_avx2(&pad, pw, y, row, bytes) },
+            Level::Portable => census_row(&pad, pw, y, row, bytes),
+        },
+    );
+}
+
+/// Half the census window's width and height.
+const CENSUS_RX: usize = 4;
+const CENSUS_RY: usize = 3;
+
+/// One row of signatures from the padded image (`pw` wide): the comparisons are made eight
+/// neighbours at a time into one byte per pixel (so that they run on byte lanes), and the
+/// bytes are then shifted into the signatures.
+#[inline(always)]
+fn census_row(pad: &[u8], pw: usize, y: usize, row: &mut [u64], bytes: &mut [u8]) {
+    let w = row.len();
+    row.fill(0);
+    let centre = &pad[(y + CENSUS_RY) * pw + CENSUS_RX..][..w];
+    let window = (0..=2 * CENSUS_RY).flat_map(|dy| (0..=2 * CENSUS_RX).map(move |dx| (dy, dx)));
+    let neighbours: Vec<(usize, usize)> = window.filter(|&o| o != (CENSUS_RY, CENSUS_RX)).collect();
+    for group in neighbours.chunks(8) {
+        bytes.fill(0);
+        for (bit, &(dy, dx)) in group.iter().enumerate() {
+            let nb = &pad[(y + dy) * pw + dx..][..w];
+            for ((b, &n), &c) in bytes.iter_mut().zip(nb).zip(centre) {
+                *b |= u8::from(n < c) << bit;
             }
         }
-    });
+        for (o, &b) in row.iter_mut().zip(bytes.iter()) {
+            *o = (*o << 8) | u64::from(b);
+        }
+    }
 }
 
 /// The census matching costs of a rectified pair: `out[(y·w + x)·nd + d]` is the Hamming
@@ -476,29 +528,59 @@ pub fn winners_with(
     let level = level(isa);
     let rows = down.par_chunks(w * nd).zip(up.par_chunks(w * nd));
     rows.zip(left.par_chunks_mut(w).zip(right.par_chunks_mut(w))).for_each_init(
-        || (vec![0u16; w * nd], vec![u16::MAX; w]),
+        || (vec![0u16; w * nd], vec![0u32; w + nd]),
         |(sum, best), ((a, b), (lrow, rrow))| {
-            for ((s, &a), &b) in sum.iter_mut().zip(a).zip(b) {
-                *s = a.saturating_add(b);
-            }
-            for (s, l) in sum.chunks_exact(nd).zip(lrow.iter_mut()) {
-                let (d, m) = argmin(level, s);
-                *l = refine(s, d, m, uniqueness);
-            }
-            // Right view: pixel x − d sees left pixel x at disparity d.
-            best.fill(u16::MAX);
-            rrow.fill(0);
-            for (x, s) in sum.chunks_exact(nd).enumerate() {
-                for (d, &v) in s.iter().enumerate().take(x + 1) {
-                    let xr = x - d;
-                    if v < best[xr] {
-                        best[xr] = v;
-                        rrow[xr] = d as u16;
-                    }
-                }
+            let row = Row { a, b, sum, best, left: lrow, right: rrow, nd, uniqueness };
+            match level {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `level` found AVX-512F/BW/VL, AVX2 and SSE4.1 on this CPU.
+                Level::Avx512 => unsafe { x86::winners_row_avx512(row) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `level` found AVX2 and SSE4.1 on this CPU.
+                Level::Avx2 => unsafe { x86::winners_row_avx2(row) },
+                Level::Portable => winners_row(row, Level::Portable),
             }
         },
     );
+}
+
+/// One row of [`winners`]: the two aggregated volumes' rows, scratch, and the outputs.
+struct Row<'a> {
+    a: &'a [u16],
+    b: &'a [u16],
+    /// `w · nd` scratch: `a + b`.
+    sum: &'a mut [u16],
+    /// `w + nd` scratch: the right view's best (cost, disparity), reversed.
+    best: &'a mut [u32],
+    left: &'a mut [f32],
+    right: &'a mut [u16],
+    nd: usize,
+    uniqueness: u8,
+}
+
+#[inline(always)]
+fn winners_row(r: Row<'_>, level: Level) {
+    let (w, nd) = (r.left.len(), r.nd);
+    for ((s, &a), &b) in r.sum.iter_mut().zip(r.a).zip(r.b) {
+        *s = a.saturating_add(b);
+    }
+    for (s, l) in r.sum.chunks_exact(nd).zip(r.left.iter_mut()) {
+        let (d, m) = argmin(level, s);
+        *l = refine(s, d, m, r.uniqueness);
+    }
+    // The right view: left pixel x at disparity d is right pixel x − d, which `best` holds at
+    // w − 1 − (x − d), so pixel x's candidates are contiguous in d (those past w − 1 have
+    // x < d and are never read). A key (cost << 16 | d) keeps the least cost, and of equal
+    // costs the least disparity.
+    r.best.fill(u32::MAX);
+    for (x, s) in r.sum.chunks_exact(nd).enumerate() {
+        for (d, (k, &v)) in r.best[w - 1 - x..][..nd].iter_mut().zip(s).enumerate() {
+            *k = (*k).min((u32::from(v) << 16) | d as u32);
+        }
+    }
+    for (xr, v) in r.right.iter_mut().enumerate() {
+        *v = (r.best[w - 1 - xr] & 0xFFFF) as u16;
+    }
 }
 
 /// The sub-pixel disparity at the integer minimum `d` (cost `m`), or infinity when it is not
@@ -544,7 +626,24 @@ fn argmin(level: Level, s: &[u16]) -> (usize, u16) {
 mod x86 {
     use std::arch::x86_64::*;
 
-    use super::{costs_row, pass, Geometry, Step};
+    use super::{census_row, costs_row, pass, winners_row, Geometry, Level, Row, Step};
+
+    #[target_feature(enable = "avx2")]
+    pub(super) fn census_row_avx2(pad: &[u8], pw: usize, y: usize, row: &mut [u64], b: &mut [u8]) {
+        // The portable loops, compiled for AVX2 (32 byte lanes).
+        census_row(pad, pw, y, row, b)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) fn census_row_avx512(
+        pad: &[u8],
+        pw: usize,
+        y: usize,
+        row: &mut [u64],
+        b: &mut [u8],
+    ) {
+        census_row(pad, pw, y, row, b)
+    }
 
     #[target_feature(enable = "avx2,popcnt")]
     pub(super) fn costs_row_avx2(l: &[u64], rev: &[u64], nd: usize, row: &mut [u8]) {
@@ -566,6 +665,16 @@ mod x86 {
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,sse4.1")]
     pub(super) fn pass_avx512(costs: &[u8], g: Geometry, reverse: bool, out: &mut [u16]) {
         pass::<Avx512>(costs, g, reverse, out)
+    }
+
+    #[target_feature(enable = "avx2,sse4.1")]
+    pub(super) fn winners_row_avx2(r: Row<'_>) {
+        winners_row(r, Level::Avx2)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,sse4.1")]
+    pub(super) fn winners_row_avx512(r: Row<'_>) {
+        winners_row(r, Level::Avx512)
     }
 
     /// The least of 16 u16 lanes.

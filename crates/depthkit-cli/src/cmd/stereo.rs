@@ -258,19 +258,31 @@ pub fn run(args: StereoArgs) -> anyhow::Result<Outcome> {
 
     let bar = progress(args.quiet);
     let start = Instant::now();
+    let mut stages: Vec<(stereo::Stage, Instant)> = Vec::new();
     let disp = pool.install(|| {
         stereo::match_stereo_with(&left, &right, &params, &mut |stage| {
+            stages.push((stage, Instant::now()));
             bar.set_message(stage.name());
         })
     })?;
-    let seconds = start.elapsed().as_secs_f64();
+    let end = Instant::now();
+    let seconds = (end - start).as_secs_f64();
     bar.finish_and_clear();
+    let ends = stages.iter().skip(1).map(|s| s.1).chain([end]);
+    let split: Vec<String> = stages
+        .iter()
+        .zip(ends)
+        .map(|((stage, t0), t1)| {
+            format!("{} {:.0} ms", stage.name(), (t1 - *t0).as_secs_f64() * 1e3)
+        })
+        .collect();
     eprintln!(
-        "matched {w}×{h}, {} disparities, {} paths in {seconds:.3} s ({}, {} threads); {:.1}% of pixels valid",
+        "matched {w}×{h}, {} disparities, {} paths in {seconds:.3} s ({}, {} threads: {}); {:.1}% of pixels valid",
         params.disparities(),
         if params.paths == SgmPaths::Eight { 8 } else { 4 },
         stereo::sgm::kernel_name(),
         pool.current_num_threads(),
+        split.join(", "),
         100.0 * disp.density()
     );
     let metrics = match &plan.gt {

@@ -176,17 +176,17 @@ pub fn match_stereo_with(
     params.check(w)?;
     let nd = params.disparities();
     progress(Stage::Census);
-    let (mut cl, mut cr) = (vec![0u64; w * h], vec![0u64; w * h]);
+    let (mut cl, mut cr) = (k::volume::<u64>(w * h), k::volume::<u64>(w * h));
     rayon::join(
         || k::census(left.as_raw(), w, h, &mut cl),
         || k::census(right.as_raw(), w, h, &mut cr),
     );
     progress(Stage::Costs);
-    let mut costs = vec![0u8; w * h * nd];
+    let mut costs = k::volume::<u8>(w * h * nd);
     k::census_costs(&cl, &cr, w, h, nd, &mut costs);
     drop((cl, cr));
     progress(Stage::Aggregation);
-    let (mut down, mut up) = (vec![0u16; costs.len()], vec![0u16; costs.len()]);
+    let (mut down, mut up) = (k::volume::<u16>(costs.len()), k::volume::<u16>(costs.len()));
     let paths = match params.paths {
         SgmPaths::Four => k::Paths::Four,
         SgmPaths::Eight => k::Paths::Eight,
