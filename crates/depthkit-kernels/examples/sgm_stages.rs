@@ -21,7 +21,6 @@ fn main() {
     let left: Vec<u8> = (0..w * h).map(|_| next()).collect();
     let right: Vec<u8> = (0..w * h).map(|i| left[(i + 7).min(w * h - 1)]).collect();
     let (mut cl, mut cr) = (vec![0u64; w * h], vec![0u64; w * h]);
-    let mut costs = vec![0u8; w * h * nd];
     let (mut down, mut up) = (vec![0u16; w * h * nd], vec![0u16; w * h * nd]);
     let (mut disp, mut rd) = (vec![0f32; w * h], vec![0u16; w * h]);
     for _ in 0..runs {
@@ -29,15 +28,15 @@ fn main() {
         sgm::census(&left, w, h, &mut cl);
         sgm::census(&right, w, h, &mut cr);
         let t1 = Instant::now();
-        sgm::census_costs(&cl, &cr, w, h, nd, &mut costs);
+        sgm::single_pass(&cl, &cr, w, h, nd, (7, 100), 0, &mut disp, &mut rd);
         let t2 = Instant::now();
-        sgm::aggregate(&costs, w, h, nd, (7, 100), sgm::Paths::Eight, &mut down, &mut up);
+        sgm::aggregate(&cl, &cr, w, h, nd, (7, 100), &mut down, &mut up);
         let t3 = Instant::now();
         sgm::winners(&down, &up, w, h, nd, 0, &mut disp, &mut rd);
         let t4 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         println!(
-            "census {:.1} costs {:.1} aggregate {:.1} winners {:.1} total {:.1} ms ({})",
+            "census {:.1} single pass (5 paths) {:.1} | 8 paths: aggregate {:.1} winners {:.1} total {:.1} ms ({})",
             ms(t0, t1),
             ms(t1, t2),
             ms(t2, t3),

@@ -5,8 +5,11 @@
 //!
 //! - [`census`]: the 9 × 7 census transform (62 bits per pixel, replicated borders).
 //! - [`census_costs`]: the matching-cost volume, Hamming distances of census signatures.
-//! - [`aggregate`]: path-wise aggregation with P1/P2 penalties over 4 or 8 directions, as
-//!   two passes (top-down and bottom-up) that run at the same time.
+//! - [`aggregate`]: path-wise aggregation with P1/P2 penalties over 8 directions, as two
+//!   passes (top-down and bottom-up) that run at the same time, each making its costs row
+//!   by row.
+//! - [`single_pass`]: 5 directions in one top-down pass with the winners taken row by row, so
+//!   that no volume is stored (OpenCV's default scheme).
 //! - [`winners`]: winner-take-all over the aggregated costs with a parabola through the
 //!   neighbours for sub-pixel disparities, an optional uniqueness test, and the right view's
 //!   integer disparities from the same volume (for the left-right check).
@@ -204,104 +207,163 @@ pub fn census_costs_with(
         return;
     }
     let level = level(isa);
-    out.par_chunks_mut(w * nd).enumerate().for_each(|(y, row)| {
-        let l = &left[y * w..][..w];
-        let r = &right[y * w..][..w];
-        // rev[w − 1 − x + d] = right[x − d]: contiguous in d for each x. Entries past w stand
-        // for x < d and are overwritten below.
-        let mut rev = vec![0u64; w + nd];
-        for (j, v) in rev[..w].iter_mut().enumerate() {
-            *v = r[w - 1 - j];
-        }
-        match level {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `level` found AVX-512F/BW/VL and VPOPCNTDQ on this CPU.
-            Level::Avx512 => unsafe { x86::costs_row_avx512(l, &rev, nd, row) },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `level` found AVX2 and POPCNT on this CPU.
-            Level::Avx2 => unsafe { x86::costs_row_avx2(l, &rev, nd, row) },
-            Level::Portable => costs_row(l, &rev, nd, row),
-        }
-        for (x, c) in row.chunks_exact_mut(nd).take(nd.min(w)).enumerate() {
-            c[x + 1..].fill(OUT_OF_VIEW);
-        }
-    });
+    out.par_chunks_mut(w * nd).enumerate().for_each_init(
+        || vec![0u64; w + nd],
+        |rev, (y, row)| {
+            let (l, r) = (&left[y * w..][..w], &right[y * w..][..w]);
+            match level {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `level` found AVX-512F/BW/VL and VPOPCNTDQ on this CPU.
+                Level::Avx512 => unsafe { x86::cost_row_avx512(l, r, nd, rev, row) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `level` found AVX2 and POPCNT on this CPU.
+                Level::Avx2 => unsafe { x86::cost_row_avx2(l, r, nd, rev, row) },
+                Level::Portable => cost_row(l, r, nd, rev, row),
+            }
+        },
+    );
 }
 
-/// One row of costs (see [`census_costs`]); `rev` is the right row reversed, `w + nd` long.
+/// One row of costs (see [`census_costs`]) from the rows `l` and `r` of signatures; `rev`
+/// is `w + nd` of scratch.
 #[inline(always)]
-fn costs_row(l: &[u64], rev: &[u64], nd: usize, row: &mut [u8]) {
+fn cost_row(l: &[u64], r: &[u64], nd: usize, rev: &mut [u64], row: &mut [u8]) {
     let w = l.len();
+    // rev[w − 1 − x + d] = r[x − d]: contiguous in d for each x. Entries past w stand for
+    // x < d and are overwritten below.
+    for (j, v) in rev[..w].iter_mut().enumerate() {
+        *v = r[w - 1 - j];
+    }
     for (x, (c, &lx)) in row.chunks_exact_mut(nd).zip(l).enumerate() {
         for (c, &rv) in c.iter_mut().zip(&rev[w - 1 - x..][..nd]) {
             *c = (lx ^ rv).count_ones() as u8;
         }
     }
+    for (x, c) in row.chunks_exact_mut(nd).take(nd.min(w)).enumerate() {
+        c[x + 1..].fill(OUT_OF_VIEW);
+    }
 }
 
-/// Aggregation directions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Paths {
-    /// Left, right, up, down.
-    Four,
-    /// The four and the diagonals (Hirschmüller's recommended minimum).
-    Eight,
-}
-
-/// Aggregates a cost volume along `paths` with penalties `p1` (a disparity change of one) and
-/// `p2` (a larger change): the top-down pass (→, ↓, ↘, ↙) into `down`, the bottom-up pass
-/// (←, ↑, ↖, ↗) into `up`, run at the same time. The aggregated cost of `(x, y, d)` is
-/// `down + up` (as [`winners`] adds them).
+/// Aggregates the census costs of a pair (signatures `left`, `right`) along 8 paths with
+/// penalties `p1` (a disparity change of one) and `p2` (a larger change): the top-down pass
+/// (→, ↓, ↘, ↙) into `down`, the bottom-up pass (←, ↑, ↖, ↗) into `up`, run at the same
+/// time. The aggregated cost of `(x, y, d)` is `down + up` (as [`winners`] adds them). The
+/// costs are those of [`census_costs`], made row by row inside each pass (no cost volume).
 ///
 /// Along a path `r`, `L(p, d) = C(p, d) + min(L(p−r, d), L(p−r, d±1) + P1, min L(p−r) + P2)
 /// − min L(p−r)`, starting with `L = C` where the path enters the image.
 ///
 /// # Panics
-/// If `nd` is not a positive multiple of 16, a length is not `w · h · nd`, or not
-/// `p1 ≤ p2 ≤ MAX_P2`.
+/// If `nd` is not a positive multiple of 16, a length is not `w · h` (`w · h · nd` for the
+/// outputs), or not `p1 ≤ p2 ≤ MAX_P2`.
 #[allow(clippy::too_many_arguments)]
 pub fn aggregate(
-    costs: &[u8],
+    left: &[u64],
+    right: &[u64],
     w: usize,
     h: usize,
     nd: usize,
     (p1, p2): (u16, u16),
-    paths: Paths,
     down: &mut [u16],
     up: &mut [u16],
 ) {
-    aggregate_with(cpu::isa(), costs, w, h, nd, (p1, p2), paths, down, up)
+    aggregate_with(cpu::isa(), left, right, w, h, nd, (p1, p2), down, up)
 }
 
 /// [`aggregate`] on the code for `isa` (or the next one down that this CPU runs).
 #[allow(clippy::too_many_arguments)]
 pub fn aggregate_with(
     isa: Isa,
-    costs: &[u8],
+    left: &[u64],
+    right: &[u64],
     w: usize,
     h: usize,
     nd: usize,
     (p1, p2): (u16, u16),
-    paths: Paths,
     down: &mut [u16],
     up: &mut [u16],
 ) {
-    let n = w.checked_mul(h).and_then(|n| n.checked_mul(nd));
-    assert!(nd >= 16 && nd.is_multiple_of(16), "aggregate: {nd} disparities, not a multiple of 16");
+    let g = Geometry::checked("aggregate", left, right, w, h, nd, (p1, p2));
+    let n = w * h * nd;
     assert!(
-        n == Some(costs.len()) && down.len() == costs.len() && up.len() == costs.len(),
-        "aggregate: {} costs, {} and {} outputs, for {w}×{h}×{nd}",
-        costs.len(),
+        down.len() == n && up.len() == n,
+        "aggregate: outputs of {} and {}, for {w}×{h}×{nd}",
         down.len(),
         up.len()
     );
-    assert!(p1 <= p2 && p2 <= MAX_P2, "aggregate: penalties P1 = {p1}, P2 = {p2}");
-    if costs.is_empty() {
+    if n == 0 {
         return;
     }
-    let g = Geometry { w, h, nd, p1, p2, paths };
     let level = level(isa);
-    rayon::join(|| run_pass(level, costs, g, false, down), || run_pass(level, costs, g, true, up));
+    rayon::join(
+        || run_pass(level, left, right, g, false, down),
+        || run_pass(level, left, right, g, true, up),
+    );
+}
+
+/// Semi-global matching in one top-down pass over 5 paths (→, ↓, ↘, ↙, and ← within each
+/// row once the row's other paths are known), with the winner-take-all of [`winners`] made
+/// row by row: no volume is stored (OpenCV's `MODE_SGBM` scheme). `left` and `right` are as
+/// [`winners`] writes them.
+///
+/// # Panics
+/// As [`aggregate`] and [`winners`].
+#[allow(clippy::too_many_arguments)]
+pub fn single_pass(
+    left: &[u64],
+    right: &[u64],
+    w: usize,
+    h: usize,
+    nd: usize,
+    (p1, p2): (u16, u16),
+    uniqueness: u8,
+    disp: &mut [f32],
+    right_disp: &mut [u16],
+) {
+    single_pass_with(cpu::isa(), left, right, w, h, nd, (p1, p2), uniqueness, disp, right_disp)
+}
+
+/// [`single_pass`] on the code for `isa` (or the next one down that this CPU runs).
+#[allow(clippy::too_many_arguments)]
+pub fn single_pass_with(
+    isa: Isa,
+    left: &[u64],
+    right: &[u64],
+    w: usize,
+    h: usize,
+    nd: usize,
+    (p1, p2): (u16, u16),
+    uniqueness: u8,
+    disp: &mut [f32],
+    right_disp: &mut [u16],
+) {
+    let g = Geometry::checked("single_pass", left, right, w, h, nd, (p1, p2));
+    assert!(
+        uniqueness < 100 && disp.len() == w * h && right_disp.len() == w * h,
+        "single_pass: maps of {} and {} for {w}×{h}, uniqueness {uniqueness}",
+        disp.len(),
+        right_disp.len()
+    );
+    if disp.is_empty() {
+        return;
+    }
+    let out = Maps { disp, right: right_disp, uniqueness };
+    match level(isa) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `level` found AVX-512F/BW/VL, VPOPCNTDQ, AVX2 and SSE4.1 on this CPU.
+        Level::Avx512 => unsafe { x86::single_avx512(left, right, g, out) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `level` found AVX2, POPCNT and SSE4.1 on this CPU.
+        Level::Avx2 => unsafe { x86::single_avx2(left, right, g, out) },
+        Level::Portable => single::<Portable>(left, right, g, out, Level::Portable),
+    }
+}
+
+/// The outputs of [`single_pass`].
+struct Maps<'a> {
+    disp: &'a mut [f32],
+    right: &'a mut [u16],
+    uniqueness: u8,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -311,18 +373,41 @@ struct Geometry {
     nd: usize,
     p1: u16,
     p2: u16,
-    paths: Paths,
 }
 
-fn run_pass(level: Level, costs: &[u8], g: Geometry, reverse: bool, out: &mut [u16]) {
+impl Geometry {
+    fn checked(
+        op: &str,
+        left: &[u64],
+        right: &[u64],
+        w: usize,
+        h: usize,
+        nd: usize,
+        (p1, p2): (u16, u16),
+    ) -> Self {
+        assert!(nd >= 16 && nd.is_multiple_of(16), "{op}: {nd} disparities, not a multiple of 16");
+        assert!(
+            w.checked_mul(h).and_then(|n| n.checked_mul(nd)).is_some()
+                && left.len() == w * h
+                && right.len() == w * h,
+            "{op}: {} and {} signatures for {w}×{h}",
+            left.len(),
+            right.len()
+        );
+        assert!(p1 <= p2 && p2 <= MAX_P2, "{op}: penalties P1 = {p1}, P2 = {p2}");
+        Geometry { w, h, nd, p1, p2 }
+    }
+}
+
+fn run_pass(level: Level, l: &[u64], r: &[u64], g: Geometry, reverse: bool, out: &mut [u16]) {
     match level {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: `level` found AVX-512F/BW/VL on this CPU.
-        Level::Avx512 => unsafe { x86::pass_avx512(costs, g, reverse, out) },
+        // SAFETY: `level` found AVX-512F/BW/VL and VPOPCNTDQ on this CPU.
+        Level::Avx512 => unsafe { x86::pass_avx512(l, r, g, reverse, out) },
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: `level` found AVX2 and SSE4.1 on this CPU.
-        Level::Avx2 => unsafe { x86::pass_avx2(costs, g, reverse, out) },
-        Level::Portable => pass::<Portable>(costs, g, reverse, out),
+        // SAFETY: `level` found AVX2, POPCNT and SSE4.1 on this CPU.
+        Level::Avx2 => unsafe { x86::pass_avx2(l, r, g, reverse, out) },
+        Level::Portable => pass::<Portable>(l, r, g, reverse, out),
     }
 }
 
@@ -377,92 +462,145 @@ impl Step for Portable {
     }
 }
 
-/// One aggregation pass over the image: top-down and left to right, or (`reverse`) bottom-up
-/// and right to left. Directions: the previous pixel of the row (H), and for eight paths the
-/// previous row at `x` (V), at the previous column (D1) and at the next column (D2); for four
-/// paths H and V.
-#[inline(always)]
-fn pass<S: Step>(costs: &[u8], g: Geometry, reverse: bool, out: &mut [u16]) {
-    let Geometry { w, h, nd, p1, p2, paths } = g;
-    let dp = nd + 2;
-    let rows_dirs = if paths == Paths::Eight { 3 } else { 1 };
-    let fresh = || {
-        let mut b = vec![0u16; dp];
-        b[0] = SENTINEL;
-        b[nd + 1] = SENTINEL;
-        b
-    };
-    let zero = fresh();
-    let fresh_rows = || fresh().repeat(rows_dirs * w);
-    // Path costs of the previous and the current row, direction-major ([k][x][1 + d]), and
-    // their minima ([k][x]). The virtual row before the first holds zeros: L = C there.
-    let (mut prev, mut cur) = (fresh_rows(), fresh_rows());
-    let (mut prev_min, mut cur_min) = (vec![0u16; rows_dirs * w], vec![0u16; rows_dirs * w]);
-    let (mut h_prev, mut h_cur) = (fresh(), fresh());
-    let plane = w * dp;
-    for step_y in 0..h {
-        let y = if reverse { h - 1 - step_y } else { step_y };
+/// A path buffer of `nd` zeros between two sentinels: the state before a path's first pixel.
+fn fresh(nd: usize) -> Vec<u16> {
+    let mut b = vec![0u16; nd + 2];
+    b[0] = SENTINEL;
+    b[nd + 1] = SENTINEL;
+    b
+}
+
+/// The state of a sweep over the rows, top-down and left to right or (`reverse`) bottom-up
+/// and right to left, along four directions: the previous pixel of the row (H), and the
+/// previous row at `x` (V), at the previous column (D1) and at the next one (D2).
+struct Sweep {
+    g: Geometry,
+    reverse: bool,
+    /// Path costs of the previous and the current row for V, D1, D2, direction-major
+    /// (`[k][x][1 + d]`), and their minima (`[k][x]`). The virtual row before the first holds
+    /// zeros: `L = C` there.
+    prev: Vec<u16>,
+    cur: Vec<u16>,
+    prev_min: Vec<u16>,
+    cur_min: Vec<u16>,
+    h_prev: Vec<u16>,
+    h_cur: Vec<u16>,
+    zero: Vec<u16>,
+    /// The current row's costs and scratch to make them.
+    costs: Vec<u8>,
+    rev: Vec<u64>,
+}
+
+impl Sweep {
+    fn new(g: Geometry, reverse: bool) -> Self {
+        let rows = fresh(g.nd).repeat(3 * g.w);
+        Sweep {
+            g,
+            reverse,
+            prev: rows.clone(),
+            cur: rows,
+            prev_min: vec![0; 3 * g.w],
+            cur_min: vec![0; 3 * g.w],
+            h_prev: fresh(g.nd),
+            h_cur: fresh(g.nd),
+            zero: fresh(g.nd),
+            costs: vec![0; g.w * g.nd],
+            rev: vec![0; g.w + g.nd],
+        }
+    }
+
+    /// Sweeps one row (the next in the sweep's order), whose signatures are `l` and `r`:
+    /// its costs into `self.costs`, the sum of its four path costs into `out` (`w · nd`).
+    #[inline(always)]
+    fn row<S: Step>(&mut self, l: &[u64], r: &[u64], out: &mut [u16]) {
+        let Geometry { w, nd, p1, p2, .. } = self.g;
+        let dp = nd + 2;
+        let plane = w * dp;
+        cost_row(l, r, nd, &mut self.rev, &mut self.costs);
         let mut h_min = 0u16;
         for step_x in 0..w {
-            let x = if reverse { w - 1 - step_x } else { step_x };
-            let c = &costs[(y * w + x) * nd..][..nd];
-            let o = &mut out[(y * w + x) * nd..][..nd];
+            let x = if self.reverse { w - 1 - step_x } else { step_x };
+            let c = &self.costs[x * nd..][..nd];
+            let o = &mut out[x * nd..][..nd];
             let first = step_x == 0;
-            let (hp, hm) = if first { (&zero[..], 0) } else { (&h_prev[..], h_min) };
+            let (hp, hm) = if first { (&self.zero[..], 0) } else { (&self.h_prev[..], h_min) };
+            // The previous column in scan order (x − 1 top-down, x + 1 bottom-up) and the
+            // next one, where they exist.
+            let back = (!first).then(|| if self.reverse { x + 1 } else { x - 1 });
+            let ahead = (step_x + 1 < w).then(|| if self.reverse { x - 1 } else { x + 1 });
+            let (prev, mins) = (&self.prev, &self.prev_min);
             let vp = &prev[x * dp..][..dp];
-            let vm = prev_min[x];
-            if paths == Paths::Four {
-                let (cv, _) = cur.split_at_mut(plane);
-                let [m_h, m_v] = S::pixel(
-                    c,
-                    [hp, vp],
-                    [hm, vm],
-                    [&mut h_cur[..], &mut cv[x * dp..][..dp]],
-                    o,
-                    p1,
-                    p2,
-                );
-                h_min = m_h;
-                cur_min[x] = m_v;
-            } else {
-                // The previous column in scan order (x − 1 top-down, x + 1 bottom-up) and the
-                // next one, where they exist.
-                let back = (!first).then(|| if reverse { x + 1 } else { x - 1 });
-                let last = step_x == w - 1;
-                let ahead = (!last).then(|| if reverse { x - 1 } else { x + 1 });
-                let (d1p, d1m) = match back {
-                    Some(b) => (&prev[plane + b * dp..][..dp], prev_min[w + b]),
-                    None => (&zero[..], 0),
-                };
-                let (d2p, d2m) = match ahead {
-                    Some(a) => (&prev[2 * plane + a * dp..][..dp], prev_min[2 * w + a]),
-                    None => (&zero[..], 0),
-                };
-                let (cv, rest) = cur.split_at_mut(plane);
-                let (c1, c2) = rest.split_at_mut(plane);
-                let [m_h, m_v, m_1, m_2] = S::pixel(
-                    c,
-                    [hp, vp, d1p, d2p],
-                    [hm, vm, d1m, d2m],
-                    [
-                        &mut h_cur[..],
-                        &mut cv[x * dp..][..dp],
-                        &mut c1[x * dp..][..dp],
-                        &mut c2[x * dp..][..dp],
-                    ],
-                    o,
-                    p1,
-                    p2,
-                );
-                h_min = m_h;
-                cur_min[x] = m_v;
-                cur_min[w + x] = m_1;
-                cur_min[2 * w + x] = m_2;
+            let (d1p, d1m) = match back {
+                Some(b) => (&prev[plane + b * dp..][..dp], mins[w + b]),
+                None => (&self.zero[..], 0),
+            };
+            let (d2p, d2m) = match ahead {
+                Some(a) => (&prev[2 * plane + a * dp..][..dp], mins[2 * w + a]),
+                None => (&self.zero[..], 0),
+            };
+            let (cv, rest) = self.cur.split_at_mut(plane);
+            let (c1, c2) = rest.split_at_mut(plane);
+            let [m_h, m_v, m_1, m_2] = S::pixel(
+                c,
+                [hp, vp, d1p, d2p],
+                [hm, mins[x], d1m, d2m],
+                [
+                    &mut self.h_cur[..],
+                    &mut cv[x * dp..][..dp],
+                    &mut c1[x * dp..][..dp],
+                    &mut c2[x * dp..][..dp],
+                ],
+                o,
+                p1,
+                p2,
+            );
+            h_min = m_h;
+            self.cur_min[x] = m_v;
+            self.cur_min[w + x] = m_1;
+            self.cur_min[2 * w + x] = m_2;
+            std::mem::swap(&mut self.h_prev, &mut self.h_cur);
+        }
+        std::mem::swap(&mut self.prev, &mut self.cur);
+        std::mem::swap(&mut self.prev_min, &mut self.cur_min);
+    }
+}
+
+/// One pass of [`aggregate`] into `out`.
+#[inline(always)]
+fn pass<S: Step>(l: &[u64], r: &[u64], g: Geometry, reverse: bool, out: &mut [u16]) {
+    let Geometry { w, h, nd, .. } = g;
+    let mut sweep = Sweep::new(g, reverse);
+    for step_y in 0..h {
+        let y = if reverse { h - 1 - step_y } else { step_y };
+        sweep.row::<S>(&l[y * w..][..w], &r[y * w..][..w], &mut out[y * w * nd..][..w * nd]);
+    }
+}
+
+/// [`single_pass`]: the top-down sweep, then each row's ← path added and its winners taken.
+#[inline(always)]
+fn single<S: Step>(l: &[u64], r: &[u64], g: Geometry, out: Maps<'_>, level: Level) {
+    let Geometry { w, h, nd, p1, p2 } = g;
+    let mut sweep = Sweep::new(g, false);
+    let mut sum = vec![0u16; w * nd];
+    let mut back = vec![0u16; nd];
+    let mut best = vec![0u32; w + nd];
+    let (mut h_prev, mut h_cur) = (fresh(nd), fresh(nd));
+    let zero = fresh(nd);
+    let rows = out.disp.chunks_exact_mut(w).zip(out.right.chunks_exact_mut(w));
+    for (y, (drow, rrow)) in rows.enumerate().take(h) {
+        sweep.row::<S>(&l[y * w..][..w], &r[y * w..][..w], &mut sum);
+        let mut h_min = 0;
+        for x in (0..w).rev() {
+            let prev = if x + 1 == w { &zero[..] } else { &h_prev[..] };
+            let hm = if x + 1 == w { 0 } else { h_min };
+            let c = &sweep.costs[x * nd..][..nd];
+            [h_min] = S::pixel(c, [prev], [hm], [&mut h_cur[..]], &mut back, p1, p2);
+            for (s, &b) in sum[x * nd..][..nd].iter_mut().zip(&back) {
+                *s = s.saturating_add(b);
             }
             std::mem::swap(&mut h_prev, &mut h_cur);
         }
-        std::mem::swap(&mut prev, &mut cur);
-        std::mem::swap(&mut prev_min, &mut cur_min);
+        select_row(&sum, &mut best, drow, rrow, nd, out.uniqueness, level);
     }
 }
 
@@ -560,26 +698,41 @@ struct Row<'a> {
 
 #[inline(always)]
 fn winners_row(r: Row<'_>, level: Level) {
-    let (w, nd) = (r.left.len(), r.nd);
     for ((s, &a), &b) in r.sum.iter_mut().zip(r.a).zip(r.b) {
         *s = a.saturating_add(b);
     }
-    for (s, l) in r.sum.chunks_exact(nd).zip(r.left.iter_mut()) {
+    select_row(r.sum, r.best, r.left, r.right, r.nd, r.uniqueness, level);
+}
+
+/// The winners of one row of aggregated costs `sum` (`w · nd`) into `left` and `right` (see
+/// [`winners`]); `best` is `w + nd` of scratch.
+#[inline(always)]
+fn select_row(
+    sum: &[u16],
+    best: &mut [u32],
+    left: &mut [f32],
+    right: &mut [u16],
+    nd: usize,
+    uniqueness: u8,
+    level: Level,
+) {
+    let w = left.len();
+    for (s, l) in sum.chunks_exact(nd).zip(left.iter_mut()) {
         let (d, m) = argmin(level, s);
-        *l = refine(s, d, m, r.uniqueness);
+        *l = refine(s, d, m, uniqueness);
     }
     // The right view: left pixel x at disparity d is right pixel x − d, which `best` holds at
     // w − 1 − (x − d), so pixel x's candidates are contiguous in d (those past w − 1 have
     // x < d and are never read). A key (cost << 16 | d) keeps the least cost, and of equal
     // costs the least disparity.
-    r.best.fill(u32::MAX);
-    for (x, s) in r.sum.chunks_exact(nd).enumerate() {
-        for (d, (k, &v)) in r.best[w - 1 - x..][..nd].iter_mut().zip(s).enumerate() {
+    best.fill(u32::MAX);
+    for (x, s) in sum.chunks_exact(nd).enumerate() {
+        for (d, (k, &v)) in best[w - 1 - x..][..nd].iter_mut().zip(s).enumerate() {
             *k = (*k).min((u32::from(v) << 16) | d as u32);
         }
     }
-    for (xr, v) in r.right.iter_mut().enumerate() {
-        *v = (r.best[w - 1 - xr] & 0xFFFF) as u16;
+    for (xr, v) in right.iter_mut().enumerate() {
+        *v = (best[w - 1 - xr] & 0xFFFF) as u16;
     }
 }
 
@@ -626,7 +779,9 @@ fn argmin(level: Level, s: &[u16]) -> (usize, u16) {
 mod x86 {
     use std::arch::x86_64::*;
 
-    use super::{census_row, costs_row, pass, winners_row, Geometry, Level, Row, Step};
+    use super::{
+        census_row, cost_row, pass, single, winners_row, Geometry, Level, Maps, Row, Step,
+    };
 
     #[target_feature(enable = "avx2")]
     pub(super) fn census_row_avx2(pad: &[u8], pw: usize, y: usize, row: &mut [u64], b: &mut [u8]) {
@@ -646,25 +801,41 @@ mod x86 {
     }
 
     #[target_feature(enable = "avx2,popcnt")]
-    pub(super) fn costs_row_avx2(l: &[u64], rev: &[u64], nd: usize, row: &mut [u8]) {
+    pub(super) fn cost_row_avx2(l: &[u64], r: &[u64], nd: usize, rev: &mut [u64], row: &mut [u8]) {
         // The portable loop, compiled for AVX2: LLVM vectorises the population counts.
-        costs_row(l, rev, nd, row)
+        cost_row(l, r, nd, rev, row)
     }
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vpopcntdq,popcnt")]
-    pub(super) fn costs_row_avx512(l: &[u64], rev: &[u64], nd: usize, row: &mut [u8]) {
+    pub(super) fn cost_row_avx512(
+        l: &[u64],
+        r: &[u64],
+        nd: usize,
+        rev: &mut [u64],
+        row: &mut [u8],
+    ) {
         // The portable loop, compiled with VPOPCNTQ.
-        costs_row(l, rev, nd, row)
+        cost_row(l, r, nd, rev, row)
     }
 
-    #[target_feature(enable = "avx2,sse4.1")]
-    pub(super) fn pass_avx2(costs: &[u8], g: Geometry, reverse: bool, out: &mut [u16]) {
-        pass::<Avx2>(costs, g, reverse, out)
+    #[target_feature(enable = "avx2,sse4.1,popcnt")]
+    pub(super) fn pass_avx2(l: &[u64], r: &[u64], g: Geometry, reverse: bool, out: &mut [u16]) {
+        pass::<Avx2>(l, r, g, reverse, out)
     }
 
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,sse4.1")]
-    pub(super) fn pass_avx512(costs: &[u8], g: Geometry, reverse: bool, out: &mut [u16]) {
-        pass::<Avx512>(costs, g, reverse, out)
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx2,sse4.1,popcnt")]
+    pub(super) fn pass_avx512(l: &[u64], r: &[u64], g: Geometry, reverse: bool, out: &mut [u16]) {
+        pass::<Avx512>(l, r, g, reverse, out)
+    }
+
+    #[target_feature(enable = "avx2,sse4.1,popcnt")]
+    pub(super) fn single_avx2(l: &[u64], r: &[u64], g: Geometry, out: Maps<'_>) {
+        single::<Avx2>(l, r, g, out, Level::Avx2)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx2,sse4.1,popcnt")]
+    pub(super) fn single_avx512(l: &[u64], r: &[u64], g: Geometry, out: Maps<'_>) {
+        single::<Avx512>(l, r, g, out, Level::Avx512)
     }
 
     #[target_feature(enable = "avx2,sse4.1")]

@@ -2,7 +2,7 @@
 //! runs, on odd sizes: every vector path must give the portable path's results exactly.
 
 use depthkit_kernels::cpu::{self, Isa};
-use depthkit_kernels::sgm::{self, Paths, OUT_OF_VIEW};
+use depthkit_kernels::sgm::{self, OUT_OF_VIEW};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -120,47 +120,149 @@ fn path_costs(
     l
 }
 
+/// Costs from the definition (see `costs_are_hamming_distances`).
+fn reference_costs(l: &[u64], r: &[u64], w: usize, h: usize, nd: usize) -> Vec<u8> {
+    let mut c = vec![0u8; w * h * nd];
+    for y in 0..h {
+        for x in 0..w {
+            for d in 0..nd {
+                c[(y * w + x) * nd + d] = if x < d {
+                    OUT_OF_VIEW
+                } else {
+                    (l[y * w + x] ^ r[y * w + x - d]).count_ones() as u8
+                };
+            }
+        }
+    }
+    c
+}
+
+/// Random census signatures for a pair; `similar` makes the right one a shifted copy with
+/// noise, so that costs have clear minima, as in real images.
+fn signatures(rng: &mut ChaCha8Rng, w: usize, h: usize) -> (Vec<u64>, Vec<u64>) {
+    let mask = (1u64 << 62) - 1;
+    let l: Vec<u64> = (0..w * h).map(|_| rng.random::<u64>() & mask).collect();
+    let r: Vec<u64> = (0..w * h)
+        .map(|i| {
+            if rng.random_bool(0.7) {
+                l[(i + 3) % (w * h)] ^ (1 << rng.random_range(0..62))
+            } else {
+                rng.random::<u64>() & mask
+            }
+        })
+        .collect();
+    (l, r)
+}
+
+const DOWN: [(isize, isize); 4] = [(1, 0), (0, 1), (1, 1), (-1, 1)];
+const UP: [(isize, isize); 4] = [(-1, 0), (0, -1), (-1, -1), (1, -1)];
+
+fn path_sum(
+    c: &[u8],
+    w: usize,
+    h: usize,
+    nd: usize,
+    dirs: &[(isize, isize)],
+    p1: u32,
+    p2: u32,
+) -> Vec<u16> {
+    let all: Vec<Vec<u32>> = dirs.iter().map(|&r| path_costs(c, w, h, nd, r, p1, p2)).collect();
+    (0..w * h * nd).map(|i| all.iter().map(|l| l[i]).sum::<u32>() as u16).collect()
+}
+
+const AGGREGATION_CASES: [(usize, usize, usize, u32, u32); 5] = [
+    (1, 1, 16, 3, 20),
+    (7, 5, 16, 7, 100),
+    (13, 9, 48, 10, 40),
+    (31, 4, 32, 1, 2048),
+    (5, 17, 64, 0, 0),
+];
+
 #[test]
 fn aggregation_matches_the_recurrence() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let cases = [
-        (1, 1, 16, 3, 20),
-        (7, 5, 16, 7, 100),
-        (13, 9, 48, 10, 40),
-        (31, 4, 32, 1, 2048),
-        (5, 17, 64, 0, 0),
-    ];
-    for (w, h, nd, p1, p2) in cases {
-        let c: Vec<u8> = (0..w * h * nd).map(|_| rng.random_range(0..=62u8)).collect();
-        for paths in [Paths::Four, Paths::Eight] {
-            let (down_dirs, up_dirs): (&[(isize, isize)], &[(isize, isize)]) = match paths {
-                Paths::Four => (&[(1, 0), (0, 1)], &[(-1, 0), (0, -1)]),
-                Paths::Eight => {
-                    (&[(1, 0), (0, 1), (1, 1), (-1, 1)], &[(-1, 0), (0, -1), (-1, -1), (1, -1)])
+    for (w, h, nd, p1, p2) in AGGREGATION_CASES {
+        let (l, r) = signatures(&mut rng, w, h);
+        let c = reference_costs(&l, &r, w, h, nd);
+        let (want_down, want_up) =
+            (path_sum(&c, w, h, nd, &DOWN, p1, p2), path_sum(&c, w, h, nd, &UP, p1, p2));
+        for isa in isas() {
+            let (mut down, mut up) = (vec![0u16; c.len()], vec![0u16; c.len()]);
+            sgm::aggregate_with(isa, &l, &r, w, h, nd, (p1 as u16, p2 as u16), &mut down, &mut up);
+            assert!(down == want_down, "{isa:?} {w}×{h}×{nd}: top-down pass");
+            assert!(up == want_up, "{isa:?} {w}×{h}×{nd}: bottom-up pass");
+        }
+    }
+}
+
+/// Winner-take-all from the definition over `s(x, y, d)`: (left disparities, right ones).
+fn reference_winners(
+    s: impl Fn(usize, usize, usize) -> u16,
+    w: usize,
+    h: usize,
+    nd: usize,
+    uniq: u8,
+) -> (Vec<f32>, Vec<u16>) {
+    let (mut want_l, mut want_r) = (vec![0f32; w * h], vec![0u16; w * h]);
+    for y in 0..h {
+        for x in 0..w {
+            let costs: Vec<u16> = (0..nd).map(|d| s(x, y, d)).collect();
+            let m = *costs.iter().min().unwrap();
+            let d = costs.iter().position(|&v| v == m).unwrap();
+            let rival = (0..nd).any(|k| {
+                k.abs_diff(d) > 1
+                    && u32::from(costs[k]) * (100 - u32::from(uniq)) < u32::from(m) * 100
+            });
+            want_l[y * w + x] = if uniq > 0 && rival {
+                f32::INFINITY
+            } else if d == 0 || d == nd - 1 {
+                d as f32
+            } else {
+                let (p, c, n) = (costs[d - 1] as i32, costs[d] as i32, costs[d + 1] as i32);
+                d as f32 + (p - n) as f32 / (2 * (p + n - 2 * c).max(1)) as f32
+            };
+            // Right view: the least S(x + d, d), the smallest d on ties.
+            let mut best = (u16::MAX, 0u16);
+            for d in 0..nd.min(w - x) {
+                if s(x + d, y, d) < best.0 {
+                    best = (s(x + d, y, d), d as u16);
                 }
-            };
-            let sum = |dirs: &[(isize, isize)]| -> Vec<u16> {
-                let all: Vec<Vec<u32>> =
-                    dirs.iter().map(|&r| path_costs(&c, w, h, nd, r, p1, p2)).collect();
-                (0..w * h * nd).map(|i| all.iter().map(|l| l[i]).sum::<u32>() as u16).collect()
-            };
-            let (want_down, want_up) = (sum(down_dirs), sum(up_dirs));
-            for isa in isas() {
-                let (mut down, mut up) = (vec![0u16; c.len()], vec![0u16; c.len()]);
-                sgm::aggregate_with(
-                    isa,
-                    &c,
-                    w,
-                    h,
-                    nd,
-                    (p1 as u16, p2 as u16),
-                    paths,
-                    &mut down,
-                    &mut up,
-                );
-                assert!(down == want_down, "{isa:?} {paths:?} {w}×{h}×{nd}: top-down pass");
-                assert!(up == want_up, "{isa:?} {paths:?} {w}×{h}×{nd}: bottom-up pass");
             }
+            want_r[y * w + x] = best.1;
+        }
+    }
+    (want_l, want_r)
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|f| f.to_bits()).collect()
+}
+
+#[test]
+fn single_pass_is_five_paths_and_their_winners() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for ((w, h, nd, p1, p2), uniq) in AGGREGATION_CASES.into_iter().zip([0, 10, 0, 5, 0]) {
+        let (l, r) = signatures(&mut rng, w, h);
+        let c = reference_costs(&l, &r, w, h, nd);
+        let five = path_sum(&c, w, h, nd, &[DOWN[0], DOWN[1], DOWN[2], DOWN[3], UP[0]], p1, p2);
+        let (want_l, want_r) =
+            reference_winners(|x, y, d| five[(y * w + x) * nd + d], w, h, nd, uniq);
+        for isa in isas() {
+            let (mut dl, mut dr) = (vec![0f32; w * h], vec![0u16; w * h]);
+            sgm::single_pass_with(
+                isa,
+                &l,
+                &r,
+                w,
+                h,
+                nd,
+                (p1 as u16, p2 as u16),
+                uniq,
+                &mut dl,
+                &mut dr,
+            );
+            assert!(bits(&dl) == bits(&want_l), "{isa:?} {w}×{h}×{nd}: left disparities");
+            assert!(dr == want_r, "{isa:?} {w}×{h}×{nd}: right disparities");
         }
     }
 }
@@ -175,38 +277,10 @@ fn winners_match_the_definition() {
         let a: Vec<u16> = (0..w * h * nd).map(|_| rng.random_range(0..40u16) * 50).collect();
         let b: Vec<u16> = (0..w * h * nd).map(|_| rng.random_range(0..40u16) * 50).collect();
         let s = |x: usize, y: usize, d: usize| a[(y * w + x) * nd + d] + b[(y * w + x) * nd + d];
-        let (mut want_l, mut want_r) = (vec![0f32; w * h], vec![0u16; w * h]);
-        for y in 0..h {
-            for x in 0..w {
-                let costs: Vec<u16> = (0..nd).map(|d| s(x, y, d)).collect();
-                let m = *costs.iter().min().unwrap();
-                let d = costs.iter().position(|&v| v == m).unwrap();
-                let rival = (0..nd).any(|k| {
-                    k.abs_diff(d) > 1
-                        && u32::from(costs[k]) * (100 - u32::from(uniq)) < u32::from(m) * 100
-                });
-                want_l[y * w + x] = if uniq > 0 && rival {
-                    f32::INFINITY
-                } else if d == 0 || d == nd - 1 {
-                    d as f32
-                } else {
-                    let (p, c, n) = (costs[d - 1] as i32, costs[d] as i32, costs[d + 1] as i32);
-                    d as f32 + (p - n) as f32 / (2 * (p + n - 2 * c).max(1)) as f32
-                };
-                // Right view: the least S(x + d, d), the smallest d on ties.
-                let mut best = (u16::MAX, 0u16);
-                for d in 0..nd.min(w - x) {
-                    if s(x + d, y, d) < best.0 {
-                        best = (s(x + d, y, d), d as u16);
-                    }
-                }
-                want_r[y * w + x] = best.1;
-            }
-        }
+        let (want_l, want_r) = reference_winners(s, w, h, nd, uniq);
         for isa in isas() {
             let (mut l, mut r) = (vec![0f32; w * h], vec![0u16; w * h]);
             sgm::winners_with(isa, &a, &b, w, h, nd, uniq, &mut l, &mut r);
-            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             assert!(bits(&l) == bits(&want_l), "{isa:?} {w}×{h}×{nd}: left disparities");
             assert!(r == want_r, "{isa:?} {w}×{h}×{nd}: right disparities");
         }
@@ -216,7 +290,7 @@ fn winners_match_the_definition() {
 #[test]
 #[should_panic(expected = "multiple of 16")]
 fn odd_disparity_counts_are_refused() {
-    let c = vec![0u8; 4 * 20];
+    let s = vec![0u64; 4];
     let (mut a, mut b) = (vec![0u16; 80], vec![0u16; 80]);
-    sgm::aggregate(&c, 4, 1, 20, (1, 2), Paths::Four, &mut a, &mut b);
+    sgm::aggregate(&s, &s, 4, 1, 20, (1, 2), &mut a, &mut b);
 }

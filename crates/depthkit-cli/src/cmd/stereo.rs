@@ -21,7 +21,7 @@ use crate::Outcome;
 
 /// Disparity and depth from a rectified stereo pair, by semi-global matching.
 ///
-/// Census costs (9 × 7), aggregation along 8 paths (or 4) with penalties P1 and P2,
+/// Census costs (9 × 7), aggregation along 8 paths (or 5) with penalties P1 and P2,
 /// winner-take-all with sub-pixel refinement, a left-right consistency check and a speckle
 /// filter (docs/stereo.md). Writes into --out: disp0<NAME>.pfm (Middlebury's format, +inf
 /// where invalid), disparity.npy (float32 [H, W], +inf where invalid), disparity_color.png,
@@ -98,7 +98,8 @@ pub struct StereoArgs {
     #[arg(long)]
     pub ply: bool,
 
-    /// Aggregation directions: 8 (with the diagonals) or 4 (about twice as fast).
+    /// Aggregation directions: 8 (two passes over a stored volume) or 5 (one pass, little
+    /// memory, faster, a little less accurate).
     #[arg(long, value_enum, default_value = "8")]
     pub paths: PathsArg,
 
@@ -151,9 +152,9 @@ pub enum PathsArg {
     /// The four axis directions and the four diagonals.
     #[value(name = "8")]
     Eight,
-    /// Left, right, up and down.
-    #[value(name = "4")]
-    Four,
+    /// →, ↓, ↘, ↙ and ← in one pass without a stored volume (OpenCV's default scheme).
+    #[value(name = "5")]
+    Five,
 }
 
 /// A disparity count as the kernels search it: rounded up to a multiple of 16.
@@ -279,7 +280,7 @@ pub fn run(args: StereoArgs) -> anyhow::Result<Outcome> {
     eprintln!(
         "matched {w}×{h}, {} disparities, {} paths in {seconds:.3} s ({}, {} threads: {}); {:.1}% of pixels valid",
         params.disparities(),
-        if params.paths == SgmPaths::Eight { 8 } else { 4 },
+        if params.paths == SgmPaths::Eight { 8 } else { 5 },
         stereo::sgm::kernel_name(),
         pool.current_num_threads(),
         split.join(", "),
@@ -350,7 +351,7 @@ fn plan(args: &StereoArgs) -> anyhow::Result<Plan> {
         p1: args.p1,
         p2: args.p2,
         paths: match args.paths {
-            PathsArg::Four => SgmPaths::Four,
+            PathsArg::Five => SgmPaths::Five,
             PathsArg::Eight => SgmPaths::Eight,
         },
         uniqueness: args.uniqueness,

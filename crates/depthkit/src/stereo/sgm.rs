@@ -18,10 +18,12 @@ pub fn kernel_name() -> &'static str {
 /// Aggregation directions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SgmPaths {
-    /// Left, right, up and down: about twice as fast, a little less accurate.
-    Four,
-    /// The four and the diagonals (Hirschmüller's recommendation).
+    /// The four axis directions and the four diagonals (Hirschmüller's recommendation), in
+    /// two passes over a stored volume.
     Eight,
+    /// →, ↓, ↘, ↙ and ← in one top-down pass without a stored volume (OpenCV's default
+    /// scheme): less memory and time, a little less accurate.
+    Five,
 }
 
 /// The parameters of [`match_stereo`].
@@ -70,10 +72,14 @@ impl SgmParams {
         self.num_disp.max(1).div_ceil(16) * 16
     }
 
-    /// Bytes of memory matching a `width × height` pair takes (the cost volume and the two
-    /// aggregated volumes).
+    /// Bytes of memory matching a `width × height` pair takes (with eight paths, the two aggregated
+    /// volumes; with five, a few rows).
     pub fn memory(&self, width: usize, height: usize) -> u64 {
-        (width as u64) * (height as u64) * (self.disparities() as u64) * 5
+        let per_pixel = match self.paths {
+            SgmPaths::Eight => 4 * self.disparities() as u64,
+            SgmPaths::Five => 32,
+        };
+        (width as u64) * (height as u64) * per_pixel
     }
 
     fn check(&self, width: usize) -> Result<()> {
@@ -113,11 +119,9 @@ impl SgmParams {
 pub enum Stage {
     /// Census transforms of both images.
     Census,
-    /// The matching-cost volume.
-    Costs,
-    /// Path-wise aggregation.
+    /// Matching costs and their path-wise aggregation (with five paths, the winners too).
     Aggregation,
-    /// Winner-take-all and sub-pixel refinement.
+    /// Winner-take-all and sub-pixel refinement (eight paths).
     Selection,
     /// Left-right check and speckle filter.
     Filtering,
@@ -128,8 +132,7 @@ impl Stage {
     pub fn name(self) -> &'static str {
         match self {
             Stage::Census => "census transform",
-            Stage::Costs => "matching costs",
-            Stage::Aggregation => "aggregation",
+            Stage::Aggregation => "costs and aggregation",
             Stage::Selection => "winner-take-all",
             Stage::Filtering => "left-right check and speckle filter",
         }
@@ -181,23 +184,25 @@ pub fn match_stereo_with(
         || k::census(left.as_raw(), w, h, &mut cl),
         || k::census(right.as_raw(), w, h, &mut cr),
     );
-    progress(Stage::Costs);
-    let mut costs = k::volume::<u8>(w * h * nd);
-    k::census_costs(&cl, &cr, w, h, nd, &mut costs);
-    drop((cl, cr));
-    progress(Stage::Aggregation);
-    let (mut down, mut up) = (k::volume::<u16>(costs.len()), k::volume::<u16>(costs.len()));
-    let paths = match params.paths {
-        SgmPaths::Four => k::Paths::Four,
-        SgmPaths::Eight => k::Paths::Eight,
-    };
-    k::aggregate(&costs, w, h, nd, (params.p1, params.p2), paths, &mut down, &mut up);
-    drop(costs);
-    progress(Stage::Selection);
     let mut disp = vec![0f32; w * h];
     let mut right_disp = vec![0u16; w * h];
-    k::winners(&down, &up, w, h, nd, params.uniqueness, &mut disp, &mut right_disp);
-    drop((down, up));
+    let penalties = (params.p1, params.p2);
+    match params.paths {
+        SgmPaths::Eight => {
+            progress(Stage::Aggregation);
+            let n = w * h * nd;
+            let (mut down, mut up) = (k::volume::<u16>(n), k::volume::<u16>(n));
+            k::aggregate(&cl, &cr, w, h, nd, penalties, &mut down, &mut up);
+            progress(Stage::Selection);
+            k::winners(&down, &up, w, h, nd, params.uniqueness, &mut disp, &mut right_disp);
+        }
+        SgmPaths::Five => {
+            progress(Stage::Aggregation);
+            let uniqueness = params.uniqueness;
+            k::single_pass(&cl, &cr, w, h, nd, penalties, uniqueness, &mut disp, &mut right_disp);
+        }
+    }
+    drop((cl, cr));
     progress(Stage::Filtering);
     if let Some(tol) = params.lr_max_diff {
         left_right_check(&mut disp, &right_disp, w, tol);
