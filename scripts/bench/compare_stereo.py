@@ -14,7 +14,10 @@ OpenCV runs with the parameters its documentation recommends (StereoSGBM::create
 and 7, in its default mode (MODE_SGBM: 5 directions, one pass) and MODE_HH (8 directions).
 The runs are interleaved (OpenCV, depthkit, OpenCV, ...) and the medians printed; depthkit's
 time is the matching alone, as the command reports it in time<NAME>.txt (OpenCV's is the
-compute() call), and the whole command's wall time is printed too.
+compute() call), and the whole command's wall time is printed too. depthkit runs once per
+process, so its buffers are fresh every time; OpenCV's matchers keep theirs between calls, so
+two of them are also timed made afresh for each call ("fresh"). depthkit's 5-path mode is the
+counterpart of MODE_SGBM (5 directions, one pass), its 8-path mode that of MODE_HH.
 
     /work/pyref/bin/python scripts/bench/compare_stereo.py [--runs 7] [--threads 2]
         [--depthkit target/release/depthkit] [--keep DIR]
@@ -144,26 +147,41 @@ def main():
     print(f"cpu: {platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs; "
           f"pair {gt.shape[1]}x{gt.shape[0]}, {NUM_DISP} disparities, {int(np.isfinite(gt).sum())} pixels with ground truth")
     matchers = opencv_matchers()
-    times = {name: [] for name in matchers}
-    times["depthkit"], wall = [], []
+    # The same OpenCV matchers made afresh for every call: their buffers are allocated (and
+    # the pages faulted in) each time, as in a process that matches one pair.
+    cold = {f"{n} (fresh)": n for n in ("opencv SGBM bs3", "opencv HH bs3")}
+    variants = {"depthkit 8 paths": ["--paths", "8"], "depthkit 5 paths": ["--paths", "5"]}
+    names = list(matchers) + list(cold) + list(variants)
+    times = {name: [] for name in names}
+    wall = {name: [] for name in variants}
     results = {}
     extra = args.depthkit_args.split()
+    fresh = opencv_matchers
     for _ in range(args.runs):
         for name, m in matchers.items():
             results[name], t = run_opencv(m, grey)
             times[name].append(t)
-        results["depthkit"], t, w = run_depthkit(args.depthkit, scene_dir, out_dir, args.threads, extra)
-        times["depthkit"].append(t)
-        wall.append(w)
-    print(f"\n{'matcher':<20} {'bad-1.0':>8} {'bad-2.0':>8} {'bad-4.0':>8} {'avgerr':>7} {'rms':>7} {'invalid':>8} {'time ms':>8}")
-    dk = statistics.median(times["depthkit"])
-    for name, d in results.items():
-        m = metrics(d, gt, NUM_DISP)
+        for name, base in cold.items():
+            results[name], t = run_opencv(fresh()[base], grey)
+            times[name].append(t)
+        for name, flags in variants.items():
+            results[name], t, w = run_depthkit(args.depthkit, scene_dir, out_dir, args.threads, flags + extra)
+            times[name].append(t)
+            wall[name].append(w)
+    print(f"\n{'matcher':<26} {'bad-1.0':>8} {'bad-2.0':>8} {'bad-4.0':>8} {'avgerr':>7} {'rms':>7} {'invalid':>8} {'time ms':>8}")
+    for name in names:
+        m = metrics(results[name], gt, NUM_DISP)
         t = statistics.median(times[name])
-        ratio = "" if name == "depthkit" else f"  (depthkit {t / dk:.2f}x faster)"
-        print(f"{name:<20} {m['bad1']:8.2f} {m['bad2']:8.2f} {m['bad4']:8.2f} {m['avg']:7.3f} {m['rms']:7.3f} "
-              f"{m['invalid']:8.2f} {1000 * t:8.1f}{ratio}")
-    print(f"\ndepthkit whole command (load, match, write every output): median {1000 * statistics.median(wall):.0f} ms")
+        print(f"{name:<26} {m['bad1']:8.2f} {m['bad2']:8.2f} {m['bad4']:8.2f} {m['avg']:7.3f} {m['rms']:7.3f} "
+              f"{m['invalid']:8.2f} {1000 * t:8.1f}")
+    print("\ntime ratios (OpenCV / depthkit, medians; > 1: depthkit faster):")
+    for dk, ocv in [("depthkit 5 paths", "opencv SGBM"), ("depthkit 8 paths", "opencv HH")]:
+        for name in names:
+            if name.startswith(ocv):
+                r = statistics.median(times[name]) / statistics.median(times[dk])
+                print(f"  {name:<26} / {dk}: {r:.2f}")
+    for name, w in wall.items():
+        print(f"{name} whole command (load, match, write every output): median {1000 * statistics.median(w):.0f} ms")
     print(f"medians of {args.runs} interleaved runs; outputs in {work}")
 
 

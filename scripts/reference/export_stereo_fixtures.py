@@ -7,18 +7,21 @@ Run from the repository root (scikit-image ships the data; nothing is downloaded
 
 It writes `crates/depthkit/tests/fixtures/stereo/`:
 
-- `motorcycle/`: a 320 x 224 crop (columns 300..620, rows 100..324) of the Middlebury 2014
+- `motorcycle/`: a 384 x 224 crop (columns 236..620, rows 100..324) of the Middlebury 2014
   Motorcycle pair as scikit-image ships it (`skimage.data.stereo_motorcycle()`: the
   default-exposure images downsampled by 4 with `downscale_local_mean`, and their ground
   truth): `im0.png` / `im1.png` (grey, Pillow's `convert("L")`), `disp0.png` (the ground
-  truth as a 16-bit PNG, `round(d * 256)`, 0 where unknown: a full PFM would be 290 kB), and
+  truth as a 16-bit PNG, `round(d * 256)`, 0 where unknown: a full PFM would be 340 kB; its
+  first 64 columns are blanked, as their matches may lie left of the right crop), and
   `calib.txt` in the Middlebury format with scikit-image's quarter-size calibration (focal
   length 994.978 px, baseline 193.001 mm, doffs 31.086 px; ndisp 70 = 280 / 4).
 - `metrics/`: `pred.pfm`, `gt.pfm` (37 x 23 random disparities with infinite holes, values
   beyond the range) and `mask.png` (0 / 128 / 255), with `expected.json`: the metrics computed
   here with numpy, as MiddEval3's `evaldisp` defines them (docs/stereo.md), with and without
   the mask and the range clip.
-- `manifest.json`: versions, seeds, and the sha256 and size of every file.
+- `manifest.json`: versions, seeds, the sha256 and size of every file, and the metrics of
+  OpenCV's StereoSGBM on the crop (MODE_SGBM and MODE_HH, blockSize 3, its documented
+  parameters, as `scripts/bench/compare_stereo.py` runs it), which the tests compare with.
 
 The output is deterministic (fixed seeds, no timestamps).
 """
@@ -36,7 +39,10 @@ from PIL import Image
 from skimage import data
 
 OUT = os.path.join("crates", "depthkit", "tests", "fixtures", "stereo")
-CROP_X = (300, 620)
+CROP_X = (236, 620)
+# Columns of the crop without ground truth: disparities reach 60, so their matches could lie
+# outside the right image's crop.
+BLANK = 64
 CROP_Y = (100, 324)
 SEED_METRICS = 20261221
 F32 = np.float32
@@ -87,6 +93,8 @@ def motorcycle():
         grey = Image.fromarray(img).convert("L").crop((x0, y0, x1, y1))
         grey.save(os.path.join(dir_, name), optimize=True)
     gt = disp[y0:y1, x0:x1].astype(np.float64)
+    assert np.nanmax(np.where(np.isfinite(gt), gt, np.nan)) < BLANK
+    gt[:, :BLANK] = np.inf
     known = np.isfinite(gt)
     q = np.where(known, np.round(np.where(known, gt, 0) * 256.0), 0).astype(np.uint16)
     assert q[known].min() > 0, "a known disparity would read as unknown"
@@ -103,12 +111,30 @@ def motorcycle():
     with open(os.path.join(dir_, "calib.txt"), "w") as fh:
         fh.write(calib)
     g = gt[known]
+    opencv = {}
+    try:
+        import cv2
+
+        grey = [np.asarray(Image.open(os.path.join(dir_, n))) for n in ("im0.png", "im1.png")]
+        gt32 = np.where(known, gt, np.inf).astype(F32)
+        for name, mode in [("SGBM", cv2.STEREO_SGBM_MODE_SGBM), ("HH", cv2.STEREO_SGBM_MODE_HH)]:
+            bs = 3
+            m = cv2.StereoSGBM_create(0, 80, bs, P1=8 * bs * bs, P2=32 * bs * bs, disp12MaxDiff=1,
+                                      uniquenessRatio=10, speckleWindowSize=100, speckleRange=2, mode=mode)
+            raw = m.compute(grey[0], grey[1])
+            d = np.where(raw < 0, np.inf, raw / 16.0).astype(F32)
+            opencv[f"{name}_bs3"] = metrics(d, gt32, None, 80.0)
+        opencv["version"] = cv2.__version__
+    except ImportError:
+        opencv = None
     return {
+        "opencv_stereo_sgbm": opencv,
         "source": "skimage.data.stereo_motorcycle() (Middlebury 2014 Motorcycle, 1/4 size)",
         "crop": {"x": list(CROP_X), "y": list(CROP_Y)},
         "gt_known": int(known.sum()),
         "gt_range": [float(g.min()), float(g.max())],
         "gt_png_scale": 256,
+        "gt_blank_columns": BLANK,
     }
 
 
