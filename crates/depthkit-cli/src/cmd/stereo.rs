@@ -117,7 +117,7 @@ pub struct StereoArgs {
 
     /// Largest left-right disparity difference kept (pixels); a negative value turns the
     /// check off.
-    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
     pub lr_max_diff: f32,
 
     /// Regions of at most this many pixels (of similar disparity) are removed; 0 turns the

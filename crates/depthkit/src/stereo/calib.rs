@@ -191,7 +191,7 @@ fn matrix(value: &str) -> std::result::Result<[f64; 3], String> {
     {
         return Err(format!("{:?} is not a 3×3 matrix", fsutil::escape(value)));
     }
-    if !(rows[0][0] > 0.0) {
+    if rows[0][0] <= 0.0 {
         return Err(format!("focal length {} is not positive", rows[0][0]));
     }
     Ok([rows[0][0], rows[1][1], rows[0][2]])

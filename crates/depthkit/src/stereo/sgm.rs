@@ -55,11 +55,11 @@ impl Default for SgmParams {
     fn default() -> Self {
         SgmParams {
             num_disp: 128,
-            p1: 7,
-            p2: 100,
+            p1: 12,
+            p2: 120,
             paths: SgmPaths::Eight,
             uniqueness: 0,
-            lr_max_diff: Some(1.0),
+            lr_max_diff: Some(2.0),
             speckle_size: 100,
             speckle_range: 2.0,
         }
@@ -107,7 +107,8 @@ impl SgmParams {
                 self.uniqueness
             )));
         }
-        if self.lr_max_diff.is_some_and(|d| !(d >= 0.0)) || !(self.speckle_range >= 0.0) {
+        let negative = |v: f32| v.is_nan() || v < 0.0;
+        if self.lr_max_diff.is_some_and(negative) || negative(self.speckle_range) {
             return Err(Error::bad_input("the left-right and speckle tolerances must be ≥ 0"));
         }
         Ok(())
