@@ -20,6 +20,8 @@
 //! - [`norm`]: two-pass LayerNorm over rows.
 //! - [`softmax`]: row softmax with a vectorised exponential.
 //! - [`pool`]: 3 × 3 / stride-2 max-pooling (ResNet's stem) with the winner of each window.
+//! - [`sgm`]: semi-global stereo matching: census transform and costs, path aggregation
+//!   (AVX-512BW / AVX2), winner-take-all.
 //! - [`peak`]: the measured FMA peak, for reporting efficiency.
 //! - [`amx`]: bf16 GEMM on AMX tiles, or with AVX512-BF16 dot products on CPUs without AMX
 //!   (f32 accumulation), taken by every product when [`set_precision`]`(Precision::Bf16)` is in

@@ -125,15 +125,16 @@ fn synthetic_pair_gives_its_disparities() {
         let params = SgmParams { num_disp: 32, paths, ..SgmParams::default() };
         let disp = match_stereo(&left, &right, &params).unwrap();
         assert_eq!((disp.width, disp.height), (w as usize, h as usize));
-        // Scored away from the left border (x < 32 cannot see every disparity) and the
-        // rectangle's edges (occlusions, which the left-right check removes).
+        // Scored away from the left border (x < 32 cannot see every disparity), the
+        // background the rectangle hides from the right camera (the 12 columns left of it)
+        // and the rectangle's edges.
         let mut gt = DisparityMap { width: w as usize, height: h as usize, data: truth.clone() };
+        let (x0, x1, y0, y1) =
+            (w as i64 / 2 - 20, w as i64 / 2 + 30, h as i64 / 4, 3 * h as i64 / 4);
         for (i, g) in gt.data.iter_mut().enumerate() {
             let (x, y) = ((i % w as usize) as i64, (i / w as usize) as i64);
-            let near_edge = |a: i64, b: i64, v: i64| (v - a).abs() <= 3 || (v - b).abs() <= 3;
-            let (x0, x1, y0, y1) =
-                (w as i64 / 2 - 20, w as i64 / 2 + 30, h as i64 / 4, 3 * h as i64 / 4);
-            if x < 32 || near_edge(x0 - 12, x1, x) || near_edge(y0, y1, y) {
+            let hidden = (x0 - 15..=x0 + 3).contains(&x) || (x - x1).abs() <= 3;
+            if x < 32 || hidden || (y - y0).abs() <= 3 || (y - y1).abs() <= 3 {
                 *g = f32::INFINITY;
             }
         }
