@@ -8,6 +8,7 @@ pub mod demo;
 pub mod eval;
 pub mod predict;
 pub mod show;
+pub mod stereo;
 pub mod synth;
 pub mod train;
 pub mod train_progress;
