@@ -239,8 +239,9 @@ fn linears() {
 /// direct weight gradient on the 3×3 layers of the ResNet18 /4 U-Net at 128², batch 32, and of
 /// the DPT head of V2-Small at 518×686.
 fn convs() {
-    use depthkit_kernels::conv::{conv2d_s1, Conv2dS1};
-    use depthkit_kernels::conv_grad::conv2d_s1_weight_grad;
+    use depthkit_kernels::conv::direct::conv2d_s1;
+    use depthkit_kernels::conv::weight_grad::conv2d_s1_weight_grad;
+    use depthkit_kernels::conv::{winograd, ConvGeometry};
     println!("\ndirect 3×3 convolutions ({}): forward and weight gradient", cpu::isa().name());
     println!(
         "{:<36} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
@@ -268,9 +269,11 @@ fn convs() {
         ("dpt fusion 64→64 @74×98", 1, 64, 64, 74, 98),
         ("dpt neck 48→64 @148×196", 1, 48, 64, 148, 196),
         ("1×1 dpt projection 64→64 @296×392", 1, 64, 64, 296, 392),
+        ("1×1 dpt reassemble 384→192 @37×49", 1, 384, 192, 37, 49),
+        ("1×1 r50 bottleneck 256→64 @64² b8", 8, 256, 64, 64, 64),
     ] {
         let kk = if name.starts_with("1×1") { 1 } else { 3 };
-        let g = Conv2dS1 { b, c_in, h, w, c_out, kh: kk, kw: kk, pad: kk / 2 };
+        let g = ConvGeometry::new((b, c_in, h, w), (c_out, c_in, kk, kk), 1, kk / 2).unwrap();
         let x: Vec<f32> = (0..b * c_in * h * w).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
         let wt: Vec<f32> =
             (0..c_out * c_in * kk * kk).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
@@ -284,12 +287,10 @@ fn convs() {
             std::hint::black_box(conv2d_s1_weight_grad(&g, &x, &gy).unwrap());
         });
         // Winograd F(4×4, 3×3) forward where it runs (GFLOP/s of the direct sum's FLOPs).
-        let wino = (kk == 3 && depthkit_kernels::winograd::available()).then(|| {
+        let wino = (kk == 3 && winograd::available()).then(|| {
             median_seconds(5, || {
                 let epi = depthkit_kernels::Epilogue::NONE;
-                std::hint::black_box(
-                    depthkit_kernels::winograd::conv3x3_winograd(&g, &x, &wt, &epi).unwrap(),
-                );
+                std::hint::black_box(winograd::conv3x3_winograd(&g, &x, &wt, &epi).unwrap());
             })
         });
         let wino = wino.map_or(format!("{:>9} {:>9}", "–", "–"), |t| {

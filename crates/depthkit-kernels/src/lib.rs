@@ -9,13 +9,11 @@
 //!   multiplied by a register-blocked micro-kernel: AVX-512F (14 × 32) where the CPU has it,
 //!   AVX2 + FMA (6 × 16) next, portable Rust (4 × 8) everywhere else (and on aarch64). The
 //!   work is split over rayon's current thread pool.
-//! - [`conv`]: direct stride-1 convolution (the GEMM micro-kernel reading the padded input
-//!   through a table of tap offsets: no im2col, no packing of B).
-//! - [`winograd`]: 3 × 3 stride-1 convolution by Winograd F(4 × 4, 3 × 3) (AVX-512 and AVX2).
-//! - [`conv_grad`]: the weight gradient of a stride-1 convolution, vectorised along output rows
-//!   straight from the input and the output gradient (no im2col).
-//! - [`im2col`]: the im2col matrix of a stride-1 or stride-2 convolution and its transpose,
-//!   packed for the GEMM straight from a zero-padded input (implicit GEMM and weight gradient).
+//! - [`conv`]: 2-D convolution, forward and both gradients, through a [`conv::ConvPlan`] that
+//!   chooses the algorithm once per geometry: Winograd F(4 × 4, 3 × 3), the direct stride-1
+//!   kernel (the GEMM micro-kernel reading the input through a table of tap offsets), or the
+//!   implicit GEMM (im2col panels packed straight from the input); the stride-1 weight
+//!   gradient vectorised along output rows.
 //! - [`activation`]: the exact (erf) GELU, vectorised.
 //! - [`norm`]: two-pass LayerNorm over rows.
 //! - [`softmax`]: row softmax with a vectorised exponential.
@@ -37,17 +35,14 @@ pub mod activation;
 pub mod alloc;
 pub mod amx;
 pub mod conv;
-pub mod conv_grad;
 pub mod cpu;
 pub mod gemm;
-pub mod im2col;
 pub mod norm;
 pub mod peak;
 pub mod pool;
 pub mod softmax;
 pub mod switches;
 mod tile;
-pub mod winograd;
 
 pub use gemm::{
     gemm, gemm_packed_b, gemm_prepacked, gemm_prepacked_new, gemm_prepacked_with, gemm_serial,

@@ -3,8 +3,8 @@
 //! and width (output channels mod 4, taps mod 6), batches that split into several row ranges,
 //! and more rows than one slab.
 
-use depthkit_kernels::conv::Conv2dS1;
-use depthkit_kernels::conv_grad::conv2d_s1_weight_grad_with;
+use depthkit_kernels::conv::weight_grad::conv2d_s1_weight_grad_with;
+use depthkit_kernels::conv::ConvGeometry;
 use depthkit_kernels::cpu::{self, Isa};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -41,8 +41,8 @@ fn weight_gradient_matches_an_f64_loop() {
     for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
     {
         for (s, &(b, ci, h, w, co, k, pad)) in cases.iter().enumerate() {
-            let g = Conv2dS1 { b, c_in: ci, h, w, c_out: co, kh: k, kw: k, pad };
-            let (ho, wo) = g.out_hw();
+            let g = ConvGeometry::new((b, ci, h, w), (co, ci, k, k), 1, pad).unwrap();
+            let (ho, wo) = (g.ho, g.wo);
             let mut rng = ChaCha8Rng::seed_from_u64(100 + s as u64);
             let x = random(b * ci * h * w, &mut rng);
             let gy = random(b * co * ho * wo, &mut rng);
@@ -86,13 +86,13 @@ fn weight_gradient_matches_an_f64_loop() {
 
 #[test]
 fn weight_gradient_checks_sizes_and_is_deterministic() {
-    let g = Conv2dS1 { b: 1, c_in: 1, h: 2, w: 2, c_out: 1, kh: 3, kw: 3, pad: 0 };
-    assert!(conv2d_s1_weight_grad_with(cpu::isa(), &g, &[0.0; 4], &[]).is_err());
-    let g = Conv2dS1 { b: 2, c_in: 2, h: 4, w: 4, c_out: 1, kh: 3, kw: 3, pad: 1 };
+    let strided = ConvGeometry::new((1, 1, 4, 4), (1, 1, 3, 3), 2, 0).unwrap();
+    assert!(conv2d_s1_weight_grad_with(cpu::isa(), &strided, &[0.0; 16], &[0.0; 1]).is_err());
+    let g = ConvGeometry::new((2, 2, 4, 4), (1, 2, 3, 3), 1, 1).unwrap();
     assert!(conv2d_s1_weight_grad_with(cpu::isa(), &g, &[0.0; 63], &[0.0; 32]).is_err());
     assert!(conv2d_s1_weight_grad_with(cpu::isa(), &g, &[0.0; 64], &[0.0; 33]).is_err());
     // The same result on one thread and on several (fixed row ranges, added in order).
-    let g = Conv2dS1 { b: 4, c_in: 3, h: 20, w: 37, c_out: 5, kh: 3, kw: 3, pad: 1 };
+    let g = ConvGeometry::new((4, 3, 20, 37), (5, 3, 3, 3), 1, 1).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let x = random(4 * 3 * 20 * 37, &mut rng);
     let gy = random(4 * 5 * 20 * 37, &mut rng);

@@ -170,7 +170,8 @@ fn results_do_not_depend_on_the_thread_count() {
 /// per-channel bias and ReLU.
 #[test]
 fn direct_stride1_convolution_matches_the_reference() {
-    use depthkit_kernels::conv::{conv2d_s1_with, Conv2dS1};
+    use depthkit_kernels::conv::direct::conv2d_s1_with;
+    use depthkit_kernels::conv::ConvGeometry;
     use depthkit_kernels::gemm::{Act, Bias, Epilogue};
     // (b, c_in, h, w, c_out, k, pad): tails in width and channels, 1×1, 3×3 with and without
     // padding, a 5×5, more than one 14-channel (AVX2: 6-channel) panel, channel counts that
@@ -198,7 +199,7 @@ fn direct_stride1_convolution_matches_the_reference() {
     for isa in [Isa::Avx512, Isa::Avx2Fma, Isa::Portable].into_iter().filter(|&i| cpu::supported(i))
     {
         for (s, &(b, ci, h, w, co, k, pad)) in cases.iter().enumerate() {
-            let g = Conv2dS1 { b, c_in: ci, h, w, c_out: co, kh: k, kw: k, pad };
+            let g = ConvGeometry::new((b, ci, h, w), (co, ci, k, k), 1, pad).unwrap();
             let mut rng = ChaCha8Rng::seed_from_u64(s as u64);
             let x = random(b * ci * h * w, &mut rng);
             let wt = random(co * ci * k * k, &mut rng);
@@ -207,10 +208,10 @@ fn direct_stride1_convolution_matches_the_reference() {
             let fused = Epilogue { bias: Bias::Rows(&bias), act: Act::Relu, ..Epilogue::NONE };
             let yb = conv2d_s1_with(isa, &g, &x, &wt, &fused).unwrap();
             for (i, (&yb, &y)) in yb.iter().zip(&y).enumerate() {
-                let o = (i / (g.out_hw().0 * g.out_hw().1)) % co;
+                let o = (i / (g.ho * g.wo)) % co;
                 assert_eq!(yb, (y + bias[o]).max(0.0), "{isa:?} case {s}: bias + ReLU at {i}");
             }
-            let (ho, wo) = g.out_hw();
+            let (ho, wo) = (g.ho, g.wo);
             assert_eq!(y.len(), b * co * ho * wo);
             for n in 0..b {
                 for o in 0..co {
@@ -249,11 +250,14 @@ fn direct_stride1_convolution_matches_the_reference() {
             }
         }
     }
-    let g = Conv2dS1 { b: 1, c_in: 1, h: 2, w: 2, c_out: 1, kh: 3, kw: 3, pad: 0 };
+    // A kernel larger than the padded input is no geometry at all.
+    assert!(ConvGeometry::new((1, 1, 2, 2), (1, 1, 3, 3), 1, 0).is_err());
+    let g = ConvGeometry::new((1, 1, 3, 3), (1, 1, 3, 3), 1, 0).unwrap();
     let none = Epilogue::NONE;
-    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 4], &[0.0; 9], &none).is_err());
-    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 3], &[0.0; 9], &none).is_err());
-    let g = Conv2dS1 { b: 1, c_in: 1, h: 3, w: 3, c_out: 2, kh: 3, kw: 3, pad: 0 };
+    assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 8], &[0.0; 9], &none).is_err());
+    let strided = ConvGeometry::new((1, 1, 3, 3), (1, 1, 1, 1), 2, 0).unwrap();
+    assert!(conv2d_s1_with(cpu::isa(), &strided, &[0.0; 9], &[0.0; 1], &none).is_err());
+    let g = ConvGeometry::new((1, 1, 3, 3), (2, 1, 3, 3), 1, 0).unwrap();
     let short = Epilogue { bias: Bias::Rows(&[1.0]), ..Epilogue::NONE };
     assert!(conv2d_s1_with(cpu::isa(), &g, &[0.0; 9], &[0.0; 18], &short).is_err());
 }

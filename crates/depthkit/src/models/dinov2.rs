@@ -12,12 +12,12 @@
 
 use crate::Result;
 use candle::{DType, Module, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+use candle_nn::{Conv2dConfig, VarBuilder};
 
 use super::config::BackboneConfig;
 use super::interp;
 use super::layers::LayerNorm;
-use crate::ops::{attention_qkv, conv2d_module, profile, Activation, Linear};
+use crate::ops::{attention_qkv, profile, Activation, Conv2d, Linear};
 
 /// Patch embedding: a `patch × patch` convolution with stride `patch`.
 #[derive(Debug, Clone)]
@@ -28,12 +28,13 @@ struct PatchEmbeddings {
 impl PatchEmbeddings {
     fn new(cfg: &BackboneConfig, vb: VarBuilder) -> Result<Self> {
         let conv_cfg = Conv2dConfig { stride: cfg.patch_size, ..Default::default() };
-        let projection = candle_nn::conv2d(
+        let projection = Conv2d::load(
+            vb.pp("projection"),
             cfg.num_channels,
             cfg.hidden_size,
             cfg.patch_size,
             conv_cfg,
-            vb.pp("projection"),
+            true,
         )?;
         Ok(Self { projection })
     }
@@ -108,7 +109,7 @@ impl Embeddings {
                 "dinov2.patch_embed (conv 14x14/14)",
                 2.0 * (n * d * c * p * p) as f64,
             );
-            conv2d_module(proj, pixel_values)? // [B, D, gh, gw]
+            proj.forward(pixel_values)? // [B, D, gh, gw]
         };
         let (_, d, gh, gw) = x.dims4()?;
         let x = x.flatten_from(2)?.transpose(1, 2)?; // [B, gh·gw, D]

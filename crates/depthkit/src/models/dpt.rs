@@ -10,20 +10,20 @@
 //! `head.conv{1,2,3}`. All sizes come from the input's patch grid, never from constants.
 
 use crate::Result;
-use candle::{Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, VarBuilder};
+use candle::Tensor;
+use candle_nn::{Conv2dConfig, ConvTranspose2dConfig, VarBuilder};
 
 use super::config::{DepthAnythingConfig, DepthKind};
 use super::interp;
-use crate::ops::{conv2d_fused, conv2d_module, conv_transpose2d_k_eq_s, profile};
+use crate::ops::{profile, Conv2d, ConvTranspose2d};
 
-/// A conv layer through [`conv2d_module`], timed as `name` when profiling.
+/// A conv layer ([`Conv2d::forward_fused`], no activation), timed as `name` when profiling.
 fn conv_fwd(c: &Conv2d, x: &Tensor, name: &'static str) -> candle::Result<Tensor> {
     conv_act(c, x, name, false)
 }
 
 /// [`conv_fwd`], then a ReLU if `relu`: bias and ReLU applied inside the convolution where the
-/// kernels allow ([`conv2d_fused`]).
+/// kernels allow ([`Conv2d::forward_fused`]).
 fn conv_act(c: &Conv2d, x: &Tensor, name: &'static str, relu: bool) -> candle::Result<Tensor> {
     let _s = if profile::enabled() {
         let (co, ci, kh, kw) = c.weight().dims4()?;
@@ -36,12 +36,7 @@ fn conv_act(c: &Conv2d, x: &Tensor, name: &'static str, relu: bool) -> candle::R
     } else {
         None
     };
-    let cfg = c.config();
-    if cfg.dilation != 1 || cfg.groups != 1 {
-        let y = conv2d_module(c, x)?;
-        return if relu { y.relu() } else { Ok(y) };
-    }
-    conv2d_fused(x, c.weight(), c.bias(), cfg.stride, cfg.padding, relu)
+    c.forward_fused(x, relu)
 }
 
 fn conv(
@@ -54,11 +49,7 @@ fn conv(
     vb: VarBuilder,
 ) -> candle::Result<Conv2d> {
     let cfg = Conv2dConfig { stride, padding, ..Default::default() };
-    if bias {
-        candle_nn::conv2d(c_in, c_out, k, cfg, vb)
-    } else {
-        candle_nn::conv2d_no_bias(c_in, c_out, k, cfg, vb)
-    }
+    Conv2d::load(vb, c_in, c_out, k, cfg, bias)
 }
 
 /// How a reassemble layer changes the resolution of its feature map.
@@ -85,7 +76,7 @@ impl ReassembleLayer {
         let resize = if factor > 1.0 {
             let k = factor.round() as usize;
             let cfg = ConvTranspose2dConfig { stride: k, ..Default::default() };
-            Resize::Up(candle_nn::conv_transpose2d(channels, channels, k, cfg, vb.pp("resize"))?)
+            Resize::Up(ConvTranspose2d::load(vb.pp("resize"), channels, channels, k, cfg)?)
         } else if factor == 1.0 {
             Resize::Identity
         } else if factor > 0.0 {
@@ -108,19 +99,9 @@ impl ReassembleLayer {
         let x = conv_fwd(&self.projection, &x, "dpt.reassemble.projection (conv 1x1)")?;
         match &self.resize {
             Resize::Up(c) => {
-                let (ci, co, k, _) = c.weight().dims4()?;
-                let flops = 2.0 * (b * gh * gw * ci * co * k * k) as f64;
+                let flops = 2.0 * c.macs(&x)? as f64;
                 let _s = profile::scope("dpt.reassemble.resize up (convT k=s)", flops);
-                let cfg = c.config();
-                if cfg.stride == k
-                    && cfg.padding == 0
-                    && cfg.output_padding == 0
-                    && cfg.dilation == 1
-                {
-                    conv_transpose2d_k_eq_s(&x, c.weight(), c.bias())
-                } else {
-                    c.forward(&x)
-                }
+                c.forward(&x)
             }
             Resize::Identity => Ok(x),
             Resize::Down(c) => conv_fwd(c, &x, "dpt.reassemble.resize down (conv 3x3/2)"),

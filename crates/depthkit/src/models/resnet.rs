@@ -23,10 +23,10 @@
 
 use candle::{DType, Module, ModuleT, Tensor};
 use candle_nn::init::{FanInOut, NonLinearity, NormalOrUniform};
-use candle_nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, Init, Linear, VarBuilder};
+use candle_nn::{BatchNorm, BatchNormConfig, Conv2dConfig, Init, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::ops::{conv2d_module, max_pool2d};
+use crate::ops::{max_pool2d, Conv2d};
 use crate::{Error, Result};
 
 /// Which ResNet.
@@ -204,7 +204,7 @@ impl Downsample {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        bn_t(&self.bn, &conv2d_module(&self.conv, x)?, train, false)
+        bn_t(&self.bn, &self.conv.forward(x)?, train, false)
     }
 }
 
@@ -260,13 +260,13 @@ impl Block {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = bn_t(&self.bn1, &conv2d_module(&self.conv1, x)?, train, true)?;
+        let y = bn_t(&self.bn1, &self.conv1.forward(x)?, train, true)?;
         let y = match &self.conv3 {
             Some((conv3, bn3)) => {
-                let y = bn_t(&self.bn2, &conv2d_module(&self.conv2, &y)?, train, true)?;
-                bn_t(bn3, &conv2d_module(conv3, &y)?, train, false)?
+                let y = bn_t(&self.bn2, &self.conv2.forward(&y)?, train, true)?;
+                bn_t(bn3, &conv3.forward(&y)?, train, false)?
             }
-            None => bn_t(&self.bn2, &conv2d_module(&self.conv2, &y)?, train, false)?,
+            None => bn_t(&self.bn2, &self.conv2.forward(&y)?, train, false)?,
         };
         let shortcut = match &self.downsample {
             Some(d) => d.forward_t(x, train)?,
@@ -338,7 +338,7 @@ impl ResNet {
                 x.dims()
             )));
         }
-        let stem = bn_t(&self.bn1, &conv2d_module(&self.conv1, x)?, train, true)?;
+        let stem = bn_t(&self.bn1, &self.conv1.forward(x)?, train, true)?;
         let mut y = max_pool2d(&stem, 3, 2, 1)?;
         let mut outs = Vec::with_capacity(4);
         for layer in &self.layers {

@@ -17,11 +17,11 @@
 //! Fresh decoder weights follow Keras's defaults (Glorot uniform kernels, zero biases).
 
 use candle::{ModuleT, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Init, VarBuilder};
+use candle_nn::{Conv2dConfig, Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::resnet::{ResNet, ResNetConfig, ResNetDepth};
-use crate::ops::{conv2d_module, conv2d_module_fused, profile, upsample2x_cat};
+use crate::ops::{profile, upsample2x_cat, Conv2d};
 use crate::{Error, Result};
 
 /// ImageNet channel means (RGB), as torchvision's weights expect.
@@ -120,8 +120,8 @@ impl DecoderStage {
         } else {
             None
         };
-        let y = conv2d_module_fused(&self.conv1, &y, true)?;
-        Ok(conv2d_module_fused(&self.conv2, &y, true)?)
+        let y = self.conv1.forward_fused(&y, true)?;
+        Ok(self.conv2.forward_fused(&y, true)?)
     }
 }
 
@@ -159,7 +159,7 @@ impl UNetDecoder {
         for (stage, skip) in self.stages.iter().zip(skips) {
             y = stage.forward(&y, skip)?;
         }
-        Ok(conv2d_module(&self.head, &y)?)
+        Ok(self.head.forward(&y)?)
     }
 }
 

@@ -4,8 +4,9 @@
 //! - [`max_pool2d`]: 2-D max-pooling with padding and any stride, with a backward pass that
 //!   matches PyTorch (ResNet's stem pool is 3×3, stride 2, padding 1; candle's own max-pool has
 //!   neither padding nor a backward for kernel ≠ stride).
-//! - [`conv2d`]: convolution as im2col + matmul, forward and both gradients (candle's CPU
-//!   backward is a naive transposed convolution); candle's op on other devices.
+//! - [`conv2d`], [`Conv2d`]: convolution on `depthkit_kernels::conv` (Winograd, direct or
+//!   implicit GEMM, chosen per geometry), forward and both gradients (candle's CPU backward is
+//!   a naive transposed convolution); candle's op on other devices.
 //! - [`conv_transpose2d_k_eq_s`]: a transposed convolution whose kernel equals its stride (DPT's
 //!   reassemble upsampling) as one matmul and a reshuffle.
 //! - [`matmul()`], [`linear()`]: matrix products on `depthkit-kernels` (AVX-512 / AVX2 GEMM).
@@ -47,7 +48,7 @@ pub(crate) fn contiguous<'a, T>(
 
 pub use attention::{attention, attention_qkv};
 pub use batchnorm::{batch_norm_train, BatchStats};
-pub use conv::{conv2d, conv2d_fused, conv2d_module, conv2d_module_fused, conv_transpose2d_k_eq_s};
+pub use conv::{conv2d, conv2d_fused, conv_transpose2d_k_eq_s, Conv2d, ConvTranspose2d};
 pub use depthkit_kernels::{precision, set_precision, Precision};
 pub use matmul::{linear, matmul, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};

@@ -28,7 +28,7 @@
 //! narrow maps, see [`group_tiles_for`]); [`available`] is false elsewhere, where the callers
 //! use the direct kernel.
 
-use crate::conv::Conv2dS1;
+use super::geometry::ConvGeometry;
 use crate::cpu::{self, Isa};
 use crate::gemm::{Act, Bias, Epilogue, GemmError};
 
@@ -80,11 +80,18 @@ pub fn group_tiles_for(wo: usize) -> usize {
     }
 }
 
-/// Whether [`conv3x3_winograd`] takes geometry `g`: a 3 × 3 kernel, padding at most 2, and an
+/// Whether [`conv3x3_winograd`] takes geometry `g`: stride 1, a 3 × 3 kernel, padding at most 2, and an
 /// output at least one tile (4 × 4) in size.
-pub fn supports(g: &Conv2dS1) -> bool {
-    let (ho, wo) = g.out_hw();
-    g.kh == 3 && g.kw == 3 && g.pad <= 2 && ho >= 4 && wo >= 4 && g.c_in > 0 && g.c_out > 0
+pub fn supports(g: &ConvGeometry) -> bool {
+    let (ho, wo) = (g.ho, g.wo);
+    g.stride == 1
+        && g.kh == 3
+        && g.kw == 3
+        && g.padding <= 2
+        && ho >= 4
+        && wo >= 4
+        && g.c_in > 0
+        && g.c_out > 0
 }
 
 /// `epi(conv(x, weight))`, stride 1, NCHW, for a geometry [`supports`] takes, by F(4 × 4, 3 × 3)
@@ -94,7 +101,7 @@ pub fn supports(g: &Conv2dS1) -> bool {
 /// If the kernel is not [`available`], the geometry not supported, the slices do not have the
 /// sizes the geometry gives, or `epi` holds more than a row bias and a ReLU.
 pub fn conv3x3_winograd(
-    g: &Conv2dS1,
+    g: &ConvGeometry,
     x: &[f32],
     weight: &[f32],
     epi: &Epilogue<'_>,
@@ -173,7 +180,7 @@ fn transform_weights(weight: &[f32], c_out: usize, c_in: usize, mr: usize) -> Ve
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::*;
-    use crate::conv::Micro;
+    use crate::conv::direct::Micro;
     use crate::tile::SharedOut;
     use rayon::prelude::*;
     use std::arch::x86_64::*;
@@ -235,14 +242,19 @@ mod x86 {
     }
 
     /// AVX-512: groups of 16 tiles, 14 × 32 micro-kernel.
-    const AVX512: Family =
-        Family { lanes: 16, mr_max: 14, micro: crate::conv::x86::for_rows, input_tf, output_tf };
+    const AVX512: Family = Family {
+        lanes: 16,
+        mr_max: 14,
+        micro: crate::conv::direct::x86::for_rows,
+        input_tf,
+        output_tf,
+    };
 
     /// AVX2 + FMA: groups of 8 tiles, 6 × 16 micro-kernel.
     const AVX2: Family = Family {
         lanes: 8,
         mr_max: 6,
-        micro: crate::conv::x86::for_rows_avx2,
+        micro: crate::conv::direct::x86::for_rows_avx2,
         input_tf: input_tf_avx2,
         output_tf: output_tf_avx2,
     };
@@ -272,13 +284,13 @@ mod x86 {
     }
 
     pub(super) fn run(
-        g: &Conv2dS1,
+        g: &ConvGeometry,
         x: &[f32],
         weight: &[f32],
         bias: Option<&[f32]>,
         relu: bool,
     ) -> Vec<f32> {
-        let (ho, wo) = g.out_hw();
+        let (ho, wo) = (g.ho, g.wo);
         let fam = if group_tiles_for(wo) == 16 { &AVX512 } else { &AVX2 };
         let (lanes, nb) = (fam.lanes, 2 * fam.lanes);
         let (c_in, c_out) = (g.c_in, g.c_out);
@@ -405,9 +417,9 @@ mod x86 {
     /// 4·ty + 5, `row` columns from 4·tx0) into `buf`, `ROW_LD` apart, with zeros for the
     /// padding. (Reading the rows in place when they lie inside the image was slower: on the
     /// DPT head's 64-channel maps, 5.3 against 4.7 ms.)
-    fn window(g: &Conv2dS1, plane: &[f32], gr: &Group, row: usize, buf: &mut [f32]) {
-        let iy0 = (4 * gr.ty) as isize - g.pad as isize;
-        let ix0 = (4 * gr.tx0) as isize - g.pad as isize;
+    fn window(g: &ConvGeometry, plane: &[f32], gr: &Group, row: usize, buf: &mut [f32]) {
+        let iy0 = (4 * gr.ty) as isize - g.padding as isize;
+        let ix0 = (4 * gr.tx0) as isize - g.padding as isize;
         let (h, w) = (g.h as isize, g.w as isize);
         let j_lo = (-ix0).clamp(0, row as isize) as usize;
         let j_hi = (w - ix0).clamp(0, row as isize) as usize;
@@ -759,8 +771,14 @@ mod tests {
     use super::*;
 
     /// Direct 3 × 3 convolution in f64.
-    fn reference(g: &Conv2dS1, x: &[f32], w: &[f32], bias: Option<&[f32]>, relu: bool) -> Vec<f64> {
-        let (ho, wo) = g.out_hw();
+    fn reference(
+        g: &ConvGeometry,
+        x: &[f32],
+        w: &[f32],
+        bias: Option<&[f32]>,
+        relu: bool,
+    ) -> Vec<f64> {
+        let (ho, wo) = (g.ho, g.wo);
         let mut y = vec![0f64; g.b * g.c_out * ho * wo];
         for n in 0..g.b {
             for k in 0..g.c_out {
@@ -770,8 +788,8 @@ mod tests {
                         for c in 0..g.c_in {
                             for ky in 0..3 {
                                 for kx in 0..3 {
-                                    let iy = (oy + ky) as isize - g.pad as isize;
-                                    let ix = (ox + kx) as isize - g.pad as isize;
+                                    let iy = (oy + ky) as isize - g.padding as isize;
+                                    let ix = (ox + kx) as isize - g.padding as isize;
                                     if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize
                                     {
                                         continue;
@@ -820,7 +838,7 @@ mod tests {
             (1, 2, 5, 258, 3, 1, false),
             (2, 150, 6, 37, 150, 1, true),
         ] {
-            let g = Conv2dS1 { b, c_in, h, w, c_out, kh: 3, kw: 3, pad };
+            let g = ConvGeometry::new((b, c_in, h, w), (c_out, c_in, 3, 3), 1, pad).unwrap();
             let x: Vec<f32> = (0..b * c_in * h * w).map(|_| rnd()).collect();
             let wt: Vec<f32> = (0..c_out * c_in * 9).map(|_| rnd()).collect();
             let bias: Vec<f32> = (0..c_out).map(|_| rnd()).collect();
@@ -846,10 +864,13 @@ mod tests {
 
     #[test]
     fn refuses_what_it_cannot_do() {
-        let g = Conv2dS1 { b: 1, c_in: 1, h: 8, w: 8, c_out: 1, kh: 3, kw: 3, pad: 1 };
+        let geometry = |h, k, pad| ConvGeometry::new((1, 1, h, 8), (1, 1, k, k), 1, pad).unwrap();
+        let g = geometry(8, 3, 1);
         assert!(supports(&g));
-        assert!(!supports(&Conv2dS1 { kh: 5, kw: 5, ..g }));
-        assert!(!supports(&Conv2dS1 { h: 3, pad: 0, ..g }));
+        assert!(!supports(&geometry(8, 5, 1)));
+        assert!(!supports(&geometry(3, 3, 0)));
+        let strided = ConvGeometry::new((1, 1, 8, 8), (1, 1, 3, 3), 2, 1).unwrap();
+        assert!(!supports(&strided));
         let x = vec![0f32; 64];
         assert!(conv3x3_winograd(&g, &x, &[0.0; 8], &Epilogue::NONE).is_err());
         let scale = [1.0f32];

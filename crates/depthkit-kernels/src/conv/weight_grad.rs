@@ -20,7 +20,7 @@
 
 use rayon::prelude::*;
 
-use crate::conv::Conv2dS1;
+use super::geometry::ConvGeometry;
 use crate::cpu::{self, Isa};
 use crate::gemm::GemmError;
 
@@ -34,14 +34,18 @@ const PARTS_BUDGET: usize = 64 << 20;
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const SLAB_BYTES: usize = 1 << 20;
 
-/// `gw = ∂L/∂weight` of `y = conv(x, weight)` (stride 1, [`Conv2dS1`] geometry), from the input
+/// `gw = ∂L/∂weight` of `y = conv(x, weight)` (stride 1, [`ConvGeometry`] geometry), from the input
 /// `x [b, c_in, h, w]` and the output gradient `gy [b, c_out, ho, wo]`; returns
 /// `[c_out, c_in, kh, kw]`.
 ///
 /// # Errors
 /// If the slices do not have the sizes the geometry gives, or the kernel is larger than the
 /// padded input.
-pub fn conv2d_s1_weight_grad(g: &Conv2dS1, x: &[f32], gy: &[f32]) -> Result<Vec<f32>, GemmError> {
+pub fn conv2d_s1_weight_grad(
+    g: &ConvGeometry,
+    x: &[f32],
+    gy: &[f32],
+) -> Result<Vec<f32>, GemmError> {
     conv2d_s1_weight_grad_with(cpu::isa(), g, x, gy)
 }
 
@@ -52,16 +56,14 @@ pub fn conv2d_s1_weight_grad(g: &Conv2dS1, x: &[f32], gy: &[f32]) -> Result<Vec<
 /// As [`conv2d_s1_weight_grad`].
 pub fn conv2d_s1_weight_grad_with(
     isa: Isa,
-    g: &Conv2dS1,
+    g: &ConvGeometry,
     x: &[f32],
     gy: &[f32],
 ) -> Result<Vec<f32>, GemmError> {
-    let (ho, wo) = g.out_hw();
+    let (ho, wo) = (g.ho, g.wo);
     let k = g.c_in * g.kh * g.kw;
-    if g.kh == 0 || g.kw == 0 || g.h + 2 * g.pad < g.kh || g.w + 2 * g.pad < g.kw {
-        return Err(GemmError::new(format!(
-            "conv2d_s1_weight_grad: kernel larger than the padded input in {g:?}"
-        )));
+    if g.stride != 1 {
+        return Err(GemmError::new(format!("conv2d_s1_weight_grad: stride {} in {g:?}", g.stride)));
     }
     if x.len() != g.b * g.c_in * g.h * g.w || gy.len() != g.b * g.c_out * ho * wo {
         return Err(GemmError::new(format!(
@@ -110,9 +112,9 @@ pub fn conv2d_s1_weight_grad_with(
 }
 
 /// Output rows `r0..r1` (row `r` is `(img, y) = (r / ho, r % ho)`) added into `gw`, plainly.
-fn portable_rows(g: &Conv2dS1, x: &[f32], gy: &[f32], r0: usize, r1: usize, gw: &mut [f32]) {
-    let (ho, wo) = g.out_hw();
-    let (h, w, pad) = (g.h as isize, g.w as isize, g.pad as isize);
+fn portable_rows(g: &ConvGeometry, x: &[f32], gy: &[f32], r0: usize, r1: usize, gw: &mut [f32]) {
+    let (ho, wo) = (g.ho, g.wo);
+    let (h, w, pad) = (g.h as isize, g.w as isize, g.padding as isize);
     let taps = g.kh * g.kw;
     for r in r0..r1 {
         let (img, y) = (r / ho, r % ho);
@@ -144,7 +146,7 @@ fn portable_rows(g: &Conv2dS1, x: &[f32], gy: &[f32], r0: usize, r1: usize, gw: 
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Conv2dS1, SLAB_BYTES};
+    use super::{ConvGeometry, SLAB_BYTES};
     use std::arch::x86_64::*;
 
     const MR: usize = 4;
@@ -179,9 +181,16 @@ mod x86 {
     }
 
     /// Output rows `r0..r1` added into `gw` (see the module docs).
-    pub(super) fn rows(g: &Conv2dS1, x: &[f32], gy: &[f32], r0: usize, r1: usize, gw: &mut [f32]) {
-        let (ho, wo) = g.out_hw();
-        let (h, pad) = (g.h as isize, g.pad as isize);
+    pub(super) fn rows(
+        g: &ConvGeometry,
+        x: &[f32],
+        gy: &[f32],
+        r0: usize,
+        r1: usize,
+        gw: &mut [f32],
+    ) {
+        let (ho, wo) = (g.ho, g.wo);
+        let (h, pad) = (g.h as isize, g.padding as isize);
         let k = g.c_in * g.kh * g.kw;
         let nv = wo.div_ceil(16);
         // Lane masks: row 1 + kx has lane l of vector v on where pixel v·16 + l < wo and its
@@ -328,7 +337,7 @@ mod x86 {
 /// slab form one run (the last vector of a run reads the gradient through a lane mask).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Conv2dS1, SLAB_BYTES};
+    use super::{ConvGeometry, SLAB_BYTES};
     use rayon::prelude::*;
     use std::arch::x86_64::*;
 
@@ -353,9 +362,9 @@ mod avx2 {
     }
 
     impl Padded {
-        pub(super) fn new(g: &Conv2dS1, x: &[f32], gy: &[f32]) -> Self {
-            let (ho, wo) = g.out_hw();
-            let hp = g.h + 2 * g.pad;
+        pub(super) fn new(g: &ConvGeometry, x: &[f32], gy: &[f32]) -> Self {
+            let (ho, wo) = (g.ho, g.wo);
+            let hp = g.h + 2 * g.padding;
             // Narrow rows (at most 8 vectors): the output gradient is copied with the padded
             // input's row stride, zeros past wo (wo + kw − 1 = w + 2·pad = wp); then the rows
             // of one image follow one another with the same stride in both operands, and a
@@ -365,16 +374,16 @@ mod avx2 {
             // 97 → 112).
             let flat = wo <= 64;
             let (nv, ldo, wp) = if flat {
-                let wp = g.w + 2 * g.pad;
+                let wp = g.w + 2 * g.padding;
                 (wo.div_ceil(8), wp, wp)
             } else {
                 let nv = wo.div_ceil(8);
                 // Vector v of tap column kx reads columns v·8 + kx .. v·8 + kx + 8.
-                (nv, nv * 8, (g.w + 2 * g.pad).max(nv * 8 + g.kw - 1))
+                (nv, nv * 8, (g.w + 2 * g.padding).max(nv * 8 + g.kw - 1))
             };
             // A run's last vector may read up to 7 values past its end (those lanes meet a
             // zero gradient): slack after the last plane.
-            let xp = crate::conv::pad_planes(x, g, wp, if flat { 8 } else { 0 });
+            let xp = crate::conv::pad::pad_planes(x, g, wp, if flat { 8 } else { 0 });
             let gyp = if ldo == wo {
                 Vec::new()
             } else {
@@ -389,8 +398,15 @@ mod avx2 {
 
         /// Output rows `r0..r1` added into `gw`, in slabs of rows and blocks of `MR` output
         /// channels × `NR` taps (`gy` is the original gradient, read when no copy was needed).
-        pub(super) fn rows(&self, g: &Conv2dS1, gy: &[f32], r0: usize, r1: usize, gw: &mut [f32]) {
-            let (ho, _) = g.out_hw();
+        pub(super) fn rows(
+            &self,
+            g: &ConvGeometry,
+            gy: &[f32],
+            r0: usize,
+            r1: usize,
+            gw: &mut [f32],
+        ) {
+            let (ho, _) = (g.ho, g.wo);
             let k = g.c_in * g.kh * g.kw;
             let gy = if self.gy.is_empty() { gy } else { &self.gy };
             let row_bytes = 4 * (g.c_out * self.ldo + g.c_in * self.wp);
