@@ -22,6 +22,11 @@ use crate::tile::SharedOut;
 use super::geometry::ConvGeometry;
 use super::pad::pad_planes;
 
+/// Taps (`c_in · kh · kw` rows of the implicit im2col matrix) per slab, rounded down to whole
+/// input channels: one slab's B strip (its taps × 32 pixels, a few KiB of scattered rows) stays
+/// in L1 while the weight panels stream past it.
+const KC_TAPS: usize = 256;
+
 /// The micro-kernel for tiles of `mr` output channels (`nr` = 32 pixels on AVX-512, 16 on
 /// AVX2, 8 on the portable path).
 pub(crate) type Micro = unsafe fn(
@@ -172,11 +177,9 @@ pub fn conv2d_s1_with(
         }
     }
     let taps = g.kh * g.kw;
-    // Slabs of whole input channels (a slab's B strip stays in L1 while the weight panels
-    // stream past it: `blocking::direct_slab_taps`), as even as possible (32 channels of
-    // 3×3 in slabs of at most 24: 2 × 16, not 24 + 8).
-    let kc_taps = super::blocking::direct_slab_taps(&cpu::caches(), mr, nr, g.kw);
-    let slabs = g.c_in.div_ceil((kc_taps / taps).max(1)).max(1);
+    // Slabs of whole input channels, as even as possible (32 channels of 3×3: 2 × 16, not
+    // 28 + 4).
+    let slabs = g.c_in.div_ceil((KC_TAPS / taps).max(1)).max(1);
     let kc = g.c_in.div_ceil(slabs) * taps;
     let out_plane = ho * wo;
     let img_in = g.c_in * plane;

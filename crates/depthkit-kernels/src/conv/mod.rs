@@ -19,9 +19,7 @@
 //! - [`layout`]: im2col, col2im, flipped weights and the other moves between maps and
 //!   matrices, for any element type (the library's f64 reference path uses them too).
 //! - `pointwise`: plane sums and the epilogue over a whole output.
-//! - [`blocking`]: the slabs of the direct and Winograd kernels, from the caches.
 
-pub mod blocking;
 pub mod direct;
 mod gather;
 pub mod geometry;

@@ -188,6 +188,12 @@ mod x86 {
     /// Row stride of the packed window rows of a group (at least the 4·16 + 2 values that a
     /// group of 16 tiles reads).
     const ROW_LD: usize = 80;
+    /// Input channels per slab: a slab's `V` (36 × 64 × 32 values, 288 KiB) and a chunk's `M`
+    /// stay in the core's L2 cache together.
+    const SLAB: usize = 64;
+    /// Output channels per chunk (rounded to whole weight panels): `M` of 36 × 128 × 32
+    /// values (576 KiB).
+    const CHUNK: usize = 128;
 
     thread_local! {
         /// Each thread's buffers, kept between calls: allocating and zeroing them per rayon
@@ -292,12 +298,10 @@ mod x86 {
         let panels = c_out.div_ceil(mr);
         let u = transform_weights(weight, c_out, c_in, mr);
         let micro = (fam.micro)(mr);
-        // A slab's `V` and a chunk's `M` stay in L2 together (`blocking`); slabs and chunks
-        // as even as possible.
-        let blk = crate::conv::blocking::WinogradBlocking::derive(&cpu::caches(), fam.mr_max, nb);
-        let slab = c_in.div_ceil(c_in.div_ceil(blk.slab));
+        // Slabs and chunks as even as possible.
+        let slab = c_in.div_ceil(c_in.div_ceil(SLAB));
         let chunk_panels = {
-            let max = blk.chunk.div_ceil(mr);
+            let max = CHUNK.div_ceil(mr);
             panels.div_ceil(panels.div_ceil(max))
         };
         // Position strides 16 values longer than the matrices, so that the 36 vectors of one
