@@ -27,7 +27,9 @@ fn metrics_match_numpy() {
     let mask = stereo::read_mask(&dir.join("mask.png"), gt.width, gt.height).unwrap();
     let expected: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
-    let cases: [(&str, Option<&[u8]>, Option<f32>); 4] = [
+    // (fixture key, validity mask, disparity clip)
+    type Case<'a> = (&'a str, Option<&'a [u8]>, Option<f32>);
+    let cases: [Case; 4] = [
         ("all", None, None),
         ("mask", Some(&mask), None),
         ("mask_clip64", Some(&mask), Some(64.0)),
