@@ -1,13 +1,13 @@
 //! GFLOP/s of each micro-kernel family on the shapes depthkit's models run, against the
 //! machine's measured FMA peak. `cargo bench -p depthkit-kernels --bench gemm [FAMILY...]`
-//! (families: amx, avx512, avx2, portable; all by default). Set RAYON_NUM_THREADS to compare
+//! (families: bf16, avx512, avx2, portable; all by default). Set RAYON_NUM_THREADS to compare
 //! thread counts.
 
 use std::time::Instant;
 
 use depthkit_kernels::cpu::{self, Isa};
-use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef};
 use depthkit_kernels::peak::fma_peak_gflops;
+use depthkit_kernels::{Gemm, MatMut, MatRef};
 
 /// Tokens of Depth Anything V2-Small at 518×686: the class token and 37 × 49 patches.
 const TOKENS: usize = 1 + 37 * 49;
@@ -71,7 +71,7 @@ fn median_seconds(reps: usize, mut run: impl FnMut()) -> f64 {
 }
 
 fn main() {
-    // Optional arguments name the families to run (`amx` or `bf16`: the bf16 engine, AMX or
+    // Optional arguments name the families to run (`bf16` or `amx`: the bf16 engine, AMX or
     // AVX512-BF16; `avx512`, `avx2`, `portable`) or
     // `epilogue` (the cost of fused bias/GELU/residual on a prepacked ViT-S fc1), `linears`
     // (the prepacked ViT-S linears), `conv` (the direct stride-1 convolution and its weight
@@ -90,13 +90,21 @@ fn main() {
         c.l3_per_core as f64 / (1 << 20) as f64
     );
     if let Some(engine) =
-        depthkit_kernels::amx::engine().filter(|_| wanted("amx") || wanted("bf16"))
+        depthkit_kernels::bf16::engine().filter(|_| wanted("amx") || wanted("bf16"))
     {
-        println!("\nbf16 on {} (inputs rounded to bf16, f32 accumulation)", engine.name());
+        let bl = depthkit_kernels::bf16::blocking();
+        println!(
+            "\nbf16 on {} (inputs rounded to bf16, f32 accumulation; KC {} MC {} NC {})",
+            engine.name(),
+            bl.kc,
+            bl.mc,
+            bl.nc
+        );
         println!("{:<36} {:>9} {:>9}", "shape", "ms", "GFLOP/s");
-        for &(name, m, k, n, bt) in SHAPES {
+        let model = MODEL.iter().map(|&(name, m, k, n, bt, _)| (name, m, k, n, bt));
+        for (name, m, k, n, bt) in model.chain(SHAPES.iter().copied()) {
             let med = time_shape((m, k, n, bt), 7, |a, b, c| {
-                depthkit_kernels::amx::gemm_bf16(a, &b, c, false, true).unwrap()
+                Gemm::new(a).engine(engine).run(&b, c).unwrap()
             });
             println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
         }
@@ -133,8 +141,9 @@ fn main() {
         let mut family = [(0.0, 0.0); 2];
         for (i, &(name, m, k, n, bt, times)) in MODEL.iter().enumerate() {
             let reps = if isa == Isa::Portable { 2 } else { 7 };
-            let med =
-                time_shape((m, k, n, bt), reps, |a, b, c| gemm_with(isa, a, b, c, false).unwrap());
+            let med = time_shape((m, k, n, bt), reps, |a, b, c| {
+                Gemm::new(a).isa(isa).run(&b, c).unwrap()
+            });
             let flops = 2.0 * (m * k * n) as f64;
             let gf = flops / med / 1e9;
             println!("{name:<36} {:>9.2} {gf:>9.1} {:>6.0}%", med * 1e3, 100.0 * gf / peak);
@@ -155,8 +164,9 @@ fn main() {
         println!("{:<36} {:>9} {:>9} {:>7}", "other shapes", "ms", "GFLOP/s", "% peak");
         for &(name, m, k, n, bt) in SHAPES {
             let reps = if isa == Isa::Portable { 2 } else { 7 };
-            let med =
-                time_shape((m, k, n, bt), reps, |a, b, c| gemm_with(isa, a, b, c, false).unwrap());
+            let med = time_shape((m, k, n, bt), reps, |a, b, c| {
+                Gemm::new(a).isa(isa).run(&b, c).unwrap()
+            });
             let gf = 2.0 * (m * k * n) as f64 / med / 1e9;
             println!("{name:<36} {:>9.2} {gf:>9.1} {:>6.0}%", med * 1e3, 100.0 * gf / peak);
         }
@@ -166,14 +176,14 @@ fn main() {
 /// The prepacked fc1 product of ViT-S (1815 × 384 · 384 × 1536) with each fused epilogue, and
 /// the same GELU as a separate pass, to show what each costs.
 fn epilogues() {
-    use depthkit_kernels::gemm::{gemm_prepacked_with, Act, Bias, Epilogue, PackedB};
+    use depthkit_kernels::{Act, Bias, Epilogue, PackedB, Precision};
     let (m, k, n) = (1815, 384, 1536);
     let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
     let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
     let bias: Vec<f32> = (0..n).map(|i| (i % 7) as f32 / 7.0).collect();
     let residual = vec![0.5f32; m * n];
     let am = MatRef::row_major(&a, m, k).unwrap();
-    let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t());
+    let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t(), Precision::F32);
     let mut c = vec![0f32; m * n];
     println!("\nfused epilogues on fc1 {m}×{k}·{k}×{n} (prepacked, {})", cpu::isa().name());
     println!("{:<36} {:>9} {:>9}", "epilogue", "ms", "GFLOP/s");
@@ -197,7 +207,7 @@ fn epilogues() {
     for (name, epi) in cases {
         let med = median_seconds(7, || {
             let cm = MatMut::row_major(&mut c, m, n).unwrap();
-            gemm_prepacked_with(am, &packed, cm, false, false, &epi).unwrap()
+            Gemm::new(am).epilogue(&epi).run_packed(&packed, cm).unwrap()
         });
         println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
     }
@@ -205,7 +215,7 @@ fn epilogues() {
     let med = median_seconds(7, || {
         use rayon::prelude::*;
         let cm = MatMut::row_major(&mut c, m, n).unwrap();
-        gemm_prepacked_with(am, &packed, cm, false, false, &bias_only).unwrap();
+        Gemm::new(am).epilogue(&bias_only).run_packed(&packed, cm).unwrap();
         c.par_chunks_mut(n * 16).for_each(depthkit_kernels::activation::gelu_erf_in_place)
     });
     let name = "bias, then GELU as a separate pass";
@@ -214,7 +224,7 @@ fn epilogues() {
 
 /// The ViT-S linears with B prepacked, as the model runs them.
 fn linears() {
-    use depthkit_kernels::gemm::{gemm_prepacked, PackedB};
+    use depthkit_kernels::{PackedB, Precision};
     println!("\nprepacked ViT-S linears ({})", cpu::isa().name());
     for (name, m, k, n) in [
         ("fc1", TOKENS, 384, 1536),
@@ -225,11 +235,10 @@ fn linears() {
         let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
         let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
         let am = MatRef::row_major(&a, m, k).unwrap();
-        let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t());
+        let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t(), Precision::F32);
         let mut c = vec![0f32; m * n];
         let med = median_seconds(9, || {
-            gemm_prepacked(am, &packed, MatMut::row_major(&mut c, m, n).unwrap(), false, false)
-                .unwrap()
+            Gemm::new(am).run_packed(&packed, MatMut::row_major(&mut c, m, n).unwrap()).unwrap()
         });
         println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
     }
@@ -311,7 +320,7 @@ fn convs() {
             );
             let t = median_seconds(5, || {
                 let ym = MatMut::row_major(&mut y, c_out, h * w).unwrap();
-                depthkit_kernels::gemm::gemm(wm, xm, ym, false).unwrap()
+                Gemm::new(wm).run(&xm, ym).unwrap()
             });
             let name = "  same as W·X (gemm)";
             println!("{name:<36} {:>9.2} {:>9.1}", t * 1e3, flops / t / 1e9);

@@ -15,7 +15,7 @@ use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, Va
 
 use super::config::{DepthAnythingConfig, DepthKind};
 use super::interp;
-use crate::ops::{conv2d_fused, conv2d_module, conv_transpose2d_k_eq_s, profile};
+use crate::ops::{conv2d_fused, conv2d_module, conv_transpose2d_k_eq_s, profile, Precision};
 
 /// A conv layer through [`conv2d_module`], timed as `name` when profiling.
 fn conv_fwd(c: &Conv2d, x: &Tensor, name: &'static str) -> candle::Result<Tensor> {
@@ -99,9 +99,17 @@ impl ReassembleLayer {
         Ok(Self { projection, resize })
     }
 
+    /// The upsampling transposed convolution's product runs at `precision`.
+    ///
     /// # Shapes
     /// tokens [B, 1 + gh·gw, D] → [B, N_j, gh·f, gw·f].
-    fn forward(&self, tokens: &Tensor, gh: usize, gw: usize) -> candle::Result<Tensor> {
+    fn forward(
+        &self,
+        tokens: &Tensor,
+        gh: usize,
+        gw: usize,
+        precision: Precision,
+    ) -> candle::Result<Tensor> {
         let (b, t, d) = tokens.dims3()?;
         let x = tokens.narrow(1, 1, t - 1)?; // drop CLS: [B, gh·gw, D]
         let x = x.reshape((b, gh, gw, d))?.permute((0, 3, 1, 2))?.contiguous()?; // [B, D, gh, gw]
@@ -117,6 +125,8 @@ impl ReassembleLayer {
                     && cfg.output_padding == 0
                     && cfg.dilation == 1
                 {
+                    // Until ops::conv takes a precision (it is being moved): f32 here.
+                    let _ = precision;
                     conv_transpose2d_k_eq_s(&x, c.weight(), c.bias())
                 } else {
                     c.forward(&x)
@@ -202,6 +212,8 @@ pub struct Neck {
     reassemble: Vec<ReassembleLayer>,
     convs: Vec<Conv2d>,
     fusion: Vec<FusionLayer>,
+    /// Of the upsampling transposed convolutions, which are matrix products.
+    precision: Precision,
 }
 
 impl Neck {
@@ -233,7 +245,13 @@ impl Neck {
         let fusion = (0..n)
             .map(|k| FusionLayer::new(f, vb.pp(format!("fusion_stage.layers.{k}"))))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { reassemble, convs, fusion })
+        Ok(Self { reassemble, convs, fusion, precision: Precision::F32 })
+    }
+
+    /// Sets the precision of the matrix products: the reassemble stage's `k = s` transposed
+    /// convolutions (one matmul each); the other convolutions stay f32.
+    pub fn set_precision(&mut self, p: Precision) {
+        self.precision = p;
     }
 
     /// # Shapes
@@ -251,7 +269,10 @@ impl Neck {
             .iter()
             .zip(&self.reassemble)
             .zip(&self.convs)
-            .map(|((s, r), c)| conv_fwd(c, &r.forward(s, gh, gw)?, "dpt.neck.convs (conv 3x3)"))
+            .map(|((s, r), c)| {
+                let x = r.forward(s, gh, gw, self.precision)?;
+                conv_fwd(c, &x, "dpt.neck.convs (conv 3x3)")
+            })
             .collect::<candle::Result<Vec<_>>>()?;
         // Coarsest first: features[n-1] (stride 28) ... features[0] (stride 3.5).
         let reversed: Vec<&Tensor> = features.iter().rev().collect();

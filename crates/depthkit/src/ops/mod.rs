@@ -9,9 +9,9 @@
 //! - [`conv_transpose2d_k_eq_s`]: a transposed convolution whose kernel equals its stride (DPT's
 //!   reassemble upsampling) as one matmul and a reshuffle.
 //! - [`matmul()`], [`linear()`]: matrix products on `depthkit-kernels` (AVX-512 / AVX2 GEMM).
-//! - [`set_precision`]: f32 or bf16 (AMX or AVX512-BF16) arithmetic for the matrix products of the process
-//!   (linear layers, attention; convolutions stay f32), like PyTorch's
-//!   `set_float32_matmul_precision`.
+//! - [`Precision`]: f32 or bf16 (AMX or AVX512-BF16) arithmetic for a matrix product, like
+//!   PyTorch's `set_float32_matmul_precision` but carried by each call: [`matmul_at`],
+//!   [`Linear::with_precision`], [`attention()`] (convolutions stay f32).
 //! - [`attention()`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores;
 //!   [`attention_qkv`] the same straight from a fused q/k/v projection, heads merged.
 //! - [`batch_norm_train`]: BatchNorm with batch statistics as one op (two reading passes and
@@ -45,11 +45,16 @@ pub(crate) fn contiguous<'a, T>(
     }
 }
 
+/// A kernel's error as the candle error a tensor op returns ([`crate::Error::Kernel`] inside).
+pub(crate) fn kernel_error(e: depthkit_kernels::KernelError) -> candle::Error {
+    crate::Error::from(e).into()
+}
+
 pub use attention::{attention, attention_qkv};
 pub use batchnorm::{batch_norm_train, BatchStats};
 pub use conv::{conv2d, conv2d_fused, conv2d_module, conv2d_module_fused, conv_transpose2d_k_eq_s};
-pub use depthkit_kernels::{precision, set_precision, Precision};
-pub use matmul::{linear, matmul, Activation, Linear};
+pub use depthkit_kernels::Precision;
+pub use matmul::{linear, matmul, matmul_at, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};
 pub use residual::add_relu;
 pub use upsample::upsample2x_cat;
