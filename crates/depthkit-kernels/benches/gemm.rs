@@ -76,7 +76,12 @@ fn main() {
     // `epilogue` (the cost of fused bias/GELU/residual on a prepacked ViT-S fc1), `linears`
     // (the prepacked ViT-S linears), `conv` (the direct stride-1 convolution and its weight
     // gradient on the U-Net's and the DPT head's 3×3 layers).
-    let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    // `shape=TEXT` keeps the bf16 section's shapes whose name contains TEXT (for A/B runs).
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let (shapes, only): (Vec<String>, Vec<String>) =
+        args.into_iter().partition(|a| a.starts_with("shape="));
+    let shape_wanted =
+        |name: &str| shapes.is_empty() || shapes.iter().any(|s| name.contains(&s[6..]));
     let wanted = |name: &str| only.is_empty() || only.iter().any(|o| name.starts_with(o.as_str()));
     let threads = rayon::current_num_threads();
     println!("threads: {threads}; detected: {}", cpu::isa().name());
@@ -103,6 +108,9 @@ fn main() {
         println!("{:<36} {:>9} {:>9}", "shape", "ms", "GFLOP/s");
         let model = MODEL.iter().map(|&(name, m, k, n, bt, _)| (name, m, k, n, bt));
         for (name, m, k, n, bt) in model.chain(SHAPES.iter().copied()) {
+            if !shape_wanted(name) {
+                continue;
+            }
             let med = time_shape((m, k, n, bt), 7, |a, b, c| {
                 Gemm::new(a).engine(engine).run(&b, c).unwrap()
             });

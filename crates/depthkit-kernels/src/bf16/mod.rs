@@ -14,7 +14,7 @@
 //! padded with zeros to a multiple of 32, and C stays f32. Products of bf16 values are exact
 //! in f32, so both engines round only when they add. This is what PyTorch's bf16 autocast and
 //! `torch.set_float32_matmul_precision("medium")` do on such CPUs. The driver (`driver.rs`)
-//! follows the blocking of `blocking.rs`.
+//! follows a blocking derived from the caches (`blocking.rs`, `docs/gemm-bf16-blocking.md`).
 //!
 //! Callers reach the engines through [`crate::gemm::Gemm`] (`.precision(Precision::Bf16)` or
 //! `.engine(..)`). Where neither engine exists, [`available`] is false.
@@ -34,7 +34,7 @@ pub use engine::{available, engine, supported, Engine};
 pub use pack::{from_bf16, to_bf16};
 pub(crate) use pack::{OnTheFly, PackedBf16};
 
-/// The blocking of the bf16 driver.
+/// The blocking of the bf16 driver on this CPU (derived from [`crate::cpu::caches`]).
 pub fn blocking() -> Bf16Blocking {
     blocking::blocking()
 }
