@@ -22,7 +22,7 @@ use rayon::prelude::*;
 
 use crate::conv::Conv2dS1;
 use crate::cpu::{self, Isa};
-use crate::gemm::GemmError;
+use crate::mat::KernelError;
 
 /// At most this many partial gradients (row ranges).
 const MAX_PARTS: usize = 8;
@@ -41,7 +41,7 @@ const SLAB_BYTES: usize = 1 << 20;
 /// # Errors
 /// If the slices do not have the sizes the geometry gives, or the kernel is larger than the
 /// padded input.
-pub fn conv2d_s1_weight_grad(g: &Conv2dS1, x: &[f32], gy: &[f32]) -> Result<Vec<f32>, GemmError> {
+pub fn conv2d_s1_weight_grad(g: &Conv2dS1, x: &[f32], gy: &[f32]) -> Result<Vec<f32>, KernelError> {
     conv2d_s1_weight_grad_with(cpu::isa(), g, x, gy)
 }
 
@@ -55,20 +55,26 @@ pub fn conv2d_s1_weight_grad_with(
     g: &Conv2dS1,
     x: &[f32],
     gy: &[f32],
-) -> Result<Vec<f32>, GemmError> {
+) -> Result<Vec<f32>, KernelError> {
     let (ho, wo) = g.out_hw();
     let k = g.c_in * g.kh * g.kw;
     if g.kh == 0 || g.kw == 0 || g.h + 2 * g.pad < g.kh || g.w + 2 * g.pad < g.kw {
-        return Err(GemmError::new(format!(
-            "conv2d_s1_weight_grad: kernel larger than the padded input in {g:?}"
-        )));
+        return Err(KernelError::shape(
+            "conv2d_s1_weight_grad",
+            "a kernel no larger than the padded input",
+            format!("{g:?}"),
+        ));
     }
     if x.len() != g.b * g.c_in * g.h * g.w || gy.len() != g.b * g.c_out * ho * wo {
-        return Err(GemmError::new(format!(
-            "conv2d_s1_weight_grad: input of {} values and output gradient of {} for {g:?}",
-            x.len(),
-            gy.len()
-        )));
+        return Err(KernelError::shape(
+            "conv2d_s1_weight_grad",
+            format!(
+                "an input of {} and an output gradient of {} values",
+                g.b * g.c_in * g.h * g.w,
+                g.b * g.c_out * ho * wo
+            ),
+            format!("{} and {} for {g:?}", x.len(), gy.len()),
+        ));
     }
     let rows = g.b * ho;
     let size = g.c_out * k;

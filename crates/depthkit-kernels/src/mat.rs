@@ -48,12 +48,6 @@ impl KernelError {
     pub(crate) fn unsupported(what: impl Into<String>) -> Self {
         KernelError::Unsupported { what: what.into() }
     }
-
-    /// The old `GemmError::new(message)`, for the convolution code until it moves (removed
-    /// then): the message as an [`KernelError::Unsupported`].
-    pub(crate) fn new(message: String) -> Self {
-        KernelError::Unsupported { what: message }
-    }
 }
 
 impl fmt::Display for KernelError {

@@ -79,7 +79,8 @@ mod tests {
             let b = Bf16Blocking::derive(&c);
             assert!(BF16 * b.kc * b.mc <= c.l2 / 2, "{c:?} {b:?}");
             assert!(b.kc >= 3 * b.mc && b.kc <= 5 * b.mc + TILE, "{c:?} {b:?}");
-            assert!(b.kc % TILE == 0 && b.mc % TILE == 0 && b.nc % TILE == 0, "{b:?}");
+            let whole = |x: usize| x.is_multiple_of(TILE);
+            assert!(whole(b.kc) && whole(b.mc) && whole(b.nc), "{b:?}");
         }
         // AMD Zen 4 (1 MiB L2, 16 MiB of L3 per core here).
         let zen4 = Bf16Blocking::derive(&caches(32, 8, 1024, 16));

@@ -27,8 +27,7 @@ pub use pack::{PackedB, Precision};
 
 use crate::bf16::{self, Engine};
 use crate::cpu::{self, Isa};
-#[doc(hidden)]
-pub use crate::mat::{Epilogue, KernelError, MatMut, MatRef, PackB};
+use crate::mat::{Epilogue, KernelError, MatMut, MatRef, PackB};
 
 /// One matrix product, `C = A · B` by default, described by named options that read at the
 /// call site, then run on a right-hand operand:
@@ -226,28 +225,5 @@ impl<'a> Gemm<'a> {
             }
             Route::F32(_) => driver::run_new(self.a, b, self.parallel, &self.epilogue),
         }
-    }
-}
-
-// Until the convolution code moves to the new API: its old import paths and entry point.
-#[doc(hidden)]
-pub use crate::mat::{Act, Bias};
-#[doc(hidden)]
-pub type GemmError = KernelError;
-
-/// The old `gemm_packed_b_with` (convolution code only, until it moves to [`Gemm`]).
-#[doc(hidden)]
-pub fn gemm_packed_b_with<B: PackB>(
-    isa: Isa,
-    a: MatRef<'_>,
-    b: &B,
-    c: MatMut<'_>,
-    accumulate: bool,
-) -> Result<(), KernelError> {
-    let g = Gemm::new(a).isa(isa);
-    if accumulate {
-        g.accumulate().run(b, c)
-    } else {
-        g.run(b, c)
     }
 }

@@ -125,9 +125,7 @@ impl ReassembleLayer {
                     && cfg.output_padding == 0
                     && cfg.dilation == 1
                 {
-                    // Until ops::conv takes a precision (it is being moved): f32 here.
-                    let _ = precision;
-                    conv_transpose2d_k_eq_s(&x, c.weight(), c.bias())
+                    conv_transpose2d_k_eq_s(&x, c.weight(), c.bias(), precision)
                 } else {
                     c.forward(&x)
                 }

@@ -27,10 +27,11 @@ use candle::backend::BackendStorage;
 use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use depthkit_kernels::gemm::{Act, Bias, Epilogue};
 use depthkit_kernels::im2col::{copy_short, PaddedColT};
+use depthkit_kernels::{Act, Bias, Epilogue, Gemm, MatMut, MatRef, Precision};
 
-use super::matmul::{Element, Mat};
+use super::kernel_error;
+use super::matmul::{Element, Mat, Product};
 use super::profile;
 
 /// Target size, in elements, of one im2col matrix (the images of a batch are processed in
@@ -579,6 +580,7 @@ pub fn conv_transpose2d_k_eq_s(
     x: &Tensor,
     weight: &Tensor,
     bias: Option<&Tensor>,
+    precision: Precision,
 ) -> candle::Result<Tensor> {
     let (b, ci, h, w) = x.dims4()?;
     let (ci_w, co, kh, kw) = weight.dims4()?;
@@ -593,7 +595,7 @@ pub fn conv_transpose2d_k_eq_s(
     let y = if matches!(x.device(), Device::Cpu) && !forced_candle() {
         let wm = weight.reshape((ci, co * s * s))?.t()?; // [co·s·s, ci]
         let xm = x.transpose(0, 1)?.reshape((ci, b * h * w))?; // [ci, b·h·w]
-        let y = super::matmul::matmul(&wm, &xm)?; // [co·s·s, b·h·w], rows (co, ky, kx), columns (b, i, j)
+        let y = super::matmul::matmul_at(&wm, &xm, precision)?; // [co·s·s, b·h·w], rows (co, ky, kx), columns (b, i, j)
         y.reshape((co, s, s, b, h, w))?
             .permute((3, 0, 4, 1, 5, 2))? // [b, co, i, ky, j, kx]
             .reshape((b, co, h * s, w * s))?
@@ -794,7 +796,7 @@ fn weight_grad_explicit<T: ConvElement>(
 ) -> candle::Result<()> {
     let col = im2col(x, g, c);
     let col = Mat::row_major(&col, g.k(), c.nb * c.m(g));
-    T::gemm(rows, col.t(), gw, accumulate, false)
+    T::product(rows, col.t(), gw, Product { accumulate, ..Product::default() })
 }
 
 /// Element types with a convolution-chunk product `y[c_out, nb·mc] = W · col(x)`.
@@ -858,7 +860,7 @@ impl ConvElement for f64 {
         let n = c.nb * c.m(g);
         let col = im2col(x, g, c);
         let mut tmp = vec![0f64; g.c_out * n];
-        f64::gemm(w, Mat::row_major(&col, g.k(), n), &mut tmp, false, false)?;
+        f64::product(w, Mat::row_major(&col, g.k(), n), &mut tmp, Product::default())?;
         for (i, row) in tmp.chunks_exact(n.max(1)).enumerate() {
             y[i * ld..i * ld + n].copy_from_slice(row);
         }
@@ -915,9 +917,7 @@ impl ConvElement for f32 {
                 && 4 * tiles >= tiles.div_ceil(lanes) * lanes
                 && (lanes == 16 || g.c_out >= 8)
             {
-                return winograd::conv3x3_winograd(&d, x, w, epi)
-                    .map(Some)
-                    .map_err(|e| candle::Error::Msg(e.to_string()));
+                return winograd::conv3x3_winograd(&d, x, w, epi).map(Some).map_err(kernel_error);
             }
         }
         if g.stride != 1
@@ -930,9 +930,7 @@ impl ConvElement for f32 {
         // (At bf16 precision too: for these shapes the f32 direct kernel is faster than
         // packing bf16 panels for the tiles, and exact in f32.)
         let d = g.stride1();
-        depthkit_kernels::conv::conv2d_s1_fused(&d, x, w, epi)
-            .map(Some)
-            .map_err(|e| candle::Error::Msg(e.to_string()))
+        depthkit_kernels::conv::conv2d_s1_fused(&d, x, w, epi).map(Some).map_err(kernel_error)
     }
 
     /// Stride 1 with output rows of at least 16 pixels: `depthkit_kernels::conv_grad`
@@ -968,7 +966,7 @@ impl ConvElement for f32 {
         let d = g.stride1();
         depthkit_kernels::conv_grad::conv2d_s1_weight_grad_with(isa, &d, x, gy)
             .map(Some)
-            .map_err(|e| candle::Error::Msg(e.to_string()))
+            .map_err(kernel_error)
     }
 
     /// With `colᵀ` packed panel by panel: from a zero-padded copy of the chunk at strides 1
@@ -982,10 +980,11 @@ impl ConvElement for f32 {
         gw: &mut [f32],
         accumulate: bool,
     ) -> candle::Result<()> {
-        use depthkit_kernels::gemm::{gemm_packed_b_with, MatMut, MatRef};
-        let err = |e: depthkit_kernels::gemm::GemmError| candle::Error::Msg(e.to_string());
+        let err = kernel_error;
         let a = MatRef::new(rows.data, rows.rows, rows.cols, rows.rs, rows.cs).map_err(err)?;
         let isa = depthkit_kernels::cpu::isa();
+        let product = Gemm::new(a).isa(isa);
+        let product = if accumulate { product.accumulate() } else { product };
         if padded_packing(g) {
             // Strides 1 and 2: `colᵀ` from a zero-padded copy of the chunk's images, packed by
             // the kernels (no masks, eight pixels a step). R18/4 U-Net step on Zen 2: the
@@ -993,14 +992,14 @@ impl ConvElement for f32 {
             let out = MatMut::row_major(gw, g.c_out, g.k()).map_err(err)?;
             let pd = Padded::new(x, g, c);
             let colt = pd.operand(g, c)?;
-            return gemm_packed_b_with(isa, a, &colt, out, accumulate).map_err(err);
+            return product.run(&colt, out).map_err(err);
         }
         let Some(ok) = TapMasks::new(g) else {
             return weight_grad_explicit(rows, x, g, c, gw, accumulate);
         };
         let out = MatMut::row_major(gw, g.c_out, g.k()).map_err(err)?;
         let colt = ImplicitColT { x, g: *g, c, ok };
-        gemm_packed_b_with(isa, a, &colt, out, accumulate).map_err(err)
+        product.run(&colt, out).map_err(err)
     }
 
     /// Implicit GEMM: the kernels pack panels of the im2col matrix from a zero-padded copy of
@@ -1014,14 +1013,13 @@ impl ConvElement for f32 {
         y: &mut [f32],
         ld: usize,
     ) -> candle::Result<()> {
-        use depthkit_kernels::gemm::{gemm_packed_b_with, MatMut, MatRef};
-        let err = |e: depthkit_kernels::gemm::GemmError| candle::Error::Msg(e.to_string());
+        let err = kernel_error;
         let n = c.nb * c.m(g);
         let wm = MatRef::new(w.data, w.rows, w.cols, w.rs, w.cs).map_err(err)?;
         let len = if g.c_out == 0 { 0 } else { (g.c_out - 1) * ld + n };
         let ym = MatMut::new(&mut y[..len], g.c_out, n, ld).map_err(err)?;
-        // f32 at every precision: bf16 is for the matrix products (see `ops::set_precision`).
-        let isa = depthkit_kernels::cpu::isa();
+        // f32 on the best family: bf16 is for the matrix products (see `ops::Precision`).
+        let product = Gemm::new(wm).isa(depthkit_kernels::cpu::isa());
         // Strides 1 and 2: pad the chunk's images once, so that every panel row is a few
         // whole-row copies with no border tests, packed by the kernels (tap offsets advanced
         // step by step, no division per tap). R18/4 U-Net step on Zen 2, the 8² and 4²
@@ -1029,10 +1027,10 @@ impl ConvElement for f32 {
         if padded_packing(g) {
             let pd = Padded::new(x, g, c);
             let col = pd.operand(g, c)?.im2col();
-            return gemm_packed_b_with(isa, wm, &col, ym, false).map_err(err);
+            return product.run(&col, ym).map_err(err);
         }
         let col = ImplicitCol { x, g: *g, c, ok: TapMasks::new(g) };
-        gemm_packed_b_with(isa, wm, &col, ym, false).map_err(err)
+        product.run(&col, ym).map_err(err)
     }
 }
 
@@ -1065,8 +1063,7 @@ impl Padded {
     /// The chunk's `colᵀ` over the padded images (`.im2col()` for the im2col matrix).
     fn operand(&self, g: &ConvGeometry, c: Chunk) -> candle::Result<PaddedColT<'_>> {
         let (hw, k, rows) = ((self.hp, self.wp), (g.kh, g.kw), (c.oy0, c.oy1));
-        PaddedColT::new(&self.data, c.nb, g.c_in, hw, k, g.stride, rows, g.wo)
-            .map_err(|e| candle::Error::Msg(e.to_string()))
+        PaddedColT::new(&self.data, c.nb, g.c_in, hw, k, g.stride, rows, g.wo).map_err(kernel_error)
     }
 }
 
@@ -1410,7 +1407,7 @@ impl Conv2dBackwardInput {
             let n = c.nb * c.m(g);
             let rows = images_to_rows(gy, g.c_out, g, c, n);
             gcol.resize(k * n, T::zero());
-            T::gemm(wt, Mat::row_major(&rows, g.c_out, n), &mut gcol, false, false)?;
+            T::product(wt, Mat::row_major(&rows, g.c_out, n), &mut gcol, Product::default())?;
             let gx_images = &mut gx[c.n0 * g.c_in * plane..(c.n0 + c.nb) * g.c_in * plane];
             col2im(&gcol, g, c, gx_images);
         }
@@ -1749,7 +1746,7 @@ mod tests {
             let x = rand(&[b, ci, h, w], 50 + i as u64, DType::F32);
             let wt = rand(&[ci, co, s, s], 60 + i as u64, DType::F32);
             let bias = rand(&[co], 70 + i as u64, DType::F32);
-            let ours = conv_transpose2d_k_eq_s(&x, &wt, Some(&bias)).unwrap();
+            let ours = conv_transpose2d_k_eq_s(&x, &wt, Some(&bias), Precision::F32).unwrap();
             let theirs = x
                 .conv_transpose2d(&wt, 0, 0, s, 1)
                 .unwrap()
@@ -1760,7 +1757,8 @@ mod tests {
             assert!(e < 1e-6, "case {i}: relative error {e}");
         }
         let x = rand(&[1, 3, 2, 2], 1, DType::F32);
-        assert!(conv_transpose2d_k_eq_s(&x, &rand(&[4, 2, 2, 2], 2, DType::F32), None).is_err());
+        let w = rand(&[4, 2, 2, 2], 2, DType::F32);
+        assert!(conv_transpose2d_k_eq_s(&x, &w, None, Precision::F32).is_err());
     }
 
     #[test]

@@ -63,17 +63,6 @@ pub(crate) trait Element: WithDType {
         c: &mut [Self],
         how: Product,
     ) -> candle::Result<()>;
-
-    /// The old form of [`Element::product`], for the convolution code until it moves.
-    fn gemm(
-        a: Mat<'_, Self>,
-        b: Mat<'_, Self>,
-        c: &mut [Self],
-        accumulate: bool,
-        serial: bool,
-    ) -> candle::Result<()> {
-        Self::product(a, b, c, Product { accumulate, serial, ..Product::default() })
-    }
 }
 
 impl Element for f32 {
