@@ -134,7 +134,7 @@ pub(crate) mod x86 {
 
     /// The whole epilogue of one output tile with AVX2, in place: `tile[i, j] =
     /// act(tile[i, j] + bias) · scale[j] + residual[i, j]`, each step where given, in the
-    /// order and with the roundings of [`crate::gemm::Epilogue`]'s scalar code (a product,
+    /// order and with the roundings of [`crate::mat::Epilogue`]'s scalar code (a product,
     /// then a sum: no fused multiply-add). The tile is `rows × cols` at `p` (rows `ld` apart,
     /// `cols` a multiple of 8); the bias has one value per column (`col_bias[j]`) or per row
     /// (`row_bias[i]`); `residual` is the tile's own block of the residual with its row
