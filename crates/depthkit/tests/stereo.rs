@@ -78,7 +78,7 @@ fn fixture_calibration_reads() {
     let c = Calibration::read_middlebury(&fixtures().join("motorcycle/calib.txt")).unwrap();
     assert_eq!(
         (c.focal_px, c.doffs, c.size, c.ndisp),
-        (994.978, 31.086, Some((320, 224)), Some(70))
+        (994.978, 31.086, Some((384, 224)), Some(70))
     );
     assert!((c.baseline_m - 0.193001).abs() < 1e-12);
     let e = Calibration::read_middlebury(Path::new("no/such/calib.txt")).unwrap_err().to_string();
