@@ -152,7 +152,7 @@ fn left_right_flags_with_focal_length_and_baseline() {
         "--max-disp",
         "32",
         "--paths",
-        "4",
+        "5",
         "--out",
         out,
         "--quiet"
