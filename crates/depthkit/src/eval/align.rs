@@ -23,7 +23,7 @@
 //! - Inversion: `1/v` for `v > 0`; `v ≤ 0` becomes `+∞` (zero or negative disparity is "beyond
 //!   the far plane", zero or negative depth is "at the camera"); NaN stays NaN.
 //! - The fit uses the pixels that are valid for scoring (mask set, ground truth finite and in
-//!   range, see [`metrics`](super::metrics)) and whose `x` is finite.
+//!   range, see [`metrics`](crate::metrics)) and whose `x` is finite.
 //! - No such pixel: the identity (`s = 1, t = 0`).
 //! - Median: if `median(x) ≤ 0`, the identity.
 //! - Least squares with a degenerate input (a constant prediction, a single pixel: the variance
