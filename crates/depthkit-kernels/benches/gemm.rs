@@ -1,6 +1,6 @@
 //! GFLOP/s of each micro-kernel family on the shapes depthkit's models run, against the
 //! machine's measured FMA peak. `cargo bench -p depthkit-kernels --bench gemm [FAMILY...]`
-//! (families: amx, avx512, avx2, portable; all by default; `model`: only V2-Small's products;
+//! (families: bf16, avx512, avx2, portable; all by default; `model`: only V2-Small's products;
 //! `best`: each kernel's fastest call instead of the median).
 //! Set RAYON_NUM_THREADS to compare thread counts. With one thread every time is the calling
 //! thread's CPU time (`peak::thread_seconds`), so that other processes on a shared machine do
@@ -8,8 +8,8 @@
 //! short FMA-peak probe run right before it (`peak::PeakProbe`), and the tables give medians.
 
 use depthkit_kernels::cpu::{self, Isa};
-use depthkit_kernels::gemm::{gemm_with, MatMut, MatRef};
 use depthkit_kernels::peak::{thread_seconds, PeakProbe};
+use depthkit_kernels::{Gemm, MatMut, MatRef};
 
 /// Seconds on the clock the bench times with: the thread's CPU time on one thread, wall-clock
 /// time on several.
@@ -146,12 +146,17 @@ fn median_seconds(reps: usize, mut run: impl FnMut()) -> f64 {
 }
 
 fn main() {
-    // Optional arguments name the families to run (`amx` or `bf16`: the bf16 engine, AMX or
+    // Optional arguments name the families to run (`bf16` or `amx`: the bf16 engine, AMX or
     // AVX512-BF16; `avx512`, `avx2`, `portable`) or
     // `epilogue` (the cost of fused bias/GELU/residual on a prepacked ViT-S fc1), `linears`
     // (the prepacked ViT-S linears), `conv` (the direct stride-1 convolution and its weight
     // gradient on the U-Net's and the DPT head's 3×3 layers).
-    let mut only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    // `shape=TEXT` keeps the bf16 section's shapes whose name contains TEXT (for A/B runs).
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let (shapes, mut only): (Vec<String>, Vec<String>) =
+        args.into_iter().partition(|a| a.starts_with("shape="));
+    let shape_wanted =
+        |name: &str| shapes.is_empty() || shapes.iter().any(|s| name.contains(&s[6..]));
     let model_only = only.iter().any(|a| a == "model");
     BEST.store(only.iter().any(|a| a == "best"), std::sync::atomic::Ordering::Relaxed);
     only.retain(|a| a != "model" && a != "best");
@@ -176,14 +181,25 @@ fn main() {
         c.l3_per_core as f64 / (1 << 20) as f64
     );
     if let Some(engine) =
-        depthkit_kernels::amx::engine().filter(|_| wanted("amx") || wanted("bf16"))
+        depthkit_kernels::bf16::engine().filter(|_| wanted("amx") || wanted("bf16"))
     {
-        println!("\nbf16 on {} (inputs rounded to bf16, f32 accumulation)", engine.name());
+        let bl = depthkit_kernels::bf16::blocking();
+        println!(
+            "\nbf16 on {} (inputs rounded to bf16, f32 accumulation; KC {} MC {} NC {})",
+            engine.name(),
+            bl.kc,
+            bl.mc,
+            bl.nc
+        );
         header("shape (% of the f32 FMA peak)");
         let probe = PeakProbe::new(cpu::isa(), 10);
-        for &(name, m, k, n, bt) in SHAPES {
+        let model = MODEL.iter().map(|&(name, m, k, n, bt, _)| (name, m, k, n, bt));
+        for (name, m, k, n, bt) in model.chain(SHAPES.iter().copied()) {
+            if !shape_wanted(name) {
+                continue;
+            }
             time_shape((m, k, n, bt), 7, &probe, |a, b, c| {
-                depthkit_kernels::amx::gemm_bf16(a, &b, c, false, true).unwrap()
+                Gemm::new(a).engine(engine).run(&b, c).unwrap()
             })
             .print(name);
         }
@@ -219,7 +235,7 @@ fn main() {
         header("V2-Small 518×686 (B packed per call)");
         let reps = if isa == Isa::Portable { 3 } else { 7 };
         let product =
-            |a: MatRef<'_>, b: MatRef<'_>, c: MatMut<'_>| gemm_with(isa, a, b, c, false).unwrap();
+            |a: MatRef<'_>, b: MatRef<'_>, c: MatMut<'_>| Gemm::new(a).isa(isa).run(&b, c).unwrap();
         let mut parts = Vec::new();
         for &(name, m, k, n, bt, times) in MODEL {
             let t = time_shape((m, k, n, bt), reps, &probe, product);
@@ -274,7 +290,6 @@ fn attention_layer(
     rows: usize,
     out: &mut [f32],
 ) {
-    use depthkit_kernels::gemm::gemm_prepacked;
     use rayon::prelude::*;
     let (t, d, hd) = (TOKENS, 384, 64);
     let block = |(blk, o): (usize, &mut [f32])| {
@@ -287,7 +302,7 @@ fn attention_layer(
                 if stage != Stage::Values {
                     let q = MatRef::new(&x[r0 * 3 * d + h * hd..], n, hd, 3 * d, 1).unwrap();
                     let s = MatMut::row_major(&mut scores[..n * t], n, t).unwrap();
-                    gemm_prepacked(q, kt, s, false, true).unwrap();
+                    Gemm::new(q).serial().run_packed(kt, s).unwrap();
                 }
                 if stage == Stage::All {
                     depthkit_kernels::softmax::exp_rows(scores, t, 0.125, inv);
@@ -295,7 +310,7 @@ fn attention_layer(
                 if stage != Stage::Scores {
                     let p = MatRef::row_major(&scores[..n * t], n, t).unwrap();
                     let om = MatMut::new(&mut o[h * hd..], n, hd, d).unwrap();
-                    gemm_prepacked(p, v, om, false, true).unwrap();
+                    Gemm::new(p).serial().run_packed(v, om).unwrap();
                 }
                 if stage == Stage::All {
                     for (row, s) in o.chunks_mut(d).zip(inv.iter()) {
@@ -317,7 +332,7 @@ fn attention_layer(
 /// `DEPTHKIT_ISA` picks another): the linears on weights packed once, attention in blocks of
 /// query rows on Kᵀ and V packed once per head ([`attention_layer`]).
 fn model_as_run() {
-    use depthkit_kernels::gemm::{gemm_prepacked, PackedB};
+    use depthkit_kernels::{PackedB, Precision};
     let isa = cpu::isa();
     let probe = PeakProbe::new(isa, 10);
     let mr = depthkit_kernels::gemm::blocking(isa).mr;
@@ -333,11 +348,10 @@ fn model_as_run() {
         let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
         let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
         let am = MatRef::row_major(&a, m, k).unwrap();
-        let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t());
+        let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t(), Precision::F32);
         let mut c = vec![0f32; m * n];
         let t = measure(9, 2.0 * (m * k * n) as f64, &probe, || {
-            gemm_prepacked(am, &packed, MatMut::row_major(&mut c, m, n).unwrap(), false, false)
-                .unwrap()
+            Gemm::new(am).run_packed(&packed, MatMut::row_major(&mut c, m, n).unwrap()).unwrap()
         });
         t.print(name);
         linears.push((t, times));
@@ -348,7 +362,7 @@ fn model_as_run() {
         .map(|h| {
             let k = MatRef::new(&x[d + h * hd..], t, hd, 3 * d, 1).unwrap();
             let v = MatRef::new(&x[2 * d + h * hd..], t, hd, 3 * d, 1).unwrap();
-            (PackedB::new(k.t()), PackedB::new(v))
+            (PackedB::new(k.t(), Precision::F32), PackedB::new(v, Precision::F32))
         })
         .collect();
     let mut out = vec![0f32; t * d];
@@ -372,14 +386,14 @@ fn model_as_run() {
 /// The prepacked fc1 product of ViT-S (1815 × 384 · 384 × 1536) with each fused epilogue, and
 /// the same GELU as a separate pass, to show what each costs.
 fn epilogues() {
-    use depthkit_kernels::gemm::{gemm_prepacked_with, Act, Bias, Epilogue, PackedB};
+    use depthkit_kernels::{Act, Bias, Epilogue, PackedB, Precision};
     let (m, k, n) = (1815, 384, 1536);
     let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
     let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
     let bias: Vec<f32> = (0..n).map(|i| (i % 7) as f32 / 7.0).collect();
     let residual = vec![0.5f32; m * n];
     let am = MatRef::row_major(&a, m, k).unwrap();
-    let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t());
+    let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t(), Precision::F32);
     let mut c = vec![0f32; m * n];
     println!("\nfused epilogues on fc1 {m}×{k}·{k}×{n} (prepacked, {})", cpu::isa().name());
     println!("{:<36} {:>9} {:>9}", "epilogue", "ms", "GFLOP/s");
@@ -403,7 +417,7 @@ fn epilogues() {
     for (name, epi) in cases {
         let med = median_seconds(7, || {
             let cm = MatMut::row_major(&mut c, m, n).unwrap();
-            gemm_prepacked_with(am, &packed, cm, false, false, &epi).unwrap()
+            Gemm::new(am).epilogue(&epi).run_packed(&packed, cm).unwrap()
         });
         println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
     }
@@ -411,7 +425,7 @@ fn epilogues() {
     let med = median_seconds(7, || {
         use rayon::prelude::*;
         let cm = MatMut::row_major(&mut c, m, n).unwrap();
-        gemm_prepacked_with(am, &packed, cm, false, false, &bias_only).unwrap();
+        Gemm::new(am).epilogue(&bias_only).run_packed(&packed, cm).unwrap();
         c.par_chunks_mut(n * 16).for_each(depthkit_kernels::activation::gelu_erf_in_place)
     });
     let name = "bias, then GELU as a separate pass";
@@ -420,7 +434,7 @@ fn epilogues() {
 
 /// The ViT-S linears with B prepacked, as the model runs them.
 fn linears() {
-    use depthkit_kernels::gemm::{gemm_prepacked, PackedB};
+    use depthkit_kernels::{PackedB, Precision};
     println!("\nprepacked ViT-S linears ({})", cpu::isa().name());
     for (name, m, k, n) in [
         ("fc1", TOKENS, 384, 1536),
@@ -431,11 +445,10 @@ fn linears() {
         let a: Vec<f32> = (0..m * k).map(|i| ((i % 97) as f32 - 48.0) / 97.0).collect();
         let b: Vec<f32> = (0..k * n).map(|i| ((i % 89) as f32 - 44.0) / 89.0).collect();
         let am = MatRef::row_major(&a, m, k).unwrap();
-        let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t());
+        let packed = PackedB::new(MatRef::row_major(&b, n, k).unwrap().t(), Precision::F32);
         let mut c = vec![0f32; m * n];
         let med = median_seconds(9, || {
-            gemm_prepacked(am, &packed, MatMut::row_major(&mut c, m, n).unwrap(), false, false)
-                .unwrap()
+            Gemm::new(am).run_packed(&packed, MatMut::row_major(&mut c, m, n).unwrap()).unwrap()
         });
         println!("{name:<36} {:>9.2} {:>9.1}", med * 1e3, 2.0 * (m * k * n) as f64 / med / 1e9);
     }
@@ -518,7 +531,7 @@ fn convs() {
             );
             let t = median_seconds(5, || {
                 let ym = MatMut::row_major(&mut y, c_out, h * w).unwrap();
-                depthkit_kernels::gemm::gemm(wm, xm, ym, false).unwrap()
+                Gemm::new(wm).run(&xm, ym).unwrap()
             });
             let name = "  same as W·X (gemm)";
             println!("{name:<36} {:>9.2} {:>9.1}", t * 1e3, flops / t / 1e9);

@@ -78,7 +78,7 @@ pub fn gelu_erf_in_place_with(isa: Isa, v: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x86 {
     use super::{FLUSH_BELOW, P, P_HIGH_FIRST};
-    use crate::gemm::Act;
+    use crate::mat::Act;
     use crate::softmax::avx2::{estrin, exp8};
     use crate::softmax::x86::exp16;
     use std::arch::x86_64::*;

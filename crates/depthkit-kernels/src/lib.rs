@@ -4,11 +4,13 @@
 //! detection and the raw pointers that let threads write disjoint tiles of one output. The
 //! `depthkit` library itself stays free of `unsafe`; it calls the safe functions exported here.
 //!
-//! - [`gemm`](mod@gemm): `C (+)= A · B` for f32 matrices with arbitrary row and column strides (so
-//!   transposed operands need no copy). Operands are packed into cache-sized panels and
-//!   multiplied by a register-blocked micro-kernel: AVX-512F (14 × 32) where the CPU has it,
-//!   AVX2 + FMA (6 × 16) next, portable Rust (4 × 8) everywhere else (and on aarch64). The
-//!   work is split over rayon's current thread pool.
+//! - [`mat`]: the floor the drivers share: strided matrix views, self-packing operands, the
+//!   epilogue a product applies to its output, and [`KernelError`], the kernels' one error.
+//! - [`gemm`]: `C (+)= A · B` for f32 matrices with arbitrary row and column strides (so
+//!   transposed operands need no copy), one builder for every use ([`Gemm`]). Operands are
+//!   packed into cache-sized panels and multiplied by a register-blocked micro-kernel: AVX-512F
+//!   (14 × 32) where the CPU has it, AVX2 + FMA (6 × 16) next, portable Rust (4 × 8) everywhere
+//!   else (and on aarch64). The work is split over rayon's current thread pool.
 //! - [`conv`]: 2-D convolution, forward and both gradients, through a [`conv::ConvPlan`] that
 //!   chooses the algorithm once per geometry: Winograd F(4 × 4, 3 × 3), the direct stride-1
 //!   kernel (the GEMM micro-kernel reading the input through a table of tap offsets), or the
@@ -21,9 +23,9 @@
 //! - [`sgm`]: semi-global stereo matching: census transform and costs, path aggregation
 //!   (AVX-512BW / AVX2), winner-take-all.
 //! - [`peak`]: the measured FMA peak, for reporting efficiency.
-//! - [`amx`]: bf16 GEMM on AMX tiles, or with AVX512-BF16 dot products on CPUs without AMX
-//!   (f32 accumulation), taken by every product when [`set_precision`]`(Precision::Bf16)` is in
-//!   force and the CPU has either.
+//! - [`bf16`]: the bf16 engines (f32 accumulation): AMX tiles, or AVX512-BF16 dot products on
+//!   CPUs without AMX; a product takes them when it asks for [`Precision::Bf16`] and the CPU
+//!   has either.
 //! - [`cpu`]: which kernel family this process uses.
 //! - [`alloc`]: malloc settings that keep freed tensor memory for reuse.
 //! - [`switches`]: every `DEPTHKIT_*` environment switch, read once into one typed struct.
@@ -35,10 +37,11 @@
 
 pub mod activation;
 pub mod alloc;
-pub mod amx;
+pub mod bf16;
 pub mod conv;
 pub mod cpu;
 pub mod gemm;
+pub mod mat;
 pub mod norm;
 pub mod peak;
 pub mod pool;
@@ -47,7 +50,5 @@ pub mod softmax;
 pub mod switches;
 mod tile;
 
-pub use gemm::{
-    gemm, gemm_packed_b, gemm_prepacked, gemm_prepacked_new, gemm_prepacked_with, gemm_serial,
-    precision, set_precision, Act, Bias, Epilogue, MatMut, MatRef, PackB, PackedB, Precision,
-};
+pub use gemm::{Gemm, PackedB, Precision};
+pub use mat::{Act, Bias, Epilogue, KernelError, MatMut, MatRef, PackB};

@@ -1,9 +1,10 @@
-//! What the parallel drivers (`gemm`, `amx`, `conv`) share: the output pointer handed to
-//! tasks that write disjoint tiles, the copy of a partial tile, and the task grid.
+//! What the parallel drivers (`gemm`, `bf16`, `conv`) share: the output pointer handed to
+//! tasks that write disjoint tiles, the copy of a partial tile, the [`Epilogue`] applied to a
+//! finished tile, and the task grid.
 
 use rayon::prelude::*;
 
-use crate::gemm::{Act, Epilogue};
+use crate::mat::{Act, Bias, Epilogue};
 
 /// The largest tile any driver finishes at once (AMX: 32 × 32).
 const TILE_MAX: usize = 32 * 32;
@@ -90,7 +91,6 @@ impl SharedOut {
         #[cfg(target_arch = "x86_64")]
         {
             use crate::cpu::{self, Isa};
-            use crate::gemm::Bias;
             let isa = cpu::isa();
             if cols.is_multiple_of(8)
                 && (isa == Isa::Avx2Fma || (isa == Isa::Avx512 && epi.act != Act::GeluErf))
@@ -148,6 +148,65 @@ impl SharedOut {
         for i in 0..rows {
             epi.apply(row(i), row0 + i, col0);
         }
+    }
+}
+
+impl Epilogue<'_> {
+    /// Applies the epilogue to `row`, the values of row `i` of C from column `col0` on.
+    pub(crate) fn apply(&self, row: &mut [f32], i: usize, col0: usize) {
+        self.add_bias(row, i, col0);
+        match self.act {
+            Act::None => {}
+            Act::Relu => row.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Act::GeluErf => crate::activation::gelu_erf_in_place(row),
+        }
+        self.scale_and_add(row, i, col0);
+    }
+
+    /// The bias step of [`Epilogue::apply`].
+    pub(crate) fn add_bias(&self, row: &mut [f32], i: usize, col0: usize) {
+        match self.bias {
+            Bias::None => {}
+            Bias::Columns(b) => {
+                let len = row.len();
+                row.iter_mut().zip(&b[col0..col0 + len]).for_each(|(v, b)| *v += b);
+            }
+            Bias::Rows(b) => {
+                let b = b[i];
+                row.iter_mut().for_each(|v| *v += b);
+            }
+        }
+    }
+
+    /// The scale and residual steps of [`Epilogue::apply`].
+    pub(crate) fn scale_and_add(&self, row: &mut [f32], i: usize, col0: usize) {
+        let len = row.len();
+        if let Some(s) = self.scale {
+            row.iter_mut().zip(&s[col0..col0 + len]).for_each(|(v, s)| *v *= s);
+        }
+        if let Some((r, ld)) = self.residual {
+            let r = &r[i * ld + col0..][..len];
+            row.iter_mut().zip(r).for_each(|(v, r)| *v += r);
+        }
+    }
+}
+
+/// An output with no inner dimension (`k = 0`): `C = 0` (or kept with `accumulate`), then the
+/// epilogue on every row.
+pub(crate) fn finish_empty(
+    data: &mut [f32],
+    m: usize,
+    n: usize,
+    ld: usize,
+    accumulate: bool,
+    epi: &Epilogue<'_>,
+) {
+    for i in 0..m {
+        let row = &mut data[i * ld..i * ld + n];
+        if !accumulate {
+            row.fill(0.0);
+        }
+        epi.apply(row, i, 0);
     }
 }
 

@@ -3,7 +3,8 @@
 //! blocking.
 
 use depthkit_kernels::cpu::{self, Isa};
-use depthkit_kernels::gemm::{blocking, gemm_with, MatMut, MatRef};
+use depthkit_kernels::gemm::{blocking, Gemm};
+use depthkit_kernels::{MatMut, MatRef};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -44,7 +45,9 @@ fn check(
     let at = |i: usize, p: usize| if a_t { a[p * m + i] } else { a[i * k + p] } as f64;
     let bt = |p: usize, j: usize| if b_t { b[j * k + p] } else { b[p * n + j] } as f64;
     let mut c = c0.clone();
-    gemm_with(isa, am, bm, MatMut::new(&mut c, m, n, ld).unwrap(), accumulate).unwrap();
+    let g = Gemm::new(am).isa(isa);
+    let g = if accumulate { g.accumulate() } else { g };
+    g.run(&bm, MatMut::new(&mut c, m, n, ld).unwrap()).unwrap();
     for i in 0..m {
         for j in 0..ld {
             let got = c[i * ld + j] as f64;
@@ -120,20 +123,16 @@ fn empty_and_k_zero_products_and_shape_errors() {
     // k = 0: C = 0, or C unchanged when accumulating.
     let am = MatRef::row_major(&a, 2, 0).unwrap();
     let bm = MatRef::row_major(&a, 0, 3).unwrap();
-    gemm_with(isa, am, bm, MatMut::row_major(&mut c, 2, 3).unwrap(), true).unwrap();
+    Gemm::new(am).isa(isa).accumulate().run(&bm, MatMut::row_major(&mut c, 2, 3).unwrap()).unwrap();
     assert_eq!(c, vec![5.0; 6]);
-    gemm_with(isa, am, bm, MatMut::row_major(&mut c, 2, 3).unwrap(), false).unwrap();
+    Gemm::new(am).isa(isa).run(&bm, MatMut::row_major(&mut c, 2, 3).unwrap()).unwrap();
     assert_eq!(c, vec![0.0; 6]);
     // Mismatched shapes and views that do not fit are errors, not panics.
     let x = vec![1.0f32; 6];
-    let e = gemm_with(
-        isa,
-        MatRef::row_major(&x, 2, 3).unwrap(),
-        MatRef::row_major(&x, 2, 3).unwrap(),
-        MatMut::row_major(&mut c, 2, 3).unwrap(),
-        false,
-    )
-    .unwrap_err();
+    let e = Gemm::new(MatRef::row_major(&x, 2, 3).unwrap())
+        .isa(isa)
+        .run(&MatRef::row_major(&x, 2, 3).unwrap(), MatMut::row_major(&mut c, 2, 3).unwrap())
+        .unwrap_err();
     assert!(e.to_string().contains("A is 2×3, B is 2×3"), "{e}");
     assert!(MatRef::row_major(&x, 3, 3).is_err());
     assert!(MatRef::new(&x, 2, 3, 3, 2).is_err());
@@ -150,14 +149,13 @@ fn results_do_not_depend_on_the_thread_count() {
         let mut c = vec![0f32; m * n];
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
-            gemm_with(
-                cpu::isa(),
-                MatRef::row_major(&a, m, k).unwrap(),
-                MatRef::row_major(&b, k, n).unwrap(),
-                MatMut::row_major(&mut c, m, n).unwrap(),
-                false,
-            )
-            .unwrap()
+            Gemm::new(MatRef::row_major(&a, m, k).unwrap())
+                .isa(cpu::isa())
+                .run(
+                    &MatRef::row_major(&b, k, n).unwrap(),
+                    MatMut::row_major(&mut c, m, n).unwrap(),
+                )
+                .unwrap()
         });
         c
     };
@@ -172,7 +170,7 @@ fn results_do_not_depend_on_the_thread_count() {
 fn direct_stride1_convolution_matches_the_reference() {
     use depthkit_kernels::conv::direct::conv2d_s1_with;
     use depthkit_kernels::conv::ConvGeometry;
-    use depthkit_kernels::gemm::{Act, Bias, Epilogue};
+    use depthkit_kernels::{Act, Bias, Epilogue};
     // (b, c_in, h, w, c_out, k, pad): tails in width and channels, 1×1, 3×3 with and without
     // padding, a 5×5, more than one 14-channel (AVX2: 6-channel) panel, channel counts that
     // give every panel height, and more taps than one slab (c_in · 9 > 256), without padding too (the last
@@ -264,7 +262,7 @@ fn direct_stride1_convolution_matches_the_reference() {
 
 #[test]
 fn prepacked_b_gives_the_same_product() {
-    use depthkit_kernels::gemm::{gemm, gemm_prepacked, PackedB};
+    use depthkit_kernels::{PackedB, Precision};
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let bl = blocking(cpu::isa());
     for &(m, k, n, bt) in
@@ -279,12 +277,15 @@ fn prepacked_b_gives_the_same_product() {
             MatRef::row_major(&b, k, n).unwrap()
         };
         let mut want = vec![0f32; m * n];
-        gemm(am, bm, MatMut::row_major(&mut want, m, n).unwrap(), false).unwrap();
-        for (packed, serial) in [(PackedB::new(bm), false), (PackedB::new_serial(bm), true)] {
+        Gemm::new(am).run(&bm, MatMut::row_major(&mut want, m, n).unwrap()).unwrap();
+        let f32 = Precision::F32;
+        for (packed, serial) in
+            [(PackedB::new(bm, f32), false), (PackedB::new_serial(bm, f32), true)]
+        {
             assert_eq!((packed.rows(), packed.cols()), (k, n));
             let mut got = vec![1f32; m * n];
-            gemm_prepacked(am, &packed, MatMut::row_major(&mut got, m, n).unwrap(), false, serial)
-                .unwrap();
+            let g = if serial { Gemm::new(am).serial() } else { Gemm::new(am) };
+            g.run_packed(&packed, MatMut::row_major(&mut got, m, n).unwrap()).unwrap();
             assert_eq!(got, want, "m={m} k={k} n={n} serial={serial}");
         }
     }
@@ -293,14 +294,13 @@ fn prepacked_b_gives_the_same_product() {
 #[path = "common/epilogue.rs"]
 mod epilogue;
 
-/// The fused epilogue in f32 (the AMX one is in tests/amx.rs).
+/// The fused epilogue in f32 (the bf16 one is in tests/bf16.rs).
 #[test]
 fn fused_epilogue_equals_the_separate_ops() {
-    use depthkit_kernels::gemm::{gemm_prepacked, gemm_prepacked_with, PackedB};
+    use depthkit_kernels::{PackedB, Precision};
     epilogue::check(
-        PackedB::new_serial,
-        |a, b, c, acc| gemm_prepacked(a, b, c, acc, false),
-        |a, b, c, acc, epi| gemm_prepacked_with(a, b, c, acc, false, epi),
+        |b| PackedB::new_serial(b, Precision::F32),
+        |a, epi| Gemm::new(a).epilogue(epi),
     );
 }
 
@@ -308,9 +308,7 @@ fn fused_epilogue_equals_the_separate_ops() {
 /// on shapes with several slabs and column blocks, partial tiles, and the degenerate sizes.
 #[test]
 fn product_into_a_new_buffer_equals_the_zeroed_one() {
-    use depthkit_kernels::gemm::{
-        gemm_prepacked_new, gemm_prepacked_with, Act, Bias, Epilogue, PackedB,
-    };
+    use depthkit_kernels::{Act, Bias, Epilogue, PackedB, Precision};
     let mut rng = ChaCha8Rng::seed_from_u64(77);
     let bl = blocking(cpu::isa());
     for &(m, k, n) in
@@ -320,7 +318,7 @@ fn product_into_a_new_buffer_equals_the_zeroed_one() {
         let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
         let bias: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
         let am = MatRef::row_major(&a, m, k).unwrap();
-        let packed = PackedB::new(MatRef::row_major(&b, k, n).unwrap());
+        let packed = PackedB::new(MatRef::row_major(&b, k, n).unwrap(), Precision::F32);
         for epi in [
             Epilogue::NONE,
             Epilogue { bias: Bias::Columns(&bias), act: Act::GeluErf, ..Epilogue::NONE },
@@ -328,8 +326,10 @@ fn product_into_a_new_buffer_equals_the_zeroed_one() {
             for serial in [false, true] {
                 let mut want = vec![0f32; m * n];
                 let wm = MatMut::row_major(&mut want, m, n).unwrap();
-                gemm_prepacked_with(am, &packed, wm, false, serial, &epi).unwrap();
-                let got = gemm_prepacked_new(am, &packed, serial, &epi).unwrap();
+                let g = Gemm::new(am).epilogue(&epi);
+                let g = if serial { g.serial() } else { g };
+                g.run_packed(&packed, wm).unwrap();
+                let got = g.run_new(&packed).unwrap();
                 assert_eq!(got, want, "m={m} k={k} n={n} serial={serial}");
             }
         }

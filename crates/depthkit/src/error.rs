@@ -107,9 +107,21 @@ pub enum Error {
     #[error("{0}")]
     BadInput(String),
 
+    /// A kernel refused its operands: shapes that do not fit, or kernels this CPU cannot run.
+    #[error(transparent)]
+    Kernel(#[from] depthkit_kernels::KernelError),
+
     /// An error from the tensor library.
     #[error(transparent)]
     Candle(#[from] candle::Error),
+}
+
+/// Library errors inside a tensor op travel as candle errors (what candle's op traits
+/// return), wrapped whole so that their message is unchanged.
+impl From<Error> for candle::Error {
+    fn from(e: Error) -> Self {
+        candle::Error::wrap(e)
+    }
 }
 
 impl Error {

@@ -13,6 +13,7 @@ use image::{GrayImage, RgbImage};
 
 use crate::hub::{self, ModelFiles};
 use crate::models::{DepthAnythingConfig, DepthAnythingV2, DepthKind};
+use crate::ops::Precision;
 use crate::transform::{self, ProcessorConfig};
 use crate::{weights, Error, Result};
 
@@ -23,11 +24,16 @@ pub struct LoadOptions {
     pub device: Device,
     /// The weights' dtype (F32 for parity with the reference).
     pub dtype: DType,
+    /// The arithmetic of the matrix products of f32 weights on the CPU (linear layers,
+    /// attention): [`Precision::F32`] for parity with the reference, or bf16 inputs with f32
+    /// accumulation, which falls back to f32 where the CPU has no bf16 engine
+    /// ([`DepthAnything::precision`] tells which one is in force).
+    pub precision: Precision,
 }
 
 impl Default for LoadOptions {
     fn default() -> Self {
-        Self { device: Device::Cpu, dtype: DType::F32 }
+        Self { device: Device::Cpu, dtype: DType::F32, precision: Precision::F32 }
     }
 }
 
@@ -104,7 +110,18 @@ impl DepthAnything {
             weights::build_audited(&files.weights, tensors, opts.dtype, &opts.device, |vb| {
                 DepthAnythingV2::new(&config, vb)
             })?;
+        let model = model.with_precision(opts.precision);
         Ok(Self { model, processor, device: opts.device.clone(), source: files.source.clone() })
+    }
+
+    /// The model with its matrix products at `precision` ([`DepthAnythingV2::with_precision`]).
+    pub fn with_precision(self, precision: Precision) -> Self {
+        Self { model: self.model.with_precision(precision), ..self }
+    }
+
+    /// The precision of the matrix products in force (bf16 only where the CPU has an engine).
+    pub fn precision(&self) -> Precision {
+        self.model.precision()
     }
 
     /// Wraps an already-built model.

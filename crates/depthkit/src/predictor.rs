@@ -7,6 +7,7 @@ use std::path::Path;
 use image::RgbImage;
 
 use crate::models::DepthKind;
+use crate::ops::Precision;
 use crate::pipeline::{DepthAnything, DepthMap, LoadOptions};
 use crate::train::trained::{TrainedModel, WhichCheckpoint};
 use crate::Result;
@@ -24,7 +25,8 @@ pub enum Predictor {
 impl Predictor {
     /// Opens `spec`: a `depthkit train` run folder (its best, else last, checkpoint, verified),
     /// or a Depth Anything V2 model (hub id with an optional `@revision`, local folder, or an
-    /// original `.pth` / `.safetensors` checkpoint), on `opts.device`.
+    /// original `.pth` / `.safetensors` checkpoint), on `opts.device`, its matrix products at
+    /// `opts.precision` (a run's U-Net has convolutions only, which stay f32).
     ///
     /// # Errors
     /// Whatever [`TrainedModel::load_with`] or [`DepthAnything::from_pretrained`] reports.
@@ -35,6 +37,25 @@ impl Predictor {
             return Ok(Predictor::Run(Box::new(model)));
         }
         Ok(Predictor::DepthAnything(Box::new(DepthAnything::from_pretrained(spec, opts)?)))
+    }
+
+    /// The predictor with its matrix products at `precision` (see
+    /// [`DepthAnything::with_precision`]; a training run's U-Net is unchanged).
+    pub fn with_precision(self, precision: Precision) -> Self {
+        match self {
+            Predictor::DepthAnything(m) => {
+                Predictor::DepthAnything(Box::new(m.with_precision(precision)))
+            }
+            run @ Predictor::Run(_) => run,
+        }
+    }
+
+    /// The precision of the matrix products in force (f32 for a training run).
+    pub fn precision(&self) -> Precision {
+        match self {
+            Predictor::DepthAnything(m) => m.precision(),
+            Predictor::Run(_) => Precision::F32,
+        }
     }
 
     /// The depth map of `image`, at its size.

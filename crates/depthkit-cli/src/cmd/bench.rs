@@ -11,7 +11,7 @@ use clap::Args;
 use depthkit::image_io::{self, ImageLimits};
 use depthkit::models::resnet::ResNetDepth;
 use depthkit::models::unet::{ResNetUNet, UNetConfig};
-use depthkit::ops::profile;
+use depthkit::ops::{profile, Precision};
 use depthkit::pipeline::{DepthAnything, LoadOptions};
 use depthkit::train::{init, loss, optim, trainable_vars};
 
@@ -118,12 +118,13 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         common::check_memory("a forward at this --size and --batch", need)?;
     }
     let device = args.device.device()?;
-    let dtype = args.dtype.apply();
+    let precision = args.dtype.precision();
+    let dtype = precision.name();
     if args.train_step {
         anyhow::ensure!(dtype == "f32", "--train-step runs in f32 (bf16 is for inference)");
         return run_train_step(&args, &device);
     }
-    let opts = LoadOptions { device: device.clone(), dtype: DType::F32 };
+    let opts = LoadOptions { device: device.clone(), dtype: DType::F32, precision };
     let model = DepthAnything::from_pretrained(&args.model, &opts)
         .with_context(|| format!("loading model {}", args.model))?;
     let threads = candle::utils::get_num_threads();
@@ -151,12 +152,12 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         let (h, w) = args.size;
         what = format!("forward {}x3x{h}x{w}", args.batch);
         let x = Tensor::randn(0f32, 1f32, (args.batch, 3, h, w), &device)?;
-        if dtype == "bf16" {
-            // How far bf16 moves this model's output: one forward at each precision.
+        if precision == Precision::Bf16 {
+            // How far bf16 moves this model's output: one forward at each precision (the f32
+            // copy shares the weights).
             let reduced = model.model().forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
-            depthkit::ops::set_precision(depthkit::ops::Precision::F32);
-            let full = model.model().forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
-            depthkit::ops::set_precision(depthkit::ops::Precision::Bf16);
+            let f32_model = model.model().clone().with_precision(Precision::F32);
+            let full = f32_model.forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
             let num = reduced.iter().zip(&full).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
             let den = full.iter().map(|v| v.abs()).fold(0f32, f32::max);
             bf16_error = Some(num / den.max(f32::MIN_POSITIVE));

@@ -9,6 +9,7 @@ use anyhow::Context;
 use clap::Args;
 use depthkit::device::DeviceChoice;
 use depthkit::fsutil::{self, shown};
+use depthkit::ops::Precision;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 /// The model `predict`, `bench` and `eval` use when none is named.
@@ -47,26 +48,21 @@ pub enum Dtype {
 }
 
 impl DtypeArgs {
-    /// Applies the precision to the whole process; returns the name of the one in force.
-    pub fn apply(&self) -> &'static str {
-        use depthkit::ops::Precision;
+    /// The precision to load models with: the one asked for, or f32 (with a warning) where
+    /// bf16 is asked for and the CPU has no bf16 engine.
+    pub fn precision(&self) -> Precision {
         let want = match self.dtype {
             Dtype::Bf16 => Precision::Bf16,
             Dtype::F32 => Precision::F32,
         };
-        depthkit::ops::set_precision(want);
-        match depthkit::ops::precision() {
-            Precision::Bf16 => "bf16",
-            Precision::F32 => {
-                if want == Precision::Bf16 {
-                    eprintln!(
-                        "warning: --dtype bf16 needs AMX or AVX512-BF16 (this CPU or OS has neither); \
-                         running in f32"
-                    );
-                }
-                "f32"
-            }
+        let got = want.resolved();
+        if got != want {
+            eprintln!(
+                "warning: --dtype bf16 needs AMX or AVX512-BF16 (this CPU or OS has neither); \
+                 running in f32"
+            );
         }
+        got
     }
 }
 

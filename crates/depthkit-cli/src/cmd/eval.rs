@@ -204,10 +204,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
         },
         None => {
             let device = args.device.device()?;
-            args.dtype.apply();
+            let precision = args.dtype.precision();
             SourceSpec::Model {
                 spec: args.model.clone().unwrap_or_else(|| common::DEFAULT_MODEL.to_string()),
-                load: LoadOptions { device, ..LoadOptions::default() },
+                load: LoadOptions { device, precision, ..LoadOptions::default() },
             }
         }
     };

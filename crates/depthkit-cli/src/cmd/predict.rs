@@ -269,7 +269,7 @@ fn with_suffix(base: &Path, suffix: &str) -> PathBuf {
 
 pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let device = args.device.device()?;
-    args.dtype.apply();
+    let precision = args.dtype.precision();
     let out_canon = common::check_out_dir(&args.out, "--out")?;
     let mut scan = scan_inputs(&args.inputs, &out_canon);
     for w in &scan.warnings {
@@ -294,7 +294,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
         let _ = fsutil::remove_stale_temporaries(&dir);
     }
     let load_start = Instant::now();
-    let opts = depthkit::pipeline::LoadOptions { device, ..Default::default() };
+    let opts = depthkit::pipeline::LoadOptions { device, precision, ..Default::default() };
     let model = Predictor::open(&args.model, &opts)
         .with_context(|| format!("loading model {}", args.model))?;
     let load_time = load_start.elapsed();

@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 
 use crate::cpu::{self, Isa};
-use crate::gemm::{Bias, Epilogue, GemmError};
+use crate::mat::{Bias, Epilogue, KernelError};
 use crate::tile::SharedOut;
 
 use super::geometry::ConvGeometry;
@@ -72,7 +72,7 @@ pub fn tile_width() -> usize {
 /// # Errors
 /// If the slices do not have the sizes the geometry gives, or the kernel is larger than the
 /// padded input.
-pub fn conv2d_s1(g: &ConvGeometry, x: &[f32], weight: &[f32]) -> Result<Vec<f32>, GemmError> {
+pub fn conv2d_s1(g: &ConvGeometry, x: &[f32], weight: &[f32]) -> Result<Vec<f32>, KernelError> {
     conv2d_s1_with(cpu::isa(), g, x, weight, &Epilogue::NONE)
 }
 
@@ -87,7 +87,7 @@ pub fn conv2d_s1_fused(
     x: &[f32],
     weight: &[f32],
     epi: &Epilogue<'_>,
-) -> Result<Vec<f32>, GemmError> {
+) -> Result<Vec<f32>, KernelError> {
     conv2d_s1_with(cpu::isa(), g, x, weight, epi)
 }
 
@@ -102,27 +102,33 @@ pub fn conv2d_s1_with(
     x: &[f32],
     weight: &[f32],
     epi: &Epilogue<'_>,
-) -> Result<Vec<f32>, GemmError> {
+) -> Result<Vec<f32>, KernelError> {
     let (ho, wo) = (g.ho, g.wo);
     let k = g.c_in * g.kh * g.kw;
     if g.stride != 1 {
-        return Err(GemmError::new(format!("conv2d_s1: stride {} in {g:?}", g.stride)));
+        return Err(KernelError::shape("conv2d_s1", "stride 1", format!("{g:?}")));
     }
     if x.len() != g.b * g.c_in * g.h * g.w || weight.len() != g.c_out * k {
-        return Err(GemmError::new(format!(
-            "conv2d_s1: input of {} values and weight of {} for {g:?}",
-            x.len(),
-            weight.len()
-        )));
+        return Err(KernelError::shape(
+            "conv2d_s1",
+            format!(
+                "an input of {} and a weight of {} values",
+                g.b * g.c_in * g.h * g.w,
+                g.c_out * k
+            ),
+            format!("{} and {} for {g:?}", x.len(), weight.len()),
+        ));
     }
     if g.h + 2 * g.padding < g.kh || g.w + 2 * g.padding < g.kw || g.kh == 0 || g.kw == 0 {
-        return Err(GemmError::new(format!(
-            "conv2d_s1: kernel larger than the padded input in {g:?}"
-        )));
+        return Err(KernelError::shape(
+            "conv2d_s1",
+            "a kernel no larger than the padded input",
+            format!("{g:?}"),
+        ));
     }
     if matches!(epi.bias, Bias::Columns(_)) || epi.scale.is_some() || epi.residual.is_some() {
-        return Err(GemmError::new(
-            "conv2d_s1: only a per-channel bias and an activation can be fused".into(),
+        return Err(KernelError::unsupported(
+            "conv2d_s1: fusing a column bias, a scale or a residual (only a per-channel bias and an activation)",
         ));
     }
     epi.check(g.c_out, 0)?;

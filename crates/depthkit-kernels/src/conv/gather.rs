@@ -5,7 +5,7 @@
 
 use super::geometry::{Chunk, ConvGeometry};
 use super::im2col::copy_short;
-use crate::gemm::PackB;
+use crate::mat::PackB;
 
 /// The im2col matrix of one chunk (`[k, nb·mc]`, as [`super::layout::im2col`] would write it), packed panel
 /// by panel straight from the input.

@@ -1,7 +1,7 @@
 //! The one description of a convolution's shapes, and how its work is cut into chunks whose
 //! im2col matrix stays a bounded size.
 
-use crate::gemm::GemmError;
+use crate::mat::KernelError;
 
 /// Target size, in elements, of one im2col matrix (the images of a batch are processed in
 /// chunks of about this many `col` elements; at least one image per chunk).
@@ -51,24 +51,30 @@ impl ConvGeometry {
         weight: (usize, usize, usize, usize),
         stride: usize,
         padding: usize,
-    ) -> Result<Self, GemmError> {
+    ) -> Result<Self, KernelError> {
         let (b, c_in, h, w) = x;
         let (c_out, c_in_w, kh, kw) = weight;
         if c_in != c_in_w {
-            return Err(GemmError::new(format!(
-                "conv2d: input has {c_in} channels, weight expects {c_in_w}"
-            )));
+            return Err(KernelError::shape(
+                "conv2d",
+                format!("an input of {c_in_w} channels (the weight's)"),
+                format!("{c_in} channels"),
+            ));
         }
         if stride == 0 || kh == 0 || kw == 0 {
-            return Err(GemmError::new(format!(
-                "conv2d: stride ({stride}) and kernel ({kh}×{kw}) must be positive"
-            )));
+            return Err(KernelError::shape(
+                "conv2d",
+                "a positive stride and kernel",
+                format!("stride {stride}, kernel {kh}×{kw}"),
+            ));
         }
         let (hp, wp) = (h + 2 * padding, w + 2 * padding);
         if hp < kh || wp < kw {
-            return Err(GemmError::new(format!(
-                "conv2d: kernel {kh}×{kw} is larger than the padded input {hp}×{wp}"
-            )));
+            return Err(KernelError::shape(
+                "conv2d",
+                format!("a kernel no larger than the padded input {hp}×{wp}"),
+                format!("kernel {kh}×{kw}"),
+            ));
         }
         let (ho, wo) = ((hp - kh) / stride + 1, (wp - kw) / stride + 1);
         Ok(Self { b, c_in, h, w, c_out, kh, kw, stride, padding, ho, wo })

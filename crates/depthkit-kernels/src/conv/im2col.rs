@@ -14,7 +14,7 @@
 
 #[cfg(target_arch = "x86_64")]
 use crate::cpu::{self, Isa};
-use crate::gemm::{GemmError, PackB};
+use crate::mat::{KernelError, PackB};
 
 /// `colᵀ` of output rows `oy0..oy1` of `images` zero-padded images `[images, c_in, hp, wp]`,
 /// for a `kh × kw` kernel at stride 1 with `wo` output columns.
@@ -52,7 +52,7 @@ impl<'a> PaddedColT<'a> {
         stride: usize,
         (oy0, oy1): (usize, usize),
         wo: usize,
-    ) -> Result<Self, GemmError> {
+    ) -> Result<Self, KernelError> {
         let fits = oy0 <= oy1
             && kh > 0
             && kw > 0
@@ -61,11 +61,14 @@ impl<'a> PaddedColT<'a> {
             && (wo == 0 || (wo - 1) * stride + kw <= wp)
             && images.checked_mul(c_in * hp * wp).is_some_and(|n| n <= xp.len());
         if !fits {
-            return Err(GemmError::new(format!(
-                "PaddedColT: {} values for {images} images of {c_in}×{hp}×{wp}, a {kh}×{kw} \
-                 kernel at stride {stride}, output rows {oy0}..{oy1} of {wo} columns",
-                xp.len()
-            )));
+            return Err(KernelError::shape(
+                "PaddedColT",
+                format!(
+                    "{images} images of {c_in}×{hp}×{wp} that a {kh}×{kw} kernel at stride \
+                     {stride} covers for output rows {oy0}..{oy1} of {wo} columns"
+                ),
+                format!("{} values", xp.len()),
+            ));
         }
         Ok(PaddedColT { xp, images, c_in, hp, wp, kh, kw, stride, oy0, oy1, wo })
     }

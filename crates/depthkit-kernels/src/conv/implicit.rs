@@ -14,7 +14,8 @@ use super::im2col::PaddedColT;
 use super::layout::{a_row_stride, col2im, im2col, images_to_rows, rows_to_images};
 use super::pad::zero_pad;
 use crate::cpu;
-use crate::gemm::{self, gemm_packed_b_with, GemmError, MatMut, MatRef};
+use crate::gemm::Gemm;
+use crate::mat::{KernelError, MatMut, MatRef};
 
 /// Whether the panels are packed from a zero-padded copy of the chunk: strides 1 and 2,
 /// whose gathers with border tests cost more than the product on Zen 2 for the narrow layers
@@ -25,7 +26,7 @@ pub(crate) fn padded_packing(g: &ConvGeometry) -> bool {
 }
 
 /// `y = W · col(x)`, the whole output `[b, c_out, ho, wo]` (no bias).
-pub(crate) fn forward(g: &ConvGeometry, x: &[f32], w: &[f32]) -> Result<Vec<f32>, GemmError> {
+pub(crate) fn forward(g: &ConvGeometry, x: &[f32], w: &[f32]) -> Result<Vec<f32>, KernelError> {
     let m = g.m();
     let mut out = vec![0f32; g.output_len()];
     let wm = MatRef::row_major(w, g.c_out, g.k())?;
@@ -46,8 +47,8 @@ pub(crate) fn forward(g: &ConvGeometry, x: &[f32], w: &[f32]) -> Result<Vec<f32>
     Ok(out)
 }
 
-/// Writes the chunk's `W · col` into `y`, rows `ld` apart. f32 at every precision: bf16 is
-/// for the matrix products of layers (`gemm::set_precision`).
+/// Writes the chunk's `W · col` into `y`, rows `ld` apart. Always f32: bf16 is for the
+/// matrix products of layers that ask for it (`Gemm::precision`).
 fn chunk_product(
     wm: MatRef<'_>,
     x: &[f32],
@@ -55,7 +56,7 @@ fn chunk_product(
     c: Chunk,
     y: &mut [f32],
     ld: usize,
-) -> Result<(), GemmError> {
+) -> Result<(), KernelError> {
     let n = c.nb * c.m(g);
     let len = if g.c_out == 0 { 0 } else { (g.c_out - 1) * ld + n };
     let ym = MatMut::new(&mut y[..len], g.c_out, n, ld)?;
@@ -67,10 +68,10 @@ fn chunk_product(
     if padded_packing(g) {
         let pd = Padded::new(x, g, c);
         let col = pd.operand(g, c)?.im2col();
-        return gemm_packed_b_with(isa, wm, &col, ym, false);
+        return Gemm::new(wm).isa(isa).run(&col, ym);
     }
     let col = ImplicitCol { x, g: *g, c, ok: TapMasks::new(g) };
-    gemm_packed_b_with(isa, wm, &col, ym, false)
+    Gemm::new(wm).isa(isa).run(&col, ym)
 }
 
 /// `gx = col2im(Wᵀ · g)`, `[b, c_in, h, w]`, from the output gradient `gy` and the weight.
@@ -78,7 +79,7 @@ pub(crate) fn backward_input(
     g: &ConvGeometry,
     gy: &[f32],
     w: &[f32],
-) -> Result<Vec<f32>, GemmError> {
+) -> Result<Vec<f32>, KernelError> {
     let (k, plane) = (g.k(), g.h * g.w);
     let mut gx = vec![0f32; g.input_len()];
     let wt = MatRef::row_major(w, g.c_out, k)?.t();
@@ -88,7 +89,7 @@ pub(crate) fn backward_input(
         let rows = images_to_rows(gy, g.c_out, g, c, n);
         gcol.resize(k * n, 0.0);
         let rm = MatRef::row_major(&rows, g.c_out, n)?;
-        gemm::gemm(wt, rm, MatMut::row_major(&mut gcol, k, n)?, false)?;
+        Gemm::new(wt).run(&rm, MatMut::row_major(&mut gcol, k, n)?)?;
         let gx_images = &mut gx[c.n0 * g.c_in * plane..(c.n0 + c.nb) * g.c_in * plane];
         col2im(&gcol, g, c, gx_images);
     }
@@ -100,7 +101,7 @@ pub(crate) fn backward_weight(
     g: &ConvGeometry,
     x: &[f32],
     gy: &[f32],
-) -> Result<Vec<f32>, GemmError> {
+) -> Result<Vec<f32>, KernelError> {
     let mut gw = vec![0f32; g.weight_len()];
     for (i, c) in g.chunks().into_iter().enumerate() {
         let n = c.nb * c.m(g);
@@ -123,8 +124,9 @@ fn weight_grad_chunk(
     c: Chunk,
     gw: &mut [f32],
     accumulate: bool,
-) -> Result<(), GemmError> {
-    let isa = cpu::isa();
+) -> Result<(), KernelError> {
+    let product = Gemm::new(a).isa(cpu::isa());
+    let product = if accumulate { product.accumulate() } else { product };
     let out = MatMut::row_major(gw, g.c_out, g.k())?;
     if padded_packing(g) {
         // Strides 1 and 2: `colᵀ` from a zero-padded copy of the chunk's images (no masks,
@@ -132,17 +134,17 @@ fn weight_grad_chunk(
         // 4² layers 223 -> 187 ms.
         let pd = Padded::new(x, g, c);
         let colt = pd.operand(g, c)?;
-        return gemm_packed_b_with(isa, a, &colt, out, accumulate);
+        return product.run(&colt, out);
     }
     match TapMasks::new(g) {
         Some(ok) => {
             let colt = ImplicitColT { x, g: *g, c, ok };
-            gemm_packed_b_with(isa, a, &colt, out, accumulate)
+            product.run(&colt, out)
         }
         None => {
             let col = im2col(x, g, c);
             let col = MatRef::row_major(&col, g.k(), c.nb * c.m(g))?;
-            gemm::gemm(a, col.t(), out, accumulate)
+            product.run(&col.t(), out)
         }
     }
 }
@@ -165,7 +167,7 @@ impl Padded {
     }
 
     /// The chunk's `colᵀ` over the padded images (`.im2col()` for the im2col matrix).
-    fn operand(&self, g: &ConvGeometry, c: Chunk) -> Result<PaddedColT<'_>, GemmError> {
+    fn operand(&self, g: &ConvGeometry, c: Chunk) -> Result<PaddedColT<'_>, KernelError> {
         let (hw, k, rows) = ((self.hp, self.wp), (g.kh, g.kw), (c.oy0, c.oy1));
         PaddedColT::new(&self.data, c.nb, g.c_in, hw, k, g.stride, rows, g.wo)
     }

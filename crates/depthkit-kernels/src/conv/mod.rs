@@ -35,7 +35,7 @@ pub mod winograd;
 pub use geometry::{Chunk, ConvGeometry, COL_BUDGET};
 pub use plan::{ForwardAlgorithm, InputGradAlgorithm, WeightGradAlgorithm};
 
-use crate::gemm::{Act, Bias, Epilogue, GemmError};
+use crate::mat::{Act, Bias, Epilogue, KernelError};
 
 /// A convolution with its algorithms chosen: build one per geometry ([`ConvPlan::new`] is
 /// cheap: a few comparisons), then run any of its passes.
@@ -93,12 +93,12 @@ impl ConvPlan {
         weight: &[f32],
         bias: Option<&[f32]>,
         relu: bool,
-    ) -> Result<Vec<f32>, GemmError> {
+    ) -> Result<Vec<f32>, KernelError> {
         let g = &self.g;
-        check("forward", "input", x.len(), g.input_len())?;
-        check("forward", "weight", weight.len(), g.weight_len())?;
+        check("conv2d forward", "input", x.len(), g.input_len())?;
+        check("conv2d forward", "weight", weight.len(), g.weight_len())?;
         if let Some(b) = bias {
-            check("forward", "bias", b.len(), g.c_out)?;
+            check("conv2d forward", "bias", b.len(), g.c_out)?;
         }
         let epi = Epilogue {
             bias: bias.map_or(Bias::None, Bias::Rows),
@@ -115,15 +115,15 @@ impl ConvPlan {
     ///
     /// # Errors
     /// If a slice does not have the size the geometry gives.
-    pub fn backward_input(&self, gy: &[f32], weight: &[f32]) -> Result<Vec<f32>, GemmError> {
+    pub fn backward_input(&self, gy: &[f32], weight: &[f32]) -> Result<Vec<f32>, KernelError> {
         let g = &self.g;
-        check("backward_input", "output gradient", gy.len(), g.output_len())?;
-        check("backward_input", "weight", weight.len(), g.weight_len())?;
+        check("conv2d backward_input", "output gradient", gy.len(), g.output_len())?;
+        check("conv2d backward_input", "weight", weight.len(), g.weight_len())?;
         match self.input_grad {
             InputGradAlgorithm::Empty => Ok(vec![0f32; g.input_len()]),
             InputGradAlgorithm::Flipped(alg) => {
                 let t = g.transposed_s1().ok_or_else(|| {
-                    GemmError::new(format!("conv2d: no stride-1 transpose of {g:?}"))
+                    KernelError::unsupported(format!("conv2d: a stride-1 transpose of {g:?}"))
                 })?;
                 let flipped = layout::flip_transpose(weight, g);
                 run_forward(alg, &t, gy, &flipped, &Epilogue::NONE)
@@ -140,10 +140,10 @@ impl ConvPlan {
     ///
     /// # Errors
     /// If a slice does not have the size the geometry gives.
-    pub fn backward_weight(&self, x: &[f32], gy: &[f32]) -> Result<Vec<f32>, GemmError> {
+    pub fn backward_weight(&self, x: &[f32], gy: &[f32]) -> Result<Vec<f32>, KernelError> {
         let g = &self.g;
-        check("backward_weight", "input", x.len(), g.input_len())?;
-        check("backward_weight", "output gradient", gy.len(), g.output_len())?;
+        check("conv2d backward_weight", "input", x.len(), g.input_len())?;
+        check("conv2d backward_weight", "output gradient", gy.len(), g.output_len())?;
         match self.weight_grad {
             WeightGradAlgorithm::Empty => Ok(vec![0f32; g.weight_len()]),
             WeightGradAlgorithm::Direct(isa) => {
@@ -161,7 +161,7 @@ fn run_forward(
     x: &[f32],
     w: &[f32],
     epi: &Epilogue<'_>,
-) -> Result<Vec<f32>, GemmError> {
+) -> Result<Vec<f32>, KernelError> {
     let mut y = match alg {
         ForwardAlgorithm::Winograd => return winograd::conv3x3_winograd(g, x, w, epi),
         ForwardAlgorithm::Direct => return direct::conv2d_s1_fused(g, x, w, epi),
@@ -173,11 +173,13 @@ fn run_forward(
     Ok(y)
 }
 
-fn check(pass: &str, what: &str, got: usize, want: usize) -> Result<(), GemmError> {
+fn check(pass: &'static str, what: &str, got: usize, want: usize) -> Result<(), KernelError> {
     if got != want {
-        return Err(GemmError::new(format!(
-            "conv2d {pass}: {what} has {got} values, the geometry gives {want}"
-        )));
+        return Err(KernelError::shape(
+            pass,
+            format!("{want} values of {what} (the geometry's)"),
+            format!("{got}"),
+        ));
     }
     Ok(())
 }

@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 
 use super::geometry::ConvGeometry;
-use crate::gemm::{Act, Bias, Epilogue};
+use crate::mat::{Act, Bias, Epilogue};
 
 /// A 1×1 convolution (stride 1, no padding) with at most 4 output channels (a depth head's
 /// last layer) as a weighted sum of input planes, which streams the input once.

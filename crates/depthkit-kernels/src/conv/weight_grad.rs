@@ -22,7 +22,7 @@ use rayon::prelude::*;
 
 use super::geometry::ConvGeometry;
 use crate::cpu::{self, Isa};
-use crate::gemm::GemmError;
+use crate::mat::KernelError;
 
 /// At most this many partial gradients (row ranges).
 const MAX_PARTS: usize = 8;
@@ -45,7 +45,7 @@ pub fn conv2d_s1_weight_grad(
     g: &ConvGeometry,
     x: &[f32],
     gy: &[f32],
-) -> Result<Vec<f32>, GemmError> {
+) -> Result<Vec<f32>, KernelError> {
     conv2d_s1_weight_grad_with(cpu::isa(), g, x, gy)
 }
 
@@ -59,18 +59,22 @@ pub fn conv2d_s1_weight_grad_with(
     g: &ConvGeometry,
     x: &[f32],
     gy: &[f32],
-) -> Result<Vec<f32>, GemmError> {
+) -> Result<Vec<f32>, KernelError> {
     let (ho, wo) = (g.ho, g.wo);
     let k = g.c_in * g.kh * g.kw;
     if g.stride != 1 {
-        return Err(GemmError::new(format!("conv2d_s1_weight_grad: stride {} in {g:?}", g.stride)));
+        return Err(KernelError::shape("conv2d_s1_weight_grad", "stride 1", format!("{g:?}")));
     }
     if x.len() != g.b * g.c_in * g.h * g.w || gy.len() != g.b * g.c_out * ho * wo {
-        return Err(GemmError::new(format!(
-            "conv2d_s1_weight_grad: input of {} values and output gradient of {} for {g:?}",
-            x.len(),
-            gy.len()
-        )));
+        return Err(KernelError::shape(
+            "conv2d_s1_weight_grad",
+            format!(
+                "an input of {} and an output gradient of {} values",
+                g.b * g.c_in * g.h * g.w,
+                g.b * g.c_out * ho * wo
+            ),
+            format!("{} and {} for {g:?}", x.len(), gy.len()),
+        ));
     }
     let rows = g.b * ho;
     let size = g.c_out * k;

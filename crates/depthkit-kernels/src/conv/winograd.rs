@@ -30,7 +30,7 @@
 
 use super::geometry::ConvGeometry;
 use crate::cpu::{self, Isa};
-use crate::gemm::{Act, Bias, Epilogue, GemmError};
+use crate::mat::{Act, Bias, Epilogue, KernelError};
 
 /// Transformed positions per tile.
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
@@ -105,19 +105,23 @@ pub fn conv3x3_winograd(
     x: &[f32],
     weight: &[f32],
     epi: &Epilogue<'_>,
-) -> Result<Vec<f32>, GemmError> {
+) -> Result<Vec<f32>, KernelError> {
     if !available() || !supports(g) {
-        return Err(GemmError::new(format!(
-            "winograd: not available for {g:?} on {}",
+        return Err(KernelError::unsupported(format!(
+            "winograd for {g:?} on {}",
             cpu::available(cpu::isa()).name()
         )));
     }
     if x.len() != g.b * g.c_in * g.h * g.w || weight.len() != g.c_out * g.c_in * 9 {
-        return Err(GemmError::new(format!(
-            "winograd: input of {} values and weight of {} for {g:?}",
-            x.len(),
-            weight.len()
-        )));
+        return Err(KernelError::shape(
+            "winograd",
+            format!(
+                "an input of {} and a weight of {} values",
+                g.b * g.c_in * g.h * g.w,
+                g.c_out * g.c_in * 9
+            ),
+            format!("{} and {} for {g:?}", x.len(), weight.len()),
+        ));
     }
     let only_bias_and_relu =
         matches!(epi.act, Act::None | Act::Relu) && epi.scale.is_none() && epi.residual.is_none();
@@ -125,8 +129,8 @@ pub fn conv3x3_winograd(
         Bias::None if only_bias_and_relu => None,
         Bias::Rows(b) if only_bias_and_relu => Some(b),
         _ => {
-            return Err(GemmError::new(
-                "winograd: only a per-channel bias and a ReLU can be fused".into(),
+            return Err(KernelError::unsupported(
+                "winograd: fusing anything but a per-channel bias and a ReLU",
             ))
         }
     };

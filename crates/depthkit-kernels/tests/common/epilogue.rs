@@ -1,8 +1,9 @@
 //! The fused epilogue (`act(C + bias) · scale + residual`) against the same ops applied after
-//! the product, shared by the f32 and AMX tests.
+//! the product, shared by the f32 and bf16 tests.
 
 use depthkit_kernels::activation::gelu_erf_in_place;
-use depthkit_kernels::gemm::{blocking, Act, Bias, Epilogue, GemmError, MatMut, MatRef};
+use depthkit_kernels::gemm::blocking;
+use depthkit_kernels::{Act, Bias, Epilogue, Gemm, MatMut, MatRef, PackedB};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -13,18 +14,30 @@ fn random(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
 /// On shapes with several inner slabs (the epilogue must run once, after the last) and NC blocks,
 /// with and without accumulation, row and column biases, and every activation: the fused
 /// product equals the plain one followed by the ops, exactly; sizes that do not fit are errors.
-pub fn check<P>(
-    pack: impl Fn(MatRef<'_>) -> P,
-    plain: impl Fn(MatRef<'_>, &P, MatMut<'_>, bool) -> Result<(), GemmError>,
-    fused: impl Fn(MatRef<'_>, &P, MatMut<'_>, bool, &Epilogue<'_>) -> Result<(), GemmError>,
+/// `product(a, epi)` is the product under test with the epilogue given.
+pub fn check(
+    pack: impl Fn(MatRef<'_>) -> PackedB,
+    product: impl for<'a> Fn(MatRef<'a>, &Epilogue<'a>) -> Gemm<'a>,
 ) {
+    let plain = |a: MatRef<'_>, b: &PackedB, c: MatMut<'_>, accumulate: bool| {
+        let g = product(a, &Epilogue::NONE);
+        let g = if accumulate { g.accumulate() } else { g };
+        g.run_packed(b, c)
+    };
+    let fused =
+        |a: MatRef<'_>, b: &PackedB, c: MatMut<'_>, accumulate: bool, epi: &Epilogue<'_>| {
+            let g = product(a, epi);
+            let g = if accumulate { g.accumulate() } else { g };
+            g.run_packed(b, c)
+        };
     let mut rng = ChaCha8Rng::seed_from_u64(12);
     // Several slabs and column blocks of the f32 blocking, and at least 2·256 + 9 and
-    // 2048 + 40, which also cross the AMX driver's fixed slab (512) and column block (2048).
+    // 2048 + 40, which also cross the bf16 driver's slab and column block on this CPU.
     let bl = blocking(depthkit_kernels::cpu::isa());
-    for &(m, k, n) in
-        &[(37, 2 * bl.kc.max(256) + 9, bl.nc.max(2048) + 40), (5, 3, 7), (100, 64, 33)]
-    {
+    let b16 = depthkit_kernels::bf16::blocking();
+    let k = 2 * bl.kc.max(256).max(b16.kc) + 9;
+    let n = bl.nc.max(2048).max(b16.nc) + 40;
+    for &(m, k, n) in &[(37, k, n), (5, 3, 7), (100, 64, 33)] {
         let a = random(m * k, &mut rng);
         let b = random(k * n, &mut rng);
         let (bias, row_bias, scale) =

@@ -7,6 +7,7 @@
 //!
 //! Command line: `depthkit predict --model depth-anything/Depth-Anything-V2-Small-hf image.jpg`.
 
+use crate::ops::Precision;
 use crate::Result;
 use candle::{Module, Tensor};
 use candle_nn::VarBuilder;
@@ -23,6 +24,7 @@ pub struct DepthAnythingV2 {
     neck: Neck,
     head: Head,
     config: DepthAnythingConfig,
+    precision: Precision,
 }
 
 impl DepthAnythingV2 {
@@ -31,7 +33,25 @@ impl DepthAnythingV2 {
         let backbone = Dinov2::new(&config.backbone(), vb.pp("backbone"))?;
         let neck = Neck::new(config, vb.pp("neck"))?;
         let head = Head::new(config, vb.pp("head"))?;
-        Ok(Self { backbone, neck, head, config: config.clone() })
+        Ok(Self { backbone, neck, head, config: config.clone(), precision: Precision::F32 })
+    }
+
+    /// The model with its matrix products (linear layers, attention, the neck's `k = s`
+    /// transposed convolutions) at `precision`, resolved for this CPU: bf16 needs a bf16
+    /// engine (AMX or AVX512-BF16) and is f32 without one. Convolutions, normalisation and
+    /// activations stay f32. The weights are shared with `self`'s clones, and each layer packs
+    /// them once per precision.
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        let p = precision.resolved();
+        self.backbone.set_precision(p);
+        self.neck.set_precision(p);
+        self.precision = p;
+        self
+    }
+
+    /// The precision of the matrix products (as resolved by [`Self::with_precision`]).
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// The configuration the model was built from.

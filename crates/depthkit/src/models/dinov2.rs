@@ -17,7 +17,7 @@ use candle_nn::{Conv2dConfig, VarBuilder};
 use super::config::BackboneConfig;
 use super::interp;
 use super::layers::LayerNorm;
-use crate::ops::{attention_qkv, profile, Activation, Conv2d, Linear};
+use crate::ops::{attention_qkv, profile, Activation, Conv2d, Linear, Precision};
 
 /// Patch embedding: a `patch × patch` convolution with stride `patch`.
 #[derive(Debug, Clone)]
@@ -129,6 +129,8 @@ struct Attention {
     dense: Linear,
     heads: usize,
     scale: f64,
+    /// Of the two products of attention itself (the projections carry their own).
+    precision: Precision,
 }
 
 impl Attention {
@@ -156,7 +158,14 @@ impl Attention {
             dense: packed(linear("dense", &vb.pp("output"))?),
             heads: cfg.num_attention_heads,
             scale: (head_dim as f64).powf(-0.5),
+            precision: Precision::F32,
         })
+    }
+
+    fn set_precision(&mut self, p: Precision) {
+        self.qkv = self.qkv.clone().with_precision(p);
+        self.dense = self.dense.clone().with_precision(p);
+        self.precision = p;
     }
 
     /// `residual + scale ⊙ attention(x)` (the LayerScale and residual add fused into the
@@ -176,7 +185,7 @@ impl Attention {
                 "dinov2.attn.core (qkᵀ, softmax, pv; blocked)",
                 4.0 * btt * d as f64,
             );
-            attention_qkv(&qkv, self.heads, self.scale)? // [B, T, D]
+            attention_qkv(&qkv, self.heads, self.scale, self.precision)? // [B, T, D]
         };
         let _s =
             profile::scope("dinov2.attn.dense + layerscale + residual", 2.0 * bt * (d * d) as f64);
@@ -198,6 +207,11 @@ impl Mlp {
             fc1: packed(candle_nn::linear(cfg.hidden_size, hidden, vb.pp("fc1"))?),
             fc2: packed(candle_nn::linear(hidden, cfg.hidden_size, vb.pp("fc2"))?),
         })
+    }
+
+    fn set_precision(&mut self, p: Precision) {
+        self.fc1 = self.fc1.clone().with_precision(p);
+        self.fc2 = self.fc2.clone().with_precision(p);
     }
 
     /// `residual + scale ⊙ mlp(x)`.
@@ -276,6 +290,15 @@ impl Dinov2 {
             out_indices,
             apply_layernorm: cfg.apply_layernorm,
         })
+    }
+
+    /// Sets the precision of every matrix product (the linear layers and attention; the patch
+    /// embedding is a convolution and stays f32).
+    pub fn set_precision(&mut self, p: Precision) {
+        for layer in &mut self.layers {
+            layer.attention.set_precision(p);
+            layer.mlp.set_precision(p);
+        }
     }
 
     /// Runs the backbone and returns the (normalised) hidden states of the selected stages.

@@ -15,7 +15,7 @@ use candle_nn::{Conv2dConfig, ConvTranspose2dConfig, VarBuilder};
 
 use super::config::{DepthAnythingConfig, DepthKind};
 use super::interp;
-use crate::ops::{profile, Conv2d, ConvTranspose2d};
+use crate::ops::{profile, Conv2d, ConvTranspose2d, Precision};
 
 /// A conv layer ([`Conv2d::forward_fused`], no activation), timed as `name` when profiling.
 fn conv_fwd(c: &Conv2d, x: &Tensor, name: &'static str) -> candle::Result<Tensor> {
@@ -90,9 +90,17 @@ impl ReassembleLayer {
         Ok(Self { projection, resize })
     }
 
+    /// The upsampling transposed convolution's product runs at `precision`.
+    ///
     /// # Shapes
     /// tokens [B, 1 + gh·gw, D] → [B, N_j, gh·f, gw·f].
-    fn forward(&self, tokens: &Tensor, gh: usize, gw: usize) -> candle::Result<Tensor> {
+    fn forward(
+        &self,
+        tokens: &Tensor,
+        gh: usize,
+        gw: usize,
+        precision: Precision,
+    ) -> candle::Result<Tensor> {
         let (b, t, d) = tokens.dims3()?;
         let x = tokens.narrow(1, 1, t - 1)?; // drop CLS: [B, gh·gw, D]
         let x = x.reshape((b, gh, gw, d))?.permute((0, 3, 1, 2))?.contiguous()?; // [B, D, gh, gw]
@@ -101,7 +109,7 @@ impl ReassembleLayer {
             Resize::Up(c) => {
                 let flops = 2.0 * c.macs(&x)? as f64;
                 let _s = profile::scope("dpt.reassemble.resize up (convT k=s)", flops);
-                c.forward(&x)
+                c.forward_at(&x, precision)
             }
             Resize::Identity => Ok(x),
             Resize::Down(c) => conv_fwd(c, &x, "dpt.reassemble.resize down (conv 3x3/2)"),
@@ -183,6 +191,8 @@ pub struct Neck {
     reassemble: Vec<ReassembleLayer>,
     convs: Vec<Conv2d>,
     fusion: Vec<FusionLayer>,
+    /// Of the upsampling transposed convolutions, which are matrix products.
+    precision: Precision,
 }
 
 impl Neck {
@@ -214,7 +224,13 @@ impl Neck {
         let fusion = (0..n)
             .map(|k| FusionLayer::new(f, vb.pp(format!("fusion_stage.layers.{k}"))))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { reassemble, convs, fusion })
+        Ok(Self { reassemble, convs, fusion, precision: Precision::F32 })
+    }
+
+    /// Sets the precision of the matrix products: the reassemble stage's `k = s` transposed
+    /// convolutions (one matmul each); the other convolutions stay f32.
+    pub fn set_precision(&mut self, p: Precision) {
+        self.precision = p;
     }
 
     /// # Shapes
@@ -232,7 +248,10 @@ impl Neck {
             .iter()
             .zip(&self.reassemble)
             .zip(&self.convs)
-            .map(|((s, r), c)| conv_fwd(c, &r.forward(s, gh, gw)?, "dpt.neck.convs (conv 3x3)"))
+            .map(|((s, r), c)| {
+                let x = r.forward(s, gh, gw, self.precision)?;
+                conv_fwd(c, &x, "dpt.neck.convs (conv 3x3)")
+            })
             .collect::<candle::Result<Vec<_>>>()?;
         // Coarsest first: features[n-1] (stride 28) ... features[0] (stride 3.5).
         let reversed: Vec<&Tensor> = features.iter().rev().collect();

@@ -11,6 +11,9 @@
 use candle::{DType, Device, Tensor};
 use rayon::prelude::*;
 
+use depthkit_kernels::{Gemm, MatMut, MatRef, PackedB, Precision};
+
+use super::custom::kernel_error;
 use super::matmul::with_cpu_slice;
 
 /// Query rows per block on the candle path: a `ROWS × T` block of scores is about 1.9 MB for
@@ -33,7 +36,9 @@ fn fused_rows(t: usize) -> usize {
     ((rows + mr / 2) / mr).max(1) * mr
 }
 
-/// `softmax(q · kᵀ · scale) · v` over the last two dimensions.
+/// `softmax(q · kᵀ · scale) · v` over the last two dimensions, the two products of the f32
+/// kernel path at `precision` (candle's path, taken on other devices and dtypes, for short
+/// sequences and with gradients, ignores it).
 ///
 /// On the CPU the scores are computed in blocks of [`ROWS`] query rows; elsewhere (or for
 /// short sequences) in one piece, as before.
@@ -43,7 +48,13 @@ fn fused_rows(t: usize) -> usize {
 ///
 /// # Errors
 /// On mismatched shapes.
-pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<Tensor> {
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    precision: Precision,
+) -> candle::Result<Tensor> {
     let (b, h, t, d) = q.dims4()?;
     let (bk, hk, s, dk) = k.dims4()?;
     let (bv, hv, sv, e) = v.dims4()?;
@@ -70,7 +81,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Resu
         && v.dtype() == DType::F32
         && !tracked
     {
-        return fused_f32(q, k, v, scale);
+        return fused_f32(q, k, v, scale, precision);
     }
     let (q, k, v) = (
         q.reshape((b * h, t, d))?.contiguous()?,
@@ -99,12 +110,17 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Resu
 /// `softmax(scale · scores)` in place (vectorised exponential), and `scores · v` straight into
 /// the output. Blocks run in parallel, each product on one thread. No gradient (inference
 /// only; tracked inputs take the candle path above).
-fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<Tensor> {
-    use depthkit_kernels::gemm::{gemm_prepacked, GemmError, MatMut, MatRef, PackedB};
+fn fused_f32(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    precision: Precision,
+) -> candle::Result<Tensor> {
     let (b, h, t, d) = q.dims4()?;
     let (s, e) = (k.dim(2)?, v.dim(3)?);
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
-    let err = |e: GemmError| candle::Error::Msg(e.to_string());
+    let err = kernel_error;
     let mut out = vec![0f32; b * h * t * e];
     let fr = fused_rows(s);
     with_cpu_slice(&q, |q: &[f32]| {
@@ -117,7 +133,10 @@ fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<T
                             MatRef::row_major(&k[head * s * d..][..s * d], s, d).map_err(err)?;
                         let vh =
                             MatRef::row_major(&v[head * s * e..][..s * e], s, e).map_err(err)?;
-                        Ok((PackedB::new_serial(kh.t()), PackedB::new_serial(vh)))
+                        Ok((
+                            PackedB::new_serial(kh.t(), precision),
+                            PackedB::new_serial(vh, precision),
+                        ))
                     })
                     .collect::<candle::Result<_>>()?;
                 out.par_chunks_mut(t * e)
@@ -133,11 +152,11 @@ fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<T
                         scores.resize(n * s, 0.0);
                         let qm = MatRef::row_major(qb, n, d).map_err(err)?;
                         let sm = MatMut::row_major(scores, n, s).map_err(err)?;
-                        gemm_prepacked(qm, kt, sm, false, true).map_err(err)?;
+                        Gemm::new(qm).serial().run_packed(kt, sm).map_err(err)?;
                         depthkit_kernels::softmax::softmax_rows(scores, s, scale as f32);
                         let pm = MatRef::row_major(scores, n, s).map_err(err)?;
                         let om = MatMut::row_major(o, n, e).map_err(err)?;
-                        gemm_prepacked(pm, vh, om, false, true).map_err(err)
+                        Gemm::new(pm).serial().run_packed(vh, om).map_err(err)
                     })
             })
         })
@@ -155,12 +174,19 @@ fn fused_f32(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle::Result<T
 /// in place, and each block of output rows is written in its final layout. Each row of the
 /// exponentiated scores is normalised after `P·V` (64 values a row) instead of before (T).
 ///
+/// The products run at `precision`, as in [`attention`].
+///
 /// # Shapes
 /// `qkv`: `[B, T, 3·D]` → `[B, T, D]`, with `D` a multiple of `heads`.
 ///
 /// # Errors
 /// If the last dimension is not `3 · heads · head_dim`.
-pub fn attention_qkv(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<Tensor> {
+pub fn attention_qkv(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    precision: Precision,
+) -> candle::Result<Tensor> {
     let (b, t, d3) = qkv.dims3()?;
     if heads == 0 || d3 == 0 || !d3.is_multiple_of(3 * heads) {
         candle::bail!("attention_qkv: {d3} columns are not 3 × {heads} heads × a head size")
@@ -171,21 +197,25 @@ pub fn attention_qkv(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<T
         && !qkv.track_op()
         && super::matmul::fast_path(qkv);
     if fused {
-        return fused_qkv_f32(qkv, heads, scale);
+        return fused_qkv_f32(qkv, heads, scale, precision);
     }
     let part = |i: usize| -> candle::Result<Tensor> {
         qkv.narrow(2, i * d, d)?.reshape((b, t, heads, hd))?.transpose(1, 2)?.contiguous()
     };
-    let o = attention(&part(0)?, &part(1)?, &part(2)?, scale)?; // [B, h, T, hd]
+    let o = attention(&part(0)?, &part(1)?, &part(2)?, scale, precision)?; // [B, h, T, hd]
     o.transpose(1, 2)?.reshape((b, t, d))
 }
 
-fn fused_qkv_f32(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<Tensor> {
-    use depthkit_kernels::gemm::{gemm_prepacked, GemmError, MatMut, MatRef, PackedB};
+fn fused_qkv_f32(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    precision: Precision,
+) -> candle::Result<Tensor> {
     let (b, t, d3) = qkv.dims3()?;
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
     let qkv = qkv.contiguous()?;
-    let err = |e: GemmError| candle::Error::Msg(e.to_string());
+    let err = kernel_error;
     let mut out = vec![0f32; b * t * d];
     let fr = fused_rows(t);
     with_cpu_slice(&qkv, |x: &[f32]| -> candle::Result<()> {
@@ -196,7 +226,7 @@ fn fused_qkv_f32(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<Tenso
                 let base = (bh / heads) * t * d3 + (bh % heads) * hd;
                 let kh = MatRef::new(&x[base + d..], t, hd, d3, 1).map_err(err)?;
                 let vh = MatRef::new(&x[base + 2 * d..], t, hd, d3, 1).map_err(err)?;
-                Ok((PackedB::new_serial(kh.t()), PackedB::new_serial(vh)))
+                Ok((PackedB::new_serial(kh.t(), precision), PackedB::new_serial(vh, precision)))
             })
             .collect::<candle::Result<_>>()?;
         // One task per block of query rows: every head of those rows, written in place.
@@ -217,11 +247,11 @@ fn fused_qkv_f32(qkv: &Tensor, heads: usize, scale: f64) -> candle::Result<Tenso
                         let q0 = (bi * t + r0) * d3 + h * hd;
                         let qm = MatRef::new(&x[q0..], n, hd, d3, 1).map_err(err)?;
                         let sm = MatMut::row_major(scores, n, t).map_err(err)?;
-                        gemm_prepacked(qm, kt, sm, false, true).map_err(err)?;
+                        Gemm::new(qm).serial().run_packed(kt, sm).map_err(err)?;
                         depthkit_kernels::softmax::exp_rows(scores, t, scale as f32, inv);
                         let pm = MatRef::row_major(scores, n, t).map_err(err)?;
                         let om = MatMut::new(&mut o[h * hd..], n, hd, d).map_err(err)?;
-                        gemm_prepacked(pm, vh, om, false, true).map_err(err)?;
+                        Gemm::new(pm).serial().run_packed(vh, om).map_err(err)?;
                         for (row, s) in o.chunks_mut(d).zip(inv.iter()) {
                             row[h * hd..(h + 1) * hd].iter_mut().for_each(|v| *v *= s);
                         }
@@ -248,13 +278,13 @@ mod tests {
         let k = Tensor::randn(0f32, 1.0, (b, h, t + 5, d), &dev).unwrap();
         let v = Tensor::randn(0f32, 1.0, (b, h, t + 5, d + 8), &dev).unwrap();
         let scale = (d as f64).powf(-0.5);
-        let ours = attention(&q, &k, &v, scale).unwrap();
+        let ours = attention(&q, &k, &v, scale, Precision::F32).unwrap();
         let scores = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();
         let theirs = candle_nn::ops::softmax_last_dim(&scores).unwrap().matmul(&v).unwrap();
         let diff = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap();
         let diff = diff.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
         assert!(diff < 1e-5, "max abs difference {diff}");
-        assert!(attention(&q, &k.narrow(3, 0, 8).unwrap(), &v, scale).is_err());
+        assert!(attention(&q, &k.narrow(3, 0, 8).unwrap(), &v, scale, Precision::F32).is_err());
     }
 
     #[test]
@@ -266,7 +296,7 @@ mod tests {
         let d = heads * hd;
         let qkv = Tensor::randn(0f32, 1.0, (b, t, 3 * d), &dev).unwrap();
         let scale = (hd as f64).powf(-0.5);
-        let ours = attention_qkv(&qkv, heads, scale).unwrap();
+        let ours = attention_qkv(&qkv, heads, scale, Precision::F32).unwrap();
         let part = |i: usize| {
             qkv.narrow(2, i * d, d)
                 .unwrap()
@@ -284,6 +314,7 @@ mod tests {
         let diff = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap();
         let diff = diff.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
         assert!(diff < 1e-5, "max abs difference {diff}");
-        assert!(attention_qkv(&qkv.narrow(2, 0, 3 * d - 3).unwrap(), heads, scale).is_err());
+        let short = qkv.narrow(2, 0, 3 * d - 3).unwrap();
+        assert!(attention_qkv(&short, heads, scale, Precision::F32).is_err());
     }
 }

@@ -101,7 +101,7 @@ struct BatchNormTrain {
 }
 
 fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle::Result<&'a [f32]> {
-    super::contiguous(s.as_slice::<f32>()?, l, "batch-norm", what)
+    super::custom::contiguous(s.as_slice::<f32>()?, l, "batch-norm", what)
 }
 
 /// `(b, c, plane)` of a `[b, c, …]` layout.

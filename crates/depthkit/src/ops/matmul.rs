@@ -7,14 +7,18 @@
 //!
 //! Both take the kernels for f32 tensors on the CPU (f64 goes through a plain loop, for the
 //! gradient tests) and fall back to candle's ops on other devices and dtypes, or everywhere
-//! when `DEPTHKIT_MATMUL=candle` is set (read once; for before/after comparisons).
+//! when `DEPTHKIT_MATMUL=candle` is set (read once; for before/after comparisons). They run in
+//! f32; [`matmul_at`] and [`Linear::with_precision`] take a [`Precision`] (bf16 products where
+//! the CPU has a bf16 engine).
 
 use std::sync::OnceLock;
 
 use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
 use std::sync::Arc;
 
-use depthkit_kernels::gemm::{self, MatMut, MatRef, PackedB};
+use depthkit_kernels::{Act, Bias, Epilogue, Gemm, MatMut, MatRef, PackedB, Precision};
+
+use super::custom::kernel_error;
 use rayon::prelude::*;
 
 /// A strided matrix view over a slice: element `(i, j)` is `data[i·rs + j·cs]`.
@@ -39,47 +43,57 @@ impl<'a, T> Mat<'a, T> {
     }
 }
 
+/// How [`Element::product`] runs: `c = a · b` by default.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Product {
+    /// `c += a · b` instead.
+    pub accumulate: bool,
+    /// On the calling thread only.
+    pub serial: bool,
+    /// The arithmetic of f32 products (f64 ignores it).
+    pub precision: Precision,
+}
+
 /// Element types with a matrix product into a row-major output.
 pub(crate) trait Element: WithDType {
-    /// `c = a · b` (or `c += a · b`), `c` row-major `a.rows × b.cols`; `serial` keeps the
-    /// work on the calling thread.
-    fn gemm(
+    /// `c (+)= a · b` as `how` says, `c` row-major `a.rows × b.cols`.
+    fn product(
         a: Mat<'_, Self>,
         b: Mat<'_, Self>,
         c: &mut [Self],
-        accumulate: bool,
-        serial: bool,
+        how: Product,
     ) -> candle::Result<()>;
 }
 
 impl Element for f32 {
-    fn gemm(
+    fn product(
         a: Mat<'_, f32>,
         b: Mat<'_, f32>,
         c: &mut [f32],
-        accumulate: bool,
-        serial: bool,
+        how: Product,
     ) -> candle::Result<()> {
-        let err = |e: gemm::GemmError| candle::Error::Msg(e.to_string());
-        let am = MatRef::new(a.data, a.rows, a.cols, a.rs, a.cs).map_err(err)?;
-        let bm = MatRef::new(b.data, b.rows, b.cols, b.rs, b.cs).map_err(err)?;
-        let cm = MatMut::row_major(c, a.rows, b.cols).map_err(err)?;
-        if serial {
-            gemm::gemm_serial(am, bm, cm, accumulate).map_err(err)
-        } else {
-            gemm::gemm(am, bm, cm, accumulate).map_err(err)
+        let am = MatRef::new(a.data, a.rows, a.cols, a.rs, a.cs).map_err(kernel_error)?;
+        let bm = MatRef::new(b.data, b.rows, b.cols, b.rs, b.cs).map_err(kernel_error)?;
+        let cm = MatMut::row_major(c, a.rows, b.cols).map_err(kernel_error)?;
+        let mut g = Gemm::new(am).precision(how.precision);
+        if how.accumulate {
+            g = g.accumulate();
         }
+        if how.serial {
+            g = g.serial();
+        }
+        g.run(&bm, cm).map_err(kernel_error)
     }
 }
 
 impl Element for f64 {
-    fn gemm(
+    fn product(
         a: Mat<'_, f64>,
         b: Mat<'_, f64>,
         c: &mut [f64],
-        accumulate: bool,
-        _serial: bool,
+        how: Product,
     ) -> candle::Result<()> {
+        let accumulate = how.accumulate;
         if a.cols != b.rows || c.len() < a.rows * b.cols {
             candle::bail!("matmul: {}×{} · {}×{} does not fit", a.rows, a.cols, b.rows, b.cols)
         }
@@ -128,7 +142,7 @@ pub fn fast_path(t: &Tensor) -> bool {
         && !forced_candle()
 }
 
-/// `a · b` over the last two dimensions.
+/// `a · b` over the last two dimensions, in f32 ([`matmul_at`] with [`Precision::F32`]).
 ///
 /// # Shapes
 /// `a`: `[.., m, k]`, `b`: `[.., k, n]` with the same leading dimensions → `[.., m, n]`. On
@@ -137,6 +151,15 @@ pub fn fast_path(t: &Tensor) -> bool {
 /// # Errors
 /// On mismatched shapes or dtypes.
 pub fn matmul(a: &Tensor, b: &Tensor) -> candle::Result<Tensor> {
+    matmul_at(a, b, Precision::F32)
+}
+
+/// [`matmul`] with f32 tensors multiplied at `precision` on the kernel path (f64 and the
+/// fallback path ignore it).
+///
+/// # Errors
+/// On mismatched shapes or dtypes.
+pub fn matmul_at(a: &Tensor, b: &Tensor, precision: Precision) -> candle::Result<Tensor> {
     let (ra, rb) = (a.rank(), b.rank());
     if !fast_path(a)
         || a.dtype() != b.dtype()
@@ -146,7 +169,7 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> candle::Result<Tensor> {
     {
         return a.matmul(b);
     }
-    a.apply_op2(b, MatMulOp)
+    a.apply_op2(b, MatMulOp { precision })
 }
 
 /// `x · weightᵀ + bias`, PyTorch's `nn.Linear`.
@@ -157,6 +180,16 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> candle::Result<Tensor> {
 /// # Errors
 /// On mismatched shapes or dtypes.
 pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> candle::Result<Tensor> {
+    linear_at(x, weight, bias, Precision::F32)
+}
+
+/// [`linear`] with the f32 products at `precision`.
+fn linear_at(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    precision: Precision,
+) -> candle::Result<Tensor> {
     let (out, inp) = weight.dims2()?;
     let fast =
         fast_path(x) && x.dtype() == weight.dtype() && bias.is_none_or(|b| b.dtype() == x.dtype());
@@ -175,21 +208,24 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> candle::Res
             if b.dims() != [out] {
                 candle::bail!("linear: bias {:?} for {out} outputs", b.dims())
             }
-            x2.apply_op3(weight, b, LinearOp::plain())?
+            x2.apply_op3(weight, b, LinearOp::plain(precision))?
         }
-        None => x2.apply_op2(&weight.t()?, MatMulOp)?,
+        None => x2.apply_op2(&weight.t()?, MatMulOp { precision })?,
     };
     *dims.last_mut().expect("rank ≥ 1") = out;
     y.reshape(dims)
 }
 
 /// An `nn.Linear` layer whose weight is packed for the GEMM kernels once, on first use (only
-/// for constant weights: a trainable `Var` is read afresh every time).
+/// for constant weights: a trainable `Var` is read afresh every time), for the layer's
+/// precision (f32 unless [`Linear::with_precision`] says otherwise).
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
-    /// The packed weight, per precision (index: `Precision as usize`).
+    precision: Precision,
+    /// The packed weight, per precision (index: `Precision as usize`), shared by the clones
+    /// of a layer whatever their precision.
     packed: Arc<[OnceLock<Option<Arc<PackedB>>>; 2]>,
 }
 
@@ -205,7 +241,23 @@ pub enum Activation {
 impl Linear {
     /// A layer from `weight` `[out, in]` and an optional `bias` `[out]`.
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Linear { weight, bias, packed: Arc::new([OnceLock::new(), OnceLock::new()]) }
+        Linear {
+            weight,
+            bias,
+            precision: Precision::F32,
+            packed: Arc::new([OnceLock::new(), OnceLock::new()]),
+        }
+    }
+
+    /// The layer with its f32 products at `precision` (resolved: f32 where the CPU has no
+    /// bf16 engine).
+    pub fn with_precision(self, precision: Precision) -> Self {
+        Linear { precision: precision.resolved(), ..self }
+    }
+
+    /// The precision of the layer's products.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// The weight, `[out, in]`.
@@ -270,7 +322,7 @@ impl Linear {
             })
             && fast_path(x);
         if !fusable {
-            let y = linear(x, w, self.bias.as_ref())?;
+            let y = linear_at(x, w, self.bias.as_ref(), self.precision)?;
             let y = match act {
                 Activation::None => y,
                 Activation::GeluErf => y.gelu_erf()?,
@@ -280,12 +332,14 @@ impl Linear {
                 None => Ok(y),
             };
         }
-        let packed = self.packed[depthkit_kernels::precision() as usize]
+        let precision = self.precision;
+        let packed = self.packed[precision as usize]
             .get_or_init(|| {
                 let (out, inp) = w.dims2().ok()?;
                 let w = w.contiguous().ok()?;
                 with_cpu_slice(&w, |d: &[f32]| {
-                    MatRef::row_major(d, out, inp).ok().map(|m| Arc::new(PackedB::new(m.t())))
+                    let m = MatRef::row_major(d, out, inp).ok()?;
+                    Some(Arc::new(PackedB::new(m.t(), precision)))
                 })
                 .ok()
                 .flatten()
@@ -320,7 +374,7 @@ impl Linear {
             }
             None => None,
         };
-        let y = x2.apply_op3_no_bwd(w, bias, &LinearOp { packed, act, post })?;
+        let y = x2.apply_op3_no_bwd(w, bias, &LinearOp { packed, precision, act, post })?;
         y.reshape(dims)
     }
 }
@@ -353,6 +407,7 @@ fn batched<T: Element>(
     la: &Layout,
     b: &[T],
     lb: &Layout,
+    precision: Precision,
 ) -> candle::Result<(Vec<T>, Shape)> {
     let (count, m, k, ars, acs, aoff) = matrices(la)?;
     let (count_b, kb, n, brs, bcs, boff) = matrices(lb)?;
@@ -363,7 +418,7 @@ fn batched<T: Element>(
     let one = |i: usize, c: &mut [T], serial: bool| -> candle::Result<()> {
         let am = Mat { data: &a[aoff[i]..], rows: m, cols: k, rs: ars, cs: acs };
         let bm = Mat { data: &b[boff[i]..], rows: k, cols: n, rs: brs, cs: bcs };
-        T::gemm(am, bm, c, false, serial)
+        T::product(am, bm, c, Product { serial, precision, ..Product::default() })
     };
     if m * n > 0 {
         if count >= rayon::current_num_threads() * 2 {
@@ -380,8 +435,10 @@ fn batched<T: Element>(
     Ok((out, Shape::from(dims)))
 }
 
-/// `(a, b) -> a · b` over the last two dimensions (see [`matmul`]).
-struct MatMulOp;
+/// `(a, b) -> a · b` over the last two dimensions (see [`matmul_at`]).
+struct MatMulOp {
+    precision: Precision,
+}
 
 impl CustomOp2 for MatMulOp {
     fn name(&self) -> &'static str {
@@ -397,11 +454,11 @@ impl CustomOp2 for MatMulOp {
     ) -> candle::Result<(CpuStorage, Shape)> {
         match (s1, s2) {
             (CpuStorage::F32(a), CpuStorage::F32(b)) => {
-                let (out, shape) = batched(a, l1, b, l2)?;
+                let (out, shape) = batched(a, l1, b, l2, self.precision)?;
                 Ok((CpuStorage::F32(out), shape))
             }
             (CpuStorage::F64(a), CpuStorage::F64(b)) => {
-                let (out, shape) = batched(a, l1, b, l2)?;
+                let (out, shape) = batched(a, l1, b, l2, self.precision)?;
                 Ok((CpuStorage::F64(out), shape))
             }
             _ => candle::bail!("matmul: unsupported dtypes"),
@@ -415,8 +472,9 @@ impl CustomOp2 for MatMulOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
-        let ga = if a.track_op() { Some(matmul(grad, &b.t()?)?) } else { None };
-        let gb = if b.track_op() { Some(matmul(&a.t()?, grad)?) } else { None };
+        let p = self.precision;
+        let ga = if a.track_op() { Some(matmul_at(grad, &b.t()?, p)?) } else { None };
+        let gb = if b.track_op() { Some(matmul_at(&a.t()?, grad, p)?) } else { None };
         Ok((ga, gb))
     }
 }
@@ -425,17 +483,20 @@ impl CustomOp2 for MatMulOp {
 /// [`Linear`]); `packed` is the weight already packed (f32 only).
 struct LinearOp {
     packed: Option<Arc<PackedB>>,
+    /// The arithmetic of the unpacked path (a packed weight carries its own).
+    precision: Precision,
     act: Activation,
     /// LayerScale `[out]` and residual `[rows, out]` (contiguous), for the packed path.
     post: Option<(Tensor, Tensor)>,
 }
 
 impl LinearOp {
-    fn plain() -> Self {
-        LinearOp { packed: None, act: Activation::None, post: None }
+    fn plain(precision: Precision) -> Self {
+        LinearOp { packed: None, precision, act: Activation::None, post: None }
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn linear_fwd<T: Element>(
     x: &[T],
     lx: &Layout,
@@ -443,6 +504,7 @@ fn linear_fwd<T: Element>(
     lw: &Layout,
     b: &[T],
     lb: &Layout,
+    precision: Precision,
 ) -> candle::Result<(Vec<T>, Shape)> {
     let (rows, inp) = lx.shape().dims2()?;
     let (out, inp_w) = lw.shape().dims2()?;
@@ -453,7 +515,7 @@ fn linear_fwd<T: Element>(
     let xm = Mat { data: &x[lx.start_offset()..], rows, cols: inp, rs: xs[0], cs: xs[1] };
     let wt = Mat { data: &w[lw.start_offset()..], rows: out, cols: inp, rs: ws[0], cs: ws[1] }.t();
     let mut y = bias_rows(b, lb, rows, out);
-    T::gemm(xm, wt, &mut y, true, false)?;
+    T::product(xm, wt, &mut y, Product { accumulate: true, precision, ..Product::default() })?;
     Ok((y, Shape::from((rows, out))))
 }
 
@@ -490,22 +552,21 @@ fn linear_fwd_packed(
             lb.dims()
         )
     }
-    let err = |e: gemm::GemmError| candle::Error::Msg(e.to_string());
     let xs = lx.stride();
-    let xm = MatRef::new(&x[lx.start_offset()..], rows, inp, xs[0], xs[1]).map_err(err)?;
+    let xm = MatRef::new(&x[lx.start_offset()..], rows, inp, xs[0], xs[1]).map_err(kernel_error)?;
     let bs = lb.stride()[0];
     let bias: Vec<f32> = (0..out).map(|j| b[lb.start_offset() + j * bs]).collect();
     let act = match act {
-        Activation::None => gemm::Act::None,
-        Activation::GeluErf => gemm::Act::GeluErf,
+        Activation::None => Act::None,
+        Activation::GeluErf => Act::GeluErf,
     };
-    let epi = gemm::Epilogue {
-        bias: gemm::Bias::Columns(&bias),
+    let epi = Epilogue {
+        bias: Bias::Columns(&bias),
         act,
         scale: post.map(|(s, _)| s),
         residual: post.map(|(_, r)| (r, out)),
     };
-    let y = gemm::gemm_prepacked_new(xm, w, false, &epi).map_err(err)?;
+    let y = Gemm::new(xm).epilogue(&epi).run_new(w).map_err(kernel_error)?;
     Ok((y, Shape::from((rows, out))))
 }
 
@@ -536,7 +597,7 @@ impl CustomOp3 for LinearOp {
                     };
                     return Ok((CpuStorage::F32(y), shape));
                 }
-                let (mut y, shape) = linear_fwd(x, l1, w, l2, b, l3)?;
+                let (mut y, shape) = linear_fwd(x, l1, w, l2, b, l3, self.precision)?;
                 if self.act == Activation::GeluErf {
                     let chunk = shape.dims()[1].max(1) * 16;
                     y.par_chunks_mut(chunk)
@@ -559,7 +620,7 @@ impl CustomOp3 for LinearOp {
             (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b))
                 if self.act == Activation::None =>
             {
-                let (y, shape) = linear_fwd(x, l1, w, l2, b, l3)?;
+                let (y, shape) = linear_fwd(x, l1, w, l2, b, l3, self.precision)?;
                 Ok((CpuStorage::F64(y), shape))
             }
             _ => candle::bail!("linear: unsupported dtypes"),
@@ -574,8 +635,9 @@ impl CustomOp3 for LinearOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let gx = if x.track_op() { Some(matmul(grad, w)?) } else { None };
-        let gw = if w.track_op() { Some(matmul(&grad.t()?, x)?) } else { None };
+        let p = self.precision;
+        let gx = if x.track_op() { Some(matmul_at(grad, w, p)?) } else { None };
+        let gw = if w.track_op() { Some(matmul_at(&grad.t()?, x, p)?) } else { None };
         let gb = if b.track_op() { Some(grad.sum(0)?) } else { None };
         Ok((gx, gw, gb))
     }

@@ -214,7 +214,7 @@ struct Geometry {
 
 /// The contiguous slice a layout describes, or an error for a strided view.
 fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> candle::Result<&'a [T]> {
-    super::contiguous(data, layout, "max_pool2d", what)
+    super::custom::contiguous(data, layout, "max_pool2d", what)
 }
 
 impl CustomOp1 for MaxPool2d {

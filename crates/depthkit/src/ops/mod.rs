@@ -10,9 +10,10 @@
 //! - [`conv_transpose2d_k_eq_s`]: a transposed convolution whose kernel equals its stride (DPT's
 //!   reassemble upsampling) as one matmul and a reshuffle.
 //! - [`matmul()`], [`linear()`]: matrix products on `depthkit-kernels` (AVX-512 / AVX2 GEMM).
-//! - [`set_precision`]: f32 or bf16 (AMX or AVX512-BF16) arithmetic for the matrix products of the process
-//!   (linear layers, attention; convolutions stay f32), like PyTorch's
-//!   `set_float32_matmul_precision`.
+//! - [`Precision`]: f32 or bf16 (AMX or AVX512-BF16) arithmetic for a matrix product, like
+//!   PyTorch's `set_float32_matmul_precision` but carried by each call: [`matmul_at`],
+//!   [`Linear::with_precision`], [`attention()`], [`ConvTranspose2d::forward_at`] (the other
+//!   convolutions stay f32).
 //! - [`attention()`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores;
 //!   [`attention_qkv`] the same straight from a fused q/k/v projection, heads merged.
 //! - [`batch_norm_train`]: BatchNorm with batch statistics as one op (two reading passes and
@@ -26,31 +27,18 @@
 pub mod attention;
 pub mod batchnorm;
 pub mod conv;
+mod custom;
 pub mod matmul;
 pub mod maxpool;
 pub mod profile;
 pub mod residual;
 pub mod upsample;
 
-/// The contiguous slice a layout describes, or an error naming the op and the operand for a
-/// strided view (custom ops are handed whole storages).
-pub(crate) fn contiguous<'a, T>(
-    data: &'a [T],
-    layout: &candle::Layout,
-    op: &str,
-    what: &str,
-) -> candle::Result<&'a [T]> {
-    match layout.contiguous_offsets() {
-        Some((start, end)) if end <= data.len() => Ok(&data[start..end]),
-        _ => candle::bail!("{op}: {what} must be contiguous"),
-    }
-}
-
 pub use attention::{attention, attention_qkv};
 pub use batchnorm::{batch_norm_train, BatchStats};
 pub use conv::{conv2d, conv2d_fused, conv_transpose2d_k_eq_s, Conv2d, ConvTranspose2d};
-pub use depthkit_kernels::{precision, set_precision, Precision};
-pub use matmul::{linear, matmul, Activation, Linear};
+pub use depthkit_kernels::Precision;
+pub use matmul::{linear, matmul, matmul_at, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};
 pub use residual::add_relu;
 pub use upsample::upsample2x_cat;

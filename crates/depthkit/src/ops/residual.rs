@@ -81,7 +81,7 @@ impl CustomOp2 for AddRelu {
         if l1.shape() != l2.shape() {
             candle::bail!("add_relu: shapes {:?} and {:?} differ", l1.dims(), l2.dims())
         }
-        use super::contiguous as c;
+        use super::custom::contiguous as c;
         let out = match (s1, s2) {
             (CpuStorage::F32(a), CpuStorage::F32(b)) => CpuStorage::F32(add_relu_slices(
                 c(a, l1, "add_relu", "input")?,

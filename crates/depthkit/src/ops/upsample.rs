@@ -67,7 +67,7 @@ struct Upsample2xCat {
 }
 
 fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle::Result<&'a [T]> {
-    super::contiguous(T::cpu_storage_as_slice(s)?, l, "upsample2x_cat", what)
+    super::custom::contiguous(T::cpu_storage_as_slice(s)?, l, "upsample2x_cat", what)
 }
 
 impl Upsample2xCat {

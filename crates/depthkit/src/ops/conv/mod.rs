@@ -31,6 +31,7 @@ use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Ten
 use depthkit_kernels::conv::{ConvGeometry, ConvPlan};
 use rayon::prelude::*;
 
+use super::custom::kernel_error;
 use super::profile;
 
 pub use layer::Conv2d;
@@ -57,10 +58,6 @@ fn geometry(
     padding: usize,
 ) -> candle::Result<ConvGeometry> {
     ConvGeometry::new(x.dims4()?, weight.dims4()?, stride, padding).map_err(kernel_error)
-}
-
-fn kernel_error(e: depthkit_kernels::gemm::GemmError) -> candle::Error {
-    candle::Error::Msg(e.to_string())
 }
 
 /// A differentiable 2-D convolution with optional bias (PyTorch's `conv2d` with `dilation = 1`,
@@ -177,7 +174,7 @@ enum Pass {
 
 /// The contiguous slice a layout describes.
 fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> candle::Result<&'a [T]> {
-    super::contiguous(data, layout, "conv2d", what)
+    super::custom::contiguous(data, layout, "conv2d", what)
 }
 
 fn check_shape(layout: &Layout, expected: &Shape, what: &str) -> candle::Result<()> {

@@ -9,7 +9,7 @@ use depthkit_kernels::conv::layout::{
 };
 use depthkit_kernels::conv::{Chunk, ConvGeometry};
 
-use crate::ops::matmul::{Element, Mat};
+use crate::ops::matmul::{Element, Mat, Product};
 
 /// `y = conv(x, w)`, `[b, c_out, ho, wo]`.
 pub(super) fn forward(g: &ConvGeometry, x: &[f64], w: &[f64]) -> candle::Result<Vec<f64>> {
@@ -48,7 +48,7 @@ fn chunk_product(
     let n = c.nb * c.m(g);
     let col = im2col(x, g, c);
     let mut tmp = vec![0f64; g.c_out * n];
-    f64::gemm(w, Mat::row_major(&col, g.k(), n), &mut tmp, false, false)?;
+    f64::product(w, Mat::row_major(&col, g.k(), n), &mut tmp, Product::default())?;
     for (i, row) in tmp.chunks_exact(n.max(1)).enumerate() {
         y[i * ld..i * ld + n].copy_from_slice(row);
     }
@@ -71,7 +71,7 @@ pub(super) fn backward_input(g: &ConvGeometry, gy: &[f64], w: &[f64]) -> candle:
         let n = c.nb * c.m(g);
         let rows = images_to_rows(gy, g.c_out, g, c, n);
         gcol.resize(k * n, 0.0);
-        f64::gemm(wt, Mat::row_major(&rows, g.c_out, n), &mut gcol, false, false)?;
+        f64::product(wt, Mat::row_major(&rows, g.c_out, n), &mut gcol, Product::default())?;
         let gx_images = &mut gx[c.n0 * g.c_in * plane..(c.n0 + c.nb) * g.c_in * plane];
         col2im(&gcol, g, c, gx_images);
     }
@@ -91,7 +91,8 @@ pub(super) fn backward_weight(g: &ConvGeometry, x: &[f64], gy: &[f64]) -> candle
         let rows = images_to_rows(gy, g.c_out, g, c, ld);
         let a = Mat { data: &rows, rows: g.c_out, cols: n, rs: ld, cs: 1 };
         let col = im2col(x, g, c);
-        f64::gemm(a, Mat::row_major(&col, k, n).t(), &mut gw, i > 0, false)?;
+        let how = Product { accumulate: i > 0, ..Product::default() };
+        f64::product(a, Mat::row_major(&col, k, n).t(), &mut gw, how)?;
     }
     Ok(gw)
 }

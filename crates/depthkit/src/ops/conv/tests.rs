@@ -3,6 +3,7 @@
 
 use super::*;
 use candle::Var;
+use depthkit_kernels::Precision;
 
 fn rand(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
     // A small deterministic generator: tests must not depend on candle's RNG.
@@ -236,7 +237,7 @@ fn transposed_conv_kernel_equals_stride_matches_candle() {
         let x = rand(&[b, ci, h, w], 50 + i as u64, DType::F32);
         let wt = rand(&[ci, co, s, s], 60 + i as u64, DType::F32);
         let bias = rand(&[co], 70 + i as u64, DType::F32);
-        let ours = conv_transpose2d_k_eq_s(&x, &wt, Some(&bias)).unwrap();
+        let ours = conv_transpose2d_k_eq_s(&x, &wt, Some(&bias), Precision::F32).unwrap();
         let theirs = x
             .conv_transpose2d(&wt, 0, 0, s, 1)
             .unwrap()
@@ -247,7 +248,8 @@ fn transposed_conv_kernel_equals_stride_matches_candle() {
         assert!(e < 1e-6, "case {i}: relative error {e}");
     }
     let x = rand(&[1, 3, 2, 2], 1, DType::F32);
-    assert!(conv_transpose2d_k_eq_s(&x, &rand(&[4, 2, 2, 2], 2, DType::F32), None).is_err());
+    assert!(conv_transpose2d_k_eq_s(&x, &rand(&[4, 2, 2, 2], 2, DType::F32), None, Precision::F32)
+        .is_err());
 }
 
 #[test]

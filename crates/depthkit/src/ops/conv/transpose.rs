@@ -3,6 +3,7 @@
 
 use candle::{Device, Module, Tensor};
 use candle_nn::{ConvTranspose2dConfig, Init, VarBuilder};
+use depthkit_kernels::Precision;
 
 /// A transposed convolution whose kernel equals its stride (`padding = 0`, `output_padding = 0`,
 /// `dilation = 1`), as DPT's reassemble stage uses for ×4 and ×2 upsampling.
@@ -15,7 +16,8 @@ use candle_nn::{ConvTranspose2dConfig, Init, VarBuilder};
 ///
 /// # Shapes
 /// `x`: `[b, c_in, h, w]`, `weight`: `[c_in, c_out, s, s]`, `bias`: `[c_out]` →
-/// `[b, c_out, h·s, w·s]`.
+/// `[b, c_out, h·s, w·s]`. The product runs at `precision` (f32 where the CPU has no bf16
+/// engine).
 ///
 /// # Errors
 /// On mismatched channels or a non-square kernel.
@@ -23,6 +25,7 @@ pub fn conv_transpose2d_k_eq_s(
     x: &Tensor,
     weight: &Tensor,
     bias: Option<&Tensor>,
+    precision: Precision,
 ) -> candle::Result<Tensor> {
     let (b, ci, h, w) = x.dims4()?;
     let (ci_w, co, kh, kw) = weight.dims4()?;
@@ -37,7 +40,7 @@ pub fn conv_transpose2d_k_eq_s(
     let y = if matches!(x.device(), Device::Cpu) && !super::forced_candle() {
         let wm = weight.reshape((ci, co * s * s))?.t()?; // [co·s·s, ci]
         let xm = x.transpose(0, 1)?.reshape((ci, b * h * w))?; // [ci, b·h·w]
-        let y = crate::ops::matmul::matmul(&wm, &xm)?; // [co·s·s, b·h·w], rows (co, ky, kx), columns (b, i, j)
+        let y = crate::ops::matmul::matmul_at(&wm, &xm, precision)?; // [co·s·s, b·h·w], rows (co, ky, kx), columns (b, i, j)
         y.reshape((co, s, s, b, h, w))?
             .permute((3, 0, 4, 1, 5, 2))? // [b, co, i, ky, j, kx]
             .reshape((b, co, h * s, w * s))?
@@ -107,10 +110,18 @@ impl ConvTranspose2d {
     /// # Errors
     /// On an input whose channels do not fit the layer.
     pub fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
+        self.forward_at(x, Precision::F32)
+    }
+
+    /// [`ConvTranspose2d::forward`] with the k = s product at `precision`.
+    ///
+    /// # Errors
+    /// On an input whose channels do not fit the layer.
+    pub fn forward_at(&self, x: &Tensor, precision: Precision) -> candle::Result<Tensor> {
         let k = self.weight.dim(2)?;
         let cfg = &self.config;
         if cfg.stride == k && cfg.padding == 0 && cfg.output_padding == 0 && cfg.dilation == 1 {
-            return conv_transpose2d_k_eq_s(x, &self.weight, self.bias.as_ref());
+            return conv_transpose2d_k_eq_s(x, &self.weight, self.bias.as_ref(), precision);
         }
         let nn = candle_nn::ConvTranspose2d::new(self.weight.clone(), self.bias.clone(), *cfg);
         nn.forward(x)
