@@ -16,7 +16,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::DisparityMap;
+use super::disparity::DisparityMap;
 use crate::{Error, Result};
 
 /// The Middlebury metrics of one disparity map.

@@ -7,7 +7,7 @@
 
 use std::path::Path;
 
-use super::DisparityMap;
+use super::disparity::DisparityMap;
 use crate::{fsutil, Error, Result};
 
 /// The largest PFM [`read_pfm`] reads (a Middlebury full-size map is 24 MB).

@@ -3,7 +3,7 @@
 
 use image::GrayImage;
 
-use super::DisparityMap;
+use super::disparity::DisparityMap;
 use crate::{Error, Result};
 use depthkit_kernels::sgm as k;
 
