@@ -6,11 +6,11 @@
 //!   validated raw sample at full resolution ([`RawSample`]).
 //! - [`target`]: the tutorial's `load_and_preprocess_data`, fixed: resized image in `[0, 1]`,
 //!   log-depth target and a mask that travels with it ([`Example`]).
-//! - [`loader`]: worker threads, a bounded prefetch window, per-epoch reshuffle, seeded flips and
+//! - `loader`: worker threads, a bounded prefetch window, per-epoch reshuffle, seeded flips and
 //!   colour augmentation, a bad-sample policy; yields [`Batch`]es of candle tensors.
 //! - [`augment`]: the colour augmentation (Monodepth2's colour jitter and an RGB channel
 //!   permutation), drawn per sample from the loader's seed.
-//! - [`figure`]: the tutorial's three-panel figure of a sample (`depthkit show`).
+//! - `figure`: the tutorial's three-panel figure of a sample (`depthkit show`).
 //! - [`synth`]: a ray-cast renderer that writes DIODE-format data (`depthkit synth`).
 //! - [`bench`](mod@bench): samples per second of the preprocessing path (for `depthkit bench`).
 //!
@@ -41,8 +41,8 @@
 pub mod augment;
 pub mod bench;
 pub mod diode;
-pub mod figure;
-pub mod loader;
+pub(crate) mod figure;
+pub(crate) mod loader;
 pub mod synth;
 pub mod target;
 

@@ -6,9 +6,9 @@
 //! - [`crate::metrics`] (below both this module and training, which scores its validation with
 //!   it): [`DepthMetrics`], [`compute_metrics`], [`MetricAccumulator`], [`DepthRange`].
 //! - [`align`](mod@align): [`Alignment`], [`AlignMode`] (`auto`), [`PredKind`], [`align()`].
-//! - [`resize`]: [`resize_bilinear`], used when a prediction is not at the ground-truth size.
+//! - `resize`: [`resize_bilinear`], used when a prediction is not at the ground-truth size.
 //! - [`report`]: [`EvalReport`], its JSON and its table.
-//! - [`baseline`]: a training run against the mean-log-depth baseline ([`evaluate_samples`]).
+//! - `baseline`: a training run against the mean-log-depth baseline ([`evaluate_samples`]).
 //!
 //! [`evaluate`] ties them together over a stream of [`EvalSample`]s: for each image it resizes
 //! the prediction to the ground truth, aligns it, scores it, and accumulates per domain and
@@ -38,11 +38,11 @@
 //! ```
 
 pub mod align;
-pub mod baseline;
+pub(crate) mod baseline;
 
 mod options;
 pub mod report;
-pub mod resize;
+pub(crate) mod resize;
 pub mod runner;
 pub mod worst;
 

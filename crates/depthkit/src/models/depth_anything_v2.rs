@@ -13,7 +13,7 @@ use candle::{Module, Tensor};
 use candle_nn::VarBuilder;
 
 // Re-exported so that `models::depth_anything_v2::DepthAnythingConfig` keeps working.
-pub use super::config::{BackboneConfig, DepthAnythingConfig, DepthKind, Variant};
+use super::config::DepthAnythingConfig;
 use super::dinov2::Dinov2;
 use super::dpt::{Head, Neck};
 

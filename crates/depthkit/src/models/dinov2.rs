@@ -335,11 +335,6 @@ impl Dinov2 {
             .collect()
     }
 
-    /// Hidden size D.
-    pub fn hidden_size(&self) -> candle::Result<usize> {
-        self.embeddings.cls_token.dim(D::Minus1)
-    }
-
     /// The dtype of the weights.
     pub fn dtype(&self) -> DType {
         self.embeddings.cls_token.dtype()

@@ -1,15 +1,15 @@
 //! Neural network models.
 //!
-//! - [`depth_anything_v2`]: Depth Anything V2 ([`dinov2`] backbone + [`dpt`] neck and head),
-//!   built from a [`config`] (`config.json`), which both parts read.
+//! - `depth_anything_v2`: Depth Anything V2 (`dinov2` backbone + `dpt` neck and head),
+//!   built from a `config` (`config.json`), which both parts read.
 //! - [`resnet`] + [`unet`]: the tutorial's ResNet encoder with a U-Net decoder.
 
-pub mod config;
-pub mod depth_anything_v2;
-pub mod dinov2;
-pub mod dpt;
+pub(crate) mod config;
+pub(crate) mod depth_anything_v2;
+pub(crate) mod dinov2;
+pub(crate) mod dpt;
 pub(crate) mod interp;
-pub mod layers;
+pub(crate) mod layers;
 pub mod resnet;
 pub mod unet;
 

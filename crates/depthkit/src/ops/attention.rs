@@ -40,7 +40,7 @@ fn fused_rows(t: usize) -> usize {
 /// kernel path at `precision` (candle's path, taken on other devices and dtypes, for short
 /// sequences and with gradients, ignores it).
 ///
-/// On the CPU the scores are computed in blocks of [`ROWS`] query rows; elsewhere (or for
+/// On the CPU the scores are computed in blocks of `ROWS` query rows; elsewhere (or for
 /// short sequences) in one piece, as before.
 ///
 /// # Shapes

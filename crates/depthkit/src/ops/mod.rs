@@ -24,15 +24,15 @@
 //!   backward, instead of candle's two and about ten).
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
-pub mod attention;
-pub mod batchnorm;
-pub mod conv;
+pub(crate) mod attention;
+pub(crate) mod batchnorm;
+pub(crate) mod conv;
 mod custom;
-pub mod matmul;
-pub mod maxpool;
+pub(crate) mod matmul;
+pub(crate) mod maxpool;
 pub mod profile;
-pub mod residual;
-pub mod upsample;
+pub(crate) mod residual;
+pub(crate) mod upsample;
 
 pub use attention::{attention, attention_qkv};
 pub use batchnorm::{batch_norm_train, BatchStats};

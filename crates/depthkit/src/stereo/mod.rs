@@ -16,17 +16,17 @@
 //!
 //! - [`sgm`]: [`match_stereo`] (Hirschmüller's semi-global matching on census costs; the
 //!   loops run in `depthkit_kernels::sgm`, vectorised and parallel) and its [`SgmParams`].
-//! - [`calib`]: [`Calibration`], Middlebury's `calib.txt`, `Z = f · B / (d + doffs)`.
-//! - [`pfm`]: PFM reading and writing (Middlebury's disparity files).
-//! - [`metrics`]: [`StereoMetrics`], bad-1/2/4, average and RMS error as Middlebury reports
+//! - `calib`: [`Calibration`], Middlebury's `calib.txt`, `Z = f · B / (d + doffs)`.
+//! - `pfm`: PFM reading and writing (Middlebury's disparity files).
+//! - `metrics`: [`StereoMetrics`], bad-1/2/4, average and RMS error as Middlebury reports
 //!   them.
 //!
 //! The algorithm, its parameters and measurements: `docs/stereo.md`.
 
-pub mod calib;
+pub(crate) mod calib;
 mod disparity;
-pub mod metrics;
-pub mod pfm;
+pub(crate) mod metrics;
+pub(crate) mod pfm;
 pub mod sgm;
 
 use std::path::{Path, PathBuf};

@@ -2,8 +2,8 @@
 //! the run folder's record.
 //!
 //! - [`run`]: the [`Trainer`] (open or resume, epochs, validation, checkpoints, summary) and
-//!   [`train`], all of it in one call; [`progress`]: what it reports ([`Progress`]).
-//! - [`parts`]: what it trains with ([`Parts`]): a [`TrainModel`], an [`Objective`] and an
+//!   [`train`], all of it in one call; `progress`: what it reports ([`Progress`]).
+//! - `parts`: what it trains with ([`Parts`]): a [`TrainModel`], an [`Objective`] and an
 //!   [`Optimizer`]; the one place that knows the network is the ResNet U-Net.
 //! - [`init`]: a `VarBuilder` that fills a `VarMap` from pretrained tensors or seeded init;
 //!   [`pretrained`]: ImageNet encoder weights from a file, folder or hub id.
@@ -12,10 +12,10 @@
 //! - [`checkpoint`]: weights, optimiser state and progress, replaced as a whole and verified
 //!   against a manifest before use.
 //! - [`config`]: [`TrainConfig`] (serde, presets `tutorial`, `small`, `tiny`);
-//!   [`run_info`]: `run.json` ([`RunInfo`]) and the checks a resume makes;
+//!   `run_info`: `run.json` ([`RunInfo`]) and the checks a resume makes;
 //!   `run_data`: the split and loaders of a run (internal).
 //! - [`metrics`]: validation metrics, `metrics.csv` and `loss.png`.
-//! - [`trained`]: [`TrainedModel`], predicting with a run.
+//! - `trained`: [`TrainedModel`], predicting with a run.
 //!
 //! One training step, in outline:
 //! ```no_run
@@ -43,13 +43,13 @@ pub mod init;
 pub mod loss;
 pub mod metrics;
 pub mod optim;
-pub mod parts;
+pub(crate) mod parts;
 pub mod pretrained;
-pub mod progress;
+pub(crate) mod progress;
 pub mod run;
 pub(crate) mod run_data;
-pub mod run_info;
-pub mod trained;
+pub(crate) mod run_info;
+pub(crate) mod trained;
 
 pub use config::{Preset, TrainConfig};
 pub use loss::Objective;

@@ -1,7 +1,7 @@
 //! Pictures: colour-mapped depth, multi-panel figures with titles and colour bars, and line
 //! plots, all drawn with a bundled font so that they work on machines without system fonts.
 //!
-//! - [`colormap`]: [`Colormap`] (jet, turbo, inferno, Spectral_r, gray) with matplotlib's exact
+//! - `colormap`: [`Colormap`] (jet, turbo, inferno, Spectral_r, gray) with matplotlib's exact
 //!   lookup, and [`colorize`] for a depth array with an optional validity mask.
 //! - [`figure`]: [`Figure`] of [`Panel`]s with optional [`ColorBar`]s; [`side_by_side`].
 //! - [`plot`]: [`line_plot`] of [`Series`] (loss curves).
@@ -9,7 +9,7 @@
 //!
 //! Every file is written through [`crate::fsutil::write_atomic`], encoded in memory first.
 
-pub mod colormap;
+pub(crate) mod colormap;
 mod draw;
 pub mod figure;
 pub mod font;
