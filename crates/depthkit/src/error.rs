@@ -39,6 +39,16 @@ pub enum Error {
     #[error("{}: {message}", shown(path))]
     Dataset { path: PathBuf, message: String },
 
+    /// A camera that cannot be had: an intrinsics file (JSON, COLMAP `cameras.txt`) that is
+    /// malformed or holds an unsupported model, or an image whose EXIF gives no focal length.
+    #[error("{}: {message}", shown(path))]
+    Camera { path: PathBuf, message: String },
+
+    /// A metric depth map to align to that cannot be used (wrong size, negative values), or a
+    /// scale-and-shift fit that cannot be made from it (`known` pixels with a value).
+    #[error("{}: {message}", shown(path))]
+    Alignment { path: PathBuf, known: usize, message: String },
+
     /// No sample of the training (or validation) part of a dataset can be used: each would be
     /// skipped (unreadable, or a mask without a valid pixel). `path` is the dataset.
     #[error("{}: {message}", shown(path))]
@@ -150,6 +160,16 @@ impl Error {
         got: impl Into<String>,
     ) -> Self {
         Error::Shape { op: op.into(), expected: expected.into(), got: got.into() }
+    }
+
+    /// An [`Error::Camera`].
+    pub fn camera(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Camera { path: path.as_ref().to_path_buf(), message: message.into() }
+    }
+
+    /// An [`Error::Alignment`].
+    pub fn alignment(path: impl AsRef<Path>, known: usize, message: impl Into<String>) -> Self {
+        Error::Alignment { path: path.as_ref().to_path_buf(), known, message: message.into() }
     }
 
     /// An [`Error::Unsupported`].

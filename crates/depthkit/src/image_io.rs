@@ -26,6 +26,7 @@ use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, RgbImage};
 
 use crate::{Error, Result};
 
+pub mod exif;
 mod jpeg;
 
 /// Upper bounds checked against an image's header *before* its pixels are allocated.

@@ -40,6 +40,8 @@
 //! - [`error`]: the typed [`Error`] every fallible function returns.
 //! - [`stereo`]: stereo matching (semi-global matching), calibration, PFM, Middlebury metrics.
 //! - [`predictor`]: [`Predictor`], Depth Anything or a training run behind one `predict`.
+//! - [`geometry`]: cameras (pixels, FOV, JSON, COLMAP, EXIF), point clouds, PLY, and the robust
+//!   fit that gives a relative model's prediction metres.
 
 // SIMD and raw pointers live in depthkit-kernels, behind safe functions (ARCHITECTURE.md).
 #![forbid(unsafe_code)]
@@ -49,6 +51,7 @@ pub mod device;
 pub mod error;
 pub mod eval;
 pub mod fsutil;
+pub mod geometry;
 pub mod hub;
 pub mod image_io;
 pub mod metrics;

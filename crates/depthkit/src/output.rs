@@ -19,8 +19,9 @@ pub fn write_npy(map: &DepthMap, path: &Path) -> Result<()> {
     npy::write_npy_f32(path, &[map.height, map.width], &map.data)
 }
 
-/// The `Software` text chunk of every PNG depthkit writes; [`is_own_output`] looks for it.
-const SOFTWARE: &str = "depthkit";
+/// The `Software` text chunk of every PNG depthkit writes (also the `Software` comment of its
+/// PLY files and the `"software"` field of its JSON reports); [`is_own_output`] looks for it.
+pub const SOFTWARE: &str = "depthkit";
 
 /// Encodes an image to PNG bytes in memory, marked as depthkit's (a `Software` text chunk).
 pub(crate) fn encode_png(
@@ -98,15 +99,41 @@ pub fn write_png16(map: &DepthMap, path: &Path) -> Result<()> {
 }
 
 /// True when `path` is a file depthkit writes as an output: a PNG carrying depthkit's
-/// `Software` chunk, or a 2-D float32 `.npy`. `--overwrite` replaces only such files, so that a
+/// `Software` chunk, a 2-D float32 `.npy`, a PLY with depthkit's `Software` comment, or a JSON
+/// object whose `"software"` is depthkit. `--overwrite` replaces only such files, so that a
 /// user's own image that happens to sit where an output goes is never lost.
 pub fn is_own_output(path: &Path) -> bool {
-    let is_npy = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy"));
-    if is_npy {
-        return npy::read_header(path)
-            .is_ok_and(|(dtype, shape)| dtype == "<f4" && shape.len() == 2);
+    let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    match ext.as_deref() {
+        Some("npy") => {
+            npy::read_header(path).is_ok_and(|(dtype, shape)| dtype == "<f4" && shape.len() == 2)
+        }
+        Some("ply") => ply_is_own(path),
+        Some("json") => json_software(path).is_some_and(|s| s == SOFTWARE),
+        _ => png_software(path).is_some_and(|s| s == SOFTWARE),
     }
-    png_software(path).is_some_and(|s| s == SOFTWARE)
+}
+
+/// True for a PLY file whose header carries depthkit's `comment Software: depthkit` line
+/// (`geometry::ply` writes it).
+fn ply_is_own(path: &Path) -> bool {
+    use std::io::Read;
+    let Ok(f) = std::fs::File::open(path) else { return false };
+    let mut head = Vec::new();
+    if f.take(64 << 10).read_to_end(&mut head).is_err() {
+        return false;
+    }
+    let text = String::from_utf8_lossy(&head);
+    let Some(end) = text.find("end_header") else { return false };
+    text.starts_with("ply\n")
+        && text[..end].lines().any(|l| l.trim_end() == format!("comment Software: {SOFTWARE}"))
+}
+
+/// The `"software"` field of a small JSON object (the reports depthkit writes beside outputs).
+fn json_software(path: &Path) -> Option<String> {
+    let bytes = fsutil::read_bounded(path, 1 << 20).ok()?;
+    let value: serde_json::Value = serde_json::from_slice(&bytes).ok()?;
+    value.get("software")?.as_str().map(str::to_string)
 }
 
 /// The `Software` text of a PNG, read from the chunks before its image data.

@@ -56,6 +56,18 @@ impl Predictor {
         }
     }
 
+    /// The largest depth a metric Depth Anything model can give (its `max_depth`: the head is
+    /// a sigmoid times it, which saturates there for the sky); `None` for relative models and
+    /// training runs.
+    pub fn depth_ceiling(&self) -> Option<f64> {
+        match self {
+            Predictor::DepthAnything(m) if m.kind() == DepthKind::Metric => {
+                Some(m.model().config().resolved_max_depth())
+            }
+            _ => None,
+        }
+    }
+
     /// Where the weights came from: the model's source, or the run's checkpoint folder.
     pub fn source(&self) -> String {
         match self {

@@ -8,9 +8,14 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::Args;
 use depthkit::fsutil::{self, shown};
+use depthkit::geometry::{
+    self, Camera, CameraSpec, CloudOptions, DisparityFit, Intrinsics, MetricMap, PixelCamera,
+    PointCloud,
+};
 use depthkit::image_io::{self, ImageLimits};
 use depthkit::pipeline::DepthMap;
 use depthkit::viz::Colormap;
+use depthkit::DepthKind;
 use depthkit::{output, viz, Predictor};
 use image::RgbImage;
 
@@ -22,6 +27,9 @@ use crate::Outcome;
 /// For each input image <stem>, writes into --out: <stem>.npy (float32 [H, W] at the image's
 /// size: the pipeline's `predicted_depth`) and <stem>.png (the pipeline's 8-bit `depth` image).
 /// Relative models give disparity-like values (larger = nearer); metric models give metres.
+///
+/// Point clouds (--ply) and metric depth from a relative model (--align-to): see
+/// docs/point-clouds.md for the camera convention, units and the alignment recipe.
 #[derive(Debug, Args)]
 pub struct PredictArgs {
     /// Image files, or folders searched recursively for images (png, jpg, jpeg, bmp, tif, tiff, webp, gif).
@@ -64,6 +72,92 @@ pub struct PredictArgs {
     /// Refuse images with more pixels than this (decompression-bomb guard).
     #[arg(long, default_value_t = ImageLimits::default().max_pixels, value_name = "N")]
     pub max_image_pixels: u64,
+
+    /// Also write <stem>.ply: a point cloud (binary little-endian PLY) of x, y, z in metres in
+    /// the camera frame (x right, y down, z forward along the optical axis: OpenCV's and
+    /// COLMAP's frame) with red, green, blue from the image. Needs metric depth: a metric
+    /// model, or --align-to with a relative one. The camera: --fx/--fy/--cx/--cy,
+    /// --fov-x/--fov-y or --intrinsics, else the photo's EXIF (a line says which was used).
+    #[arg(long, help_heading = "Point clouds")]
+    pub ply: bool,
+
+    /// Keep every N-th pixel along each axis in the point cloud (1 = every pixel).
+    #[arg(long, value_name = "N", default_value_t = 1, requires = "ply",
+          value_parser = clap::value_parser!(u32).range(1..), help_heading = "Point clouds")]
+    pub ply_stride: u32,
+
+    /// Leave out points farther than this (metres, along z). Always left out: pixels without a
+    /// valid depth (not finite or ≤ 0; with --align-to, those the fit puts beyond the far
+    /// plane, where a relative model puts the sky) and, for a metric Depth Anything model,
+    /// pixels above 99 % of its max_depth (its output saturates there: the sky).
+    #[arg(long, value_name = "METRES", requires = "ply", help_heading = "Point clouds")]
+    pub max_depth: Option<f64>,
+
+    /// Focal length along x (image columns) in pixels of the input image (as shown, EXIF
+    /// orientation applied). --fy defaults to it, --cx/--cy to the image centre.
+    #[arg(long, value_name = "PX", requires = "ply", conflicts_with_all = ["fov_x", "fov_y", "intrinsics"],
+          help_heading = "Point clouds")]
+    pub fx: Option<f64>,
+
+    /// Focal length along y (image rows) in pixels; default --fx (square pixels).
+    #[arg(long, value_name = "PX", requires = "fx", help_heading = "Point clouds")]
+    pub fy: Option<f64>,
+
+    /// Principal point x in pixels, with the centre of the top-left pixel at (0, 0) as in
+    /// OpenCV (COLMAP's cx is this + 0.5); default (width − 1) / 2.
+    #[arg(long, value_name = "PX", requires = "fx", help_heading = "Point clouds")]
+    pub cx: Option<f64>,
+
+    /// Principal point y in pixels (same convention as --cx); default (height − 1) / 2.
+    #[arg(long, value_name = "PX", requires = "fx", help_heading = "Point clouds")]
+    pub cy: Option<f64>,
+
+    /// Horizontal field of view in degrees, edge to edge of the image:
+    /// fx = (width / 2) / tan(fov_x / 2); alone it also gives fy (square pixels).
+    #[arg(
+        long,
+        value_name = "DEG",
+        requires = "ply",
+        conflicts_with = "intrinsics",
+        help_heading = "Point clouds"
+    )]
+    pub fov_x: Option<f64>,
+
+    /// Vertical field of view in degrees: fy = (height / 2) / tan(fov_y / 2); alone it also
+    /// gives fx.
+    #[arg(
+        long,
+        value_name = "DEG",
+        requires = "ply",
+        conflicts_with = "intrinsics",
+        help_heading = "Point clouds"
+    )]
+    pub fov_y: Option<f64>,
+
+    /// Camera file: JSON {"fx", "fy", "cx", "cy" (pixels, OpenCV's convention), "width",
+    /// "height" (the image size they are for), optional "k1", "k2", "p1", "p2"} or a COLMAP
+    /// cameras.txt (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV; lens distortion is
+    /// undone). Scaled to the image when it was resized (same aspect ratio).
+    #[arg(long, value_name = "FILE", requires = "ply", help_heading = "Point clouds")]
+    pub intrinsics: Option<PathBuf>,
+
+    /// Which camera of an --intrinsics cameras.txt holding several.
+    #[arg(long, value_name = "ID", requires = "intrinsics", help_heading = "Point clouds")]
+    pub camera_id: Option<u32>,
+
+    /// Metric depth of the (one) input image to align the prediction to: a .npy of metres, or
+    /// a 16-bit PNG (depthkit's --png16 of a metric model, or any with --align-scale). Sparse
+    /// is fine: 0 or NaN = unknown (e.g. projected LiDAR). Fits 1/depth = s · prediction + t
+    /// in disparity (least squares, outliers trimmed), reports the fit, and writes
+    /// <stem>_metric.npy (metres; +inf where the fit puts no depth) and <stem>_align.json, and
+    /// the --ply point cloud from that metric depth.
+    #[arg(long, value_name = "FILE", help_heading = "Metric depth")]
+    pub align_to: Option<PathBuf>,
+
+    /// Metres per unit of a 16-bit --align-to PNG that depthkit did not write (0.001 for
+    /// millimetres, as most depth cameras store; 0.00390625 = 1/256 for KITTI).
+    #[arg(long, value_name = "M", requires = "align_to", help_heading = "Metric depth")]
+    pub align_scale: Option<f64>,
 
     #[command(flatten)]
     pub device: DeviceArgs,
@@ -198,6 +292,12 @@ fn targets(base: &Path, args: &PredictArgs) -> Vec<PathBuf> {
     if args.side_by_side {
         suffixes.push("_side.png");
     }
+    if args.ply {
+        suffixes.push(".ply");
+    }
+    if args.align_to.is_some() {
+        suffixes.extend(["_metric.npy", "_align.json"]);
+    }
     suffixes.into_iter().map(|s| with_suffix(base, s)).collect()
 }
 
@@ -289,6 +389,9 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
         anyhow::bail!("no images found in {}", names.join(", "));
     }
     name_outputs(&mut scan.jobs, &args.out, &args)?;
+    let limits = ImageLimits { max_pixels: args.max_image_pixels, ..ImageLimits::default() };
+    // Camera and alignment inputs are checked before the model loads (exit status 2).
+    let extras = Extras::from_args(&args, &scan.jobs, &limits)?;
     for dir in collect_out_dirs(&scan.jobs, &args.out) {
         // Left by a run that was killed: nothing else could have written them.
         let _ = fsutil::remove_stale_temporaries(&dir);
@@ -298,9 +401,9 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let model = Predictor::open(&args.model, &opts)
         .with_context(|| format!("loading model {}", args.model))?;
     let load_time = load_start.elapsed();
+    extras.check_model(&model)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", shown(&args.out)))?;
-    let limits = ImageLimits { max_pixels: args.max_image_pixels, ..ImageLimits::default() };
     let stop = common::interrupt_flag("finishing the current image, then stopping");
 
     for p in &scan.problems {
@@ -316,9 +419,12 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
             break;
         }
         progress.set_message(shown(&job.input));
-        match predict_one(&model, job, &args, &out_canon, &limits) {
-            Ok(true) => done += 1,
-            Ok(false) => skipped += 1,
+        match predict_one(&model, job, &args, &out_canon, &limits, &extras) {
+            Ok(Some(notes)) => {
+                done += 1;
+                progress.suspend(|| notes.iter().for_each(|n| eprintln!("{n}")));
+            }
+            Ok(None) => skipped += 1,
             Err(e) => {
                 let msg = format!("{e:#}");
                 progress.suspend(|| eprintln!("error: {msg}"));
@@ -351,19 +457,21 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     Ok(if failures.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }
 
-/// Predicts one image and writes its outputs; false when it was skipped (`--skip-existing`).
+/// Predicts one image and writes its outputs; returns the lines to report (the camera and the
+/// fit used), or `None` when it was skipped (`--skip-existing`).
 fn predict_one(
     model: &Predictor,
     job: &Job,
     args: &PredictArgs,
     out_canon: &Path,
     limits: &ImageLimits,
-) -> anyhow::Result<bool> {
+    extras: &Extras,
+) -> anyhow::Result<Option<Vec<String>>> {
     let base = job.base(&args.out);
     let targets = targets(&base, args);
     let existing: Vec<&PathBuf> = targets.iter().filter(|p| p.symlink_metadata().is_ok()).collect();
     if args.skip_existing && existing.len() == targets.len() {
-        return Ok(false);
+        return Ok(None);
     }
     if let Some(first) = existing.first() {
         if !args.overwrite {
@@ -394,10 +502,12 @@ fn predict_one(
         );
     }
     let image = image_io::load_rgb(&job.input, limits)?;
+    let camera = extras.camera(&job.input, &image)?;
     let depth = model
         .predict(&image)
         .with_context(|| format!("{}: prediction failed", shown(&job.input)))?;
     // Encode everything before writing anything, so that a failure leaves no partial set.
+    let (geometry, notes) = extras.geometry(model, job, args, &image, &depth, camera)?;
     let gray = depth.to_gray()?;
     let colored = match (args.color, args.side_by_side) {
         (None, false) => None,
@@ -420,7 +530,266 @@ fn predict_one(
         let side = viz::side_by_side(&[&image, img], 50);
         viz::save_rgb(&side, &path("_side.png"))?;
     }
-    Ok(true)
+    if let Some((cloud, comments)) = &geometry.cloud {
+        geometry::write_ply(&path(".ply"), cloud, comments)?;
+    }
+    if let Some((metric, report)) = &geometry.aligned {
+        depthkit::npy::write_npy_f32(&path("_metric.npy"), &[depth.height, depth.width], metric)?;
+        fsutil::write_bytes_atomic(&path("_align.json"), report.as_bytes())?;
+    }
+    Ok(Some(notes))
+}
+
+/// What --ply and --align-to need beyond the depth map, checked before the model loads.
+struct Extras {
+    /// The camera of the point clouds (with --ply).
+    camera: Option<CameraSpec>,
+    /// The metric depth map to align to (with --align-to).
+    align: Option<MetricMap>,
+}
+
+/// What [`Extras::geometry`] made for one image, encoded and ready to write.
+struct GeometryOutputs {
+    /// The point cloud and its PLY comments.
+    cloud: Option<(PointCloud, Vec<String>)>,
+    /// The aligned metric depth and the fit's JSON report.
+    aligned: Option<(Vec<f32>, String)>,
+}
+
+/// What `_align.json`'s `scale` and `shift` mean.
+const FIT_FORMULA: &str =
+    "1 / depth = scale * x + shift, x = the prediction (a metric one inverted first)";
+
+/// What to pass when a photo gives no camera.
+const CAMERA_HINT: &str = "pass --fov-x DEG (the horizontal field of view), --fx PX \
+    [--fy --cx --cy] (pixels of this image) or --intrinsics FILE (JSON or COLMAP cameras.txt)";
+
+impl Extras {
+    fn from_args(args: &PredictArgs, jobs: &[Job], limits: &ImageLimits) -> anyhow::Result<Self> {
+        let camera = if args.ply { Some(camera_spec(args)?) } else { None };
+        if let (Some(m), true) = (args.max_depth, args.ply) {
+            if m.is_nan() || m <= 0.0 {
+                anyhow::bail!("--max-depth {m}: expected a positive number of metres");
+            }
+        }
+        if camera == Some(CameraSpec::Exif) {
+            // Refused before any work when no input has a usable EXIF camera; otherwise each
+            // input without one fails on its own.
+            let errors: Vec<String> =
+                jobs.iter().filter_map(|j| exif_camera_error(&j.input)).collect();
+            if !jobs.is_empty() && errors.len() == jobs.len() {
+                let others = match jobs.len() {
+                    1 => String::new(),
+                    n => format!(" (nor has any of the other {} inputs)", n - 1),
+                };
+                anyhow::bail!("{}{others}; {CAMERA_HINT}", errors[0]);
+            }
+        }
+        let align = match &args.align_to {
+            None => None,
+            Some(path) => {
+                let [job] = jobs else {
+                    anyhow::bail!(
+                        "--align-to {} is the depth of one image, but {} images were given: \
+                         run one image at a time",
+                        shown(path),
+                        jobs.len()
+                    );
+                };
+                let map = geometry::read_metric_map(path, args.align_scale)?;
+                // The sizes are compared now, so that a wrong map is refused before any work.
+                if let Ok(image) = image_io::load_rgb(&job.input, limits) {
+                    map.check_size(image.width() as usize, image.height() as usize)?;
+                }
+                Some(map)
+            }
+        };
+        Ok(Extras { camera, align })
+    }
+
+    /// Refuses a point cloud from a relative model without an alignment.
+    fn check_model(&self, model: &Predictor) -> anyhow::Result<()> {
+        if self.camera.is_some() && self.align.is_none() && model.kind() == DepthKind::Relative {
+            anyhow::bail!(
+                "--ply: {} is a relative model (disparity up to an unknown scale and shift), so a \
+                 point cloud from it would be wrongly scaled; pass --align-to FILE with metric \
+                 depth of the image (sparse is fine, e.g. projected LiDAR), or use a metric \
+                 model (depth-anything/Depth-Anything-V2-Metric-Indoor-Small-hf, \
+                 ...-Metric-Outdoor-Small-hf, or a depthkit train run)",
+                model.source()
+            );
+        }
+        Ok(())
+    }
+
+    /// The camera of one image, when a point cloud is asked for.
+    fn camera(&self, input: &Path, image: &RgbImage) -> anyhow::Result<Option<Camera>> {
+        let Some(spec) = &self.camera else { return Ok(None) };
+        match spec.resolve(input, image.width(), image.height()) {
+            Ok(c) => Ok(Some(c)),
+            Err(e @ depthkit::Error::Camera { .. }) if *spec == CameraSpec::Exif => {
+                anyhow::bail!("{e}; {CAMERA_HINT}")
+            }
+            Err(e) => Err(anyhow::Error::new(e).context(format!("{}: camera", shown(input)))),
+        }
+    }
+
+    /// The fit, the metric depth and the point cloud of one image, and the lines reporting them.
+    fn geometry(
+        &self,
+        model: &Predictor,
+        job: &Job,
+        args: &PredictArgs,
+        image: &RgbImage,
+        depth: &DepthMap,
+        camera: Option<Camera>,
+    ) -> anyhow::Result<(GeometryOutputs, Vec<String>)> {
+        let name = shown(&job.input);
+        let mut notes = Vec::new();
+        let mut out = GeometryOutputs { cloud: None, aligned: None };
+        let fit = match &self.align {
+            None => None,
+            Some(map) => {
+                map.check_size(depth.width, depth.height)?;
+                let fit = geometry::fit_disparity(&depth.data, depth.kind, map)?;
+                notes.push(format!(
+                    "{name}: aligned to {}: {}",
+                    shown(&map.path),
+                    describe_fit(&fit)
+                ));
+                Some(fit)
+            }
+        };
+        let metric: Option<Vec<f32>> = fit.as_ref().map(|f| f.depth(&depth.data));
+        if let (Some(f), Some(m), Some(map)) = (&fit, &metric, &self.align) {
+            let report = serde_json::json!({
+                "software": depthkit::output::SOFTWARE,
+                "image": job.input.to_string_lossy(),
+                "align_to": map.path.to_string_lossy(),
+                "model": model.source(),
+                "fit": FIT_FORMULA,
+                "scale": f.scale,
+                "shift": f.shift,
+                "known_pixels": f.known,
+                "inliers": f.inliers,
+                "iterations": f.iterations,
+                "converged": f.converged,
+                "sigma_relative": f.sigma,
+                "abs_rel_inliers": f.abs_rel,
+                "prediction": f.prediction,
+            });
+            out.aligned = Some((m.clone(), serde_json::to_string_pretty(&report)? + "\n"));
+        }
+        if let Some(camera) = camera {
+            if depth.kind == DepthKind::Relative && fit.is_none() {
+                anyhow::bail!(
+                    "{name}: --ply needs metric depth (a relative model needs --align-to)"
+                );
+            }
+            // Metres: the fit's, else the metric model's own.
+            let mut z: Vec<f32> = metric.clone().unwrap_or_else(|| depth.data.clone());
+            let stride = args.ply_stride as usize;
+            let mut dropped_sky = 0usize;
+            if let (Some(ceiling), DepthKind::Metric) = (model.depth_ceiling(), depth.kind) {
+                // The sigmoid head saturates at max_depth for the sky: no surface there.
+                let sky = (0.99 * ceiling) as f32;
+                for (k, (zi, &p)) in z.iter_mut().zip(&depth.data).enumerate() {
+                    if p > sky {
+                        *zi = f32::INFINITY;
+                        let (u, v) = (k % depth.width, k / depth.width);
+                        dropped_sky += usize::from(u % stride == 0 && v % stride == 0);
+                    }
+                }
+            }
+            let opts = CloudOptions { stride, max_depth: args.max_depth.map(|m| m as f32) };
+            let cloud = geometry::unproject(&z, image, &camera.intrinsics, &opts)?;
+            let i = &camera.intrinsics;
+            let file_name = job.input.file_name().map(|n| n.to_string_lossy()).unwrap_or_default();
+            let mut comments = vec![
+                format!("source: {file_name}"),
+                "frame: camera, x right, y down, z forward (OpenCV, COLMAP); units: metres".into(),
+                format!(
+                    "intrinsics: fx {} fy {} cx {} cy {} for {}x{} (the centre of the top-left \
+                     pixel is 0,0)",
+                    i.fx, i.fy, i.cx, i.cy, i.width, i.height
+                ),
+                format!("camera: {}", camera.source),
+                format!("model: {} ({})", model.source(), kind_name(depth.kind)),
+            ];
+            if let Some(f) = &fit {
+                comments.push(format!("aligned: 1/depth = {} * prediction + {}", f.scale, f.shift));
+            }
+            comments.push(format!(
+                "pixels: every {} kept{}",
+                opts.stride,
+                args.max_depth.map(|m| format!(", up to {m} m")).unwrap_or_default()
+            ));
+            let ply = with_suffix(&job.base(&args.out), ".ply");
+            let sky = if dropped_sky > 0 {
+                format!(", {dropped_sky} sky pixels (at the model's max_depth) left out")
+            } else {
+                String::new()
+            };
+            notes.push(format!(
+                "{name}: {}: {} points{sky}; camera: {}",
+                shown(&ply),
+                cloud.len(),
+                camera.source
+            ));
+            out.cloud = Some((cloud, comments));
+        }
+        Ok((out, notes))
+    }
+}
+
+/// The camera the flags ask for: pixels, fields of view, a file, or else the EXIF.
+fn camera_spec(args: &PredictArgs) -> anyhow::Result<CameraSpec> {
+    let spec = if let Some(fx) = args.fx {
+        let camera = PixelCamera::new(fx, args.fy, args.cx, args.cy);
+        // Checked now with a nominal size; the real one comes with each image.
+        camera.for_size(2, 2).context("--fx/--fy/--cx/--cy")?;
+        CameraSpec::Pixels { camera, source: "--fx/--fy/--cx/--cy".to_string() }
+    } else if args.fov_x.is_some() || args.fov_y.is_some() {
+        Intrinsics::from_fov(args.fov_x, args.fov_y, 2, 2).context("--fov-x/--fov-y")?;
+        CameraSpec::Fov { x: args.fov_x, y: args.fov_y }
+    } else if let Some(path) = &args.intrinsics {
+        geometry::read_camera_file(path, args.camera_id)?
+    } else {
+        CameraSpec::Exif
+    };
+    Ok(spec)
+}
+
+/// Why the EXIF of `input` gives no camera, or `None` when it does (any size will do here).
+fn exif_camera_error(input: &Path) -> Option<String> {
+    match depthkit::image_io::exif::read_exif_camera(input) {
+        Ok(exif) => Intrinsics::from_exif(exif.as_ref(), 2, 2, input).err().map(|e| e.to_string()),
+        // An unreadable file is reported when it is loaded.
+        Err(_) => None,
+    }
+}
+
+fn describe_fit(f: &DisparityFit) -> String {
+    format!(
+        "1/depth = {:.6} · prediction + {:.6} (1/m); {} of {} known pixels inliers ({} trimming \
+         round{}{}), AbsRel {:.2} % on them, σ {:.2} %",
+        f.scale,
+        f.shift,
+        f.inliers,
+        f.known,
+        f.iterations,
+        if f.iterations == 1 { "" } else { "s" },
+        if f.converged { "" } else { ", not converged" },
+        100.0 * f.abs_rel,
+        100.0 * f.sigma
+    )
+}
+
+fn kind_name(kind: DepthKind) -> &'static str {
+    match kind {
+        DepthKind::Relative => "relative",
+        DepthKind::Metric => "metric",
+    }
 }
 
 fn colorize(depth: &DepthMap, cmap: Colormap) -> anyhow::Result<RgbImage> {

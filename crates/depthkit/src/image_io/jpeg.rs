@@ -121,35 +121,8 @@ fn orientation<'a>(app1: impl Iterator<Item = &'a [u8]>) -> Orientation {
 
 /// The Orientation tag (0x0112) of a TIFF structure's first IFD, if present and readable.
 fn exif_orientation(tiff: &[u8]) -> Option<u32> {
-    let big = match tiff.get(..4)? {
-        [b'I', b'I', 42, 0] => false,
-        [b'M', b'M', 0, 42] => true,
-        _ => return None,
-    };
-    let u16_at = |i: usize| -> Option<u16> {
-        let b: [u8; 2] = tiff.get(i..i + 2)?.try_into().ok()?;
-        Some(if big { u16::from_be_bytes(b) } else { u16::from_le_bytes(b) })
-    };
-    let u32_at = |i: usize| -> Option<u32> {
-        let b: [u8; 4] = tiff.get(i..i + 4)?.try_into().ok()?;
-        Some(if big { u32::from_be_bytes(b) } else { u32::from_le_bytes(b) })
-    };
-    let ifd = usize::try_from(u32_at(4)?).ok()?;
-    let entries = usize::from(u16_at(ifd)?);
-    for k in 0..entries {
-        let e = ifd + 2 + 12 * k;
-        if u16_at(e)? != 0x0112 {
-            continue;
-        }
-        let (kind, count) = (u16_at(e + 2)?, u32_at(e + 4)?);
-        // A single SHORT (the standard) or LONG value, stored in the entry itself.
-        return match (kind, count) {
-            (3, 1) => u16_at(e + 8).map(u32::from),
-            (4, 1) => u32_at(e + 8),
-            _ => None,
-        };
-    }
-    None
+    let tiff = super::exif::Tiff::parse(tiff)?;
+    tiff.integer(tiff.ifd0()?, 0x0112)
 }
 
 /// Pillow's XMP fallback: the first `tiff:Orientation="D"` or `tiff:Orientation>D`.
