@@ -248,6 +248,22 @@ fn camera_from_exif_or_a_clear_error() {
     assert!(err.contains("no camera intrinsics") && err.contains("--fov-x"), "{err}");
     assert!(err.contains("--intrinsics FILE"), "{err}");
     assert!(!out.exists());
+
+    // Invalid camera flags: one line naming the flag.
+    for (flags, want) in [
+        (&["--fx", "0"][..], "--fx 0: a focal length is > 0 pixels"),
+        (&["--fov-x", "180"][..], "field of view 180° is outside (0°, 180°)"),
+        (&["--fx", "5", "--fov-x", "60"][..], "cannot be used with"),
+    ] {
+        let mut a: Vec<&std::ffi::OsStr> = args!["predict", "--ply", "--out", out].to_vec();
+        a.extend(flags.iter().map(std::ffi::OsStr::new));
+        a.push(photo.as_os_str());
+        let o = depthkit(&a);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{flags:?}: {err}");
+        assert!(err.contains(want), "{flags:?}: {err}");
+        assert!(!out.exists());
+    }
 }
 
 #[test]

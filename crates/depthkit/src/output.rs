@@ -118,6 +118,10 @@ pub fn is_own_output(path: &Path) -> bool {
 /// (`geometry::ply` writes it).
 fn ply_is_own(path: &Path) -> bool {
     use std::io::Read;
+    // Opening a FIFO would block.
+    if !std::fs::metadata(path).is_ok_and(|m| m.is_file()) {
+        return false;
+    }
     let Ok(f) = std::fs::File::open(path) else { return false };
     let mut head = Vec::new();
     if f.take(64 << 10).read_to_end(&mut head).is_err() {

@@ -745,9 +745,20 @@ impl Extras {
 /// The camera the flags ask for: pixels, fields of view, a file, or else the EXIF.
 fn camera_spec(args: &PredictArgs) -> anyhow::Result<CameraSpec> {
     let spec = if let Some(fx) = args.fx {
+        let focal = |name: &str, v: f64| {
+            anyhow::ensure!(v.is_finite() && v > 0.0, "{name} {v}: a focal length is > 0 pixels");
+            Ok(())
+        };
+        focal("--fx", fx)?;
+        if let Some(fy) = args.fy {
+            focal("--fy", fy)?;
+        }
+        for (name, v) in [("--cx", args.cx), ("--cy", args.cy)] {
+            if let Some(v) = v.filter(|v| !v.is_finite()) {
+                anyhow::bail!("{name} {v}: expected a finite number of pixels");
+            }
+        }
         let camera = PixelCamera::new(fx, args.fy, args.cx, args.cy);
-        // Checked now with a nominal size; the real one comes with each image.
-        camera.for_size(2, 2).context("--fx/--fy/--cx/--cy")?;
         CameraSpec::Pixels { camera, source: "--fx/--fy/--cx/--cy".to_string() }
     } else if args.fov_x.is_some() || args.fov_y.is_some() {
         Intrinsics::from_fov(args.fov_x, args.fov_y, 2, 2).context("--fov-x/--fov-y")?;
