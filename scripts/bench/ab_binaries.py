@@ -12,7 +12,9 @@ round to round so that drift of the machine falls on all of them; each run is th
 ``--runs`` timed calls after ``--warmup``. A binary may carry its own environment
 (``head-old-blocking=target/release/depthkit:DEPTHKIT_GEMM_BLOCKING=256,224,2048,fixed``).
 The table gives, per workload and binary, the median over the rounds of the per-run medians,
-the spread (min–max of those medians) and the ratio to the first binary (below 1 = faster).
+their spread (min–max), and the ratio to the first binary: the median of the per-round ratios
+(each against the first binary's time in the same round, so that slow drift cancels; below
+1 = faster).
 """
 
 import argparse
@@ -66,14 +68,16 @@ def main():
                 ms = run_json(command(path, w, args), env)["median_ms"]
                 results[(w, name)].append(ms)
                 print(f"round {r + 1} {w} {name}: {ms:.1f} ms", file=sys.stderr, flush=True)
-    print(f"| workload ({args.threads} threads) | binary | median ms | spread ms | ratio |")
-    print("|---|---|---|---|---|")
+    print(f"| workload ({args.threads} threads) | binary | median ms | spread ms | per-round ratios | ratio |")
+    print("|---|---|---|---|---|---|")
     for w in workloads:
-        base = statistics.median(results[(w, bins[0][0])])
+        base = results[(w, bins[0][0])]
         for name, _, _ in bins:
             xs = results[(w, name)]
-            m = statistics.median(xs)
-            print(f"| {w} | {name} | {m:.1f} | {min(xs):.0f}–{max(xs):.0f} | {m / base:.3f} |")
+            ratios = [x / b for x, b in zip(xs, base)]
+            shown = " ".join(f"{r:.2f}" for r in ratios)
+            print(f"| {w} | {name} | {statistics.median(xs):.1f} | {min(xs):.0f}–{max(xs):.0f} "
+                  f"| {shown} | {statistics.median(ratios):.3f} |")
 
 
 if __name__ == "__main__":
