@@ -7,7 +7,8 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{depthkit, python, stderr};
+use common::python::{self, read_ply, Ply};
+use common::{depthkit, stderr};
 use depthkit::npy;
 
 fn fixtures() -> PathBuf {
@@ -20,23 +21,6 @@ fn model(name: &str) -> PathBuf {
 
 fn image(name: &str) -> PathBuf {
     fixtures().join("images").join(name)
-}
-
-/// A PLY file as `plyfile` reads it: its header (JSON) and its vertices, `[x, y, z, r, g, b]`.
-struct Ply {
-    header: serde_json::Value,
-    vertices: Vec<[f64; 6]>,
-}
-
-fn read_ply(path: &Path, scratch: &Path) -> Ply {
-    let dump = scratch.join("vertices.npy");
-    let out = python::run_script("read_ply.py", args![path, dump]);
-    let header: serde_json::Value = serde_json::from_slice(&out.stdout).expect("header JSON");
-    let arr = npy::read_npy(&dump).expect("vertices .npy");
-    assert_eq!(arr.dtype, "<f8");
-    let vertices =
-        arr.data.chunks_exact(6).map(|c| std::array::from_fn(|k| f64::from(c[k]))).collect();
-    Ply { header, vertices }
 }
 
 fn comments(ply: &Ply) -> Vec<String> {

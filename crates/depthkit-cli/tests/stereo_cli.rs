@@ -6,6 +6,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
+use common::python::read_ply;
 use common::{depthkit, stderr, stdout};
 use image::{GrayImage, Luma};
 
@@ -74,6 +75,8 @@ fn help_explains_every_flag() {
         "--eval",
         "--mask",
         "--ply",
+        "--ply-stride",
+        "--max-depth",
         "--paths",
         "--p1",
         "--p2",
@@ -216,12 +219,46 @@ fn bad_inputs_are_one_clear_error_and_write_nothing() {
         dir.path(),
         &["--max-disp 100", "96-pixel-wide"],
     );
-    // A missing image, a scene folder without its files, and --ply.
+    // A missing image, a scene folder without its files, --ply without a calibration.
     refused(args!["--left", l, "--right", dir.path().join("gone.png")], dir.path(), &["gone.png"]);
     refused(args![dir.path().join("empty")], dir.path(), &["empty", "im0.png"]);
-    refused(args![s, "--ply"], dir.path(), &["--ply", "not yet available"]);
+    refused(args!["--left", l, "--right", r, "--ply"], dir.path(), &["--ply", "calibration"]);
     // A ground truth of another size.
     let gt = dir.path().join("gt.pfm");
     write_pfm(&gt, 10, 2, &[1.0; 20]);
     refused(args!["--left", l, "--right", r, "--eval", gt], dir.path(), &["gt.pfm", "10×2"]);
+}
+
+/// `--ply`: the points `plyfile` reads are the pinhole back-projection of depth.npy through
+/// cam0 (f 500, principal point (40, 24)), every second pixel, holes left out.
+#[test]
+fn point_cloud_of_the_depth_through_cam0() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = scene(dir.path());
+    let out = dir.path().join("out");
+    let o = depthkit(args!["stereo", s, "--out", out, "--quiet", "--ply", "--ply-stride", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let depth = depthkit::npy::read_npy(&out.join("depth.npy")).unwrap().data;
+    let ply = read_ply(&out.join("points.ply"), dir.path());
+    let (w, h, f, cx, cy) = (96usize, 48usize, 500.0, 40.0, 24.0);
+    let mut want = Vec::new();
+    for v in (0..h).step_by(2) {
+        for u in (0..w).step_by(2) {
+            let z = f64::from(depth[v * w + u]);
+            if z.is_finite() && z > 0.0 {
+                want.push([(u as f64 - cx) / f * z, (v as f64 - cy) / f * z, z]);
+            }
+        }
+    }
+    assert!(want.len() > w * h / 8, "only {} points", want.len());
+    assert_eq!(ply.header["count"], want.len());
+    let comments = ply.header["comments"].to_string();
+    assert!(comments.contains("Software: depthkit") && comments.contains("cx 40"), "{comments}");
+    for (got, want) in ply.vertices.iter().zip(&want) {
+        for k in 0..3 {
+            assert!((got[k] - want[k]).abs() <= 1e-5 * want[2], "{got:?} vs {want:?}");
+        }
+        // The left image is grey: the three channels agree.
+        assert!(got[3] == got[4] && got[4] == got[5], "{got:?}");
+    }
 }

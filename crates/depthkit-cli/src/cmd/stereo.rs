@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use depthkit::fsutil::{self, shown};
+use depthkit::geometry::{self, CloudOptions, Distortion, Intrinsics, PointCloud};
 use depthkit::image_io::ImageLimits;
 use depthkit::pipeline::DepthMap;
 use depthkit::stereo::{
@@ -28,7 +29,8 @@ use crate::Outcome;
 /// disparity_16bit.png and stereo.png (the left image beside the disparity map); with a
 /// calibration also depth.npy (metres, Z = f·B / (d + doffs), NaN where invalid) and
 /// depth_16bit.png; with ground truth metrics.json (and an error map in stereo.png); and
-/// time<NAME>.txt (the matching time in seconds, as Middlebury's tools read it).
+/// time<NAME>.txt (the matching time in seconds, as Middlebury's tools read it); with --ply
+/// points.ply (the depth as a coloured point cloud).
 ///
 /// Give a Middlebury scene folder (im0.png, im1.png, calib.txt; disp0.pfm and mask0nocc.png
 /// are used for scoring when present), or --left and --right.
@@ -93,10 +95,20 @@ pub struct StereoArgs {
     #[arg(long, value_name = "FILE")]
     pub mask: Option<PathBuf>,
 
-    /// A point cloud (.ply) of the depth map: not yet available (depthkit has no point-cloud
-    /// writer yet); the flag is refused.
-    #[arg(long)]
+    /// Also write points.ply: the depth as a point cloud (binary little-endian PLY; x right,
+    /// y down, z forward in metres, the left camera's frame; colours from the left image;
+    /// pixels without a disparity left out). Needs a calibration; the principal point is
+    /// cam0's, or the image centre for --focal-px/--baseline-m (docs/point-clouds.md).
+    #[arg(long, help_heading = "Point clouds")]
     pub ply: bool,
+
+    /// Every N-th pixel along each axis becomes a point (1 = all).
+    #[arg(long, default_value_t = 1, value_name = "N", requires = "ply", value_parser = clap::value_parser!(u32).range(1..), help_heading = "Point clouds")]
+    pub ply_stride: u32,
+
+    /// Leave out points farther than this (metres, along z).
+    #[arg(long, value_name = "M", requires = "ply", help_heading = "Point clouds")]
+    pub max_depth: Option<f64>,
 
     /// Aggregation directions: 8 (two passes over a stored volume) or 5 (one pass, little
     /// memory, faster, a little less accurate).
@@ -173,7 +185,7 @@ struct Plan {
 }
 
 /// The output files, by suffix.
-fn targets(out: &Path, name: &str, depth: bool, scored: bool) -> Vec<PathBuf> {
+fn targets(out: &Path, name: &str, depth: bool, scored: bool, ply: bool) -> Vec<PathBuf> {
     let mut names = vec![
         format!("disp0{name}.pfm"),
         format!("time{name}.txt"),
@@ -188,16 +200,13 @@ fn targets(out: &Path, name: &str, depth: bool, scored: bool) -> Vec<PathBuf> {
     if scored {
         names.push("metrics.json".into());
     }
+    if ply {
+        names.push("points.ply".into());
+    }
     names.into_iter().map(|n| out.join(n)).collect()
 }
 
 pub fn run(args: StereoArgs) -> anyhow::Result<Outcome> {
-    if args.ply {
-        anyhow::bail!(
-            "--ply: point clouds are not yet available (depthkit has no point-cloud writer); \
-             use depth.npy with the calibration"
-        );
-    }
     let valid_name = !args.name.is_empty()
         && args.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
     anyhow::ensure!(
@@ -239,6 +248,14 @@ pub fn run(args: StereoArgs) -> anyhow::Result<Outcome> {
     if let Some(c) = &plan.calib {
         c.check_size(w, h)?;
     }
+    if let Some(m) = args.max_depth {
+        anyhow::ensure!(m.is_finite() && m > 0.0, "--max-depth {m}: must be a positive distance");
+    }
+    anyhow::ensure!(
+        !args.ply || plan.calib.is_some(),
+        "--ply needs depth, and depth needs a calibration: give a scene folder with calib.txt, \
+         --calib calib.txt, or --focal-px and --baseline-m"
+    );
     if let Some((p, gt)) = &plan.gt {
         anyhow::ensure!(
             (gt.width, gt.height) == (w, h),
@@ -253,7 +270,7 @@ pub fn run(args: StereoArgs) -> anyhow::Result<Outcome> {
         None => None,
     };
     common::check_memory("matching this pair", params.memory(w, h))?;
-    let targets = targets(&args.out, &args.name, plan.calib.is_some(), plan.gt.is_some());
+    let targets = targets(&args.out, &args.name, plan.calib.is_some(), plan.gt.is_some(), args.ply);
     check_targets(&targets, &[&plan.left, &plan.right], args.overwrite, &out_canon)?;
     let _ = fsutil::remove_stale_temporaries(&args.out);
 
@@ -299,6 +316,10 @@ pub fn run(args: StereoArgs) -> anyhow::Result<Outcome> {
         }
         None => None,
     };
+    let cloud = match (&plan.calib, args.ply) {
+        (Some(calib), true) => Some(point_cloud(&args, &plan, calib, &disp)?),
+        _ => None,
+    };
     write_outputs(
         &args,
         &plan,
@@ -307,6 +328,7 @@ pub fn run(args: StereoArgs) -> anyhow::Result<Outcome> {
         seconds,
         metrics.as_ref(),
         plan.gt.as_ref().map(|g| &g.1),
+        cloud.as_ref(),
     )?;
     eprintln!("wrote {} files to {}", targets.len(), shown(&args.out));
     Ok(Outcome::Success)
@@ -456,6 +478,7 @@ fn write_outputs(
     seconds: f64,
     metrics: Option<&StereoMetrics>,
     gt: Option<&DisparityMap>,
+    cloud: Option<&(PointCloud, Vec<String>)>,
 ) -> anyhow::Result<()> {
     let (w, h) = (disp.width, disp.height);
     let out = &args.out;
@@ -486,7 +509,51 @@ fn write_outputs(
         let json = serde_json::to_string_pretty(m)? + "\n";
         fsutil::write_bytes_atomic(&out.join("metrics.json"), json.as_bytes())?;
     }
+    if let Some((cloud, comments)) = cloud {
+        geometry::write_ply(&out.join("points.ply"), cloud, comments)?;
+    }
     Ok(())
+}
+
+/// The depth of every pixel with a disparity as a point in the left camera's frame, coloured
+/// by the left image, with the PLY comments that say how it was made.
+fn point_cloud(
+    args: &StereoArgs,
+    plan: &Plan,
+    calib: &Calibration,
+    disp: &DisparityMap,
+) -> anyhow::Result<(PointCloud, Vec<String>)> {
+    let limits = ImageLimits { max_pixels: args.max_image_pixels, ..ImageLimits::default() };
+    let rgb = depthkit::load_rgb(&plan.left, &limits)?;
+    let (w, h) = (disp.width as u32, disp.height as u32);
+    let centre = ((f64::from(w) - 1.0) / 2.0, (f64::from(h) - 1.0) / 2.0);
+    let (cx, cy) = calib.principal.unwrap_or(centre);
+    let f = calib.focal_px;
+    let camera =
+        Intrinsics { fx: f, fy: f, cx, cy, width: w, height: h, distortion: Distortion::default() };
+    let opts = CloudOptions {
+        stride: args.ply_stride as usize,
+        max_depth: args.max_depth.map(|m| m as f32),
+    };
+    let cloud = geometry::unproject(&disp.depth(calib), &rgb, &camera, &opts)?;
+    let source = calib.source.as_deref().map_or_else(
+        || "--focal-px/--baseline-m, principal point at the image centre".to_string(),
+        |p| format!("{} (cam0)", shown(p)),
+    );
+    let comments = vec![
+        format!(
+            "source: stereo pair {} | {}",
+            plan.left.file_name().map(|n| n.to_string_lossy()).unwrap_or_default(),
+            plan.right.file_name().map(|n| n.to_string_lossy()).unwrap_or_default()
+        ),
+        "frame: left camera, x right, y down, z forward (OpenCV, COLMAP); units: metres".into(),
+        format!("intrinsics: fx {f} fy {f} cx {cx} cy {cy} for {w}x{h}"),
+        format!(
+            "depth: Z = f * B / (d + doffs), B {} m, doffs {} px; camera: {source}",
+            calib.baseline_m, calib.doffs
+        ),
+    ];
+    Ok((cloud, comments))
 }
 
 /// Left image | disparity (| bad-2.0 error map: grey correct, red wrong, black unscored).

@@ -77,3 +77,20 @@ pub fn run_script(script: &str, args: &[&std::ffi::OsStr]) -> Output {
     );
     out
 }
+
+/// A PLY file as `plyfile` (a reader depthkit did not write) reads it: its header (JSON) and its vertices, `[x, y, z, r, g, b]`.
+pub struct Ply {
+    pub header: serde_json::Value,
+    pub vertices: Vec<[f64; 6]>,
+}
+
+pub fn read_ply(path: &Path, scratch: &Path) -> Ply {
+    let dump = scratch.join("vertices.npy");
+    let out = run_script("read_ply.py", &[path.as_os_str(), dump.as_os_str()]);
+    let header: serde_json::Value = serde_json::from_slice(&out.stdout).expect("header JSON");
+    let arr = depthkit::npy::read_npy(&dump).expect("vertices .npy");
+    assert_eq!(arr.dtype, "<f8");
+    let vertices =
+        arr.data.chunks_exact(6).map(|c| std::array::from_fn(|k| f64::from(c[k]))).collect();
+    Ply { header, vertices }
+}

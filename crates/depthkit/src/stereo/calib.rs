@@ -31,6 +31,9 @@ pub struct Calibration {
     pub baseline_m: f64,
     /// Difference of the principal points' x coordinates, `cx1 − cx0`, in pixels.
     pub doffs: f64,
+    /// The left camera's principal point `(cx0, cy0)` in pixels (`cam0[0][2]`, `cam0[1][2]`),
+    /// when a file gives it; point clouds use the image centre otherwise.
+    pub principal: Option<(f64, f64)>,
     /// The image size the calibration is for, when the file gives it.
     pub size: Option<(usize, usize)>,
     /// The number of disparities that covers the scene (`ndisp`), when the file gives it.
@@ -46,8 +49,15 @@ impl Calibration {
     /// [`Error::BadInput`] when the focal length or the baseline is not positive and finite,
     /// or `doffs` is not finite.
     pub fn new(focal_px: f64, baseline_m: f64, doffs: f64) -> Result<Self> {
-        let calib =
-            Calibration { focal_px, baseline_m, doffs, size: None, ndisp: None, source: None };
+        let calib = Calibration {
+            focal_px,
+            baseline_m,
+            doffs,
+            principal: None,
+            size: None,
+            ndisp: None,
+            source: None,
+        };
         calib.validate().map_err(Error::bad_input)?;
         Ok(calib)
     }
@@ -142,6 +152,7 @@ impl Calibration {
             focal_px: cam0[0],
             baseline_m: baseline_mm / 1000.0,
             doffs,
+            principal: Some((cam0[2], cam0[3])),
             size,
             ndisp,
             source: Some(path.to_path_buf()),
@@ -173,8 +184,8 @@ impl Calibration {
     }
 }
 
-/// `[fx 0 cx; 0 fy cy; 0 0 1]` → `[fx, fy, cx]`.
-fn matrix(value: &str) -> std::result::Result<[f64; 3], String> {
+/// `[fx 0 cx; 0 fy cy; 0 0 1]` → `[fx, fy, cx, cy]`.
+fn matrix(value: &str) -> std::result::Result<[f64; 4], String> {
     let inner = value.strip_prefix('[').and_then(|v| v.strip_suffix(']')).ok_or_else(|| {
         format!("{:?} is not a [a b c; d e f; g h i] matrix", fsutil::escape(value))
     })?;
@@ -194,7 +205,7 @@ fn matrix(value: &str) -> std::result::Result<[f64; 3], String> {
     if rows[0][0] <= 0.0 {
         return Err(format!("focal length {} is not positive", rows[0][0]));
     }
-    Ok([rows[0][0], rows[1][1], rows[0][2]])
+    Ok([rows[0][0], rows[1][1], rows[0][2], rows[1][2]])
 }
 
 #[cfg(test)]
@@ -222,6 +233,7 @@ dymax=0
         assert_eq!(c.focal_px, 3979.911);
         assert!((c.baseline_m - 0.193001).abs() < 1e-12);
         assert_eq!((c.doffs, c.size, c.ndisp), (124.343, Some((2964, 1988)), Some(270)));
+        assert_eq!(c.principal, Some((1244.772, 1019.507)));
         // Z = f·B / (d + doffs): 3979.911 · 0.193001 / (100 + 124.343).
         let z = c.depth(100.0).unwrap();
         assert!((f64::from(z) - 3979.911 * 0.193001 / 224.343).abs() < 1e-5, "{z}");
