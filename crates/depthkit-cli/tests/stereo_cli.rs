@@ -262,3 +262,44 @@ fn point_cloud_of_the_depth_through_cam0() {
         assert!(got[3] == got[4] && got[4] == got[5], "{got:?}");
     }
 }
+
+/// `depthkit eval --stereo` scores a saved disparity map exactly as `stereo --eval` did, and
+/// refuses a ground truth of another size and an existing report.
+#[test]
+fn eval_stereo_scores_a_saved_disparity_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = scene(dir.path());
+    let out = dir.path().join("out");
+    let o = depthkit(args!["stereo", s, "--out", out, "--name", "t", "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report = dir.path().join("eval.json");
+    let (disp, gt) = (out.join("disp0t.pfm"), s.join("disp0.pfm"));
+    let e = depthkit(args![
+        "eval",
+        "--stereo",
+        disp,
+        "--gt",
+        gt,
+        "--max-disp",
+        "32",
+        "--report",
+        report,
+        "--quiet"
+    ]);
+    assert!(e.status.success(), "{}", stderr(&e));
+    assert!(stdout(&e).contains("bad-2.0"), "{}", stdout(&e));
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    assert_eq!(read(&report)["metrics"], read(&out.join("metrics.json")));
+    // An existing report is kept; a ground truth of another size is one clear error.
+    let again = depthkit(args!["eval", "--stereo", disp, "--gt", gt, "--report", report]);
+    assert_eq!(again.status.code(), Some(2), "{}", stderr(&again));
+    assert!(stderr(&again).contains("already exists"), "{}", stderr(&again));
+    let small = dir.path().join("small.pfm");
+    write_pfm(&small, 10, 2, &[1.0; 20]);
+    let other = dir.path().join("other.json");
+    let bad = depthkit(args!["eval", "--stereo", disp, "--gt", small, "--report", other]);
+    assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
+    assert!(stderr(&bad).contains("10×2") && !other.exists(), "{}", stderr(&bad));
+}

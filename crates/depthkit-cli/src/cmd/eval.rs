@@ -17,8 +17,34 @@ use crate::Outcome;
 #[derive(Debug, Args)]
 pub struct EvalArgs {
     /// Dataset folder: the DIODE root, a split (val/) or one domain (val/indoors).
-    #[arg(long, value_name = "DIR")]
-    pub data: PathBuf,
+    #[arg(long, value_name = "DIR", required_unless_present = "stereo")]
+    pub data: Option<PathBuf>,
+
+    /// Score a stereo disparity map (PFM, +inf where invalid, e.g. `depthkit stereo`'s
+    /// disp0<NAME>.pfm or another matcher's) against --gt, as Middlebury's evaldisp does:
+    /// bad-1.0, bad-2.0, bad-4.0 (invalid pixels count as bad), average and RMS error, written
+    /// to --report.
+    #[arg(
+        long,
+        value_name = "DISP.pfm",
+        requires = "gt",
+        conflicts_with_all = ["data", "model", "pred_dir"],
+        help_heading = "Stereo"
+    )]
+    pub stereo: Option<PathBuf>,
+
+    /// Ground-truth disparities for --stereo (PFM, +inf where unknown; Middlebury's disp0.pfm).
+    #[arg(long, value_name = "GT.pfm", requires = "stereo", help_heading = "Stereo")]
+    pub gt: Option<PathBuf>,
+
+    /// Score only where this mask is 255 (Middlebury's mask0nocc.png: non-occluded pixels).
+    #[arg(long, value_name = "FILE", requires = "stereo", help_heading = "Stereo")]
+    pub mask: Option<PathBuf>,
+
+    /// Clip valid predicted disparities to [0, N] before scoring (evaldisp's maxdisp; the
+    /// scene's ndisp).
+    #[arg(long, value_name = "N", requires = "stereo", help_heading = "Stereo")]
+    pub max_disp: Option<u32>,
 
     /// Model to run: a Depth Anything V2 hub id (optionally `@revision`), a local model folder
     /// or an original checkpoint, as for `predict` [default: depth-anything/Depth-Anything-V2-Small-hf
@@ -161,6 +187,12 @@ fn worst_path(report: &Path) -> PathBuf {
 
 /// Runs `depthkit eval`.
 pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
+    if let Some(disp) = &args.stereo {
+        return run_stereo(&args, disp);
+    }
+    let Some(data) = args.data.as_deref() else {
+        anyhow::bail!("--data DIR is required (or --stereo DISP.pfm --gt GT.pfm)");
+    };
     // Flags first, then outputs, then the (slow) work.
     let range =
         DepthRange::new(args.min_depth, args.max_depth).context("--min-depth / --max-depth")?;
@@ -173,26 +205,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
     if let Some(f) = args.val_split {
         anyhow::ensure!((0.0..=1.0).contains(&f), "--val-split must be in [0, 1], got {f}");
     }
-    let report_dir = match args.report.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    common::check_out_dir(&report_dir, "the --report folder")?;
-    anyhow::ensure!(
-        !args.report.is_dir(),
-        "--report {} is a folder; name a file",
-        depthkit::fsutil::shown(&args.report)
-    );
     let worst_file = args.worst.map(|_| worst_path(&args.report));
-    if !args.overwrite {
-        for path in std::iter::once(&args.report).chain(worst_file.as_ref()) {
-            anyhow::ensure!(
-                !path.exists(),
-                "{} already exists (pass --overwrite to replace it)",
-                path.display()
-            );
-        }
-    }
+    check_report(&args.report, args.overwrite, worst_file.as_deref())?;
 
     let spec = match &args.pred_dir {
         Some(dir) => SourceSpec::PredDir {
@@ -232,13 +246,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
         val_split: args.val_split.unwrap_or(run_val_split),
         seed: args.seed.unwrap_or(run_seed),
     };
-    let (samples, warnings) = runner::select_samples(&args.data, &selection)
-        .with_context(|| format!("reading the dataset {}", args.data.display()))?;
+    let (samples, warnings) = runner::select_samples(data, &selection)
+        .with_context(|| format!("reading the dataset {}", data.display()))?;
     for w in &warnings {
         eprintln!("warning: {w}");
     }
 
-    let mut opts = EvalOptions::new(&args.data);
+    let mut opts = EvalOptions::new(data);
     opts.range = range;
     opts.align = args.align.into();
     opts.subset = subset.as_str().to_string();
@@ -288,6 +302,71 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
         let drawn = worst::write_worst_figure(&report, &samples, source.as_ref(), n, path)
             .with_context(|| format!("drawing the worst images into {}", path.display()))?;
         eprintln!("worst {drawn} image(s) by AbsRel drawn in {}", path.display());
+    }
+    Ok(Outcome::Success)
+}
+
+/// The report (and the worst-images figure) may be written: its folder exists and is
+/// writable, it is not a folder, and nothing is there unless --overwrite.
+fn check_report(report: &Path, overwrite: bool, worst: Option<&Path>) -> anyhow::Result<()> {
+    let report_dir = match report.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    common::check_out_dir(&report_dir, "the --report folder")?;
+    anyhow::ensure!(
+        !report.is_dir(),
+        "--report {} is a folder; name a file",
+        depthkit::fsutil::shown(report)
+    );
+    if !overwrite {
+        for path in std::iter::once(report).chain(worst) {
+            anyhow::ensure!(
+                !path.exists(),
+                "{} already exists (pass --overwrite to replace it)",
+                path.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// `depthkit eval --stereo DISP.pfm --gt GT.pfm`: the Middlebury metrics of one disparity map,
+/// printed and written to --report.
+fn run_stereo(args: &EvalArgs, disp: &Path) -> anyhow::Result<Outcome> {
+    use depthkit::fsutil::{self, shown};
+    use depthkit::stereo;
+    let gt_path = args.gt.as_deref().context("--stereo needs --gt GT.pfm")?;
+    check_report(&args.report, args.overwrite, None)?;
+    let pred = stereo::read_pfm(disp)?;
+    let gt = stereo::read_pfm(gt_path)?;
+    anyhow::ensure!(
+        (pred.width, pred.height) == (gt.width, gt.height),
+        "{} is {}×{}, but the ground truth {} is {}×{}",
+        shown(disp),
+        pred.width,
+        pred.height,
+        shown(gt_path),
+        gt.width,
+        gt.height
+    );
+    let mask = match &args.mask {
+        Some(p) => Some(stereo::read_mask(p, gt.width, gt.height)?),
+        None => None,
+    };
+    let m = stereo::stereo_metrics(&pred, &gt, mask.as_deref(), args.max_disp.map(|n| n as f32))?;
+    println!("{}", m.summary());
+    let report = serde_json::json!({
+        "disparity": disp.display().to_string(),
+        "ground_truth": gt_path.display().to_string(),
+        "mask": args.mask.as_ref().map(|p| p.display().to_string()),
+        "max_disp": args.max_disp,
+        "metrics": m,
+    });
+    let json = serde_json::to_string_pretty(&report)? + "\n";
+    fsutil::write_bytes_atomic(&args.report, json.as_bytes())?;
+    if !args.quiet {
+        eprintln!("wrote {}", shown(&args.report));
     }
     Ok(Outcome::Success)
 }
