@@ -9,6 +9,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod cmd;
+mod serve;
 
 /// Monocular depth estimation: Depth Anything V2 inference, DIODE data, training and evaluation.
 #[derive(Debug, Parser)]
@@ -25,6 +26,7 @@ enum Command {
     Synth(cmd::synth::SynthArgs),
     Show(cmd::show::ShowArgs),
     Stereo(cmd::stereo::StereoArgs),
+    Serve(cmd::serve::ServeArgs),
     /// Score a model or saved predictions on DIODE: standard metrics, alignment, JSON report.
     ///
     /// AbsRel, SqRel, RMSE, RMSE(log), log10, SILog (λ = 0.5, not ×100) and δ < 1.25, 1.25²,
@@ -61,6 +63,7 @@ fn main() -> ExitCode {
         Command::Synth(args) => cmd::synth::run(args),
         Command::Show(args) => cmd::show::run(args),
         Command::Stereo(args) => cmd::stereo::run(args),
+        Command::Serve(args) => cmd::serve::run(args),
         Command::Eval(args) => cmd::eval::run(args),
         Command::Train(args) => cmd::train::run(args),
         Command::Demo(args) => cmd::demo::run(args),

@@ -19,9 +19,17 @@ pub fn write_npy(map: &DepthMap, path: &Path) -> Result<()> {
     npy::write_npy_f32(path, &[map.height, map.width], &map.data)
 }
 
+/// The bytes [`write_npy`] writes: `map` as a float32 `.npy` of shape [height, width].
+pub fn npy_bytes(map: &DepthMap) -> Result<Vec<u8>> {
+    npy::encode_npy_f32(&[map.height, map.width], &map.data)
+}
+
 /// The `Software` text chunk of every PNG depthkit writes (also the `Software` comment of its
 /// PLY files and the `"software"` field of its JSON reports); [`is_own_output`] looks for it.
 pub const SOFTWARE: &str = "depthkit";
+
+/// What in-memory encoders name in their errors (there is no file).
+pub(crate) const IN_MEMORY: &str = "(in memory)";
 
 /// Encodes an image to PNG bytes in memory, marked as depthkit's (a `Software` text chunk).
 pub(crate) fn encode_png(
@@ -51,7 +59,17 @@ pub(crate) fn encode_png(
 
 /// Writes an 8-bit grayscale PNG atomically.
 pub fn write_gray_png(img: &GrayImage, path: &Path) -> Result<()> {
-    let bytes = encode_png(
+    let bytes = encode_gray(img).map_err(|e| Error::image(path, e))?;
+    fsutil::write_bytes_atomic(path, &bytes)
+}
+
+/// The bytes [`write_gray_png`] writes.
+pub fn gray_png_bytes(img: &GrayImage) -> Result<Vec<u8>> {
+    encode_gray(img).map_err(|e| Error::image(IN_MEMORY, e))
+}
+
+fn encode_gray(img: &GrayImage) -> std::result::Result<Vec<u8>, String> {
+    encode_png(
         img.width(),
         img.height(),
         png::ColorType::Grayscale,
@@ -59,12 +77,20 @@ pub fn write_gray_png(img: &GrayImage, path: &Path) -> Result<()> {
         &[],
         img.as_raw(),
     )
-    .map_err(|e| Error::image(path, e))?;
-    fsutil::write_bytes_atomic(path, &bytes)
 }
 
 /// Writes `map` as a 16-bit grayscale PNG with its value range in `tEXt` chunks.
 pub fn write_png16(map: &DepthMap, path: &Path) -> Result<()> {
+    let bytes = encode_png16(map).map_err(|e| Error::image(path, e))?;
+    fsutil::write_atomic(path, |w| w.write_all(&bytes).map_err(|e| Error::io(path, e)))
+}
+
+/// The bytes [`write_png16`] writes.
+pub fn png16_bytes(map: &DepthMap) -> Result<Vec<u8>> {
+    encode_png16(map).map_err(|e| Error::image(IN_MEMORY, e))
+}
+
+fn encode_png16(map: &DepthMap) -> std::result::Result<Vec<u8>, String> {
     let (lo, hi) = map.range().unwrap_or((0.0, 0.0));
     let span = hi - lo;
     let mut data = Vec::with_capacity(map.data.len() * 2);
@@ -86,7 +112,7 @@ pub fn write_png16(map: &DepthMap, path: &Path) -> Result<()> {
         ("depthkit:kind", kind.to_string()),
         ("depthkit:decode", "value = min + q / 65535 * (max - min)".to_string()),
     ];
-    let bytes = encode_png(
+    encode_png(
         map.width as u32,
         map.height as u32,
         png::ColorType::Grayscale,
@@ -94,8 +120,6 @@ pub fn write_png16(map: &DepthMap, path: &Path) -> Result<()> {
         &text,
         &data,
     )
-    .map_err(|e| Error::image(path, e))?;
-    fsutil::write_atomic(path, |w| w.write_all(&bytes).map_err(|e| Error::io(path, e)))
 }
 
 /// True when `path` is a file depthkit writes as an output: a PNG carrying depthkit's

@@ -154,6 +154,16 @@ impl DepthAnything {
         &self.device
     }
 
+    /// The `(H, W)` the network sees for an image of `width × height` (the size rule, then
+    /// any padding): images with equal input sizes share a forward in
+    /// [`predict_batch`](Self::predict_batch).
+    ///
+    /// # Errors
+    /// [`Error::BadInput`] for an empty image or one too elongated for the size rule.
+    pub fn input_size(&self, width: usize, height: usize) -> Result<(usize, usize)> {
+        transform::input_size(height, width, &self.processor)
+    }
+
     /// `pixel_values` for one image, as a [1, 3, H, W] tensor on the model's device.
     pub fn pixel_values(&self, image: &RgbImage) -> Result<Tensor> {
         let pv = transform::preprocess(image, &self.processor)?;

@@ -69,6 +69,35 @@ impl Predictor {
         }
     }
 
+    /// The depth maps of `images`, each at its own size. Depth Anything runs the images that
+    /// preprocess to the same size ([`input_size`](Self::input_size)) through the network
+    /// together ([`DepthAnything::predict_batch`]); a training run predicts them one by one.
+    ///
+    /// # Errors
+    /// As [`predict`](Self::predict), for the first image that fails (no result is returned).
+    pub fn predict_batch(&self, images: &[RgbImage]) -> Result<Vec<DepthMap>> {
+        match self {
+            Predictor::DepthAnything(m) => m.predict_batch(images),
+            Predictor::Run(m) => images.iter().map(|image| m.predict(image)).collect(),
+        }
+    }
+
+    /// The `(H, W)` the network sees for an image of `width × height`; images with equal input
+    /// sizes can share a batch. A training run's U-Net sees every image at its training size.
+    ///
+    /// # Errors
+    /// [`Error::BadInput`](crate::Error::BadInput) for an empty image, or one too elongated for
+    /// Depth Anything's size rule (refused here before any work).
+    pub fn input_size(&self, width: usize, height: usize) -> Result<(usize, usize)> {
+        match self {
+            Predictor::DepthAnything(m) => m.input_size(width, height),
+            Predictor::Run(_) if width == 0 || height == 0 => {
+                Err(crate::Error::bad_input(format!("image has no pixels ({height}x{width})")))
+            }
+            Predictor::Run(m) => Ok((m.config().img_size, m.config().img_size)),
+        }
+    }
+
     /// What the values are: relative (disparity-like, larger = nearer) or metric (metres).
     pub fn kind(&self) -> DepthKind {
         match self {

@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+pub mod http;
 pub mod python;
+pub mod server;
 
 /// `&[&OsStr]` from anything that is `AsRef<OsStr>` (strings, paths).
 macro_rules! args {

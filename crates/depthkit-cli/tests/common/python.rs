@@ -1,5 +1,5 @@
-//! A Python environment for the tests that check depthkit's files with code depthkit did not
-//! write (`plyfile`, numpy): a virtual environment under the target folder, made once from the
+//! A Python environment for the tests that check depthkit with code depthkit did not write
+//! (`plyfile` and numpy read its files, `tritonclient` calls its server): a virtual environment under the target folder, made once from the
 //! committed `tests/python/requirements.txt` (pinned versions, from PyPI) and reused; a file
 //! lock keeps parallel tests from making it twice.
 
@@ -10,7 +10,8 @@ use std::process::{Command, Output};
 /// new environment.
 const REQUIREMENTS: &str = include_str!("../python/requirements.txt");
 
-/// The folder of the committed test scripts (`read_ply.py`, `align_reference.py`).
+/// The folder of the committed test scripts (`read_ply.py`, `align_reference.py`,
+/// `triton_infer.py`).
 pub fn scripts() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python")
 }

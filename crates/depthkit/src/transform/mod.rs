@@ -228,6 +228,25 @@ pub fn target_size(height: usize, width: usize, cfg: &ProcessorConfig) -> Result
     Ok((h as usize, w as usize))
 }
 
+/// The `(H, W)` of [`preprocess`]'s output for an image of `height × width`: [`target_size`],
+/// then the padding to multiples of `size_divisor` when `do_pad`. Images with the same input
+/// size can run through the network as one batch.
+///
+/// # Errors
+/// Those of [`target_size`] (an empty image, an invalid config, a side that rounds to 0).
+pub fn input_size(height: usize, width: usize, cfg: &ProcessorConfig) -> Result<(usize, usize)> {
+    let (h, w) = target_size(height, width, cfg)?;
+    Ok(match (cfg.do_pad, cfg.size_divisor) {
+        (true, Some(d)) if d > 0 => (padded(h, d), padded(w, d)),
+        _ => (h, w),
+    })
+}
+
+/// `n` rounded up to a multiple of `divisor` (the processor's `pad_image`).
+fn padded(n: usize, divisor: usize) -> usize {
+    n.div_ceil(divisor) * divisor
+}
+
 /// The model input: one image as CHW float32, RGB.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PixelValues {
@@ -307,8 +326,7 @@ pub fn preprocess(img: &RgbImage, cfg: &ProcessorConfig) -> Result<PixelValues> 
 /// Centre zero-padding to multiples of `divisor` (`DPTImageProcessor.pad_image`): the smaller
 /// half of the padding goes on the top / left.
 fn pad_center(pv: PixelValues, divisor: usize) -> PixelValues {
-    let new = |n: usize| n.div_ceil(divisor) * divisor;
-    let (nh, nw) = (new(pv.height), new(pv.width));
+    let (nh, nw) = (padded(pv.height, divisor), padded(pv.width, divisor));
     if (nh, nw) == (pv.height, pv.width) {
         return pv;
     }
@@ -393,6 +411,25 @@ mod tests {
         }
         assert!(target_size(100, 10000, &cfg).is_err());
         assert!(target_size(0, 5, &cfg).is_err());
+    }
+
+    #[test]
+    fn input_size_is_what_preprocess_makes() {
+        let plain = ProcessorConfig::default();
+        let padded = ProcessorConfig {
+            do_pad: true,
+            size_divisor: Some(32),
+            ensure_multiple_of: 1,
+            ..ProcessorConfig::default()
+        };
+        for cfg in [&plain, &padded] {
+            for (w, h) in [(64, 48), (37, 91), (14, 14)] {
+                let pv = preprocess(&RgbImage::new(w, h), cfg).unwrap();
+                let got = input_size(h as usize, w as usize, cfg).unwrap();
+                assert_eq!(got, (pv.height, pv.width), "{w}x{h}, pad {}", cfg.do_pad);
+            }
+        }
+        assert!(input_size(100, 10000, &plain).is_err());
     }
 
     #[test]

@@ -81,6 +81,14 @@ pub fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
     fsutil::write_bytes_atomic(path, &bytes)
 }
 
+/// The bytes [`save_png`] writes: `img` as PNG, marked as depthkit's.
+///
+/// # Errors
+/// [`Error::Image`] when encoding fails (e.g. an empty image).
+pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
+    encode(img, Format::Png, Path::new(crate::output::IN_MEMORY))
+}
+
 /// Writes `img` to `path` atomically, as PNG or JPEG according to the extension
 /// (`.png`, `.jpg`, `.jpeg`, any case).
 ///

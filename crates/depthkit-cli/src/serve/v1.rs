@@ -1,0 +1,268 @@
+//! depthkit's own routes: `POST /v1/depth`, `GET /v1/models`, the health checks, `/metrics`
+//! and the page placeholder.
+//!
+//! `/v1/depth` answers with the bytes `depthkit predict` would write for the image (the same
+//! library encoders, in memory) and the metadata in headers, or all of it as JSON.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Query, Request, State};
+use axum::http::{header, HeaderMap, HeaderName, HeaderValue, StatusCode};
+use axum::response::{Html, IntoResponse, Response};
+use axum::Json;
+use depthkit::pipeline::DepthMap;
+use depthkit::viz::{self, Colormap};
+use depthkit::{output, Predictor};
+use serde::Deserialize;
+
+use super::batcher::Done;
+use super::error::ApiError;
+use super::{input, kind_name, AppState, ModelInfo};
+
+/// What `/v1/depth` returns (`?output=`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    /// float32 `[H, W]` `.npy`: the pipeline's `predicted_depth` (`predict`'s `<stem>.npy`).
+    Npy,
+    /// The pipeline's 8-bit depth PNG (`<stem>.png`).
+    Png,
+    /// 16-bit PNG with its range in text chunks (`--png16`).
+    Png16,
+    /// The colour map (`--color`).
+    Color,
+    /// The image and the colour map side by side (`--side-by-side`).
+    SideBySide,
+    /// The metadata and the depth as rows of numbers.
+    Json,
+}
+
+impl Output {
+    const NAMES: &'static str = "npy, png, png16, color, side-by-side, json";
+
+    fn parse(s: Option<&str>) -> Result<Self, ApiError> {
+        Ok(match s.unwrap_or("npy") {
+            "npy" => Output::Npy,
+            "png" => Output::Png,
+            "png16" => Output::Png16,
+            "color" => Output::Color,
+            "side-by-side" => Output::SideBySide,
+            "json" => Output::Json,
+            other => {
+                return Err(ApiError::bad_request(
+                    "bad_query",
+                    format!("output={other}: expected one of {}", Self::NAMES),
+                ))
+            }
+        })
+    }
+}
+
+/// The query of `/v1/depth`; an unknown parameter is an error, so that a typo is not ignored.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthQuery {
+    output: Option<String>,
+    colormap: Option<String>,
+}
+
+/// `POST /v1/depth`.
+pub async fn depth(
+    State(state): State<Arc<AppState>>,
+    query: Result<Query<DepthQuery>, QueryRejection>,
+    req: Request,
+) -> Result<Response, ApiError> {
+    let Query(q) = query.map_err(|e| ApiError::bad_request("bad_query", e.body_text()))?;
+    let output = Output::parse(q.output.as_deref())?;
+    let cmap = match q.colormap.as_deref() {
+        None => Colormap::Spectral,
+        Some(name) => name
+            .parse::<Colormap>()
+            .map_err(|e| ApiError::bad_request("bad_query", format!("colormap={name}: {e}")))?,
+    };
+    let model = state.model()?;
+    let mut admitted = state.admit(1)?;
+    let bytes = input::image_from_request(req, state.max_body).await?;
+    let prediction = state.predict(&mut admitted, bytes).await?;
+    let decode = prediction.decode;
+    let run = matches!(*model.predictor, Predictor::Run(_));
+    let start = Instant::now();
+    let encoded = tokio::task::spawn_blocking(move || encode(output, cmap, run, prediction.done))
+        .await
+        .map_err(|e| ApiError::internal(format!("encoding failed: {e}")))??;
+    let timing =
+        Timing { decode, queue: encoded.queued, infer: encoded.infer, encode: start.elapsed() };
+    let mut response = encoded.body.into_response();
+    let headers = response.headers_mut();
+    headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(encoded.content_type));
+    if let Some(name) = encoded.file_name {
+        let disposition = format!("inline; filename=\"{name}\"");
+        if let Ok(v) = HeaderValue::from_str(&disposition) {
+            headers.insert(header::CONTENT_DISPOSITION, v);
+        }
+    }
+    meta_headers(headers, model, &encoded.meta, &timing);
+    Ok(response)
+}
+
+/// What the headers and the JSON variant say about a result.
+struct Meta {
+    width: usize,
+    height: usize,
+    range: Option<(f32, f32)>,
+    kind: &'static str,
+    batch_size: usize,
+}
+
+struct Timing {
+    decode: Duration,
+    queue: Duration,
+    infer: Duration,
+    encode: Duration,
+}
+
+struct Encoded {
+    body: Vec<u8>,
+    content_type: &'static str,
+    file_name: Option<&'static str>,
+    meta: Meta,
+    queued: Duration,
+    infer: Duration,
+}
+
+/// The response body for `output`, made by the encoders `depthkit predict` writes files with.
+fn encode(output: Output, cmap: Colormap, run: bool, done: Done) -> Result<Encoded, ApiError> {
+    let depth = &done.depth;
+    let meta = Meta {
+        width: depth.width,
+        height: depth.height,
+        range: depth.range(),
+        kind: kind_name(depth.kind),
+        batch_size: done.batch_size,
+    };
+    let lib = |e: depthkit::Error| ApiError::internal(format!("encoding failed: {e}"));
+    let colored =
+        || viz::colorize(&depth.data, depth.width, depth.height, cmap, None, None).map_err(lib);
+    let png = "image/png";
+    let (body, content_type, file_name) = match output {
+        Output::Npy => (output::npy_bytes(depth).map_err(lib)?, "application/x-npy", "depth.npy"),
+        Output::Png => {
+            (output::gray_png_bytes(&depth.to_gray().map_err(lib)?).map_err(lib)?, png, "depth.png")
+        }
+        Output::Png16 => (output::png16_bytes(depth).map_err(lib)?, png, "depth_16bit.png"),
+        Output::Color => (viz::png_bytes(&colored()?).map_err(lib)?, png, "depth_color.png"),
+        Output::SideBySide if run => {
+            // A training run: the tutorial's figure, as `predict --side-by-side` draws it.
+            let figure = crate::cmd::demo::prediction_figure(&done.image, depth)
+                .map_err(|e| ApiError::internal(format!("encoding failed: {e:#}")))?;
+            (viz::png_bytes(&figure.render()).map_err(lib)?, png, "depth_side.png")
+        }
+        Output::SideBySide => {
+            // Input | colour map with a white gap, as `predict --side-by-side`.
+            let side = viz::side_by_side(&[&done.image, &colored()?], 50);
+            (viz::png_bytes(&side).map_err(lib)?, png, "depth_side.png")
+        }
+        Output::Json => (json_body(&meta, depth)?, "application/json", ""),
+    };
+    let file_name = (!file_name.is_empty()).then_some(file_name);
+    Ok(Encoded { body, content_type, file_name, meta, queued: done.queued, infer: done.infer })
+}
+
+/// `{"width", "height", "kind", "min", "max", "batch_size", "depth": [[row], ...]}`, written
+/// row by row (a large map as a JSON tree would take many times its size).
+fn json_body(meta: &Meta, depth: &DepthMap) -> Result<Vec<u8>, ApiError> {
+    let head = serde_json::json!({
+        "width": meta.width,
+        "height": meta.height,
+        "kind": meta.kind,
+        "min": meta.range.map(|r| r.0),
+        "max": meta.range.map(|r| r.1),
+        "batch_size": meta.batch_size,
+    });
+    let mut out = serde_json::to_vec(&head).map_err(|e| ApiError::internal(e.to_string()))?;
+    out.pop(); // the closing brace; the depth rows follow
+    out.extend_from_slice(b",\"depth\":[");
+    for (i, row) in depth.data.chunks(depth.width.max(1)).enumerate() {
+        if i > 0 {
+            out.push(b',');
+        }
+        serde_json::to_writer(&mut out, row).map_err(|e| ApiError::internal(e.to_string()))?;
+    }
+    out.extend_from_slice(b"]}");
+    Ok(out)
+}
+
+fn meta_headers(headers: &mut HeaderMap, model: &ModelInfo, meta: &Meta, t: &Timing) {
+    let ms = |d: Duration| d.as_secs_f64() * 1000.0;
+    let mut put = |name: &'static str, value: String| {
+        if let Ok(v) = HeaderValue::from_str(&value) {
+            headers.insert(HeaderName::from_static(name), v);
+        }
+    };
+    put("x-depthkit-model", model.name.clone());
+    put("x-depthkit-kind", meta.kind.to_string());
+    put("x-depthkit-size", format!("{}x{}", meta.width, meta.height));
+    if let Some((lo, hi)) = meta.range {
+        put("x-depthkit-min", lo.to_string());
+        put("x-depthkit-max", hi.to_string());
+    }
+    put("x-depthkit-batch-size", meta.batch_size.to_string());
+    put(
+        "server-timing",
+        format!(
+            "decode;dur={:.2}, queue;dur={:.2}, infer;dur={:.2}, encode;dur={:.2}",
+            ms(t.decode),
+            ms(t.queue),
+            ms(t.infer),
+            ms(t.encode)
+        ),
+    );
+}
+
+/// `GET /v1/models`.
+pub async fn models(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+    let model = state.model().ok();
+    Json(serde_json::json!({
+        "models": [{
+            "name": state.model_name,
+            "ready": model.is_some(),
+            "source": model.map(|m| m.source.clone()),
+            "kind": model.map(|m| m.kind_name()),
+            "loaded_in_s": model.map(|m| m.loaded_in.as_secs_f64()),
+            "max_batch": state.max_batch,
+            "max_body_bytes": state.max_body,
+            "max_image_pixels": state.limits.max_pixels,
+            "outputs": ["npy", "png", "png16", "color", "side-by-side", "json"],
+        }]
+    }))
+}
+
+/// `GET /healthz`: the process answers.
+pub async fn healthz() -> Json<serde_json::Value> {
+    Json(serde_json::json!({ "status": "ok" }))
+}
+
+/// `GET /readyz`: 200 once the model is loaded, 503 before.
+pub async fn readyz(State(state): State<Arc<AppState>>) -> Response {
+    let ready = state.metrics.ready.load(Ordering::Relaxed);
+    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (status, Json(serde_json::json!({ "ready": ready, "model": state.model_name }))).into_response()
+}
+
+/// `GET /metrics`.
+pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
+    let content_type = "text/plain; version=0.0.4; charset=utf-8";
+    ([(header::CONTENT_TYPE, content_type)], state.metrics.render()).into_response()
+}
+
+/// `GET /`: the page is not built yet.
+pub async fn index() -> Html<&'static str> {
+    Html(
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>depthkit serve</title></head>\
+         <body><h1>depthkit serve</h1><p>The web page is not built yet. The API: \
+         <code>POST /v1/depth</code>, <code>GET /v1/models</code>, the Open Inference Protocol \
+         under <code>/v2</code>; see docs/serve.md.</p></body></html>\n",
+    )
+}
