@@ -75,6 +75,8 @@ fn depth_outputs_are_predicts_files_byte_for_byte() {
     let r = post(&s.addr, "/v1/depth?output=json", "image/png", &bytes);
     let j = r.json();
     assert_eq!((j["width"].as_u64(), j["height"].as_u64()), (Some(640), Some(480)));
+    assert_eq!((j["model"].as_str(), j["kind"].as_str()), (Some("micro-fast"), Some("relative")));
+    assert!(j["timing_ms"]["infer"].as_f64().is_some_and(|t| t > 0.0), "{}", j["timing_ms"]);
     let rows = j["depth"].as_array().unwrap();
     assert_eq!(rows.len(), 480);
     let values: Vec<f32> = rows
@@ -360,6 +362,27 @@ fn sigterm_finishes_the_admitted_requests_then_exits_0() {
     assert_eq!(status.code(), Some(0), "{}", s.log());
     assert!(s.log().contains("SIGTERM: stopped after answering"), "{}", s.log());
     assert!(std::net::TcpStream::connect(&s.addr).is_err(), "still accepting after exit");
+}
+
+#[test]
+fn a_request_that_stalls_times_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = fast_model(dir.path());
+    let s = Server::start(args!["--model", model, "--request-timeout-s", "1"]);
+    let mut stream = http::connect(&s.addr);
+    // Promises 1000 bytes, sends 10.
+    let head = http::head(
+        "POST",
+        "/v1/depth",
+        &[("Content-Type", "image/png"), ("Content-Length", "1000")],
+    );
+    stream.write_all(&head).unwrap();
+    stream.write_all(&[0u8; 10]).unwrap();
+    let start = std::time::Instant::now();
+    let r = http::read_response(&mut stream).unwrap();
+    assert_eq!((r.status, r.json()["error"]["code"].as_str()), (503, Some("timeout")));
+    assert!(start.elapsed() < Duration::from_secs(10));
+    assert_eq!(metric(&get(&s.addr, "/metrics").text(), "depthkit_in_flight_requests"), 0.0);
 }
 
 #[test]

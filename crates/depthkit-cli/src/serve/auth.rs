@@ -44,7 +44,11 @@ fn same(a: &[u8], b: &[u8]) -> bool {
 }
 
 /// The middleware: 401 unless the request carries `Authorization: Bearer <key>`.
-pub async fn require(State(key): State<Arc<Option<String>>>, req: Request, next: Next) -> Response {
+pub async fn require(
+    State((key, max_body)): State<(Arc<Option<String>>, usize)>,
+    req: Request,
+    next: Next,
+) -> Response {
     let Some(key) = key.as_deref() else { return next.run(req).await };
     if OPEN_ROUTES.contains(&req.uri().path()) {
         return next.run(req).await;
@@ -57,14 +61,21 @@ pub async fn require(State(key): State<Arc<Option<String>>>, req: Request, next:
     });
     match token {
         Some(t) if same(t, key.as_bytes()) => next.run(req).await,
-        Some(_) => unauthorized("the bearer token does not match the server's key", v2),
-        None => unauthorized("this server needs an API key: send Authorization: Bearer <key>", v2),
+        Some(_) => {
+            unauthorized(req, max_body, "the bearer token does not match the server's key", v2)
+                .await
+        }
+        None => {
+            let message = "this server needs an API key: send Authorization: Bearer <key>";
+            unauthorized(req, max_body, message, v2).await
+        }
     }
 }
 
-fn unauthorized(message: &str, v2: bool) -> Response {
+async fn unauthorized(req: Request, max_body: usize, message: &str, v2: bool) -> Response {
     let err = ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", message);
-    if v2 { err.v2() } else { err }.into_response()
+    let err = if v2 { err.v2() } else { err };
+    super::input::refuse(req, max_body, err).await.into_response()
 }
 
 #[cfg(test)]

@@ -56,6 +56,20 @@ pub fn check_headers(headers: &HeaderMap, limit: usize) -> Result<(), ApiError> 
     Ok(())
 }
 
+/// [`refuse`] for what [`check_headers`] refused: a declared length up to twice the limit is
+/// read (it is about to arrive); beyond that the connection is closed unread.
+pub async fn refuse_declared(req: Request, limit: usize, err: ApiError) -> ApiError {
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok()?.parse::<u64>().ok())
+        .unwrap_or(0);
+    if declared <= 2 * limit as u64 && !expects_continue(&req) {
+        drain(req.into_body(), 2 * limit).await;
+    }
+    err
+}
+
 /// Reads a whole body, refusing it with 413 as soon as it passes `limit` bytes.
 pub async fn read_body(mut body: Body, limit: usize, hint: Option<u64>) -> Result<Bytes, ApiError> {
     let mut buf = Vec::with_capacity(hint.unwrap_or(0).min(limit as u64) as usize);
@@ -65,12 +79,44 @@ pub async fn read_body(mut body: Body, limit: usize, hint: Option<u64>) -> Resul
         })?;
         if let Ok(data) = frame.into_data() {
             if buf.len() + data.len() > limit {
+                // A little past the limit is read and dropped, for the answer's sake.
+                drain(body, limit).await;
                 return Err(too_large(limit));
             }
             buf.extend_from_slice(&data);
         }
     }
     Ok(Bytes::from(buf))
+}
+
+/// Reads and drops at most `cap` bytes of a body (until its end or an error).
+async fn drain(mut body: Body, cap: usize) {
+    let mut seen = 0usize;
+    while seen <= cap {
+        match poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await {
+            Some(Ok(frame)) => seen += frame.data_ref().map_or(0, |d| d.len()),
+            _ => return,
+        }
+    }
+}
+
+/// Answers `err` for a request whose body was not read, after reading it (at most `limit`
+/// bytes): a client still sending when the server closes the connection gets a reset and
+/// may never read the answer.
+///
+/// A client that sent `Expect: 100-continue` waits for the go-ahead before sending its body:
+/// nothing is read then (reading would send the go-ahead), it gets the answer instead.
+pub async fn refuse(req: Request, limit: usize, err: ApiError) -> ApiError {
+    if !expects_continue(&req) {
+        drain(req.into_body(), limit).await;
+    }
+    err
+}
+
+fn expects_continue(req: &Request) -> bool {
+    req.headers()
+        .get(header::EXPECT)
+        .is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"100-continue"))
 }
 
 /// The media type of a request, lower case, without parameters (`None` when absent).
@@ -84,7 +130,9 @@ fn media_type(headers: &HeaderMap) -> Option<String> {
 /// `application/octet-stream`, or no Content-Type), or the `image` field of a
 /// `multipart/form-data` body (else its first file field).
 pub async fn image_from_request(req: Request, limit: usize) -> Result<Bytes, ApiError> {
-    check_headers(req.headers(), limit)?;
+    if let Err(e) = check_headers(req.headers(), limit) {
+        return Err(refuse_declared(req, limit, e).await);
+    }
     let hint = req
         .headers()
         .get(header::CONTENT_LENGTH)
@@ -94,14 +142,20 @@ pub async fn image_from_request(req: Request, limit: usize) -> Result<Bytes, Api
         Some(t) if t.starts_with("image/") => read_body(req.into_body(), limit, hint).await?,
         Some("multipart/form-data") => from_multipart(req, limit).await?,
         Some(other) => {
-            return Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_media_type",
-                format!(
+            let other = other.to_string();
+            return Err(refuse(
+                req,
+                limit,
+                ApiError::new(
+                    StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                    "unsupported_media_type",
+                    format!(
                     "Content-Type {other}: send the image as the body with Content-Type image/* \
                      or application/octet-stream, or as a multipart/form-data field named image"
                 ),
-            ))
+                ),
+            )
+            .await);
         }
     };
     if bytes.is_empty() {

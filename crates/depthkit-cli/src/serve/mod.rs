@@ -28,7 +28,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, Request};
+use axum::extract::{DefaultBodyLimit, Request, State};
 use axum::http::StatusCode;
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -228,37 +228,31 @@ pub fn router(state: Arc<AppState>, api_key: Option<String>, timeout: Duration) 
         .with_state(state)
         // Multipart reads obey this; raw bodies are limited as they are read.
         .layer(DefaultBodyLimit::max(max_body))
-        .layer(middleware::from_fn_with_state(Arc::new(api_key), auth::require))
+        .layer(middleware::from_fn_with_state((Arc::new(api_key), max_body), auth::require))
         .layer(middleware::from_fn_with_state(timeout, time_limit))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(panicked))
         .layer(middleware::from_fn_with_state(metrics, metrics::track))
 }
 
-async fn not_found(req: Request) -> ApiError {
-    let e =
-        ApiError::new(StatusCode::NOT_FOUND, "not_found", format!("no route {}", req.uri().path()));
-    if req.uri().path().starts_with("/v2") {
-        e.v2()
-    } else {
-        e
-    }
+async fn not_found(State(state): State<Arc<AppState>>, req: Request) -> ApiError {
+    let path = req.uri().path().to_string();
+    let e = ApiError::new(StatusCode::NOT_FOUND, "not_found", format!("no route {path}"));
+    let e = if path.starts_with("/v2") { e.v2() } else { e };
+    input::refuse(req, state.max_body, e).await
 }
 
-async fn method_not_allowed(req: Request) -> ApiError {
-    ApiError::new(
+async fn method_not_allowed(State(state): State<Arc<AppState>>, req: Request) -> ApiError {
+    let e = ApiError::new(
         StatusCode::METHOD_NOT_ALLOWED,
         "method_not_allowed",
         format!("{} is not allowed on {}", req.method(), req.uri().path()),
-    )
+    );
+    input::refuse(req, state.max_body, e).await
 }
 
 /// 503 for a request that takes longer than `--request-timeout-s`; dropping its future also
 /// drops its queued image.
-async fn time_limit(
-    axum::extract::State(limit): axum::extract::State<Duration>,
-    req: Request,
-    next: Next,
-) -> Response {
+async fn time_limit(State(limit): State<Duration>, req: Request, next: Next) -> Response {
     let v2 = req.uri().path().starts_with("/v2");
     match tokio::time::timeout(limit, next.run(req)).await {
         Ok(response) => response,

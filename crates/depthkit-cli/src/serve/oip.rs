@@ -190,19 +190,29 @@ async fn infer_model(
     version: Option<&str>,
     req: Request,
 ) -> Result<Response, ApiError> {
-    check_model(&state, name, version)?;
-    state.model().map_err(ApiError::v2)?;
-    let mut admitted = state.admit(1).map_err(ApiError::v2)?;
-    input::check_headers(req.headers(), state.max_body).map_err(ApiError::v2)?;
-    let header_len = match req.headers().get(HEADER_LENGTH) {
-        None => None,
-        Some(v) => Some(
-            v.to_str()
-                .ok()
-                .and_then(|s| s.trim().parse::<usize>().ok())
-                .ok_or_else(|| bad("Inference-Header-Content-Length is not a number"))?,
-        ),
+    // Refusals before the body is read still read it (see `input::refuse`).
+    let checked = (|| {
+        check_model(&state, name, version)?;
+        state.model().map_err(ApiError::v2)?;
+        let admitted = state.admit(1).map_err(ApiError::v2)?;
+        let header_len = match req.headers().get(HEADER_LENGTH) {
+            None => None,
+            Some(v) => Some(
+                v.to_str()
+                    .ok()
+                    .and_then(|s| s.trim().parse::<usize>().ok())
+                    .ok_or_else(|| bad("Inference-Header-Content-Length is not a number"))?,
+            ),
+        };
+        Ok((admitted, header_len))
+    })();
+    let (mut admitted, header_len) = match checked {
+        Ok(v) => v,
+        Err(e) => return Err(input::refuse(req, state.max_body, e).await),
     };
+    if let Err(e) = input::check_headers(req.headers(), state.max_body) {
+        return Err(input::refuse_declared(req, state.max_body, e.v2()).await);
+    }
     let body =
         input::read_body(req.into_body(), state.max_body, None).await.map_err(ApiError::v2)?;
     let (head, binary) = match header_len {

@@ -74,22 +74,32 @@ pub async fn depth(
     query: Result<Query<DepthQuery>, QueryRejection>,
     req: Request,
 ) -> Result<Response, ApiError> {
-    let Query(q) = query.map_err(|e| ApiError::bad_request("bad_query", e.body_text()))?;
-    let output = Output::parse(q.output.as_deref())?;
-    let cmap = match q.colormap.as_deref() {
-        None => Colormap::Spectral,
-        Some(name) => name
-            .parse::<Colormap>()
-            .map_err(|e| ApiError::bad_request("bad_query", format!("colormap={name}: {e}")))?,
+    // Everything that can refuse the request before its body is read; a refusal still reads
+    // the body, so that the client gets the answer rather than a reset connection.
+    let checks = || {
+        let Query(q) = query.map_err(|e| ApiError::bad_request("bad_query", e.body_text()))?;
+        let output = Output::parse(q.output.as_deref())?;
+        let cmap = match q.colormap.as_deref() {
+            None => Colormap::Spectral,
+            Some(name) => name
+                .parse::<Colormap>()
+                .map_err(|e| ApiError::bad_request("bad_query", format!("colormap={name}: {e}")))?,
+        };
+        let model = state.model()?;
+        Ok((output, cmap, model, state.admit(1)?))
     };
-    let model = state.model()?;
-    let mut admitted = state.admit(1)?;
+    let (output, cmap, model, mut admitted) = match checks() {
+        Ok(v) => v,
+        Err(e) => return Err(input::refuse(req, state.max_body, e).await),
+    };
     let bytes = input::image_from_request(req, state.max_body).await?;
     let prediction = state.predict(&mut admitted, bytes).await?;
     let decode = prediction.decode;
     let run = matches!(*model.predictor, Predictor::Run(_));
     let start = Instant::now();
-    let encoded = tokio::task::spawn_blocking(move || encode(output, cmap, run, prediction.done))
+    let name = model.name.clone();
+    let work = move || encode(output, cmap, run, &name, decode, prediction.done);
+    let encoded = tokio::task::spawn_blocking(work)
         .await
         .map_err(|e| ApiError::internal(format!("encoding failed: {e}")))??;
     let timing =
@@ -133,7 +143,14 @@ struct Encoded {
 }
 
 /// The response body for `output`, made by the encoders `depthkit predict` writes files with.
-fn encode(output: Output, cmap: Colormap, run: bool, done: Done) -> Result<Encoded, ApiError> {
+fn encode(
+    output: Output,
+    cmap: Colormap,
+    run: bool,
+    model: &str,
+    decode: Duration,
+    done: Done,
+) -> Result<Encoded, ApiError> {
     let depth = &done.depth;
     let meta = Meta {
         width: depth.width,
@@ -164,22 +181,30 @@ fn encode(output: Output, cmap: Colormap, run: bool, done: Done) -> Result<Encod
             let side = viz::side_by_side(&[&done.image, &colored()?], 50);
             (viz::png_bytes(&side).map_err(lib)?, png, "depth_side.png")
         }
-        Output::Json => (json_body(&meta, depth)?, "application/json", ""),
+        Output::Json => {
+            let t =
+                Timing { decode, queue: done.queued, infer: done.infer, encode: Duration::ZERO };
+            (json_body(&meta, model, &t, depth)?, "application/json", "")
+        }
     };
     let file_name = (!file_name.is_empty()).then_some(file_name);
     Ok(Encoded { body, content_type, file_name, meta, queued: done.queued, infer: done.infer })
 }
 
-/// `{"width", "height", "kind", "min", "max", "batch_size", "depth": [[row], ...]}`, written
-/// row by row (a large map as a JSON tree would take many times its size).
-fn json_body(meta: &Meta, depth: &DepthMap) -> Result<Vec<u8>, ApiError> {
+/// `{"model", "width", "height", "kind", "min", "max", "batch_size", "timing_ms", "depth":
+/// [[row], ...]}`, the rows written one by one (a large map as a JSON tree would take many
+/// times its size). The timing stops before encoding.
+fn json_body(meta: &Meta, model: &str, t: &Timing, depth: &DepthMap) -> Result<Vec<u8>, ApiError> {
+    let ms = |d: Duration| d.as_secs_f64() * 1000.0;
     let head = serde_json::json!({
+        "model": model,
         "width": meta.width,
         "height": meta.height,
         "kind": meta.kind,
         "min": meta.range.map(|r| r.0),
         "max": meta.range.map(|r| r.1),
         "batch_size": meta.batch_size,
+        "timing_ms": { "decode": ms(t.decode), "queue": ms(t.queue), "infer": ms(t.infer) },
     });
     let mut out = serde_json::to_vec(&head).map_err(|e| ApiError::internal(e.to_string()))?;
     out.pop(); // the closing brace; the depth rows follow
