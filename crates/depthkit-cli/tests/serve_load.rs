@@ -3,9 +3,9 @@
 //! `depthkit predict`'s, the server stays up. Then throughput with and without batching.
 //!
 //! It prints latency percentiles, throughput and peak memory (`cargo test --test serve_load --
-//! --nocapture`). For numbers from a real model size: `DEPTHKIT_LOAD_MODEL=<model dir>`
-//! (default: the micro fixture with a 70-pixel size rule), `DEPTHKIT_LOAD_CLIENTS` (8) and
-//! `DEPTHKIT_LOAD_REQUESTS` (requests per client in the throughput runs, 12), in a release
+//! --nocapture`). For numbers from a real model size: `SERVE_LOAD_MODEL=<model dir>`
+//! (default: the micro fixture with a 70-pixel size rule), `SERVE_LOAD_CLIENTS` (8) and
+//! `SERVE_LOAD_REQUESTS` (requests per client in the throughput runs, 12), in a release
 //! build (`cargo test --release ...`).
 
 #[macro_use]
@@ -45,7 +45,7 @@ fn env_usize(name: &str, default: usize) -> usize {
 }
 
 fn model(dir: &Path) -> PathBuf {
-    std::env::var_os("DEPTHKIT_LOAD_MODEL").map_or_else(|| fast_model(dir), PathBuf::from)
+    std::env::var_os("SERVE_LOAD_MODEL").map_or_else(|| fast_model(dir), PathBuf::from)
 }
 
 /// `depthkit predict`'s `.npy` for a good image.
@@ -217,8 +217,8 @@ fn mixed_traffic_is_all_answered_and_batching_helps() {
     drop(s);
 
     // 2. Throughput of one image size, without and with batching.
-    let clients = env_usize("DEPTHKIT_LOAD_CLIENTS", 8);
-    let per_client = env_usize("DEPTHKIT_LOAD_REQUESTS", 12);
+    let clients = env_usize("SERVE_LOAD_CLIENTS", 8);
+    let per_client = env_usize("SERVE_LOAD_REQUESTS", 12);
     let mut rates = Vec::new();
     for max_batch in ["1", "4"] {
         let s = Server::start(args!["--model", model, "--max-batch", max_batch]);

@@ -84,6 +84,11 @@ fn protocol_errors_name_the_problem() {
             assert_eq!(j["outputs"][0]["data"].as_array().unwrap().len(), 480 * 640);
         }
     }
+    let tiny = common::server::png(&image::RgbImage::new(8, 8));
+    let many: Vec<String> = (0..65).map(|_| b64(&tiny)).collect();
+    let r = post_json(infer, input("image", "BYTES", serde_json::json!(many)));
+    assert_eq!(r.status, 400);
+    assert!(r.json()["error"].as_str().unwrap().contains("65 images in one request"));
     let unknown = post_json(
         "/v2/models/other/infer",
         input("image", "BYTES", serde_json::json!([b64(&png)])),

@@ -16,7 +16,8 @@ use crate::Outcome;
 /// Triton, /v2/...), health checks and Prometheus metrics.
 ///
 /// Requests whose images preprocess to the same size run through the network together (up to
-/// --max-batch, waiting at most --max-delay-ms); more than --queue requests at once get 429.
+/// --max-batch, waiting at most --max-delay-ms for each other); beyond --queue images at once a
+/// request gets 429.
 /// SIGTERM or Ctrl-C stops accepting, finishes the admitted requests and exits 0 (a second one
 /// quits at once, 130). The API with curl and tritonclient examples: docs/serve.md.
 #[derive(Debug, Args)]
@@ -46,8 +47,9 @@ pub struct ServeArgs {
           value_parser = clap::value_parser!(u16).range(1..=256))]
     pub max_batch: u16,
 
-    /// How long an image waits for others of its input size to share its forward pass, in
-    /// milliseconds (from its arrival; under load the queue fills batches without waiting).
+    /// How long an image may wait for others of its input size to share its forward pass, in
+    /// milliseconds from its arrival. It waits only while other admitted requests are still
+    /// being read or decoded: a lone request never waits.
     #[arg(long, default_value_t = 10, value_name = "MS")]
     pub max_delay_ms: u64,
 
@@ -64,7 +66,7 @@ pub struct ServeArgs {
     pub max_body_mb: u64,
 
     /// Refuse images with more pixels than this (400; a decompression-bomb guard). Each
-    /// admitted image takes about 7 bytes per pixel while it is decoded and predicted.
+    /// admitted image takes about 10 bytes per pixel while it is decoded, predicted and encoded.
     #[arg(long, default_value_t = 40_000_000, value_name = "N")]
     pub max_image_pixels: u64,
 

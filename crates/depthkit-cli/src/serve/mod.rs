@@ -98,6 +98,8 @@ pub struct AppState {
     pub limits: ImageLimits,
     pub max_body: usize,
     pub max_batch: usize,
+    /// `--queue`: the places of `admission`.
+    queue: usize,
     admission: Arc<Semaphore>,
 }
 
@@ -145,8 +147,19 @@ impl AppState {
         }
     }
 
-    /// Takes `extra` more places for a request that turned out to carry several images.
+    /// Takes `extra` more places for a request that turned out to carry several images (400
+    /// when it carries more than `--queue`: it could never be admitted).
     pub fn grow(&self, admitted: &mut Admitted, extra: usize) -> Result<(), ApiError> {
+        if extra >= self.queue {
+            return Err(ApiError::bad_request(
+                "too_many_images",
+                format!(
+                    "{} images in one request; this server admits at most {} at once (--queue)",
+                    extra + 1,
+                    self.queue
+                ),
+            ));
+        }
         let n = u32::try_from(extra).unwrap_or(u32::MAX);
         match self.admission.clone().try_acquire_many_owned(n) {
             Ok(more) => {
@@ -334,6 +347,7 @@ async fn serve(cfg: Config) -> anyhow::Result<Outcome> {
         limits: cfg.limits,
         max_body: cfg.max_body,
         max_batch: cfg.max_batch,
+        queue: cfg.queue,
         admission: Arc::new(Semaphore::new(cfg.queue)),
     });
     let (stop_tx, stop_rx) = watch::channel(None::<Stop>);
