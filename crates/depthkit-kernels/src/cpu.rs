@@ -130,6 +130,19 @@ pub struct Caches {
 }
 
 impl Caches {
+    /// Caches of the given sizes (KiB for L1d and L2, MiB for the L3 share), for the blocking
+    /// models' tests.
+    #[cfg(test)]
+    pub(crate) fn of(l1d_kib: usize, ways: usize, l2_kib: usize, l3_mib: usize) -> Caches {
+        Caches {
+            l1d: l1d_kib << 10,
+            l1d_ways: ways,
+            l2: l2_kib << 10,
+            l3_per_core: l3_mib << 20,
+            source: "test",
+        }
+    }
+
     /// What is assumed when nothing can be read: 32 KiB 8-way L1d, 512 KiB L2, 2 MiB of L3
     /// per core (the smallest of the x86 server cores of the last decade, so that blocking
     /// derived from it fits everywhere).

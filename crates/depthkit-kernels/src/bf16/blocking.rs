@@ -54,27 +54,17 @@ pub(super) fn blocking() -> Bf16Blocking {
 mod tests {
     use super::*;
 
-    fn caches(l1d_kib: usize, ways: usize, l2_kib: usize, l3_mib: usize) -> Caches {
-        Caches {
-            l1d: l1d_kib << 10,
-            l1d_ways: ways,
-            l2: l2_kib << 10,
-            l3_per_core: l3_mib << 20,
-            source: "test",
-        }
-    }
-
     /// The A block fits in half of L2 and its slab is about four times its rows, all in
     /// whole blocks of 32; the machines of `docs/gemm-bf16-blocking.md` get the values given
     /// there.
     #[test]
     fn derived_bf16_blocking_fits_the_caches() {
         for c in [
-            caches(32, 8, 1024, 16),
-            caches(48, 12, 2048, 2),
-            caches(32, 8, 512, 2),
-            caches(64, 4, 1024, 1),
-            caches(128, 8, 4096, 8),
+            Caches::of(32, 8, 1024, 16),
+            Caches::of(48, 12, 2048, 2),
+            Caches::of(32, 8, 512, 2),
+            Caches::of(64, 4, 1024, 1),
+            Caches::of(128, 8, 4096, 8),
         ] {
             let b = Bf16Blocking::derive(&c);
             assert!(BF16 * b.kc * b.mc <= c.l2 / 2, "{c:?} {b:?}");
@@ -83,10 +73,10 @@ mod tests {
             assert!(whole(b.kc) && whole(b.mc) && whole(b.nc), "{b:?}");
         }
         // AMD Zen 4 (1 MiB L2, 16 MiB of L3 per core here).
-        let zen4 = Bf16Blocking::derive(&caches(32, 8, 1024, 16));
+        let zen4 = Bf16Blocking::derive(&Caches::of(32, 8, 1024, 16));
         assert_eq!((zen4.kc, zen4.mc, zen4.nc), (1024, 256, 4096));
         // Intel Sapphire Rapids (2 MiB L2, about 2 MiB of L3 per core).
-        let spr = Bf16Blocking::derive(&caches(48, 12, 2048, 2));
+        let spr = Bf16Blocking::derive(&Caches::of(48, 12, 2048, 2));
         assert_eq!((spr.kc, spr.mc, spr.nc), (1472, 352, 352));
     }
 }

@@ -130,27 +130,17 @@ mod tests {
     use super::Blocking;
     use crate::cpu::Caches;
 
-    fn caches(l1d_kib: usize, ways: usize, l2_kib: usize, l3_mib: usize) -> Caches {
-        Caches {
-            l1d: l1d_kib << 10,
-            l1d_ways: ways,
-            l2: l2_kib << 10,
-            l3_per_core: l3_mib << 20,
-            source: "test",
-        }
-    }
-
     /// Whatever the caches, both micro-panels fit in L1 and the A block in L2, with the
     /// tile's multiples kept; a smaller L1 or L2 never gets larger blocks.
     #[test]
     fn derived_blocking_fits_the_caches() {
         for (mr, nr) in [(14, 32), (6, 16), (4, 8)] {
             for c in [
-                caches(32, 8, 512, 2),
-                caches(32, 8, 1024, 4),
-                caches(48, 12, 2048, 2),
-                caches(64, 4, 1024, 1),
-                caches(128, 8, 4096, 8),
+                Caches::of(32, 8, 512, 2),
+                Caches::of(32, 8, 1024, 4),
+                Caches::of(48, 12, 2048, 2),
+                Caches::of(64, 4, 1024, 1),
+                Caches::of(128, 8, 4096, 8),
             ] {
                 let b = Blocking::derive(&c, mr, nr);
                 assert_eq!((b.mr, b.nr), (mr, nr));
@@ -158,13 +148,13 @@ mod tests {
                 assert!(4 * b.kc * b.mc <= c.l2 / 4 + 4 * b.kc * mr, "{c:?} {b:?}");
                 assert!(b.mc.is_multiple_of(mr) && b.nc.is_multiple_of(nr), "{b:?}");
             }
-            let small = Blocking::derive(&caches(32, 8, 1024, 2), mr, nr);
-            let large = Blocking::derive(&caches(48, 12, 2048, 2), mr, nr);
+            let small = Blocking::derive(&Caches::of(32, 8, 1024, 2), mr, nr);
+            let large = Blocking::derive(&Caches::of(48, 12, 2048, 2), mr, nr);
             assert!(small.kc <= large.kc && small.kc * small.mc <= large.kc * large.mc);
         }
         // The AVX2 tile on 32 KiB 8-way L1d, 512 KiB L2 (AMD Zen 2 and Zen 3): one way of
         // L1 for A's 6 rows, 4096 / 24 = 170 steps.
-        let zen3 = Blocking::derive(&caches(32, 8, 512, 2), 6, 16);
+        let zen3 = Blocking::derive(&Caches::of(32, 8, 512, 2), 6, 16);
         assert_eq!((zen3.kc, zen3.kc_max, zen3.mc), (170, 325, 192));
     }
 
