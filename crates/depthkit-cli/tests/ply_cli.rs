@@ -19,6 +19,14 @@ fn model(name: &str) -> PathBuf {
     fixtures().join("models").join(name)
 }
 
+/// Runs `depthkit predict --model <fixture model> --out OUT REST`.
+fn predict(name: &str, out: &Path, rest: &[&std::ffi::OsStr]) -> std::process::Output {
+    let model = model(name);
+    let mut all: Vec<&std::ffi::OsStr> = args!["predict", "--model", model, "--out", out].to_vec();
+    all.extend_from_slice(rest);
+    depthkit(&all)
+}
+
 fn image(name: &str) -> PathBuf {
     fixtures().join("images").join(name)
 }
@@ -88,26 +96,25 @@ fn metric_model_point_cloud_read_by_plyfile() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
     let (fx, fy, cx, cy) = (500.0, 510.0, 300.25, 250.5);
-    let o = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-metric"),
-        "--out",
-        out,
-        "--quiet",
-        "--ply",
-        "--ply-stride",
-        "2",
-        "--fx",
-        fx.to_string(),
-        "--fy",
-        fy.to_string(),
-        "--cx",
-        cx.to_string(),
-        "--cy",
-        cy.to_string(),
-        image("rgb_640x480.png")
-    ]);
+    let o = predict(
+        "tiny-metric",
+        &out,
+        args![
+            "--quiet",
+            "--ply",
+            "--ply-stride",
+            "2",
+            "--fx",
+            fx.to_string(),
+            "--fy",
+            fy.to_string(),
+            "--cx",
+            cx.to_string(),
+            "--cy",
+            cy.to_string(),
+            image("rgb_640x480.png")
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("rgb_640x480.ply:"), "{}", stderr(&o));
     let depth = npy::read_npy(&out.join("rgb_640x480.npy")).unwrap();
@@ -132,35 +139,26 @@ fn metric_model_point_cloud_read_by_plyfile() {
 fn field_of_view_and_max_depth() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
-    let first = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-metric"),
-        "--out",
-        out,
-        "--quiet",
-        image("gray_300x200.png")
-    ]);
+    let first = predict("tiny-metric", &out, args!["--quiet", image("gray_300x200.png")]);
     assert!(first.status.success(), "{}", stderr(&first));
     let depth = npy::read_npy(&out.join("gray_300x200.npy")).unwrap();
     let mut sorted = depth.data.clone();
     sorted.sort_by(f32::total_cmp);
     let median = sorted[sorted.len() / 2];
     let out2 = dir.path().join("out2");
-    let o = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-metric"),
-        "--out",
-        out2,
-        "--quiet",
-        "--ply",
-        "--fov-x",
-        "60",
-        "--max-depth",
-        median.to_string(),
-        image("gray_300x200.png")
-    ]);
+    let o = predict(
+        "tiny-metric",
+        &out2,
+        args![
+            "--quiet",
+            "--ply",
+            "--fov-x",
+            "60",
+            "--max-depth",
+            median.to_string(),
+            image("gray_300x200.png")
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let kept = kept(&depth.data, 300, 200, 1, median);
     assert!(kept.len() >= 30_000 && kept.len() < 60_000, "{}", kept.len());
@@ -195,18 +193,7 @@ fn camera_from_exif_or_a_clear_error() {
     let photo = dir.path().join("photo.jpg");
     std::fs::write(&photo, jpeg_with_35mm(28)).unwrap();
     let out = dir.path().join("out");
-    let o = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-metric"),
-        "--out",
-        out,
-        "--quiet",
-        "--ply",
-        "--ply-stride",
-        "8",
-        photo
-    ]);
+    let o = predict("tiny-metric", &out, args!["--quiet", "--ply", "--ply-stride", "8", photo]);
     let err = stderr(&o);
     assert!(o.status.success(), "{err}");
     assert!(err.contains("EXIF FocalLengthIn35mmFilm 28 mm"), "{err}");
@@ -218,15 +205,7 @@ fn camera_from_exif_or_a_clear_error() {
 
     // No EXIF and no camera flag: refused before any work, saying what to pass.
     let out = dir.path().join("out-none");
-    let o = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-metric"),
-        "--out",
-        out,
-        "--ply",
-        image("rgb_640x480.png")
-    ]);
+    let o = predict("tiny-metric", &out, args!["--ply", image("rgb_640x480.png")]);
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("no camera intrinsics") && err.contains("--fov-x"), "{err}");
@@ -254,17 +233,8 @@ fn camera_from_exif_or_a_clear_error() {
 fn relative_model_needs_an_alignment() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
-    let o = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-relative"),
-        "--out",
-        out,
-        "--ply",
-        "--fov-x",
-        "60",
-        image("gray_300x200.png")
-    ]);
+    let o =
+        predict("tiny-relative", &out, args!["--ply", "--fov-x", "60", image("gray_300x200.png")]);
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("relative model") && err.contains("--align-to FILE"), "{err}");
@@ -282,20 +252,19 @@ fn colmap_cameras_scaled_and_unsupported_models() {
     )
     .unwrap();
     let out = dir.path().join("out");
-    let o = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-metric"),
-        "--out",
-        out,
-        "--quiet",
-        "--ply",
-        "--ply-stride",
-        "4",
-        "--intrinsics",
-        cams,
-        image("gray_300x200.png")
-    ]);
+    let o = predict(
+        "tiny-metric",
+        &out,
+        args![
+            "--quiet",
+            "--ply",
+            "--ply-stride",
+            "4",
+            "--intrinsics",
+            cams,
+            image("gray_300x200.png")
+        ],
+    );
     let err = stderr(&o);
     assert!(o.status.success(), "{err}");
     assert!(
@@ -309,17 +278,11 @@ fn colmap_cameras_scaled_and_unsupported_models() {
 
     std::fs::write(&cams, "1 OPENCV_FISHEYE 300 200 100 100 150 100 0 0 0 0\n").unwrap();
     let out = dir.path().join("out2");
-    let o = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-metric"),
-        "--out",
-        out,
-        "--ply",
-        "--intrinsics",
-        cams,
-        image("gray_300x200.png")
-    ]);
+    let o = predict(
+        "tiny-metric",
+        &out,
+        args!["--ply", "--intrinsics", cams, image("gray_300x200.png")],
+    );
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("line 1: unsupported COLMAP camera model OPENCV_FISHEYE"), "{err}");
@@ -339,15 +302,7 @@ fn align_to_sparse_lidar_matches_numpy() {
     let input = image("gray_300x200.png");
     let (w, h) = (300usize, 200usize);
     let raw = dir.path().join("raw");
-    let o = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-relative"),
-        "--out",
-        raw,
-        "--quiet",
-        input
-    ]);
+    let o = predict("tiny-relative", &raw, args!["--quiet", input]);
     assert!(o.status.success(), "{}", stderr(&o));
     let pred_path = raw.join("gray_300x200.npy");
     let pred = npy::read_npy(&pred_path).unwrap().data;
@@ -377,22 +332,11 @@ fn align_to_sparse_lidar_matches_numpy() {
     npy::write_npy_f32(&map, &[h, w], &lidar).unwrap();
 
     let out = dir.path().join("out");
-    let o = depthkit(args![
-        "predict",
-        "--model",
-        model("tiny-relative"),
-        "--out",
-        out,
-        "--quiet",
-        "--align-to",
-        map,
-        "--ply",
-        "--fov-x",
-        "70",
-        "--ply-stride",
-        "2",
-        input
-    ]);
+    let o = predict(
+        "tiny-relative",
+        &out,
+        args!["--quiet", "--align-to", map, "--ply", "--fov-x", "70", "--ply-stride", "2", input],
+    );
     let err = stderr(&o);
     assert!(o.status.success(), "{err}");
     assert!(err.contains("aligned to") && err.contains("inliers"), "{err}");
