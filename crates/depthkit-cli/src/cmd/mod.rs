@@ -7,6 +7,7 @@ pub mod common;
 pub mod demo;
 pub mod eval;
 pub mod predict;
+pub mod runlist;
 pub mod serve;
 pub mod show;
 pub mod stereo;

@@ -20,6 +20,7 @@ use depthkit::{output, viz, Predictor};
 use image::RgbImage;
 
 use crate::cmd::common::{self, DeviceArgs};
+use crate::cmd::runlist::{self, RunLog, Status};
 use crate::Outcome;
 
 /// Predict depth with Depth Anything V2 (the transformers `depth-estimation` pipeline, in Rust).
@@ -33,8 +34,27 @@ use crate::Outcome;
 #[derive(Debug, Args)]
 pub struct PredictArgs {
     /// Image files, or folders searched recursively for images (png, jpg, jpeg, bmp, tif, tiff, webp, gif).
-    #[arg(required = true, value_name = "INPUT")]
+    #[arg(required_unless_present = "from_list", value_name = "INPUT")]
     pub inputs: Vec<PathBuf>,
+
+    /// Also take the inputs listed in FILE, one path per line (`-`: read them from stdin), for
+    /// lists too long for a command line. Paths are taken as given (relative ones from the
+    /// current folder); blank lines are skipped.
+    #[arg(long, value_name = "FILE", help_heading = "Large runs")]
+    pub from_list: Option<PathBuf>,
+
+    /// Take only this process's share of the inputs: shard I of N (I from 0), for N copies of
+    /// the same command (Slurm: --shard $SLURM_ARRAY_TASK_ID/N; Kubernetes Indexed Jobs:
+    /// --shard $JOB_COMPLETION_INDEX/N). An input's shard depends only on its own path under
+    /// --out, never on the other inputs, so adding or removing files moves no other file.
+    #[arg(long, value_name = "I/N", help_heading = "Large runs")]
+    pub shard: Option<runlist::Shard>,
+
+    /// Append one JSON line per input to FILE: {"input", "status": ok|skipped|error,
+    /// "seconds", "outputs" or "message", "pid"}. Appended, so resumed runs and the shards of
+    /// one job can share it.
+    #[arg(long, value_name = "FILE", help_heading = "Large runs")]
+    pub log: Option<PathBuf>,
 
     /// Model: a Hugging Face hub id (optionally `@revision`), a local directory with
     /// config.json + model.safetensors (+ preprocessor_config.json), an original
@@ -65,7 +85,10 @@ pub struct PredictArgs {
     #[arg(long, conflicts_with = "skip_existing")]
     pub overwrite: bool,
 
-    /// Skip inputs whose outputs all exist already (to continue an interrupted run).
+    /// Skip inputs whose outputs all exist already, to continue an interrupted run: each
+    /// output is written whole or not at all, so an existing one is complete. An input with
+    /// only some of its outputs (a run killed between two files) is done again, replacing
+    /// those that depthkit wrote.
     #[arg(long)]
     pub skip_existing: bool,
 
@@ -371,7 +394,16 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let device = args.device.device()?;
     let precision = args.dtype.precision();
     let out_canon = common::check_out_dir(&args.out, "--out")?;
-    let mut scan = scan_inputs(&args.inputs, &out_canon);
+    let mut inputs = args.inputs.clone();
+    if let Some(list) = &args.from_list {
+        let listed = runlist::read_list(list)?;
+        if listed.is_empty() && inputs.is_empty() {
+            anyhow::bail!("--from-list {}: lists no paths", shown(list));
+        }
+        inputs.extend(listed);
+    }
+    let mut log = RunLog::open(args.log.as_deref())?;
+    let mut scan = scan_inputs(&inputs, &out_canon);
     for w in &scan.warnings {
         eprintln!("warning: {w}");
     }
@@ -382,13 +414,25 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
         );
     }
     if scan.jobs.is_empty() {
-        let names: Vec<String> = args.inputs.iter().map(|p| shown(p)).collect();
+        let names: Vec<String> = match (&args.from_list, inputs.len()) {
+            (Some(list), n) if n > 3 => vec![format!("the {n} inputs of {}", shown(list))],
+            _ => inputs.iter().map(|p| shown(p)).collect(),
+        };
         for p in &scan.problems {
             eprintln!("error: {p}");
+            log.record(None, Status::Error { message: p }, 0.0)?;
         }
         anyhow::bail!("no images found in {}", names.join(", "));
     }
+    // Names are chosen over all the inputs, so that every shard names its outputs alike.
     name_outputs(&mut scan.jobs, &args.out, &args)?;
+    if let Some(shard) = args.shard {
+        let all = scan.jobs.len();
+        scan.jobs.retain(|j| shard.owns(&runlist::shard_key(&j.rel_dir, &j.file_name)));
+        if !args.quiet {
+            eprintln!("shard {shard}: {} of {all} input(s)", scan.jobs.len());
+        }
+    }
     let limits = ImageLimits { max_pixels: args.max_image_pixels, ..ImageLimits::default() };
     // Camera and alignment inputs are checked before the model loads (exit status 2).
     let extras = Extras::from_args(&args, &scan.jobs, &limits)?;
@@ -408,6 +452,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
 
     for p in &scan.problems {
         eprintln!("error: {p}");
+        log.record(None, Status::Error { message: p }, 0.0)?;
     }
     let progress = common::progress_bar(scan.jobs.len() as u64, "predict", args.quiet);
     let mut failures: Vec<String> = scan.problems;
@@ -419,14 +464,21 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
             break;
         }
         progress.set_message(shown(&job.input));
+        let began = Instant::now();
         match predict_one(&model, job, &args, &out_canon, &limits, &extras) {
             Ok(Some(notes)) => {
                 done += 1;
+                let outputs = targets(&job.base(&args.out), &args);
+                log.record(Some(&job.input), Status::Ok { outputs: &outputs }, secs(began))?;
                 progress.suspend(|| notes.iter().for_each(|n| eprintln!("{n}")));
             }
-            Ok(None) => skipped += 1,
+            Ok(None) => {
+                skipped += 1;
+                log.record(Some(&job.input), Status::Skipped, secs(began))?;
+            }
             Err(e) => {
                 let msg = format!("{e:#}");
+                log.record(Some(&job.input), Status::Error { message: &msg }, secs(began))?;
                 progress.suspend(|| eprintln!("error: {msg}"));
                 failures.push(msg);
             }
@@ -457,6 +509,10 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     Ok(if failures.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }
 
+fn secs(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64()
+}
+
 /// Predicts one image and writes its outputs; returns the lines to report (the camera and the
 /// fit used), or `None` when it was skipped (`--skip-existing`).
 fn predict_one(
@@ -474,7 +530,8 @@ fn predict_one(
         return Ok(None);
     }
     if let Some(first) = existing.first() {
-        if !args.overwrite {
+        // With --skip-existing, a partial set is what a killed run left: completed again.
+        if !args.overwrite && !args.skip_existing {
             anyhow::bail!(
                 "{}: output {} already exists (pass --overwrite to replace it, or \
                  --skip-existing to keep it)",
@@ -485,8 +542,8 @@ fn predict_one(
         let is_link = |p: &Path| p.symlink_metadata().is_ok_and(|m| m.file_type().is_symlink());
         if let Some(foreign) = existing.iter().find(|p| is_link(p) || !output::is_own_output(p)) {
             anyhow::bail!(
-                "{}: {} exists and was not written by depthkit; it is not replaced, even with \
-                 --overwrite",
+                "{}: {} exists and was not written by depthkit; it is not replaced (not even \
+                 with --overwrite)",
                 shown(&job.input),
                 shown(foreign)
             );
