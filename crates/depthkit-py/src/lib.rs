@@ -22,7 +22,9 @@ use numpy::{
     PyUntypedArrayMethods,
 };
 use pyo3::create_exception;
-use pyo3::exceptions::{PyException, PyFileNotFoundError, PyOSError, PyValueError};
+use pyo3::exceptions::{
+    PyException, PyFileExistsError, PyFileNotFoundError, PyOSError, PyValueError,
+};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyString};
 
@@ -348,6 +350,52 @@ fn depth_image<'py>(
     Ok(a.into_pyarray(py))
 }
 
+/// Writes `<base>.npy` and `<base>.png` exactly as `depthkit predict` does (the same bytes,
+/// each file written to a temporary name and renamed into place). An existing output is
+/// replaced only with `overwrite` and only if depthkit wrote it; returns the two paths.
+#[pyfunction]
+#[pyo3(signature = (predicted_depth, base, overwrite = false))]
+fn save_outputs<'py>(
+    py: Python<'py>,
+    predicted_depth: PyReadonlyArray2<'py, f32>,
+    base: PathBuf,
+    overwrite: bool,
+) -> PyResult<(PathBuf, PathBuf)> {
+    let &[h, w] = predicted_depth.shape() else { unreachable!("a 2-D array") };
+    let data = flat(&predicted_depth);
+    let with = |suffix: &str| {
+        let mut name = base.file_name().unwrap_or_default().to_os_string();
+        name.push(suffix);
+        base.with_file_name(name)
+    };
+    let (npy, png) = (with(".npy"), with(".png"));
+    for p in [&npy, &png] {
+        if p.symlink_metadata().is_ok() {
+            let shown = depthkit::fsutil::shown(p);
+            if !overwrite {
+                return Err(PyFileExistsError::new_err(format!(
+                    "{shown} already exists (pass overwrite=True to replace it)"
+                )));
+            }
+            let link = p.symlink_metadata().is_ok_and(|m| m.file_type().is_symlink());
+            if link || !depthkit::output::is_own_output(p) {
+                return Err(PyFileExistsError::new_err(format!(
+                    "{shown} exists and was not written by depthkit; it is not replaced"
+                )));
+            }
+        }
+    }
+    py.detach(|| {
+        guarded("save_outputs", || {
+            let map = DepthMap { width: w, height: h, data, kind: DepthKind::Relative };
+            let gray = map.to_gray().map_err(py_err)?;
+            depthkit::output::write_npy(&map, &npy).map_err(py_err)?;
+            depthkit::output::write_gray_png(&gray, &png).map_err(py_err)
+        })
+    })?;
+    Ok((npy, png))
+}
+
 fn flat<T: Copy + numpy::Element>(a: &PyReadonlyArray2<'_, T>) -> Vec<T> {
     match a.as_slice() {
         Ok(s) => s.to_vec(),
@@ -441,6 +489,7 @@ fn depthkit_native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Model>()?;
     m.add_function(wrap_pyfunction!(depth_image, m)?)?;
     m.add_function(wrap_pyfunction!(metrics, m)?)?;
+    m.add_function(wrap_pyfunction!(save_outputs, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -153,14 +153,26 @@ def test_outputs_are_owned_numpy_arrays_not_copies_of_copies():
     assert d.base is not None
 
 
-def test_a_training_run_is_a_model_with_the_clis_numbers():
+def test_a_training_run_is_a_model_with_the_clis_numbers_and_files(tmp_path):
     run = os.environ["DEPTHKIT_TEST_RUN"]
     image = Path(os.environ["DEPTHKIT_TEST_IMAGE"])
-    cli = Path(os.environ["DEPTHKIT_TEST_CLI"]) / (image.stem + ".npy")
+    cli = Path(os.environ["DEPTHKIT_TEST_CLI"]) / image.stem
     m = depthkit.DepthAnything.from_pretrained(run)
     assert m.kind == "metric" and m.max_depth is None
-    ours = m.predict(image).predicted_depth
-    np.testing.assert_array_equal(ours, np.load(cli))
+    out = m.predict(image)
+    np.testing.assert_array_equal(out.predicted_depth, np.load(str(cli) + ".npy"))
+    written = out.save(tmp_path / image.stem)
+    for path, suffix in zip(written, [".npy", ".png"]):
+        assert Path(path).read_bytes() == Path(str(cli) + suffix).read_bytes(), suffix
+    with pytest.raises(FileExistsError, match="overwrite"):
+        out.save(tmp_path / image.stem)
+    out.save(tmp_path / image.stem, overwrite=True)
+    foreign = tmp_path / "theirs"
+    Path(str(foreign) + ".png").write_bytes(b"someone else's file")
+    with pytest.raises(FileExistsError, match="not written by depthkit"):
+        out.save(foreign, overwrite=True)
+    assert Path(str(foreign) + ".png").read_bytes() == b"someone else's file"
+    assert not Path(str(foreign) + ".npy").exists()
     with pytest.raises(ValueError, match="train run"):
         m.preprocess(image)
 

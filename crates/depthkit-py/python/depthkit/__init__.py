@@ -102,6 +102,15 @@ class DepthOutput:
         return self._depth
 
 
+    def save(self, base: Union[str, "os.PathLike[str]"], overwrite: bool = False) -> List[str]:
+        """Writes ``<base>.npy`` (float32 ``predicted_depth``) and ``<base>.png`` (the 8-bit
+        depth image) with the same bytes as ``depthkit predict``, each written to a temporary
+        name and renamed into place. Existing files raise ``FileExistsError`` unless
+        ``overwrite``, which replaces only files that depthkit wrote. Returns the two paths."""
+        npy, png = _native.save_outputs(self.predicted_depth, os.fspath(base), overwrite)
+        return [str(npy), str(png)]
+
+
 class DepthAnything:
     """A depth model: Depth Anything V2 (relative or metric), or a ``depthkit train`` run."""
 

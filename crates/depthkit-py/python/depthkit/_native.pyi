@@ -48,3 +48,6 @@ def metrics(
     min_depth: float,
     max_depth: float,
 ) -> Dict[str, float]: ...
+def save_outputs(
+    predicted_depth: npt.NDArray[np.float32], base: str, overwrite: bool = False
+) -> tuple[str, str]: ...
