@@ -8,7 +8,7 @@ mod common;
 
 use common::package::{installed_package, package_dir};
 use common::python::python;
-use common::{depthkit, stderr};
+use common::{depthkit, stderr, tiny_run};
 
 use std::path::Path;
 use std::process::Command;
@@ -21,45 +21,7 @@ fn the_python_package_passes_its_pytest_suite() {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../depthkit/tests/fixtures/depth_anything");
 
     // A minuscule training run, and what `depthkit predict` makes of an image with it.
-    let data = dir.path().join("data");
-    let o = depthkit(args![
-        "synth",
-        "--out",
-        data,
-        "--split",
-        "train",
-        "--scenes",
-        "1",
-        "--scans-per-scene",
-        "1",
-        "--images-per-scan",
-        "4",
-        "--size",
-        "64x48"
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let run = dir.path().join("run");
-    let o = depthkit(args![
-        "train",
-        "--out",
-        run,
-        "--data",
-        data,
-        "--epochs",
-        "1",
-        "--preset",
-        "tiny",
-        "--img-size",
-        "32",
-        "--batch-size",
-        "3",
-        "--width-scale",
-        "32",
-        "--workers",
-        "1",
-        "--quiet"
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let run = tiny_run(dir.path());
     let image = fixtures.join("images/rgb_640x480.png");
     let cli = dir.path().join("cli");
     let o = depthkit(args!["predict", "--model", run, "--quiet", "--out", cli, image]);

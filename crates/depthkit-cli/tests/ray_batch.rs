@@ -8,7 +8,7 @@ mod common;
 
 use common::package::installed_package;
 use common::python::{python, scripts};
-use common::{depthkit, stderr, tiny_model};
+use common::{depthkit, files_under, stderr, tiny_model};
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -17,19 +17,7 @@ use std::time::{Duration, Instant};
 
 /// Every file under `dir`, relative to it, with its bytes.
 fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut out = BTreeMap::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    out
+    files_under(dir).into_iter().map(|p| (p.clone(), std::fs::read(dir.join(p)).unwrap())).collect()
 }
 
 #[test]

@@ -4,7 +4,7 @@
 #[macro_use]
 mod common;
 
-use common::{stderr, tiny_model};
+use common::{files_under, stderr, tiny_model};
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::ffi::OsStr;
@@ -56,20 +56,8 @@ fn log_lines(log: &Path) -> Vec<(String, String)> {
 
 /// Every file under `dir`, relative to it, with its modification time.
 fn files(dir: &Path) -> BTreeMap<PathBuf, SystemTime> {
-    let mut out = BTreeMap::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                let t = e.metadata().unwrap().modified().unwrap();
-                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), t);
-            }
-        }
-    }
-    out
+    let time = |p: &PathBuf| dir.join(p).metadata().unwrap().modified().unwrap();
+    files_under(dir).into_iter().map(|p| (p.clone(), time(&p))).collect()
 }
 
 /// The inputs each shard of `n` logged as written.

@@ -4,36 +4,15 @@
 #[macro_use]
 mod common;
 
-use common::{depthkit, stderr};
+use common::{depthkit, stderr, tiny_dataset, TINY};
 
 use std::path::Path;
 use std::process::Command;
 
-fn synth(dir: &Path) -> std::path::PathBuf {
-    let data = dir.join("data");
-    let o = depthkit(args![
-        "synth",
-        "--out",
-        data,
-        "--split",
-        "train",
-        "--scenes",
-        "1",
-        "--scans-per-scene",
-        "1",
-        "--images-per-scan",
-        "4",
-        "--size",
-        "64x48"
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    data
-}
-
 #[test]
 fn train_resume_refuse_and_predict_with_the_run() {
     let dir = tempfile::tempdir().unwrap();
-    let data = synth(dir.path());
+    let data = tiny_dataset(dir.path());
     let run = dir.path().join("run");
     let train = |extra: &[&str]| {
         let mut a: Vec<std::ffi::OsString> =
@@ -137,21 +116,6 @@ fn demo_runs_end_to_end_on_a_minimal_set() {
     assert_eq!(o.status.code(), Some(2));
 }
 
-/// The flags of a minuscule run: the tiny preset at 32², widths / 32, batch 3, one worker.
-const TINY: [&str; 11] = [
-    "--preset",
-    "tiny",
-    "--img-size",
-    "32",
-    "--batch-size",
-    "3",
-    "--width-scale",
-    "32",
-    "--workers",
-    "1",
-    "--quiet",
-];
-
 /// `depthkit train ARGS` as a command, in `cwd`, offline.
 fn train_cmd(cwd: &Path, args: &[&std::ffi::OsStr]) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_depthkit"));
@@ -182,7 +146,7 @@ fn last_epoch(run: &Path) -> u64 {
 #[test]
 fn preset_then_config_file_then_flags_and_run_json_records_what_was_used() {
     let dir = tempfile::tempdir().unwrap();
-    let data = synth(dir.path());
+    let data = tiny_dataset(dir.path());
     // The file sets the size, the flags the epochs; everything else is the tiny preset's (the
     // tutorial's would ask the offline hub for ImageNet weights and fail).
     let cfg = dir.path().join("cfg.json");
@@ -275,7 +239,7 @@ fn bad_configurations_and_sizes_are_refused_before_any_work_in_one_line() {
 #[test]
 fn a_dataset_without_a_usable_sample_is_refused_before_the_first_step() {
     let dir = tempfile::tempdir().unwrap();
-    let data = synth(dir.path());
+    let data = tiny_dataset(dir.path());
     // Every mask empty: every sample would be skipped.
     let mut masks = 0;
     for entry in walk(&data) {
@@ -316,7 +280,7 @@ fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
 fn resume_names_a_missing_run_reads_canonical_paths_takes_data_and_checks_the_split() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    synth(root);
+    tiny_dataset(root);
     // --resume of a folder that does not exist is an error, not a new run.
     let o =
         train_cmd(root, args!["--out", "nowhere", "--resume", "--data", "data"]).output().unwrap();
@@ -437,7 +401,7 @@ fn wait_for(child: &mut std::process::Child, path: &Path) {
 #[cfg(unix)]
 fn sigterm_saves_last_like_ctrl_c_and_resume_continues() {
     let dir = tempfile::tempdir().unwrap();
-    let data = synth(dir.path());
+    let data = tiny_dataset(dir.path());
     let run = dir.path().join("run");
     let mut child = train_cmd(dir.path(), args!["--data", data, "--out", run, "--epochs", "1000"])
         .args(TINY)
@@ -469,7 +433,7 @@ fn sigterm_saves_last_like_ctrl_c_and_resume_continues() {
 #[cfg(unix)]
 fn sigkill_at_random_moments_always_leaves_a_run_that_resumes() {
     let dir = tempfile::tempdir().unwrap();
-    let data = synth(dir.path());
+    let data = tiny_dataset(dir.path());
     let run = dir.path().join("run");
     // Delays drawn from the clock (printed, to replay a failure by hand).
     let mut seed =

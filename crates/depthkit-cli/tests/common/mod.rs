@@ -48,3 +48,70 @@ pub fn stdout(o: &Output) -> String {
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
+
+/// A four-image synthetic training set `<dir>/data` (64 × 48), for minuscule runs.
+pub fn tiny_dataset(dir: &Path) -> PathBuf {
+    let data = dir.join("data");
+    let o = depthkit(args![
+        "synth",
+        "--out",
+        data,
+        "--split",
+        "train",
+        "--scenes",
+        "1",
+        "--scans-per-scene",
+        "1",
+        "--images-per-scan",
+        "4",
+        "--size",
+        "64x48"
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    data
+}
+
+/// The flags of a minuscule run: the tiny preset at 32², widths / 32, batch 3, one worker.
+pub const TINY: [&str; 11] = [
+    "--preset",
+    "tiny",
+    "--img-size",
+    "32",
+    "--batch-size",
+    "3",
+    "--width-scale",
+    "32",
+    "--workers",
+    "1",
+    "--quiet",
+];
+
+/// A minuscule `depthkit train` run `<dir>/run` (one epoch of [`TINY`] on [`tiny_dataset`]).
+pub fn tiny_run(dir: &Path) -> PathBuf {
+    let data = tiny_dataset(dir);
+    let run = dir.join("run");
+    let mut a: Vec<&std::ffi::OsStr> =
+        args!["train", "--out", run, "--data", data, "--epochs", "1", "--quiet"].to_vec();
+    a.extend(TINY.iter().map(std::ffi::OsStr::new));
+    let o = depthkit(&a);
+    assert!(o.status.success(), "{}", stderr(&o));
+    run
+}
+
+/// The files under `dir`, relative to it, sorted.
+pub fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().to_path_buf());
+            }
+        }
+    }
+    out.sort();
+    out
+}
