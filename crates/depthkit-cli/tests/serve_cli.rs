@@ -226,11 +226,14 @@ fn the_key_guards_every_route_but_health() {
     let key_file = dir.path().join("key");
     std::fs::write(&key_file, format!("{key}\n")).unwrap();
     let s = Server::start(args!["--model", model, "--api-key-file", key_file]);
-    for open in ["/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"] {
+    // The health checks, and the page with its static files (it asks for the key itself).
+    for open in
+        ["/healthz", "/readyz", "/v2/health/live", "/v2/health/ready", "/", "/assets/app.js"]
+    {
         assert_eq!(get(&s.addr, open).status, 200, "{open}");
     }
     let bearer = format!("Bearer {key}");
-    for path in ["/v1/models", "/metrics", "/v2/models/micro-fast", "/"] {
+    for path in ["/v1/models", "/metrics", "/v2/models/micro-fast"] {
         let r = get(&s.addr, path);
         assert_eq!(r.status, 401, "{path}");
         assert_eq!(r.header("www-authenticate"), Some("Bearer"));

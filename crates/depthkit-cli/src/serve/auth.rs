@@ -1,4 +1,5 @@
-//! `--api-key-file`: a bearer token required on every route but the health checks.
+//! `--api-key-file`: a bearer token required on every route but the health checks and the
+//! page's static files.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -14,6 +15,12 @@ use super::error::ApiError;
 
 /// Routes that answer without a key: orchestrators probe them with no credentials.
 const OPEN_ROUTES: &[&str] = &["/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"];
+
+/// Whether a path answers without a key: the health checks, and the page with its static
+/// assets (they hold no data; the page asks for the key and sends it with each API call).
+pub fn is_open(path: &str) -> bool {
+    OPEN_ROUTES.contains(&path) || path == "/" || path.starts_with("/assets/")
+}
 
 /// Reads the key: the file's text without surrounding white space, one line, at least 16
 /// characters (a short key is easy to guess), only visible ASCII (it travels in a header).
@@ -50,7 +57,7 @@ pub async fn require(
     next: Next,
 ) -> Response {
     let Some(key) = key.as_deref() else { return next.run(req).await };
-    if OPEN_ROUTES.contains(&req.uri().path()) {
+    if is_open(req.uri().path()) {
         return next.run(req).await;
     }
     let v2 = req.uri().path().starts_with("/v2");

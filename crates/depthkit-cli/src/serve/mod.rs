@@ -3,7 +3,8 @@
 //! - [`batcher`]: the queue and the inference thread's loop (dynamic batching, cancellation,
 //!   panics caught).
 //! - [`input`]: request bodies within the limits, raw or multipart, decoded on the blocking pool.
-//! - [`v1`]: `/v1/depth`, `/v1/models`, `/healthz`, `/readyz`, the page placeholder.
+//! - [`v1`]: `/v1/depth`, `/v1/models`, `/healthz`, `/readyz`.
+//! - [`page`]: the web page at `/` and its assets (three.js vendored), in the binary.
 //! - [`oip`]: the Open Inference Protocol (KServe v2 / Triton), JSON and binary tensors.
 //! - [`metrics`]: `/metrics` in the Prometheus text format, and the middleware that counts.
 //! - [`auth`]: the bearer key of `--api-key-file`.
@@ -19,6 +20,7 @@ pub mod error;
 pub mod input;
 pub mod metrics;
 pub mod oip;
+pub mod page;
 pub mod v1;
 
 use std::net::{IpAddr, SocketAddr};
@@ -221,7 +223,8 @@ pub fn router(state: Arc<AppState>, api_key: Option<String>, timeout: Duration) 
     let metrics = state.metrics.clone();
     let max_body = state.max_body;
     Router::new()
-        .route("/", get(v1::index))
+        .route("/", get(page::index))
+        .route("/assets/{*name}", get(page::asset))
         .route("/healthz", get(v1::healthz))
         .route("/readyz", get(v1::readyz))
         .route("/metrics", get(v1::metrics))

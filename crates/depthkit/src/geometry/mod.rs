@@ -24,7 +24,7 @@
 //!   where it comes from ([`CameraSpec`]): pixels, fields of view, a JSON or COLMAP
 //!   `cameras.txt` file ([`read_camera_file`]), or the photo's EXIF.
 //! - [`cloud`]: [`unproject`], a depth map and its image to a [`PointCloud`].
-//! - [`ply`]: [`write_ply`], binary little-endian PLY.
+//! - [`ply`]: [`write_ply`], binary little-endian PLY ([`ply_bytes`] in memory).
 //! - [`align`]: [`fit_disparity`], the robust scale-and-shift fit in disparity that turns a
 //!   relative prediction into metres against a (sparse) metric depth map.
 
@@ -36,4 +36,4 @@ pub mod ply;
 pub use align::{fit_disparity, read_metric_map, DisparityFit, MetricMap};
 pub use cloud::{unproject, CloudOptions, PointCloud};
 pub use intrinsics::{read_camera_file, Camera, CameraSpec, Distortion, Intrinsics, PixelCamera};
-pub use ply::write_ply;
+pub use ply::{ply_bytes, write_ply};

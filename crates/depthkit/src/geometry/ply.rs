@@ -5,6 +5,7 @@
 //! colours. Its comments say that depthkit wrote the file (`comment Software: depthkit`, how
 //! `--overwrite` recognises its own outputs), the frame and units, and the camera used.
 
+use std::io::Write;
 use std::path::Path;
 
 use super::cloud::PointCloud;
@@ -63,6 +64,23 @@ pub fn ascii_comment(text: &str) -> String {
 /// # Errors
 /// [`Error::Shape`] when points and colours differ in number, [`Error::Io`] naming `path`.
 pub fn write_ply(path: &Path, cloud: &PointCloud, comments: &[String]) -> Result<()> {
+    check(cloud)?;
+    fsutil::write_atomic(path, |w| write_to(w, cloud, comments).map_err(|e| Error::io(path, e)))
+}
+
+/// The bytes [`write_ply`] writes, in memory (for `depthkit serve`).
+///
+/// # Errors
+/// [`Error::Shape`] when points and colours differ in number.
+pub fn ply_bytes(cloud: &PointCloud, comments: &[String]) -> Result<Vec<u8>> {
+    check(cloud)?;
+    let mut out = Vec::with_capacity(512 + 15 * cloud.len());
+    // Writing into a Vec cannot fail.
+    write_to(&mut out, cloud, comments).map_err(|e| Error::io(Path::new("memory"), e))?;
+    Ok(out)
+}
+
+fn check(cloud: &PointCloud) -> Result<()> {
     if cloud.points.len() != cloud.colors.len() {
         return Err(Error::shape(
             "ply",
@@ -70,20 +88,25 @@ pub fn write_ply(path: &Path, cloud: &PointCloud, comments: &[String]) -> Result
             format!("{} points, {} colours", cloud.points.len(), cloud.colors.len()),
         ));
     }
-    let head = header(cloud.len(), comments);
-    fsutil::write_atomic(path, |w| {
-        let io = |e| Error::io(path, e);
-        w.write_all(head.as_bytes()).map_err(io)?;
-        let mut rec = [0u8; 15];
-        for (p, c) in cloud.points.iter().zip(&cloud.colors) {
-            for (k, v) in p.iter().enumerate() {
-                rec[4 * k..4 * k + 4].copy_from_slice(&v.to_le_bytes());
-            }
-            rec[12..].copy_from_slice(c);
-            w.write_all(&rec).map_err(io)?;
+    Ok(())
+}
+
+/// The header, then one 15-byte record per point: x, y, z as little-endian f32, then r, g, b.
+fn write_to<W: Write + ?Sized>(
+    w: &mut W,
+    cloud: &PointCloud,
+    comments: &[String],
+) -> std::io::Result<()> {
+    w.write_all(header(cloud.len(), comments).as_bytes())?;
+    let mut rec = [0u8; 15];
+    for (p, c) in cloud.points.iter().zip(&cloud.colors) {
+        for (k, v) in p.iter().enumerate() {
+            rec[4 * k..4 * k + 4].copy_from_slice(&v.to_le_bytes());
         }
-        Ok(())
-    })
+        rec[12..].copy_from_slice(c);
+        w.write_all(&rec)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -109,8 +132,10 @@ mod tests {
         assert_eq!(f32::from_le_bytes(body[4..8].try_into().unwrap()), -2.0);
         assert_eq!(&body[12..], &[9, 8, 7]);
         assert!(crate::output::is_own_output(&path));
+        assert_eq!(ply_bytes(&cloud, &["camera: a\nb → √2 · 3° é".to_string()]).unwrap(), bytes);
         let bad = PointCloud { points: vec![[0.0; 3]], colors: vec![] };
         assert!(write_ply(&dir.path().join("d.ply"), &bad, &[]).is_err());
         assert!(!dir.path().join("d.ply").exists());
+        assert!(ply_bytes(&bad, &[]).is_err());
     }
 }
