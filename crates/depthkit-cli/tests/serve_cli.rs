@@ -9,7 +9,8 @@ use std::path::Path;
 use std::time::Duration;
 
 use common::http::{self, get, post};
-use common::server::{self, fast_model, fixture_image, Server};
+use common::python::read_ply;
+use common::server::{self, fast_metric_model, fast_model, fixture_image, Server};
 use common::{depthkit, stderr};
 
 /// The value of an unlabelled sample in `/metrics`.
@@ -102,6 +103,79 @@ fn depth_outputs_are_predicts_files_byte_for_byte() {
     assert!(r.body == std::fs::read(out.join("rot.npy")).unwrap(), "multipart JPEG differs");
     let (body, content_type) = http::multipart("file", "x.jpg", &std::fs::read(&jpeg).unwrap());
     assert_eq!(post(&s.addr, "/v1/depth", &content_type, &body).status, 200, "any file field");
+}
+
+#[test]
+fn ply_output_is_predicts_point_cloud() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = fast_metric_model(dir.path());
+    let image = dir.path().join("photo.png");
+    std::fs::write(&image, fixture_image("rgb_640x480.png")).unwrap();
+    let bytes = std::fs::read(&image).unwrap();
+    let s = Server::start(args!["--model", model]);
+    for (query, flags) in [
+        (
+            "fov-x=60&stride=4&max-depth=15",
+            &["--fov-x", "60", "--ply-stride", "4", "--max-depth", "15"][..],
+        ),
+        (
+            "fx=500&fy=510&cy=200.5&stride=3",
+            &["--fx", "500", "--fy", "510", "--cy", "200.5", "--ply-stride", "3"][..],
+        ),
+        ("fov-y=45", &["--fov-y", "45"][..]),
+    ] {
+        let out = dir.path().join(format!("out-{}", query.len()));
+        let mut extra = vec!["--ply"];
+        extra.extend_from_slice(flags);
+        predict_files(&model, &image, &out, &extra);
+        let r = post(&s.addr, &format!("/v1/depth?output=ply&{query}"), "image/png", &bytes);
+        assert_eq!(r.status, 200, "{query}: {}", r.text());
+        assert_eq!(r.header("content-type"), Some("application/octet-stream"));
+        assert!(r.header("content-disposition").is_some_and(|d| d.contains("depth.ply")));
+        let served = dir.path().join("served.ply");
+        std::fs::write(&served, &r.body).unwrap();
+        // Read back by plyfile (not depthkit's code): the same points and colours as predict's.
+        let ours = read_ply(&served, dir.path());
+        let theirs = read_ply(&out.join("photo.ply"), dir.path());
+        assert_eq!(ours.header["count"], theirs.header["count"], "{query}");
+        assert!(ours.vertices == theirs.vertices, "{query}: the points differ from predict --ply");
+        assert!(ours.vertices.len() > 1000, "{query}: {} points", ours.vertices.len());
+        let n = ours.vertices.len().to_string();
+        assert_eq!(r.header("x-depthkit-points"), Some(n.as_str()), "{query}");
+        let comments = ours.header["comments"].to_string();
+        assert!(comments.contains("Software: depthkit") && comments.contains("units: metres"));
+        assert!(comments.contains("intrinsics: fx "), "{comments}");
+    }
+    // Bad camera options are refused before the body is read, with a message naming them.
+    for (query, needle) in [
+        ("output=ply", "needs a camera"),
+        ("output=ply&fov-x=0", "fov-x=0"),
+        ("output=ply&fov-x=180", "fov-x=180"),
+        ("output=ply&fov-x=abc", "fov-x"),
+        ("output=ply&fx=-3", "fx=-3"),
+        ("output=ply&fx=500&fy=0", "fy=0"),
+        ("output=ply&fx=500&cx=inf", "cx=inf"),
+        ("output=ply&cx=10", "need fx"),
+        ("output=ply&fov-y=50&cy=3", "need fx"),
+        ("output=ply&fx=500&fov-x=60", "not both"),
+        ("output=ply&fov-x=60&stride=0", "stride=0"),
+        ("output=ply&fov-x=60&stride=-1", "stride"),
+        ("output=ply&fov-x=60&max-depth=-2", "max-depth=-2"),
+        ("output=npy&fov-x=60", "output=ply only"),
+        ("fx=500&stride=2", "fx, stride apply to output=ply only"),
+    ] {
+        let r = post(&s.addr, &format!("/v1/depth?{query}"), "image/png", &bytes);
+        assert_eq!(r.status, 400, "{query}: {}", r.text());
+        let e = &r.json()["error"];
+        assert_eq!(e["code"], "bad_query", "{query}");
+        assert!(e["message"].as_str().unwrap().contains(needle), "{query}: {e}");
+    }
+    // A relative model's disparity has no metres: 422, naming the way out.
+    let relative = Server::start(args!["--model", fast_model(dir.path())]);
+    let r = post(&relative.addr, "/v1/depth?output=ply&fov-x=60", "image/png", &bytes);
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert_eq!(r.json()["error"]["code"], "needs_metric");
+    assert!(r.json()["error"]["message"].as_str().unwrap().contains("--align-to"));
 }
 
 #[test]

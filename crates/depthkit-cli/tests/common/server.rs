@@ -126,8 +126,17 @@ impl Drop for Server {
 /// The micro fixture model (random weights) with a 70-pixel size rule instead of 518, so
 /// that a forward pass takes milliseconds: a copy in `dir`.
 pub fn fast_model(dir: &Path) -> PathBuf {
-    let src = super::tiny_model().with_file_name("micro-relative");
-    let dst = dir.join("micro-fast");
+    fast_copy("micro-relative", "micro-fast", dir)
+}
+
+/// The tiny metric fixture model (random weights, max_depth 20 m) with the 70-pixel size rule.
+pub fn fast_metric_model(dir: &Path) -> PathBuf {
+    fast_copy("tiny-metric", "metric-fast", dir)
+}
+
+fn fast_copy(fixture: &str, name: &str, dir: &Path) -> PathBuf {
+    let src = super::tiny_model().with_file_name(fixture);
+    let dst = dir.join(name);
     std::fs::create_dir_all(&dst).unwrap();
     for f in ["config.json", "model.safetensors"] {
         std::fs::copy(src.join(f), dst.join(f)).unwrap();
