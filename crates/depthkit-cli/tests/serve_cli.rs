@@ -463,6 +463,60 @@ fn a_request_that_stalls_times_out() {
 }
 
 #[test]
+fn a_client_that_stalls_in_its_request_head_is_dropped() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = fast_model(dir.path());
+    let s = Server::start(args!["--model", model, "--header-timeout-s", "1"]);
+    let mut stalled = Vec::new();
+    for partial in ["GET /v1/mod", "POST /v1/depth HTTP/1.1\r\nHost: localhost\r\nContent-Ty"] {
+        let mut stream = http::connect(&s.addr);
+        stream.write_all(partial.as_bytes()).unwrap();
+        stalled.push(stream);
+    }
+    // An idle connection that never sends anything is closed the same way.
+    stalled.push(http::connect(&s.addr));
+    let start = std::time::Instant::now();
+    for mut stream in stalled {
+        stream.set_read_timeout(Some(Duration::from_secs(15))).unwrap();
+        // The server closes the connection (perhaps after a 408): read to the end.
+        let mut rest = Vec::new();
+        let closed = match std::io::Read::read_to_end(&mut stream, &mut rest) {
+            Ok(_) => true,
+            Err(e) => e.kind() == std::io::ErrorKind::ConnectionReset,
+        };
+        assert!(closed, "the stalled connection was not closed");
+        let text = String::from_utf8_lossy(&rest);
+        assert!(rest.is_empty() || text.starts_with("HTTP/1.1 408"), "{text}");
+    }
+    let took = start.elapsed();
+    assert!(took >= Duration::from_millis(700) && took < Duration::from_secs(8), "{took:?}");
+    // The server goes on serving.
+    assert_eq!(get(&s.addr, "/healthz").status, 200);
+}
+
+#[test]
+fn another_address_without_a_key_warns() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = fast_model(dir.path());
+    // 0.0.0.0 with port 0: the warning is printed before the listening line; nothing connects.
+    let s = Server::spawn_on("0.0.0.0", args!["--model", model]);
+    let log = s.log();
+    assert!(
+        log.contains("warning: listening on 0.0.0.0:")
+            && log.contains("reachable from other machines, with no --api-key-file"),
+        "{log}"
+    );
+    assert!(log.find("warning:") < log.find("listening on http://"), "{log}");
+    drop(s);
+    let key_file = dir.path().join("key");
+    std::fs::write(&key_file, "warn-key-0123456789abcdef\n").unwrap();
+    let s = Server::spawn_on("0.0.0.0", args!["--model", model, "--api-key-file", key_file]);
+    assert!(!s.log().contains("warning:"), "{}", s.log());
+    let s = Server::spawn(args!["--model", model]);
+    assert!(!s.log().contains("warning:"), "{}", s.log());
+}
+
+#[test]
 fn startup_failures_exit_2_with_a_message() {
     // A model that cannot load: the server had started listening, then stops.
     let mut s = Server::spawn(args!["--model", "/no/such/model-dir"]);

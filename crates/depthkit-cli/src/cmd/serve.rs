@@ -81,6 +81,12 @@ pub struct ServeArgs {
           value_parser = clap::value_parser!(u64).range(1..=86_400))]
     pub request_timeout_s: u64,
 
+    /// Seconds a client may take to send a request's line and headers; a connection that
+    /// stalls before then, or stays idle between requests that long, is closed.
+    #[arg(long, default_value_t = 30, value_name = "S",
+          value_parser = clap::value_parser!(u64).range(1..=3_600))]
+    pub header_timeout_s: u64,
+
     #[command(flatten)]
     pub device: DeviceArgs,
 
@@ -118,6 +124,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<Outcome> {
         limits: ImageLimits { max_pixels: args.max_image_pixels, ..ImageLimits::default() },
         api_key,
         timeout: Duration::from_secs(args.request_timeout_s),
+        header_timeout: Duration::from_secs(args.header_timeout_s),
     };
     serve::run(cfg)
 }

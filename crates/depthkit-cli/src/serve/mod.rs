@@ -66,6 +66,8 @@ pub struct Config {
     pub limits: ImageLimits,
     pub api_key: Option<String>,
     pub timeout: Duration,
+    /// How long a client may take to send a request head (`--header-timeout-s`).
+    pub header_timeout: Duration,
 }
 
 /// The loaded model, as the routes describe it.
@@ -360,13 +362,7 @@ async fn serve(cfg: Config) -> anyhow::Result<Outcome> {
     // The line tests and scripts wait for (with --port 0 it tells the port).
     eprintln!("depthkit serve: listening on http://{local} (loading model {})", cfg.model);
 
-    let mut stopped = stop_rx.clone();
-    let shutdown = async move {
-        let _ = stopped.wait_for(|s| s.is_some()).await;
-    };
-    let server = std::future::IntoFuture::into_future(
-        axum::serve(listener, app).with_graceful_shutdown(shutdown),
-    );
+    let server = accept(listener, app, cfg.header_timeout, stop_rx.clone());
     // Admitted requests finish within the request timeout; a client that never sends its
     // request does not hold the exit up beyond that.
     let mut stopped = stop_rx.clone();
@@ -375,7 +371,7 @@ async fn serve(cfg: Config) -> anyhow::Result<Outcome> {
         tokio::time::sleep(cfg.timeout + Duration::from_secs(2)).await;
     };
     tokio::select! {
-        result = server => result.context("the server failed")?,
+        () = server => {}
         () = give_up => eprintln!("warning: connections still open after the request timeout; closing them"),
     }
     state.batcher.close();
@@ -389,6 +385,63 @@ async fn serve(cfg: Config) -> anyhow::Result<Outcome> {
         }
         None => Ok(Outcome::Success),
     }
+}
+
+/// Serves connections until the stop signal, then waits for the open ones to finish.
+///
+/// hyper's HTTP/1 server under the router (what `axum::serve` does, plus a timer): a client
+/// that has not sent a whole request head within `header_timeout` is disconnected, so a
+/// stalled or idle connection holds no place for long. On the stop signal the listener
+/// closes and each connection answers its request in progress, then closes.
+async fn accept(
+    listener: tokio::net::TcpListener,
+    app: Router,
+    header_timeout: Duration,
+    stop: watch::Receiver<Option<Stop>>,
+) {
+    // Each connection holds a receiver; `closed()` resolves once all have finished.
+    let (open_tx, open_rx) = watch::channel(());
+    let mut stopping = stop.clone();
+    loop {
+        let stream = tokio::select! {
+            accepted = listener.accept() => match accepted {
+                Ok((stream, _)) => stream,
+                Err(_) => {
+                    // Out of file descriptors, or a connection reset before it was accepted:
+                    // try again shortly rather than spin.
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                    continue;
+                }
+            },
+            () = stopped(&mut stopping) => break,
+        };
+        let _ = stream.set_nodelay(true);
+        let service = hyper_util::service::TowerToHyperService::new(app.clone());
+        let mut stop = stop.clone();
+        let open = open_rx.clone();
+        tokio::spawn(async move {
+            let mut http = hyper::server::conn::http1::Builder::new();
+            http.timer(hyper_util::rt::TokioTimer::new()).header_read_timeout(header_timeout);
+            let conn = http.serve_connection(hyper_util::rt::TokioIo::new(stream), service);
+            tokio::pin!(conn);
+            tokio::select! {
+                _ = conn.as_mut() => {}
+                () = stopped(&mut stop) => {
+                    conn.as_mut().graceful_shutdown();
+                    let _ = conn.await;
+                }
+            }
+            drop(open);
+        });
+    }
+    drop(listener);
+    drop(open_rx);
+    open_tx.closed().await;
+}
+
+/// Resolves once the server is told to stop (the watch's guard is not held past it).
+async fn stopped(stop: &mut watch::Receiver<Option<Stop>>) {
+    let _ = stop.wait_for(|s| s.is_some()).await;
 }
 
 /// Loads the model, then runs the batches until the queue closes.

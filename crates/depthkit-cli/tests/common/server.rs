@@ -29,8 +29,14 @@ impl Server {
 
     /// Starts it and waits only for the listening line.
     pub fn spawn(args: &[&OsStr]) -> Server {
+        Self::spawn_on("127.0.0.1", args)
+    }
+
+    /// Starts `depthkit serve --host HOST --port 0 ARGS` and waits for the listening line.
+    /// `addr` is then what the line says (e.g. `0.0.0.0:PORT`): tests connect to 127.0.0.1 only.
+    pub fn spawn_on(host: &str, args: &[&OsStr]) -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_depthkit"))
-            .args(["serve", "--host", "127.0.0.1", "--port", "0"])
+            .args(["serve", "--host", host, "--port", "0"])
             .args(args)
             .env("HF_HUB_OFFLINE", "1")
             .stdin(Stdio::null())
