@@ -151,6 +151,14 @@ fn the_page_in_chromium_shows_the_depth_value_under_the_cursor() {
     });
     eprintln!("page_check: {report}\nscreenshots in {}", shots.display());
 
+    // A file that is not an image got the server's message, with its code.
+    assert_eq!(report["error"]["code"], "invalid_image", "{}", report["error"]);
+    assert!(
+        report["error"]["text"].as_str().unwrap().contains("not an image"),
+        "{}",
+        report["error"]
+    );
+
     // The value under the cursor is the .npy's value at that pixel, exactly.
     let (px, py) = (report["x"].as_u64().unwrap() as usize, report["y"].as_u64().unwrap() as usize);
     assert!(

@@ -2,7 +2,8 @@
 
     page_check.py URL IMAGE OUT_DIR X Y [--key KEY]
 
-Loads the page, enters the key when given, uploads IMAGE, waits for the result, hovers over the
+Loads the page, enters the key when given, uploads a file that is not an image (the error
+shown), then IMAGE, waits for the result, hovers over the
 depth panel at image pixel (X, Y), downloads the .npy and the 16-bit PNG, switches to 3-D, and
 saves into OUT_DIR: page.png (the whole page), depth.png (the depth panel as shown),
 depth_canvas.png (the depth canvas at its own resolution), page_3d.png, viewer.png (the 3-D
@@ -65,11 +66,14 @@ def main():
         )
         ctx.set_default_timeout(20_000)
         page = ctx.pages[0] if ctx.pages else ctx.new_page()
-        keyed = {"yet": not a.key}
+        phase = {"key_entered": not a.key, "bad_upload": False}
 
         def console(m):
-            # Before the key is entered the page's first call is refused, as it should be.
-            expected = not keyed["yet"] and "status of 401" in m.text
+            # Before the key is entered the page's first call is refused, as it should be, and so
+            # is the upload of a file that is not an image.
+            expected = (not phase["key_entered"] and "status of 401" in m.text) or (
+                phase["bad_upload"] and "status of 400" in m.text
+            )
             if m.type == "error" and not expected:
                 problems.append(f"console: {m.text}")
 
@@ -80,13 +84,23 @@ def main():
         if a.key:
             page.wait_for_selector("#key-panel:not([hidden])")
             page.fill("#key-input", a.key)
-            keyed["yet"] = True
+            phase["key_entered"] = True
             page.click("#key-form button[type=submit]")
         page.wait_for_selector("body[data-state=idle]")
         result["model_line"] = page.inner_text("#model-text")
         page.screenshot(path=os.path.join(a.out, "page_empty.png"))
 
         mark("page")
+        # A file that is not an image: the server's JSON error is shown, and the page recovers.
+        bad = os.path.join(a.out, "not-an-image.png")
+        with open(bad, "wb") as f:
+            f.write(b"this is not an image")
+        phase["bad_upload"] = True
+        page.set_input_files("#file", bad)
+        page.wait_for_selector("body[data-state=error]")
+        phase["bad_upload"] = False
+        result["error"] = {"text": page.inner_text("#error"), "code": page.get_attribute("#error", "data-code")}
+        os.remove(bad)
         page.set_input_files("#file", a.image)
         page.wait_for_selector("body[data-state=done], body[data-state=error]")
         mark("depth")

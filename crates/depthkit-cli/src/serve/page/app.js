@@ -326,6 +326,9 @@ async function handleFile(file) {
   } catch (e) {
     if (generation !== state.generation || e.code === 'aborted') return;
     pending(null);
+    // Back to the drop zone, with the server's message above it.
+    $('result').hidden = true;
+    $('drop').hidden = false;
     setState('error');
     showError(e);
   }
