@@ -125,7 +125,7 @@ function showError(err) {
   $('error').hidden = false;
   $('error').dataset.code = e.code;
   $('error').dataset.status = String(e.status);
-  if (e.status === 401) showKeyPanel(e.message);
+  if (e.status === 401) showKeyPanel('The server refused the request: enter its API key.');
 }
 
 function hideError() {
@@ -156,9 +156,9 @@ async function loadModel() {
     return;
   }
   if (r.status === 401) {
-    const err = errorFrom(401, await r.text(), 'Reading the model');
+    await r.text();
     modelLine('down', 'API key needed');
-    showKeyPanel(err.message);
+    showKeyPanel(apiKey() ? 'The server refused that key. Enter the key again:' : 'This server needs an API key.');
     return;
   }
   if (!r.ok) {
