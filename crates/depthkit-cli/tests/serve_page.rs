@@ -11,15 +11,15 @@ use common::http::{self, get};
 use common::python;
 use common::server::{fast_model, fixture_image, Server};
 
-/// The browser: `$DEPTHKIT_CHROMIUM`, else the Debian package's binary.
+/// The browser: `$SERVE_PAGE_CHROMIUM`, else the Debian package's binary.
 fn chromium() -> PathBuf {
     let path =
-        std::env::var_os("DEPTHKIT_CHROMIUM").map_or("/usr/bin/chromium".into(), PathBuf::from);
+        std::env::var_os("SERVE_PAGE_CHROMIUM").map_or("/usr/bin/chromium".into(), PathBuf::from);
     assert!(
         path.is_file(),
         "{} not found: the page test needs Chromium. Install it with \
          `sudo scripts/dev/install-chromium.sh` (Debian's chromium package; .ci/run does this), \
-         or point DEPTHKIT_CHROMIUM at a Chromium binary.",
+         or point SERVE_PAGE_CHROMIUM at a Chromium binary.",
         path.display()
     );
     path

@@ -45,7 +45,7 @@ def main():
     ap.add_argument("x", type=int)
     ap.add_argument("y", type=int)
     ap.add_argument("--key")
-    ap.add_argument("--chromium", default=os.environ.get("DEPTHKIT_CHROMIUM", "/usr/bin/chromium"))
+    ap.add_argument("--chromium", default=os.environ.get("SERVE_PAGE_CHROMIUM", "/usr/bin/chromium"))
     a = ap.parse_args()
     problems = []
     result = {}
