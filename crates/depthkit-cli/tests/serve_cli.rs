@@ -9,7 +9,8 @@ use std::path::Path;
 use std::time::Duration;
 
 use common::http::{self, get, post};
-use common::server::{self, fast_model, fixture_image, Server};
+use common::python::read_ply;
+use common::server::{self, fast_metric_model, fast_model, fixture_image, Server};
 use common::{depthkit, stderr};
 
 /// The value of an unlabelled sample in `/metrics`.
@@ -102,6 +103,79 @@ fn depth_outputs_are_predicts_files_byte_for_byte() {
     assert!(r.body == std::fs::read(out.join("rot.npy")).unwrap(), "multipart JPEG differs");
     let (body, content_type) = http::multipart("file", "x.jpg", &std::fs::read(&jpeg).unwrap());
     assert_eq!(post(&s.addr, "/v1/depth", &content_type, &body).status, 200, "any file field");
+}
+
+#[test]
+fn ply_output_is_predicts_point_cloud() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = fast_metric_model(dir.path());
+    let image = dir.path().join("photo.png");
+    std::fs::write(&image, fixture_image("rgb_640x480.png")).unwrap();
+    let bytes = std::fs::read(&image).unwrap();
+    let s = Server::start(args!["--model", model]);
+    for (query, flags) in [
+        (
+            "fov-x=60&stride=4&max-depth=15",
+            &["--fov-x", "60", "--ply-stride", "4", "--max-depth", "15"][..],
+        ),
+        (
+            "fx=500&fy=510&cy=200.5&stride=3",
+            &["--fx", "500", "--fy", "510", "--cy", "200.5", "--ply-stride", "3"][..],
+        ),
+        ("fov-y=45", &["--fov-y", "45"][..]),
+    ] {
+        let out = dir.path().join(format!("out-{}", query.len()));
+        let mut extra = vec!["--ply"];
+        extra.extend_from_slice(flags);
+        predict_files(&model, &image, &out, &extra);
+        let r = post(&s.addr, &format!("/v1/depth?output=ply&{query}"), "image/png", &bytes);
+        assert_eq!(r.status, 200, "{query}: {}", r.text());
+        assert_eq!(r.header("content-type"), Some("application/octet-stream"));
+        assert!(r.header("content-disposition").is_some_and(|d| d.contains("depth.ply")));
+        let served = dir.path().join("served.ply");
+        std::fs::write(&served, &r.body).unwrap();
+        // Read back by plyfile (not depthkit's code): the same points and colours as predict's.
+        let ours = read_ply(&served, dir.path());
+        let theirs = read_ply(&out.join("photo.ply"), dir.path());
+        assert_eq!(ours.header["count"], theirs.header["count"], "{query}");
+        assert!(ours.vertices == theirs.vertices, "{query}: the points differ from predict --ply");
+        assert!(ours.vertices.len() > 1000, "{query}: {} points", ours.vertices.len());
+        let n = ours.vertices.len().to_string();
+        assert_eq!(r.header("x-depthkit-points"), Some(n.as_str()), "{query}");
+        let comments = ours.header["comments"].to_string();
+        assert!(comments.contains("Software: depthkit") && comments.contains("units: metres"));
+        assert!(comments.contains("intrinsics: fx "), "{comments}");
+    }
+    // Bad camera options are refused before the body is read, with a message naming them.
+    for (query, needle) in [
+        ("output=ply", "needs a camera"),
+        ("output=ply&fov-x=0", "fov-x=0"),
+        ("output=ply&fov-x=180", "fov-x=180"),
+        ("output=ply&fov-x=abc", "fov-x"),
+        ("output=ply&fx=-3", "fx=-3"),
+        ("output=ply&fx=500&fy=0", "fy=0"),
+        ("output=ply&fx=500&cx=inf", "cx=inf"),
+        ("output=ply&cx=10", "need fx"),
+        ("output=ply&fov-y=50&cy=3", "need fx"),
+        ("output=ply&fx=500&fov-x=60", "not both"),
+        ("output=ply&fov-x=60&stride=0", "stride=0"),
+        ("output=ply&fov-x=60&stride=-1", "stride"),
+        ("output=ply&fov-x=60&max-depth=-2", "max-depth=-2"),
+        ("output=npy&fov-x=60", "output=ply only"),
+        ("fx=500&stride=2", "fx, stride apply to output=ply only"),
+    ] {
+        let r = post(&s.addr, &format!("/v1/depth?{query}"), "image/png", &bytes);
+        assert_eq!(r.status, 400, "{query}: {}", r.text());
+        let e = &r.json()["error"];
+        assert_eq!(e["code"], "bad_query", "{query}");
+        assert!(e["message"].as_str().unwrap().contains(needle), "{query}: {e}");
+    }
+    // A relative model's disparity has no metres: 422, naming the way out.
+    let relative = Server::start(args!["--model", fast_model(dir.path())]);
+    let r = post(&relative.addr, "/v1/depth?output=ply&fov-x=60", "image/png", &bytes);
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert_eq!(r.json()["error"]["code"], "needs_metric");
+    assert!(r.json()["error"]["message"].as_str().unwrap().contains("--align-to"));
 }
 
 #[test]
@@ -226,11 +300,14 @@ fn the_key_guards_every_route_but_health() {
     let key_file = dir.path().join("key");
     std::fs::write(&key_file, format!("{key}\n")).unwrap();
     let s = Server::start(args!["--model", model, "--api-key-file", key_file]);
-    for open in ["/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"] {
+    // The health checks, and the page with its static files (it asks for the key itself).
+    for open in
+        ["/healthz", "/readyz", "/v2/health/live", "/v2/health/ready", "/", "/assets/app.js"]
+    {
         assert_eq!(get(&s.addr, open).status, 200, "{open}");
     }
     let bearer = format!("Bearer {key}");
-    for path in ["/v1/models", "/metrics", "/v2/models/micro-fast", "/"] {
+    for path in ["/v1/models", "/metrics", "/v2/models/micro-fast"] {
         let r = get(&s.addr, path);
         assert_eq!(r.status, 401, "{path}");
         assert_eq!(r.header("www-authenticate"), Some("Bearer"));
@@ -383,6 +460,60 @@ fn a_request_that_stalls_times_out() {
     assert_eq!((r.status, r.json()["error"]["code"].as_str()), (503, Some("timeout")));
     assert!(start.elapsed() < Duration::from_secs(10));
     assert_eq!(metric(&get(&s.addr, "/metrics").text(), "depthkit_in_flight_requests"), 0.0);
+}
+
+#[test]
+fn a_client_that_stalls_in_its_request_head_is_dropped() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = fast_model(dir.path());
+    let s = Server::start(args!["--model", model, "--header-timeout-s", "1"]);
+    let mut stalled = Vec::new();
+    for partial in ["GET /v1/mod", "POST /v1/depth HTTP/1.1\r\nHost: localhost\r\nContent-Ty"] {
+        let mut stream = http::connect(&s.addr);
+        stream.write_all(partial.as_bytes()).unwrap();
+        stalled.push(stream);
+    }
+    // An idle connection that never sends anything is closed the same way.
+    stalled.push(http::connect(&s.addr));
+    let start = std::time::Instant::now();
+    for mut stream in stalled {
+        stream.set_read_timeout(Some(Duration::from_secs(15))).unwrap();
+        // The server closes the connection (perhaps after a 408): read to the end.
+        let mut rest = Vec::new();
+        let closed = match std::io::Read::read_to_end(&mut stream, &mut rest) {
+            Ok(_) => true,
+            Err(e) => e.kind() == std::io::ErrorKind::ConnectionReset,
+        };
+        assert!(closed, "the stalled connection was not closed");
+        let text = String::from_utf8_lossy(&rest);
+        assert!(rest.is_empty() || text.starts_with("HTTP/1.1 408"), "{text}");
+    }
+    let took = start.elapsed();
+    assert!(took >= Duration::from_millis(700) && took < Duration::from_secs(8), "{took:?}");
+    // The server goes on serving.
+    assert_eq!(get(&s.addr, "/healthz").status, 200);
+}
+
+#[test]
+fn another_address_without_a_key_warns() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = fast_model(dir.path());
+    // 0.0.0.0 with port 0: the warning is printed before the listening line; nothing connects.
+    let s = Server::spawn_on("0.0.0.0", args!["--model", model]);
+    let log = s.log();
+    assert!(
+        log.contains("warning: listening on 0.0.0.0:")
+            && log.contains("reachable from other machines, with no --api-key-file"),
+        "{log}"
+    );
+    assert!(log.find("warning:") < log.find("listening on http://"), "{log}");
+    drop(s);
+    let key_file = dir.path().join("key");
+    std::fs::write(&key_file, "warn-key-0123456789abcdef\n").unwrap();
+    let s = Server::spawn_on("0.0.0.0", args!["--model", model, "--api-key-file", key_file]);
+    assert!(!s.log().contains("warning:"), "{}", s.log());
+    let s = Server::spawn(args!["--model", model]);
+    assert!(!s.log().contains("warning:"), "{}", s.log());
 }
 
 #[test]

@@ -29,8 +29,14 @@ impl Server {
 
     /// Starts it and waits only for the listening line.
     pub fn spawn(args: &[&OsStr]) -> Server {
+        Self::spawn_on("127.0.0.1", args)
+    }
+
+    /// Starts `depthkit serve --host HOST --port 0 ARGS` and waits for the listening line.
+    /// `addr` is then what the line says (e.g. `0.0.0.0:PORT`): tests connect to 127.0.0.1 only.
+    pub fn spawn_on(host: &str, args: &[&OsStr]) -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_depthkit"))
-            .args(["serve", "--host", "127.0.0.1", "--port", "0"])
+            .args(["serve", "--host", host, "--port", "0"])
             .args(args)
             .env("HF_HUB_OFFLINE", "1")
             .stdin(Stdio::null())
@@ -126,8 +132,17 @@ impl Drop for Server {
 /// The micro fixture model (random weights) with a 70-pixel size rule instead of 518, so
 /// that a forward pass takes milliseconds: a copy in `dir`.
 pub fn fast_model(dir: &Path) -> PathBuf {
-    let src = super::tiny_model().with_file_name("micro-relative");
-    let dst = dir.join("micro-fast");
+    fast_copy("micro-relative", "micro-fast", dir)
+}
+
+/// The tiny metric fixture model (random weights, max_depth 20 m) with the 70-pixel size rule.
+pub fn fast_metric_model(dir: &Path) -> PathBuf {
+    fast_copy("tiny-metric", "metric-fast", dir)
+}
+
+fn fast_copy(fixture: &str, name: &str, dir: &Path) -> PathBuf {
+    let src = super::tiny_model().with_file_name(fixture);
+    let dst = dir.join(name);
     std::fs::create_dir_all(&dst).unwrap();
     for f in ["config.json", "model.safetensors"] {
         std::fs::copy(src.join(f), dst.join(f)).unwrap();
