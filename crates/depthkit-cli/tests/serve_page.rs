@@ -11,10 +11,30 @@ use common::http::{self, get};
 use common::python;
 use common::server::{fast_model, fixture_image, Server};
 
-/// The browser: `$SERVE_PAGE_CHROMIUM`, else the Debian package's binary.
+/// The browser: `$SERVE_PAGE_CHROMIUM`, else the Debian package's binary, which
+/// `scripts/dev/install-chromium.sh` installs first when it is missing (as root on Debian), so
+/// that `cargo test --workspace` on a fresh machine needs no step of its own.
 fn chromium() -> PathBuf {
     let path =
         std::env::var_os("SERVE_PAGE_CHROMIUM").map_or("/usr/bin/chromium".into(), PathBuf::from);
+    if !path.is_file() && std::env::var_os("SERVE_PAGE_CHROMIUM").is_none() {
+        let script =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/dev/install-chromium.sh");
+        // One installer at a time: the page tests run in parallel.
+        let lock = std::fs::File::create(
+            PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(".chromium-lock"),
+        )
+        .expect("create the Chromium install lock");
+        lock.lock().expect("lock the Chromium install");
+        if !path.is_file() {
+            let status = std::process::Command::new("bash").arg(&script).status();
+            assert!(
+                status.as_ref().is_ok_and(|s| s.success()),
+                "{} failed ({status:?}); install Chromium yourself or set SERVE_PAGE_CHROMIUM",
+                script.display()
+            );
+        }
+    }
     assert!(
         path.is_file(),
         "{} not found: the page test needs Chromium. Install it with \
