@@ -91,7 +91,7 @@ pub fn tiny_run(dir: &Path) -> PathBuf {
     let data = tiny_dataset(dir);
     let run = dir.join("run");
     let mut a: Vec<&std::ffi::OsStr> =
-        args!["train", "--out", run, "--data", data, "--epochs", "1", "--quiet"].to_vec();
+        args!["train", "--out", run, "--data", data, "--epochs", "1"].to_vec();
     a.extend(TINY.iter().map(std::ffi::OsStr::new));
     let o = depthkit(&a);
     assert!(o.status.success(), "{}", stderr(&o));
