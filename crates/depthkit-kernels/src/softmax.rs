@@ -50,7 +50,7 @@ pub fn softmax_rows(data: &mut [f32], cols: usize, scale: f32) {
 pub fn softmax_rows_with(isa: Isa, data: &mut [f32], cols: usize, scale: f32) {
     check(data, cols);
     for row in data.chunks_exact_mut(cols) {
-        let inv = 1.0 / exp_row(isa, row, scale);
+        let inv = 1.0 / exp_row(isa, row, scale, None).1;
         scale_row(isa, row, inv);
     }
 }
@@ -75,7 +75,46 @@ pub fn exp_rows_with(isa: Isa, data: &mut [f32], cols: usize, scale: f32, inv_su
     check(data, cols);
     assert_eq!(inv_sums.len(), data.len() / cols, "exp_rows: one sum per row");
     for (row, inv) in data.chunks_exact_mut(cols).zip(inv_sums) {
-        *inv = 1.0 / exp_row(isa, row, scale);
+        *inv = 1.0 / exp_row(isa, row, scale, None).1;
+    }
+}
+
+/// [`exp_rows`] that also writes each row's maximum to `maxes`: the statistics attention's
+/// backward recomputes the probabilities from ([`exp_rows_given`]).
+///
+/// # Panics
+/// As [`exp_rows`], or if `maxes` does not have one value per row.
+pub fn exp_rows_stats(
+    data: &mut [f32],
+    cols: usize,
+    scale: f32,
+    inv_sums: &mut [f32],
+    maxes: &mut [f32],
+) {
+    let isa = cpu::isa();
+    check(data, cols);
+    let rows = data.len() / cols;
+    assert!(inv_sums.len() == rows && maxes.len() == rows, "exp_rows_stats: one value per row");
+    for ((row, inv), m) in data.chunks_exact_mut(cols).zip(inv_sums).zip(maxes) {
+        let (max, sum) = exp_row(isa, row, scale, None);
+        (*inv, *m) = (1.0 / sum, max);
+    }
+}
+
+/// The probabilities again from saved statistics: `row ← exp(scale · (row − maxes[i])) ·
+/// inv_sums[i]`, with the exponential of [`exp_rows`] (so scores equal to the forward's give
+/// its probabilities).
+///
+/// # Panics
+/// As [`exp_rows_stats`].
+pub fn exp_rows_given(data: &mut [f32], cols: usize, scale: f32, maxes: &[f32], inv_sums: &[f32]) {
+    let isa = cpu::isa();
+    check(data, cols);
+    let rows = data.len() / cols;
+    assert!(inv_sums.len() == rows && maxes.len() == rows, "exp_rows_given: one value per row");
+    for ((row, &inv), &m) in data.chunks_exact_mut(cols).zip(inv_sums).zip(maxes) {
+        exp_row(isa, row, scale, Some(m));
+        scale_row(isa, row, inv);
     }
 }
 
@@ -87,19 +126,20 @@ fn check(data: &[f32], cols: usize) {
     );
 }
 
-/// `row ← exp(scale · (row − max))`; returns the sum.
-fn exp_row(isa: Isa, row: &mut [f32], scale: f32) -> f32 {
+/// `row ← exp(scale · (row − max))` with `max` the row's maximum unless `given`; returns the
+/// max used and the sum.
+fn exp_row(isa: Isa, row: &mut [f32], scale: f32, given: Option<f32>) -> (f32, f32) {
     match isa {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the CPU supports AVX-512F (checked just before the call).
-        Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::exp_row(row, scale) },
+        Isa::Avx512 if cpu::supported(Isa::Avx512) => unsafe { x86::exp_row(row, scale, given) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the CPU supports AVX2 and FMA (checked just before the call).
         Isa::Avx512 | Isa::Avx2Fma if cpu::supported(Isa::Avx2Fma) => unsafe {
-            avx2::exp_row(row, scale)
+            avx2::exp_row(row, scale, given)
         },
         _ => {
-            let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let max = given.unwrap_or_else(|| row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)));
             // An f64 running sum: a sequential f32 sum of thousands of terms drifts by
             // ~√n ulp (2e-6 on a 1815-wide attention row); the vector path sums 16 lanes.
             let mut sum = 0f64;
@@ -107,7 +147,7 @@ fn exp_row(isa: Isa, row: &mut [f32], scale: f32) -> f32 {
                 *v = ((*v - max) * scale).exp();
                 sum += f64::from(*v);
             }
-            sum as f32
+            (max, sum as f32)
         }
     }
 }
@@ -164,12 +204,13 @@ pub(crate) mod x86 {
         _mm512_scalef_ps(p, n)
     }
 
-    /// `row ← exp(scale · (row − max))`, returning the sum.
+    /// `row ← exp(scale · (row − max))` (the row's maximum unless `given`), returning the max
+    /// and the sum.
     ///
     /// # Safety
     /// The CPU must have AVX-512F.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn exp_row(row: &mut [f32], scale: f32) -> f32 {
+    pub(super) unsafe fn exp_row(row: &mut [f32], scale: f32, given: Option<f32>) -> (f32, f32) {
         let n = row.len();
         let full = n / 16 * 16;
         let tail: __mmask16 = ((1u32 << (n - full)) - 1) as __mmask16;
@@ -177,12 +218,14 @@ pub(crate) mod x86 {
         // SAFETY (whole body): every access is to ptr[i..i + 16] with i + 16 ≤ full ≤ n, or a
         // masked access to the n − full lanes of the tail.
         unsafe {
+            // With a given maximum the scan is skipped.
+            let scan = if given.is_some() { 0 } else { full };
             let mut vmax = _mm512_set1_ps(f32::NEG_INFINITY);
-            for i in (0..full).step_by(16) {
+            for i in (0..scan).step_by(16) {
                 vmax = _mm512_max_ps(vmax, _mm512_loadu_ps(ptr.add(i)));
             }
             let t = _mm512_mask_loadu_ps(_mm512_set1_ps(f32::NEG_INFINITY), tail, ptr.add(full));
-            let max = _mm512_reduce_max_ps(_mm512_max_ps(vmax, t));
+            let max = given.unwrap_or_else(|| _mm512_reduce_max_ps(_mm512_max_ps(vmax, t)));
             // log₂e·scale·(x − max): exactly 0, so exactly 1 after exp, at the maximum.
             let c = scale * std::f32::consts::LOG2_E;
             let (vmax, vc) = (_mm512_set1_ps(max), _mm512_set1_ps(c));
@@ -200,7 +243,7 @@ pub(crate) mod x86 {
                 _mm512_mask_storeu_ps(ptr.add(full), tail, e);
                 vsum = _mm512_add_ps(vsum, e);
             }
-            _mm512_reduce_add_ps(vsum)
+            (max, _mm512_reduce_add_ps(vsum))
         }
     }
 
@@ -336,7 +379,8 @@ pub(crate) mod avx2 {
         _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
     }
 
-    /// `row ← exp(scale · (row − max))`, returning the sum: 32 values a step in four
+    /// `row ← exp(scale · (row − max))` (the row's maximum unless `given`), returning the max
+    /// and the sum: 32 values a step in four
     /// accumulators (an exponential is a chain of ~15 dependent operations; four chains side
     /// by side keep the FMA pipes busy where two left them waiting), then single vectors,
     /// then the tail.
@@ -344,7 +388,7 @@ pub(crate) mod avx2 {
     /// # Safety
     /// The CPU must have AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn exp_row(row: &mut [f32], scale: f32) -> f32 {
+    pub(super) unsafe fn exp_row(row: &mut [f32], scale: f32, given: Option<f32>) -> (f32, f32) {
         let n = row.len();
         let full = n / 8 * 8;
         let quads = n / 32 * 32;
@@ -352,20 +396,24 @@ pub(crate) mod avx2 {
         // SAFETY (whole body): every vector access is to ptr[i..i + 8] with i + 8 ≤ full ≤ n;
         // the tail goes through `buf`.
         unsafe {
+            // With a given maximum the scan is skipped.
+            let (sq, sf) = if given.is_some() { (0, 0) } else { (quads, full) };
             let mut vmax = [_mm256_set1_ps(f32::NEG_INFINITY); 4];
-            for i in (0..quads).step_by(32) {
+            for i in (0..sq).step_by(32) {
                 for (k, m) in vmax.iter_mut().enumerate() {
                     *m = _mm256_max_ps(*m, _mm256_loadu_ps(ptr.add(i + 8 * k)));
                 }
             }
-            for i in (quads..full).step_by(8) {
+            for i in (sq..sf).step_by(8) {
                 vmax[0] = _mm256_max_ps(vmax[0], _mm256_loadu_ps(ptr.add(i)));
             }
             let vm =
                 _mm256_max_ps(_mm256_max_ps(vmax[0], vmax[1]), _mm256_max_ps(vmax[2], vmax[3]));
             let mut lanes = [0f32; 8];
             _mm256_storeu_ps(lanes.as_mut_ptr(), vm);
-            let max = lanes.iter().chain(&row[full..]).fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let max = given.unwrap_or_else(|| {
+                lanes.iter().chain(&row[full..]).fold(f32::NEG_INFINITY, |m, &v| m.max(v))
+            });
             let c = scale * std::f32::consts::LOG2_E;
             let (vmax, vc) = (_mm256_set1_ps(max), _mm256_set1_ps(c));
             let step = |x: __m256| exp2_8(_mm256_mul_ps(_mm256_sub_ps(x, vmax), vc));
@@ -393,7 +441,7 @@ pub(crate) mod avx2 {
                 row[full..].copy_from_slice(&buf[..n - full]);
                 sum += buf[..n - full].iter().sum::<f32>();
             }
-            sum
+            (max, sum)
         }
     }
 

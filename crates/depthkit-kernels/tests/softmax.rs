@@ -79,3 +79,25 @@ fn exp_rows_scaled_by_their_inverse_sums_are_the_softmax() {
         }
     }
 }
+
+#[test]
+fn probabilities_recomputed_from_saved_statistics_are_the_softmax() {
+    use depthkit_kernels::softmax::{exp_rows_given, exp_rows_stats, softmax_rows};
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for cols in [1usize, 7, 33, 1815] {
+        let rows = 5;
+        let x: Vec<f32> = (0..rows * cols).map(|_| rng.random_range(-30.0f32..30.0)).collect();
+        let mut soft = x.clone();
+        softmax_rows(&mut soft, cols, 0.125);
+        let (mut e, mut inv, mut max) = (x.clone(), vec![0f32; rows], vec![0f32; rows]);
+        exp_rows_stats(&mut e, cols, 0.125, &mut inv, &mut max);
+        let mut again = x.clone();
+        exp_rows_given(&mut again, cols, 0.125, &max, &inv);
+        // The same exponentials and the same multiplication: bit for bit.
+        assert_eq!(again, soft, "cols {cols}");
+        for r in 0..rows {
+            let want = x[r * cols..(r + 1) * cols].iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            assert_eq!(max[r], want);
+        }
+    }
+}

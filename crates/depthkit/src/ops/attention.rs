@@ -27,7 +27,7 @@ pub const ROWS: usize = 256;
 /// whole panels of the micro-kernel's rows, and at most a quarter of the rows per thread, so
 /// that short sequences still give every thread blocks. With 512 KiB of L2 and `t = 1814`:
 /// 24 rows (the best of 12–72 measured on Zen 2), with 2 MiB: 98.
-fn fused_rows(t: usize) -> usize {
+pub(super) fn fused_rows(t: usize) -> usize {
     use depthkit_kernels::{cpu, gemm};
     let mr = gemm::blocking(cpu::isa()).mr;
     let by_cache = cpu::caches().l2 / 3 / (4 * t.max(1));
@@ -66,15 +66,24 @@ pub fn attention(
             v.dims()
         )
     }
-    let naive = |q: &Tensor, k: &Tensor, v: &Tensor| -> candle::Result<Tensor> {
-        let scores = (q.matmul(&k.t()?)? * scale)?;
-        candle_nn::ops::softmax_last_dim(&scores)?.matmul(v)
-    };
-    if !matches!(q.device(), Device::Cpu) || t <= ROWS {
-        return naive(q, k, v);
-    }
     let tracked = q.track_op() || k.track_op() || v.track_op();
     let kernels = super::matmul::fast_path(q); // not with DEPTHKIT_MATMUL=candle
+    if tracked && kernels && q.dtype() == k.dtype() && q.dtype() == v.dtype() {
+        // With gradients: the blocked op that saves row statistics, not the scores.
+        let op = super::attention_grad::SplitAttention::new(scale, precision);
+        return q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op);
+    }
+    let naive = |q: &Tensor, k: &Tensor, v: &Tensor| -> candle::Result<Tensor> {
+        let scores = (q.matmul(&k.t()?)? * scale)?;
+        if tracked {
+            // candle's fused softmax has no backward; its composition of primitives has.
+            return candle_nn::ops::softmax(&scores, candle::D::Minus1)?.matmul(v);
+        }
+        candle_nn::ops::softmax_last_dim(&scores)?.matmul(v)
+    };
+    if !matches!(q.device(), Device::Cpu) || t <= ROWS || tracked {
+        return naive(q, k, v);
+    }
     if kernels
         && q.dtype() == DType::F32
         && k.dtype() == DType::F32
@@ -192,6 +201,11 @@ pub fn attention_qkv(
         candle::bail!("attention_qkv: {d3} columns are not 3 × {heads} heads × a head size")
     }
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
+    if qkv.track_op() && super::matmul::fast_path(qkv) {
+        // With gradients: into the fused projection, statistics saved per row.
+        let op = super::attention_grad::QkvAttention::new(heads, scale, precision);
+        return qkv.contiguous()?.apply_op1(op);
+    }
     let fused = matches!(qkv.device(), Device::Cpu)
         && qkv.dtype() == DType::F32
         && !qkv.track_op()

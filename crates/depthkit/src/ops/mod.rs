@@ -25,6 +25,7 @@
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
 pub(crate) mod attention;
+mod attention_grad;
 pub(crate) mod batchnorm;
 pub(crate) mod conv;
 mod custom;
