@@ -30,15 +30,25 @@ fn bilinear_ac_tap(n_in: usize, n_out: usize, dst: usize) -> (usize, usize, f32)
 ///
 /// On the CPU in f32 it reproduces PyTorch's f32 coordinates exactly (candle's own kernel
 /// computes them in f64, which differs from PyTorch by up to ~1e-4); elsewhere it falls back to
-/// candle's `upsample_bilinear2d`. Inference only: there is no gradient on the CPU path.
+/// candle's `upsample_bilinear2d`. With gradients (f32 or f64 on the CPU) it is a custom op
+/// with the same forward and the transposed map as its backward (candle has none for its
+/// bilinear resize).
 pub fn upsample_bilinear_ac(
     x: &candle::Tensor,
     out_h: usize,
     out_w: usize,
 ) -> candle::Result<candle::Tensor> {
-    use rayon::prelude::*;
-
     let (b, c, h, w) = x.dims4()?;
+    let f64_cpu = x.device().is_cpu() && x.dtype() == candle::DType::F64;
+    if x.track_op() && (f64_cpu || x.device().is_cpu() && x.dtype() == candle::DType::F32) {
+        if (h, w) == (out_h, out_w) {
+            return Ok(x.clone());
+        }
+        if h == 0 || w == 0 {
+            candle::bail!("upsample_bilinear_ac: empty input {:?}", x.dims())
+        }
+        return x.contiguous()?.apply_op1(BilinearAc { out_h, out_w });
+    }
     if !x.device().is_cpu() || x.dtype() != candle::DType::F32 || h == 0 || w == 0 {
         return x.upsample_bilinear2d(out_h, out_w, true);
     }
@@ -46,9 +56,25 @@ pub fn upsample_bilinear_ac(
         return Ok(x.clone());
     }
     let src = x.flatten_all()?.to_vec1::<f32>()?;
-    let cols: Vec<(usize, usize, f32)> = (0..out_w).map(|j| bilinear_ac_tap(w, out_w, j)).collect();
-    let rows: Vec<(usize, usize, f32)> = (0..out_h).map(|i| bilinear_ac_tap(h, out_h, i)).collect();
-    let mut out = vec![0f32; b * c * out_h * out_w];
+    let out = bilinear_f32(&src, h, w, out_h, out_w);
+    candle::Tensor::from_vec(out, (b, c, out_h, out_w), x.device())
+}
+
+/// The taps of every output column and row.
+type Taps = (Vec<(usize, usize, f32)>, Vec<(usize, usize, f32)>);
+
+fn taps(h: usize, w: usize, out_h: usize, out_w: usize) -> Taps {
+    let cols = (0..out_w).map(|j| bilinear_ac_tap(w, out_w, j)).collect();
+    let rows = (0..out_h).map(|i| bilinear_ac_tap(h, out_h, i)).collect();
+    (cols, rows)
+}
+
+/// The f32 resize of `src` (planes of `h × w`), PyTorch's arithmetic.
+fn bilinear_f32(src: &[f32], h: usize, w: usize, out_h: usize, out_w: usize) -> Vec<f32> {
+    use rayon::prelude::*;
+
+    let (cols, rows) = taps(h, w, out_h, out_w);
+    let mut out = vec![0f32; src.len() / (h * w) * out_h * out_w];
     // Separable: each input row is interpolated along x once (into a cache of the last two
     // rows used), then each output row is a blend of two cached rows. The arithmetic per
     // value is the gather form's, `ly0·(lx0·a + lx1·b) + ly1·(lx0·c + lx1·d)`, term by term.
@@ -77,7 +103,127 @@ pub fn upsample_bilinear_ac(
             }
         }
     });
-    candle::Tensor::from_vec(out, (b, c, out_h, out_w), x.device())
+    out
+}
+
+/// Element types of the differentiable resize: f32 (the model) and f64 (the gradient tests,
+/// with the same f32 tap weights, so both are the same linear map).
+trait Sample: candle::WithDType + std::ops::Mul<Output = Self> + std::ops::AddAssign + Send + Sync {}
+impl Sample for f32 {}
+impl Sample for f64 {}
+
+/// The gather form in `T` (f64 forward of the tests): each output from its four inputs.
+fn bilinear_gather<T: Sample>(src: &[T], h: usize, w: usize, oh: usize, ow: usize) -> Vec<T> {
+    use rayon::prelude::*;
+
+    let (cols, rows) = taps(h, w, oh, ow);
+    let mut out = vec![T::zero(); src.len() / (h * w) * oh * ow];
+    let f = |v: f32| T::from_f64(f64::from(v));
+    out.par_chunks_mut(oh * ow).zip(src.par_chunks(h * w)).for_each(|(o, plane)| {
+        for (orow, &(y0, y1, ly1)) in o.chunks_exact_mut(ow).zip(&rows) {
+            let (ly0, ly1) = (f(1.0 - ly1), f(ly1));
+            for (v, &(x0, x1, lx1)) in orow.iter_mut().zip(&cols) {
+                let (lx0, lx1) = (f(1.0 - lx1), f(lx1));
+                let (a, b) = (plane[y0 * w + x0], plane[y0 * w + x1]);
+                let (c, d) = (plane[y1 * w + x0], plane[y1 * w + x1]);
+                let mut top = lx0 * a;
+                top += lx1 * b;
+                let mut bottom = lx0 * c;
+                bottom += lx1 * d;
+                let mut s = ly0 * top;
+                s += ly1 * bottom;
+                *v = s;
+            }
+        }
+    });
+    out
+}
+
+/// The backward of the resize (its transpose), separable like the forward: each output row
+/// gradient is spread over its two input rows (at the output's width), then each of those rows
+/// over its input columns.
+fn bilinear_backward<T: Sample>(g: &[T], h: usize, w: usize, oh: usize, ow: usize) -> Vec<T> {
+    use rayon::prelude::*;
+
+    let (cols, rows) = taps(h, w, oh, ow);
+    let mut gx = vec![T::zero(); g.len() / (oh * ow) * h * w];
+    let f = |v: f32| T::from_f64(f64::from(v));
+    gx.par_chunks_mut(h * w).zip(g.par_chunks(oh * ow)).for_each(|(gp, go)| {
+        let mut tmp = vec![T::zero(); h * ow];
+        for (grow, &(y0, y1, ly1)) in go.chunks_exact(ow).zip(&rows) {
+            let (ly0, ly1) = (f(1.0 - ly1), f(ly1));
+            for (j, &v) in grow.iter().enumerate() {
+                tmp[y0 * ow + j] += ly0 * v;
+                tmp[y1 * ow + j] += ly1 * v;
+            }
+        }
+        for (trow, grow) in tmp.chunks_exact(ow).zip(gp.chunks_exact_mut(w)) {
+            for (&v, &(x0, x1, lx1)) in trow.iter().zip(&cols) {
+                grow[x0] += f(1.0 - lx1) * v;
+                grow[x1] += f(lx1) * v;
+            }
+        }
+    });
+    gx
+}
+
+/// [`upsample_bilinear_ac`] as a custom op with a backward (f32 and f64 on the CPU).
+struct BilinearAc {
+    out_h: usize,
+    out_w: usize,
+}
+
+impl candle::CustomOp1 for BilinearAc {
+    fn name(&self) -> &'static str {
+        "depthkit-upsample-bilinear-ac"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle::CpuStorage,
+        l: &candle::Layout,
+    ) -> candle::Result<(candle::CpuStorage, candle::Shape)> {
+        use candle::CpuStorage;
+        let (b, c, h, w) = l.shape().dims4()?;
+        let (oh, ow) = (self.out_h, self.out_w);
+        let what = "upsample_bilinear_ac";
+        let out = match s {
+            CpuStorage::F32(v) => {
+                let x = crate::ops::custom::contiguous(v, l, what, "input")?;
+                CpuStorage::F32(bilinear_f32(x, h, w, oh, ow))
+            }
+            CpuStorage::F64(v) => {
+                let x = crate::ops::custom::contiguous(v, l, what, "input")?;
+                CpuStorage::F64(bilinear_gather(x, h, w, oh, ow))
+            }
+            _ => candle::bail!("{what}: f32 or f64 only"),
+        };
+        Ok((out, candle::Shape::from((b, c, oh, ow))))
+    }
+
+    fn bwd(
+        &self,
+        arg: &candle::Tensor,
+        _res: &candle::Tensor,
+        grad: &candle::Tensor,
+    ) -> candle::Result<Option<candle::Tensor>> {
+        use crate::ops::matmul::with_cpu_slice;
+        let (_, _, h, w) = arg.dims4()?;
+        let (oh, ow) = (self.out_h, self.out_w);
+        let g = grad.contiguous()?;
+        let gx = match g.dtype() {
+            candle::DType::F32 => {
+                let v = with_cpu_slice(&g, |g: &[f32]| bilinear_backward(g, h, w, oh, ow))?;
+                candle::Tensor::from_vec(v, arg.dims(), arg.device())?
+            }
+            candle::DType::F64 => {
+                let v = with_cpu_slice(&g, |g: &[f64]| bilinear_backward(g, h, w, oh, ow))?;
+                candle::Tensor::from_vec(v, arg.dims(), arg.device())?
+            }
+            dt => candle::bail!("upsample_bilinear_ac: no gradient for {dt:?}"),
+        };
+        Ok(Some(gx))
+    }
 }
 
 #[cfg(test)]
@@ -119,6 +265,65 @@ mod tests {
             let worst = (ours - theirs).unwrap().abs().unwrap().max(0).unwrap();
             let worst = worst.to_scalar::<f32>().unwrap();
             assert!(worst < 1e-5, "{h}x{w} -> {oh}x{ow}: {worst} from candle");
+        }
+    }
+
+    /// The dense `[n_out, n_in]` matrix of one axis, from the same taps, in f64.
+    fn dense(n_in: usize, n_out: usize) -> Vec<f64> {
+        let mut m = vec![0f64; n_out * n_in];
+        for o in 0..n_out {
+            let (x0, x1, l1) = bilinear_ac_tap(n_in, n_out, o);
+            m[o * n_in + x0] += f64::from(1.0 - l1);
+            m[o * n_in + x1] += f64::from(l1);
+        }
+        m
+    }
+
+    #[test]
+    fn bilinear_gradient_is_the_transposed_map() {
+        use candle::{DType, Device, Tensor, Var};
+        let dev = Device::Cpu;
+        // Odd sizes up and down, a single row, and the head's ×14-ish factor.
+        for (h, w, oh, ow) in [(5, 7, 11, 13), (9, 4, 4, 9), (1, 6, 3, 12), (3, 3, 43, 41)] {
+            let (b, c) = (2, 3);
+            let n = b * c * h * w;
+            let data: Vec<f64> = (0..n).map(|i| ((i * 7919) % 101) as f64 / 50.0 - 1.0).collect();
+            let x = Tensor::from_vec(data, (b, c, h, w), &dev).unwrap();
+            let m = b * c * oh * ow;
+            let up: Vec<f64> = (0..m).map(|i| ((i * 104729) % 97) as f64 / 48.0 - 1.0).collect();
+            let up = Tensor::from_vec(up, (b, c, oh, ow), &dev).unwrap();
+            // y = My · x · Mxᵀ per plane, with candle's matmul gradients.
+            let xv = Var::from_tensor(&x).unwrap();
+            let my = Tensor::from_vec(dense(h, oh), (oh, h), &dev).unwrap();
+            let mx = Tensor::from_vec(dense(w, ow), (ow, w), &dev).unwrap();
+            let planes = xv.reshape((b * c, h, w)).unwrap();
+            let y = my.broadcast_left(b * c).unwrap().matmul(&planes).unwrap();
+            let y = y.matmul(&mx.t().unwrap().broadcast_left(b * c).unwrap()).unwrap();
+            let want_y = y.reshape((b, c, oh, ow)).unwrap();
+            let grads = (&want_y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            let want = grads.get(&xv).unwrap();
+            for dtype in [DType::F64, DType::F32] {
+                let v = Var::from_tensor(&x.to_dtype(dtype).unwrap()).unwrap();
+                let y = upsample_bilinear_ac(&v, oh, ow).unwrap();
+                let g = (&y * up.to_dtype(dtype).unwrap()).unwrap().sum_all().unwrap();
+                let g = g.backward().unwrap();
+                let got = g.get(&v).unwrap().to_dtype(DType::F64).unwrap();
+                let rel = |a: &Tensor, b: &Tensor| {
+                    let a = a.to_dtype(DType::F64).unwrap();
+                    let d = (&a - b).unwrap().abs().unwrap().max_all().unwrap();
+                    let s = b.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+                    d.to_scalar::<f64>().unwrap() / s
+                };
+                let tol = if dtype == DType::F64 { 1e-12 } else { 1e-6 };
+                let (ey, eg) = (rel(&y, &want_y), rel(&got, want));
+                assert!(ey < tol && eg < tol, "{h}x{w}->{oh}x{ow} {dtype:?}: {ey:e}, {eg:e}");
+            }
+            // With gradients the f32 forward is the inference forward, bit for bit.
+            let x32 = x.to_dtype(DType::F32).unwrap();
+            let tracked = upsample_bilinear_ac(&Var::from_tensor(&x32).unwrap(), oh, ow).unwrap();
+            let plain = upsample_bilinear_ac(&x32, oh, ow).unwrap();
+            let (a, b) = (tracked.flatten_all().unwrap(), plain.flatten_all().unwrap());
+            assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
         }
     }
 

@@ -28,7 +28,7 @@ pub(crate) mod attention;
 mod attention_grad;
 pub(crate) mod batchnorm;
 pub(crate) mod conv;
-mod custom;
+pub(crate) mod custom;
 pub(crate) mod matmul;
 pub(crate) mod maxpool;
 pub mod profile;
