@@ -60,7 +60,12 @@ impl Embeddings {
         // The number of rows decides the grid; the config's image_size defaults to 224 and is
         // not to be trusted (`docs/reference/depth-anything-v2.md` §2.2), so read the table's own
         // shape.
-        let rows = vb.get_unchecked("position_embeddings")?.dim(1)?;
+        // A `VarMap` (training) cannot say a tensor's shape: there the table is transformers'
+        // `1 + (image_size / patch_size)²` rows, and a held table of another shape is an error.
+        let rows = match vb.get_unchecked("position_embeddings") {
+            Ok(t) => t.dim(1)?,
+            Err(_) => 1 + (cfg.image_size / cfg.patch_size.max(1)).pow(2),
+        };
         let grid = isqrt(rows.saturating_sub(1));
         if rows == 0 || grid * grid + 1 != rows {
             return Err(crate::Error::bad_input(format!(
@@ -126,6 +131,10 @@ impl Embeddings {
 #[derive(Debug, Clone)]
 struct Attention {
     qkv: Linear,
+    /// The separate query, key and value layers when they are trainable variables: the stacked
+    /// copy in `qkv` would not see an optimiser's updates, so they are stacked again on every
+    /// forward (the gradient flows through the concatenation back to each).
+    trainable: Option<[candle_nn::Linear; 3]>,
     dense: Linear,
     heads: usize,
     scale: f64,
@@ -153,8 +162,13 @@ impl Attention {
             (Some(q), Some(k), Some(v)) => Some(Tensor::cat(&[q, k, v], 0)?),
             _ => None,
         };
+        let trainable = [&q, &k, &v]
+            .iter()
+            .any(|l| l.weight().is_variable() || l.bias().is_some_and(|b| b.is_variable()))
+            .then(|| [q, k, v]);
         Ok(Self {
             qkv: Linear::new(weight, bias),
+            trainable,
             dense: packed(linear("dense", &vb.pp("output"))?),
             heads: cfg.num_attention_heads,
             scale: (head_dim as f64).powf(-0.5),
@@ -178,7 +192,10 @@ impl Attention {
         let (bt, btt) = ((b * t) as f64, (b * t * t) as f64);
         let qkv = {
             let _s = profile::scope("dinov2.attn.qkv (fused linear)", 6.0 * bt * (d * d) as f64);
-            self.qkv.forward(x)? // [B, T, 3·D]
+            match &self.trainable {
+                Some(parts) => stacked(parts)?.with_precision(self.precision).forward(x)?,
+                None => self.qkv.forward(x)?, // [B, T, 3·D]
+            }
         };
         let o = {
             let _s = profile::scope(
@@ -350,6 +367,14 @@ fn isqrt(n: usize) -> usize {
         r += 1;
     }
     r
+}
+
+/// The query, key and value layers as one `[3·D, D]` layer (weights and biases stacked).
+fn stacked(parts: &[candle_nn::Linear; 3]) -> candle::Result<Linear> {
+    let weight = Tensor::cat(&parts.each_ref().map(|l| l.weight()), 0)?;
+    let biases: Option<Vec<&Tensor>> = parts.iter().map(|l| l.bias()).collect();
+    let bias = biases.map(|b| Tensor::cat(&b, 0)).transpose()?;
+    Ok(Linear::new(weight, bias))
 }
 
 /// A checkpoint's `Linear` on depthkit's kernels (weight packed once, on first use).

@@ -108,7 +108,10 @@ fn bilinear_f32(src: &[f32], h: usize, w: usize, out_h: usize, out_w: usize) -> 
 
 /// Element types of the differentiable resize: f32 (the model) and f64 (the gradient tests,
 /// with the same f32 tap weights, so both are the same linear map).
-trait Sample: candle::WithDType + std::ops::Mul<Output = Self> + std::ops::AddAssign + Send + Sync {}
+trait Sample:
+    candle::WithDType + std::ops::Mul<Output = Self> + std::ops::AddAssign + Send + Sync
+{
+}
 impl Sample for f32 {}
 impl Sample for f64 {}
 

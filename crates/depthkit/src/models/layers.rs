@@ -9,7 +9,8 @@ use candle_nn::VarBuilder;
 /// candle-nn's fused `layer_norm` computes the variance as `E[x²] − E[x]²` in f32, which loses
 /// precision when the mean is large against the spread (as in a ViT's residual stream); PyTorch
 /// does not. This version matches PyTorch to f32 rounding. Names: `weight`, `bias`. f32 on the
-/// CPU without gradients runs `depthkit_kernels::norm` (the same arithmetic, one pass per row).
+/// CPU without gradients runs `depthkit_kernels::norm` (the same arithmetic, one pass per row);
+/// f32 and f64 on the CPU with gradients [`crate::ops::layer_norm`], with its own backward.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
     weight: Tensor,
@@ -62,6 +63,16 @@ impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
         if let Some(y) = self.forward_kernel(x)? {
             return Ok(y);
+        }
+        let (w, b) = (&self.weight, &self.bias);
+        let cpu = |t: &Tensor| matches!(t.device(), candle::Device::Cpu);
+        let tracked = x.track_op() || w.track_op() || b.track_op();
+        if tracked && cpu(x) && matches!(x.dtype(), DType::F32 | DType::F64) {
+            // With gradients: one op with its own backward (candle's composition below keeps
+            // eight intermediates of the input's size for its backward).
+            if w.dtype() == x.dtype() && b.dtype() == x.dtype() && cpu(w) && cpu(b) {
+                return crate::ops::layer_norm(x, w, b, self.eps);
+            }
         }
         let dtype = x.dtype();
         let x = match dtype {

@@ -234,7 +234,8 @@ pub struct Linear {
 pub enum Activation {
     /// Nothing.
     None,
-    /// The exact (erf) GELU, fused into the product's output (inference only).
+    /// The exact (erf) GELU, fused into the product's output at inference; with gradients
+    /// its own op ([`super::gelu_erf`]).
     GeluErf,
 }
 
@@ -325,6 +326,7 @@ impl Linear {
             let y = linear_at(x, w, self.bias.as_ref(), self.precision)?;
             let y = match act {
                 Activation::None => y,
+                Activation::GeluErf if tracked => super::gelu::gelu_erf(&y)?,
                 Activation::GeluErf => y.gelu_erf()?,
             };
             return match post {

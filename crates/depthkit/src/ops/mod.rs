@@ -22,6 +22,8 @@
 //!   op (candle's upsampling backward is a grouped convolution, one per channel).
 //! - [`add_relu`]: a residual block's `relu(y + shortcut)` as one op (one pass forward, one
 //!   backward, instead of candle's two and about ten).
+//! - [`gelu_erf`]: the exact GELU with an exact derivative (candle's rounds `1/√(2π)`).
+//! - [`layer_norm()`]: two-pass LayerNorm as one op with its backward.
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
 pub(crate) mod attention;
@@ -29,6 +31,8 @@ mod attention_grad;
 pub(crate) mod batchnorm;
 pub(crate) mod conv;
 pub(crate) mod custom;
+mod gelu;
+pub(crate) mod layer_norm;
 pub(crate) mod matmul;
 pub(crate) mod maxpool;
 pub mod profile;
@@ -39,6 +43,8 @@ pub use attention::{attention, attention_qkv};
 pub use batchnorm::{batch_norm_train, BatchStats};
 pub use conv::{conv2d, conv2d_fused, conv_transpose2d_k_eq_s, Conv2d, ConvTranspose2d};
 pub use depthkit_kernels::Precision;
+pub use gelu::gelu_erf;
+pub use layer_norm::layer_norm;
 pub use matmul::{linear, matmul, matmul_at, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};
 pub use residual::add_relu;
