@@ -252,6 +252,60 @@ fn transposed_conv_kernel_equals_stride_matches_candle() {
         .is_err());
 }
 
+/// The k = s transposed convolution's gradients (x, weight, bias) against central finite
+/// differences in f64 on every entry, and the f32 gradients against the f64 ones.
+#[test]
+fn transposed_conv_kernel_equals_stride_gradients() {
+    for (i, &(b, ci, h, w, co, s)) in [(2, 3, 3, 5, 5, 4), (1, 5, 4, 3, 3, 2)].iter().enumerate() {
+        let seed = 200 + i as u64 * 10;
+        let x = Var::from_tensor(&rand(&[b, ci, h, w], seed, DType::F64)).unwrap();
+        let wt = Var::from_tensor(&rand(&[ci, co, s, s], seed + 1, DType::F64)).unwrap();
+        let bias = Var::from_tensor(&rand(&[co], seed + 2, DType::F64)).unwrap();
+        let up = rand(&[b, co, h * s, w * s], seed + 3, DType::F64);
+        let loss = |x: &Tensor, w: &Tensor, bias: &Tensor| -> Tensor {
+            let y = conv_transpose2d_k_eq_s(x, w, Some(bias), Precision::F32).unwrap();
+            (y * up.to_dtype(x.dtype()).unwrap()).unwrap().sum_all().unwrap()
+        };
+        let grads = loss(&x, &wt, &bias).backward().unwrap();
+        // The loss is linear in each operand: central differences have no truncation error,
+        // so a wide step keeps the rounding error (≈ 1e-14 / step) small.
+        let eps = 1e-3;
+        for (what, v) in [("x", &x), ("w", &wt), ("bias", &bias)] {
+            let analytic: Vec<f64> =
+                grads.get(v).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = v.flatten_all().unwrap().to_vec1().unwrap();
+            for idx in 0..base.len() {
+                let probe = |d: f64| {
+                    let mut p = base.clone();
+                    p[idx] += d;
+                    let p = Tensor::from_vec(p, v.dims(), &Device::Cpu).unwrap();
+                    let l = match what {
+                        "x" => loss(&p, &wt, &bias),
+                        "w" => loss(&x, &p, &bias),
+                        _ => loss(&x, &wt, &p),
+                    };
+                    l.to_scalar::<f64>().unwrap()
+                };
+                let fd = (probe(eps) - probe(-eps)) / (2.0 * eps);
+                let err = (fd - analytic[idx]).abs() / analytic[idx].abs().max(1.0);
+                assert!(err < 1e-10, "case {i}: d{what}[{idx}] fd {fd} vs {}", analytic[idx]);
+            }
+        }
+        let vars32 =
+            [&x, &wt, &bias].map(|v| Var::from_tensor(&v.to_dtype(DType::F32).unwrap()).unwrap());
+        let g32 = loss(&vars32[0], &vars32[1], &vars32[2]).backward().unwrap();
+        for (what, v32, v) in
+            [("x", &vars32[0], &x), ("w", &vars32[1], &wt), ("bias", &vars32[2], &bias)]
+        {
+            let e = max_rel(
+                &g32.get(v32).unwrap().to_dtype(DType::F64).unwrap(),
+                grads.get(v).unwrap(),
+            );
+            assert!(e < 1e-6, "case {i}: f32 d{what} relative error {e}");
+        }
+    }
+}
+
 #[test]
 fn no_gradient_for_a_constant_input_and_bad_shapes_are_errors() {
     let x = rand(&[1, 2, 5, 5], 1, DType::F32);
