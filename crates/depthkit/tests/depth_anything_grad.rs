@@ -12,8 +12,8 @@ mod common;
 use std::collections::BTreeMap;
 
 use candle::{DType, Device, Tensor, Var};
-use candle_nn::{VarBuilder, VarMap};
-use depthkit::models::{DepthAnythingConfig, DepthAnythingV2};
+use candle_nn::VarMap;
+use depthkit::models::DepthAnythingV2;
 
 /// Uniform values in [−1, 1) from a fixed generator (no dependence on candle's RNG).
 fn rand(shape: &[usize], seed: u64) -> Tensor {
@@ -28,22 +28,9 @@ fn rand(shape: &[usize], seed: u64) -> Tensor {
     Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
 }
 
-/// A fixture model with every tensor of its checkpoint a trainable variable of `dtype`; the
-/// map's names are the checkpoint's.
+/// A fixture model as trainable variables (`common::trainable_model`).
 fn trainable(name: &str, dtype: DType) -> (DepthAnythingV2, VarMap, usize) {
-    let dir = common::tiny_model(name);
-    let config = DepthAnythingConfig::from_file(&dir.join("config.json")).unwrap();
-    let tensors = candle::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap();
-    let varmap = VarMap::new();
-    {
-        let mut data = varmap.data().lock().unwrap();
-        for (k, t) in &tensors {
-            data.insert(k.clone(), Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap());
-        }
-    }
-    let vb = VarBuilder::from_varmap(&varmap, dtype, &Device::Cpu);
-    let model = DepthAnythingV2::new(&config, vb).unwrap();
-    (model, varmap, tensors.len())
+    common::trainable_model(&common::tiny_model(name), dtype)
 }
 
 /// `Σ prediction ⊙ up`: a loss whose gradient reaches every output pixel with its own weight.

@@ -91,10 +91,15 @@ impl Embeddings {
         // [g, g, D] -> rows: Wy [gh, g] · grid -> [gh, g, D]; cols: Wx [gw, g].
         let dev = grid.device();
         let dtype = grid.dtype();
-        let wy = Tensor::from_vec(interp::bicubic_matrix(self.grid, gh), (gh, self.grid), dev)?
-            .to_dtype(dtype)?;
-        let wx = Tensor::from_vec(interp::bicubic_matrix(self.grid, gw), (gw, self.grid), dev)?
-            .to_dtype(dtype)?;
+        let matrix = |n_out: usize| -> candle::Result<Tensor> {
+            let shape = (n_out, self.grid);
+            if dtype == DType::F64 {
+                // torch's float64 weights (the gradient tests' f64 model).
+                return Tensor::from_vec(interp::bicubic_matrix_f64(self.grid, n_out), shape, dev);
+            }
+            Tensor::from_vec(interp::bicubic_matrix(self.grid, n_out), shape, dev)?.to_dtype(dtype)
+        };
+        let (wy, wx) = (matrix(gh)?, matrix(gw)?);
         // Columns first (torch interpolates along the width inside each row), then rows.
         let by_cols = wx.broadcast_left(self.grid)?.matmul(&grid)?; // [g, gw, D]
         let by_cols = by_cols.reshape((self.grid, gw * d))?;

@@ -15,6 +15,28 @@ pub fn bicubic_matrix(n_in: usize, n_out: usize) -> Vec<f32> {
     m
 }
 
+/// [`bicubic_matrix`] in f64 arithmetic, as torch computes it for float64 tensors (A = −0.75,
+/// align_corners = False, size-based scale, indices clamped at the borders): the f64 model of
+/// the gradient tests then matches torch's float64 model to summation order.
+pub fn bicubic_matrix_f64(n_in: usize, n_out: usize) -> Vec<f64> {
+    const A: f64 = -0.75;
+    let near = |x: f64| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0; // |x| ≤ 1
+    let far = |x: f64| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A; // 1 < |x| < 2
+    let mut m = vec![0f64; n_out * n_in];
+    let scale = n_in as f64 / n_out as f64;
+    let last = n_in as i64 - 1;
+    for dst in 0..n_out {
+        let src = scale * (dst as f64 + 0.5) - 0.5;
+        let x0 = (src.floor() as i64).min(last);
+        let t = (src - x0 as f64).clamp(0.0, 1.0);
+        let w = [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)];
+        for (k, wk) in (-1i64..=2).zip(w) {
+            m[dst * n_in + (x0 + k).clamp(0, last) as usize] += wk;
+        }
+    }
+    m
+}
+
 /// One output coordinate of a bilinear `align_corners = True` resize: the two taps and the
 /// weight of the second, with PyTorch's f32 arithmetic.
 fn bilinear_ac_tap(n_in: usize, n_out: usize, dst: usize) -> (usize, usize, f32) {
@@ -69,6 +91,14 @@ fn taps(h: usize, w: usize, out_h: usize, out_w: usize) -> Taps {
     (cols, rows)
 }
 
+/// One tap of the differentiable resize: the two inputs and their weights.
+type Tap<T> = (usize, usize, T, T);
+
+/// The taps of every output column and row, in `T`'s arithmetic.
+fn taps_in<T: Sample>(h: usize, w: usize, oh: usize, ow: usize) -> (Vec<Tap<T>>, Vec<Tap<T>>) {
+    ((0..ow).map(|j| T::tap(w, ow, j)).collect(), (0..oh).map(|i| T::tap(h, oh, i)).collect())
+}
+
 /// The f32 resize of `src` (planes of `h × w`), PyTorch's arithmetic.
 fn bilinear_f32(src: &[f32], h: usize, w: usize, out_h: usize, out_w: usize) -> Vec<f32> {
     use rayon::prelude::*;
@@ -106,27 +136,42 @@ fn bilinear_f32(src: &[f32], h: usize, w: usize, out_h: usize, out_w: usize) -> 
     out
 }
 
-/// Element types of the differentiable resize: f32 (the model) and f64 (the gradient tests,
-/// with the same f32 tap weights, so both are the same linear map).
+/// Element types of the differentiable resize: f32 (the model, PyTorch's f32 coordinates) and
+/// f64 (the gradient tests, torch's float64 coordinates).
 trait Sample:
     candle::WithDType + std::ops::Mul<Output = Self> + std::ops::AddAssign + Send + Sync
 {
+    /// Output coordinate `dst` of `n_in → n_out`: inputs `x0`, `x1` and their weights.
+    fn tap(n_in: usize, n_out: usize, dst: usize) -> Tap<Self>;
 }
-impl Sample for f32 {}
-impl Sample for f64 {}
+
+impl Sample for f32 {
+    fn tap(n_in: usize, n_out: usize, dst: usize) -> Tap<f32> {
+        let (x0, x1, l1) = bilinear_ac_tap(n_in, n_out, dst);
+        (x0, x1, 1.0 - l1, l1)
+    }
+}
+
+impl Sample for f64 {
+    fn tap(n_in: usize, n_out: usize, dst: usize) -> Tap<f64> {
+        let scale = if n_out > 1 { (n_in as f64 - 1.0) / (n_out as f64 - 1.0) } else { 0.0 };
+        let src = scale * dst as f64;
+        let x0 = (src.floor() as usize).min(n_in - 1);
+        let x1 = if x0 + 1 < n_in { x0 + 1 } else { x0 };
+        let l1 = (src - x0 as f64).clamp(0.0, 1.0);
+        (x0, x1, 1.0 - l1, l1)
+    }
+}
 
 /// The gather form in `T` (f64 forward of the tests): each output from its four inputs.
 fn bilinear_gather<T: Sample>(src: &[T], h: usize, w: usize, oh: usize, ow: usize) -> Vec<T> {
     use rayon::prelude::*;
 
-    let (cols, rows) = taps(h, w, oh, ow);
+    let (cols, rows) = taps_in::<T>(h, w, oh, ow);
     let mut out = vec![T::zero(); src.len() / (h * w) * oh * ow];
-    let f = |v: f32| T::from_f64(f64::from(v));
     out.par_chunks_mut(oh * ow).zip(src.par_chunks(h * w)).for_each(|(o, plane)| {
-        for (orow, &(y0, y1, ly1)) in o.chunks_exact_mut(ow).zip(&rows) {
-            let (ly0, ly1) = (f(1.0 - ly1), f(ly1));
-            for (v, &(x0, x1, lx1)) in orow.iter_mut().zip(&cols) {
-                let (lx0, lx1) = (f(1.0 - lx1), f(lx1));
+        for (orow, &(y0, y1, ly0, ly1)) in o.chunks_exact_mut(ow).zip(&rows) {
+            for (v, &(x0, x1, lx0, lx1)) in orow.iter_mut().zip(&cols) {
                 let (a, b) = (plane[y0 * w + x0], plane[y0 * w + x1]);
                 let (c, d) = (plane[y1 * w + x0], plane[y1 * w + x1]);
                 let mut top = lx0 * a;
@@ -148,22 +193,20 @@ fn bilinear_gather<T: Sample>(src: &[T], h: usize, w: usize, oh: usize, ow: usiz
 fn bilinear_backward<T: Sample>(g: &[T], h: usize, w: usize, oh: usize, ow: usize) -> Vec<T> {
     use rayon::prelude::*;
 
-    let (cols, rows) = taps(h, w, oh, ow);
+    let (cols, rows) = taps_in::<T>(h, w, oh, ow);
     let mut gx = vec![T::zero(); g.len() / (oh * ow) * h * w];
-    let f = |v: f32| T::from_f64(f64::from(v));
     gx.par_chunks_mut(h * w).zip(g.par_chunks(oh * ow)).for_each(|(gp, go)| {
         let mut tmp = vec![T::zero(); h * ow];
-        for (grow, &(y0, y1, ly1)) in go.chunks_exact(ow).zip(&rows) {
-            let (ly0, ly1) = (f(1.0 - ly1), f(ly1));
+        for (grow, &(y0, y1, ly0, ly1)) in go.chunks_exact(ow).zip(&rows) {
             for (j, &v) in grow.iter().enumerate() {
                 tmp[y0 * ow + j] += ly0 * v;
                 tmp[y1 * ow + j] += ly1 * v;
             }
         }
         for (trow, grow) in tmp.chunks_exact(ow).zip(gp.chunks_exact_mut(w)) {
-            for (&v, &(x0, x1, lx1)) in trow.iter().zip(&cols) {
-                grow[x0] += f(1.0 - lx1) * v;
-                grow[x1] += f(lx1) * v;
+            for (&v, &(x0, x1, lx0, lx1)) in trow.iter().zip(&cols) {
+                grow[x0] += lx0 * v;
+                grow[x1] += lx1 * v;
             }
         }
     });
@@ -271,13 +314,13 @@ mod tests {
         }
     }
 
-    /// The dense `[n_out, n_in]` matrix of one axis, from the same taps, in f64.
-    fn dense(n_in: usize, n_out: usize) -> Vec<f64> {
+    /// The dense `[n_out, n_in]` matrix of one axis, from `T`'s taps, in f64.
+    fn dense<T: Sample>(n_in: usize, n_out: usize) -> Vec<f64> {
         let mut m = vec![0f64; n_out * n_in];
         for o in 0..n_out {
-            let (x0, x1, l1) = bilinear_ac_tap(n_in, n_out, o);
-            m[o * n_in + x0] += f64::from(1.0 - l1);
-            m[o * n_in + x1] += f64::from(l1);
+            let (x0, x1, w0, w1) = T::tap(n_in, n_out, o);
+            m[o * n_in + x0] += w0.to_f64();
+            m[o * n_in + x1] += w1.to_f64();
         }
         m
     }
@@ -295,17 +338,26 @@ mod tests {
             let m = b * c * oh * ow;
             let up: Vec<f64> = (0..m).map(|i| ((i * 104729) % 97) as f64 / 48.0 - 1.0).collect();
             let up = Tensor::from_vec(up, (b, c, oh, ow), &dev).unwrap();
-            // y = My · x · Mxᵀ per plane, with candle's matmul gradients.
-            let xv = Var::from_tensor(&x).unwrap();
-            let my = Tensor::from_vec(dense(h, oh), (oh, h), &dev).unwrap();
-            let mx = Tensor::from_vec(dense(w, ow), (ow, w), &dev).unwrap();
-            let planes = xv.reshape((b * c, h, w)).unwrap();
-            let y = my.broadcast_left(b * c).unwrap().matmul(&planes).unwrap();
-            let y = y.matmul(&mx.t().unwrap().broadcast_left(b * c).unwrap()).unwrap();
-            let want_y = y.reshape((b, c, oh, ow)).unwrap();
-            let grads = (&want_y * &up).unwrap().sum_all().unwrap().backward().unwrap();
-            let want = grads.get(&xv).unwrap();
+            // y = My · x · Mxᵀ per plane in f64, with candle's matmul gradients, from the
+            // weights of each dtype's coordinates (f32: PyTorch's float32 arithmetic).
+            let reference = |my: Vec<f64>, mx: Vec<f64>| {
+                let xv = Var::from_tensor(&x).unwrap();
+                let my = Tensor::from_vec(my, (oh, h), &dev).unwrap();
+                let mx = Tensor::from_vec(mx, (ow, w), &dev).unwrap();
+                let planes = xv.reshape((b * c, h, w)).unwrap();
+                let y = my.broadcast_left(b * c).unwrap().matmul(&planes).unwrap();
+                let y = y.matmul(&mx.t().unwrap().broadcast_left(b * c).unwrap()).unwrap();
+                let y = y.reshape((b, c, oh, ow)).unwrap();
+                let grads = (&y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+                (y, grads.get(&xv).unwrap().clone())
+            };
             for dtype in [DType::F64, DType::F32] {
+                let (want_y, want) = if dtype == DType::F64 {
+                    reference(dense::<f64>(h, oh), dense::<f64>(w, ow))
+                } else {
+                    reference(dense::<f32>(h, oh), dense::<f32>(w, ow))
+                };
+                let want = &want;
                 let v = Var::from_tensor(&x.to_dtype(dtype).unwrap()).unwrap();
                 let y = upsample_bilinear_ac(&v, oh, ow).unwrap();
                 let g = (&y * up.to_dtype(dtype).unwrap()).unwrap().sum_all().unwrap();

@@ -246,3 +246,30 @@ pub fn stats(values: &[f32]) -> [f64; 7] {
     };
     [v[0], v[v.len() - 1], mean, var.sqrt(), pct(1.0), pct(50.0), pct(99.0)]
 }
+
+// ---------------------------------------------------------------------------------------------
+// Trainable models
+
+/// The Depth Anything model in `dir` (`config.json`, `model.safetensors`) with every tensor of
+/// the checkpoint a trainable variable of `dtype` in a `VarMap` under the checkpoint's names,
+/// and the checkpoint's tensor count (a model that asked for any other name would have added
+/// it to the map, zero-initialised).
+pub fn trainable_model(
+    dir: &Path,
+    dtype: DType,
+) -> (depthkit::models::DepthAnythingV2, candle_nn::VarMap, usize) {
+    use depthkit::models::{DepthAnythingConfig, DepthAnythingV2};
+    let config = DepthAnythingConfig::from_file(&dir.join("config.json")).unwrap();
+    let tensors = candle::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    let varmap = candle_nn::VarMap::new();
+    {
+        let mut data = varmap.data().lock().unwrap();
+        for (k, t) in &tensors {
+            let v = candle::Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap();
+            data.insert(k.clone(), v);
+        }
+    }
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, dtype, &Device::Cpu);
+    let model = DepthAnythingV2::new(&config, vb).unwrap();
+    (model, varmap, tensors.len())
+}
