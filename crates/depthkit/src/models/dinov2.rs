@@ -170,7 +170,7 @@ impl Attention {
         let trainable = [&q, &k, &v]
             .iter()
             .any(|l| l.weight().is_variable() || l.bias().is_some_and(|b| b.is_variable()))
-            .then(|| [q, k, v]);
+            .then_some([q, k, v]);
         Ok(Self {
             qkv: Linear::new(weight, bias),
             trainable,

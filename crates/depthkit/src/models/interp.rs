@@ -253,7 +253,7 @@ impl candle::CustomOp1 for BilinearAc {
         _res: &candle::Tensor,
         grad: &candle::Tensor,
     ) -> candle::Result<Option<candle::Tensor>> {
-        use crate::ops::matmul::with_cpu_slice;
+        use crate::ops::custom::with_cpu_slice;
         let (_, _, h, w) = arg.dims4()?;
         let (oh, ow) = (self.out_h, self.out_w);
         let g = grad.contiguous()?;

@@ -27,7 +27,7 @@ pub const ROWS: usize = 256;
 /// whole panels of the micro-kernel's rows, and at most a quarter of the rows per thread, so
 /// that short sequences still give every thread blocks. With 512 KiB of L2 and `t = 1814`:
 /// 24 rows (the best of 12–72 measured on Zen 2), with 2 MiB: 98.
-pub(super) fn fused_rows(t: usize) -> usize {
+fn fused_rows(t: usize) -> usize {
     use depthkit_kernels::{cpu, gemm};
     let mr = gemm::blocking(cpu::isa()).mr;
     let by_cache = cpu::caches().l2 / 3 / (4 * t.max(1));
@@ -70,7 +70,7 @@ pub fn attention(
     let kernels = super::matmul::fast_path(q); // not with DEPTHKIT_MATMUL=candle
     if tracked && kernels && q.dtype() == k.dtype() && q.dtype() == v.dtype() {
         // With gradients: the blocked op that saves row statistics, not the scores.
-        let op = super::attention_grad::SplitAttention::new(scale, precision);
+        let op = super::attention_grad::SplitAttention::new(scale, precision, fused_rows(s));
         return q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op);
     }
     let naive = |q: &Tensor, k: &Tensor, v: &Tensor| -> candle::Result<Tensor> {
@@ -203,7 +203,7 @@ pub fn attention_qkv(
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
     if qkv.track_op() && super::matmul::fast_path(qkv) {
         // With gradients: into the fused projection, statistics saved per row.
-        let op = super::attention_grad::QkvAttention::new(heads, scale, precision);
+        let op = super::attention_grad::QkvAttention::new(heads, scale, precision, fused_rows(t));
         return qkv.contiguous()?.apply_op1(op);
     }
     let fused = matches!(qkv.device(), Device::Cpu)
@@ -330,5 +330,115 @@ mod tests {
         assert!(diff < 1e-5, "max abs difference {diff}");
         let short = qkv.narrow(2, 0, 3 * d - 3).unwrap();
         assert!(attention_qkv(&short, heads, scale, Precision::F32).is_err());
+    }
+}
+
+#[cfg(test)]
+mod gradient_tests {
+    use super::{attention, attention_qkv};
+    use candle::{DType, Device, Tensor, Var};
+    use depthkit_kernels::Precision;
+
+    fn rand(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
+        let n: usize = shape.iter().product();
+        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let data: Vec<f64> = (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 11) as f64 / (1u64 << 53) as f64) * 4.0 - 2.0
+            })
+            .collect();
+        Tensor::from_vec(data, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    }
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
+        let a = a.to_dtype(DType::F64).unwrap();
+        let b = b.to_dtype(DType::F64).unwrap();
+        let d = (&a - &b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        let s = b.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        d / s.max(1e-30)
+    }
+
+    /// `softmax(q·kᵀ·scale)·v` from candle's primitives (their own gradients), in f64.
+    fn reference(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Tensor {
+        let s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();
+        let p = candle_nn::ops::softmax(&s, candle::D::Minus1).unwrap();
+        p.matmul(v).unwrap()
+    }
+
+    #[test]
+    fn split_attention_gradients_match_the_f64_composition() {
+        // Odd sizes: several blocks of query rows, the last partial; keys longer than queries,
+        // values wider than keys.
+        let (b, h, t, s, d, e) = (2, 3, 37, 41, 5, 7);
+        let scale = (d as f64).powf(-0.5);
+        let q = rand(&[b, h, t, d], 1, DType::F64);
+        let k = rand(&[b, h, s, d], 2, DType::F64);
+        let v = rand(&[b, h, s, e], 3, DType::F64);
+        let up = rand(&[b, h, t, e], 4, DType::F64);
+        let (qv, kv, vv) = (
+            Var::from_tensor(&q).unwrap(),
+            Var::from_tensor(&k).unwrap(),
+            Var::from_tensor(&v).unwrap(),
+        );
+        let want_o = reference(&qv, &kv, &vv, scale);
+        let want = (&want_o * &up).unwrap().sum_all().unwrap().backward().unwrap();
+        for dtype in [DType::F64, DType::F32] {
+            let vars = [&q, &k, &v].map(|x| Var::from_tensor(&x.to_dtype(dtype).unwrap()).unwrap());
+            let o = attention(&vars[0], &vars[1], &vars[2], scale, Precision::F32).unwrap();
+            let grads =
+                (&o * up.to_dtype(dtype).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+            // f64: summation order only; f32: rounding of products over 41 keys.
+            let tol = if dtype == DType::F64 { 1e-12 } else { 2e-5 };
+            let e = max_rel(&o, &want_o);
+            assert!(e < tol, "{dtype:?} forward: {e:e}");
+            for (name, ours, theirs) in
+                [("q", &vars[0], &qv), ("k", &vars[1], &kv), ("v", &vars[2], &vv)]
+            {
+                let e = max_rel(grads.get(ours).unwrap(), want.get(theirs).unwrap());
+                assert!(e < tol, "{dtype:?} d{name}: relative error {e:e}");
+            }
+        }
+    }
+
+    #[test]
+    fn fused_qkv_gradient_goes_back_into_the_projection() {
+        let (b, t, heads, hd) = (2, 29, 3, 5);
+        let d = heads * hd;
+        let scale = (hd as f64).powf(-0.5);
+        let x = rand(&[b, t, 3 * d], 5, DType::F64);
+        let up = rand(&[b, t, d], 6, DType::F64);
+        let xv = Var::from_tensor(&x).unwrap();
+        let part = |i: usize| {
+            xv.narrow(2, i * d, d)
+                .unwrap()
+                .reshape((b, t, heads, hd))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        let o = reference(&part(0), &part(1), &part(2), scale);
+        let want_o = o.transpose(1, 2).unwrap().reshape((b, t, d)).unwrap();
+        let want = (&want_o * &up).unwrap().sum_all().unwrap().backward().unwrap();
+        let want = want.get(&xv).unwrap();
+        for dtype in [DType::F64, DType::F32] {
+            let ours = Var::from_tensor(&x.to_dtype(dtype).unwrap()).unwrap();
+            let o = attention_qkv(&ours, heads, scale, Precision::F32).unwrap();
+            let tol = if dtype == DType::F64 { 1e-12 } else { 2e-5 };
+            let e = max_rel(&o, &want_o);
+            assert!(e < tol, "{dtype:?} forward: {e:e}");
+            // And the inference path (no gradient) gives the same output.
+            let plain =
+                attention_qkv(ours.as_tensor().detach().as_ref(), heads, scale, Precision::F32)
+                    .unwrap();
+            let e = max_rel(&o, &plain);
+            assert!(e < tol, "{dtype:?} against inference: {e:e}");
+            let g =
+                (&o * up.to_dtype(dtype).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+            let e = max_rel(g.get(&ours).unwrap(), want);
+            assert!(e < tol, "{dtype:?} dqkv: relative error {e:e}");
+        }
     }
 }

@@ -19,8 +19,8 @@ use std::sync::OnceLock;
 use candle::{CpuStorage, CustomOp1, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::custom::contiguous;
-use super::matmul::{with_cpu_slice, Element, Mat, Product};
+use super::custom::{contiguous, with_cpu_slice};
+use super::matmul::{Element, Mat, Product};
 use depthkit_kernels::Precision;
 
 /// Element types of the attention passes: the GEMM product plus the row exponentials.
@@ -91,11 +91,20 @@ struct Geometry {
     /// The output and its gradient (same layout).
     o: Operand,
     precision: Precision,
+    /// Query rows per block (the caller's choice: the inference kernel's for `s` keys).
+    block: usize,
 }
 
 impl Geometry {
     /// The layout of a fused `[B, T, 3·D]` projection and its `[B, T, D]` output.
-    fn qkv(b: usize, t: usize, d3: usize, heads: usize, precision: Precision) -> Self {
+    fn qkv(
+        b: usize,
+        t: usize,
+        d3: usize,
+        heads: usize,
+        precision: Precision,
+        block: usize,
+    ) -> Self {
         let (d, hd) = (d3 / 3, d3 / 3 / heads);
         let part = |i: usize| Operand { start: i * d, batch: t * d3, head: hd, row: d3 };
         let o = Operand { start: 0, batch: t * d, head: hd, row: d };
@@ -111,12 +120,13 @@ impl Geometry {
             v: part(2),
             o,
             precision,
+            block,
         }
     }
 
     /// The layout of separate contiguous `[B, h, T, d]`, `[B, h, S, d]`, `[B, h, S, e]` inputs
     /// and the `[B, h, T, e]` output.
-    fn split(dims: [usize; 6], precision: Precision) -> Self {
+    fn split(dims: [usize; 6], precision: Precision, block: usize) -> Self {
         let [b, heads, t, s, d, e] = dims;
         let op = |rows: usize, w: usize| Operand {
             start: 0,
@@ -136,6 +146,7 @@ impl Geometry {
             v: op(s, e),
             o: op(t, e),
             precision,
+            block,
         }
     }
 
@@ -143,9 +154,9 @@ impl Geometry {
         self.b * self.heads
     }
 
-    /// Query rows per block: as the inference kernel's, for `s` keys.
+    /// Query rows per block.
     fn rows(&self) -> usize {
-        super::attention::fused_rows(self.s).min(self.t.max(1))
+        self.block.clamp(1, self.t.max(1))
     }
 
     /// Whether heads run in parallel (each product serial) or one after another.
@@ -308,15 +319,17 @@ macro_rules! dispatch {
 
 /// `attention_qkv` on a fused `[B, T, 3·D]` projection, with a backward into it.
 pub(crate) struct QkvAttention {
-    pub heads: usize,
-    pub scale: f64,
-    pub precision: Precision,
+    heads: usize,
+    scale: f64,
+    precision: Precision,
+    block: usize,
     stats: OnceLock<Stats>,
 }
 
 impl QkvAttention {
-    pub fn new(heads: usize, scale: f64, precision: Precision) -> Self {
-        QkvAttention { heads, scale, precision, stats: OnceLock::new() }
+    /// `heads` heads scaled by `scale`, products at `precision`, `block` query rows a block.
+    pub fn new(heads: usize, scale: f64, precision: Precision, block: usize) -> Self {
+        QkvAttention { heads, scale, precision, block, stats: OnceLock::new() }
     }
 
     fn geometry(&self, dims: &[usize]) -> candle::Result<Geometry> {
@@ -327,7 +340,7 @@ impl QkvAttention {
                 self.heads
             )
         }
-        Ok(Geometry::qkv(*b, *t, *d3, self.heads, self.precision))
+        Ok(Geometry::qkv(*b, *t, *d3, self.heads, self.precision, self.block))
     }
 }
 
@@ -435,22 +448,24 @@ fn with3<T: WithDType, R>(
     c: &Tensor,
     f: impl FnOnce(&[T], &[T], &[T]) -> R,
 ) -> candle::Result<R> {
-    Ok(with_cpu_slice(a, |a: &[T]| {
+    with_cpu_slice(a, |a: &[T]| {
         with_cpu_slice(b, |b: &[T]| with_cpu_slice(c, |c: &[T]| f(a, b, c)))
-    })???)
+    })??
 }
 
 /// [`super::attention()`] on separate `[B, h, T, d]`, `[B, h, S, d]`, `[B, h, S, e]` inputs,
 /// with a backward into each.
 pub(crate) struct SplitAttention {
-    pub scale: f64,
-    pub precision: Precision,
+    scale: f64,
+    precision: Precision,
+    block: usize,
     stats: OnceLock<Stats>,
 }
 
 impl SplitAttention {
-    pub fn new(scale: f64, precision: Precision) -> Self {
-        SplitAttention { scale, precision, stats: OnceLock::new() }
+    /// Scaled by `scale`, products at `precision`, `block` query rows a block.
+    pub fn new(scale: f64, precision: Precision, block: usize) -> Self {
+        SplitAttention { scale, precision, block, stats: OnceLock::new() }
     }
 
     fn geometry(&self, q: &[usize], k: &[usize], v: &[usize]) -> candle::Result<Geometry> {
@@ -458,7 +473,7 @@ impl SplitAttention {
             ([b, h, t, d], [bk, hk, s, dk], [bv, hv, sv, e])
                 if (bk, hk, dk) == (b, h, d) && (bv, hv, sv) == (b, h, s) =>
             {
-                Ok(Geometry::split([*b, *h, *t, *s, *d, *e], self.precision))
+                Ok(Geometry::split([*b, *h, *t, *s, *d, *e], self.precision, self.block))
             }
             _ => candle::bail!("attention: q {q:?}, k {k:?} and v {v:?} do not fit together"),
         }
@@ -569,115 +584,5 @@ impl CustomOp3 for SplitAttention {
             _ => candle::bail!("attention: gradient of another dtype than the forward"),
         };
         Ok((keep(q0, gq), keep(k0, gk), keep(v0, gv)))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::super::attention::{attention, attention_qkv};
-    use candle::{DType, Device, Tensor, Var};
-    use depthkit_kernels::Precision;
-
-    fn rand(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        let data: Vec<f64> = (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((s >> 11) as f64 / (1u64 << 53) as f64) * 4.0 - 2.0
-            })
-            .collect();
-        Tensor::from_vec(data, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
-    }
-
-    fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
-        let a = a.to_dtype(DType::F64).unwrap();
-        let b = b.to_dtype(DType::F64).unwrap();
-        let d = (&a - &b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
-        let s = b.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
-        d / s.max(1e-30)
-    }
-
-    /// `softmax(q·kᵀ·scale)·v` from candle's primitives (their own gradients), in f64.
-    fn reference(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Tensor {
-        let s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();
-        let p = candle_nn::ops::softmax(&s, candle::D::Minus1).unwrap();
-        p.matmul(v).unwrap()
-    }
-
-    #[test]
-    fn split_attention_gradients_match_the_f64_composition() {
-        // Odd sizes: several blocks of query rows, the last partial; keys longer than queries,
-        // values wider than keys.
-        let (b, h, t, s, d, e) = (2, 3, 37, 41, 5, 7);
-        let scale = (d as f64).powf(-0.5);
-        let q = rand(&[b, h, t, d], 1, DType::F64);
-        let k = rand(&[b, h, s, d], 2, DType::F64);
-        let v = rand(&[b, h, s, e], 3, DType::F64);
-        let up = rand(&[b, h, t, e], 4, DType::F64);
-        let (qv, kv, vv) = (
-            Var::from_tensor(&q).unwrap(),
-            Var::from_tensor(&k).unwrap(),
-            Var::from_tensor(&v).unwrap(),
-        );
-        let want_o = reference(&qv, &kv, &vv, scale);
-        let want = (&want_o * &up).unwrap().sum_all().unwrap().backward().unwrap();
-        for dtype in [DType::F64, DType::F32] {
-            let vars = [&q, &k, &v].map(|x| Var::from_tensor(&x.to_dtype(dtype).unwrap()).unwrap());
-            let o = attention(&vars[0], &vars[1], &vars[2], scale, Precision::F32).unwrap();
-            let grads =
-                (&o * up.to_dtype(dtype).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
-            // f64: summation order only; f32: rounding of products over 41 keys.
-            let tol = if dtype == DType::F64 { 1e-12 } else { 2e-5 };
-            let e = max_rel(&o, &want_o);
-            assert!(e < tol, "{dtype:?} forward: {e:e}");
-            for (name, ours, theirs) in
-                [("q", &vars[0], &qv), ("k", &vars[1], &kv), ("v", &vars[2], &vv)]
-            {
-                let e = max_rel(grads.get(ours).unwrap(), want.get(theirs).unwrap());
-                assert!(e < tol, "{dtype:?} d{name}: relative error {e:e}");
-            }
-        }
-    }
-
-    #[test]
-    fn fused_qkv_gradient_goes_back_into_the_projection() {
-        let (b, t, heads, hd) = (2, 29, 3, 5);
-        let d = heads * hd;
-        let scale = (hd as f64).powf(-0.5);
-        let x = rand(&[b, t, 3 * d], 5, DType::F64);
-        let up = rand(&[b, t, d], 6, DType::F64);
-        let xv = Var::from_tensor(&x).unwrap();
-        let part = |i: usize| {
-            xv.narrow(2, i * d, d)
-                .unwrap()
-                .reshape((b, t, heads, hd))
-                .unwrap()
-                .transpose(1, 2)
-                .unwrap()
-                .contiguous()
-                .unwrap()
-        };
-        let o = reference(&part(0), &part(1), &part(2), scale);
-        let want_o = o.transpose(1, 2).unwrap().reshape((b, t, d)).unwrap();
-        let want = (&want_o * &up).unwrap().sum_all().unwrap().backward().unwrap();
-        let want = want.get(&xv).unwrap();
-        for dtype in [DType::F64, DType::F32] {
-            let ours = Var::from_tensor(&x.to_dtype(dtype).unwrap()).unwrap();
-            let o = attention_qkv(&ours, heads, scale, Precision::F32).unwrap();
-            let tol = if dtype == DType::F64 { 1e-12 } else { 2e-5 };
-            let e = max_rel(&o, &want_o);
-            assert!(e < tol, "{dtype:?} forward: {e:e}");
-            // And the inference path (no gradient) gives the same output.
-            let plain =
-                attention_qkv(ours.as_tensor().detach().as_ref(), heads, scale, Precision::F32)
-                    .unwrap();
-            let e = max_rel(&o, &plain);
-            assert!(e < tol, "{dtype:?} against inference: {e:e}");
-            let g =
-                (&o * up.to_dtype(dtype).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
-            let e = max_rel(g.get(&ours).unwrap(), want);
-            assert!(e < tol, "{dtype:?} dqkv: relative error {e:e}");
-        }
     }
 }

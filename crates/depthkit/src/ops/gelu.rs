@@ -8,8 +8,7 @@
 use candle::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::custom::contiguous;
-use super::matmul::with_cpu_slice;
+use super::custom::{contiguous, with_cpu_slice};
 
 /// `x/2 · (1 + erf(x/√2))`, differentiable: this op for f32 and f64 on the CPU, candle's
 /// `gelu_erf` elsewhere.

@@ -11,8 +11,7 @@
 use candle::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::custom::contiguous;
-use super::matmul::with_cpu_slice;
+use super::custom::{contiguous, with_cpu_slice};
 
 /// Rows per block of the parallel passes.
 const BLOCK: usize = 64;

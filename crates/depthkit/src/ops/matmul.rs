@@ -114,22 +114,8 @@ impl Element for f64 {
     }
 }
 
-/// Runs `f` on the contiguous data of a CPU tensor.
-///
-/// # Errors
-/// If the tensor is not on the CPU, not of dtype `T` or not contiguous.
-pub(crate) fn with_cpu_slice<T: WithDType, R>(
-    t: &Tensor,
-    f: impl FnOnce(&[T]) -> R,
-) -> candle::Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let candle::Storage::Cpu(cpu) = &*storage else { candle::bail!("expected a CPU tensor") };
-    let data = cpu.as_slice::<T>()?;
-    match layout.contiguous_offsets() {
-        Some((start, end)) if end <= data.len() => Ok(f(&data[start..end])),
-        _ => candle::bail!("expected a contiguous tensor"),
-    }
-}
+// Re-exported where the crate has always found it.
+pub(crate) use super::custom::with_cpu_slice;
 
 fn forced_candle() -> bool {
     depthkit_kernels::switches::switches().candle_matmul
