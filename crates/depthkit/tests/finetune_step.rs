@@ -1,5 +1,6 @@
-//! One metric fine-tuning step of Depth Anything V2 against PyTorch: the SiLog loss and every
-//! parameter's gradient (issue 18, "one step equals PyTorch", the gradient part).
+//! One metric fine-tuning step of Depth Anything V2 against PyTorch: the SiLog loss, every
+//! parameter's gradient, and the weights after candle-nn's AdamW with the recipe's two groups
+//! (issue 18, "one step equals PyTorch").
 //!
 //! Fixture: `tests/fixtures/finetune_step/`, made by `scripts/reference/export_finetune_step.py`
 //! (transformers 5.27.1, torch 2.15.0; seeds and versions in its `manifest.json`): a tiny random
@@ -109,5 +110,55 @@ fn silog_step_gradients_equal_pytorch() {
             worst.0, worst.1
         );
         assert!(worst.0 <= grad_tol, "{dtype:?}: {} relative error {:e}", worst.1, worst.0);
+        if dtype == DType::F32 {
+            adamw_step_equals_pytorch(&vars, &grads, &manifest);
+        }
+    }
+}
+
+/// The recipe's step with candle-nn's `AdamW` (decoupled weight decay, bias-corrected moments,
+/// as torch's): the encoder (`backbone.*`) at `lr`, the rest at 10 × lr, from the f32 gradients.
+fn adamw_step_equals_pytorch(
+    vars: &std::collections::HashMap<String, candle::Var>,
+    grads: &candle::backprop::GradStore,
+    manifest: &serde_json::Value,
+) {
+    use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+    let r = &manifest["recipe"];
+    let f = |k: &str| r[k].as_f64().unwrap();
+    let prefix = r["encoder_prefix"].as_str().unwrap();
+    let params = |lr: f64| ParamsAdamW {
+        lr,
+        beta1: r["betas"][0].as_f64().unwrap(),
+        beta2: r["betas"][1].as_f64().unwrap(),
+        eps: f("eps"),
+        weight_decay: f("weight_decay"),
+    };
+    let group = |enc: bool| -> Vec<candle::Var> {
+        vars.iter().filter(|(k, _)| k.starts_with(prefix) == enc).map(|(_, v)| v.clone()).collect()
+    };
+    let mut encoder = AdamW::new(group(true), params(f("lr_encoder"))).unwrap();
+    let mut decoder = AdamW::new(group(false), params(f("lr_decoder"))).unwrap();
+    encoder.step(grads).unwrap();
+    decoder.step(grads).unwrap();
+    let torch =
+        candle::safetensors::load(dir().join("after_step.safetensors"), &Device::Cpu).unwrap();
+    let torch_grads =
+        candle::safetensors::load(dir().join("grads.safetensors"), &Device::Cpu).unwrap();
+    for (name, want) in &torch {
+        let got = vars[name].as_tensor();
+        let lr = if name.starts_with(prefix) { f("lr_encoder") } else { f("lr_decoder") };
+        // At the first step Adam moves a weight by lr·g/(|g| + eps): about lr·sign(g) where
+        // |g| ≫ eps. There the largest difference in units of lr says whether any step went
+        // another way (that would be about 2). Where |g| is near eps (three position-table
+        // entries at 5e-10..4e-9, whose f32 gradients differ from f64 by 5 % in torch too) the
+        // step is ill-conditioned; the weights' relative difference covers those.
+        let g = torch_grads[&format!("f32.{name}")].abs().unwrap();
+        let firm = g.ge(100.0 * f("eps")).unwrap().to_dtype(DType::F32).unwrap();
+        let d = ((got - want).unwrap().abs().unwrap() * firm).unwrap();
+        let steps = f64::from(d.max_all().unwrap().to_scalar::<f32>().unwrap()) / lr;
+        let e = rel(got, want);
+        println!("after the step: {name}: {e:.1e} relative, {steps:.1e} lr");
+        assert!(steps < 0.01 && e < 1e-5, "{name}: {e:e} relative, {steps:e} lr from torch's");
     }
 }
