@@ -37,11 +37,13 @@ fn fused_rows(t: usize) -> usize {
 }
 
 /// `softmax(q · kᵀ · scale) · v` over the last two dimensions, the two products of the f32
-/// kernel path at `precision` (candle's path, taken on other devices and dtypes, for short
-/// sequences and with gradients, ignores it).
+/// kernel path at `precision` (candle's path, taken on other devices and dtypes and for short
+/// sequences, ignores it).
 ///
 /// On the CPU the scores are computed in blocks of `ROWS` query rows; elsewhere (or for
-/// short sequences) in one piece, as before.
+/// short sequences) in one piece, as before. With gradients on the CPU (f32, f64) it is the
+/// blocked op of `attention_grad`, which keeps row statistics instead of scores for its
+/// backward; on other devices candle's composition.
 ///
 /// # Shapes
 /// `q`: `[B, h, T, d]`, `k`: `[B, h, S, d]`, `v`: `[B, h, S, e]` → `[B, h, T, e]`.
@@ -118,7 +120,7 @@ pub fn attention(
 /// head and block of query rows, `scores = q·kᵀ` into a per-thread buffer,
 /// `softmax(scale · scores)` in place (vectorised exponential), and `scores · v` straight into
 /// the output. Blocks run in parallel, each product on one thread. No gradient (inference
-/// only; tracked inputs take the candle path above).
+/// only; tracked inputs take `attention_grad`).
 fn fused_f32(
     q: &Tensor,
     k: &Tensor,
@@ -183,7 +185,8 @@ fn fused_f32(
 /// in place, and each block of output rows is written in its final layout. Each row of the
 /// exponentiated scores is normalised after `P·V` (64 values a row) instead of before (T).
 ///
-/// The products run at `precision`, as in [`attention`].
+/// The products run at `precision`, as in [`attention`]. With gradients (CPU, f32 or f64) the
+/// op of `attention_grad`: the same blocks, and a backward into `qkv` itself.
 ///
 /// # Shapes
 /// `qkv`: `[B, T, 3·D]` → `[B, T, D]`, with `D` a multiple of `heads`.

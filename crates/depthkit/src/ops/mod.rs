@@ -15,7 +15,8 @@
 //!   [`Linear::with_precision`], [`attention()`], [`ConvTranspose2d::forward_at`] (the other
 //!   convolutions stay f32).
 //! - [`attention()`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores;
-//!   [`attention_qkv`] the same straight from a fused q/k/v projection, heads merged.
+//!   [`attention_qkv`] the same straight from a fused q/k/v projection, heads merged. With
+//!   gradients, a flash-attention-style backward (`attention_grad`).
 //! - [`batch_norm_train`]: BatchNorm with batch statistics as one op (two reading passes and
 //!   one writing pass forward, one of each backward) instead of candle's dozen.
 //! - [`upsample2x_cat`]: the U-Net decoder's nearest ×2 upsampling and skip concatenation in one
