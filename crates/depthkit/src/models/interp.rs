@@ -61,6 +61,9 @@ pub fn upsample_bilinear_ac(
     out_w: usize,
 ) -> candle::Result<candle::Tensor> {
     let (b, c, h, w) = x.dims4()?;
+    if out_h == 0 || out_w == 0 {
+        candle::bail!("upsample_bilinear_ac: output size {out_h}×{out_w} is empty")
+    }
     let f64_cpu = x.device().is_cpu() && x.dtype() == candle::DType::F64;
     if x.track_op() && (f64_cpu || x.device().is_cpu() && x.dtype() == candle::DType::F32) {
         if (h, w) == (out_h, out_w) {

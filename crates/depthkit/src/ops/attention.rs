@@ -443,5 +443,11 @@ mod gradient_tests {
             let e = max_rel(g.get(&ours).unwrap(), want);
             assert!(e < tol, "{dtype:?} dqkv: relative error {e:e}");
         }
+        // Bad shapes are errors, not panics, with gradients too.
+        let v = Var::from_tensor(&x.narrow(2, 0, 3 * d - 3).unwrap()).unwrap();
+        assert!(attention_qkv(&v, heads, scale, Precision::F32).is_err());
+        let q = Var::from_tensor(&rand(&[1, 2, 3, 4], 7, DType::F32)).unwrap();
+        let none = rand(&[1, 2, 0, 4], 8, DType::F32);
+        assert!(attention(&q, &none, &none, scale, Precision::F32).is_err());
     }
 }

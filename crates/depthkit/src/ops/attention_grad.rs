@@ -334,7 +334,7 @@ impl QkvAttention {
 
     fn geometry(&self, dims: &[usize]) -> candle::Result<Geometry> {
         let [b, t, d3] = dims else { candle::bail!("attention_qkv: {dims:?} is not [B, T, 3·D]") };
-        if self.heads == 0 || !d3.is_multiple_of(3 * self.heads) {
+        if self.heads == 0 || *d3 == 0 || *t == 0 || !d3.is_multiple_of(3 * self.heads) {
             candle::bail!(
                 "attention_qkv: {d3} columns are not 3 × {} heads × a head size",
                 self.heads
@@ -471,11 +471,13 @@ impl SplitAttention {
     fn geometry(&self, q: &[usize], k: &[usize], v: &[usize]) -> candle::Result<Geometry> {
         match (q, k, v) {
             ([b, h, t, d], [bk, hk, s, dk], [bv, hv, sv, e])
-                if (bk, hk, dk) == (b, h, d) && (bv, hv, sv) == (b, h, s) =>
+                if (bk, hk, dk) == (b, h, d) && (bv, hv, sv) == (b, h, s) && *s > 0 =>
             {
                 Ok(Geometry::split([*b, *h, *t, *s, *d, *e], self.precision, self.block))
             }
-            _ => candle::bail!("attention: q {q:?}, k {k:?} and v {v:?} do not fit together"),
+            _ => candle::bail!(
+                "attention: q {q:?}, k {k:?} and v {v:?} do not fit together (or there are no keys)"
+            ),
         }
     }
 }
