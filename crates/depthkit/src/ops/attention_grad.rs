@@ -29,6 +29,12 @@ pub(crate) trait AttnElem: Element + Copy + Send + Sync {
     fn exp_stats(s: &mut [Self], cols: usize, scale: f64, inv: &mut [Self], max: &mut [Self]);
     /// `row ← exp(scale·(row − maxᵢ))·invᵢ`, the probabilities again.
     fn exp_given(s: &mut [Self], cols: usize, scale: f64, max: &[Self], inv: &[Self]);
+    /// `dp ← scale · p ∘ (dp − d)` for one row (the score gradient).
+    fn score_grad(p: &[Self], dp: &mut [Self], d: f64, scale: f64) {
+        for (pv, dv) in p.iter().zip(dp.iter_mut()) {
+            *dv = Self::from_f64(scale * pv.to_f64() * (dv.to_f64() - d));
+        }
+    }
 }
 
 impl AttnElem for f32 {
@@ -37,6 +43,13 @@ impl AttnElem for f32 {
     }
     fn exp_given(s: &mut [f32], cols: usize, scale: f64, max: &[f32], inv: &[f32]) {
         depthkit_kernels::softmax::exp_rows_given(s, cols, scale as f32, max, inv)
+    }
+    fn score_grad(p: &[f32], dp: &mut [f32], d: f64, scale: f64) {
+        // In f32 (vectorised by the compiler); `d` and `scale` rounded once.
+        let (d, scale) = (d as f32, scale as f32);
+        for (pv, dv) in p.iter().zip(dp.iter_mut()) {
+            *dv = scale * pv * (*dv - d);
+        }
     }
 }
 
@@ -286,9 +299,7 @@ fn backward<T: AttnElem>(
             T::product(Mat::row_major(p, n, s).t(), gob, gv, acc)?;
             T::product(gob, vm.t(), dp, how)?;
             for ((pr, dr), &di) in p.chunks_exact(s).zip(dp.chunks_exact_mut(s)).zip(&dsum[r0..]) {
-                for (pv, dv) in pr.iter().zip(dr.iter_mut()) {
-                    *dv = T::from_f64(scale * pv.to_f64() * (dv.to_f64() - di));
-                }
+                T::score_grad(pr, dr, di, scale);
             }
             let ds = Mat::row_major(dp, n, s);
             T::product(ds, km, &mut gq[r0 * d..(r0 + n) * d], how)?;
