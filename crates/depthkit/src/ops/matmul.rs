@@ -114,22 +114,8 @@ impl Element for f64 {
     }
 }
 
-/// Runs `f` on the contiguous data of a CPU tensor.
-///
-/// # Errors
-/// If the tensor is not on the CPU, not of dtype `T` or not contiguous.
-pub(crate) fn with_cpu_slice<T: WithDType, R>(
-    t: &Tensor,
-    f: impl FnOnce(&[T]) -> R,
-) -> candle::Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let candle::Storage::Cpu(cpu) = &*storage else { candle::bail!("expected a CPU tensor") };
-    let data = cpu.as_slice::<T>()?;
-    match layout.contiguous_offsets() {
-        Some((start, end)) if end <= data.len() => Ok(f(&data[start..end])),
-        _ => candle::bail!("expected a contiguous tensor"),
-    }
-}
+// Re-exported where the crate has always found it.
+pub(crate) use super::custom::with_cpu_slice;
 
 fn forced_candle() -> bool {
     depthkit_kernels::switches::switches().candle_matmul
@@ -234,7 +220,8 @@ pub struct Linear {
 pub enum Activation {
     /// Nothing.
     None,
-    /// The exact (erf) GELU, fused into the product's output (inference only).
+    /// The exact (erf) GELU, fused into the product's output at inference; with gradients
+    /// its own op ([`super::gelu_erf`]).
     GeluErf,
 }
 
@@ -325,6 +312,7 @@ impl Linear {
             let y = linear_at(x, w, self.bias.as_ref(), self.precision)?;
             let y = match act {
                 Activation::None => y,
+                Activation::GeluErf if tracked => super::gelu::gelu_erf(&y)?,
                 Activation::GeluErf => y.gelu_erf()?,
             };
             return match post {

@@ -15,19 +15,25 @@
 //!   [`Linear::with_precision`], [`attention()`], [`ConvTranspose2d::forward_at`] (the other
 //!   convolutions stay f32).
 //! - [`attention()`]: softmax(q·kᵀ)·v in blocks of query rows, never holding all the scores;
-//!   [`attention_qkv`] the same straight from a fused q/k/v projection, heads merged.
+//!   [`attention_qkv`] the same straight from a fused q/k/v projection, heads merged. With
+//!   gradients, a flash-attention-style backward (`attention_grad`).
 //! - [`batch_norm_train`]: BatchNorm with batch statistics as one op (two reading passes and
 //!   one writing pass forward, one of each backward) instead of candle's dozen.
 //! - [`upsample2x_cat`]: the U-Net decoder's nearest ×2 upsampling and skip concatenation in one
 //!   op (candle's upsampling backward is a grouped convolution, one per channel).
 //! - [`add_relu`]: a residual block's `relu(y + shortcut)` as one op (one pass forward, one
 //!   backward, instead of candle's two and about ten).
+//! - [`gelu_erf`]: the exact GELU with an exact derivative (candle's rounds `1/√(2π)`).
+//! - [`layer_norm()`]: two-pass LayerNorm as one op with its backward.
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
 pub(crate) mod attention;
+mod attention_grad;
 pub(crate) mod batchnorm;
 pub(crate) mod conv;
-mod custom;
+pub(crate) mod custom;
+mod gelu;
+pub(crate) mod layer_norm;
 pub(crate) mod matmul;
 pub(crate) mod maxpool;
 pub mod profile;
@@ -38,6 +44,8 @@ pub use attention::{attention, attention_qkv};
 pub use batchnorm::{batch_norm_train, BatchStats};
 pub use conv::{conv2d, conv2d_fused, conv_transpose2d_k_eq_s, Conv2d, ConvTranspose2d};
 pub use depthkit_kernels::Precision;
+pub use gelu::gelu_erf;
+pub use layer_norm::layer_norm;
 pub use matmul::{linear, matmul, matmul_at, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};
 pub use residual::add_relu;

@@ -1,0 +1,164 @@
+//! One metric fine-tuning step of Depth Anything V2 against PyTorch: the SiLog loss, every
+//! parameter's gradient, and the weights after candle-nn's AdamW with the recipe's two groups
+//! (issue 18, "one step equals PyTorch").
+//!
+//! Fixture: `tests/fixtures/finetune_step/`, made by `scripts/reference/export_finetune_step.py`
+//! (transformers 5.27.1, torch 2.15.0; seeds and versions in its `manifest.json`): a tiny random
+//! metric model (4 layers, hidden 24, a 7 × 7 position table), a batch of two 42 × 56 inputs with
+//! depths in 0..25 m and a validity mask, and torch's gradients of the official recipe's loss
+//! (SiLog, λ = 0.5, on `valid & min ≤ depth ≤ max`) in float32 and float64 (the float64 twin
+//! resizes the position table in float64; transformers does it in float32 in every dtype).
+
+mod common;
+
+use candle::{DType, Device, Tensor};
+use depthkit::models::DepthAnythingV2;
+
+fn dir() -> std::path::PathBuf {
+    common::fixtures("finetune_step")
+}
+
+/// `sqrt(mean(d²) − λ·mean(d)²)` with `d = log(depth) − log(pred)` over the valid pixels of
+/// the batch (the official `SiLogLoss`), from candle's ops (their own gradients).
+fn silog(pred: &Tensor, depth: &Tensor, valid: &Tensor, lambda: f64) -> Tensor {
+    let mask = valid.to_dtype(pred.dtype()).unwrap();
+    let n = mask.sum_all().unwrap().to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
+    // Invalid pixels read a depth of 1 (log 0 would be −∞, and 0 · −∞ is NaN).
+    let safe = valid.where_cond(depth, &depth.ones_like().unwrap()).unwrap();
+    let d = ((safe.log().unwrap() - pred.log().unwrap()).unwrap() * mask).unwrap();
+    let mean_sq = (d.sqr().unwrap().sum_all().unwrap() / n).unwrap();
+    let mean = (d.sum_all().unwrap() / n).unwrap();
+    (mean_sq - (mean.sqr().unwrap() * lambda).unwrap()).unwrap().sqrt().unwrap()
+}
+
+/// The loss of the fixture's batch, in `dtype`.
+fn loss(model: &DepthAnythingV2, dtype: DType, manifest: &serde_json::Value) -> Tensor {
+    let batch = candle::safetensors::load(dir().join("batch.safetensors"), &Device::Cpu).unwrap();
+    let recipe = &manifest["recipe"];
+    let (lo, hi) = (recipe["min_depth"].as_f64().unwrap(), recipe["max_depth"].as_f64().unwrap());
+    let depth = batch["depth"].to_dtype(dtype).unwrap();
+    let valid = batch["valid_mask"]
+        .eq(1.0)
+        .unwrap()
+        .mul(&depth.ge(lo).unwrap())
+        .unwrap()
+        .mul(&depth.le(hi).unwrap())
+        .unwrap();
+    let pred = model.forward(&batch["pixel_values"].to_dtype(dtype).unwrap()).unwrap();
+    silog(&pred, &depth, &valid, recipe["lambda"].as_f64().unwrap())
+}
+
+/// max |a − b| / max |b|.
+fn rel(a: &Tensor, b: &Tensor) -> f64 {
+    let (a, b) = (a.to_dtype(DType::F64).unwrap(), b.to_dtype(DType::F64).unwrap());
+    let d = (&a - &b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+    d / b.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap().max(1e-300)
+}
+
+#[test]
+fn silog_step_gradients_equal_pytorch() {
+    let manifest = common::manifest("finetune_step");
+    let torch = candle::safetensors::load(dir().join("grads.safetensors"), &Device::Cpu).unwrap();
+    let no_grad: Vec<&str> = manifest["without_gradient"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    // (dtype, torch's loss, loss tolerance, gradient tolerance): f64 against f64 is summation
+    // order only (measured: 1e-15 and 8e-15); f32 against f32 is issue 18's bar (measured: the
+    // same loss, gradients within 5e-6).
+    for (dtype, key, loss_tol, grad_tol) in
+        [(DType::F64, "loss_f64", 1e-13, 1e-12), (DType::F32, "loss_f32", 1e-6, 1e-4)]
+    {
+        let (model, varmap, count) = common::trainable_model(&dir(), dtype);
+        assert_eq!(varmap.all_vars().len(), count);
+        let l = loss(&model, dtype, &manifest);
+        let ours = l.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
+        let want = manifest[key].as_f64().unwrap();
+        let e = (ours - want).abs() / want;
+        assert!(e < loss_tol, "{dtype:?}: loss {ours} against torch's {want} ({e:e})");
+        let grads = l.backward().unwrap();
+        let prefix = if dtype == DType::F64 { "f64" } else { "f32" };
+        let mut worst = (0f64, String::new());
+        let vars = varmap.data().lock().unwrap().clone();
+        for (name, var) in &vars {
+            let g = grads.get(var.as_tensor());
+            if no_grad.contains(&name.as_str()) {
+                assert!(g.is_none(), "{name}: torch has no gradient, we have one");
+                continue;
+            }
+            let want = &torch[&format!("{prefix}.{name}")];
+            let g = g.unwrap_or_else(|| panic!("{dtype:?}: no gradient for {name}"));
+            if name.ends_with("attention.attention.key.bias") {
+                // Zero in exact arithmetic (the softmax cancels a key bias); noise in both.
+                let q = &torch[&format!("{prefix}.{}", name.replace(".key.", ".query."))];
+                let qmax = q.abs().unwrap().max_all().unwrap().to_dtype(DType::F64).unwrap();
+                let gmax = g.abs().unwrap().max_all().unwrap().to_dtype(DType::F64).unwrap();
+                let (qmax, gmax) =
+                    (qmax.to_scalar::<f64>().unwrap(), gmax.to_scalar::<f64>().unwrap());
+                assert!(gmax < 1e-4 * qmax, "{name}: {gmax:e} against the query bias's {qmax:e}");
+                continue;
+            }
+            let e = rel(g, want);
+            if e > worst.0 {
+                worst = (e, name.clone());
+            }
+        }
+        println!(
+            "{dtype:?}: loss {ours:.12} ({e:.1e}), worst gradient {:.2e} ({})",
+            worst.0, worst.1
+        );
+        assert!(worst.0 <= grad_tol, "{dtype:?}: {} relative error {:e}", worst.1, worst.0);
+        if dtype == DType::F32 {
+            adamw_step_equals_pytorch(&vars, &grads, &manifest);
+        }
+    }
+}
+
+/// The recipe's step with candle-nn's `AdamW` (decoupled weight decay, bias-corrected moments,
+/// as torch's): the encoder (`backbone.*`) at `lr`, the rest at 10 × lr, from the f32 gradients.
+fn adamw_step_equals_pytorch(
+    vars: &std::collections::HashMap<String, candle::Var>,
+    grads: &candle::backprop::GradStore,
+    manifest: &serde_json::Value,
+) {
+    use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+    let r = &manifest["recipe"];
+    let f = |k: &str| r[k].as_f64().unwrap();
+    let prefix = r["encoder_prefix"].as_str().unwrap();
+    let params = |lr: f64| ParamsAdamW {
+        lr,
+        beta1: r["betas"][0].as_f64().unwrap(),
+        beta2: r["betas"][1].as_f64().unwrap(),
+        eps: f("eps"),
+        weight_decay: f("weight_decay"),
+    };
+    let group = |enc: bool| -> Vec<candle::Var> {
+        vars.iter().filter(|(k, _)| k.starts_with(prefix) == enc).map(|(_, v)| v.clone()).collect()
+    };
+    let mut encoder = AdamW::new(group(true), params(f("lr_encoder"))).unwrap();
+    let mut decoder = AdamW::new(group(false), params(f("lr_decoder"))).unwrap();
+    encoder.step(grads).unwrap();
+    decoder.step(grads).unwrap();
+    let torch =
+        candle::safetensors::load(dir().join("after_step.safetensors"), &Device::Cpu).unwrap();
+    let torch_grads =
+        candle::safetensors::load(dir().join("grads.safetensors"), &Device::Cpu).unwrap();
+    for (name, want) in &torch {
+        let got = vars[name].as_tensor();
+        let lr = if name.starts_with(prefix) { f("lr_encoder") } else { f("lr_decoder") };
+        // At the first step Adam moves a weight by lr·g/(|g| + eps): about lr·sign(g) where
+        // |g| ≫ eps. There the largest difference in units of lr says whether any step went
+        // another way (that would be about 2). Where |g| is near eps (three position-table
+        // entries at 5e-10..4e-9, whose f32 gradients differ from f64 by 5 % in torch too) the
+        // step is ill-conditioned; the weights' relative difference covers those.
+        let g = torch_grads[&format!("f32.{name}")].abs().unwrap();
+        let firm = g.ge(100.0 * f("eps")).unwrap().to_dtype(DType::F32).unwrap();
+        let d = ((got - want).unwrap().abs().unwrap() * firm).unwrap();
+        let steps = f64::from(d.max_all().unwrap().to_scalar::<f32>().unwrap()) / lr;
+        let e = rel(got, want);
+        println!("after the step: {name}: {e:.1e} relative, {steps:.1e} lr");
+        assert!(steps < 0.01 && e < 1e-5, "{name}: {e:e} relative, {steps:e} lr from torch's");
+    }
+}
