@@ -80,7 +80,8 @@ enum Input {
 
 impl Input {
     /// Takes a `str` (a path), `bytes` (an encoded file) or an `H × W × 3` uint8 array (any
-    /// strides: a C-contiguous one is read as one slice).
+    /// strides: a C-contiguous one is read as one slice). The pixels are copied while the GIL
+    /// is held: computing runs without it, when another thread could write into the array.
     fn from_py(item: &Bound<'_, PyAny>, index: usize) -> PyResult<Self> {
         if let Ok(s) = item.cast::<PyString>() {
             return Ok(Input::Path(PathBuf::from(s.to_cow()?.into_owned())));
