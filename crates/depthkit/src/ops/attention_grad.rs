@@ -186,6 +186,12 @@ enum Stats {
     F64(Vec<f64>, Vec<f64>),
 }
 
+/// One of a [`Stats`]' two rows of statistics, borrowed.
+enum StatsRef<'a> {
+    F32(&'a [f32]),
+    F64(&'a [f64]),
+}
+
 fn mat<T>(data: &[T], start: usize, rows: usize, cols: usize, rs: usize) -> Mat<'_, T> {
     Mat { data: &data[start..], rows, cols, rs, cs: 1 }
 }
@@ -550,8 +556,6 @@ impl CustomOp3 for SplitAttention {
         let (q0, k0, v0) = (q, k, v);
         let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
         let (o, go) = (res.contiguous()?, grad.contiguous()?);
-        let (t, s, d, e) = (g.t, g.s, g.d, g.e);
-        let per = t * d + s * d + s * e;
         fn split<T: Copy>(gr: &[T], per: usize, parts: [usize; 3]) -> [Vec<T>; 3] {
             let mut out = parts.map(|_| Vec::new());
             for chunk in gr.chunks_exact(per.max(1)) {
@@ -563,37 +567,37 @@ impl CustomOp3 for SplitAttention {
             }
             out
         }
+        // The products in the forward's dtype, then q, k and v split out of each block.
+        let grads = |max, inv| -> candle::Result<[Tensor; 3]> {
+            fn run<T: AttnElem + WithDType>(
+                g: &Geometry,
+                [q, k, v, o, go]: [&Tensor; 5],
+                (max, inv): (&[T], &[T]),
+                scale: f64,
+            ) -> candle::Result<[Tensor; 3]> {
+                let gr = with3(q, k, v, |q: &[T], k: &[T], v: &[T]| {
+                    with_cpu_slice(o, |o: &[T]| {
+                        with_cpu_slice(go, |go: &[T]| backward(g, q, k, v, o, go, max, inv, scale))
+                    })
+                })????;
+                let (t, s, d, e) = (g.t, g.s, g.d, g.e);
+                let [a, b, c] = split(&gr, t * d + s * d + s * e, [t * d, s * d, s * e]);
+                Ok([
+                    Tensor::from_vec(a, q.dims(), q.device())?,
+                    Tensor::from_vec(b, k.dims(), k.device())?,
+                    Tensor::from_vec(c, v.dims(), v.device())?,
+                ])
+            }
+            let operands = [&q, &k, &v, &o, &go];
+            match (max, inv) {
+                (StatsRef::F32(m), StatsRef::F32(i)) => run(&g, operands, (m, i), self.scale),
+                (StatsRef::F64(m), StatsRef::F64(i)) => run(&g, operands, (m, i), self.scale),
+                _ => candle::bail!("attention: gradient of another dtype than the forward"),
+            }
+        };
         let [gq, gk, gv] = match (stats, q.dtype()) {
-            (Stats::F32(max, inv), DType::F32) => {
-                let gr = with3(&q, &k, &v, |q: &[f32], k: &[f32], v: &[f32]| {
-                    with_cpu_slice(&o, |o: &[f32]| {
-                        with_cpu_slice(&go, |go: &[f32]| {
-                            backward(&g, q, k, v, o, go, max, inv, self.scale)
-                        })
-                    })
-                })????;
-                let [a, b, c] = split(&gr, per, [t * d, s * d, s * e]);
-                [
-                    Tensor::from_vec(a, q.dims(), q.device())?,
-                    Tensor::from_vec(b, k.dims(), k.device())?,
-                    Tensor::from_vec(c, v.dims(), v.device())?,
-                ]
-            }
-            (Stats::F64(max, inv), DType::F64) => {
-                let gr = with3(&q, &k, &v, |q: &[f64], k: &[f64], v: &[f64]| {
-                    with_cpu_slice(&o, |o: &[f64]| {
-                        with_cpu_slice(&go, |go: &[f64]| {
-                            backward(&g, q, k, v, o, go, max, inv, self.scale)
-                        })
-                    })
-                })????;
-                let [a, b, c] = split(&gr, per, [t * d, s * d, s * e]);
-                [
-                    Tensor::from_vec(a, q.dims(), q.device())?,
-                    Tensor::from_vec(b, k.dims(), k.device())?,
-                    Tensor::from_vec(c, v.dims(), v.device())?,
-                ]
-            }
+            (Stats::F32(max, inv), DType::F32) => grads(StatsRef::F32(max), StatsRef::F32(inv))?,
+            (Stats::F64(max, inv), DType::F64) => grads(StatsRef::F64(max), StatsRef::F64(inv))?,
             _ => candle::bail!("attention: gradient of another dtype than the forward"),
         };
         Ok((keep(q0, gq), keep(k0, gk), keep(v0, gv)))
