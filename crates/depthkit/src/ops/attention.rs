@@ -339,19 +339,11 @@ mod tests {
 #[cfg(test)]
 mod gradient_tests {
     use super::{attention, attention_qkv};
-    use candle::{DType, Device, Tensor, Var};
+    use candle::{DType, Tensor, Var};
     use depthkit_kernels::Precision;
 
     fn rand(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        let data: Vec<f64> = (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((s >> 11) as f64 / (1u64 << 53) as f64) * 4.0 - 2.0
-            })
-            .collect();
-        Tensor::from_vec(data, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+        crate::ops::test_rand::uniform(shape, seed, dtype, |u| u * 4.0 - 2.0)
     }
 
     fn max_rel(a: &Tensor, b: &Tensor) -> f64 {

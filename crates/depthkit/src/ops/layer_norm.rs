@@ -194,18 +194,10 @@ impl CustomOp3 for LayerNormOp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle::{Device, Var, D};
+    use candle::{Var, D};
 
     fn rand(shape: &[usize], seed: u64, offset: f64) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        let data: Vec<f64> = (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0 + offset
-            })
-            .collect();
-        Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
+        crate::ops::test_rand::uniform(shape, seed, DType::F64, |u| u * 2.0 - 1.0 + offset)
     }
 
     fn max_rel(a: &Tensor, b: &Tensor) -> f64 {

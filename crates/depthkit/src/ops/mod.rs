@@ -38,6 +38,8 @@ pub(crate) mod matmul;
 pub(crate) mod maxpool;
 pub mod profile;
 pub(crate) mod residual;
+#[cfg(test)]
+mod test_rand;
 pub(crate) mod upsample;
 
 pub use attention::{attention, attention_qkv};
