@@ -51,13 +51,17 @@ impl Server {
         // Drains stderr for the whole run, so that the server never blocks on a full pipe.
         std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                // The line goes into the log before the address is sent, so that a test
+                // that reads the log once `spawn` returns always sees it.
+                {
+                    let mut l = sink.lock().unwrap();
+                    l.push_str(&line);
+                    l.push('\n');
+                }
                 if let Some(at) = line.split("listening on http://").nth(1) {
                     let addr = at.split_whitespace().next().unwrap_or("").to_string();
                     let _ = tx.send(addr);
                 }
-                let mut l = sink.lock().unwrap();
-                l.push_str(&line);
-                l.push('\n');
             }
         });
         let mut server = Server { child, addr: String::new(), log };
