@@ -46,6 +46,7 @@
 // SIMD and raw pointers live in depthkit-kernels, behind safe functions (ARCHITECTURE.md).
 #![forbid(unsafe_code)]
 
+pub mod align;
 pub mod data;
 pub mod device;
 pub mod error;

@@ -86,19 +86,7 @@ impl DepthAnything {
 
     /// Loads a model from resolved files.
     pub fn from_files(files: &ModelFiles, opts: &LoadOptions) -> Result<Self> {
-        let config = match &files.config {
-            Some(path) => DepthAnythingConfig::from_file(path)?,
-            None => {
-                let name = files.weights.file_name().and_then(|n| n.to_str()).unwrap_or("");
-                DepthAnythingConfig::from_original_file_name(name).ok_or_else(|| {
-                    Error::config(
-                        &files.weights,
-                        "a bare checkpoint needs a config.json beside it, or a name that says \
-                         its variant (vits, vitb, vitl; metric_hypersim / metric_vkitti)",
-                    )
-                })?
-            }
-        };
+        let config = model_config(files)?;
         let processor = match &files.preprocessor {
             Some(path) => ProcessorConfig::from_file(path)?,
             None => ProcessorConfig::default(),
@@ -238,5 +226,26 @@ impl DepthAnything {
         let values = raw.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         let data = transform::resize_bicubic(&values, 1, h, w, out_h, out_w)?;
         Ok(DepthMap { width: out_w, height: out_h, data, kind: self.kind() })
+    }
+}
+
+/// The model configuration of resolved files: their `config.json`, or for a bare original
+/// checkpoint the variant its file name says.
+///
+/// # Errors
+/// An unreadable or unsupported `config.json`, or a bare checkpoint whose name says no variant.
+pub fn model_config(files: &ModelFiles) -> Result<DepthAnythingConfig> {
+    match &files.config {
+        Some(path) => DepthAnythingConfig::from_file(path),
+        None => {
+            let name = files.weights.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            DepthAnythingConfig::from_original_file_name(name).ok_or_else(|| {
+                Error::config(
+                    &files.weights,
+                    "a bare checkpoint needs a config.json beside it, or a name that says its \
+                     variant (vits, vitb, vitl; metric_hypersim / metric_vkitti)",
+                )
+            })
+        }
     }
 }

@@ -9,7 +9,7 @@ use image::RgbImage;
 use crate::models::DepthKind;
 use crate::ops::Precision;
 use crate::pipeline::{DepthAnything, DepthMap, LoadOptions};
-use crate::train::trained::{TrainedModel, WhichCheckpoint};
+use crate::train::trained::{fine_tuned_model_dir, TrainedModel, WhichCheckpoint};
 use crate::Result;
 
 /// A loaded model that predicts a [`DepthMap`] at an image's own size.
@@ -33,6 +33,11 @@ impl Predictor {
     pub fn open(spec: &str, opts: &LoadOptions) -> Result<Self> {
         let path = Path::new(spec);
         if crate::run_dir::is_run_dir(path) {
+            // A fine-tuned Depth Anything's checkpoint folder is a model folder.
+            if let Some(dir) = fine_tuned_model_dir(path, WhichCheckpoint::BestOrLast)? {
+                let model = DepthAnything::from_pretrained(&dir.to_string_lossy(), opts)?;
+                return Ok(Predictor::DepthAnything(Box::new(model)));
+            }
             let model = TrainedModel::load_with(path, WhichCheckpoint::BestOrLast, &opts.device)?;
             return Ok(Predictor::Run(Box::new(model)));
         }

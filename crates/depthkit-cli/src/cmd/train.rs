@@ -1,4 +1,5 @@
-//! `depthkit train`: train the tutorial's ResNet U-Net on a DIODE-format dataset.
+//! `depthkit train`: train the tutorial's ResNet U-Net, or fine-tune Depth Anything V2
+//! (`--model`), on a DIODE-format dataset.
 
 use std::path::PathBuf;
 
@@ -12,7 +13,12 @@ use crate::cmd::train_progress;
 use crate::Outcome;
 
 /// Train the tutorial's model (ResNet encoder + U-Net decoder, log-depth, MSE + 0.1·Huber on
-/// valid pixels, Keras Adam) on a DIODE-format dataset.
+/// valid pixels, Keras Adam) on a DIODE-format dataset, or, with --model, fine-tune Depth
+/// Anything V2: metric (the official recipe: SiLog, AdamW with the decoder at 10× the encoder's
+/// rate, polynomial decay, flips, 518² crops) or relative (MiDaS's scale-and-shift-invariant
+/// loss). Each checkpoint folder of a fine-tuning is also a Hugging Face model folder
+/// (config.json, model.safetensors, preprocessor_config.json) for depthkit predict/eval
+/// --model and transformers.
 ///
 /// The configuration is layered: the preset, then --config FILE, then the other flags.
 /// RUN_DIR receives run.json (the configuration used, before the first step), last/ and
@@ -51,7 +57,8 @@ pub struct TrainArgs {
     #[arg(long)]
     pub batch_size: Option<usize>,
 
-    /// Training height and width, a multiple of 32.
+    /// Training height and width: a multiple of 32 for the U-Net; for --model the side of the
+    /// square crop, a multiple of 14 (518).
     #[arg(long)]
     pub img_size: Option<usize>,
 
@@ -76,9 +83,45 @@ pub struct TrainArgs {
     #[arg(long)]
     pub width_scale: Option<usize>,
 
-    /// Adam's learning rate.
+    /// Adam's learning rate (for --model: AdamW's, the encoder's; default 5e-6).
     #[arg(long)]
     pub lr: Option<f64>,
+
+    /// Fine-tune Depth Anything V2 from this checkpoint: a hub id
+    /// (depth-anything/Depth-Anything-V2-Small-hf), a model folder, or an original .pth /
+    /// .safetensors file. Defaults become the official recipe's (see --target).
+    #[arg(long, value_name = "ID|DIR|FILE")]
+    pub model: Option<String>,
+
+    /// With --model: metric (depth in metres, sigmoid × --max-depth head, SiLog loss; the
+    /// default) or relative (disparity up to scale and shift, MiDaS's SSI loss).
+    #[arg(long, value_enum, requires = "model")]
+    pub target: Option<TargetArg>,
+
+    /// With --model: the metric head's maximum and the largest depth trained on, metres (20).
+    #[arg(long, requires = "model")]
+    pub max_depth: Option<f64>,
+
+    /// With --model: the smallest depth trained on, metres (0.001).
+    #[arg(long, requires = "model")]
+    pub min_depth: Option<f64>,
+
+    /// With --model: the decoder's learning rate as a multiple of --lr (10).
+    #[arg(long, requires = "model")]
+    pub head_lr_mult: Option<f64>,
+
+    /// AdamW's decoupled weight decay (for --model; 0.01).
+    #[arg(long, requires = "model")]
+    pub weight_decay: Option<f64>,
+
+    /// With --model: train the neck and head only, the encoder stays as loaded.
+    #[arg(long, requires = "model")]
+    pub freeze_encoder: bool,
+
+    /// With --model: start from all of the checkpoint's tensors (the default) or from its
+    /// encoder only, the decoder initialised as PyTorch does (what the official script does).
+    #[arg(long, value_enum, requires = "model")]
+    pub init_from: Option<InitArg>,
 
     /// Average the loss over all pixels, as the tutorial does (default: valid pixels only).
     #[arg(long)]
@@ -139,6 +182,24 @@ impl From<PresetArg> for Preset {
     }
 }
 
+/// `--target`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TargetArg {
+    /// Depth in metres.
+    Metric,
+    /// Disparity up to scale and shift.
+    Relative,
+}
+
+/// `--init-from`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum InitArg {
+    /// Every tensor of the checkpoint.
+    All,
+    /// The encoder's only.
+    Encoder,
+}
+
 /// `--encoder`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum EncoderArg {
@@ -181,6 +242,7 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
             ("--flip", args.flip),
             ("--color-aug", args.color_aug),
             ("--no-color-aug", args.no_color_aug),
+            ("--model", args.model.is_some()),
         ];
         let given: Vec<&str> = ignored.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
         anyhow::ensure!(
@@ -203,10 +265,51 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         return Ok(cfg);
     }
     let preset = args.preset.map(Preset::from);
-    let mut cfg = match &args.config {
-        Some(path) => TrainConfig::from_json_file_with(path, preset)?,
-        None => TrainConfig::preset(preset.unwrap_or_default()),
+    if args.model.is_some() {
+        let unet_only = [
+            ("--preset", args.preset.is_some()),
+            ("--encoder", args.encoder.is_some()),
+            ("--pretrained", args.pretrained.is_some()),
+            ("--width-scale", args.width_scale.is_some()),
+            ("--loss-all-pixels", args.loss_all_pixels),
+        ];
+        let given: Vec<&str> = unet_only.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
+        anyhow::ensure!(
+            given.is_empty(),
+            "{} set the U-Net's training; --model fine-tunes Depth Anything instead",
+            given.join(", ")
+        );
+    }
+    let mut cfg = match (&args.config, &args.model) {
+        (Some(path), _) => TrainConfig::from_json_file_with(path, preset)?,
+        (None, Some(model)) => TrainConfig::fine_tune(model),
+        (None, None) => TrainConfig::preset(preset.unwrap_or_default()),
     };
+    if let Some(model) = &args.model {
+        let ft = cfg.finetune.get_or_insert_with(Default::default);
+        ft.model = model.clone();
+    }
+    if let Some(ft) = cfg.finetune.as_mut() {
+        set_opt(&mut ft.max_depth, args.max_depth);
+        set_opt(&mut ft.min_depth, args.min_depth);
+        set_opt(&mut ft.head_lr_mult, args.head_lr_mult);
+        if let Some(t) = args.target {
+            ft.target = match t {
+                TargetArg::Metric => train::FineTuneTarget::Metric,
+                TargetArg::Relative => train::FineTuneTarget::Relative,
+            };
+        }
+        if let Some(i) = args.init_from {
+            ft.init = match i {
+                InitArg::All => train::InitFrom::All,
+                InitArg::Encoder => train::InitFrom::Encoder,
+            };
+        }
+        if args.freeze_encoder {
+            ft.freeze_encoder = true;
+        }
+    }
+    set_opt(&mut cfg.adam.weight_decay, args.weight_decay);
     if let Some(d) = &args.data {
         cfg.data = d.clone();
     }
@@ -249,19 +352,42 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     Ok(cfg)
 }
 
+fn set_opt<T>(field: &mut T, value: Option<T>) {
+    if let Some(v) = value {
+        *field = v;
+    }
+}
+
 pub fn run(args: TrainArgs) -> anyhow::Result<Outcome> {
     let cfg = resolve_config(&args)?;
     let device = args.device.device()?;
-    eprintln!(
-        "training {} + U-Net (widths / {}) at {}², batch {}, {} epochs, pretrained: {} → {}",
-        cfg.model.encoder.name(),
-        cfg.model.width_scale,
-        cfg.img_size,
-        cfg.batch_size,
-        cfg.epochs,
-        cfg.pretrained,
-        args.out.display()
-    );
+    if let Some(ft) = &cfg.finetune {
+        let target = match ft.target {
+            train::FineTuneTarget::Metric => format!("metric, max depth {} m", ft.max_depth),
+            train::FineTuneTarget::Relative => "relative".to_string(),
+        };
+        eprintln!(
+            "fine-tuning {} ({target}) at {}², batch {}, {} epochs, lr {:e} (decoder × {}) → {}",
+            ft.model,
+            cfg.img_size,
+            cfg.batch_size,
+            cfg.epochs,
+            cfg.adam.lr,
+            ft.head_lr_mult,
+            args.out.display()
+        );
+    } else {
+        eprintln!(
+            "training {} + U-Net (widths / {}) at {}², batch {}, {} epochs, pretrained: {} → {}",
+            cfg.model.encoder.name(),
+            cfg.model.width_scale,
+            cfg.img_size,
+            cfg.batch_size,
+            cfg.epochs,
+            cfg.pretrained,
+            args.out.display()
+        );
+    }
     let opts =
         TrainOptions { device, resume: args.resume, stop: Some(train_progress::stop_flag()) };
     let summary = train_progress::train_with_progress(&cfg, &args.out, &opts, args.quiet)?;

@@ -25,6 +25,7 @@ use candle::{Device, Tensor};
 use crate::{Error, Result};
 
 use super::augment::{ColorAugment, ColorParams};
+use super::crop::{crop_sample, CropOffset};
 use super::diode::Sample;
 use super::rng;
 use super::target::{load_sample, Example, PreprocessConfig};
@@ -32,6 +33,7 @@ use super::target::{load_sample, Example, PreprocessConfig};
 const ORDER_STREAM: u64 = 0x004F_5244_4552; // "ORDER"
 const FLIP_STREAM: u64 = 0x464C_4950; // "FLIP"
 const COLOR_STREAM: u64 = 0x0043_4F4C_4F52; // "COLOR"
+const CROP_STREAM: u64 = 0x4352_4F50; // "CROP"
 
 /// What to do with a sample that cannot be loaded (corrupt file, wrong shape, NaN depth, ...).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -67,6 +69,26 @@ pub struct LoaderConfig {
     pub policy: BadSamplePolicy,
     /// Drop a last batch smaller than `batch_size` (default false).
     pub drop_last: bool,
+    /// What a sample becomes (default: the tutorial's log-depth target).
+    pub target: TargetKind,
+}
+
+/// What the loader makes of a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TargetKind {
+    /// The tutorial's: image and log-depth target resized to the training size
+    /// ([`load_sample`]).
+    #[default]
+    LogDepth,
+    /// Depth Anything fine-tuning's: depth in metres, the aspect-keeping resize and a square
+    /// crop of the training height ([`crop`](super::crop)), at a seeded random place per sample
+    /// and epoch when `random`, else in the centre.
+    MetricCrop {
+        /// The side must be a multiple of this (14, the patch size).
+        multiple: usize,
+        /// Random crops (training) instead of the centre (validation).
+        random: bool,
+    },
 }
 
 impl Default for LoaderConfig {
@@ -82,6 +104,7 @@ impl Default for LoaderConfig {
             prefetch_batches: 2,
             policy: BadSamplePolicy::Skip,
             drop_last: false,
+            target: TargetKind::LogDepth,
         }
     }
 }
@@ -184,6 +207,18 @@ impl Loader {
         } else {
             Vec::new()
         });
+        let crops: Arc<Vec<CropOffset>> = Arc::new(match self.cfg.target {
+            TargetKind::MetricCrop { random: true, .. } => {
+                let mut r = rng::seeded(rng::mix(&[self.cfg.seed, epoch, CROP_STREAM]));
+                (0..n)
+                    .map(|_| {
+                        let y = f64::from(rng::unit(&mut r));
+                        CropOffset { y, x: f64::from(rng::unit(&mut r)) }
+                    })
+                    .collect()
+            }
+            _ => Vec::new(),
+        });
         let workers = match self.cfg.workers {
             0 => std::thread::available_parallelism().map_or(1, |p| p.get()),
             w => w,
@@ -205,6 +240,8 @@ impl Loader {
                 order: Arc::clone(&order),
                 flips: Arc::clone(&flips),
                 colors: Arc::clone(&colors),
+                crops: Arc::clone(&crops),
+                target: self.cfg.target,
                 shared: Arc::clone(&shared),
                 tx: tx.clone(),
                 preprocess: self.cfg.preprocess,
@@ -252,6 +289,9 @@ struct Job {
     flips: Arc<Vec<bool>>,
     /// One transform per position, or empty when colour augmentation is off.
     colors: Arc<Vec<ColorParams>>,
+    /// One crop per position, or empty for centre crops.
+    crops: Arc<Vec<CropOffset>>,
+    target: TargetKind,
     shared: Arc<Shared>,
     tx: Sender<(usize, Result<Example>)>,
     preprocess: PreprocessConfig,
@@ -283,8 +323,17 @@ impl Job {
                     let flip = self.flips.get(i).copied().unwrap_or(false);
                     let color = self.colors.get(i).copied();
                     let pre = self.preprocess;
+                    let crop = self.crops.get(i).copied().unwrap_or(CropOffset::CENTRE);
+                    let target = self.target;
                     let work = std::panic::AssertUnwindSafe(|| {
-                        let mut ex = load_sample(sample, &pre)?;
+                        let mut ex = match target {
+                            TargetKind::LogDepth => load_sample(sample, &pre)?,
+                            TargetKind::MetricCrop { multiple, .. } => {
+                                let raw = super::diode::load_raw(sample)?;
+                                crop_sample(&raw, pre.height, multiple, crop)
+                                    .map_err(|m| Error::dataset(&sample.image, m))?
+                            }
+                        };
                         if flip {
                             ex.flip_horizontal();
                         }

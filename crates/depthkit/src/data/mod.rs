@@ -6,6 +6,8 @@
 //!   validated raw sample at full resolution ([`RawSample`]).
 //! - [`target`]: the tutorial's `load_and_preprocess_data`, fixed: resized image in `[0, 1]`,
 //!   log-depth target and a mask that travels with it ([`Example`]).
+//! - [`crop`]: Depth Anything fine-tuning's preprocessing: metric depth, the official
+//!   aspect-keeping resize (OpenCV cubic) and a square crop.
 //! - `loader`: worker threads, a bounded prefetch window, per-epoch reshuffle, seeded flips and
 //!   colour augmentation, a bad-sample policy; yields [`Batch`]es of candle tensors.
 //! - [`augment`]: the colour augmentation (Monodepth2's colour jitter and an RGB channel
@@ -40,6 +42,7 @@
 
 pub mod augment;
 pub mod bench;
+pub mod crop;
 pub mod diode;
 pub(crate) mod figure;
 pub(crate) mod loader;
@@ -49,7 +52,7 @@ pub mod target;
 pub use augment::{ColorAugment, ColorParams};
 pub use diode::{load_raw, split, DiodeIndex, Domain, RawSample, Sample, ScanOptions, Warning};
 pub use figure::sample_figure;
-pub use loader::{BadSamplePolicy, Batch, Epoch, Loader, LoaderConfig, SkippedSample};
+pub use loader::{BadSamplePolicy, Batch, Epoch, Loader, LoaderConfig, SkippedSample, TargetKind};
 pub use synth::{generate, SynthConfig, SynthReport};
 pub use target::{load_sample, preprocess, Example, PreprocessConfig};
 

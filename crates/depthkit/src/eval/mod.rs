@@ -37,7 +37,8 @@
 //! assert!(report.overall.metrics.abs_rel < 1e-5);
 //! ```
 
-pub mod align;
+/// The alignments, at the metrics' layer so that training's validation uses them too.
+pub use crate::align;
 pub(crate) mod baseline;
 
 mod options;

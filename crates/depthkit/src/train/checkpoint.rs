@@ -111,7 +111,11 @@ fn tensors_to_bytes(path: &Path, tensors: &HashMap<String, Tensor>, id: &str) ->
     for (k, t) in sorted {
         contiguous.push((k.clone(), t.to_device(&Device::Cpu)?.contiguous()?));
     }
-    let metadata = HashMap::from([(ID_KEY.to_string(), id.to_string())]);
+    // "format": "pt" is what transformers requires of a model.safetensors' metadata.
+    let metadata = HashMap::from([
+        (ID_KEY.to_string(), id.to_string()),
+        ("format".to_string(), "pt".to_string()),
+    ]);
     safetensors::tensor::serialize(contiguous.iter().map(|(k, t)| (k.as_str(), t)), Some(metadata))
         .map_err(|e| Error::checkpoint(path, format!("cannot serialise: {e}")))
 }
@@ -213,13 +217,37 @@ pub fn save(
     adam: &dyn Optimizer,
     state: &CheckpointState,
 ) -> Result<()> {
+    save_with(dir, varmap, adam, state, &Extras::default())
+}
+
+/// What a checkpoint folder holds besides its own files: e.g. a Hugging Face model's
+/// `config.json` and `preprocessor_config.json`, and `model.safetensors` as a second name of
+/// the weights (a hard link, else a copy), so that the folder is also a model transformers
+/// and `depthkit predict` load. The manifest lists them too.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Extras {
+    /// Files by name and contents.
+    pub files: Vec<(String, Vec<u8>)>,
+    /// Another name of [`WEIGHTS_FILE`].
+    pub weights_alias: Option<String>,
+}
+
+/// [`save`], with `extras` in the folder.
+pub fn save_with(
+    dir: &Path,
+    varmap: &VarMap,
+    adam: &dyn Optimizer,
+    state: &CheckpointState,
+    extras: &Extras,
+) -> Result<()> {
     let (parent, _) = parent_and_name(dir)?;
     std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
     let tmp = temporary_dir(dir)?;
     // Left by an earlier failed save of this process.
     remove_dir_if_exists(&tmp)?;
     std::fs::create_dir(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let result = write_folder(&tmp, varmap, adam, state).and_then(|()| replace_dir(&tmp, dir));
+    let result =
+        write_folder(&tmp, varmap, adam, state, extras).and_then(|()| replace_dir(&tmp, dir));
     if result.is_err() {
         let _ = std::fs::remove_dir_all(&tmp);
     }
@@ -232,6 +260,7 @@ fn write_folder(
     varmap: &VarMap,
     adam: &dyn Optimizer,
     state: &CheckpointState,
+    extras: &Extras,
 ) -> Result<()> {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -249,6 +278,17 @@ fn write_folder(
         // `write_bytes_atomic` syncs each file before the manifest can claim it.
         write_bytes_atomic(&tmp.join(name), bytes)?;
         files.insert(name.to_string(), FileEntry::of(bytes));
+    }
+    for (name, bytes) in &extras.files {
+        write_bytes_atomic(&tmp.join(name), bytes)?;
+        files.insert(name.clone(), FileEntry::of(bytes));
+    }
+    if let Some(alias) = &extras.weights_alias {
+        let path = tmp.join(alias);
+        if std::fs::hard_link(tmp.join(WEIGHTS_FILE), &path).is_err() {
+            write_bytes_atomic(&path, &weights)?;
+        }
+        files.insert(alias.clone(), FileEntry::of(&weights));
     }
     let manifest =
         Manifest { format: MANIFEST_FORMAT.into(), version: 1, checkpoint_id: id, files };

@@ -24,6 +24,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use super::finetune::FineTuneConfig;
 use super::loss::LossMode;
 use super::optim::{AdamConfig, LrSchedule};
 use crate::data::{ColorAugment, PreprocessConfig};
@@ -115,6 +116,10 @@ pub struct TrainConfig {
     pub workers: usize,
     /// Use at most this many training samples (after the split); `None` = all.
     pub max_train_samples: Option<usize>,
+    /// Fine-tune Depth Anything V2 instead of training the U-Net (`model` and `pretrained`
+    /// are then unused); see [`TrainConfig::fine_tune`]. Absent in the U-Net's `run.json`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub finetune: Option<FineTuneConfig>,
 }
 
 impl Default for TrainConfig {
@@ -143,6 +148,7 @@ impl TrainConfig {
             color: ColorAugment::OFF,
             workers: 0,
             max_train_samples: None,
+            finetune: None,
         };
         match preset {
             Preset::Tutorial => base,
@@ -171,14 +177,35 @@ impl TrainConfig {
         }
     }
 
+    /// The official Depth Anything V2 metric fine-tuning recipe starting from `model` (a hub
+    /// id, folder or `.pth`): 518² crops, batch 4, AdamW (lr 5e-6 for the encoder, 10× for the
+    /// rest, betas 0.9/0.999, eps 1e-8, weight decay 0.01), polynomial decay (power 0.9) over
+    /// the run, random flips, 40 epochs (upstream's defaults; upstream's batch is 2 per GPU).
+    pub fn fine_tune(model: &str) -> TrainConfig {
+        TrainConfig {
+            epochs: 40,
+            batch_size: 4,
+            img_size: 518,
+            pretrained: "none".into(),
+            adam: AdamConfig { lr: 5e-6, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 },
+            schedule: LrSchedule::Poly { total_steps: 0, power: 0.9 },
+            flip: true,
+            color: ColorAugment::OFF,
+            finetune: Some(FineTuneConfig { model: model.to_string(), ..Default::default() }),
+            ..TrainConfig::preset(Preset::Tutorial)
+        }
+    }
+
     /// The loader's preprocessing size.
     pub fn preprocess(&self) -> PreprocessConfig {
         PreprocessConfig { height: self.img_size, width: self.img_size }
     }
 
-    /// Whether the encoder starts from pretrained weights.
+    /// Whether the encoder starts from pretrained (ImageNet) weights; a fine-tuning starts
+    /// from its `finetune.model` instead.
     pub fn uses_pretrained(&self) -> bool {
-        !matches!(self.pretrained.trim().to_ascii_lowercase().as_str(), "" | "none")
+        self.finetune.is_none()
+            && !matches!(self.pretrained.trim().to_ascii_lowercase().as_str(), "" | "none")
     }
 
     /// Checks every field; the error names the field and the allowed values.
@@ -187,7 +214,7 @@ impl TrainConfig {
         if self.epochs == 0 {
             return bad("epochs must be at least 1".into());
         }
-        if self.batch_size < 2 {
+        if self.batch_size < 2 && self.finetune.is_none() {
             // BatchNorm in training mode needs more than one value per channel at layer4.
             return bad(format!("batch size must be at least 2, got {}", self.batch_size));
         }
@@ -206,6 +233,11 @@ impl TrainConfig {
                         "schedule.alpha (the final rate as a fraction of lr) must lie in [0, 1], \
                          got {alpha}"
                     ));
+                }
+            }
+            LrSchedule::Poly { power, .. } => {
+                if !(power.is_finite() && power > 0.0) {
+                    return bad(format!("schedule.power must be positive, got {power}"));
                 }
             }
             LrSchedule::Step { every, gamma } => {
@@ -247,6 +279,16 @@ impl TrainConfig {
 
     /// Checks what prediction with a trained run depends on: the image size and the network.
     pub fn validate_model(&self) -> Result<()> {
+        if let Some(ft) = &self.finetune {
+            if self.img_size == 0 || !self.img_size.is_multiple_of(14) || self.img_size > 4102 {
+                return Err(Error::bad_input(format!(
+                    "image size must be a positive multiple of 14 (Depth Anything's patch), at \
+                     most 4102, got {}",
+                    self.img_size
+                )));
+            }
+            return ft.validate();
+        }
         if self.img_size == 0 || !self.img_size.is_multiple_of(32) || self.img_size > 4096 {
             return Err(Error::bad_input(format!(
                 "image size must be a positive multiple of 32 (the encoder's stride), at most \
@@ -310,7 +352,7 @@ impl TrainConfig {
 }
 
 /// The fields that a file sets key by key rather than as a whole.
-const NESTED: [&str; 3] = ["model", "adam", "color"];
+const NESTED: [&str; 4] = ["model", "adam", "color", "finetune"];
 
 fn json_kind(v: &serde_json::Value) -> &'static str {
     match v {
@@ -352,6 +394,7 @@ fn schedule_unknown_keys(file: &serde_json::Value, out: &mut Vec<String>) {
     let templates = [
         LrSchedule::Constant,
         LrSchedule::Cosine { decay_steps: 0, alpha: 0.0 },
+        LrSchedule::Poly { total_steps: 0, power: 0.9 },
         LrSchedule::Step { every: 1, gamma: 1.0 },
     ];
     for t in templates {
@@ -382,10 +425,17 @@ fn layered(
         ),
         None => None,
     };
+    // A file with a "finetune" object and no preset layers over the fine-tuning recipe.
+    let fine_tune = preset.is_none() && own.is_none() && file.contains_key("finetune");
     let preset = preset.or(own).unwrap_or_default();
-    let Ok(Value::Object(mut merged)) = serde_json::to_value(TrainConfig::preset(preset)) else {
+    let base = if fine_tune { TrainConfig::fine_tune("") } else { TrainConfig::preset(preset) };
+    let Ok(Value::Object(mut merged)) = serde_json::to_value(base) else {
         return Err("cannot serialise the preset".into());
     };
+    if !merged.contains_key("finetune") {
+        // Known as a key (null in a U-Net configuration), so that it is layered, not unknown.
+        merged.insert("finetune".into(), Value::Null);
+    }
     let mut unknown = Vec::new();
     unknown_keys(file, &merged, "", &mut unknown);
     if let Some(s) = file.get("schedule") {

@@ -8,12 +8,17 @@
 //! - `val_abs_rel`, `val_delta1`: depth-space AbsRel and δ < 1.25 of `exp(pred)` against
 //!   `exp(target)`, as [`crate::metrics::compute_metrics`] computes them (mean over images, DIODE's
 //!   depth range).
+//!
+//! Depth Anything fine-tuning ([`Scoring`]) scores depth in metres instead: a metric model's
+//! prediction as it is, a relative model's after the evaluation protocol's per-image alignment
+//! in disparity; `val_mae_log` is then the MAE of `ln` depth on the pixels in the range.
 
 use std::fmt::Write as _;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::align::{align, Alignment, PredKind};
 use crate::fsutil::write_atomic;
 use crate::metrics::{DepthRange, MetricAccumulator};
 use crate::viz::{self, PlotOptions, Series};
@@ -88,9 +93,23 @@ pub fn write_plot(path: &Path, rows: &[EpochRecord]) -> Result<()> {
     viz::save_png(&viz::line_plot(&series, &opts), path)
 }
 
+/// What a network's validation predictions and targets are, and so how they are scored.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Scoring {
+    /// The U-Net's: predicted and target log-depth; metrics of `exp` of both, DIODE's range.
+    #[default]
+    LogDepth,
+    /// A metric model's: depth in metres against depth in metres, on pixels in the range.
+    Metres(DepthRange),
+    /// A relative model's disparity against depth in metres, aligned per image first with the
+    /// evaluation protocol's least squares in disparity ([`Alignment::LsqDisparity`]).
+    Disparity(DepthRange),
+}
+
 /// Accumulates the validation metrics batch by batch.
 #[derive(Debug, Clone, Default)]
 pub struct ValidationAccumulator {
+    scoring: Scoring,
     loss_sum: f64,
     samples: usize,
     abs_log_sum: f64,
@@ -112,9 +131,14 @@ pub struct ValidationMetrics {
 }
 
 impl ValidationAccumulator {
-    /// An empty accumulator.
+    /// An empty accumulator for the U-Net ([`Scoring::LogDepth`]).
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An empty accumulator that scores as `scoring` says.
+    pub fn with_scoring(scoring: Scoring) -> Self {
+        Self { scoring, ..Self::default() }
     }
 
     /// Adds one batch: its mean loss and, per sample, the predicted and target log-depth with
@@ -139,15 +163,36 @@ impl ValidationAccumulator {
                 return Err(Error::bad_input("validation: prediction and target sizes differ"));
             }
             let valid: Vec<bool> = m.iter().map(|&v| v > 0.5).collect();
-            for ((&pv, &tv), &ok) in p.iter().zip(t).zip(&valid) {
-                if ok {
-                    self.abs_log_sum += f64::from((pv - tv).abs());
-                    self.pixels += 1;
+            let (pd, td, range) = match self.scoring {
+                Scoring::LogDepth => {
+                    let pd: Vec<f32> = p.iter().map(|v| v.exp()).collect();
+                    let td: Vec<f32> = t.iter().map(|v| v.exp()).collect();
+                    (pd, td, DepthRange::DIODE)
+                }
+                Scoring::Metres(range) => (p.clone(), t.clone(), range),
+                Scoring::Disparity(range) => {
+                    let a =
+                        align(p, t, &valid, Alignment::LsqDisparity, PredKind::Disparity, range)?;
+                    (a.depth, t.clone(), range)
+                }
+            };
+            if self.scoring == Scoring::LogDepth {
+                for ((&pv, &tv), &ok) in p.iter().zip(t).zip(&valid) {
+                    if ok {
+                        self.abs_log_sum += f64::from((pv - tv).abs());
+                        self.pixels += 1;
+                    }
+                }
+            } else {
+                for ((&pv, &tv), &ok) in pd.iter().zip(&td).zip(&valid) {
+                    if ok && range.contains(tv) {
+                        let lp = f64::from(range.clamp(pv)).ln();
+                        self.abs_log_sum += (lp - f64::from(tv).ln()).abs();
+                        self.pixels += 1;
+                    }
                 }
             }
-            let pd: Vec<f32> = p.iter().map(|v| v.exp()).collect();
-            let td: Vec<f32> = t.iter().map(|v| v.exp()).collect();
-            self.depth.add(&pd, &td, &valid, DepthRange::DIODE);
+            self.depth.add(&pd, &td, &valid, range);
         }
         Ok(())
     }

@@ -8,6 +8,8 @@
 //! - [`init`]: a `VarBuilder` that fills a `VarMap` from pretrained tensors or seeded init;
 //!   [`pretrained`]: ImageNet encoder weights from a file, folder or hub id.
 //! - [`loss`]: MSE + 0.1·Huber on valid pixels (and the tutorial's unmasked variant).
+//! - [`finetune`]: fine-tuning Depth Anything V2 ([`FineTuneConfig`]): its parts and the
+//!   Hugging Face files of its checkpoints; [`finetune_loss`]: SiLog and MiDaS's SSI.
 //! - [`optim`]: Adam with Keras's defaults and update formula; LR schedules.
 //! - [`checkpoint`]: weights, optimiser state and progress, replaced as a whole and verified
 //!   against a manifest before use.
@@ -39,6 +41,8 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod finetune;
+pub mod finetune_loss;
 pub mod init;
 pub mod loss;
 pub mod metrics;
@@ -52,6 +56,7 @@ pub(crate) mod run_info;
 pub(crate) mod trained;
 
 pub use config::{Preset, TrainConfig};
+pub use finetune::{FineTuneConfig, FineTuneTarget, InitFrom};
 pub use loss::Objective;
 pub use metrics::EpochRecord;
 pub use optim::Optimizer;

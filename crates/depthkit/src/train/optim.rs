@@ -1,5 +1,5 @@
-//! Adam exactly as Keras 3 implements it (`keras/src/optimizers/adam.py`), plus learning-rate
-//! schedules.
+//! Adam exactly as Keras 3 implements it (`keras/src/optimizers/adam.py`), AdamW exactly as
+//! PyTorch implements it ([`AdamW`], with parameter groups), and learning-rate schedules.
 //!
 //! For step `t = iterations + 1`, learning rate `lr`, each variable `w` with gradient `g`:
 //! ```text
@@ -62,6 +62,15 @@ pub enum LrSchedule {
         /// Final rate as a fraction of the base rate.
         alpha: f64,
     },
+    /// Polynomial decay to 0, as the official Depth Anything V2 metric fine-tuning sets it
+    /// after every step: `lr · (1 − min(step, total_steps) / total_steps)^power`. A
+    /// `total_steps` of 0 decays over the whole run (resolved when training starts).
+    Poly {
+        /// Steps over which the rate decays to 0.
+        total_steps: u64,
+        /// The exponent (0.9 upstream).
+        power: f64,
+    },
     /// Multiply by `gamma` every `every` steps.
     Step {
         /// Period in steps.
@@ -82,6 +91,13 @@ impl LrSchedule {
                 }
                 let p = step.min(decay_steps) as f64 / decay_steps as f64;
                 base * ((1.0 - alpha) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()) + alpha)
+            }
+            LrSchedule::Poly { total_steps, power } => {
+                if total_steps == 0 {
+                    return base;
+                }
+                let p = step.min(total_steps) as f64 / total_steps as f64;
+                base * (1.0 - p).powf(power)
             }
             LrSchedule::Step { every, gamma } => {
                 if every == 0 {
@@ -268,6 +284,211 @@ impl Optimizer for Adam {
     }
 }
 
+/// AdamW exactly as PyTorch implements it (`torch.optim.AdamW`, the single-tensor path the
+/// CPU takes), with parameter groups: each variable's rate is the base rate times its group's
+/// multiplier (the official Depth Anything V2 recipe: the encoder at `lr`, the rest at 10 × lr).
+///
+/// For step `t`, rate `lr` of the variable's group:
+/// ```text
+/// w  *= 1 − lr · weight_decay
+/// m  += (g − m) · (1 − β1)
+/// v   = β2 · v + (1 − β2) · g²
+/// w  −= (lr / (1 − β1^t)) · m / (sqrt(v) / sqrt(1 − β2^t) + ε)
+/// ```
+/// Unlike Keras's [`Adam`], ε is added to the bias-corrected `sqrt(v̂)`. Variables without a
+/// gradient in a step are left untouched (torch skips `grad is None`); the step count is global.
+#[derive(Debug)]
+pub struct AdamW {
+    config: AdamConfig,
+    lr: f64,
+    iterations: u64,
+    /// Slots and their rate multipliers, sorted by name.
+    slots: Vec<(Slot, f64)>,
+}
+
+impl AdamW {
+    /// An optimiser over `vars`, each with its rate multiplier (1 for the base rate).
+    pub fn new(vars: Vec<(String, Var, f64)>, config: AdamConfig) -> Result<Self> {
+        let mut slots = Vec::with_capacity(vars.len());
+        for (name, var, mult) in vars {
+            if !(mult.is_finite() && mult > 0.0) {
+                return Err(Error::bad_input(format!(
+                    "learning-rate multiplier of {name} must be positive, got {mult}"
+                )));
+            }
+            let m = var.as_tensor().zeros_like()?;
+            let v = var.as_tensor().zeros_like()?;
+            slots.push((Slot { name, var, m, v }, mult));
+        }
+        slots.sort_by(|a, b| a.0.name.cmp(&b.0.name));
+        Ok(Self { config, lr: config.lr, iterations: 0, slots })
+    }
+
+    /// The rate multiplier of `name`, if it is optimised.
+    pub fn multiplier(&self, name: &str) -> Option<f64> {
+        self.slots.iter().find(|(s, _)| s.name == name).map(|(_, m)| *m)
+    }
+
+    /// Names of the optimised variables, sorted.
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.slots.iter().map(|(s, _)| s.name.as_str())
+    }
+}
+
+impl Optimizer for AdamW {
+    fn iterations(&self) -> u64 {
+        self.iterations
+    }
+
+    fn learning_rate(&self) -> f64 {
+        self.lr
+    }
+
+    fn set_learning_rate(&mut self, lr: f64) {
+        self.lr = lr;
+    }
+
+    fn step(&mut self, grads: &GradStore) -> Result<()> {
+        let c = self.config;
+        let t = (self.iterations + 1) as i32;
+        let bc1 = 1.0 - c.beta1.powi(t);
+        let bc2_sqrt = (1.0 - c.beta2.powi(t)).sqrt();
+        for (slot, mult) in &mut self.slots {
+            let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
+            let g = g.detach();
+            let lr = self.lr * *mult;
+            let k = StepConstants {
+                decay: 1.0 - lr * c.weight_decay,
+                b1: 1.0 - c.beta1,
+                beta2: c.beta2,
+                b2: 1.0 - c.beta2,
+                step_size: lr / bc1,
+                bc2_sqrt,
+                eps: c.eps,
+            };
+            if let Some((w, m, v)) = adamw_fused_f32(slot, &g, k)? {
+                slot.var.set(&w)?;
+                slot.m = m;
+                slot.v = v;
+                continue;
+            }
+            let w = (slot.var.as_detached_tensor() * k.decay)?;
+            let m = (&slot.m + ((&g - &slot.m)? * k.b1)?)?;
+            let v = ((&slot.v * k.beta2)? + (g.sqr()? * k.b2)?)?;
+            let denom = ((v.sqrt()? / k.bc2_sqrt)? + k.eps)?;
+            let w = (w - ((&m * k.step_size)?.div(&denom))?)?;
+            slot.var.set(&w)?;
+            slot.m = m;
+            slot.v = v;
+        }
+        self.iterations += 1;
+        Ok(())
+    }
+
+    fn state_tensors(&self) -> HashMap<String, Tensor> {
+        let mut out = HashMap::with_capacity(2 * self.slots.len());
+        for (s, _) in &self.slots {
+            out.insert(format!("adamw.m.{}", s.name), s.m.clone());
+            out.insert(format!("adamw.v.{}", s.name), s.v.clone());
+        }
+        out
+    }
+
+    fn load_state(&mut self, tensors: &HashMap<String, Tensor>, iterations: u64) -> Result<()> {
+        let mut restored = Vec::with_capacity(self.slots.len());
+        for (s, _) in &self.slots {
+            let get = |k: String| -> Result<Tensor> {
+                let t = tensors
+                    .get(&k)
+                    .ok_or_else(|| Error::bad_input(format!("optimizer state has no {k}")))?;
+                if t.shape() != s.var.shape() {
+                    return Err(Error::bad_input(format!(
+                        "optimizer state {k} has shape {:?}, the variable {:?}",
+                        t.shape(),
+                        s.var.shape()
+                    )));
+                }
+                Ok(t.to_device(s.var.device())?.to_dtype(s.var.dtype())?)
+            };
+            restored
+                .push((get(format!("adamw.m.{}", s.name))?, get(format!("adamw.v.{}", s.name))?));
+        }
+        for ((s, _), (m, v)) in self.slots.iter_mut().zip(restored) {
+            s.m = m;
+            s.v = v;
+        }
+        self.iterations = iterations;
+        Ok(())
+    }
+}
+
+/// The scalars of one AdamW step of one variable, in f64.
+#[derive(Debug, Clone, Copy)]
+struct StepConstants {
+    decay: f64,
+    b1: f64,
+    beta2: f64,
+    b2: f64,
+    step_size: f64,
+    bc2_sqrt: f64,
+    eps: f64,
+}
+
+/// [`AdamW::step`]'s update element by element in one pass for f32 tensors on the CPU, in
+/// torch's order of operations (`None` elsewhere).
+fn adamw_fused_f32(
+    slot: &Slot,
+    g: &Tensor,
+    k: StepConstants,
+) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+    use crate::ops::matmul::with_cpu_slice;
+    use candle::DType;
+    use rayon::prelude::*;
+    let w = slot.var.as_detached_tensor();
+    let all_f32 = [&w, g, &slot.m, &slot.v].iter().all(|t| t.dtype() == DType::F32);
+    if !all_f32 || !matches!(w.device(), candle::Device::Cpu) || g.shape() != w.shape() {
+        return Ok(None);
+    }
+    let (w, g, m, v) =
+        (w.contiguous()?, g.contiguous()?, slot.m.contiguous()?, slot.v.contiguous()?);
+    let (decay, b1, beta2, b2) = (k.decay as f32, k.b1 as f32, k.beta2 as f32, k.b2 as f32);
+    let (step_size, bc2_sqrt, eps) = (k.step_size as f32, k.bc2_sqrt as f32, k.eps as f32);
+    let n = w.elem_count();
+    let (mut w2, mut m2, mut v2) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+    with_cpu_slice(&w, |w: &[f32]| {
+        with_cpu_slice(&g, |g: &[f32]| {
+            with_cpu_slice(&m, |m: &[f32]| {
+                with_cpu_slice(&v, |v: &[f32]| {
+                    const CHUNK: usize = 1 << 14;
+                    w2.par_chunks_mut(CHUNK)
+                        .zip(m2.par_chunks_mut(CHUNK))
+                        .zip(v2.par_chunks_mut(CHUNK))
+                        .enumerate()
+                        .for_each(|(i, ((wo, mo), vo))| {
+                            let r = i * CHUNK..i * CHUNK + wo.len();
+                            let (w, g, m, v) = (&w[r.clone()], &g[r.clone()], &m[r.clone()], &v[r]);
+                            for j in 0..wo.len() {
+                                let mj = m[j] + (g[j] - m[j]) * b1;
+                                let vj = v[j] * beta2 + g[j] * g[j] * b2;
+                                let denom = vj.sqrt() / bc2_sqrt + eps;
+                                wo[j] = w[j] * decay - step_size * (mj / denom);
+                                mo[j] = mj;
+                                vo[j] = vj;
+                            }
+                        })
+                })
+            })
+        })
+    })????;
+    let shape = w.shape();
+    let dev = w.device();
+    Ok(Some((
+        Tensor::from_vec(w2, shape, dev)?,
+        Tensor::from_vec(m2, shape, dev)?,
+        Tensor::from_vec(v2, shape, dev)?,
+    )))
+}
+
 /// The same update as [`Adam::step`]'s tensor ops, element by element in one pass, for f32
 /// tensors on the CPU (`None` elsewhere): three allocations per parameter instead of a dozen.
 fn fused_f32(
@@ -410,6 +631,69 @@ mod tests {
     }
 
     #[test]
+    fn adamw_matches_torchs_formula_per_group() {
+        // torch.optim.AdamW's single-tensor update by hand in f64, two groups.
+        let dev = Device::Cpu;
+        let cfg = AdamConfig { lr: 1e-2, eps: 1e-8, weight_decay: 0.01, ..Default::default() };
+        let a0 = [0.5f64, -1.0, 2.0];
+        let a = Var::from_slice(&a0, 3, &dev).unwrap();
+        let b = Var::from_slice(&a0, 3, &dev).unwrap();
+        let mut opt =
+            AdamW::new(vec![("enc".into(), a.clone(), 1.0), ("dec".into(), b.clone(), 10.0)], cfg)
+                .unwrap();
+        let mut expect = [(a0, [0f64; 3], [0f64; 3], 1e-2), (a0, [0f64; 3], [0f64; 3], 1e-1)];
+        for step in 1..=3 {
+            let loss = (a.as_tensor().powf(3.0).unwrap().sum_all().unwrap()
+                + b.as_tensor().powf(3.0).unwrap().sum_all().unwrap())
+            .unwrap();
+            opt.step(&loss.backward().unwrap()).unwrap();
+            let t = step as i32;
+            for (w, m, v, lr) in expect.iter_mut() {
+                for i in 0..3 {
+                    let g = 3.0 * w[i] * w[i];
+                    w[i] *= 1.0 - *lr * 0.01;
+                    m[i] += (g - m[i]) * 0.1;
+                    v[i] = 0.999 * v[i] + 0.001 * g * g;
+                    let denom = v[i].sqrt() / (1.0 - 0.999f64.powi(t)).sqrt() + 1e-8;
+                    w[i] -= *lr / (1.0 - 0.9f64.powi(t)) * m[i] / denom;
+                }
+            }
+        }
+        for (var, e) in [(&a, &expect[0]), (&b, &expect[1])] {
+            let got = var.as_tensor().to_vec1::<f64>().unwrap();
+            for i in 0..3 {
+                assert!((got[i] - e.0[i]).abs() < 1e-14, "{got:?} vs {:?}", e.0);
+            }
+        }
+        // The fused f32 path agrees with the tensor ops in f64.
+        let run = |dtype: DType| -> Vec<f64> {
+            let w0: Vec<f64> =
+                (0..40_000).map(|i| ((i * 7919) % 1000) as f64 / 250.0 - 2.0).collect();
+            let var = Var::from_tensor(
+                &Tensor::new(w0.as_slice(), &dev).unwrap().to_dtype(dtype).unwrap(),
+            )
+            .unwrap();
+            let mut opt = AdamW::new(vec![("w".into(), var.clone(), 3.0)], cfg).unwrap();
+            for _ in 0..3 {
+                let loss = var.as_tensor().powf(3.0).unwrap().sum_all().unwrap();
+                opt.step(&loss.backward().unwrap()).unwrap();
+            }
+            var.as_tensor().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()
+        };
+        let (f32_path, f64_path) = (run(DType::F32), run(DType::F64));
+        let worst = f32_path.iter().zip(&f64_path).map(|(a, b)| (a - b).abs()).fold(0f64, f64::max);
+        assert!(worst < 1e-6, "max |f32 fused − f64| = {worst:e}");
+        // State round trip.
+        let state = opt.state_tensors();
+        assert_eq!(state.len(), 4);
+        let mut other =
+            AdamW::new(vec![("enc".into(), a, 1.0), ("dec".into(), b, 10.0)], cfg).unwrap();
+        other.load_state(&state, opt.iterations()).unwrap();
+        assert_eq!(other.iterations(), 3);
+        assert_eq!(other.multiplier("dec"), Some(10.0));
+    }
+
+    #[test]
     fn schedules() {
         assert_eq!(LrSchedule::Constant.lr(1e-3, 100), 1e-3);
         let c = LrSchedule::Cosine { decay_steps: 100, alpha: 0.1 };
@@ -417,5 +701,9 @@ mod tests {
         assert!((c.lr(1.0, 50) - 0.55).abs() < 1e-12);
         assert!((c.lr(1.0, 500) - 0.1).abs() < 1e-12);
         assert!((LrSchedule::Step { every: 10, gamma: 0.5 }.lr(1.0, 25) - 0.25).abs() < 1e-12);
+        let p = LrSchedule::Poly { total_steps: 100, power: 0.9 };
+        assert_eq!(p.lr(2.0, 0), 2.0);
+        assert!((p.lr(2.0, 50) - 2.0 * 0.5f64.powf(0.9)).abs() < 1e-15);
+        assert_eq!(p.lr(2.0, 100), 0.0);
     }
 }

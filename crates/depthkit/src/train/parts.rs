@@ -1,17 +1,21 @@
 //! What a [`Trainer`](super::Trainer) trains with ([`Parts`]): the network, the loss and the
 //! optimiser, each behind a small trait ([`TrainModel`], [`Objective`], [`Optimizer`]), over
 //! one `VarMap` that checkpoints hold. The loop, validation, checkpoints and exact resume do not
-//! depend on which network it is; [`Parts::build`] is the one place that knows (today the
-//! tutorial's ResNet U-Net, MSE + 0.1·Huber and Keras Adam).
+//! depend on which network it is; [`Parts::build`] is the one place that knows: the tutorial's
+//! ResNet U-Net, MSE + 0.1·Huber and Keras Adam, or a Depth Anything fine-tuning
+//! ([`finetune`](super::finetune)).
 
 use std::path::{Path, PathBuf};
 
 use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
 
+use super::checkpoint::Extras;
 use super::config::TrainConfig;
+use super::finetune::build_parts;
 use super::init::{trainable_var_builder, ParamSource};
 use super::loss::Objective;
+use super::metrics::Scoring;
 use super::optim::{Adam, Optimizer};
 use super::pretrained::load_pretrained;
 use super::progress::Progress;
@@ -49,6 +53,11 @@ pub struct Parts {
     pub optimizer: Box<dyn Optimizer>,
     /// The pretrained weights file the network started from, if any.
     pub pretrained_file: Option<PathBuf>,
+    /// How validation scores the network's predictions.
+    pub scoring: Scoring,
+    /// What each checkpoint folder carries besides the checkpoint (a fine-tuned Depth
+    /// Anything's Hugging Face files).
+    pub extras: Extras,
 }
 
 impl Parts {
@@ -57,6 +66,10 @@ impl Parts {
     /// starts from seeded values that its checkpoint then replaces, and keeps
     /// `pretrained_file`, the file its `run.json` records.
     ///
+    /// With `config.finetune`, the parts of a Depth Anything fine-tuning
+    /// ([`finetune`](super::finetune)); a resumed one builds its network from `resume_from`,
+    /// its last checkpoint.
+    ///
     /// # Errors
     /// Unreadable pretrained weights, or weights with tensors the encoder does not use.
     pub fn build(
@@ -64,8 +77,17 @@ impl Parts {
         device: &Device,
         fresh: bool,
         pretrained_file: Option<PathBuf>,
+        resume_from: Option<&Path>,
         progress: &mut dyn Progress,
     ) -> Result<Parts> {
+        if let Some(ft) = &config.finetune {
+            let from = if fresh { None } else { resume_from };
+            let mut parts = build_parts(config, ft, device, from, progress)?;
+            if !fresh {
+                parts.pretrained_file = pretrained_file;
+            }
+            return Ok(parts);
+        }
         let mut source = ParamSource { seed: config.seed, ..Default::default() };
         let mut pretrained_file = pretrained_file;
         if config.uses_pretrained() && fresh {
@@ -102,6 +124,8 @@ impl Parts {
             objective: Box::new(config.loss),
             optimizer: Box::new(optimizer),
             pretrained_file,
+            scoring: Scoring::LogDepth,
+            extras: Extras::default(),
         })
     }
 }

@@ -275,8 +275,14 @@ impl Trainer {
 
         // A checkpoint replaces every value, so only a fresh run reads pretrained weights.
         let previous_pretrained = previous.as_ref().and_then(|p| p.pretrained_file.clone());
-        let mut parts =
-            Parts::build(&config, &opts.device, !has_checkpoint, previous_pretrained, progress)?;
+        let mut parts = Parts::build(
+            &config,
+            &opts.device,
+            !has_checkpoint,
+            previous_pretrained,
+            Some(&last_dir),
+            progress,
+        )?;
         let info = RunInfo {
             format: RUN_FORMAT.into(),
             version: 1,
@@ -449,7 +455,7 @@ impl Trainer {
         progress: &mut dyn Progress,
     ) -> Result<Pass<ValidationMetrics>> {
         progress.validation_start(self.data.val.batches_per_epoch());
-        let mut acc = ValidationAccumulator::new();
+        let mut acc = ValidationAccumulator::with_scoring(self.parts.scoring);
         let mut it = self.data.val.epoch(0);
         let mut batches = 0usize;
         for batch in it.by_ref() {
@@ -549,7 +555,7 @@ impl Trainer {
             extra: serde_json::to_value(prog)
                 .map_err(|e| Error::checkpoint(dir, format!("cannot serialise progress: {e}")))?,
         };
-        checkpoint::save(dir, &self.parts.varmap, optimizer, &state)
+        checkpoint::save_with(dir, &self.parts.varmap, optimizer, &state, &self.parts.extras)
     }
 
     /// Tells `progress` about every sample a pass skipped; a pass that used none is an error
@@ -666,13 +672,17 @@ fn lock_run(run_dir: &Path) -> Result<std::fs::File> {
     }
 }
 
-/// The schedule with a cosine `decay_steps` of 0 resolved to the whole run
-/// (`epochs × steps_per_epoch`).
+/// The schedule with a cosine `decay_steps` or a polynomial `total_steps` of 0 resolved to
+/// the whole run (`epochs × steps_per_epoch`).
 fn effective_schedule(config: &TrainConfig, steps_per_epoch: usize) -> LrSchedule {
     match config.schedule {
         LrSchedule::Cosine { decay_steps: 0, alpha } => LrSchedule::Cosine {
             decay_steps: config.epochs.saturating_mul(steps_per_epoch as u64).max(1),
             alpha,
+        },
+        LrSchedule::Poly { total_steps: 0, power } => LrSchedule::Poly {
+            total_steps: config.epochs.saturating_mul(steps_per_epoch as u64).max(1),
+            power,
         },
         other => other,
     }

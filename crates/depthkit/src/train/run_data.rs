@@ -5,10 +5,14 @@ use candle::Device;
 
 use super::checkpoint;
 use super::config::TrainConfig;
+use super::finetune::FineTuneConfig;
 use super::progress::Progress;
 use crate::data::diode::{self, DiodeIndex, ScanOptions};
-use crate::data::{BadSamplePolicy, ColorAugment, Loader, LoaderConfig, Sample};
+use crate::data::{BadSamplePolicy, ColorAugment, Loader, LoaderConfig, Sample, TargetKind};
 use crate::{Error, Result};
+
+/// Depth Anything's patch size: fine-tuning crops are multiples of it.
+const PATCH: usize = 14;
 
 /// The data of a run: the index, split and loaders.
 pub struct RunData {
@@ -58,13 +62,23 @@ impl RunData {
             policy: BadSamplePolicy::Skip,
             // A last batch of one sample would put BatchNorm's training statistics on a single
             // image (and on 1×1 maps, nothing at all): skip it, as `validate` refuses batch 1.
-            drop_last: train.len() % config.batch_size == 1,
+            drop_last: config.finetune.is_none() && train.len() % config.batch_size == 1,
+            target: match config.finetune {
+                Some(_) => TargetKind::MetricCrop { multiple: PATCH, random: true },
+                None => TargetKind::LogDepth,
+            },
         };
         let val_cfg = LoaderConfig {
             shuffle: false,
             flip: false,
             color: ColorAugment::OFF,
             drop_last: false,
+            target: match base.target {
+                TargetKind::MetricCrop { multiple, .. } => {
+                    TargetKind::MetricCrop { multiple, random: false }
+                }
+                other => other,
+            },
             ..base.clone()
         };
         Ok(RunData {
@@ -78,6 +92,9 @@ impl RunData {
     /// dataset whose every sample would be skipped (e.g. all masks empty) is refused before the
     /// first step, not found out as a NaN validation loss.
     pub fn check_usable(&self, config: &TrainConfig) -> Result<()> {
+        if let Some(ft) = &config.finetune {
+            return self.check_fine_tuning(config, ft);
+        }
         let pre = config.preprocess();
         for (loader, need, what) in
             [(&self.train, 2usize, "training"), (&self.val, 1usize, "validation")]
@@ -108,6 +125,91 @@ impl RunData {
                     usable: good,
                     total: n,
                     message: format!("{head}: {} of the {n} cannot be used{why}", n - good),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+impl RunData {
+    /// [`check_usable`](Self::check_usable) for a Depth Anything fine-tuning: every image at
+    /// least as large as the crop (read from the file headers), a sample of each part with a
+    /// valid pixel in `[min_depth, max_depth]`, and no such sample whose depth goes beyond
+    /// `max_depth` (its 99th percentile), which the metric head could never predict.
+    fn check_fine_tuning(&self, config: &TrainConfig, ft: &FineTuneConfig) -> Result<()> {
+        let size = config.img_size;
+        for s in self.train.samples().iter().chain(self.val.samples()) {
+            let (w, h) = image::image_dimensions(&s.image)
+                .map_err(|e| Error::dataset(&s.image, format!("cannot read the image: {e}")))?;
+            if (w as usize) < size || (h as usize) < size {
+                return Err(Error::dataset(
+                    &s.image,
+                    format!(
+                        "the image is {w}×{h}, smaller than the {size}×{size} training crop; \
+                         use a smaller --img-size (a multiple of {PATCH}) or larger images"
+                    ),
+                ));
+            }
+        }
+        for (loader, what) in [(&self.train, "training"), (&self.val, "validation")] {
+            let mut first_error = None;
+            let mut found = false;
+            for s in loader.samples() {
+                let raw = match crate::data::load_raw(s) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        first_error.get_or_insert(e.to_string());
+                        continue;
+                    }
+                };
+                let mut depths: Vec<f32> = raw
+                    .depth
+                    .iter()
+                    .zip(&raw.mask)
+                    .filter(|(d, &m)| m && d.is_finite() && **d > 0.0)
+                    .map(|(&d, _)| d)
+                    .collect();
+                let in_range = depths
+                    .iter()
+                    .filter(|&&d| f64::from(d) >= ft.min_depth && f64::from(d) <= ft.max_depth)
+                    .count();
+                if in_range == 0 {
+                    first_error.get_or_insert(format!(
+                        "{}: no valid depth in [{}, {}] m",
+                        s.stem, ft.min_depth, ft.max_depth
+                    ));
+                    continue;
+                }
+                let k = (depths.len() - 1) * 99 / 100;
+                let (_, p99, _) = depths.select_nth_unstable_by(k, f32::total_cmp);
+                if f64::from(*p99) > ft.max_depth {
+                    return Err(Error::dataset(
+                        &s.depth,
+                        format!(
+                            "the data's depth reaches {:.1} m (99th percentile of {}), beyond \
+                             the max depth {} m: raise --max-depth to cover the data (the metric \
+                             head predicts at most max-depth), or use data of that range",
+                            p99, s.stem, ft.max_depth
+                        ),
+                    ));
+                }
+                found = true;
+                break;
+            }
+            if !found {
+                let n = loader.samples().len();
+                let why = first_error.map(|e| format!("; the first: {e}")).unwrap_or_default();
+                return Err(Error::NoUsableSamples {
+                    path: config.data.clone(),
+                    part: what.into(),
+                    usable: 0,
+                    total: n,
+                    message: format!(
+                        "no usable {what} samples: none of the {n} has a valid depth in [{}, {}] \
+                         m{why}",
+                        ft.min_depth, ft.max_depth
+                    ),
                 });
             }
         }

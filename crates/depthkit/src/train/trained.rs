@@ -43,6 +43,46 @@ pub struct TrainedModel {
     epoch: u64,
 }
 
+/// The folder of the checkpoint `which` of the run in `run_dir`, found without changing the
+/// run (a training may be writing it); not yet verified.
+///
+/// # Errors
+/// The run has no such checkpoint yet.
+pub fn checkpoint_dir(run_dir: &Path, which: WhichCheckpoint) -> Result<PathBuf> {
+    let best = run_dir.join(BEST_DIR);
+    let last = run_dir.join(LAST_DIR);
+    // `locate` also finds the checkpoint an interrupted save left beside its folder.
+    let found = match which {
+        WhichCheckpoint::Best => checkpoint::locate(&best)?.ok_or(best),
+        WhichCheckpoint::Last => checkpoint::locate(&last)?.ok_or(last),
+        WhichCheckpoint::BestOrLast => match checkpoint::locate(&best)? {
+            Some(dir) => Ok(dir),
+            None => checkpoint::locate(&last)?.ok_or(last),
+        },
+    };
+    found.map_err(|missing| {
+        Error::checkpoint(
+            missing,
+            "the run has no checkpoint yet (it stopped before its first save)",
+        )
+    })
+}
+
+/// The checkpoint folder of a Depth Anything fine-tuning run, verified (its manifest's sizes and
+/// hashes, the Hugging Face weights included): a model folder to load; `None` for a U-Net run.
+///
+/// # Errors
+/// An unreadable `run.json`, no checkpoint yet, or a damaged one.
+pub fn fine_tuned_model_dir(run_dir: &Path, which: WhichCheckpoint) -> Result<Option<PathBuf>> {
+    let info = RunInfo::read(run_dir)?;
+    if info.config.finetune.is_none() {
+        return Ok(None);
+    }
+    let dir = checkpoint_dir(run_dir, which)?;
+    checkpoint::read_verified(&dir, &[super::finetune::HF_WEIGHTS_FILE])?;
+    Ok(Some(dir))
+}
+
 impl TrainedModel {
     /// Loads the best (else the last) checkpoint of the run in `run_dir`, on the CPU.
     pub fn load(run_dir: &Path) -> Result<TrainedModel> {
@@ -53,28 +93,18 @@ impl TrainedModel {
     /// audit ([`weights::build_audited`]): a missing, unused or mis-shaped tensor is an error.
     pub fn load_with(run_dir: &Path, which: WhichCheckpoint, device: &Device) -> Result<Self> {
         let info = RunInfo::read(run_dir)?;
+        if info.config.finetune.is_some() {
+            return Err(Error::config(
+                run_dir.join(RUN_FILE),
+                "the run fine-tunes Depth Anything; open it as a model (depthkit predict --model \
+                 RUN_DIR, or its best/ folder)",
+            ));
+        }
         // An edited run.json must not make the input tensor's size (img_size²) abort.
         info.config
             .validate_model()
             .map_err(|e| Error::config(run_dir.join(RUN_FILE), e.to_string()))?;
-        let best = run_dir.join(BEST_DIR);
-        let last = run_dir.join(LAST_DIR);
-        // `locate` also finds the checkpoint an interrupted save left beside its folder; the
-        // run itself is not changed (a training may be writing it).
-        let found = match which {
-            WhichCheckpoint::Best => checkpoint::locate(&best)?.ok_or(best),
-            WhichCheckpoint::Last => checkpoint::locate(&last)?.ok_or(last),
-            WhichCheckpoint::BestOrLast => match checkpoint::locate(&best)? {
-                Some(dir) => Ok(dir),
-                None => checkpoint::locate(&last)?.ok_or(last),
-            },
-        };
-        let dir = found.map_err(|missing| {
-            Error::checkpoint(
-                missing,
-                "the run has no checkpoint yet (it stopped before its first save)",
-            )
-        })?;
+        let dir = checkpoint_dir(run_dir, which)?;
         // Size, hash and id checks before a single value is used.
         let verified = checkpoint::read_verified(&dir, &[WEIGHTS_FILE])?;
         let path = dir.join(WEIGHTS_FILE);

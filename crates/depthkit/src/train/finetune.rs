@@ -1,0 +1,435 @@
+//! Fine-tuning Depth Anything V2: the [`FineTuneConfig`] of a run and the [`Parts`] it trains
+//! with (the network from a checkpoint in a `VarMap`, AdamW with an encoder and a decoder rate,
+//! SiLog or SSI), plus the Hugging Face files each checkpoint folder carries.
+//!
+//! The recipe follows the official `metric_depth/train.py` (Depth-Anything-V2 a561b84); where
+//! it departs is in `docs/fine-tuning.md`.
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+use super::checkpoint::{Extras, WEIGHTS_FILE};
+use super::config::TrainConfig;
+use super::finetune_loss::{SiLog, Ssi};
+use super::init::{trainable_var_builder, ParamSource};
+use super::loss::Objective;
+use super::metrics::Scoring;
+use super::optim::AdamW;
+use super::parts::{Parts, TrainModel};
+use super::progress::Progress;
+use super::trainable_vars;
+use crate::metrics::DepthRange;
+use crate::models::{DepthAnythingConfig, DepthAnythingV2};
+use crate::transform::{ProcessorConfig, IMAGENET_MEAN, IMAGENET_STD};
+use crate::{hub, pipeline, weights, Error, Result};
+
+/// The name of the encoder's parameters in the `-hf` layout (`pretrained.*` upstream).
+pub const ENCODER_PREFIX: &str = "backbone.";
+/// The weights' second name in a checkpoint folder, for transformers.
+pub const HF_WEIGHTS_FILE: &str = "model.safetensors";
+/// The model configuration in a checkpoint folder.
+pub const HF_CONFIG_FILE: &str = "config.json";
+/// The preprocessing configuration in a checkpoint folder.
+pub const HF_PREPROCESSOR_FILE: &str = "preprocessor_config.json";
+
+/// What the fine-tuned model predicts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FineTuneTarget {
+    /// Depth in metres: the metric head (sigmoid × `max_depth`), SiLog (the official recipe).
+    #[default]
+    Metric,
+    /// Affine-invariant disparity: the relative head (ReLU), MiDaS's SSI loss.
+    Relative,
+}
+
+/// Which of the checkpoint's tensors the network starts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitFrom {
+    /// Every tensor of the checkpoint (encoder, neck and head).
+    #[default]
+    All,
+    /// The encoder only, the neck and head initialised as PyTorch does (what the official
+    /// script does: it loads the `pretrained.*` tensors of a relative checkpoint).
+    Encoder,
+}
+
+/// The Depth Anything part of a [`TrainConfig`] (`"finetune"` in `run.json`): present, the
+/// run fine-tunes Depth Anything V2 instead of training the U-Net.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FineTuneConfig {
+    /// The checkpoint to start from: a hub id, a model folder or an original `.pth` /
+    /// `.safetensors` file.
+    pub model: String,
+    /// Metric or relative.
+    pub target: FineTuneTarget,
+    /// The metric head's `max_depth` and the largest depth scored, metres (20).
+    pub max_depth: f64,
+    /// The smallest depth scored, metres (0.001).
+    pub min_depth: f64,
+    /// The decoder's (neck and head) learning rate as a multiple of the encoder's (10).
+    pub head_lr_mult: f64,
+    /// Train the neck and head only.
+    pub freeze_encoder: bool,
+    /// Which tensors of the checkpoint to start from.
+    pub init: InitFrom,
+    /// SiLog's λ (0.5).
+    pub silog_lambda: f64,
+    /// SSI: fraction of each image's largest residuals left out (0.2, MiDaS's trimmed loss).
+    pub ssi_trim: f64,
+    /// SSI: weight of the multi-scale gradient matching term (0.5, MiDaS's α; 0 = off).
+    pub ssi_gradient_weight: f64,
+}
+
+impl Default for FineTuneConfig {
+    fn default() -> Self {
+        FineTuneConfig {
+            model: String::new(),
+            target: FineTuneTarget::Metric,
+            max_depth: 20.0,
+            min_depth: 0.001,
+            head_lr_mult: 10.0,
+            freeze_encoder: false,
+            init: InitFrom::All,
+            silog_lambda: 0.5,
+            ssi_trim: 0.2,
+            ssi_gradient_weight: 0.5,
+        }
+    }
+}
+
+impl FineTuneConfig {
+    /// Checks every field; the error names it.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::bad_input(m));
+        if self.model.trim().is_empty() {
+            return bad("finetune.model: name the Depth Anything checkpoint to start from".into());
+        }
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !pos(self.min_depth) || !pos(self.max_depth) || self.min_depth >= self.max_depth {
+            return bad(format!(
+                "depth range: min depth {} and max depth {} must be positive with min < max",
+                self.min_depth, self.max_depth
+            ));
+        }
+        if !pos(self.head_lr_mult) {
+            return bad(format!(
+                "head learning-rate multiple must be positive, got {}",
+                self.head_lr_mult
+            ));
+        }
+        if !(self.silog_lambda.is_finite() && (0.0..=1.0).contains(&self.silog_lambda)) {
+            return bad(format!("silog_lambda must lie in [0, 1], got {}", self.silog_lambda));
+        }
+        if !(self.ssi_trim.is_finite() && (0.0..1.0).contains(&self.ssi_trim)) {
+            return bad(format!("ssi_trim must lie in [0, 1), got {}", self.ssi_trim));
+        }
+        if !(self.ssi_gradient_weight.is_finite() && self.ssi_gradient_weight >= 0.0) {
+            return bad(format!(
+                "ssi_gradient_weight must be >= 0, got {}",
+                self.ssi_gradient_weight
+            ));
+        }
+        Ok(())
+    }
+
+    /// The depth range scored.
+    pub fn range(&self) -> Result<DepthRange> {
+        DepthRange::new(self.min_depth as f32, self.max_depth as f32)
+    }
+
+    /// The loss: SiLog (metric) or SSI (relative).
+    pub fn objective(&self) -> Box<dyn Objective> {
+        match self.target {
+            FineTuneTarget::Metric => Box::new(SiLog {
+                lambda: self.silog_lambda,
+                min_depth: self.min_depth,
+                max_depth: self.max_depth,
+            }),
+            FineTuneTarget::Relative => Box::new(Ssi {
+                trim: self.ssi_trim,
+                gradient_weight: self.ssi_gradient_weight,
+                min_depth: self.min_depth,
+                max_depth: self.max_depth,
+            }),
+        }
+    }
+}
+
+/// Depth Anything as a [`TrainModel`]: images in `[0, 1]` are normalised with the ImageNet
+/// statistics (the processor's), and the `[b, h, w]` prediction gets its channel axis.
+struct DepthAnythingTrain {
+    model: DepthAnythingV2,
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl TrainModel for DepthAnythingTrain {
+    fn forward_t(&self, images: &Tensor, _train: bool) -> Result<Tensor> {
+        // No dropout and no BatchNorm: training and evaluation mode are the same network.
+        let x = images.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        Ok(self.model.forward(&x)?.unsqueeze(1)?)
+    }
+}
+
+/// The model configuration the run trains: the checkpoint's, with the target's head.
+fn adapted(mut cfg: DepthAnythingConfig, ft: &FineTuneConfig) -> DepthAnythingConfig {
+    match ft.target {
+        FineTuneTarget::Metric => {
+            cfg.depth_estimation_type = Some("metric".into());
+            cfg.max_depth = Some(ft.max_depth);
+        }
+        FineTuneTarget::Relative => {
+            cfg.depth_estimation_type = Some("relative".into());
+        }
+    }
+    cfg
+}
+
+/// `config.json` for the checkpoint folders: the source's JSON (every key transformers needs,
+/// `model_type` included) with the head's two keys replaced, or, for a bare original
+/// checkpoint, the configuration written out with the keys transformers needs added.
+fn hf_config_json(source: Option<&Path>, cfg: &DepthAnythingConfig) -> Result<Vec<u8>> {
+    use serde_json::Value;
+    let mut value = match source {
+        Some(path) => {
+            let text = crate::fsutil::read_json_text(path)?;
+            serde_json::from_str::<Value>(&text).map_err(|e| Error::config(path, e.to_string()))?
+        }
+        None => {
+            let mut v = serde_json::to_value(cfg)
+                .map_err(|e| Error::bad_input(format!("cannot write config.json: {e}")))?;
+            v["model_type"] = Value::from("depth_anything");
+            v["architectures"] = serde_json::json!(["DepthAnythingForDepthEstimation"]);
+            if let Some(b) = v.get_mut("backbone_config").and_then(Value::as_object_mut) {
+                b.insert("model_type".into(), Value::from("dinov2"));
+            }
+            v
+        }
+    };
+    let Value::Object(map) = &mut value else {
+        return Err(Error::bad_input("the model's config.json is not a JSON object"));
+    };
+    map.insert(
+        "depth_estimation_type".into(),
+        Value::from(cfg.depth_estimation_type.clone().unwrap_or_else(|| "relative".into())),
+    );
+    // transformers 5 types `max_depth` as an integer and refuses 20.0: integral values are
+    // written as integers (a fractional one loads in depthkit only).
+    let max_depth = match cfg.max_depth {
+        None => Value::Null,
+        Some(m) if m.fract() == 0.0 && m.abs() < 1e15 => Value::from(m as i64),
+        Some(m) => Value::from(m),
+    };
+    map.insert("max_depth".into(), max_depth);
+    let mut bytes = serde_json::to_vec_pretty(&value)
+        .map_err(|e| Error::bad_input(format!("cannot write config.json: {e}")))?;
+    bytes.push(b'\n');
+    Ok(bytes)
+}
+
+/// PyTorch's default initialisation of the parameters a checkpoint did not provide (the neck
+/// and head with [`InitFrom::Encoder`]): convolution and linear weights (rank ≥ 2) and their
+/// biases uniform in `±1/√fan_in` (`kaiming_uniform_(a=√5)` and the bias rule; `fan_in` is
+/// `size(1) · kernel`, also for transposed convolutions, as torch computes it), other 1-D
+/// weights 1 and biases 0. Seeded per name like every fresh variable.
+fn torch_default_init(varmap: &VarMap, names: &BTreeSet<String>, seed: u64) -> Result<()> {
+    let data =
+        varmap.data().lock().map_err(|_| Error::bad_input("parameter store lock poisoned"))?;
+    let fan_in = |weight: &str| -> Option<usize> {
+        let dims = data.get(weight)?.dims().to_vec();
+        (dims.len() >= 2).then(|| dims[1..].iter().product())
+    };
+    for name in names {
+        let Some(var) = data.get(name) else { continue };
+        let shape = var.shape().clone();
+        let weight_name = name.strip_suffix(".bias").map(|p| format!("{p}.weight"));
+        let bound = match (&weight_name, shape.rank()) {
+            (None, r) if r >= 2 => fan_in(name).map(|f| 1.0 / (f.max(1) as f64).sqrt()),
+            (Some(w), _) => fan_in(w).map(|f| 1.0 / (f.max(1) as f64).sqrt()),
+            _ => None,
+        };
+        let value = match bound {
+            Some(b) => super::init::seeded_init(
+                &shape,
+                candle_nn::Init::Uniform { lo: -b, up: b },
+                seed,
+                name,
+            )?,
+            None if weight_name.is_some() => {
+                Tensor::zeros(shape.clone(), DType::F64, &Device::Cpu)?
+            }
+            None => Tensor::ones(shape.clone(), DType::F64, &Device::Cpu)?,
+        };
+        var.set(&value.to_dtype(var.dtype())?.to_device(var.device())?)?;
+    }
+    Ok(())
+}
+
+/// The parts of a fine-tuning run. A fresh run (`resume_from` `None`) resolves `ft.model`,
+/// loads its tensors into the `VarMap` (all of them, or the encoder's), audits them and reports
+/// what was loaded and what initialised; a resumed one builds the network from its last
+/// checkpoint's `config.json` and lets the checkpoint fill every variable.
+///
+/// # Errors
+/// An unknown or unreadable model, or a checkpoint whose tensors do not fit the configuration
+/// (a missing encoder tensor, a shape, tensors nothing uses): all before anything is written.
+pub(crate) fn build_parts(
+    config: &TrainConfig,
+    ft: &FineTuneConfig,
+    device: &Device,
+    resume_from: Option<&Path>,
+    progress: &mut dyn Progress,
+) -> Result<Parts> {
+    let (model_cfg, processor, source_config, source_processor, tensors, weights_file) =
+        match resume_from {
+            Some(dir) => {
+                let cfg_path = dir.join(HF_CONFIG_FILE);
+                let pre_path = dir.join(HF_PREPROCESSOR_FILE);
+                let processor = ProcessorConfig::from_file(&pre_path)?;
+                (
+                    DepthAnythingConfig::from_file(&cfg_path)?,
+                    processor,
+                    Some(cfg_path),
+                    Some(pre_path),
+                    HashMap::new(),
+                    None,
+                )
+            }
+            None => {
+                let files = hub::resolve(&ft.model)?;
+                let cfg = pipeline::model_config(&files)?;
+                let processor = match &files.preprocessor {
+                    Some(p) => ProcessorConfig::from_file(p)?,
+                    None => ProcessorConfig::default(),
+                };
+                let tensors = weights::read_tensors(&files.weights)?;
+                let tensors = weights::canonical_depth_anything_names(tensors)
+                    .map_err(|e| Error::checkpoint(&files.weights, e.to_string()))?;
+                let kept: HashMap<String, Tensor> = match ft.init {
+                    InitFrom::All => tensors,
+                    InitFrom::Encoder => {
+                        tensors.into_iter().filter(|(k, _)| k.starts_with(ENCODER_PREFIX)).collect()
+                    }
+                };
+                (
+                    cfg,
+                    processor,
+                    files.config.clone(),
+                    files.preprocessor.clone(),
+                    kept,
+                    Some(files.weights),
+                )
+            }
+        };
+    let model_cfg = adapted(model_cfg, ft);
+    let fresh = resume_from.is_none();
+    let source = ParamSource {
+        seed: config.seed,
+        tensors,
+        require_prefix: fresh.then(|| ENCODER_PREFIX.to_string()),
+    };
+    let varmap = VarMap::new();
+    let (vb, report) = trainable_var_builder(&varmap, source.clone(), DType::F32, device);
+    let where_ = weights_file.clone().unwrap_or_else(|| PathBuf::from(&ft.model));
+    let model = DepthAnythingV2::new(&model_cfg, vb).map_err(|e| match e {
+        Error::Candle(e) => Error::checkpoint(
+            &where_,
+            format!("{e} (is it a Depth Anything V2 checkpoint of this configuration?)"),
+        ),
+        other => other,
+    })?;
+    let report = report.lock().map_err(|_| Error::bad_input("init report lock poisoned"))?.clone();
+    if fresh {
+        let unused = report.unused(&source);
+        if !unused.is_empty() {
+            let shown: Vec<&str> = unused.iter().take(8).copied().collect();
+            return Err(Error::checkpoint(
+                &where_,
+                format!(
+                    "{} tensor(s) are not used by the model its config.json describes: {} \
+                     (another architecture?)",
+                    unused.len(),
+                    shown.join(", ")
+                ),
+            ));
+        }
+        torch_default_init(&varmap, &report.initialised, config.seed)?;
+        // The initialised parameters by part (`neck.fusion_stage`, `head.conv3`).
+        let groups: BTreeSet<String> = report
+            .initialised
+            .iter()
+            .map(|n| n.split('.').take(2).collect::<Vec<_>>().join("."))
+            .collect();
+        let groups = if groups.is_empty() {
+            "none".to_string()
+        } else {
+            groups.into_iter().collect::<Vec<_>>().join(", ")
+        };
+        progress.message(&format!(
+            "loaded {} tensors from {}; initialised {} as PyTorch does: {groups}",
+            report.loaded.len(),
+            where_.display(),
+            report.initialised.len(),
+        ));
+    }
+    let vars = trainable_vars(&varmap)?
+        .into_iter()
+        .filter(|(name, _)| !(ft.freeze_encoder && name.starts_with(ENCODER_PREFIX)))
+        .map(|(name, var)| {
+            let mult = if name.starts_with(ENCODER_PREFIX) { 1.0 } else { ft.head_lr_mult };
+            (name, var, mult)
+        })
+        .collect();
+    let optimizer = AdamW::new(vars, config.adam)?;
+    let mean = Tensor::new(&IMAGENET_MEAN.map(|v| v as f32), device)?.reshape((1, 3, 1, 1))?;
+    let std = Tensor::new(&IMAGENET_STD.map(|v| v as f32), device)?.reshape((1, 3, 1, 1))?;
+    let (mean, std) = match (processor.image_mean.len(), processor.image_std.len()) {
+        (3, 3) => (
+            Tensor::new(
+                processor.image_mean.iter().map(|&v| v as f32).collect::<Vec<_>>(),
+                device,
+            )?
+            .reshape((1, 3, 1, 1))?,
+            Tensor::new(processor.image_std.iter().map(|&v| v as f32).collect::<Vec<_>>(), device)?
+                .reshape((1, 3, 1, 1))?,
+        ),
+        _ => (mean, std),
+    };
+    let config_bytes = hf_config_json(source_config.as_deref(), &model_cfg)?;
+    let processor_bytes = match &source_processor {
+        Some(p) => std::fs::read(p).map_err(|e| Error::io(p, e))?,
+        None => {
+            let mut b = serde_json::to_vec_pretty(&processor)
+                .map_err(|e| Error::bad_input(format!("cannot write the processor: {e}")))?;
+            b.push(b'\n');
+            b
+        }
+    };
+    let scoring = match ft.target {
+        FineTuneTarget::Metric => Scoring::Metres(ft.range()?),
+        FineTuneTarget::Relative => Scoring::Disparity(ft.range()?),
+    };
+    debug_assert_ne!(WEIGHTS_FILE, HF_WEIGHTS_FILE);
+    Ok(Parts {
+        varmap,
+        model: Box::new(DepthAnythingTrain { model, mean, std }),
+        objective: ft.objective(),
+        optimizer: Box::new(optimizer),
+        pretrained_file: weights_file,
+        scoring,
+        extras: Extras {
+            files: vec![
+                (HF_CONFIG_FILE.to_string(), config_bytes),
+                (HF_PREPROCESSOR_FILE.to_string(), processor_bytes),
+            ],
+            weights_alias: Some(HF_WEIGHTS_FILE.to_string()),
+        },
+    })
+}
