@@ -1,0 +1,202 @@
+//! `depthkit train --model`: fine-tuning the committed tiny random-weight Depth Anything models
+//! on a minuscule synthetic set: the run folder, the Hugging Face model folders, exact resume,
+//! prediction through the run, the relative recipe, and bad inputs refused before anything is
+//! written.
+
+#[macro_use]
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{depthkit, stderr};
+
+fn model(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../depthkit/tests/fixtures/depth_anything/models")
+        .join(name)
+}
+
+/// Six indoor images of 70 × 56 (depths of a few metres), enough for 56² crops.
+fn dataset(dir: &Path) -> PathBuf {
+    let data = dir.join("data");
+    let o = depthkit(args![
+        "synth",
+        "--out",
+        data,
+        "--split",
+        "train",
+        "--domains",
+        "indoors",
+        "--scenes",
+        "1",
+        "--scans-per-scene",
+        "2",
+        "--images-per-scan",
+        "3",
+        "--size",
+        "70x56"
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    data
+}
+
+const SMALL: [&str; 7] = ["--batch-size", "2", "--lr", "1e-4", "--workers", "1", "--quiet"];
+
+/// `depthkit train --model MODEL` on `data` into `out` with [`SMALL`] and 56² crops (unless
+/// `extra` names another size).
+fn fine_tune(model: &Path, data: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut a: Vec<&std::ffi::OsStr> =
+        args!["train", "--model", model, "--data", data, "--out", out].to_vec();
+    a.extend(SMALL.iter().map(std::ffi::OsStr::new));
+    if !extra.contains(&"--img-size") {
+        a.extend(args!["--img-size", "56"]);
+    }
+    a.extend(extra.iter().map(std::ffi::OsStr::new));
+    depthkit(&a)
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn first_image(data: &Path) -> PathBuf {
+    common::files_under(data)
+        .into_iter()
+        .find(|p| p.extension().is_some_and(|e| e == "png"))
+        .map(|p| data.join(p))
+        .unwrap()
+}
+
+fn predict(model: &Path, image: &Path, out: &Path) -> Vec<u8> {
+    let o = depthkit(args!["predict", "--model", model, image, "--out", out]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stem = image.file_stem().unwrap().to_string_lossy().into_owned();
+    std::fs::read(out.join(format!("{stem}.npy"))).unwrap()
+}
+
+#[test]
+fn metric_fine_tuning_writes_model_folders_resumes_exactly_and_predicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let tiny = model("tiny-metric");
+    let whole = dir.path().join("whole");
+    let o = fine_tune(&tiny, &data, &whole, &["--epochs", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("fine-tuning") && err.contains("metric, max depth 20 m"), "{err}");
+    assert!(err.contains("loaded 179 tensors") && err.contains("initialised 0"), "{err}");
+    let run = json(&whole.join("run.json"));
+    let ft = &run["config"]["finetune"];
+    assert_eq!((ft["target"].as_str(), ft["head_lr_mult"].as_f64()), (Some("metric"), Some(10.0)));
+    assert_eq!(run["config"]["schedule"]["kind"], "poly");
+    // Every checkpoint folder is a Hugging Face model folder too, listed in its manifest.
+    for ckpt in ["best", "last"] {
+        let d = whole.join(ckpt);
+        let cfg = json(&d.join("config.json"));
+        assert_eq!(cfg["depth_estimation_type"], "metric");
+        assert_eq!(cfg["max_depth"], serde_json::json!(20), "an integer, as transformers wants");
+        assert_eq!(cfg["model_type"], "depth_anything");
+        let manifest = json(&d.join("manifest.json"));
+        for f in ["model.safetensors", "config.json", "preprocessor_config.json"] {
+            assert!(manifest["files"][f].is_object(), "{ckpt}/manifest.json lacks {f}");
+        }
+        assert_eq!(
+            std::fs::read(d.join("model.safetensors")).unwrap(),
+            std::fs::read(d.join("weights.safetensors")).unwrap()
+        );
+    }
+    let csv = std::fs::read_to_string(whole.join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+
+    // From a configuration file with a fixed schedule length (the default decays over the
+    // epochs asked for, which a resume may change): two epochs in a go, and one epoch, then a
+    // resume to two, give the same weights, so the same predictions.
+    let cfg = dir.path().join("ft.json");
+    let text = serde_json::json!({
+        "finetune": {"model": tiny, "target": "metric"},
+        "schedule": {"kind": "poly", "total_steps": 6, "power": 0.9},
+        "img_size": 56,
+    });
+    std::fs::write(&cfg, text.to_string()).unwrap();
+    let run = |out: &Path, epochs: &str| {
+        let mut a: Vec<&std::ffi::OsStr> =
+            args!["train", "--config", cfg, "--data", data, "--out", out, "--epochs", epochs]
+                .to_vec();
+        a.extend(SMALL.iter().map(std::ffi::OsStr::new));
+        let o = depthkit(&a);
+        assert!(o.status.success(), "{}", stderr(&o));
+    };
+    let (go, split) = (dir.path().join("go"), dir.path().join("split"));
+    run(&go, "2");
+    run(&split, "1");
+    let o = depthkit(args!["train", "--out", split, "--resume", "--epochs", "2", "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(json(&go.join("run.json"))["config"]["adam"]["lr"], 1e-4);
+    let image = first_image(&data);
+    let a = predict(&go.join("last"), &image, &dir.path().join("pa"));
+    let b = predict(&split.join("last"), &image, &dir.path().join("pb"));
+    assert!(a == b, "a resumed fine-tuning differs from one in a go");
+    // The run folder predicts with its best checkpoint, as the folder itself does.
+    let c = predict(&whole, &image, &dir.path().join("pc"));
+    let d = predict(&whole.join("best"), &image, &dir.path().join("pd"));
+    assert!(c == d, "the run and its best/ folder predict differently");
+    // --resume takes everything from run.json.
+    let o = depthkit(args!["train", "--out", split, "--resume", "--model", tiny]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}
+
+#[test]
+fn relative_fine_tuning_from_the_encoder_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let out = dir.path().join("rel");
+    let o = fine_tune(
+        &model("tiny-relative"),
+        &data,
+        &out,
+        &["--epochs", "1", "--target", "relative", "--init-from", "encoder"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("as PyTorch does: head.conv1, head.conv2, head.conv3, neck."), "{err}");
+    let cfg = json(&out.join("best/config.json"));
+    assert_eq!(cfg["depth_estimation_type"], "relative");
+    let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    let row: Vec<f64> =
+        csv.lines().nth(1).unwrap().split(',').map(|v| v.parse().unwrap()).collect();
+    assert!(row[1..6].iter().all(|v| v.is_finite()), "{csv}");
+}
+
+#[test]
+fn bad_inputs_are_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let tiny = model("tiny-metric");
+    // A config.json that does not describe the weights.
+    let mismatched = dir.path().join("mismatched");
+    std::fs::create_dir(&mismatched).unwrap();
+    std::fs::copy(tiny.join("config.json"), mismatched.join("config.json")).unwrap();
+    std::fs::copy(
+        model("micro-relative").join("model.safetensors"),
+        mismatched.join("model.safetensors"),
+    )
+    .unwrap();
+    let cases: [(&Path, &[&str], &str); 7] = [
+        (&mismatched, &[], "shape"),
+        (&tiny, &["--min-depth", "50", "--max-depth", "60"], "no valid depth in [50, 60] m"),
+        (&tiny, &["--max-depth", "1"], "beyond the max depth 1 m"),
+        (&tiny, &["--img-size", "70"], "smaller than the 70×70 training crop"),
+        (&tiny, &["--img-size", "64"], "multiple of 14"),
+        (&tiny, &["--encoder", "resnet18"], "--model fine-tunes Depth Anything"),
+        (Path::new("/nonexistent/model"), &[], "no such model"),
+    ];
+    for (i, (m, extra, want)) in cases.iter().enumerate() {
+        let out = dir.path().join(format!("run{i}"));
+        let o = fine_tune(m, &data, &out, extra);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {err}");
+        assert!(err.contains(want), "{extra:?}: wanted {want:?} in {err}");
+        assert_eq!(err.trim().lines().filter(|l| l.starts_with("error")).count(), 1, "{err}");
+        assert!(!out.exists(), "{extra:?}: {} was created", out.display());
+    }
+}
