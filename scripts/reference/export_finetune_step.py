@@ -1,4 +1,4 @@
-"""Export one metric fine-tuning step of a tiny random Depth Anything V2, for the Rust parity test.
+"""Export one metric and one relative fine-tuning step of a tiny random Depth Anything V2, for the Rust parity test.
 
 The recipe is the official one (Depth-Anything-V2 `metric_depth/train.py` and `util/loss.py`,
 read at commit a561b84; this script reimplements it for the transformers model):
@@ -22,6 +22,8 @@ Outputs (default `crates/depthkit/tests/fixtures/finetune_step/`, rewritten on e
   in float64, with the position table resized in float64 too: transformers casts it to float32)
   for every parameter with a gradient, under the checkpoint names.
 * `after_step.safetensors`: selected parameters after the f32 AdamW step.
+* `ssi_grads.safetensors`: the relative step's gradients (`f32.<name>`, `f64.<name>`): the same
+  weights under the relative head, the SSI loss (`ssi` below) on the same batch.
 * `manifest.json`: versions, seeds, the recipe's numbers, both losses, the loss after the step
   and the f32-vs-f64 gradient differences torch itself shows.
 
@@ -63,6 +65,8 @@ HEAD_LR_MULT = 10.0
 WEIGHT_DECAY = 0.01
 BETAS = (0.9, 0.999)
 EPS = 1e-8
+SSI_TRIM = 0.2
+SSI_GRADIENT = 0.5
 
 # Parameters whose post-step values are exported (both groups, every kind of layer).
 AFTER_STEP = [
@@ -91,7 +95,7 @@ def checkpoint_name(name: str) -> str:
     return name
 
 
-def config() -> DepthAnythingConfig:
+def config(kind: str = "metric") -> DepthAnythingConfig:
     backbone = Dinov2Config(
         hidden_size=24,
         num_hidden_layers=4,
@@ -109,8 +113,8 @@ def config() -> DepthAnythingConfig:
         neck_hidden_sizes=[8, 12, 16, 24],
         fusion_hidden_size=8,
         head_hidden_size=4,
-        depth_estimation_type="metric",
-        max_depth=MAX_DEPTH,
+        depth_estimation_type=kind,
+        max_depth=MAX_DEPTH if kind == "metric" else 1,
     )
 
 
@@ -135,6 +139,48 @@ def loss_of(model, b: dict[str, torch.Tensor], dtype) -> torch.Tensor:
     depth = b["depth"].to(dtype)
     valid = (b["valid_mask"] == 1) & (depth >= MIN_DEPTH) & (depth <= MAX_DEPTH)
     return silog(pred, depth, valid)
+
+
+def ssi(pred: torch.Tensor, depth: torch.Tensor, scored: torch.Tensor) -> torch.Tensor:
+    """The relative recipe's loss (MiDaS's scale-and-shift-invariant loss, as depthkit states it
+    in `train/finetune_loss.rs`): per image the least-squares scale and shift of the prediction
+    onto the disparity `1 / depth` on the scored pixels (differentiated through), the absolute
+    residuals without each image's largest SSI_TRIM fraction, summed over the batch over its
+    kept pixels; plus SSI_GRADIENT × MiDaS's gradient matching over 4 scales of the residual."""
+    m = scored.to(pred.dtype)
+    disp = torch.where(scored, 1.0 / torch.where(scored, depth, torch.ones_like(depth)), torch.zeros_like(depth))
+    a00 = (m * pred * pred).sum((1, 2))
+    a01 = (m * pred).sum((1, 2))
+    a11 = m.sum((1, 2))
+    b0 = (m * pred * disp).sum((1, 2))
+    b1 = (m * disp).sum((1, 2))
+    det = a00 * a11 - a01 * a01
+    s = (a11 * b0 - a01 * b1) / det
+    t = (a00 * b1 - a01 * b0) / det
+    residual = (s[:, None, None] * pred + t[:, None, None] - disp) * m
+    kept = torch.zeros_like(m)
+    for i in range(pred.shape[0]):
+        idx = scored[i].flatten().nonzero().squeeze(1)
+        vals = residual[i].flatten()[idx].detach().abs()
+        keep = len(idx) - math.floor(len(idx) * SSI_TRIM)
+        order = torch.argsort(vals, stable=True)[:keep]
+        kept[i].view(-1)[idx[order]] = 1.0
+    data = (residual.abs() * kept).sum() / kept.sum()
+    reg = 0.0
+    for k in range(4):
+        step = 2**k
+        r, mk = residual[:, ::step, ::step], m[:, ::step, ::step]
+        gx = (r[:, :, 1:] - r[:, :, :-1]).abs() * mk[:, :, 1:] * mk[:, :, :-1]
+        gy = (r[:, 1:, :] - r[:, :-1, :]).abs() * mk[:, 1:, :] * mk[:, :-1, :]
+        reg = reg + (gx.sum() + gy.sum()) / mk.sum()
+    return data + SSI_GRADIENT * reg
+
+
+def ssi_loss_of(model, b: dict[str, torch.Tensor], dtype) -> torch.Tensor:
+    pred = model(pixel_values=b["pixel_values"].to(dtype)).predicted_depth
+    depth = b["depth"].to(dtype)
+    scored = (b["valid_mask"] == 1) & (depth >= MIN_DEPTH) & (depth <= MAX_DEPTH)
+    return ssi(pred, depth, scored)
 
 
 def interpolate_in_own_dtype(self, embeddings: torch.Tensor, height: int, width: int) -> torch.Tensor:
@@ -207,6 +253,23 @@ def main() -> int:
     no_grad = sorted(names[n] for n, p in model.named_parameters() if p.grad is None)
     safetensors.torch.save_file(grads, str(out / "grads.safetensors"))
 
+    # The relative step: the same weights under the relative head (ReLU), the SSI loss.
+    rel_grads, rel_losses = {}, {}
+    for dtype, tag in ((torch.float32, "f32"), (torch.float64, "f64")):
+        relative = DepthAnythingForDepthEstimation(config("relative")).to(dtype)
+        relative.load_state_dict({k: v.detach().clone().to(dtype) for k, v in model.state_dict().items()})
+        relative.train()
+        if dtype == torch.float64:
+            emb = relative.backbone.embeddings
+            emb.interpolate_pos_encoding = types.MethodType(interpolate_in_own_dtype, emb)
+        l = ssi_loss_of(relative, b, dtype)
+        l.backward()
+        rel_losses[tag] = float(l.detach())
+        for n, p in relative.named_parameters():
+            if p.grad is not None:
+                rel_grads[f"{tag}.{names[n]}"] = p.grad.detach().contiguous()
+    safetensors.torch.save_file(rel_grads, str(out / "ssi_grads.safetensors"))
+
     encoder = [p for n, p in model.named_parameters() if n.startswith("backbone.")]
     decoder = [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
     opt = torch.optim.AdamW(
@@ -258,6 +321,16 @@ def main() -> int:
             "weight_decay": WEIGHT_DECAY,
         },
         "batch": {"shape": [BATCH, 3, HEIGHT, WIDTH], "valid_pixels": int(valid.sum())},
+        "relative_step": {
+            "loss": "ssi",
+            "head": "relative (ReLU), the same weights",
+            "trim": SSI_TRIM,
+            "gradient_weight": SSI_GRADIENT,
+            "gradient_scales": 4,
+            "loss_f32": rel_losses["f32"],
+            "loss_f64": rel_losses["f64"],
+            "gradients": "ssi_grads.safetensors (f32.<name>, f64.<name>)",
+        },
         "loss_f32": float(loss32.detach()),
         "loss_f64": float(loss64.detach()),
         "f64_twin": "the float64 model resizes the position table in float64 (transformers: float32)",

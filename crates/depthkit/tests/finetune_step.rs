@@ -1,6 +1,6 @@
-//! One metric fine-tuning step of Depth Anything V2 against PyTorch: the SiLog loss, every
-//! parameter's gradient, and the weights after candle-nn's AdamW with the recipe's two groups
-//! (issue 18, "one step equals PyTorch").
+//! One metric and one relative fine-tuning step of Depth Anything V2 against PyTorch: the SiLog
+//! and SSI losses, every parameter's gradient, and the weights after depthkit's AdamW with the
+//! recipe's two groups (issue 18, "one step equals PyTorch").
 //!
 //! Fixture: `tests/fixtures/finetune_step/`, made by `scripts/reference/export_finetune_step.py`
 //! (transformers 5.27.1, torch 2.15.0; seeds and versions in its `manifest.json`): a tiny random
@@ -13,39 +13,43 @@ mod common;
 
 use candle::{DType, Device, Tensor};
 use depthkit::models::DepthAnythingV2;
+use depthkit::train::finetune_loss::{SiLog, Ssi};
+use depthkit::train::Objective;
 
 fn dir() -> std::path::PathBuf {
     common::fixtures("finetune_step")
 }
 
-/// `sqrt(mean(d²) − λ·mean(d)²)` with `d = log(depth) − log(pred)` over the valid pixels of
-/// the batch (the official `SiLogLoss`), from candle's ops (their own gradients).
-fn silog(pred: &Tensor, depth: &Tensor, valid: &Tensor, lambda: f64) -> Tensor {
-    let mask = valid.to_dtype(pred.dtype()).unwrap();
-    let n = mask.sum_all().unwrap().to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
-    // Invalid pixels read a depth of 1 (log 0 would be −∞, and 0 · −∞ is NaN).
-    let safe = valid.where_cond(depth, &depth.ones_like().unwrap()).unwrap();
-    let d = ((safe.log().unwrap() - pred.log().unwrap()).unwrap() * mask).unwrap();
-    let mean_sq = (d.sqr().unwrap().sum_all().unwrap() / n).unwrap();
-    let mean = (d.sum_all().unwrap() / n).unwrap();
-    (mean_sq - (mean.sqr().unwrap() * lambda).unwrap()).unwrap().sqrt().unwrap()
+/// The metric recipe's loss: SiLog on `valid & min ≤ depth ≤ max`.
+fn silog(manifest: &serde_json::Value) -> Box<dyn Objective> {
+    let r = &manifest["recipe"];
+    let f = |k: &str| r[k].as_f64().unwrap();
+    Box::new(SiLog { lambda: f("lambda"), min_depth: f("min_depth"), max_depth: f("max_depth") })
 }
 
-/// The loss of the fixture's batch, in `dtype`.
-fn loss(model: &DepthAnythingV2, dtype: DType, manifest: &serde_json::Value) -> Tensor {
+/// The relative recipe's loss: SSI (trimmed, with gradient matching) on the same pixels.
+fn ssi(manifest: &serde_json::Value) -> Box<dyn Objective> {
+    let (r, s) = (&manifest["recipe"], &manifest["relative_step"]);
+    Box::new(Ssi {
+        trim: s["trim"].as_f64().unwrap(),
+        gradient_weight: s["gradient_weight"].as_f64().unwrap(),
+        min_depth: r["min_depth"].as_f64().unwrap(),
+        max_depth: r["max_depth"].as_f64().unwrap(),
+    })
+}
+
+/// The library's loss `objective` of the fixture's batch, in `dtype`.
+fn loss(model: &DepthAnythingV2, dtype: DType, objective: &dyn Objective) -> Tensor {
     let batch = candle::safetensors::load(dir().join("batch.safetensors"), &Device::Cpu).unwrap();
-    let recipe = &manifest["recipe"];
-    let (lo, hi) = (recipe["min_depth"].as_f64().unwrap(), recipe["max_depth"].as_f64().unwrap());
     let depth = batch["depth"].to_dtype(dtype).unwrap();
-    let valid = batch["valid_mask"]
-        .eq(1.0)
-        .unwrap()
-        .mul(&depth.ge(lo).unwrap())
-        .unwrap()
-        .mul(&depth.le(hi).unwrap())
-        .unwrap();
     let pred = model.forward(&batch["pixel_values"].to_dtype(dtype).unwrap()).unwrap();
-    silog(&pred, &depth, &valid, recipe["lambda"].as_f64().unwrap())
+    // SSI takes [b, 1, h, w], SiLog any shape.
+    let (pred, depth, mask) = (
+        pred.unsqueeze(1).unwrap(),
+        depth.unsqueeze(1).unwrap(),
+        batch["valid_mask"].unsqueeze(1).unwrap(),
+    );
+    objective.loss(&pred, &depth, &mask).unwrap()
 }
 
 /// max |a − b| / max |b|.
@@ -58,7 +62,27 @@ fn rel(a: &Tensor, b: &Tensor) -> f64 {
 #[test]
 fn silog_step_gradients_equal_pytorch() {
     let manifest = common::manifest("finetune_step");
-    let torch = candle::safetensors::load(dir().join("grads.safetensors"), &Device::Cpu).unwrap();
+    step_equals_pytorch(&manifest, silog(&manifest), "metric", "grads.safetensors", &manifest);
+}
+
+#[test]
+fn ssi_step_gradients_equal_pytorch() {
+    let manifest = common::manifest("finetune_step");
+    let rel_step = &manifest["relative_step"];
+    step_equals_pytorch(&manifest, ssi(&manifest), "relative", "ssi_grads.safetensors", rel_step);
+}
+
+/// The loss and every gradient of one step of the model with the `kind` head (the fixture's
+/// weights) against torch's `grads` file; `losses` holds torch's `loss_f32` and `loss_f64`.
+/// The metric step also checks AdamW's update.
+fn step_equals_pytorch(
+    manifest: &serde_json::Value,
+    objective: Box<dyn Objective>,
+    kind: &str,
+    grads: &str,
+    losses: &serde_json::Value,
+) {
+    let torch = candle::safetensors::load(dir().join(grads), &Device::Cpu).unwrap();
     let no_grad: Vec<&str> = manifest["without_gradient"]
         .as_array()
         .unwrap()
@@ -71,13 +95,18 @@ fn silog_step_gradients_equal_pytorch() {
     for (dtype, key, loss_tol, grad_tol) in
         [(DType::F64, "loss_f64", 1e-13, 1e-12), (DType::F32, "loss_f32", 1e-6, 1e-4)]
     {
-        let (model, varmap, count) = common::trainable_model(&dir(), dtype);
+        let (model, varmap, count) = common::trainable_model_as(&dir(), dtype, |c| {
+            c.depth_estimation_type = Some(kind.to_string());
+            if kind == "relative" {
+                c.max_depth = Some(1.0);
+            }
+        });
         assert_eq!(varmap.all_vars().len(), count);
-        let l = loss(&model, dtype, &manifest);
+        let l = loss(&model, dtype, objective.as_ref());
         let ours = l.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
-        let want = manifest[key].as_f64().unwrap();
+        let want = losses[key].as_f64().unwrap();
         let e = (ours - want).abs() / want;
-        assert!(e < loss_tol, "{dtype:?}: loss {ours} against torch's {want} ({e:e})");
+        assert!(e < loss_tol, "{kind} {dtype:?}: loss {ours} against torch's {want} ({e:e})");
         let grads = l.backward().unwrap();
         let prefix = if dtype == DType::F64 { "f64" } else { "f32" };
         let mut worst = (0f64, String::new());
@@ -106,41 +135,42 @@ fn silog_step_gradients_equal_pytorch() {
             }
         }
         println!(
-            "{dtype:?}: loss {ours:.12} ({e:.1e}), worst gradient {:.2e} ({})",
+            "{kind} {dtype:?}: loss {ours:.12} ({e:.1e}), worst gradient {:.2e} ({})",
             worst.0, worst.1
         );
         assert!(worst.0 <= grad_tol, "{dtype:?}: {} relative error {:e}", worst.1, worst.0);
-        if dtype == DType::F32 {
-            adamw_step_equals_pytorch(&vars, &grads, &manifest);
+        if dtype == DType::F32 && kind == "metric" {
+            adamw_step_equals_pytorch(&vars, &grads, manifest);
         }
     }
 }
 
-/// The recipe's step with candle-nn's `AdamW` (decoupled weight decay, bias-corrected moments,
-/// as torch's): the encoder (`backbone.*`) at `lr`, the rest at 10 × lr, from the f32 gradients.
+/// The recipe's step with depthkit's `AdamW` (torch's update): the encoder (`backbone.*`) at
+/// `lr`, the rest at 10 × lr, from the f32 gradients.
 fn adamw_step_equals_pytorch(
     vars: &std::collections::HashMap<String, candle::Var>,
     grads: &candle::backprop::GradStore,
     manifest: &serde_json::Value,
 ) {
-    use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+    use depthkit::train::optim::{AdamConfig, AdamW};
+    use depthkit::train::Optimizer;
     let r = &manifest["recipe"];
     let f = |k: &str| r[k].as_f64().unwrap();
     let prefix = r["encoder_prefix"].as_str().unwrap();
-    let params = |lr: f64| ParamsAdamW {
-        lr,
+    let config = AdamConfig {
+        lr: f("lr_encoder"),
         beta1: r["betas"][0].as_f64().unwrap(),
         beta2: r["betas"][1].as_f64().unwrap(),
         eps: f("eps"),
         weight_decay: f("weight_decay"),
     };
-    let group = |enc: bool| -> Vec<candle::Var> {
-        vars.iter().filter(|(k, _)| k.starts_with(prefix) == enc).map(|(_, v)| v.clone()).collect()
-    };
-    let mut encoder = AdamW::new(group(true), params(f("lr_encoder"))).unwrap();
-    let mut decoder = AdamW::new(group(false), params(f("lr_decoder"))).unwrap();
-    encoder.step(grads).unwrap();
-    decoder.step(grads).unwrap();
+    let mult = f("lr_decoder") / f("lr_encoder");
+    let groups = vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone(), if k.starts_with(prefix) { 1.0 } else { mult }))
+        .collect();
+    let mut adamw = AdamW::new(groups, config).unwrap();
+    adamw.step(grads).unwrap();
     let torch =
         candle::safetensors::load(dir().join("after_step.safetensors"), &Device::Cpu).unwrap();
     let torch_grads =

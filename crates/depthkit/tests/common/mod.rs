@@ -258,8 +258,18 @@ pub fn trainable_model(
     dir: &Path,
     dtype: DType,
 ) -> (depthkit::models::DepthAnythingV2, candle_nn::VarMap, usize) {
+    trainable_model_as(dir, dtype, |_| {})
+}
+
+/// [`trainable_model`] with its configuration edited first (e.g. the other head).
+pub fn trainable_model_as(
+    dir: &Path,
+    dtype: DType,
+    edit: impl FnOnce(&mut depthkit::models::DepthAnythingConfig),
+) -> (depthkit::models::DepthAnythingV2, candle_nn::VarMap, usize) {
     use depthkit::models::{DepthAnythingConfig, DepthAnythingV2};
-    let config = DepthAnythingConfig::from_file(&dir.join("config.json")).unwrap();
+    let mut config = DepthAnythingConfig::from_file(&dir.join("config.json")).unwrap();
+    edit(&mut config);
     let tensors = candle::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap();
     let varmap = candle_nn::VarMap::new();
     {
