@@ -13,7 +13,9 @@ use depthkit::models::resnet::ResNetDepth;
 use depthkit::models::unet::{ResNetUNet, UNetConfig};
 use depthkit::ops::{profile, Precision};
 use depthkit::pipeline::{DepthAnything, LoadOptions};
-use depthkit::train::{init, loss, optim, trainable_vars};
+use depthkit::train::{
+    fine_tuning_parts, init, loss, optim, trainable_vars, NoProgress, Parts, TrainConfig,
+};
 
 use crate::cmd::common::{self, DeviceArgs};
 use crate::Outcome;
@@ -60,6 +62,12 @@ pub struct BenchArgs {
     #[arg(long)]
     pub train_step: bool,
 
+    /// Time one fine-tuning step of Depth Anything V2 (--model, metric: forward, SiLog,
+    /// backward, AdamW with the recipe's two groups) at --img-size² with --batch, on random
+    /// data (--size is ignored).
+    #[arg(long, conflicts_with = "train_step")]
+    pub finetune_step: bool,
+
     /// Encoder for --train-step: resnet18, resnet34 or resnet50.
     #[arg(long, default_value = "resnet50")]
     pub encoder: ResNetDepth,
@@ -68,7 +76,8 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 1)]
     pub width_scale: usize,
 
-    /// Square image size for --train-step (a multiple of 32).
+    /// Square image size for --train-step (a multiple of 32) or --finetune-step (a multiple of
+    /// 14, e.g. 518).
     #[arg(long, default_value_t = 256)]
     pub img_size: usize,
 
@@ -107,6 +116,15 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
             .saturating_mul((s * s) as u64)
             .saturating_mul(per_pixel / args.width_scale as u64);
         common::check_memory("--train-step with this --batch and --img-size", need)?;
+    } else if args.finetune_step {
+        let s = args.img_size;
+        anyhow::ensure!(
+            s >= 14 && s.is_multiple_of(14) && s <= 4102,
+            "--img-size must be a multiple of 14 from 14 to 4102 for --finetune-step, got {s}"
+        );
+        // Measured: 4.1 GB for V2-Small at batch 4, 518² (about 4 KiB per pixel of the batch).
+        let need = (args.batch as u64).saturating_mul((s * s) as u64).saturating_mul(4096);
+        common::check_memory("--finetune-step with this --batch and --img-size", need)?;
     } else if args.image.is_none() {
         let (h, w) = args.size;
         anyhow::ensure!(
@@ -120,8 +138,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     let device = args.device.device()?;
     let precision = args.dtype.precision();
     let dtype = precision.name();
-    if args.train_step {
-        anyhow::ensure!(dtype == "f32", "--train-step runs in f32 (bf16 is for inference)");
+    if args.train_step || args.finetune_step {
+        anyhow::ensure!(dtype == "f32", "training steps run in f32 (bf16 is for inference)");
         return run_train_step(&args, &device);
     }
     let opts = LoadOptions { device: device.clone(), dtype: DType::F32, precision };
@@ -251,19 +269,43 @@ fn peak_rss_mib() -> Option<f64> {
     Some(kib / 1024.0)
 }
 
-/// `--train-step`: forward (train mode), masked loss, backward, Adam, on seeded random data.
+/// `--train-step`: forward (train mode), masked loss, backward, Adam, on seeded random data;
+/// `--finetune-step`: the same with the parts of a Depth Anything fine-tuning (SiLog, AdamW).
 fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> {
     let (b, s) = (args.batch, args.img_size);
-    let config = UNetConfig { encoder: args.encoder, width_scale: args.width_scale };
-    let varmap = VarMap::new();
-    let source = init::ParamSource { seed: 42, ..Default::default() };
-    let (vb, _report) = init::trainable_var_builder(&varmap, source, DType::F32, device);
-    let model = ResNetUNet::new(config, vb).context("building the model")?;
-    let vars = trainable_vars(&varmap)?;
-    let n_params: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
-    let mut adam = optim::Adam::new(vars, optim::AdamConfig::default())?;
+    let parts = if args.finetune_step {
+        let mut cfg = TrainConfig::fine_tune(&args.model);
+        cfg.img_size = s;
+        cfg.batch_size = b;
+        let ft = cfg.finetune.clone().unwrap_or_default();
+        fine_tuning_parts(&cfg, &ft, device, None, &mut NoProgress)
+            .with_context(|| format!("loading model {}", args.model))?
+    } else {
+        let config = UNetConfig { encoder: args.encoder, width_scale: args.width_scale };
+        let varmap = VarMap::new();
+        let source = init::ParamSource { seed: 42, ..Default::default() };
+        let (vb, _report) = init::trainable_var_builder(&varmap, source, DType::F32, device);
+        let model = ResNetUNet::new(config, vb).context("building the model")?;
+        let adam = optim::Adam::new(trainable_vars(&varmap)?, optim::AdamConfig::default())?;
+        Parts {
+            varmap,
+            model: Box::new(model),
+            objective: Box::new(loss::LossMode::ValidPixels),
+            optimizer: Box::new(adam),
+            pretrained_file: None,
+            scoring: Default::default(),
+            extras: Default::default(),
+        }
+    };
+    let n_params: usize = trainable_vars(&parts.varmap)?.iter().map(|(_, v)| v.elem_count()).sum();
+    let (model, objective, mut adam) = (parts.model, parts.objective, parts.optimizer);
     let images = Tensor::rand(0f32, 1f32, (b, 3, s, s), device)?;
-    let targets = Tensor::randn(0f32, 1f32, (b, 1, s, s), device)?;
+    // Log-depth targets for the U-Net, metres in (0.5, 10) for a metric fine-tuning.
+    let targets = if args.finetune_step {
+        Tensor::rand(0.5f32, 10f32, (b, 1, s, s), device)?
+    } else {
+        Tensor::randn(0f32, 1f32, (b, 1, s, s), device)?
+    };
     let masks = Tensor::ones((b, 1, s, s), DType::F32, device)?;
     let threads = candle::utils::get_num_threads();
     let (mut total, mut fwd, mut bwd, mut opt) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -273,7 +315,7 @@ fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> 
         }
         let t0 = Instant::now();
         let pred = model.forward_t(&images, true)?;
-        let l = loss::masked_loss(&pred, &targets, &masks)?;
+        let l = objective.loss(&pred, &targets, &masks)?;
         let _ = l.to_scalar::<f32>()?;
         let t1 = Instant::now();
         let grads = l.backward()?;
@@ -298,7 +340,11 @@ fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> 
         eprintln!("(median step: forward {fwd:.1} ms, backward {bwd:.1} ms, adam {opt:.1} ms)");
     }
     let peak = peak_rss_mib();
-    let what = format!("train-step {} /{} {b}x3x{s}x{s}", args.encoder.name(), args.width_scale);
+    let what = if args.finetune_step {
+        format!("finetune-step {} {b}x3x{s}x{s}", args.model)
+    } else {
+        format!("train-step {} /{} {b}x3x{s}x{s}", args.encoder.name(), args.width_scale)
+    };
     if args.json {
         let obj = serde_json::json!({
             "what": what, "encoder": args.encoder.name(), "width_scale": args.width_scale,

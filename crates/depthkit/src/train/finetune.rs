@@ -234,6 +234,34 @@ fn hf_config_json(source: Option<&Path>, cfg: &DepthAnythingConfig) -> Result<Ve
     Ok(bytes)
 }
 
+/// `preprocessor_config.json` for the checkpoint folders: the source's (or the default) with
+/// the size rule's target set to the training size, so that inference resizes images as
+/// training did (the official recipe trains and predicts at 518; a run at another size must
+/// predict at its own).
+fn processor_json(
+    source: Option<&Path>,
+    processor: &ProcessorConfig,
+    size: usize,
+) -> Result<Vec<u8>> {
+    use serde_json::Value;
+    let mut value = match source {
+        Some(path) => {
+            let text = crate::fsutil::read_json_text(path)?;
+            serde_json::from_str::<Value>(&text).map_err(|e| Error::config(path, e.to_string()))?
+        }
+        None => serde_json::to_value(processor)
+            .map_err(|e| Error::bad_input(format!("cannot write the processor: {e}")))?,
+    };
+    let Value::Object(map) = &mut value else {
+        return Err(Error::bad_input("the model's preprocessor_config.json is not a JSON object"));
+    };
+    map.insert("size".into(), serde_json::json!({"height": size, "width": size}));
+    let mut bytes = serde_json::to_vec_pretty(&value)
+        .map_err(|e| Error::bad_input(format!("cannot write the processor: {e}")))?;
+    bytes.push(b'\n');
+    Ok(bytes)
+}
+
 /// PyTorch's default initialisation of the parameters a checkpoint did not provide (the neck
 /// and head with [`InitFrom::Encoder`]): convolution and linear weights (rank ≥ 2) and their
 /// biases uniform in `±1/√fan_in` (`kaiming_uniform_(a=√5)` and the bias rule; `fan_in` is
@@ -280,7 +308,7 @@ fn torch_default_init(varmap: &VarMap, names: &BTreeSet<String>, seed: u64) -> R
 /// # Errors
 /// An unknown or unreadable model, or a checkpoint whose tensors do not fit the configuration
 /// (a missing encoder tensor, a shape, tensors nothing uses): all before anything is written.
-pub(crate) fn build_parts(
+pub fn build_parts(
     config: &TrainConfig,
     ft: &FineTuneConfig,
     device: &Device,
@@ -403,15 +431,7 @@ pub(crate) fn build_parts(
         _ => (mean, std),
     };
     let config_bytes = hf_config_json(source_config.as_deref(), &model_cfg)?;
-    let processor_bytes = match &source_processor {
-        Some(p) => std::fs::read(p).map_err(|e| Error::io(p, e))?,
-        None => {
-            let mut b = serde_json::to_vec_pretty(&processor)
-                .map_err(|e| Error::bad_input(format!("cannot write the processor: {e}")))?;
-            b.push(b'\n');
-            b
-        }
-    };
+    let processor_bytes = processor_json(source_processor.as_deref(), &processor, config.img_size)?;
     let scoring = match ft.target {
         FineTuneTarget::Metric => Scoring::Metres(ft.range()?),
         FineTuneTarget::Relative => Scoring::Disparity(ft.range()?),

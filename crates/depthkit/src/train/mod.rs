@@ -56,7 +56,7 @@ pub(crate) mod run_info;
 pub(crate) mod trained;
 
 pub use config::{Preset, TrainConfig};
-pub use finetune::{FineTuneConfig, FineTuneTarget, InitFrom};
+pub use finetune::{build_parts as fine_tuning_parts, FineTuneConfig, FineTuneTarget, InitFrom};
 pub use loss::Objective;
 pub use metrics::EpochRecord;
 pub use optim::Optimizer;
