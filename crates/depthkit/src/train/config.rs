@@ -24,10 +24,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::finetune::FineTuneConfig;
-use super::loss::LossMode;
+use super::finetune_loss::{SiLog, Ssi};
+use super::loss::{LossMode, Objective};
 use super::optim::{AdamConfig, LrSchedule};
 use crate::data::{ColorAugment, PreprocessConfig};
+use crate::metrics::DepthRange;
 use crate::models::resnet::ResNetDepth;
 use crate::models::unet::UNetConfig;
 use crate::{Error, Result};
@@ -486,6 +487,132 @@ fn physical_memory() -> Option<u64> {
         line.split_whitespace().nth(1)?.parse().ok()
     };
     Some(kib("MemTotal:")?.saturating_add(kib("SwapTotal:").unwrap_or(0)).saturating_mul(1024))
+}
+
+/// What a fine-tuned Depth Anything predicts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FineTuneTarget {
+    /// Depth in metres: the metric head (sigmoid × `max_depth`), SiLog (the official recipe).
+    #[default]
+    Metric,
+    /// Affine-invariant disparity: the relative head (ReLU), MiDaS's SSI loss.
+    Relative,
+}
+
+/// Which of the checkpoint's tensors the network starts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitFrom {
+    /// Every tensor of the checkpoint (encoder, neck and head).
+    #[default]
+    All,
+    /// The encoder only, the neck and head initialised as PyTorch does (what the official
+    /// script does: it loads the `pretrained.*` tensors of a relative checkpoint).
+    Encoder,
+}
+
+/// The Depth Anything part of a [`TrainConfig`] (`"finetune"` in `run.json`): present, the
+/// run fine-tunes Depth Anything V2 instead of training the U-Net.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FineTuneConfig {
+    /// The checkpoint to start from: a hub id, a model folder or an original `.pth` /
+    /// `.safetensors` file.
+    pub model: String,
+    /// Metric or relative.
+    pub target: FineTuneTarget,
+    /// The metric head's `max_depth` and the largest depth scored, metres (20).
+    pub max_depth: f64,
+    /// The smallest depth scored, metres (0.001).
+    pub min_depth: f64,
+    /// The decoder's (neck and head) learning rate as a multiple of the encoder's (10).
+    pub head_lr_mult: f64,
+    /// Train the neck and head only.
+    pub freeze_encoder: bool,
+    /// Which tensors of the checkpoint to start from.
+    pub init: InitFrom,
+    /// SiLog's λ (0.5).
+    pub silog_lambda: f64,
+    /// SSI: fraction of each image's largest residuals left out (0.2, MiDaS's trimmed loss).
+    pub ssi_trim: f64,
+    /// SSI: weight of the multi-scale gradient matching term (0.5, MiDaS's α; 0 = off).
+    pub ssi_gradient_weight: f64,
+}
+
+impl Default for FineTuneConfig {
+    fn default() -> Self {
+        FineTuneConfig {
+            model: String::new(),
+            target: FineTuneTarget::Metric,
+            max_depth: 20.0,
+            min_depth: 0.001,
+            head_lr_mult: 10.0,
+            freeze_encoder: false,
+            init: InitFrom::All,
+            silog_lambda: 0.5,
+            ssi_trim: 0.2,
+            ssi_gradient_weight: 0.5,
+        }
+    }
+}
+
+impl FineTuneConfig {
+    /// Checks every field; the error names it.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::bad_input(m));
+        if self.model.trim().is_empty() {
+            return bad("finetune.model: name the Depth Anything checkpoint to start from".into());
+        }
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !pos(self.min_depth) || !pos(self.max_depth) || self.min_depth >= self.max_depth {
+            return bad(format!(
+                "depth range: min depth {} and max depth {} must be positive with min < max",
+                self.min_depth, self.max_depth
+            ));
+        }
+        if !pos(self.head_lr_mult) {
+            return bad(format!(
+                "head learning-rate multiple must be positive, got {}",
+                self.head_lr_mult
+            ));
+        }
+        if !(self.silog_lambda.is_finite() && (0.0..=1.0).contains(&self.silog_lambda)) {
+            return bad(format!("silog_lambda must lie in [0, 1], got {}", self.silog_lambda));
+        }
+        if !(self.ssi_trim.is_finite() && (0.0..1.0).contains(&self.ssi_trim)) {
+            return bad(format!("ssi_trim must lie in [0, 1), got {}", self.ssi_trim));
+        }
+        if !(self.ssi_gradient_weight.is_finite() && self.ssi_gradient_weight >= 0.0) {
+            return bad(format!(
+                "ssi_gradient_weight must be >= 0, got {}",
+                self.ssi_gradient_weight
+            ));
+        }
+        Ok(())
+    }
+
+    /// The depth range scored.
+    pub fn range(&self) -> Result<DepthRange> {
+        DepthRange::new(self.min_depth as f32, self.max_depth as f32)
+    }
+
+    /// The loss: SiLog (metric) or SSI (relative).
+    pub fn objective(&self) -> Box<dyn Objective> {
+        match self.target {
+            FineTuneTarget::Metric => Box::new(SiLog {
+                lambda: self.silog_lambda,
+                min_depth: self.min_depth,
+                max_depth: self.max_depth,
+            }),
+            FineTuneTarget::Relative => Box::new(Ssi {
+                trim: self.ssi_trim,
+                gradient_weight: self.ssi_gradient_weight,
+                min_depth: self.min_depth,
+                max_depth: self.max_depth,
+            }),
+        }
+    }
 }
 
 #[cfg(test)]

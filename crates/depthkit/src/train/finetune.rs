@@ -10,19 +10,15 @@ use std::path::{Path, PathBuf};
 
 use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{Extras, WEIGHTS_FILE};
-use super::config::TrainConfig;
-use super::finetune_loss::{SiLog, Ssi};
+use super::config::{FineTuneConfig, FineTuneTarget, InitFrom, TrainConfig};
 use super::init::{trainable_var_builder, ParamSource};
-use super::loss::Objective;
 use super::metrics::Scoring;
 use super::optim::AdamW;
 use super::parts::{Parts, TrainModel};
 use super::progress::Progress;
 use super::trainable_vars;
-use crate::metrics::DepthRange;
 use crate::models::{DepthAnythingConfig, DepthAnythingV2};
 use crate::transform::{ProcessorConfig, IMAGENET_MEAN, IMAGENET_STD};
 use crate::{hub, pipeline, weights, Error, Result};
@@ -35,132 +31,6 @@ pub const HF_WEIGHTS_FILE: &str = "model.safetensors";
 pub const HF_CONFIG_FILE: &str = "config.json";
 /// The preprocessing configuration in a checkpoint folder.
 pub const HF_PREPROCESSOR_FILE: &str = "preprocessor_config.json";
-
-/// What the fine-tuned model predicts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum FineTuneTarget {
-    /// Depth in metres: the metric head (sigmoid × `max_depth`), SiLog (the official recipe).
-    #[default]
-    Metric,
-    /// Affine-invariant disparity: the relative head (ReLU), MiDaS's SSI loss.
-    Relative,
-}
-
-/// Which of the checkpoint's tensors the network starts from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum InitFrom {
-    /// Every tensor of the checkpoint (encoder, neck and head).
-    #[default]
-    All,
-    /// The encoder only, the neck and head initialised as PyTorch does (what the official
-    /// script does: it loads the `pretrained.*` tensors of a relative checkpoint).
-    Encoder,
-}
-
-/// The Depth Anything part of a [`TrainConfig`] (`"finetune"` in `run.json`): present, the
-/// run fine-tunes Depth Anything V2 instead of training the U-Net.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct FineTuneConfig {
-    /// The checkpoint to start from: a hub id, a model folder or an original `.pth` /
-    /// `.safetensors` file.
-    pub model: String,
-    /// Metric or relative.
-    pub target: FineTuneTarget,
-    /// The metric head's `max_depth` and the largest depth scored, metres (20).
-    pub max_depth: f64,
-    /// The smallest depth scored, metres (0.001).
-    pub min_depth: f64,
-    /// The decoder's (neck and head) learning rate as a multiple of the encoder's (10).
-    pub head_lr_mult: f64,
-    /// Train the neck and head only.
-    pub freeze_encoder: bool,
-    /// Which tensors of the checkpoint to start from.
-    pub init: InitFrom,
-    /// SiLog's λ (0.5).
-    pub silog_lambda: f64,
-    /// SSI: fraction of each image's largest residuals left out (0.2, MiDaS's trimmed loss).
-    pub ssi_trim: f64,
-    /// SSI: weight of the multi-scale gradient matching term (0.5, MiDaS's α; 0 = off).
-    pub ssi_gradient_weight: f64,
-}
-
-impl Default for FineTuneConfig {
-    fn default() -> Self {
-        FineTuneConfig {
-            model: String::new(),
-            target: FineTuneTarget::Metric,
-            max_depth: 20.0,
-            min_depth: 0.001,
-            head_lr_mult: 10.0,
-            freeze_encoder: false,
-            init: InitFrom::All,
-            silog_lambda: 0.5,
-            ssi_trim: 0.2,
-            ssi_gradient_weight: 0.5,
-        }
-    }
-}
-
-impl FineTuneConfig {
-    /// Checks every field; the error names it.
-    pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(Error::bad_input(m));
-        if self.model.trim().is_empty() {
-            return bad("finetune.model: name the Depth Anything checkpoint to start from".into());
-        }
-        let pos = |v: f64| v.is_finite() && v > 0.0;
-        if !pos(self.min_depth) || !pos(self.max_depth) || self.min_depth >= self.max_depth {
-            return bad(format!(
-                "depth range: min depth {} and max depth {} must be positive with min < max",
-                self.min_depth, self.max_depth
-            ));
-        }
-        if !pos(self.head_lr_mult) {
-            return bad(format!(
-                "head learning-rate multiple must be positive, got {}",
-                self.head_lr_mult
-            ));
-        }
-        if !(self.silog_lambda.is_finite() && (0.0..=1.0).contains(&self.silog_lambda)) {
-            return bad(format!("silog_lambda must lie in [0, 1], got {}", self.silog_lambda));
-        }
-        if !(self.ssi_trim.is_finite() && (0.0..1.0).contains(&self.ssi_trim)) {
-            return bad(format!("ssi_trim must lie in [0, 1), got {}", self.ssi_trim));
-        }
-        if !(self.ssi_gradient_weight.is_finite() && self.ssi_gradient_weight >= 0.0) {
-            return bad(format!(
-                "ssi_gradient_weight must be >= 0, got {}",
-                self.ssi_gradient_weight
-            ));
-        }
-        Ok(())
-    }
-
-    /// The depth range scored.
-    pub fn range(&self) -> Result<DepthRange> {
-        DepthRange::new(self.min_depth as f32, self.max_depth as f32)
-    }
-
-    /// The loss: SiLog (metric) or SSI (relative).
-    pub fn objective(&self) -> Box<dyn Objective> {
-        match self.target {
-            FineTuneTarget::Metric => Box::new(SiLog {
-                lambda: self.silog_lambda,
-                min_depth: self.min_depth,
-                max_depth: self.max_depth,
-            }),
-            FineTuneTarget::Relative => Box::new(Ssi {
-                trim: self.ssi_trim,
-                gradient_weight: self.ssi_gradient_weight,
-                min_depth: self.min_depth,
-                max_depth: self.max_depth,
-            }),
-        }
-    }
-}
 
 /// Depth Anything as a [`TrainModel`]: images in `[0, 1]` are normalised with the ImageNet
 /// statistics (the processor's), and the `[b, h, w]` prediction gets its channel axis.
@@ -298,6 +168,33 @@ fn torch_default_init(varmap: &VarMap, names: &BTreeSet<String>, seed: u64) -> R
         var.set(&value.to_dtype(var.dtype())?.to_device(var.device())?)?;
     }
     Ok(())
+}
+
+impl Parts {
+    /// The parts of a run: [`build_parts`] with `config.finetune`, else the U-Net's
+    /// ([`Parts::build`]). `resume_from` is the run's last checkpoint, for a resumed
+    /// fine-tuning's network.
+    ///
+    /// # Errors
+    /// As [`Parts::build`] and [`build_parts`].
+    pub fn for_config(
+        config: &TrainConfig,
+        device: &Device,
+        fresh: bool,
+        pretrained_file: Option<PathBuf>,
+        resume_from: Option<&Path>,
+        progress: &mut dyn Progress,
+    ) -> Result<Parts> {
+        let Some(ft) = &config.finetune else {
+            return Parts::build(config, device, fresh, pretrained_file, progress);
+        };
+        let mut parts =
+            build_parts(config, ft, device, if fresh { None } else { resume_from }, progress)?;
+        if !fresh {
+            parts.pretrained_file = pretrained_file;
+        }
+        Ok(parts)
+    }
 }
 
 /// The parts of a fine-tuning run. A fresh run (`resume_from` `None`) resolves `ft.model`,

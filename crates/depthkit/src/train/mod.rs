@@ -55,8 +55,8 @@ pub(crate) mod run_data;
 pub(crate) mod run_info;
 pub(crate) mod trained;
 
-pub use config::{Preset, TrainConfig};
-pub use finetune::{build_parts as fine_tuning_parts, FineTuneConfig, FineTuneTarget, InitFrom};
+pub use config::{FineTuneConfig, FineTuneTarget, InitFrom, Preset, TrainConfig};
+pub use finetune::build_parts as fine_tuning_parts;
 pub use loss::Objective;
 pub use metrics::EpochRecord;
 pub use optim::Optimizer;

@@ -647,7 +647,7 @@ mod tests {
                 + b.as_tensor().powf(3.0).unwrap().sum_all().unwrap())
             .unwrap();
             opt.step(&loss.backward().unwrap()).unwrap();
-            let t = step as i32;
+            let t = step;
             for (w, m, v, lr) in expect.iter_mut() {
                 for i in 0..3 {
                     let g = 3.0 * w[i] * w[i];

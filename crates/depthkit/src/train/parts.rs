@@ -1,9 +1,9 @@
 //! What a [`Trainer`](super::Trainer) trains with ([`Parts`]): the network, the loss and the
 //! optimiser, each behind a small trait ([`TrainModel`], [`Objective`], [`Optimizer`]), over
 //! one `VarMap` that checkpoints hold. The loop, validation, checkpoints and exact resume do not
-//! depend on which network it is; [`Parts::build`] is the one place that knows: the tutorial's
-//! ResNet U-Net, MSE + 0.1·Huber and Keras Adam, or a Depth Anything fine-tuning
-//! ([`finetune`](super::finetune)).
+//! depend on which network it is; [`Parts::for_config`] is the one place that knows: the
+//! tutorial's ResNet U-Net, MSE + 0.1·Huber and Keras Adam ([`Parts::build`]), or a Depth
+//! Anything fine-tuning ([`finetune`](super::finetune)).
 
 use std::path::{Path, PathBuf};
 
@@ -12,7 +12,6 @@ use candle_nn::VarMap;
 
 use super::checkpoint::Extras;
 use super::config::TrainConfig;
-use super::finetune::build_parts;
 use super::init::{trainable_var_builder, ParamSource};
 use super::loss::Objective;
 use super::metrics::Scoring;
@@ -66,9 +65,8 @@ impl Parts {
     /// starts from seeded values that its checkpoint then replaces, and keeps
     /// `pretrained_file`, the file its `run.json` records.
     ///
-    /// With `config.finetune`, the parts of a Depth Anything fine-tuning
-    /// ([`finetune`](super::finetune)); a resumed one builds its network from `resume_from`,
-    /// its last checkpoint.
+    /// (The U-Net's; [`Parts::for_config`] picks between them and a Depth Anything
+    /// fine-tuning's.)
     ///
     /// # Errors
     /// Unreadable pretrained weights, or weights with tensors the encoder does not use.
@@ -77,17 +75,8 @@ impl Parts {
         device: &Device,
         fresh: bool,
         pretrained_file: Option<PathBuf>,
-        resume_from: Option<&Path>,
         progress: &mut dyn Progress,
     ) -> Result<Parts> {
-        if let Some(ft) = &config.finetune {
-            let from = if fresh { None } else { resume_from };
-            let mut parts = build_parts(config, ft, device, from, progress)?;
-            if !fresh {
-                parts.pretrained_file = pretrained_file;
-            }
-            return Ok(parts);
-        }
         let mut source = ParamSource { seed: config.seed, ..Default::default() };
         let mut pretrained_file = pretrained_file;
         if config.uses_pretrained() && fresh {

@@ -275,7 +275,7 @@ impl Trainer {
 
         // A checkpoint replaces every value, so only a fresh run reads pretrained weights.
         let previous_pretrained = previous.as_ref().and_then(|p| p.pretrained_file.clone());
-        let mut parts = Parts::build(
+        let mut parts = Parts::for_config(
             &config,
             &opts.device,
             !has_checkpoint,

@@ -4,8 +4,8 @@
 use candle::Device;
 
 use super::checkpoint;
+use super::config::FineTuneConfig;
 use super::config::TrainConfig;
-use super::finetune::FineTuneConfig;
 use super::progress::Progress;
 use crate::data::diode::{self, DiodeIndex, ScanOptions};
 use crate::data::{BadSamplePolicy, ColorAugment, Loader, LoaderConfig, Sample, TargetKind};
