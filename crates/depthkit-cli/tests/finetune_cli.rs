@@ -200,3 +200,37 @@ fn bad_inputs_are_refused_before_anything_is_written() {
         assert!(!out.exists(), "{extra:?}: {} was created", out.display());
     }
 }
+
+/// The fine-tuned folder gives the same `predicted_depth` in depthkit and in transformers'
+/// pipeline (≤ 1e-4 relative). Needs the reference environment (torch, transformers): set
+/// DEPTHKIT_REFERENCE_PYTHON to its Python; without it the test says so and passes.
+#[test]
+fn the_fine_tuned_folder_predicts_the_same_in_transformers() {
+    let Some(python) = std::env::var_os("DEPTHKIT_REFERENCE_PYTHON") else {
+        eprintln!("skipped: set DEPTHKIT_REFERENCE_PYTHON to a Python with torch and transformers");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let out = dir.path().join("run");
+    let o = fine_tune(&model("tiny-metric"), &data, &out, &["--epochs", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let image = first_image(&data);
+    let _ = predict(&out, &image, &dir.path().join("p"));
+    let stem = image.file_stem().unwrap().to_string_lossy().into_owned();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../scripts/reference/check_finetuned_pipeline.py");
+    let o = std::process::Command::new(python)
+        .arg(script)
+        .arg(out.join("best"))
+        .arg(&image)
+        .arg(dir.path().join("p").join(format!("{stem}.npy")))
+        .env("HF_HUB_OFFLINE", "1")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{text}{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
+    println!("transformers pipeline against depthkit: {report}");
+    assert!(report["max_rel"].as_f64().unwrap() <= 1e-4, "{report}");
+}
