@@ -40,7 +40,7 @@ fn dataset(dir: &Path) -> PathBuf {
     data
 }
 
-const SMALL: [&str; 7] = ["--batch-size", "2", "--lr", "1e-4", "--workers", "1", "--quiet"];
+const SMALL: [&str; 5] = ["--batch-size", "2", "--workers", "1", "--quiet"];
 
 /// `depthkit train --model MODEL` on `data` into `out` with [`SMALL`] and 56² crops (unless
 /// `extra` names another size).
@@ -50,6 +50,9 @@ fn fine_tune(model: &Path, data: &Path, out: &Path, extra: &[&str]) -> std::proc
     a.extend(SMALL.iter().map(std::ffi::OsStr::new));
     if !extra.contains(&"--img-size") {
         a.extend(args!["--img-size", "56"]);
+    }
+    if !extra.contains(&"--lr") {
+        a.extend(args!["--lr", "1e-4"]);
     }
     a.extend(extra.iter().map(std::ffi::OsStr::new));
     depthkit(&a)
@@ -108,6 +111,23 @@ fn metric_fine_tuning_writes_model_folders_resumes_exactly_and_predicts() {
     let csv = std::fs::read_to_string(whole.join("metrics.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "{csv}");
 
+    // At the recipe's rate, the first epoch does not make the checkpoint's own validation
+    // score worse by more than noise.
+    let gentle = dir.path().join("gentle");
+    let o = fine_tune(&tiny, &data, &gentle, &["--epochs", "1", "--lr", "5e-6"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    let before: f64 = err
+        .lines()
+        .find_map(|l| l.strip_prefix("before fine-tuning: "))
+        .and_then(|l| l.split("AbsRel").nth(1))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no starting score in {err}"));
+    let csv = std::fs::read_to_string(gentle.join("metrics.csv")).unwrap();
+    let after: f64 = csv.lines().nth(1).unwrap().split(',').nth(4).unwrap().parse().unwrap();
+    assert!(after <= before * 1.02, "AbsRel {before} before, {after} after the first epoch");
+
     // From a configuration file with a fixed schedule length (the default decays over the
     // epochs asked for, which a resume may change): two epochs in a go, and one epoch, then a
     // resume to two, give the same weights, so the same predictions.
@@ -119,9 +139,11 @@ fn metric_fine_tuning_writes_model_folders_resumes_exactly_and_predicts() {
     });
     std::fs::write(&cfg, text.to_string()).unwrap();
     let run = |out: &Path, epochs: &str| {
-        let mut a: Vec<&std::ffi::OsStr> =
-            args!["train", "--config", cfg, "--data", data, "--out", out, "--epochs", epochs]
-                .to_vec();
+        let mut a: Vec<&std::ffi::OsStr> = args![
+            "train", "--config", cfg, "--data", data, "--out", out, "--epochs", epochs, "--lr",
+            "1e-4"
+        ]
+        .to_vec();
         a.extend(SMALL.iter().map(std::ffi::OsStr::new));
         let o = depthkit(&a);
         assert!(o.status.success(), "{}", stderr(&o));

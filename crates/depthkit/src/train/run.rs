@@ -345,6 +345,19 @@ impl Trainer {
     pub fn run(mut self, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let epochs = self.config.epochs;
         progress.start(self.first_epoch, epochs, self.data.train.batches_per_epoch());
+        let untouched = self.first_epoch == 0
+            && self.progressed.history.is_empty()
+            && self.progressed.batches_done == 0;
+        if self.config.finetune.is_some() && untouched {
+            // The starting checkpoint's own score, the yardstick of the first epochs.
+            let Pass::Done(v) = self.validate(0, &EpochTraining::default(), progress)? else {
+                return Ok(self.summary(StopReason::Interrupted, 0));
+            };
+            progress.message(&format!(
+                "before fine-tuning: val loss {:.4}  val MAE(log) {:.4}  AbsRel {:.4}  δ1 {:.3}",
+                v.loss, v.mae_log, v.abs_rel, v.delta1
+            ));
+        }
         for epoch in self.first_epoch..epochs {
             let start = Instant::now();
             let Pass::Done(trained) = self.run_epoch(epoch, start, progress)? else {
