@@ -18,26 +18,21 @@ fn model(name: &str) -> PathBuf {
 
 /// Six indoor images of 70 × 56 (depths of a few metres), enough for 56² crops.
 fn dataset(dir: &Path) -> PathBuf {
-    let data = dir.join("data");
-    let o = depthkit(args![
-        "synth",
-        "--out",
-        data,
-        "--split",
-        "train",
-        "--domains",
-        "indoors",
-        "--scenes",
-        "1",
-        "--scans-per-scene",
-        "2",
-        "--images-per-scan",
-        "3",
-        "--size",
-        "70x56"
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    data
+    common::synth_train(
+        dir,
+        &[
+            "--domains",
+            "indoors",
+            "--scenes",
+            "1",
+            "--scans-per-scene",
+            "2",
+            "--images-per-scan",
+            "3",
+            "--size",
+            "70x56",
+        ],
+    )
 }
 
 const SMALL: [&str; 5] = ["--batch-size", "2", "--workers", "1", "--quiet"];

@@ -51,22 +51,18 @@ pub fn stderr(o: &Output) -> String {
 
 /// A four-image synthetic training set `<dir>/data` (64 × 48), for minuscule runs.
 pub fn tiny_dataset(dir: &Path) -> PathBuf {
+    synth_train(
+        dir,
+        &["--scenes", "1", "--scans-per-scene", "1", "--images-per-scan", "4", "--size", "64x48"],
+    )
+}
+
+/// A synthetic training split `<dir>/data` made by `depthkit synth --split train FLAGS`.
+pub fn synth_train(dir: &Path, flags: &[&str]) -> PathBuf {
     let data = dir.join("data");
-    let o = depthkit(args![
-        "synth",
-        "--out",
-        data,
-        "--split",
-        "train",
-        "--scenes",
-        "1",
-        "--scans-per-scene",
-        "1",
-        "--images-per-scan",
-        "4",
-        "--size",
-        "64x48"
-    ]);
+    let mut a: Vec<&std::ffi::OsStr> = args!["synth", "--out", data, "--split", "train"].to_vec();
+    a.extend(flags.iter().map(std::ffi::OsStr::new));
+    let o = depthkit(&a);
     assert!(o.status.success(), "{}", stderr(&o));
     data
 }

@@ -200,12 +200,7 @@ impl Adam {
     /// The optimiser state as named tensors (`adam.m.<name>`, `adam.v.<name>`), for a
     /// checkpoint; the step count is [`Adam::iterations`].
     pub fn state_tensors(&self) -> HashMap<String, Tensor> {
-        let mut out = HashMap::with_capacity(2 * self.slots.len());
-        for s in &self.slots {
-            out.insert(format!("adam.m.{}", s.name), s.m.clone());
-            out.insert(format!("adam.v.{}", s.name), s.v.clone());
-        }
-        out
+        moment_tensors(self.slots.iter(), "adam")
     }
 
     /// Restores a state saved by [`Adam::state_tensors`] and the step count.
@@ -213,27 +208,7 @@ impl Adam {
     /// # Errors
     /// If a moment is missing or has the wrong shape.
     pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>, iterations: u64) -> Result<()> {
-        let mut restored = Vec::with_capacity(self.slots.len());
-        for s in &self.slots {
-            let get = |k: String| -> Result<Tensor> {
-                let t = tensors
-                    .get(&k)
-                    .ok_or_else(|| Error::bad_input(format!("optimizer state has no {k}")))?;
-                if t.shape() != s.var.shape() {
-                    return Err(Error::bad_input(format!(
-                        "optimizer state {k} has shape {:?}, the variable {:?}",
-                        t.shape(),
-                        s.var.shape()
-                    )));
-                }
-                Ok(t.to_device(s.var.device())?.to_dtype(s.var.dtype())?)
-            };
-            restored.push((get(format!("adam.m.{}", s.name))?, get(format!("adam.v.{}", s.name))?));
-        }
-        for (s, (m, v)) in self.slots.iter_mut().zip(restored) {
-            s.m = m;
-            s.v = v;
-        }
+        restore_moments(self.slots.iter_mut(), tensors, "adam")?;
         self.iterations = iterations;
         Ok(())
     }
@@ -386,37 +361,11 @@ impl Optimizer for AdamW {
     }
 
     fn state_tensors(&self) -> HashMap<String, Tensor> {
-        let mut out = HashMap::with_capacity(2 * self.slots.len());
-        for (s, _) in &self.slots {
-            out.insert(format!("adamw.m.{}", s.name), s.m.clone());
-            out.insert(format!("adamw.v.{}", s.name), s.v.clone());
-        }
-        out
+        moment_tensors(self.slots.iter().map(|(s, _)| s), "adamw")
     }
 
     fn load_state(&mut self, tensors: &HashMap<String, Tensor>, iterations: u64) -> Result<()> {
-        let mut restored = Vec::with_capacity(self.slots.len());
-        for (s, _) in &self.slots {
-            let get = |k: String| -> Result<Tensor> {
-                let t = tensors
-                    .get(&k)
-                    .ok_or_else(|| Error::bad_input(format!("optimizer state has no {k}")))?;
-                if t.shape() != s.var.shape() {
-                    return Err(Error::bad_input(format!(
-                        "optimizer state {k} has shape {:?}, the variable {:?}",
-                        t.shape(),
-                        s.var.shape()
-                    )));
-                }
-                Ok(t.to_device(s.var.device())?.to_dtype(s.var.dtype())?)
-            };
-            restored
-                .push((get(format!("adamw.m.{}", s.name))?, get(format!("adamw.v.{}", s.name))?));
-        }
-        for ((s, _), (m, v)) in self.slots.iter_mut().zip(restored) {
-            s.m = m;
-            s.v = v;
-        }
+        restore_moments(self.slots.iter_mut().map(|(s, _)| s), tensors, "adamw")?;
         self.iterations = iterations;
         Ok(())
     }
@@ -441,6 +390,42 @@ fn adamw_fused_f32(
     g: &Tensor,
     k: StepConstants,
 ) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+    let (decay, b1, beta2, b2) = (k.decay as f32, k.b1 as f32, k.beta2 as f32, k.b2 as f32);
+    let (step_size, bc2_sqrt, eps) = (k.step_size as f32, k.bc2_sqrt as f32, k.eps as f32);
+    fused_update(slot, g, |w, g, m, v| {
+        let m = m + (g - m) * b1;
+        let v = v * beta2 + g * g * b2;
+        let denom = v.sqrt() / bc2_sqrt + eps;
+        (w * decay - step_size * (m / denom), m, v)
+    })
+}
+
+/// The same update as [`Adam::step`]'s tensor ops, element by element in one pass, for f32
+/// tensors on the CPU (`None` elsewhere): three allocations per parameter instead of a dozen.
+fn fused_f32(
+    slot: &Slot,
+    g: &Tensor,
+    c: AdamConfig,
+    lr: f64,
+    alpha: f64,
+) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+    let (b1, b2) = ((1.0 - c.beta1) as f32, (1.0 - c.beta2) as f32);
+    let (decay, alpha, eps) = ((c.weight_decay * lr) as f32, alpha as f32, c.eps as f32);
+    fused_update(slot, g, |w, g, m, v| {
+        let m = m + (g - m) * b1;
+        let v = v + (g * g - v) * b2;
+        let w = if decay > 0.0 { w - w * decay } else { w };
+        (w - (m * alpha) / (v.sqrt() + eps), m, v)
+    })
+}
+
+/// New `(weight, m, v)` of `slot` from its gradient `g`, one `update(w, g, m, v)` per element
+/// in parallel chunks, for f32 tensors on the CPU; `None` elsewhere (the caller's tensor ops).
+fn fused_update(
+    slot: &Slot,
+    g: &Tensor,
+    update: impl Fn(f32, f32, f32, f32) -> (f32, f32, f32) + Sync,
+) -> Result<Option<(Tensor, Tensor, Tensor)>> {
     use crate::ops::matmul::with_cpu_slice;
     use candle::DType;
     use rayon::prelude::*;
@@ -451,8 +436,6 @@ fn adamw_fused_f32(
     }
     let (w, g, m, v) =
         (w.contiguous()?, g.contiguous()?, slot.m.contiguous()?, slot.v.contiguous()?);
-    let (decay, b1, beta2, b2) = (k.decay as f32, k.b1 as f32, k.beta2 as f32, k.b2 as f32);
-    let (step_size, bc2_sqrt, eps) = (k.step_size as f32, k.bc2_sqrt as f32, k.eps as f32);
     let n = w.elem_count();
     let (mut w2, mut m2, mut v2) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
     with_cpu_slice(&w, |w: &[f32]| {
@@ -468,12 +451,7 @@ fn adamw_fused_f32(
                             let r = i * CHUNK..i * CHUNK + wo.len();
                             let (w, g, m, v) = (&w[r.clone()], &g[r.clone()], &m[r.clone()], &v[r]);
                             for j in 0..wo.len() {
-                                let mj = m[j] + (g[j] - m[j]) * b1;
-                                let vj = v[j] * beta2 + g[j] * g[j] * b2;
-                                let denom = vj.sqrt() / bc2_sqrt + eps;
-                                wo[j] = w[j] * decay - step_size * (mj / denom);
-                                mo[j] = mj;
-                                vo[j] = vj;
+                                (wo[j], mo[j], vo[j]) = update(w[j], g[j], m[j], v[j]);
                             }
                         })
                 })
@@ -489,61 +467,52 @@ fn adamw_fused_f32(
     )))
 }
 
-/// The same update as [`Adam::step`]'s tensor ops, element by element in one pass, for f32
-/// tensors on the CPU (`None` elsewhere): three allocations per parameter instead of a dozen.
-fn fused_f32(
-    slot: &Slot,
-    g: &Tensor,
-    c: AdamConfig,
-    lr: f64,
-    alpha: f64,
-) -> Result<Option<(Tensor, Tensor, Tensor)>> {
-    use crate::ops::matmul::with_cpu_slice;
-    use candle::DType;
-    use rayon::prelude::*;
-    let w = slot.var.as_detached_tensor();
-    let all_f32 = [&w, g, &slot.m, &slot.v].iter().all(|t| t.dtype() == DType::F32);
-    if !all_f32 || !matches!(w.device(), candle::Device::Cpu) || g.shape() != w.shape() {
-        return Ok(None);
+/// The moments of `slots` as named tensors (`<prefix>.m.<name>`, `<prefix>.v.<name>`).
+fn moment_tensors<'a>(
+    slots: impl Iterator<Item = &'a Slot>,
+    prefix: &str,
+) -> HashMap<String, Tensor> {
+    let mut out = HashMap::new();
+    for s in slots {
+        out.insert(format!("{prefix}.m.{}", s.name), s.m.clone());
+        out.insert(format!("{prefix}.v.{}", s.name), s.v.clone());
     }
-    let (w, g, m, v) =
-        (w.contiguous()?, g.contiguous()?, slot.m.contiguous()?, slot.v.contiguous()?);
-    let (b1, b2) = ((1.0 - c.beta1) as f32, (1.0 - c.beta2) as f32);
-    let (decay, alpha, eps) = ((c.weight_decay * lr) as f32, alpha as f32, c.eps as f32);
-    let n = w.elem_count();
-    let (mut w2, mut m2, mut v2) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
-    with_cpu_slice(&w, |w: &[f32]| {
-        with_cpu_slice(&g, |g: &[f32]| {
-            with_cpu_slice(&m, |m: &[f32]| {
-                with_cpu_slice(&v, |v: &[f32]| {
-                    const CHUNK: usize = 1 << 14;
-                    w2.par_chunks_mut(CHUNK)
-                        .zip(m2.par_chunks_mut(CHUNK))
-                        .zip(v2.par_chunks_mut(CHUNK))
-                        .enumerate()
-                        .for_each(|(i, ((wo, mo), vo))| {
-                            let r = i * CHUNK..i * CHUNK + wo.len();
-                            let (w, g, m, v) = (&w[r.clone()], &g[r.clone()], &m[r.clone()], &v[r]);
-                            for j in 0..wo.len() {
-                                let mj = m[j] + (g[j] - m[j]) * b1;
-                                let vj = v[j] + (g[j] * g[j] - v[j]) * b2;
-                                let wj = if decay > 0.0 { w[j] - w[j] * decay } else { w[j] };
-                                wo[j] = wj - (mj * alpha) / (vj.sqrt() + eps);
-                                mo[j] = mj;
-                                vo[j] = vj;
-                            }
-                        })
-                })
-            })
-        })
-    })????;
-    let shape = w.shape();
-    let dev = w.device();
-    Ok(Some((
-        Tensor::from_vec(w2, shape, dev)?,
-        Tensor::from_vec(m2, shape, dev)?,
-        Tensor::from_vec(v2, shape, dev)?,
-    )))
+    out
+}
+
+/// Restores the moments [`moment_tensors`] saved, all or none.
+///
+/// # Errors
+/// A moment is missing or has the wrong shape.
+fn restore_moments<'a>(
+    slots: impl Iterator<Item = &'a mut Slot>,
+    tensors: &HashMap<String, Tensor>,
+    prefix: &str,
+) -> Result<()> {
+    let slots: Vec<&mut Slot> = slots.collect();
+    let mut restored = Vec::with_capacity(slots.len());
+    for s in &slots {
+        let get = |k: String| -> Result<Tensor> {
+            let t = tensors
+                .get(&k)
+                .ok_or_else(|| Error::bad_input(format!("optimizer state has no {k}")))?;
+            if t.shape() != s.var.shape() {
+                return Err(Error::bad_input(format!(
+                    "optimizer state {k} has shape {:?}, the variable {:?}",
+                    t.shape(),
+                    s.var.shape()
+                )));
+            }
+            Ok(t.to_device(s.var.device())?.to_dtype(s.var.dtype())?)
+        };
+        restored
+            .push((get(format!("{prefix}.m.{}", s.name))?, get(format!("{prefix}.v.{}", s.name))?));
+    }
+    for (s, (m, v)) in slots.into_iter().zip(restored) {
+        s.m = m;
+        s.v = v;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
