@@ -310,3 +310,86 @@ fn non_finite_predictions_are_an_error_or_masked_and_counted() {
     assert_eq!(masked, [2], "{report}");
     assert!(report["overall"]["abs_rel"].as_f64().unwrap().is_finite(), "{report}");
 }
+
+#[test]
+fn sequences_are_scored_by_the_video_protocol() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("seqs");
+    let o = depthkit_in(
+        tmp.path(),
+        args![
+            "synth",
+            "--sequence",
+            "4",
+            "--out",
+            data,
+            "--scenes",
+            "1",
+            "--scans-per-scene",
+            "1",
+            "--size",
+            "28x21"
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("2 sequence(s) of 4 frames"), "{}", stderr(&o));
+    let report = tmp.path().join("r.json");
+    let o = depthkit_in(
+        tmp.path(),
+        args!["eval", "--data", data, "--model", tiny_model(), "--report", report],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("video protocol: 2 sequence(s), 8 frame(s)"), "{}", stderr(&o));
+    assert!(stdout(&o).contains("TAE"), "{}", stdout(&o));
+    let r = read_report(&report);
+    let seqs = r["video"]["sequences"].as_array().unwrap();
+    assert_eq!(seqs.len(), 2);
+    assert!(r["video"]["tae"].as_f64().unwrap() > 0.0);
+    // One fit per sequence: every frame of the first carries its scale.
+    let s0 = seqs[0]["scale"].as_f64().unwrap();
+    let frames: Vec<&Value> = r["images"].as_array().unwrap().iter().take(4).collect();
+    assert!(frames.iter().all(|f| f["scale"].as_f64() == Some(s0)));
+
+    // --protocol image scores the same frames one by one; --subset is refused for video.
+    let o = depthkit_in(
+        tmp.path(),
+        args![
+            "eval",
+            "--data",
+            data,
+            "--model",
+            tiny_model(),
+            "--report",
+            report,
+            "--overwrite",
+            "--protocol",
+            "image",
+            "--quiet"
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(read_report(&report).get("video").is_none());
+    let o = depthkit_in(
+        tmp.path(),
+        args![
+            "eval",
+            "--data",
+            data,
+            "--model",
+            tiny_model(),
+            "--report",
+            report,
+            "--overwrite",
+            "--subset",
+            "val"
+        ],
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--protocol image"), "{}", stderr(&o));
+    // --sequence with --images-per-scan is a flag error.
+    let o = depthkit_in(
+        tmp.path(),
+        args!["synth", "--sequence", "4", "--images-per-scan", "2", "--out", tmp.path().join("x")],
+    );
+    assert_eq!(o.status.code(), Some(2));
+}

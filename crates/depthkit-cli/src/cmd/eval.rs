@@ -16,7 +16,8 @@ use crate::Outcome;
 /// The flags of `depthkit eval` (its help text is the `Eval` variant's doc in `main.rs`).
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Dataset folder: the DIODE root, a split (val/) or one domain (val/indoors).
+    /// Dataset folder: the DIODE root, a split (val/) or one domain (val/indoors); or a folder
+    /// of sequences (`depthkit synth --sequence`), scored by --protocol video.
     #[arg(long, value_name = "DIR", required_unless_present = "stereo")]
     pub data: Option<PathBuf>,
 
@@ -83,6 +84,15 @@ pub struct EvalArgs {
     #[arg(long, value_enum, default_value = "auto")]
     pub align: AlignArg,
 
+    /// image: every image alone (one alignment per image); video: the sequences below --data
+    /// (each a folder with a sequence.json, as `depthkit synth --sequence` writes), with one
+    /// alignment per sequence over all its frames, the per-frame metrics and the temporal
+    /// alignment error TAE (Video Depth Anything's benchmark: each frame's aligned depth
+    /// reprojected into the next with the true poses, both ways; docs/video.md); auto: video
+    /// when --data holds a sequence.json.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub protocol: ProtocolArg,
+
     /// Smallest scored ground-truth depth, metres (DIODE's scanner range starts at 0.6 m).
     #[arg(long, default_value_t = 0.6, value_name = "M")]
     pub min_depth: f32,
@@ -147,6 +157,17 @@ pub enum SubsetArg {
     Train,
     /// The validation part of the seeded split.
     Val,
+}
+
+/// `--protocol`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProtocolArg {
+    /// video when --data holds a sequence.json, else image.
+    Auto,
+    /// One alignment per image.
+    Image,
+    /// One alignment per sequence, and the TAE.
+    Video,
 }
 
 /// `--align`.
@@ -232,6 +253,15 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
     })?;
     let load_time = load_start.elapsed();
 
+    let video = match args.protocol {
+        ProtocolArg::Video => true,
+        ProtocolArg::Image => false,
+        ProtocolArg::Auto => depthkit::data::sequence::has_sequences(data),
+    };
+    if video {
+        return run_video(&args, data, range, &domains, source.as_ref(), worst_file.as_deref());
+    }
+
     let defaults = Selection::default();
     let (run_val_split, run_seed) =
         source.split_defaults().unwrap_or((defaults.val_split, defaults.seed));
@@ -302,6 +332,75 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
         let drawn = worst::write_worst_figure(&report, &samples, source.as_ref(), n, path)
             .with_context(|| format!("drawing the worst images into {}", path.display()))?;
         eprintln!("worst {drawn} image(s) by AbsRel drawn in {}", path.display());
+    }
+    Ok(Outcome::Success)
+}
+
+/// `depthkit eval` under the video protocol: the sequences below `data`.
+fn run_video(
+    args: &EvalArgs,
+    data: &Path,
+    range: DepthRange,
+    domains: &[Domain],
+    source: &dyn runner::DepthSource,
+    worst_file: Option<&Path>,
+) -> anyhow::Result<Outcome> {
+    anyhow::ensure!(
+        args.subset == SubsetArg::All && args.val_split.is_none(),
+        "--subset and --val-split choose images of the image protocol; the video protocol \
+         scores whole sequences (pass --protocol image to score frames one by one)"
+    );
+    let mut seqs = depthkit::data::sequence::find_sequences(data)
+        .with_context(|| format!("reading the sequences in {}", data.display()))?;
+    anyhow::ensure!(
+        !seqs.is_empty(),
+        "{}: no sequence.json found (the video protocol scores `depthkit synth --sequence` \
+         folders)",
+        depthkit::fsutil::shown(data)
+    );
+    if !domains.is_empty() {
+        seqs.retain(|s| domains.contains(&s.domain));
+        anyhow::ensure!(!seqs.is_empty(), "no sequence of the --domains asked for");
+    }
+    let frames: usize = seqs.iter().map(|s| s.frames.len()).sum();
+    if !args.quiet {
+        eprintln!(
+            "video protocol: {} sequence(s), {frames} frame(s); one alignment per sequence",
+            seqs.len()
+        );
+    }
+    let mut opts = EvalOptions::new(data);
+    opts.range = range;
+    opts.align = args.align.into();
+    opts.nonfinite = match args.nonfinite {
+        NonFiniteArg::Error => NonFinite::Error,
+        NonFiniteArg::Mask => NonFinite::Mask,
+    };
+    opts.domains = domains.iter().map(|d| d.as_str().to_string()).collect();
+    let progress = common::progress_bar(frames as u64, "eval", args.quiet);
+    let start = Instant::now();
+    let result = depthkit::eval::evaluate_sequences(&seqs, source, &opts, |n| {
+        progress.set_position(n as u64)
+    });
+    progress.finish_and_clear();
+    let report = result?;
+    report.write_json(&args.report)?;
+    print!("{}", report.format_table());
+    eprintln!(
+        "{} frame(s) of {} sequence(s) scored in {:.2} s ({}); report written to {}",
+        report.overall.n_images,
+        seqs.len(),
+        start.elapsed().as_secs_f64(),
+        source.id(),
+        args.report.display()
+    );
+    if let (Some(n), Some(path)) = (args.worst, worst_file) {
+        let samples: Vec<_> =
+            seqs.iter().flat_map(|s| s.frames.iter().map(|f| f.sample.clone())).collect();
+        let n = usize::try_from(n).unwrap_or(usize::MAX);
+        let drawn = worst::write_worst_figure(&report, &samples, source, n, path)
+            .with_context(|| format!("drawing the worst images into {}", path.display()))?;
+        eprintln!("worst {drawn} frame(s) by AbsRel drawn in {}", path.display());
     }
     Ok(Outcome::Success)
 }

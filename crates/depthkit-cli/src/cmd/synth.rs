@@ -45,6 +45,15 @@ pub struct SynthArgs {
     #[arg(long, default_value = "1024x768", value_name = "WxH", value_parser = parse_size)]
     pub size: (usize, usize),
 
+    /// Render video sequences instead of DIODE scans: each scan becomes a smooth camera path
+    /// of N frames (N >= 2) through its scene, written as
+    /// <domain>/scene_XXXXX/seq_XXXXX/ with the DIODE files of every frame and a
+    /// sequence.json holding the intrinsics K and each frame's camera-to-world pose (format:
+    /// docs/video.md). `depthkit eval --data` on such a folder scores the video protocol
+    /// (one alignment per sequence, temporal alignment error).
+    #[arg(long, value_name = "N", conflicts_with = "images_per_scan")]
+    pub sequence: Option<usize>,
+
     /// Random seed: the same seed always gives byte-identical files.
     #[arg(long, default_value_t = 42, value_name = "S")]
     pub seed: u64,
@@ -69,6 +78,9 @@ pub fn run(args: SynthArgs) -> anyhow::Result<crate::Outcome> {
         .map(|d| d.parse::<Domain>())
         .collect::<Result<Vec<_>, _>>()
         .context("parsing --domains")?;
+    if let Some(frames) = args.sequence {
+        return run_sequences(args, domains, frames);
+    }
     let cfg = SynthConfig {
         out: args.out,
         split: args.split,
@@ -89,6 +101,41 @@ pub fn run(args: SynthArgs) -> anyhow::Result<crate::Outcome> {
         "wrote {} samples ({} files, {}x{}, {:.1}% valid depth) to {} in {:.1} s",
         report.samples,
         report.samples * 3,
+        cfg.width,
+        cfg.height,
+        100.0 * report.valid_fraction,
+        report.out.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(crate::Outcome::Success)
+}
+
+/// `depthkit synth --sequence N`.
+fn run_sequences(
+    args: SynthArgs,
+    domains: Vec<Domain>,
+    frames: usize,
+) -> anyhow::Result<crate::Outcome> {
+    let cfg = depthkit::data::synth::SequenceConfig {
+        out: args.out,
+        split: args.split,
+        domains,
+        scenes: args.scenes,
+        sequences_per_scene: args.scans_per_scene,
+        frames,
+        width: args.size.0,
+        height: args.size.1,
+        seed: args.seed,
+    };
+    cfg.validate().context("invalid synth options")?;
+    let start = Instant::now();
+    let report = depthkit::data::synth::generate_sequences(&cfg)
+        .with_context(|| format!("generating synthetic sequences in {}", cfg.out.display()))?;
+    eprintln!(
+        "wrote {} sequence(s) of {} frames ({} files, {}x{}, {:.1}% valid depth) to {} in {:.1} s",
+        report.sequences,
+        frames,
+        report.frames * 3 + report.sequences,
         cfg.width,
         cfg.height,
         100.0 * report.valid_fraction,

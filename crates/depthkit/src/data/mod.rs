@@ -11,7 +11,10 @@
 //! - [`augment`]: the colour augmentation (Monodepth2's colour jitter and an RGB channel
 //!   permutation), drawn per sample from the loader's seed.
 //! - `figure`: the tutorial's three-panel figure of a sample (`depthkit show`).
-//! - [`synth`]: a ray-cast renderer that writes DIODE-format data (`depthkit synth`).
+//! - [`synth`]: a ray-cast renderer that writes DIODE-format data (`depthkit synth`), and
+//!   video sequences with camera poses (`depthkit synth --sequence`).
+//! - [`sequence`]: a video sequence's `sequence.json` (intrinsics, one camera-to-world pose
+//!   per frame) over DIODE-format frames; opened, checked, found below a folder.
 //! - [`bench`](mod@bench): samples per second of the preprocessing path (for `depthkit bench`).
 //!
 //! # The training definition, in one place
@@ -43,6 +46,7 @@ pub mod bench;
 pub mod diode;
 pub(crate) mod figure;
 pub(crate) mod loader;
+pub mod sequence;
 pub mod synth;
 pub mod target;
 

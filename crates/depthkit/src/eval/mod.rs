@@ -9,6 +9,8 @@
 //! - `resize`: [`resize_bilinear`], used when a prediction is not at the ground-truth size.
 //! - [`report`]: [`EvalReport`], its JSON and its table.
 //! - `baseline`: a training run against the mean-log-depth baseline ([`evaluate_samples`]).
+//! - [`video`]: the video protocol over `sequence.json` sequences ([`evaluate_sequences`]: one
+//!   alignment per sequence) and [`temporal`], the temporal alignment error (TAE).
 //!
 //! [`evaluate`] ties them together over a stream of [`EvalSample`]s: for each image it resizes
 //! the prediction to the ground truth, aligns it, scores it, and accumulates per domain and
@@ -44,6 +46,8 @@ mod options;
 pub mod report;
 pub(crate) mod resize;
 pub mod runner;
+pub mod temporal;
+pub mod video;
 pub mod worst;
 
 use std::borrow::Cow;
@@ -57,8 +61,11 @@ pub use crate::metrics::{
 pub use align::{align, AlignMode, AlignedPrediction, Alignment, PredKind};
 pub use baseline::{evaluate_samples, mean_log_depth, Evaluation};
 pub use options::{EvalOptions, NonFinite};
-pub use report::{EvalReport, ImageResult, SilogConvention, SkippedImage, Summary};
+pub use report::{
+    EvalReport, ImageResult, SequenceResult, SilogConvention, SkippedImage, Summary, VideoSummary,
+};
 pub use resize::resize_bilinear;
+pub use video::evaluate_sequences;
 
 use crate::{Error, Result};
 
@@ -248,6 +255,19 @@ where
         done += 1;
         progress(done);
     }
+    finish_report(opts, alignment, overall, domains, images, skipped, done)
+}
+
+/// The report of `done` scored samples from their accumulators.
+fn finish_report(
+    opts: &EvalOptions,
+    alignment: Alignment,
+    overall: MetricAccumulator,
+    domains: BTreeMap<String, MetricAccumulator>,
+    images: Vec<ImageResult>,
+    skipped: Vec<SkippedImage>,
+    done: usize,
+) -> Result<EvalReport> {
     if done == 0 {
         return Err(Error::dataset(
             &opts.dataset,
@@ -282,6 +302,7 @@ where
         per_domain,
         images,
         skipped,
+        video: None,
     })
 }
 

@@ -103,6 +103,36 @@ impl Default for SilogConvention {
     }
 }
 
+/// What the video protocol adds to an [`EvalReport`] (its `video` object in JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VideoSummary {
+    /// How the sequences were scored, in words.
+    pub protocol: String,
+    /// The mean TAE over the sequences that have one (two frames or more), ×100.
+    pub tae: Option<f64>,
+    /// One row per sequence, in path order.
+    pub sequences: Vec<SequenceResult>,
+}
+
+/// One scored sequence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SequenceResult {
+    /// Its folder below the dataset folder.
+    pub name: String,
+    /// Its domain.
+    pub domain: String,
+    /// Frames scored (with a valid pixel).
+    pub frames: usize,
+    /// The sequence's one fitted scale (in the alignment's space).
+    pub scale: f64,
+    /// The sequence's one fitted shift.
+    pub shift: f64,
+    /// The mean over its frames of the per-frame metrics.
+    pub metrics: Option<DepthMetrics>,
+    /// Its temporal alignment error (×100), `None` for a single frame.
+    pub tae: Option<f64>,
+}
+
 /// The result of an evaluation (see the [module docs](self) for the JSON layout).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalReport {
@@ -132,6 +162,9 @@ pub struct EvalReport {
     pub images: Vec<ImageResult>,
     /// Images that had no valid pixel.
     pub skipped: Vec<SkippedImage>,
+    /// The video protocol's per-sequence results and TAE, when sequences were scored.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub video: Option<VideoSummary>,
 }
 
 impl EvalReport {
@@ -228,6 +261,36 @@ impl EvalReport {
             for (domain, s) in &self.per_domain {
                 row(&mut out, &format!("  {domain}"), s, pooled);
             }
+        }
+        if let Some(v) = &self.video {
+            let _ =
+                writeln!(out, "\nvideo protocol: one {} alignment per sequence", self.alignment);
+            let _ = writeln!(
+                out,
+                "{:<40}{:>8}{:>10}{:>10}{:>10}",
+                "sequence", "frames", "AbsRel", "δ<1.25", "TAE"
+            );
+            let num = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.4}"));
+            for s in &v.sequences {
+                let _ = writeln!(
+                    out,
+                    "{:<40}{:>8}{:>10}{:>10}{:>10}",
+                    s.name,
+                    s.frames,
+                    num(s.metrics.map(|m| m.abs_rel)),
+                    num(s.metrics.map(|m| m.d1)),
+                    num(s.tae)
+                );
+            }
+            let _ = writeln!(
+                out,
+                "{:<40}{:>8}{:>10}{:>10}{:>10}",
+                "mean over sequences (TAE)",
+                v.sequences.len(),
+                "",
+                "",
+                num(v.tae)
+            );
         }
         if !self.skipped.is_empty() {
             let _ = writeln!(out, "\nskipped {} image(s):", self.skipped.len());

@@ -49,6 +49,32 @@ impl Camera {
         Camera { o, forward, right, up, k }
     }
 
+    /// The camera-to-world pose in the frame `sequence.json` uses: the camera's axes are
+    /// OpenCV's (x right, y down, z forward), the world is the renderer's with y negated
+    /// (y down), so that the rotation is proper (the renderer's camera basis `right, −up,
+    /// forward` is left-handed in its y-up world).
+    pub(super) fn camera_to_world(&self) -> [[f64; 4]; 4] {
+        let f = |v: V3| [f64::from(v.x), -f64::from(v.y), f64::from(v.z)];
+        let (x, y, z, t) = (f(self.right), f(-self.up), f(self.forward), f(self.o));
+        let mut p = [[0.0; 4]; 4];
+        for i in 0..3 {
+            p[i] = [x[i], y[i], z[i], t[i]];
+        }
+        p[3][3] = 1.0;
+        p
+    }
+
+    /// The intrinsics in OpenCV's convention (pixel centres at integer coordinates): the
+    /// renderer's rays go through `u + ½`, so its principal point moves by half a pixel.
+    pub(super) fn opencv_k(&self) -> [[f64; 3]; 3] {
+        let k = self.k;
+        [
+            [f64::from(k.fx), 0.0, f64::from(k.cx) - 0.5],
+            [0.0, f64::from(k.fy), f64::from(k.cy) - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
+    }
+
     /// The ray through pixel centre `(u, v)`, scaled so that its forward component is 1.
     pub(super) fn ray(&self, u: usize, v: usize) -> V3 {
         let x = (u as f32 + 0.5 - self.k.cx) / self.k.fx;

@@ -91,7 +91,7 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthReport> {
     })
 }
 
-fn check_empty_output(out: &Path) -> Result<()> {
+pub(super) fn check_empty_output(out: &Path) -> Result<()> {
     match std::fs::metadata(out) {
         Ok(m) if !m.is_dir() => Err(Error::dataset(out, "output path exists and is not a folder")),
         Ok(_) => {

@@ -140,6 +140,7 @@ pub(super) fn indoor_scene(rng: &mut ChaCha8Rng) -> Scene {
         range: INDOOR_RANGE,
         // Stand in the middle half of the room, so that views see the room and not one wall.
         stand: (v3(w * 0.25, 1.2, dp * 0.25), v3(w * 0.75, 1.75, dp * 0.75)),
+        roam: (v3(0.5, 1.1, 0.5), v3(w - 0.5, 1.85, dp - 0.5)),
         cloud_seed: 0,
     }
 }

@@ -28,6 +28,10 @@
 //! `<out>/<split>/<domain>/scene_SSSSS/scan_MMMMM/SSSSS_MMMMM_<domain>_KKK_000{.png,_depth.npy,
 //! _depth_mask.npy}`, with scene and scan numbers unique across domains, as in DIODE.
 //!
+//! # Sequences
+//! [`generate_sequences`] renders camera paths through the same scenes instead of scans: see
+//! `sequence` and `docs/video.md`.
+//!
 //! # Files
 //! [`generate()`] (the tree, the seeds, the layout) renders each view ([`render_view`]) and
 //! writes it ([`write_render`]). A view is a scene from `indoor` or `outdoor` (built from
@@ -44,6 +48,7 @@ mod math;
 mod outdoor;
 mod render;
 mod scene;
+mod sequence;
 mod texture;
 mod write;
 
@@ -53,4 +58,5 @@ pub use generate::{generate, SynthReport};
 pub use indoor::INDOOR_RANGE;
 pub use outdoor::OUTDOOR_RANGE;
 pub use render::{render_view, Render};
+pub use sequence::{generate_sequences, SequenceConfig, SequenceReport};
 pub use write::write_render;

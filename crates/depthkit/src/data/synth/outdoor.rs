@@ -105,6 +105,7 @@ pub(super) fn outdoor_scene(rng: &mut ChaCha8Rng) -> Scene {
         haze: range(rng, 250.0, 1500.0),
         range: OUTDOOR_RANGE,
         stand: (v3(road_x - road_half - 3.0, 1.4, -3.0), v3(road_x + road_half + 3.0, 2.2, 3.0)),
+        roam: (v3(road_x - road_half - 3.0, 1.4, -60.0), v3(road_x + road_half + 3.0, 2.2, 60.0)),
         cloud_seed: rng::below(rng, 1 << 30) as u32,
     }
 }

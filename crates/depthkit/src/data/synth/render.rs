@@ -166,6 +166,7 @@ mod tests {
             haze: f32::INFINITY,
             range: 50.0,
             stand: (v3(0.0, 0.0, 0.0), v3(0.0, 0.0, 0.0)),
+            roam: (v3(0.0, 0.0, 0.0), v3(0.0, 0.0, 0.0)),
             cloud_seed: 0,
         };
         let cam = Camera::new(v3(0.0, 1.0, 0.0), 0.0, 0.0, 0.0, Intrinsics::diode(32, 24));

@@ -29,6 +29,8 @@ pub(super) struct Scene {
     pub(super) range: f32,
     /// Where cameras may stand: (min corner, max corner) in x/z, and the height range.
     pub(super) stand: (V3, V3),
+    /// Where a moving camera may go (`depthkit synth --sequence`): a box, as `stand`.
+    pub(super) roam: (V3, V3),
     pub(super) cloud_seed: u32,
 }
 
@@ -58,16 +60,20 @@ impl Scene {
         let mut best = v3((lo.x + hi.x) * 0.5, lo.y, (lo.z + hi.z) * 0.5);
         for _ in 0..64 {
             let p = v3(range(rng, lo.x, hi.x), range(rng, lo.y, hi.y), range(rng, lo.z, hi.z));
-            let free = self.objects.iter().all(|o| match o.shape {
-                Shape::Plane { .. } => true,
-                _ => (p - o.bound.0).len() > o.bound.1 + 0.35,
-            });
-            if free {
+            if self.is_free(p) {
                 best = p;
                 break;
             }
         }
         (best, range(rng, 0.0, 2.0 * PI))
+    }
+
+    /// True when `p` is clear of every object's bounding sphere (planes aside) by 35 cm.
+    pub(super) fn is_free(&self, p: V3) -> bool {
+        self.objects.iter().all(|o| match o.shape {
+            Shape::Plane { .. } => true,
+            _ => (p - o.bound.0).len() > o.bound.1 + 0.35,
+        })
     }
 
     pub(super) fn sky(&self, d: V3) -> V3 {
