@@ -38,6 +38,8 @@
 //! - [`device`]: CPU / CUDA / Metal choice.
 //! - [`fsutil`]: atomic writes; no output is ever half-written.
 //! - [`error`]: the typed [`Error`] every fallible function returns.
+//! - [`video`]: stable depth for videos: per-frame alignment to a running reference, one
+//!   colour range per video, frames in natural order.
 //! - [`stereo`]: stereo matching (semi-global matching), calibration, PFM, Middlebury metrics.
 //! - [`predictor`]: [`Predictor`], Depth Anything or a training run behind one `predict`.
 //! - [`geometry`]: cameras (pixels, FOV, JSON, COLMAP, EXIF), point clouds, PLY, and the robust
@@ -66,6 +68,7 @@ pub mod run_dir;
 pub mod stereo;
 pub mod train;
 pub mod transform;
+pub mod video;
 pub mod viz;
 pub mod weights;
 

@@ -7,6 +7,7 @@ pub mod common;
 pub mod demo;
 pub mod eval;
 pub mod predict;
+pub mod predict_video;
 pub mod runlist;
 pub mod serve;
 pub mod show;

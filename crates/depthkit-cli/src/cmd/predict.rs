@@ -182,6 +182,34 @@ pub struct PredictArgs {
     #[arg(long, value_name = "M", requires = "align_to", help_heading = "Metric depth")]
     pub align_scale: Option<f64>,
 
+    /// Each INPUT is a folder holding the frames of one video (images, in natural order of
+    /// their names: frame2 before frame10). Per frame: <stem>.npy, <stem>.png and
+    /// <stem>_color.png (--color, default spectral), with --png16 and --side-by-side as for
+    /// images, and video.json (the per-frame fits, the colour range). For a relative model the
+    /// depth is stable by default: each frame's prediction is aligned in disparity to a running
+    /// reference (one robust scale and shift per frame) and all 8-bit images share the video's
+    /// colour range; see docs/video.md. One input writes into --out, several into
+    /// --out/<folder name>.
+    #[arg(long, help_heading = "Video")]
+    pub video: bool,
+
+    /// With --video: stable (align every frame to the running reference; metric models by a
+    /// scale alone), independent (every frame on its own, coloured by its own min-max: the
+    /// flickering behaviour of per-image tools), or auto: stable for relative models,
+    /// independent for metric ones (their metres are the model's own).
+    #[arg(long, value_enum, default_value = "auto", requires = "video", help_heading = "Video")]
+    pub temporal: TemporalArg,
+
+    /// With --video: the same as --temporal independent.
+    #[arg(long, requires = "video", conflicts_with = "temporal", help_heading = "Video")]
+    pub independent_frames: bool,
+
+    /// With --video, for measurements: use a metric model as a relative one, each frame's
+    /// disparity (1 / depth) min-max normalised to [0, 1], as a relative model's output is
+    /// known only up to a scale and shift of its own per frame (docs/video.md).
+    #[arg(long, requires = "video", help_heading = "Video")]
+    pub as_relative: bool,
+
     #[command(flatten)]
     pub device: DeviceArgs,
 
@@ -191,6 +219,17 @@ pub struct PredictArgs {
     /// Do not show a progress bar.
     #[arg(long, short)]
     pub quiet: bool,
+}
+
+/// `--temporal`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TemporalArg {
+    /// stable for relative models, independent for metric ones.
+    Auto,
+    /// Align every frame to the running reference.
+    Stable,
+    /// Every frame on its own.
+    Independent,
 }
 
 /// One input image and where its outputs go.
@@ -391,6 +430,9 @@ fn with_suffix(base: &Path, suffix: &str) -> PathBuf {
 }
 
 pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
+    if args.video {
+        return crate::cmd::predict_video::run(args);
+    }
     let device = args.device.device()?;
     let precision = args.dtype.precision();
     let out_canon = common::check_out_dir(&args.out, "--out")?;
