@@ -520,18 +520,17 @@ mod tests {
     use super::*;
     use candle::{DType, Device};
 
-    #[test]
-    fn fused_f32_step_matches_the_f64_tensor_ops() {
-        // The f32 CPU path (one fused pass) against the generic tensor ops in f64.
+    /// The largest difference between an optimiser's f32 CPU path (one fused pass) and its
+    /// generic tensor ops in f64, over three steps of `sum(w³)` on 40 000 weights.
+    fn fused_f32_against_f64(make: impl Fn(Var) -> Box<dyn Optimizer>) -> f64 {
         let dev = Device::Cpu;
         let w0: Vec<f64> = (0..40_000).map(|i| ((i * 7919) % 1000) as f64 / 250.0 - 2.0).collect();
-        let cfg = AdamConfig { weight_decay: 0.01, ..Default::default() };
         let run = |dtype: DType| -> Vec<f64> {
             let var = Var::from_tensor(
                 &Tensor::new(w0.as_slice(), &dev).unwrap().to_dtype(dtype).unwrap(),
             )
             .unwrap();
-            let mut opt = Adam::new(vec![("w".into(), var.clone())], cfg).unwrap();
+            let mut opt = make(var.clone());
             for _ in 0..3 {
                 let loss = var.as_tensor().powf(3.0).unwrap().sum_all().unwrap();
                 opt.step(&loss.backward().unwrap()).unwrap();
@@ -539,7 +538,14 @@ mod tests {
             var.as_tensor().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()
         };
         let (f32_path, f64_path) = (run(DType::F32), run(DType::F64));
-        let worst = f32_path.iter().zip(&f64_path).map(|(a, b)| (a - b).abs()).fold(0f64, f64::max);
+        f32_path.iter().zip(&f64_path).map(|(a, b)| (a - b).abs()).fold(0f64, f64::max)
+    }
+
+    #[test]
+    fn fused_f32_step_matches_the_f64_tensor_ops() {
+        let cfg = AdamConfig { weight_decay: 0.01, ..Default::default() };
+        let worst =
+            fused_f32_against_f64(|v| Box::new(Adam::new(vec![("w".into(), v)], cfg).unwrap()));
         assert!(worst < 1e-6, "max |f32 fused − f64| = {worst:e}");
     }
 
@@ -635,22 +641,9 @@ mod tests {
             }
         }
         // The fused f32 path agrees with the tensor ops in f64.
-        let run = |dtype: DType| -> Vec<f64> {
-            let w0: Vec<f64> =
-                (0..40_000).map(|i| ((i * 7919) % 1000) as f64 / 250.0 - 2.0).collect();
-            let var = Var::from_tensor(
-                &Tensor::new(w0.as_slice(), &dev).unwrap().to_dtype(dtype).unwrap(),
-            )
-            .unwrap();
-            let mut opt = AdamW::new(vec![("w".into(), var.clone(), 3.0)], cfg).unwrap();
-            for _ in 0..3 {
-                let loss = var.as_tensor().powf(3.0).unwrap().sum_all().unwrap();
-                opt.step(&loss.backward().unwrap()).unwrap();
-            }
-            var.as_tensor().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()
-        };
-        let (f32_path, f64_path) = (run(DType::F32), run(DType::F64));
-        let worst = f32_path.iter().zip(&f64_path).map(|(a, b)| (a - b).abs()).fold(0f64, f64::max);
+        let worst = fused_f32_against_f64(|v| {
+            Box::new(AdamW::new(vec![("w".into(), v, 3.0)], cfg).unwrap())
+        });
         assert!(worst < 1e-6, "max |f32 fused − f64| = {worst:e}");
         // State round trip.
         let state = opt.state_tensors();
