@@ -57,6 +57,16 @@ pub struct SynthArgs {
     /// Random seed: the same seed always gives byte-identical files.
     #[arg(long, default_value_t = 42, value_name = "S")]
     pub seed: u64,
+
+    /// Also render each view's right view: the same scene from the camera moved BASELINE_M
+    /// metres (0 < B <= 0.35, the clearance
+    /// the scenes keep around each camera) along its own x axis (a rectified pair: a point at depth Z in the
+    /// left view is seen fx*B/Z pixels further left in the right one). The right views, with
+    /// their own depth and mask for evaluation, go to <out>/right/<split>/... under the same
+    /// names; the baseline and intrinsics to <out>/stereo.json. The left views are the files
+    /// written without --stereo.
+    #[arg(long, value_name = "BASELINE_M")]
+    pub stereo: Option<f32>,
 }
 
 /// Parses `WIDTHxHEIGHT`, e.g. `256x192`.
@@ -94,13 +104,17 @@ pub fn run(args: SynthArgs) -> anyhow::Result<crate::Outcome> {
     };
     cfg.validate().context("invalid synth options")?;
     let start = Instant::now();
-    let report = depthkit::data::generate(&cfg).with_context(|| {
-        format!("generating a synthetic DIODE dataset in {}", cfg.out.display())
-    })?;
+    let report = match args.stereo {
+        None => depthkit::data::generate(&cfg),
+        Some(b) => depthkit::data::generate_stereo(&cfg, b),
+    }
+    .with_context(|| format!("generating a synthetic DIODE dataset in {}", cfg.out.display()))?;
+    let views = if args.stereo.is_some() { 2 } else { 1 };
     eprintln!(
-        "wrote {} samples ({} files, {}x{}, {:.1}% valid depth) to {} in {:.1} s",
+        "wrote {} {}samples ({} files, {}x{}, {:.1}% valid depth) to {} in {:.1} s",
         report.samples,
-        report.samples * 3,
+        if views == 2 { "stereo " } else { "" },
+        report.samples * 3 * views + usize::from(views == 2),
         cfg.width,
         cfg.height,
         100.0 * report.valid_fraction,

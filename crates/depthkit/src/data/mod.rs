@@ -57,7 +57,7 @@ pub use augment::{ColorAugment, ColorParams};
 pub use diode::{load_raw, split, DiodeIndex, Domain, RawSample, Sample, ScanOptions, Warning};
 pub use figure::sample_figure;
 pub use loader::{BadSamplePolicy, Batch, Epoch, Loader, LoaderConfig, SkippedSample, TargetKind};
-pub use synth::{generate, SynthConfig, SynthReport};
+pub use synth::{generate, generate_stereo, StereoRig, SynthConfig, SynthReport};
 pub use target::{load_sample, preprocess, Example, PreprocessConfig};
 
 /// Default seed for every shuffle in this module (the tutorial's `random_state=42`).

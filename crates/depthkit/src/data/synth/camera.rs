@@ -29,6 +29,7 @@ impl Intrinsics {
     }
 }
 
+#[derive(Clone, Copy)]
 pub(super) struct Camera {
     pub(super) o: V3,
     pub(super) forward: V3,
@@ -73,6 +74,11 @@ impl Camera {
             [0.0, f64::from(k.fy), f64::from(k.cy) - 0.5],
             [0.0, 0.0, 1.0],
         ]
+    }
+
+    /// The same camera moved by `dx` metres along its own x axis (image right).
+    pub(super) fn shifted_right(&self, dx: f32) -> Camera {
+        Camera { o: self.o + self.right * dx, ..*self }
     }
 
     /// The ray through pixel centre `(u, v)`, scaled so that its forward component is 1.

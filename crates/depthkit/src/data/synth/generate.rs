@@ -7,6 +7,7 @@ use rayon::prelude::*;
 
 use super::config::SynthConfig;
 use super::render::{render_view, Render};
+use super::stereo::{self, StereoRig, RIGHT_DIR, STEREO_FILE};
 use super::write::write_render;
 use crate::data::diode::Domain;
 use crate::data::rng;
@@ -34,14 +35,33 @@ struct Job {
     scene: u64,
     scan: u64,
     view: u64,
-    dir: PathBuf,
+    /// The scan folder, relative to the output folder.
+    rel: PathBuf,
     stem: String,
 }
 
 /// Generates a synthetic DIODE tree (see the module docs). Rendering and writing run in
 /// parallel on rayon's pool; the files do not depend on its size.
 pub fn generate(cfg: &SynthConfig) -> Result<SynthReport> {
+    generate_views(cfg, None)
+}
+
+/// [`generate`], and each view's right twin, the camera moved `baseline_m` metres to its right,
+/// in the tree `<out>/right/<split>/...`, with the rig in `<out>/stereo.json` (written last).
+/// The left views are the files [`generate`] writes. See `synth::stereo`.
+///
+/// # Errors
+/// Those of [`generate`]; a baseline outside (0, [`MAX_BASELINE_M`](super::MAX_BASELINE_M)] or a split named
+/// `right`; a view whose right camera would stand behind a surface (named).
+pub fn generate_stereo(cfg: &SynthConfig, baseline_m: f32) -> Result<SynthReport> {
+    generate_views(cfg, Some(baseline_m))
+}
+
+fn generate_views(cfg: &SynthConfig, baseline_m: Option<f32>) -> Result<SynthReport> {
     cfg.validate()?;
+    if let Some(b) = baseline_m {
+        stereo::check_baseline(b, &cfg.split)?;
+    }
     check_empty_output(&cfg.out)?;
     let mut jobs = Vec::with_capacity(cfg.sample_count());
     for &domain in &cfg.domains {
@@ -51,9 +71,7 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthReport> {
             let scene_id = domain_slot * cfg.scenes + s;
             for m in 0..cfg.scans_per_scene {
                 let scan_id = scene_id * cfg.scans_per_scene + m;
-                let dir = cfg
-                    .out
-                    .join(&cfg.split)
+                let rel = PathBuf::from(&cfg.split)
                     .join(domain.as_str())
                     .join(format!("scene_{scene_id:05}"))
                     .join(format!("scan_{scan_id:05}"));
@@ -63,7 +81,7 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthReport> {
                         scene: s as u64,
                         scan: m as u64,
                         view: k as u64,
-                        dir: dir.clone(),
+                        rel: rel.clone(),
                         stem: format!("{scene_id:05}_{scan_id:05}_{}_{k:03}_000", domain.as_str()),
                     });
                 }
@@ -74,14 +92,28 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthReport> {
     let results: Vec<Result<usize>> = jobs
         .par_iter()
         .map(|job| {
-            let r = render_job(cfg.seed, job, views, cfg.width, cfg.height);
-            write_render(&job.dir, &job.stem, &r)?;
+            let r = match baseline_m {
+                None => render_job(cfg.seed, job, views, cfg.width, cfg.height),
+                Some(b) => {
+                    let (left, right) = render_stereo_job(cfg, job, views, b)?;
+                    write_render(&cfg.out.join(RIGHT_DIR).join(&job.rel), &job.stem, &right)?;
+                    left
+                }
+            };
+            write_render(&cfg.out.join(&job.rel), &job.stem, &r)?;
             Ok(r.mask.iter().filter(|&&m| m > 0.0).count())
         })
         .collect();
     let mut valid = 0usize;
     for r in results {
         valid += r?;
+    }
+    if let Some(b) = baseline_m {
+        let rig = StereoRig::new(b, cfg.width, cfg.height, &cfg.split);
+        let path = cfg.out.join(STEREO_FILE);
+        let json = serde_json::to_string_pretty(&rig)
+            .map_err(|e| Error::dataset(&path, format!("cannot write the rig: {e}")))?;
+        crate::fsutil::write_bytes_atomic(&path, format!("{json}\n").as_bytes())?;
     }
     let total = (jobs.len() * cfg.width * cfg.height).max(1);
     Ok(SynthReport {
@@ -111,12 +143,36 @@ pub(super) fn check_empty_output(out: &Path) -> Result<()> {
     }
 }
 
-fn render_job(seed: u64, job: &Job, views: u64, width: usize, height: usize) -> Render {
+/// The scene, scan and view seeds of a job.
+fn job_seeds(seed: u64, job: &Job) -> (u64, u64, u64) {
     // The domain itself (not its position in the list) keys the streams, so that generating
     // one domain alone gives the same scenes as generating both.
     let (d, s) = (job.domain as u64, job.scene);
     let scene_seed = rng::mix(&[seed, d, s, SCENE_STREAM]);
     let scan_seed = rng::mix(&[seed, d, s, job.scan, SCAN_STREAM]);
     let view_seed = rng::mix(&[seed, d, s, job.scan, job.view, VIEW_STREAM]);
-    render_view(job.domain, scene_seed, scan_seed, view_seed, job.view, views, width, height)
+    (scene_seed, scan_seed, view_seed)
+}
+
+fn render_job(seed: u64, job: &Job, views: u64, width: usize, height: usize) -> Render {
+    let (scene, scan, view) = job_seeds(seed, job);
+    render_view(job.domain, scene, scan, view, job.view, views, width, height)
+}
+
+fn render_stereo_job(
+    cfg: &SynthConfig,
+    job: &Job,
+    views: u64,
+    baseline_m: f32,
+) -> Result<(Render, Render)> {
+    let (scene, scan, view) = job_seeds(cfg.seed, job);
+    let (w, h) = (cfg.width, cfg.height);
+    stereo::render_stereo_view(job.domain, scene, scan, view, job.view, views, w, h, baseline_m)
+        .ok_or_else(|| {
+            Error::bad_input(format!(
+                "view {}: a surface lies within {baseline_m} m to the right of the camera, so \
+                 the right camera would stand behind it; use a smaller --stereo baseline",
+                job.stem
+            ))
+        })
 }

@@ -32,11 +32,17 @@
 //! [`generate_sequences`] renders camera paths through the same scenes instead of scans: see
 //! `sequence` and `docs/video.md`.
 //!
+//! # Stereo pairs
+//! [`generate_stereo`] also renders each view's right twin (the camera moved by a baseline
+//! along its x axis: a rectified pair, disparity `fx · B / Z` exactly) into `<out>/right/`, and
+//! records the rig in `<out>/stereo.json` ([`StereoRig`]); see `stereo`.
+//!
 //! # Files
 //! [`generate()`] (the tree, the seeds, the layout) renders each view ([`render_view`]) and
-//! writes it ([`write_render`]). A view is a scene from `indoor` or `outdoor` (built from
-//! `geometry` shapes with `material`s, textured by `texture`, all on the `math` vectors), seen
-//! by a `camera` and traced by `render` against the `scene`.
+//! writes it ([`write_render`]); `stereo` renders a view's right twin and describes the rig.
+//! A view is a scene from `indoor` or `outdoor` (built from `geometry` shapes with
+//! `material`s, textured by `texture`, all on the `math` vectors), seen by a `camera` and
+//! traced by `render` against the `scene`.
 
 mod camera;
 mod config;
@@ -49,14 +55,16 @@ mod outdoor;
 mod render;
 mod scene;
 mod sequence;
+mod stereo;
 mod texture;
 mod write;
 
 pub use camera::{Intrinsics, DIODE_INTRINSICS};
 pub use config::SynthConfig;
-pub use generate::{generate, SynthReport};
+pub use generate::{generate, generate_stereo, SynthReport};
 pub use indoor::INDOOR_RANGE;
 pub use outdoor::OUTDOOR_RANGE;
 pub use render::{render_view, Render};
 pub use sequence::{generate_sequences, SequenceConfig, SequenceReport};
+pub use stereo::{render_stereo_view, StereoRig, MAX_BASELINE_M, RIGHT_DIR, STEREO_FILE};
 pub use write::write_render;

@@ -45,6 +45,32 @@ pub fn render_view(
     width: usize,
     height: usize,
 ) -> Render {
+    let mut s = setup_view(domain, scene_seed, scan_seed, view_seed, view, views, width, height);
+    let mut out = trace_image(&s.scene, &s.cam, width, height, s.exposure, view_seed);
+    add_dropouts(&mut out, &mut s.vrng);
+    out
+}
+
+/// What a view is traced from: the scene, the camera, the exposure, and the view's stream
+/// after those draws (its dropouts come next).
+pub(super) struct ViewSetup {
+    pub(super) scene: Scene,
+    pub(super) cam: Camera,
+    pub(super) exposure: f32,
+    pub(super) vrng: ChaCha8Rng,
+}
+
+#[allow(clippy::too_many_arguments)]
+pub(super) fn setup_view(
+    domain: Domain,
+    scene_seed: u64,
+    scan_seed: u64,
+    view_seed: u64,
+    view: u64,
+    views: u64,
+    width: usize,
+    height: usize,
+) -> ViewSetup {
     let mut srng = rng::seeded(scene_seed);
     let scene = match domain {
         Domain::Indoors => indoor_scene(&mut srng),
@@ -60,9 +86,7 @@ pub fn render_view(
     };
     let cam = Camera::new(origin, yaw, pitch, roll, Intrinsics::diode(width, height));
     let exposure = range(&mut vrng, 0.85, 1.2);
-    let mut out = trace_image(&scene, &cam, width, height, exposure, view_seed);
-    add_dropouts(&mut out, &mut vrng);
-    out
+    ViewSetup { scene, cam, exposure, vrng }
 }
 
 pub(super) fn trace_image(
