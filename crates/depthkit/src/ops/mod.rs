@@ -25,6 +25,8 @@
 //!   backward, instead of candle's two and about ten).
 //! - [`gelu_erf`]: the exact GELU with an exact derivative (candle's rounds `1/√(2π)`).
 //! - [`layer_norm()`]: two-pass LayerNorm as one op with its backward.
+//! - [`grid_sample()`]: PyTorch's bilinear `grid_sample` (zeros or border padding, either
+//!   corner alignment) with the gradients of the image and of the grid (candle has none).
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
 pub(crate) mod attention;
@@ -33,6 +35,7 @@ pub(crate) mod batchnorm;
 pub(crate) mod conv;
 pub(crate) mod custom;
 mod gelu;
+pub(crate) mod grid_sample;
 pub(crate) mod layer_norm;
 pub(crate) mod matmul;
 pub(crate) mod maxpool;
@@ -47,6 +50,7 @@ pub use batchnorm::{batch_norm_train, BatchStats};
 pub use conv::{conv2d, conv2d_fused, conv_transpose2d_k_eq_s, Conv2d, ConvTranspose2d};
 pub use depthkit_kernels::Precision;
 pub use gelu::gelu_erf;
+pub use grid_sample::{grid_sample, GridPadding};
 pub use layer_norm::layer_norm;
 pub use matmul::{linear, matmul, matmul_at, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};

@@ -20,6 +20,9 @@
 //! - `pfm`: PFM reading and writing (Middlebury's disparity files).
 //! - `metrics`: [`StereoMetrics`], bad-1/2/4, average and RMS error as Middlebury reports
 //!   them.
+//! - [`selfsup`]: the self-supervised losses of a network that predicts disparity from one
+//!   image and learns from stereo pairs (Monodepth's appearance, smoothness and left-right
+//!   terms, [`stereo_loss`]) and the disparity warp they use.
 //!
 //! The algorithm, its parameters and measurements: `docs/stereo.md`.
 
@@ -27,6 +30,7 @@ pub(crate) mod calib;
 mod disparity;
 pub(crate) mod metrics;
 pub(crate) mod pfm;
+pub mod selfsup;
 pub mod sgm;
 
 use std::path::{Path, PathBuf};
@@ -37,6 +41,7 @@ pub use calib::Calibration;
 pub use disparity::DisparityMap;
 pub use metrics::{read_mask, stereo_metrics, StereoMetrics};
 pub use pfm::{read_pfm, write_pfm};
+pub use selfsup::{stereo_loss, warp_horizontal, SelfSupWeights, StereoLoss};
 pub use sgm::{match_stereo, match_stereo_with, to_gray, SgmParams, SgmPaths, Stage};
 
 use crate::image_io::{self, ImageLimits};

@@ -34,7 +34,7 @@ pub const RIGHT_DIR: &str = "right";
 /// camera is always in free space.
 pub const MAX_BASELINE_M: f32 = 0.35;
 
-const RIGHT_STREAM: u64 = 0x5249_4748_54; // "RIGHT"
+const RIGHT_STREAM: u64 = 0x0052_4947_4854; // "RIGHT"
 
 /// What `stereo.json` records: the rectified rig shared by every pair of a synthetic dataset.
 ///
