@@ -202,6 +202,47 @@ fn bad_models_fail_clearly() {
     assert!(!out.exists());
 }
 
+/// `synth --stereo`: the left tree, the right tree with the same names, the rig; a baseline
+/// beyond the renderer's clearance is refused (exit 2) before anything is written.
+#[test]
+fn synth_stereo_writes_both_views_and_the_rig() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("pairs");
+    let o = depthkit(args![
+        "synth",
+        "--out",
+        data,
+        "--domains",
+        "outdoor",
+        "--scenes",
+        "1",
+        "--scans-per-scene",
+        "1",
+        "--images-per-scan",
+        "2",
+        "--size",
+        "16x12",
+        "--stereo",
+        "0.25"
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let all = files(&data);
+    let left: Vec<&String> = all.iter().filter(|f| f.starts_with("val/")).collect();
+    let right: Vec<String> =
+        all.iter().filter_map(|f| f.strip_prefix("right/").map(str::to_string)).collect();
+    assert_eq!(left.len(), 6, "{all:?}");
+    assert_eq!(left.iter().map(|s| s.as_str()).collect::<Vec<_>>(), right, "{all:?}");
+    let rig: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("stereo.json")).unwrap()).unwrap();
+    assert_eq!(rig["baseline_m"], 0.25);
+    assert_eq!((rig["width"].as_u64(), rig["right"].as_str()), (Some(16), Some("right/val")));
+    let far = dir.path().join("far");
+    let o = depthkit(args!["synth", "--out", far, "--size", "16x12", "--stereo", "0.5"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("0.35"), "{}", stderr(&o));
+    assert!(!far.exists());
+}
+
 #[test]
 fn synth_then_show_draws_the_tutorial_figure() {
     let dir = tempfile::tempdir().unwrap();
