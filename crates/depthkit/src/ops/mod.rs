@@ -25,6 +25,10 @@
 //!   backward, instead of candle's two and about ten).
 //! - [`gelu_erf`]: the exact GELU with an exact derivative (candle's rounds `1/√(2π)`).
 //! - [`layer_norm()`]: two-pass LayerNorm as one op with its backward.
+//! - [`box_mean3`]: the mean of every 3 × 3 window (`avg_pool2d(x, 3, stride=1)`) with its
+//!   backward (candle's average pool has none at stride 1): SSIM's local statistics.
+//! - [`dssim3`]: Monodepth's `clamp((1 − SSIM) / 2, 0, 1)` over 3 × 3 windows as one op with
+//!   both images' gradients (instead of five box means and twenty element-wise ops).
 //! - [`grid_sample()`]: PyTorch's bilinear `grid_sample` (zeros or border padding, either
 //!   corner alignment) with the gradients of the image and of the grid (candle has none).
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
@@ -32,6 +36,7 @@
 pub(crate) mod attention;
 mod attention_grad;
 pub(crate) mod batchnorm;
+mod box_mean;
 pub(crate) mod conv;
 pub(crate) mod custom;
 mod gelu;
@@ -41,12 +46,14 @@ pub(crate) mod matmul;
 pub(crate) mod maxpool;
 pub mod profile;
 pub(crate) mod residual;
+mod ssim;
 #[cfg(test)]
 mod test_rand;
 pub(crate) mod upsample;
 
 pub use attention::{attention, attention_qkv};
 pub use batchnorm::{batch_norm_train, BatchStats};
+pub use box_mean::box_mean3;
 pub use conv::{conv2d, conv2d_fused, conv_transpose2d_k_eq_s, Conv2d, ConvTranspose2d};
 pub use depthkit_kernels::Precision;
 pub use gelu::gelu_erf;
@@ -55,4 +62,5 @@ pub use layer_norm::layer_norm;
 pub use matmul::{linear, matmul, matmul_at, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};
 pub use residual::add_relu;
+pub use ssim::dssim3;
 pub use upsample::upsample2x_cat;

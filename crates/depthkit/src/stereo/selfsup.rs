@@ -30,7 +30,7 @@
 
 use candle::{DType, Tensor, D};
 
-use crate::ops::{grid_sample, GridPadding};
+use crate::ops::{dssim3, grid_sample, GridPadding};
 use crate::{Error, Result};
 
 /// The loss's weights (defaults: the paper's).
@@ -215,40 +215,9 @@ fn area_downsample(x: &Tensor, r: usize) -> Result<Tensor> {
     Ok(if r == 1 { x.clone() } else { x.avg_pool2d(r)? })
 }
 
-/// The 3 × 3 box mean over the valid windows: `[b, c, h, w]` → `[b, c, h − 2, w − 2]`.
-fn box3(x: &Tensor) -> Result<Tensor> {
-    let (_, _, h, w) = x.dims4()?;
-    let mut acc: Option<Tensor> = None;
-    for dy in 0..3 {
-        let rows = x.narrow(2, dy, h - 2)?;
-        for dx in 0..3 {
-            let t = rows.narrow(3, dx, w - 2)?;
-            acc = Some(match acc {
-                None => t,
-                Some(a) => (a + t)?,
-            });
-        }
-    }
-    let acc = acc.ok_or_else(|| Error::bad_input("box3: empty window"))?;
-    Ok(acc.affine(1.0 / 9.0, 0.0)?)
-}
-
-/// `clamp((1 − SSIM(x, y)) / 2, 0, 1)` per valid 3 × 3 window (Monodepth's `SSIM`).
-fn dssim(x: &Tensor, y: &Tensor) -> Result<Tensor> {
-    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
-    let (mx, my) = (box3(x)?, box3(y)?);
-    let sx = (box3(&x.sqr()?)? - mx.sqr()?)?;
-    let sy = (box3(&y.sqr()?)? - my.sqr()?)?;
-    let sxy = (box3(&(x * y)?)? - (&mx * &my)?)?;
-    let num = ((&mx * &my)?.affine(2.0, c1)? * sxy.affine(2.0, c2)?)?;
-    let den = ((mx.sqr()? + my.sqr()?)?.affine(1.0, c1)? * (sx + sy)?.affine(1.0, c2)?)?;
-    let ssim = (num / den)?;
-    Ok(ssim.affine(-0.5, 0.5)?.clamp(0.0, 1.0)?)
-}
-
 /// `α · mean(DSSIM) + (1 − α) · mean|est − target|`.
 fn photometric(est: &Tensor, target: &Tensor, alpha: f64) -> Result<Tensor> {
-    let d = dssim(est, target)?.mean_all()?;
+    let d = dssim3(est, target)?.mean_all()?;
     let l1 = (est - target)?.abs()?.mean_all()?;
     Ok((d.affine(alpha, 0.0)? + l1.affine(1.0 - alpha, 0.0)?)?)
 }
