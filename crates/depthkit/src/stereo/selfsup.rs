@@ -265,6 +265,62 @@ mod tests {
         assert_eq!(good[2], 0.0, "a constant disparity is smooth");
     }
 
+    /// The units and signs against the renderer: on a synthetic pair, the disparities made from
+    /// each view's true depth (`fx·B/Z / w`) give a lower appearance term and total than the
+    /// same maps scaled by 0.8 or 1.25.
+    #[test]
+    fn true_disparities_of_a_synthetic_pair_minimise_the_loss() {
+        use crate::data::synth::{render_stereo_view, Render, StereoRig};
+        use crate::data::Domain;
+        let (w, h, b) = (64, 48, 0.3);
+        let (l, r) = render_stereo_view(Domain::Indoors, 3, 4, 5, 0, 4, w, h, b).unwrap();
+        let rig = StereoRig::new(b, w, h, "val");
+        let image = |v: &Render| {
+            let planar: Vec<f64> = (0..3)
+                .flat_map(|c| (0..w * h).map(move |i| (c, i)))
+                .map(|(c, i)| f64::from(v.rgb[i * 3 + c]) / 255.0)
+                .collect();
+            Tensor::from_vec(planar, (1, 3, h, w), &Device::Cpu).unwrap()
+        };
+        // Invalid pixels (sky, dropouts) take the median disparity.
+        let disp =
+            |v: &Render, scale: f64| {
+                let mut d: Vec<f64> =
+                    v.depth
+                        .iter()
+                        .zip(&v.mask)
+                        .map(|(&z, &m)| {
+                            if m > 0.0 {
+                                f64::from(rig.disparity_px(z)) / w as f64
+                            } else {
+                                f64::NAN
+                            }
+                        })
+                        .collect();
+                let mut valid: Vec<f64> = d.iter().copied().filter(|x| x.is_finite()).collect();
+                valid.sort_by(f64::total_cmp);
+                let median = valid[valid.len() / 2];
+                d.iter_mut().filter(|x| x.is_nan()).for_each(|x| *x = median);
+                Tensor::from_vec(
+                    d.iter().map(|x| x * scale).collect::<Vec<_>>(),
+                    (1, 1, h, w),
+                    &Device::Cpu,
+                )
+                .unwrap()
+            };
+        let (il, ir) = (image(&l), image(&r));
+        let at = |scale: f64| {
+            let (dl, dr) = (disp(&l, scale), disp(&r, scale));
+            let loss = stereo_loss(&il, &ir, &[dl], &[dr], &SelfSupWeights::default()).unwrap();
+            loss.values().unwrap()
+        };
+        let (truth, short, long) = (at(1.0), at(0.8), at(1.25));
+        // Measured: appearance 0.166 (true), 0.242 (× 0.8), 0.274 (× 1.25); the totals too.
+        for k in [0, 1] {
+            assert!(truth[k] < short[k] && truth[k] < long[k], "{truth:?} {short:?} {long:?}");
+        }
+    }
+
     #[test]
     fn bad_shapes_are_errors_naming_them() {
         let img = t(&[2, 3, 8, 12], |_| 0.5);
