@@ -241,6 +241,9 @@ fn synth_stereo_writes_both_views_and_the_rig() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("0.35"), "{}", stderr(&o));
     assert!(!far.exists());
+    let o = depthkit(args!["synth", "--out", far, "--stereo", "0.2", "--sequence", "3"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(!far.exists());
 }
 
 #[test]

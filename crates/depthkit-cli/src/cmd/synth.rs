@@ -59,13 +59,13 @@ pub struct SynthArgs {
     pub seed: u64,
 
     /// Also render each view's right view: the same scene from the camera moved BASELINE_M
-    /// metres (0 < B <= 0.35, the clearance
-    /// the scenes keep around each camera) along its own x axis (a rectified pair: a point at depth Z in the
-    /// left view is seen fx*B/Z pixels further left in the right one). The right views, with
-    /// their own depth and mask for evaluation, go to <out>/right/<split>/... under the same
-    /// names; the baseline and intrinsics to <out>/stereo.json. The left views are the files
-    /// written without --stereo.
-    #[arg(long, value_name = "BASELINE_M")]
+    /// metres (0 < B <= 0.35, the clearance the scenes keep around each camera) along its own x
+    /// axis (a rectified pair: a point at depth Z in the left view is seen fx*B/Z pixels
+    /// further left in the right one). The right views, with their own depth and mask for
+    /// evaluation, go to <out>/right/<split>/... under the same names; the baseline and
+    /// intrinsics to <out>/stereo.json. The left views are the files written without
+    /// --stereo. Not with --sequence (stereo video is not written yet).
+    #[arg(long, value_name = "BASELINE_M", conflicts_with = "sequence")]
     pub stereo: Option<f32>,
 }
 
