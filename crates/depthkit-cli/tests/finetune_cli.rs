@@ -185,6 +185,29 @@ fn relative_fine_tuning_from_the_encoder_only() {
 }
 
 #[test]
+fn a_frozen_encoder_stays_as_loaded() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let tiny = model("tiny-metric");
+    let out = dir.path().join("frozen");
+    let o = fine_tune(&tiny, &data, &out, &["--epochs", "1", "--freeze-encoder"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let dev = candle::Device::Cpu;
+    let before = candle::safetensors::load(tiny.join("model.safetensors"), &dev).unwrap();
+    let after = candle::safetensors::load(out.join("last/model.safetensors"), &dev).unwrap();
+    let same = |k: &str| {
+        let (a, b) = (before[k].flatten_all().unwrap(), after[k].flatten_all().unwrap());
+        a.to_vec1::<f32>().unwrap() == b.to_vec1::<f32>().unwrap()
+    };
+    for k in before.keys() {
+        if k.starts_with("backbone.") {
+            assert!(same(k), "{k} moved although the encoder is frozen");
+        }
+    }
+    assert!(!same("head.conv3.weight"), "the head did not train");
+}
+
+#[test]
 fn bad_inputs_are_refused_before_anything_is_written() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path());

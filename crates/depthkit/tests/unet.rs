@@ -78,8 +78,12 @@ fn initial_state(m: &Value, dtype: DType) -> HashMap<String, Tensor> {
 /// The parity model on a fresh VarMap holding exactly the script's initial state.
 fn parity_model(m: &Value, dtype: DType) -> (ResNetUNet, VarMap, HashMap<String, Tensor>) {
     let init = initial_state(m, dtype);
-    let source =
-        ParamSource { seed: 0, tensors: init.clone(), require_prefix: Some(String::new()) };
+    let source = ParamSource {
+        seed: 0,
+        tensors: init.clone(),
+        require_prefix: Some(String::new()),
+        ..Default::default()
+    };
     let varmap = VarMap::new();
     let (vb, report) = trainable_var_builder(&varmap, source.clone(), dtype, &Device::Cpu);
     let ws = m["model"]["width_scale"].as_u64().unwrap() as usize;
@@ -323,7 +327,12 @@ fn torchvision_resnet_state_dicts_load_with_every_key_used() {
     for (which, depth) in [("resnet18", ResNetDepth::Resnet18), ("resnet50", ResNetDepth::Resnet50)]
     {
         let tensors = torchvision_layout(which);
-        let source = ParamSource { seed: 0, tensors, require_prefix: Some(String::new()) };
+        let source = ParamSource {
+            seed: 0,
+            tensors,
+            require_prefix: Some(String::new()),
+            ..Default::default()
+        };
         let varmap = VarMap::new();
         let (vb, report) = trainable_var_builder(&varmap, source.clone(), DType::F32, &Device::Cpu);
         // Every key the model asks for exists with its shape (require_prefix "" makes a
@@ -345,7 +354,12 @@ fn torchvision_resnet_state_dicts_load_with_every_key_used() {
 #[test]
 fn unet_encoder_takes_a_torchvision_resnet50_under_encoder() {
     let tensors = depthkit::train::init::prefixed(torchvision_layout("resnet50"), "encoder.");
-    let source = ParamSource { seed: 3, tensors, require_prefix: Some("encoder.".into()) };
+    let source = ParamSource {
+        seed: 3,
+        tensors,
+        require_prefix: Some("encoder.".into()),
+        ..Default::default()
+    };
     let varmap = VarMap::new();
     let (vb, report) = trainable_var_builder(&varmap, source.clone(), DType::F32, &Device::Cpu);
     ResNetUNet::new(UNetConfig { encoder: ResNetDepth::Resnet50, width_scale: 16 }, vb).unwrap();

@@ -259,6 +259,7 @@ pub fn build_parts(
         seed: config.seed,
         tensors,
         require_prefix: fresh.then(|| ENCODER_PREFIX.to_string()),
+        frozen_prefix: ft.freeze_encoder.then(|| ENCODER_PREFIX.to_string()),
     };
     let varmap = VarMap::new();
     let (vb, report) = trainable_var_builder(&varmap, source.clone(), DType::F32, device);

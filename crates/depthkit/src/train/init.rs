@@ -27,6 +27,10 @@ pub struct ParamSource {
     /// `Some("encoder.")` for ImageNet weights): a missing one is an error instead of a silent
     /// random initialisation.
     pub require_prefix: Option<String>,
+    /// Parameters whose name starts with this prefix are variables of the `VarMap` (saved with
+    /// it) but reach the model detached, so that no gradient is computed for them or through
+    /// them into earlier layers (a frozen encoder).
+    pub frozen_prefix: Option<String>,
 }
 
 /// Which names a build took from the checkpoint and which it initialised.
@@ -78,6 +82,9 @@ impl SimpleBackend for Backend {
         dev: &Device,
     ) -> candle::Result<Tensor> {
         let mut data = self.varmap.data().lock().map_err(|_| poisoned())?;
+        let frozen = self.source.frozen_prefix.as_deref().is_some_and(|p| name.starts_with(p));
+        let handed =
+            |var: &Var| if frozen { var.as_detached_tensor() } else { var.as_tensor().clone() };
         if let Some(var) = data.get(name) {
             if var.shape() != &s {
                 candle::bail!(
@@ -85,7 +92,7 @@ impl SimpleBackend for Backend {
                     var.shape()
                 )
             }
-            return Ok(var.as_tensor().clone());
+            return Ok(handed(var));
         }
         let loaded = self.source.tensors.get(name);
         let value = match loaded {
@@ -109,7 +116,7 @@ impl SimpleBackend for Backend {
         };
         // `Var::from_tensor` copies a non-variable tensor, so the checkpoint stays untouched.
         let var = Var::from_tensor(&value)?;
-        let tensor = var.as_tensor().clone();
+        let tensor = handed(&var);
         data.insert(name.to_string(), var);
         let mut report = self.report.lock().map_err(|_| poisoned())?;
         if loaded.is_some() {
@@ -246,7 +253,12 @@ mod tests {
         let mut tensors = HashMap::new();
         tensors.insert("enc.w".to_string(), Tensor::ones(3, DType::F32, &dev).unwrap());
         tensors.insert("enc.extra".to_string(), Tensor::ones(1, DType::F32, &dev).unwrap());
-        let source = ParamSource { seed: 1, tensors, require_prefix: Some("enc.".into()) };
+        let source = ParamSource {
+            seed: 1,
+            tensors,
+            require_prefix: Some("enc.".into()),
+            ..Default::default()
+        };
         let varmap = VarMap::new();
         let (vb, report) = trainable_var_builder(&varmap, source.clone(), DType::F32, &dev);
         let w = vb.get_with_hints(3, "enc.w", Init::Const(0.0)).unwrap();
