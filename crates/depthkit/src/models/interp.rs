@@ -256,6 +256,7 @@ impl candle::CustomOp1 for BilinearAc {
         _res: &candle::Tensor,
         grad: &candle::Tensor,
     ) -> candle::Result<Option<candle::Tensor>> {
+        let _s = crate::ops::profile::scope("bwd: bilinear upsampling", 0.0);
         use crate::ops::custom::with_cpu_slice;
         let (_, _, h, w) = arg.dims4()?;
         let (oh, ow) = (self.out_h, self.out_w);

@@ -409,6 +409,7 @@ impl CustomOp1 for QkvAttention {
     }
 
     fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
+        let _s = crate::ops::profile::scope("bwd: attention (fused qkv)", 0.0);
         let g = self.geometry(arg.dims())?;
         let Some(stats) = self.stats.get() else {
             candle::bail!("attention_qkv: backward before forward")
@@ -548,6 +549,7 @@ impl CustomOp3 for SplitAttention {
         res: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let _s = crate::ops::profile::scope("bwd: attention (split heads)", 0.0);
         let g = self.geometry(q.dims(), k.dims(), v.dims())?;
         let Some(stats) = self.stats.get() else {
             candle::bail!("attention: backward before forward")

@@ -58,6 +58,7 @@ impl CustomOp1 for GeluErf {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
+        let _s = crate::ops::profile::scope("bwd: gelu", 0.0);
         let (x, g) = (arg.contiguous()?, grad.contiguous()?);
         let gx = match x.dtype() {
             DType::F32 => {

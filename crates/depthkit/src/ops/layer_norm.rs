@@ -167,6 +167,7 @@ impl CustomOp3 for LayerNormOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let _s = crate::ops::profile::scope("bwd: layer norm", 0.0);
         let (xc, wc, g) = (x.contiguous()?, w.contiguous()?, grad.contiguous()?);
         macro_rules! run {
             ($t:ty) => {{

@@ -460,11 +460,42 @@ impl CustomOp2 for MatMulOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>)> {
+        let _s = crate::ops::profile::scope("bwd: matmul", 0.0);
         let p = self.precision;
         let ga = if a.track_op() { Some(matmul_at(grad, &b.t()?, p)?) } else { None };
         let gb = if b.track_op() { Some(matmul_at(&a.t()?, grad, p)?) } else { None };
         Ok((ga, gb))
     }
+}
+
+/// The sums of a `[rows, cols]` tensor's columns (a bias's gradient). f32 on the CPU adds each
+/// column in f64, in row order, columns in parallel: candle's `sum(0)` reduces along the
+/// strided axis and took as long as the layer's weight gradient.
+fn column_sums(g: &Tensor) -> candle::Result<Tensor> {
+    let (rows, cols) = g.dims2()?;
+    if g.dtype() != DType::F32 || !matches!(g.device(), Device::Cpu) || cols == 0 {
+        return g.sum(0);
+    }
+    let g = g.contiguous()?;
+    let sums = super::custom::with_cpu_slice(&g, |v: &[f32]| {
+        const COLS: usize = 256;
+        let mut out = vec![0f32; cols];
+        out.par_chunks_mut(COLS).enumerate().for_each(|(k, chunk)| {
+            let c0 = k * COLS;
+            let mut acc = vec![0f64; chunk.len()];
+            for r in 0..rows {
+                let row = &v[r * cols + c0..r * cols + c0 + chunk.len()];
+                for (a, &x) in acc.iter_mut().zip(row) {
+                    *a += f64::from(x);
+                }
+            }
+            for (o, a) in chunk.iter_mut().zip(acc) {
+                *o = a as f32;
+            }
+        });
+        out
+    })?;
+    Tensor::from_vec(sums, cols, g.device())
 }
 
 /// `(x [rows, in], weight [out, in], bias [out]) -> act(x · weightᵀ + bias)` (see [`linear`],
@@ -624,9 +655,25 @@ impl CustomOp3 for LinearOp {
         grad: &Tensor,
     ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let p = self.precision;
-        let gx = if x.track_op() { Some(matmul_at(grad, w, p)?) } else { None };
-        let gw = if w.track_op() { Some(matmul_at(&grad.t()?, x, p)?) } else { None };
-        let gb = if b.track_op() { Some(grad.sum(0)?) } else { None };
+        let flops = 2.0 * grad.elem_count() as f64 * w.dim(1)? as f64;
+        let gx = if x.track_op() {
+            let _s = crate::ops::profile::scope("bwd: linear dx", flops);
+            Some(matmul_at(grad, w, p)?)
+        } else {
+            None
+        };
+        let gw = if w.track_op() {
+            let _s = crate::ops::profile::scope("bwd: linear dw", flops);
+            Some(matmul_at(&grad.t()?, x, p)?)
+        } else {
+            None
+        };
+        let gb = if b.track_op() {
+            let _s = crate::ops::profile::scope("bwd: linear db", 0.0);
+            Some(column_sums(grad)?)
+        } else {
+            None
+        };
         Ok((gx, gw, gb))
     }
 }
