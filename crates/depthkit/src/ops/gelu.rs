@@ -34,6 +34,23 @@ fn gelu_grad_f64(x: f64) -> f64 {
     cdf + x * pdf
 }
 
+/// `o = g · (Φ(x) + x·φ(x))` for a chunk, in f32: `Φ(x) = gelu(x) / x` from the kernels'
+/// vectorised GELU (the scalar f64 `erf` per element took 0.56 s of a V2-Small 518² step), and
+/// the f64 formula where that quotient loses accuracy (|x| tiny, or Φ near underflow).
+fn gelu_grad_f32(o: &mut [f32], x: &[f32], g: &[f32]) {
+    // `o` holds x on entry; the kernel turns it into gelu(x).
+    depthkit_kernels::activation::gelu_erf_in_place(o);
+    const INV_SQRT_2PI: f32 = 0.398_942_28;
+    for ((o, &x), &g) in o.iter_mut().zip(x).zip(g) {
+        let d = if x.abs() > 1e-6 && x > -9.0 {
+            *o / x + x * INV_SQRT_2PI * (-0.5 * x * x).exp()
+        } else {
+            gelu_grad_f64(f64::from(x)) as f32
+        };
+        *o = g * d;
+    }
+}
+
 struct GeluErf;
 
 impl CustomOp1 for GeluErf {
@@ -64,10 +81,12 @@ impl CustomOp1 for GeluErf {
             DType::F32 => {
                 let v = with_cpu_slice(&x, |x: &[f32]| {
                     with_cpu_slice(&g, |g: &[f32]| -> Vec<f32> {
-                        x.par_iter()
-                            .zip(g)
-                            .map(|(&x, &g)| (f64::from(g) * gelu_grad_f64(f64::from(x))) as f32)
-                            .collect()
+                        let mut out = x.to_vec();
+                        out.par_chunks_mut(4096)
+                            .zip(x.par_chunks(4096))
+                            .zip(g.par_chunks(4096))
+                            .for_each(|((o, x), g)| gelu_grad_f32(o, x, g));
+                        out
                     })
                 })??;
                 Tensor::from_vec(v, x.dims(), x.device())?
@@ -90,6 +109,23 @@ impl CustomOp1 for GeluErf {
 mod tests {
     use super::*;
     use candle::{Device, Var};
+
+    #[test]
+    fn f32_gradient_matches_the_f64_formula_densely() {
+        // Both branches of `gelu_grad_f32` and their borders, including ±0 and subnormals.
+        let mut xs: Vec<f32> = (0..240_001).map(|i| -12.0 + i as f32 * 1e-4).collect();
+        xs.extend([0.0, -0.0, 1e-6, -1e-6, 1.1e-6, -1.1e-6, 1e-40, -1e-40, -9.0, -8.999]);
+        let g: Vec<f32> = xs.iter().enumerate().map(|(i, _)| 0.5 + (i % 7) as f32 * 0.25).collect();
+        let mut o = xs.clone();
+        gelu_grad_f32(&mut o, &xs, &g);
+        let worst = xs
+            .iter()
+            .zip(&g)
+            .zip(&o)
+            .map(|((&x, &g), &o)| (f64::from(o) - f64::from(g) * gelu_grad_f64(f64::from(x))).abs())
+            .fold(0f64, f64::max);
+        assert!(worst < 1e-6, "worst |f32 − f64| = {worst:e}");
+    }
 
     #[test]
     fn gradient_matches_finite_differences_and_forward_matches_candle() {
