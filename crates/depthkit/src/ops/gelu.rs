@@ -40,7 +40,7 @@ fn gelu_grad_f64(x: f64) -> f64 {
 fn gelu_grad_f32(o: &mut [f32], x: &[f32], g: &[f32]) {
     // `o` holds x on entry; the kernel turns it into gelu(x).
     depthkit_kernels::activation::gelu_erf_in_place(o);
-    const INV_SQRT_2PI: f32 = 0.398_942_28;
+    const INV_SQRT_2PI: f32 = 0.398_942_3;
     for ((o, &x), &g) in o.iter_mut().zip(x).zip(g) {
         let d = if x.abs() > 1e-6 && x > -9.0 {
             *o / x + x * INV_SQRT_2PI * (-0.5 * x * x).exp()
