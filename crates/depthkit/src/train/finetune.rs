@@ -67,41 +67,30 @@ fn adapted(mut cfg: DepthAnythingConfig, ft: &FineTuneConfig) -> DepthAnythingCo
 /// checkpoint, the configuration written out with the keys transformers needs added.
 fn hf_config_json(source: Option<&Path>, cfg: &DepthAnythingConfig) -> Result<Vec<u8>> {
     use serde_json::Value;
-    let mut value = match source {
-        Some(path) => {
-            let text = crate::fsutil::read_json_text(path)?;
-            serde_json::from_str::<Value>(&text).map_err(|e| Error::config(path, e.to_string()))?
+    let fallback = || -> Result<Value> {
+        let mut v = serde_json::to_value(cfg)
+            .map_err(|e| Error::bad_input(format!("cannot write config.json: {e}")))?;
+        v["model_type"] = Value::from("depth_anything");
+        v["architectures"] = serde_json::json!(["DepthAnythingForDepthEstimation"]);
+        if let Some(b) = v.get_mut("backbone_config").and_then(Value::as_object_mut) {
+            b.insert("model_type".into(), Value::from("dinov2"));
         }
-        None => {
-            let mut v = serde_json::to_value(cfg)
-                .map_err(|e| Error::bad_input(format!("cannot write config.json: {e}")))?;
-            v["model_type"] = Value::from("depth_anything");
-            v["architectures"] = serde_json::json!(["DepthAnythingForDepthEstimation"]);
-            if let Some(b) = v.get_mut("backbone_config").and_then(Value::as_object_mut) {
-                b.insert("model_type".into(), Value::from("dinov2"));
-            }
-            v
-        }
+        Ok(v)
     };
-    let Value::Object(map) = &mut value else {
-        return Err(Error::bad_input("the model's config.json is not a JSON object"));
-    };
-    map.insert(
-        "depth_estimation_type".into(),
-        Value::from(cfg.depth_estimation_type.clone().unwrap_or_else(|| "relative".into())),
-    );
-    // transformers 5 types `max_depth` as an integer and refuses 20.0: integral values are
-    // written as integers (a fractional one loads in depthkit only).
-    let max_depth = match cfg.max_depth {
-        None => Value::Null,
-        Some(m) if m.fract() == 0.0 && m.abs() < 1e15 => Value::from(m as i64),
-        Some(m) => Value::from(m),
-    };
-    map.insert("max_depth".into(), max_depth);
-    let mut bytes = serde_json::to_vec_pretty(&value)
-        .map_err(|e| Error::bad_input(format!("cannot write config.json: {e}")))?;
-    bytes.push(b'\n');
-    Ok(bytes)
+    patched_json(source, fallback, HF_CONFIG_FILE, |map| {
+        map.insert(
+            "depth_estimation_type".into(),
+            Value::from(cfg.depth_estimation_type.clone().unwrap_or_else(|| "relative".into())),
+        );
+        // transformers 5 types `max_depth` as an integer and refuses 20.0: integral values are
+        // written as integers (a fractional one loads in depthkit only).
+        let max_depth = match cfg.max_depth {
+            None => Value::Null,
+            Some(m) if m.fract() == 0.0 && m.abs() < 1e15 => Value::from(m as i64),
+            Some(m) => Value::from(m),
+        };
+        map.insert("max_depth".into(), max_depth);
+    })
 }
 
 /// `preprocessor_config.json` for the checkpoint folders: the source's (or the default) with
@@ -113,21 +102,36 @@ fn processor_json(
     processor: &ProcessorConfig,
     size: usize,
 ) -> Result<Vec<u8>> {
-    use serde_json::Value;
+    let fallback = || {
+        serde_json::to_value(processor)
+            .map_err(|e| Error::bad_input(format!("cannot write the processor: {e}")))
+    };
+    patched_json(source, fallback, HF_PREPROCESSOR_FILE, |map| {
+        map.insert("size".into(), serde_json::json!({"height": size, "width": size}));
+    })
+}
+
+/// The JSON object of `source` (else `fallback`'s), changed by `patch`, as pretty bytes with a
+/// final newline; `name` names the file in errors.
+fn patched_json(
+    source: Option<&Path>,
+    fallback: impl FnOnce() -> Result<serde_json::Value>,
+    name: &str,
+    patch: impl FnOnce(&mut serde_json::Map<String, serde_json::Value>),
+) -> Result<Vec<u8>> {
     let mut value = match source {
         Some(path) => {
             let text = crate::fsutil::read_json_text(path)?;
-            serde_json::from_str::<Value>(&text).map_err(|e| Error::config(path, e.to_string()))?
+            serde_json::from_str(&text).map_err(|e| Error::config(path, e.to_string()))?
         }
-        None => serde_json::to_value(processor)
-            .map_err(|e| Error::bad_input(format!("cannot write the processor: {e}")))?,
+        None => fallback()?,
     };
-    let Value::Object(map) = &mut value else {
-        return Err(Error::bad_input("the model's preprocessor_config.json is not a JSON object"));
+    let serde_json::Value::Object(map) = &mut value else {
+        return Err(Error::bad_input(format!("the model's {name} is not a JSON object")));
     };
-    map.insert("size".into(), serde_json::json!({"height": size, "width": size}));
+    patch(map);
     let mut bytes = serde_json::to_vec_pretty(&value)
-        .map_err(|e| Error::bad_input(format!("cannot write the processor: {e}")))?;
+        .map_err(|e| Error::bad_input(format!("cannot write {name}: {e}")))?;
     bytes.push(b'\n');
     Ok(bytes)
 }
@@ -314,20 +318,15 @@ pub fn build_parts(
         })
         .collect();
     let optimizer = AdamW::new(vars, config.adam)?;
-    let mean = Tensor::new(&IMAGENET_MEAN.map(|v| v as f32), device)?.reshape((1, 3, 1, 1))?;
-    let std = Tensor::new(&IMAGENET_STD.map(|v| v as f32), device)?.reshape((1, 3, 1, 1))?;
-    let (mean, std) = match (processor.image_mean.len(), processor.image_std.len()) {
-        (3, 3) => (
-            Tensor::new(
-                processor.image_mean.iter().map(|&v| v as f32).collect::<Vec<_>>(),
-                device,
-            )?
-            .reshape((1, 3, 1, 1))?,
-            Tensor::new(processor.image_std.iter().map(|&v| v as f32).collect::<Vec<_>>(), device)?
-                .reshape((1, 3, 1, 1))?,
-        ),
-        _ => (mean, std),
+    // The processor's statistics (one value stands for all three channels, as it does there).
+    let channels = |v: &[f64], default: [f64; 3]| -> Result<Tensor> {
+        let c: Vec<f32> = (0..3)
+            .map(|i| v.get(if v.len() == 1 { 0 } else { i }).copied().unwrap_or(default[i]) as f32)
+            .collect();
+        Ok(Tensor::new(c, device)?.reshape((1, 3, 1, 1))?)
     };
+    let mean = channels(&processor.image_mean, IMAGENET_MEAN)?;
+    let std = channels(&processor.image_std, IMAGENET_STD)?;
     let config_bytes = hf_config_json(source_config.as_deref(), &model_cfg)?;
     let processor_bytes = processor_json(source_processor.as_deref(), &processor, config.img_size)?;
     let scoring = match ft.target {
