@@ -216,6 +216,17 @@ pub(super) fn pack_a(
                     panel[p * mr + i] = *v;
                 }
             }
+        } else if a.rs == 1 && live == mr {
+            // Columns are contiguous (a transposed view): each step's rows are adjacent. Fixed
+            // lengths for the micro-kernels' tile heights, so that no copy becomes a call.
+            let at = |p: usize| first + (p0 + p) * a.cs;
+            match mr {
+                6 => steps::<6>(a.data, panel, kc, at),
+                14 => steps::<14>(a.data, panel, kc, at),
+                _ => (0..kc).for_each(|p| {
+                    panel[p * mr..(p + 1) * mr].copy_from_slice(&a.data[at(p)..][..mr])
+                }),
+            }
         } else {
             for p in 0..kc {
                 for i in 0..live {
@@ -228,6 +239,14 @@ pub(super) fn pack_a(
                 panel[p * mr + live..(p + 1) * mr].fill(0.0);
             }
         }
+    }
+}
+
+/// Step `p` of a panel of `MR` rows: the `MR` values from `src[at(p)..]`.
+fn steps<const MR: usize>(src: &[f32], panel: &mut [f32], kc: usize, at: impl Fn(usize) -> usize) {
+    for (p, dst) in panel.chunks_exact_mut(MR).take(kc).enumerate() {
+        let v: &[f32; MR] = src[at(p)..][..MR].try_into().expect("MR values");
+        dst.copy_from_slice(v);
     }
 }
 

@@ -36,6 +36,25 @@ fn fused_rows(t: usize) -> usize {
     ((rows + mr / 2) / mr).max(1) * mr
 }
 
+/// Query rows per block of the backward for `t` keys. Two of its five products accumulate
+/// over the block's rows (`dV += Pᵀ·dO`, `dK += dSᵀ·Q`), so short blocks load and store
+/// those outputs' tiles every few steps; a block of one GEMM slab (`kc` of the f32 family)
+/// makes them full-length products like the others. Its probabilities and their gradient
+/// (`2 · rows · t` values, 1.8 MB at `t = 1370` and kc 170) live in L3. At most a quarter of
+/// the rows per thread, as in [`fused_rows`].
+fn grad_rows(t: usize) -> usize {
+    use depthkit_kernels::{cpu, gemm};
+    let b = gemm::blocking(cpu::isa());
+    let per_thread = t.div_ceil(4 * rayon::current_num_threads().max(1));
+    let rows = b.kc.min(per_thread);
+    (rows / b.mr).max(1) * b.mr
+}
+
+/// Both passes' blocks for `t` keys.
+fn blocks(t: usize) -> super::attention_grad::Blocks {
+    super::attention_grad::Blocks { forward: fused_rows(t), backward: grad_rows(t) }
+}
+
 /// `softmax(q · kᵀ · scale) · v` over the last two dimensions, the two products of the f32
 /// kernel path at `precision` (candle's path, taken on other devices and dtypes and for short
 /// sequences, ignores it).
@@ -72,7 +91,7 @@ pub fn attention(
     let kernels = super::matmul::fast_path(q); // not with DEPTHKIT_MATMUL=candle
     if tracked && kernels && q.dtype() == k.dtype() && q.dtype() == v.dtype() {
         // With gradients: the blocked op that saves row statistics, not the scores.
-        let op = super::attention_grad::SplitAttention::new(scale, precision, fused_rows(s));
+        let op = super::attention_grad::SplitAttention::new(scale, precision, blocks(s));
         return q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op);
     }
     let naive = |q: &Tensor, k: &Tensor, v: &Tensor| -> candle::Result<Tensor> {
@@ -206,7 +225,7 @@ pub fn attention_qkv(
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
     if qkv.track_op() && super::matmul::fast_path(qkv) {
         // With gradients: into the fused projection, statistics saved per row.
-        let op = super::attention_grad::QkvAttention::new(heads, scale, precision, fused_rows(t));
+        let op = super::attention_grad::QkvAttention::new(heads, scale, precision, blocks(t));
         return qkv.contiguous()?.apply_op1(op);
     }
     let fused = matches!(qkv.device(), Device::Cpu)

@@ -19,12 +19,26 @@ use std::sync::OnceLock;
 use candle::{CpuStorage, CustomOp1, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::custom::{contiguous, with_cpu_slice};
+use super::custom::{contiguous, kernel_error, with_cpu_slice};
 use super::matmul::{Element, Mat, Product};
-use depthkit_kernels::Precision;
+use depthkit_kernels::{Gemm, MatMut, MatRef, PackedB, Precision};
 
 /// Element types of the attention passes: the GEMM product plus the row exponentials.
 pub(crate) trait AttnElem: Element + Copy + Send + Sync {
+    /// A right-hand operand made ready once for every block of a head (packed for the kernels
+    /// in f32, so that a head's keys and values are not packed again per block).
+    type Prepared<'a>: Sync
+    where
+        Self: 'a;
+    /// `b`, ready for [`AttnElem::product_with`] at `how`'s precision.
+    fn prepare<'a>(b: Mat<'a, Self>, how: Product) -> candle::Result<Self::Prepared<'a>>;
+    /// `c (+)= a · b` as [`Element::product`], with `b` prepared.
+    fn product_with(
+        a: Mat<'_, Self>,
+        b: &Self::Prepared<'_>,
+        c: &mut [Self],
+        how: Product,
+    ) -> candle::Result<()>;
     /// `row ← exp(scale·(row − max))` for each `cols`-long row; its max and inverse sum saved.
     fn exp_stats(s: &mut [Self], cols: usize, scale: f64, inv: &mut [Self], max: &mut [Self]);
     /// `row ← exp(scale·(row − maxᵢ))·invᵢ`, the probabilities again.
@@ -38,6 +52,32 @@ pub(crate) trait AttnElem: Element + Copy + Send + Sync {
 }
 
 impl AttnElem for f32 {
+    type Prepared<'a> = PackedB;
+    fn prepare<'a>(b: Mat<'a, f32>, how: Product) -> candle::Result<PackedB> {
+        let bm = MatRef::new(b.data, b.rows, b.cols, b.rs, b.cs).map_err(kernel_error)?;
+        Ok(if how.serial {
+            PackedB::new_serial(bm, how.precision)
+        } else {
+            PackedB::new(bm, how.precision)
+        })
+    }
+    fn product_with(
+        a: Mat<'_, f32>,
+        b: &PackedB,
+        c: &mut [f32],
+        how: Product,
+    ) -> candle::Result<()> {
+        let am = MatRef::new(a.data, a.rows, a.cols, a.rs, a.cs).map_err(kernel_error)?;
+        let cm = MatMut::row_major(c, a.rows, b.cols()).map_err(kernel_error)?;
+        let mut g = Gemm::new(am).precision(how.precision);
+        if how.accumulate {
+            g = g.accumulate();
+        }
+        if how.serial {
+            g = g.serial();
+        }
+        g.run_packed(b, cm).map_err(kernel_error)
+    }
     fn exp_stats(s: &mut [f32], cols: usize, scale: f64, inv: &mut [f32], max: &mut [f32]) {
         depthkit_kernels::softmax::exp_rows_stats(s, cols, scale as f32, inv, max)
     }
@@ -54,6 +94,18 @@ impl AttnElem for f32 {
 }
 
 impl AttnElem for f64 {
+    type Prepared<'a> = Mat<'a, f64>;
+    fn prepare<'a>(b: Mat<'a, f64>, _: Product) -> candle::Result<Mat<'a, f64>> {
+        Ok(b)
+    }
+    fn product_with(
+        a: Mat<'_, f64>,
+        b: &Mat<'_, f64>,
+        c: &mut [f64],
+        how: Product,
+    ) -> candle::Result<()> {
+        f64::product(a, *b, c, how)
+    }
     fn exp_stats(s: &mut [f64], cols: usize, scale: f64, inv: &mut [f64], max: &mut [f64]) {
         for ((row, i), m) in s.chunks_exact_mut(cols).zip(inv).zip(max) {
             *m = row.iter().fold(f64::NEG_INFINITY, |a, &v| a.max(v));
@@ -104,8 +156,15 @@ struct Geometry {
     /// The output and its gradient (same layout).
     o: Operand,
     precision: Precision,
-    /// Query rows per block (the caller's choice: the inference kernel's for `s` keys).
-    block: usize,
+    /// Query rows per block of each pass (the caller's choice).
+    blocks: Blocks,
+}
+
+/// Query rows per block of the forward and of the backward.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Blocks {
+    pub forward: usize,
+    pub backward: usize,
 }
 
 impl Geometry {
@@ -116,7 +175,7 @@ impl Geometry {
         d3: usize,
         heads: usize,
         precision: Precision,
-        block: usize,
+        blocks: Blocks,
     ) -> Self {
         let (d, hd) = (d3 / 3, d3 / 3 / heads);
         let part = |i: usize| Operand { start: i * d, batch: t * d3, head: hd, row: d3 };
@@ -133,13 +192,13 @@ impl Geometry {
             v: part(2),
             o,
             precision,
-            block,
+            blocks,
         }
     }
 
     /// The layout of separate contiguous `[B, h, T, d]`, `[B, h, S, d]`, `[B, h, S, e]` inputs
     /// and the `[B, h, T, e]` output.
-    fn split(dims: [usize; 6], precision: Precision, block: usize) -> Self {
+    fn split(dims: [usize; 6], precision: Precision, blocks: Blocks) -> Self {
         let [b, heads, t, s, d, e] = dims;
         let op = |rows: usize, w: usize| Operand {
             start: 0,
@@ -159,7 +218,7 @@ impl Geometry {
             v: op(s, e),
             o: op(t, e),
             precision,
-            block,
+            blocks,
         }
     }
 
@@ -169,7 +228,12 @@ impl Geometry {
 
     /// Query rows per block.
     fn rows(&self) -> usize {
-        self.block.clamp(1, self.t.max(1))
+        self.blocks.forward.clamp(1, self.t.max(1))
+    }
+
+    /// Query rows per block of the backward.
+    fn grad_rows(&self) -> usize {
+        self.blocks.backward.clamp(1, self.t.max(1))
     }
 
     /// Whether heads run in parallel (each product serial) or one after another.
@@ -231,17 +295,17 @@ fn forward<T: AttnElem>(
         let (o, st) = chunk.split_at_mut(t * e);
         let (max, inv) = st.split_at_mut(t);
         let (q0, k0, v0) = (g.q.at(bh, g.heads), g.k.at(bh, g.heads), g.v.at(bh, g.heads));
-        let kt = mat(k, k0, s, d, g.k.row).t();
-        let vm = mat(v, v0, s, e, g.v.row);
+        let kt = T::prepare(mat(k, k0, s, d, g.k.row).t(), how)?;
+        let vm = T::prepare(mat(v, v0, s, e, g.v.row), how)?;
         let mut scores = vec![T::zero(); fr * s];
         let mut r0 = 0;
         while r0 < t {
             let n = fr.min(t - r0);
             let sc = &mut scores[..n * s];
-            T::product(mat(q, q0 + r0 * g.q.row, n, d, g.q.row), kt, sc, how)?;
+            T::product_with(mat(q, q0 + r0 * g.q.row, n, d, g.q.row), &kt, sc, how)?;
             T::exp_stats(sc, s, scale, &mut inv[r0..r0 + n], &mut max[r0..r0 + n]);
             let ob = &mut o[r0 * e..(r0 + n) * e];
-            T::product(Mat::row_major(sc, n, s), vm, ob, how)?;
+            T::product_with(Mat::row_major(sc, n, s), &vm, ob, how)?;
             for (row, &i) in ob.chunks_exact_mut(e.max(1)).zip(&inv[r0..r0 + n]) {
                 row.iter_mut().for_each(|x| *x = T::from_f64(x.to_f64() * i.to_f64()));
             }
@@ -274,7 +338,7 @@ fn backward<T: AttnElem>(
     let (t, s, d, e) = (g.t, g.s, g.d, g.e);
     let per = t * d + s * d + s * e;
     let mut grads = vec![T::zero(); g.count() * per];
-    let fr = g.rows();
+    let fr = g.grad_rows();
     for_heads(g, &mut grads, per, |bh, chunk, serial| {
         let how = Product { serial, precision: g.precision, ..Product::default() };
         let acc = Product { accumulate: true, ..how };
@@ -282,8 +346,10 @@ fn backward<T: AttnElem>(
         let (gk, gv) = rest.split_at_mut(s * d);
         let (q0, k0, v0, o0) =
             (g.q.at(bh, g.heads), g.k.at(bh, g.heads), g.v.at(bh, g.heads), g.o.at(bh, g.heads));
+        // The three operands every block multiplies by, made ready once per head.
         let km = mat(k, k0, s, d, g.k.row);
-        let vm = mat(v, v0, s, e, g.v.row);
+        let (kt, kp) = (T::prepare(km.t(), how)?, T::prepare(km, how)?);
+        let vt = T::prepare(mat(v, v0, s, e, g.v.row).t(), how)?;
         let (max, inv) = (&max[bh * t..(bh + 1) * t], &inv[bh * t..(bh + 1) * t]);
         // Dᵢ = Σ_c dOᵢc·Oᵢc, in f64.
         let dsum: Vec<f64> = (0..t)
@@ -300,15 +366,15 @@ fn backward<T: AttnElem>(
             let (p, dp) = (&mut p[..n * s], &mut dp[..n * s]);
             let qb = mat(q, q0 + r0 * g.q.row, n, d, g.q.row);
             let gob = mat(go, o0 + r0 * g.o.row, n, e, g.o.row);
-            T::product(qb, km.t(), p, how)?;
+            T::product_with(qb, &kt, p, how)?;
             T::exp_given(p, s, scale, &max[r0..r0 + n], &inv[r0..r0 + n]);
             T::product(Mat::row_major(p, n, s).t(), gob, gv, acc)?;
-            T::product(gob, vm.t(), dp, how)?;
+            T::product_with(gob, &vt, dp, how)?;
             for ((pr, dr), &di) in p.chunks_exact(s).zip(dp.chunks_exact_mut(s)).zip(&dsum[r0..]) {
                 T::score_grad(pr, dr, di, scale);
             }
             let ds = Mat::row_major(dp, n, s);
-            T::product(ds, km, &mut gq[r0 * d..(r0 + n) * d], how)?;
+            T::product_with(ds, &kp, &mut gq[r0 * d..(r0 + n) * d], how)?;
             T::product(ds.t(), qb, gk, acc)?;
             r0 += n;
         }
@@ -339,14 +405,14 @@ pub(crate) struct QkvAttention {
     heads: usize,
     scale: f64,
     precision: Precision,
-    block: usize,
+    blocks: Blocks,
     stats: OnceLock<Stats>,
 }
 
 impl QkvAttention {
-    /// `heads` heads scaled by `scale`, products at `precision`, `block` query rows a block.
-    pub fn new(heads: usize, scale: f64, precision: Precision, block: usize) -> Self {
-        QkvAttention { heads, scale, precision, block, stats: OnceLock::new() }
+    /// `heads` heads scaled by `scale`, products at `precision`, `blocks` query rows a block.
+    pub fn new(heads: usize, scale: f64, precision: Precision, blocks: Blocks) -> Self {
+        QkvAttention { heads, scale, precision, blocks, stats: OnceLock::new() }
     }
 
     fn geometry(&self, dims: &[usize]) -> candle::Result<Geometry> {
@@ -357,7 +423,7 @@ impl QkvAttention {
                 self.heads
             )
         }
-        Ok(Geometry::qkv(*b, *t, *d3, self.heads, self.precision, self.block))
+        Ok(Geometry::qkv(*b, *t, *d3, self.heads, self.precision, self.blocks))
     }
 }
 
@@ -476,14 +542,14 @@ fn with3<T: WithDType, R>(
 pub(crate) struct SplitAttention {
     scale: f64,
     precision: Precision,
-    block: usize,
+    blocks: Blocks,
     stats: OnceLock<Stats>,
 }
 
 impl SplitAttention {
-    /// Scaled by `scale`, products at `precision`, `block` query rows a block.
-    pub fn new(scale: f64, precision: Precision, block: usize) -> Self {
-        SplitAttention { scale, precision, block, stats: OnceLock::new() }
+    /// Scaled by `scale`, products at `precision`, `blocks` query rows a block.
+    pub fn new(scale: f64, precision: Precision, blocks: Blocks) -> Self {
+        SplitAttention { scale, precision, blocks, stats: OnceLock::new() }
     }
 
     fn geometry(&self, q: &[usize], k: &[usize], v: &[usize]) -> candle::Result<Geometry> {
@@ -491,7 +557,7 @@ impl SplitAttention {
             ([b, h, t, d], [bk, hk, s, dk], [bv, hv, sv, e])
                 if (bk, hk, dk) == (b, h, d) && (bv, hv, sv) == (b, h, s) && *s > 0 =>
             {
-                Ok(Geometry::split([*b, *h, *t, *s, *d, *e], self.precision, self.block))
+                Ok(Geometry::split([*b, *h, *t, *s, *d, *e], self.precision, self.blocks))
             }
             _ => candle::bail!(
                 "attention: q {q:?}, k {k:?} and v {v:?} do not fit together (or there are no keys)"
