@@ -3,14 +3,17 @@
 for ``depthkit bench --finetune-step``.
 
     bench_finetune_torch.py --model DIR [--img-size 518] [--batch 2] [--runs N] [--warmup N]
-        [--threads N] [--json]
+        [--threads N] [--json] [--profile]
 
 The same step as depthkit's: the model from DIR with the metric head (sigmoid × 20), random
 images in [0, 1] normalised with the ImageNet statistics inside the timed forward, random depths
 in (0.5, 10) m with every pixel valid, the official SiLog loss (λ = 0.5), backward, and AdamW
 (betas 0.9/0.999, eps 1e-8, weight decay 0.01) with the encoder at 5e-6 and the rest at 10×.
 Times are wall-clock milliseconds per phase (``time.perf_counter``); the peak resident memory
-is ``VmHWM`` from ``/proc/self/status``. CPU only; deterministic inputs (seed 0).
+is ``VmHWM`` from ``/proc/self/status``. CPU only; deterministic inputs (seed 0). With
+``--profile`` the last timed step also runs under ``torch.profiler`` and its operators' self
+CPU times go to stderr (the table to set beside ``DEPTHKIT_PROFILE=1 depthkit bench
+--finetune-step``).
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--profile", action="store_true", help="profile the last step (stderr)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -79,7 +83,14 @@ def main() -> int:
     mean = torch.tensor(MEAN).view(1, 3, 1, 1)
     std = torch.tensor(STD).view(1, 3, 1, 1)
     total, fwd, bwd, step = [], [], [], []
-    for i in range(args.warmup + args.runs):
+    import contextlib
+    import sys
+
+    n = args.warmup + args.runs
+    for i in range(n):
+        last = args.profile and i == n - 1
+        prof = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) if last else contextlib.nullcontext()
+        prof.__enter__()
         opt.zero_grad(set_to_none=True)
         t0 = time.perf_counter()
         pred = model(pixel_values=(images - mean) / std).predicted_depth
@@ -90,6 +101,9 @@ def main() -> int:
         t2 = time.perf_counter()
         opt.step()
         t3 = time.perf_counter()
+        prof.__exit__(None, None, None)
+        if last:
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=40), file=sys.stderr)
         if i >= args.warmup:
             total.append((t3 - t0) * 1e3)
             fwd.append((t1 - t0) * 1e3)
