@@ -185,6 +185,30 @@ fn relative_fine_tuning_from_the_encoder_only() {
 }
 
 #[test]
+fn recomputed_activations_train_the_same_network() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let tiny = model("tiny-metric");
+    let rows = |name: &str, extra: &[&str]| -> (Vec<f64>, serde_json::Value) {
+        let out = dir.path().join(name);
+        let o = fine_tune(&tiny, &data, &out, &[&["--epochs", "1"], extra].concat());
+        assert!(o.status.success(), "{}", stderr(&o));
+        let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+        let row = csv.lines().nth(1).unwrap().split(',').map(|v| v.parse().unwrap()).collect();
+        (row, json(&out.join("run.json")))
+    };
+    let (plain, _) = rows("plain", &[]);
+    let (again, run) = rows("recomputed", &["--recompute"]);
+    assert_eq!(run["config"]["finetune"]["recompute"], true, "{run}");
+    // The recomputed layers' first forward takes the fused inference kernels, so the two runs
+    // agree to f32 rounding, not bit for bit.
+    // Columns 1..=6: the losses, the validation scores and the learning rate (not the times).
+    for (i, (a, b)) in plain.iter().zip(&again).enumerate().take(7).skip(1) {
+        assert!((a - b).abs() <= 1e-4 * a.abs().max(1e-3), "column {i}: {a} against {b}");
+    }
+}
+
+#[test]
 fn a_frozen_encoder_stays_as_loaded() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path());

@@ -13,6 +13,7 @@ mod common;
 
 use candle::{DType, Device, Tensor};
 use depthkit::models::DepthAnythingV2;
+use depthkit::ops::recompute::GradSink;
 use depthkit::train::finetune_loss::{SiLog, Ssi};
 use depthkit::train::Objective;
 
@@ -92,22 +93,30 @@ fn step_equals_pytorch(
     // (dtype, torch's loss, loss tolerance, gradient tolerance): f64 against f64 is summation
     // order only (measured: 1e-15 and 8e-15); f32 against f32 is issue 18's bar (measured: the
     // same loss, gradients within 5e-6).
-    for (dtype, key, loss_tol, grad_tol) in
-        [(DType::F64, "loss_f64", 1e-13, 1e-12), (DType::F32, "loss_f32", 1e-6, 1e-4)]
+    // And the same with the encoder's activations recomputed in the backward (`--recompute`):
+    // its layers' weight gradients come back through the sink.
+    let cases = [(DType::F64, "loss_f64", 1e-13, 1e-12), (DType::F32, "loss_f32", 1e-6, 1e-4)];
+    for ((dtype, key, loss_tol, grad_tol), recompute) in
+        cases.into_iter().flat_map(|c| [(c, false), (c, true)])
     {
-        let (model, varmap, count) = common::trainable_model_as(&dir(), dtype, |c| {
+        let (mut model, varmap, count) = common::trainable_model_as(&dir(), dtype, |c| {
             c.depth_estimation_type = Some(kind.to_string());
             if kind == "relative" {
                 c.max_depth = Some(1.0);
             }
         });
         assert_eq!(varmap.all_vars().len(), count);
+        let sink = recompute.then(GradSink::new);
+        model.recompute_encoder(sink.clone());
         let l = loss(&model, dtype, objective.as_ref());
         let ours = l.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap();
         let want = losses[key].as_f64().unwrap();
         let e = (ours - want).abs() / want;
         assert!(e < loss_tol, "{kind} {dtype:?}: loss {ours} against torch's {want} ({e:e})");
-        let grads = l.backward().unwrap();
+        let mut grads = l.backward().unwrap();
+        if let Some(sink) = &sink {
+            sink.merge_into(&mut grads).unwrap();
+        }
         let prefix = if dtype == DType::F64 { "f64" } else { "f32" };
         let mut worst = (0f64, String::new());
         let vars = varmap.data().lock().unwrap().clone();
@@ -135,11 +144,12 @@ fn step_equals_pytorch(
             }
         }
         println!(
-            "{kind} {dtype:?}: loss {ours:.12} ({e:.1e}), worst gradient {:.2e} ({})",
+            "{kind} {dtype:?} (recompute: {recompute}): loss {ours:.12} ({e:.1e}), worst \
+             gradient {:.2e} ({})",
             worst.0, worst.1
         );
         assert!(worst.0 <= grad_tol, "{dtype:?}: {} relative error {:e}", worst.1, worst.0);
-        if dtype == DType::F32 && kind == "metric" {
+        if dtype == DType::F32 && kind == "metric" && !recompute {
             adamw_step_equals_pytorch(&vars, &grads, manifest);
         }
     }

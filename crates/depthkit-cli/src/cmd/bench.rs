@@ -68,6 +68,11 @@ pub struct BenchArgs {
     #[arg(long, conflicts_with = "train_step")]
     pub finetune_step: bool,
 
+    /// With --finetune-step: recompute each encoder layer's activations in the backward
+    /// (`train --recompute`), to time it and see its peak memory.
+    #[arg(long, requires = "finetune_step")]
+    pub recompute: bool,
+
     /// Encoder for --train-step: resnet18, resnet34 or resnet50.
     #[arg(long, default_value = "resnet50")]
     pub encoder: ResNetDepth,
@@ -277,7 +282,8 @@ fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> 
         let mut cfg = TrainConfig::fine_tune(&args.model);
         cfg.img_size = s;
         cfg.batch_size = b;
-        let ft = cfg.finetune.clone().unwrap_or_default();
+        let mut ft = cfg.finetune.clone().unwrap_or_default();
+        ft.recompute = args.recompute;
         fine_tuning_parts(&cfg, &ft, device, None, &mut NoProgress)
             .with_context(|| format!("loading model {}", args.model))?
     } else {
@@ -318,7 +324,7 @@ fn run_train_step(args: &BenchArgs, device: &Device) -> anyhow::Result<Outcome> 
         let l = objective.loss(&pred, &targets, &masks)?;
         let _ = l.to_scalar::<f32>()?;
         let t1 = Instant::now();
-        let grads = l.backward()?;
+        let grads = model.backward(&l)?;
         device.synchronize()?;
         let t2 = Instant::now();
         adam.step(&grads)?;

@@ -118,6 +118,12 @@ pub struct TrainArgs {
     #[arg(long, requires = "model")]
     pub freeze_encoder: bool,
 
+    /// With --model: keep only each encoder layer's input for the backward and run the layer
+    /// again there (activation recomputation): far less memory for Base and Large, about a
+    /// third more encoder compute per step. See docs/fine-tuning.md for what fits.
+    #[arg(long, requires = "model")]
+    pub recompute: bool,
+
     /// With --model: start from all of the checkpoint's tensors (the default) or from its
     /// encoder only, the decoder initialised as PyTorch does (what the official script does).
     #[arg(long, value_enum, requires = "model")]
@@ -307,6 +313,9 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         }
         if args.freeze_encoder {
             ft.freeze_encoder = true;
+        }
+        if args.recompute {
+            ft.recompute = true;
         }
     }
     set_opt(&mut cfg.adam.weight_decay, args.weight_decay);

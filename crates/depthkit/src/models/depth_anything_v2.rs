@@ -36,6 +36,12 @@ impl DepthAnythingV2 {
         Ok(Self { backbone, neck, head, config: config.clone(), precision: Precision::F32 })
     }
 
+    /// Recompute each encoder layer's activations in the backward instead of keeping them
+    /// ([`super::dinov2::Dinov2::recompute_layers`]); the layers' weight gradients wait in `sink`.
+    pub fn recompute_encoder(&mut self, sink: Option<crate::ops::recompute::GradSink>) {
+        self.backbone.recompute_layers(sink);
+    }
+
     /// The model with its matrix products (linear layers, attention, the neck's `k = s`
     /// transposed convolutions) at `precision`, resolved for this CPU: bf16 needs a bf16
     /// engine (AMX or AVX512-BF16) and is f32 without one. Convolutions, normalisation and

@@ -17,7 +17,9 @@ use candle_nn::{Conv2dConfig, VarBuilder};
 use super::config::BackboneConfig;
 use super::interp;
 use super::layers::LayerNorm;
+use crate::ops::recompute::{recompute, Block, GradSink};
 use crate::ops::{attention_qkv, profile, Activation, Conv2d, Linear, Precision};
+use std::sync::Arc;
 
 /// Patch embedding: a `patch × patch` convolution with stride `patch`.
 #[derive(Debug, Clone)]
@@ -181,6 +183,18 @@ impl Attention {
         })
     }
 
+    fn detached(&self) -> Self {
+        let plain = |l: &candle_nn::Linear| {
+            candle_nn::Linear::new(l.weight().detach(), l.bias().map(Tensor::detach))
+        };
+        Self {
+            qkv: self.qkv.detached(),
+            trainable: self.trainable.as_ref().map(|p| p.each_ref().map(plain)),
+            dense: self.dense.detached(),
+            ..*self
+        }
+    }
+
     fn set_precision(&mut self, p: Precision) {
         self.qkv = self.qkv.clone().with_precision(p);
         self.dense = self.dense.clone().with_precision(p);
@@ -231,6 +245,10 @@ impl Mlp {
         })
     }
 
+    fn detached(&self) -> Self {
+        Self { fc1: self.fc1.detached(), fc2: self.fc2.detached() }
+    }
+
     fn set_precision(&mut self, p: Precision) {
         self.fc1 = self.fc1.clone().with_precision(p);
         self.fc2 = self.fc2.clone().with_precision(p);
@@ -275,6 +293,18 @@ impl Layer {
         })
     }
 
+    /// The same layer on detached copies of its weights (the recomputed blocks' first forward).
+    fn detached(&self) -> Self {
+        Self {
+            norm1: self.norm1.detached(),
+            attention: self.attention.detached(),
+            layer_scale1: self.layer_scale1.detach(),
+            norm2: self.norm2.detached(),
+            mlp: self.mlp.detached(),
+            layer_scale2: self.layer_scale2.detach(),
+        }
+    }
+
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
         let ln = |norm: &LayerNorm, x: &Tensor| {
             let _s = profile::scope("dinov2.layernorm", 0.0);
@@ -294,6 +324,9 @@ pub struct Dinov2 {
     /// 1-based stage numbers whose hidden states are returned (stage s = output of layer s).
     out_indices: Vec<usize>,
     apply_layernorm: bool,
+    /// Recompute each layer's activations in the backward, leaving the weights' gradients here
+    /// ([`Dinov2::recompute_layers`]).
+    recompute: Option<GradSink>,
 }
 
 impl Dinov2 {
@@ -311,7 +344,15 @@ impl Dinov2 {
             layernorm,
             out_indices,
             apply_layernorm: cfg.apply_layernorm,
+            recompute: None,
         })
+    }
+
+    /// Keeps only each layer's input for the backward and runs the layer again there
+    /// ([`crate::ops::recompute`]); the layers' weight gradients wait in `sink` until the
+    /// caller merges them. `None` keeps every activation (the default).
+    pub fn recompute_layers(&mut self, sink: Option<GradSink>) {
+        self.recompute = sink;
     }
 
     /// Sets the precision of every matrix product (the linear layers and attention; the patch
@@ -335,7 +376,20 @@ impl Dinov2 {
             stages.push((0, x.clone()));
         }
         for (i, layer) in self.layers.iter().enumerate().take(last) {
-            x = layer.forward(&x)?;
+            x = match &self.recompute {
+                Some(sink) => {
+                    let layer = layer.clone();
+                    let block: Block = Arc::new(move |x: &Tensor, tracked: bool| {
+                        if tracked {
+                            layer.forward(x)
+                        } else {
+                            layer.detached().forward(x)
+                        }
+                    });
+                    recompute(&x, block, sink)?
+                }
+                None => layer.forward(&x)?,
+            };
             if self.out_indices.contains(&(i + 1)) {
                 stages.push((i + 1, x.clone()));
             }

@@ -242,6 +242,14 @@ impl Linear {
         Linear { precision: precision.resolved(), ..self }
     }
 
+    /// The same layer on detached copies of its weights (nothing recorded for gradients), with
+    /// a packed-weight cache of its own: weights that an optimiser changes between steps must
+    /// not be served from the trained layer's cache.
+    pub fn detached(&self) -> Linear {
+        Linear::new(self.weight.detach(), self.bias.as_ref().map(Tensor::detach))
+            .with_precision(self.precision)
+    }
+
     /// The precision of the layer's products.
     pub fn precision(&self) -> Precision {
         self.precision

@@ -31,6 +31,8 @@
 //!   both images' gradients (instead of five box means and twenty element-wise ops).
 //! - [`grid_sample()`]: PyTorch's bilinear `grid_sample` (zeros or border padding, either
 //!   corner alignment) with the gradients of the image and of the grid (candle has none).
+//! - [`recompute`]: activation recomputation per block (a block's backward runs its forward
+//!   again instead of keeping its activations).
 //! - [`profile`]: opt-in wall time and FLOPs per named section (`DEPTHKIT_PROFILE=1`).
 
 pub(crate) mod attention;
@@ -45,6 +47,7 @@ pub(crate) mod layer_norm;
 pub(crate) mod matmul;
 pub(crate) mod maxpool;
 pub mod profile;
+pub mod recompute;
 pub(crate) mod residual;
 mod ssim;
 #[cfg(test)]

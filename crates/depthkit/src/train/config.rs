@@ -538,6 +538,9 @@ pub struct FineTuneConfig {
     pub ssi_trim: f64,
     /// SSI: weight of the multi-scale gradient matching term (0.5, MiDaS's α; 0 = off).
     pub ssi_gradient_weight: f64,
+    /// Keep only each encoder layer's input for the backward and run the layer again there
+    /// (activation recomputation: less memory, one more encoder forward per step).
+    pub recompute: bool,
 }
 
 impl Default for FineTuneConfig {
@@ -553,6 +556,7 @@ impl Default for FineTuneConfig {
             silog_lambda: 0.5,
             ssi_trim: 0.2,
             ssi_gradient_weight: 0.5,
+            recompute: false,
         }
     }
 }

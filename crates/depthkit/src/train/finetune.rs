@@ -8,6 +8,7 @@
 use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
+use candle::backprop::GradStore;
 use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
 
@@ -20,6 +21,7 @@ use super::parts::{Parts, TrainModel};
 use super::progress::Progress;
 use super::trainable_vars;
 use crate::models::{DepthAnythingConfig, DepthAnythingV2};
+use crate::ops::recompute::GradSink;
 use crate::transform::{ProcessorConfig, IMAGENET_MEAN, IMAGENET_STD};
 use crate::{hub, pipeline, weights, Error, Result};
 
@@ -38,6 +40,8 @@ struct DepthAnythingTrain {
     model: DepthAnythingV2,
     mean: Tensor,
     std: Tensor,
+    /// Where the recomputed encoder layers leave their weights' gradients (`--recompute`).
+    recomputed: Option<GradSink>,
 }
 
 impl TrainModel for DepthAnythingTrain {
@@ -45,6 +49,14 @@ impl TrainModel for DepthAnythingTrain {
         // No dropout and no BatchNorm: training and evaluation mode are the same network.
         let x = images.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
         Ok(self.model.forward(&x)?.unsqueeze(1)?)
+    }
+
+    fn backward(&self, loss: &Tensor) -> Result<GradStore> {
+        let mut grads = loss.backward()?;
+        if let Some(sink) = &self.recomputed {
+            sink.merge_into(&mut grads)?;
+        }
+        Ok(grads)
     }
 }
 
@@ -268,7 +280,7 @@ pub fn build_parts(
     let varmap = VarMap::new();
     let (vb, report) = trainable_var_builder(&varmap, source.clone(), DType::F32, device);
     let where_ = weights_file.clone().unwrap_or_else(|| PathBuf::from(&ft.model));
-    let model = DepthAnythingV2::new(&model_cfg, vb).map_err(|e| match e {
+    let mut model = DepthAnythingV2::new(&model_cfg, vb).map_err(|e| match e {
         Error::Candle(e) => Error::checkpoint(
             &where_,
             format!("{e} (is it a Depth Anything V2 checkpoint of this configuration?)"),
@@ -318,6 +330,8 @@ pub fn build_parts(
         })
         .collect();
     let optimizer = AdamW::new(vars, config.adam)?;
+    let recomputed = ft.recompute.then(GradSink::new);
+    model.recompute_encoder(recomputed.clone());
     // The processor's statistics (one value stands for all three channels, as it does there).
     let channels = |v: &[f64], default: [f64; 3]| -> Result<Tensor> {
         let c: Vec<f32> = (0..3)
@@ -336,7 +350,7 @@ pub fn build_parts(
     debug_assert_ne!(WEIGHTS_FILE, HF_WEIGHTS_FILE);
     Ok(Parts {
         varmap,
-        model: Box::new(DepthAnythingTrain { model, mean, std }),
+        model: Box::new(DepthAnythingTrain { model, mean, std, recomputed }),
         objective: ft.objective(),
         optimizer: Box::new(optimizer),
         pretrained_file: weights_file,

@@ -7,6 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
+use candle::backprop::GradStore;
 use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
 
@@ -31,6 +32,13 @@ pub trait TrainModel {
     /// # Shapes
     /// `images`: `[b, 3, h, w]` → `[b, 1, h, w]`.
     fn forward_t(&self, images: &Tensor, train: bool) -> Result<Tensor>;
+
+    /// The gradients of `loss` (a scalar from this network's last forward) for the optimiser.
+    /// A network that recomputes activations adds the gradients its recomputed blocks left
+    /// aside.
+    fn backward(&self, loss: &Tensor) -> Result<GradStore> {
+        Ok(loss.backward()?)
+    }
 }
 
 impl TrainModel for ResNetUNet {

@@ -432,7 +432,7 @@ impl Trainer {
                     ),
                 });
             }
-            parts.optimizer.step(&loss.backward()?)?;
+            parts.optimizer.step(&parts.model.backward(&loss)?)?;
             let n = batch.stems.len();
             done.loss_sum += value * n as f64;
             done.samples += n;
