@@ -31,6 +31,11 @@ pub enum Error {
     #[error("{}: {message}", shown(path))]
     Config { path: PathBuf, message: String },
 
+    /// A video file that cannot be read or written: not a video, truncated or damaged, or a
+    /// container or codec that depthkit does not decode (`message` says which).
+    #[error("{}: {message}", shown(path))]
+    Video { path: PathBuf, message: String },
+
     /// A checkpoint that does not match the model: missing, unused or mis-shaped tensors.
     #[error("{}: {message}", shown(path))]
     Checkpoint { path: PathBuf, message: String },
@@ -153,6 +158,11 @@ impl Error {
     /// An [`Error::Config`] for `path`.
     pub fn config(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
         Error::Config { path: path.as_ref().to_path_buf(), message: message.into() }
+    }
+
+    /// An [`Error::Video`] for `path`.
+    pub fn video(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Video { path: path.as_ref().to_path_buf(), message: message.into() }
     }
 
     /// An [`Error::Checkpoint`] for `path`.

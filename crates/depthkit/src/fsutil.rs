@@ -23,8 +23,7 @@ where
         _ => PathBuf::from("."),
     };
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}{TMP_MARK}{}-{}", std::process::id(), unique()));
+    let tmp = temporary_path(path);
     // Errors name the output, not the temporary file the user never asked for.
     let result = (|| {
         let file = std::fs::File::create(&tmp).map_err(|e| Error::io(path, e))?;
@@ -38,6 +37,17 @@ where
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+/// A fresh temporary name next to `path`, of the form [`remove_stale_temporaries`] cleans up:
+/// for outputs written in pieces (a video), which are renamed onto `path` once complete.
+pub fn temporary_path(path: &Path) -> PathBuf {
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    dir.join(format!(".{name}{TMP_MARK}{}-{}", std::process::id(), unique()))
 }
 
 /// The largest JSON file depthkit reads (configurations, run records, manifests).

@@ -133,9 +133,55 @@ pub fn is_own_output(path: &Path) -> bool {
             npy::read_header(path).is_ok_and(|(dtype, shape)| dtype == "<f4" && shape.len() == 2)
         }
         Some("ply") => ply_is_own(path),
+        Some("mp4") => mp4_is_own(path),
         Some("json") => json_software(path).is_some_and(|s| s == SOFTWARE),
         _ => png_software(path).is_some_and(|s| s == SOFTWARE),
     }
+}
+
+/// The payload of the top-level `free` box that marks an MP4 file as depthkit's
+/// (`video::VideoWriter` appends it; readers skip `free` boxes).
+pub const MP4_MARK: &[u8] = b"Software: depthkit";
+
+/// True for an MP4 file with depthkit's [`MP4_MARK`] in a top-level `free` box (only box headers
+/// are read, seeking over the rest).
+fn mp4_is_own(path: &Path) -> bool {
+    use std::io::{Read, Seek, SeekFrom};
+    if !std::fs::metadata(path).is_ok_and(|m| m.is_file()) {
+        return false;
+    }
+    let Ok(mut f) = std::fs::File::open(path) else { return false };
+    let Ok(len) = f.seek(SeekFrom::End(0)) else { return false };
+    let mut pos = 0u64;
+    // A depthkit MP4 has four top-level boxes; a bound keeps a hostile file from looping long.
+    for _ in 0..64 {
+        let mut head = [0u8; 8];
+        if pos + 8 > len || f.seek(SeekFrom::Start(pos)).is_err() || f.read_exact(&mut head).is_err()
+        {
+            return false;
+        }
+        let size = u64::from(u32::from_be_bytes([head[0], head[1], head[2], head[3]]));
+        let (size, header) = match size {
+            1 => {
+                let mut big = [0u8; 8];
+                if f.read_exact(&mut big).is_err() {
+                    return false;
+                }
+                (u64::from_be_bytes(big), 16)
+            }
+            0 => (len - pos, 8),
+            n => (n, 8),
+        };
+        if size < header {
+            return false;
+        }
+        if &head[4..8] == b"free" && size == header + MP4_MARK.len() as u64 {
+            let mut body = vec![0u8; MP4_MARK.len()];
+            return f.read_exact(&mut body).is_ok() && body == MP4_MARK;
+        }
+        pos = pos.saturating_add(size);
+    }
+    false
 }
 
 /// True for a PLY file whose header carries depthkit's `comment Software: depthkit` line

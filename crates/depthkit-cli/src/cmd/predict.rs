@@ -33,7 +33,8 @@ use crate::Outcome;
 /// docs/point-clouds.md for the camera convention, units and the alignment recipe.
 #[derive(Debug, Args)]
 pub struct PredictArgs {
-    /// Image files, or folders searched recursively for images (png, jpg, jpeg, bmp, tif, tiff, webp, gif).
+    /// Image files, or folders searched recursively for images (png, jpg, jpeg, bmp, tif, tiff,
+    /// webp, gif); video files (mp4, mov) are taken as videos (see --video).
     #[arg(required_unless_present = "from_list", value_name = "INPUT")]
     pub inputs: Vec<PathBuf>,
 
@@ -182,32 +183,43 @@ pub struct PredictArgs {
     #[arg(long, value_name = "M", requires = "align_to", help_heading = "Metric depth")]
     pub align_scale: Option<f64>,
 
-    /// Each INPUT is a folder holding the frames of one video (images, in natural order of
-    /// their names: frame2 before frame10). Per frame: <stem>.npy, <stem>.png and
-    /// <stem>_color.png (--color, default spectral), with --png16 and --side-by-side as for
-    /// images, and video.json (the per-frame fits, the colour range). For a relative model the
-    /// depth is stable by default: each frame's prediction is aligned in disparity to a running
-    /// reference (one robust scale and shift per frame) and all 8-bit images share the video's
-    /// colour range; see docs/video.md. One input writes into --out, several into
-    /// --out/<folder name>.
+    /// Each INPUT is one video: a folder of frames (images, in natural order of their names:
+    /// frame2 before frame10) or a video file (H.264 in MP4 or MOV; a video file is taken as
+    /// a video without --video). Per frame: <stem>.npy, <stem>.png and <stem>_color.png
+    /// (--color, default spectral), with --png16 and --side-by-side as for images (a video
+    /// file's frames are numbered 000000, 000001, ...); per video, video.json (the per-frame
+    /// fits, the colour range) and, for a video file, <name>_depth.mp4: the colourised depth
+    /// as H.264 at the input's frame rate (side by side with the input with --side-by-side).
+    /// For a relative model the depth is stable by default: each frame's prediction is aligned
+    /// in disparity to a running reference (one robust scale and shift per frame) and all
+    /// 8-bit images share the video's colour range; see docs/video.md. One input writes into
+    /// --out, several into --out/<folder name or file stem>.
     #[arg(long, help_heading = "Video")]
     pub video: bool,
 
-    /// With --video: stable (align every frame to the running reference; metric models by a
-    /// scale alone), independent (every frame on its own, coloured by its own min-max: the
+    /// Video: stable (align every frame to the running reference; metric models by a scale
+    /// alone), independent (every frame on its own, coloured by its own min-max: the
     /// flickering behaviour of per-image tools), or auto: stable for relative models,
     /// independent for metric ones (their metres are the model's own).
-    #[arg(long, value_enum, default_value = "auto", requires = "video", help_heading = "Video")]
+    #[arg(long, value_enum, default_value = "auto", help_heading = "Video")]
     pub temporal: TemporalArg,
 
-    /// With --video: the same as --temporal independent.
-    #[arg(long, requires = "video", conflicts_with = "temporal", help_heading = "Video")]
+    /// Video: the same as --temporal independent.
+    #[arg(long, conflicts_with = "temporal", help_heading = "Video")]
     pub independent_frames: bool,
 
-    /// With --video, for measurements: use a metric model as a relative one, each frame's
+    /// Video, stable mode: one pass over the frames instead of two, every output written as
+    /// its frame is predicted, with the colour range a moving average of the frames' 1st-99th
+    /// percentiles (weight 0.1 for each new frame) instead of one range for the whole video
+    /// (which needs all frames predicted before the first 8-bit image). For pipes and very
+    /// long videos; the lossless outputs (.npy, _16bit.png) are the same either way.
+    #[arg(long, help_heading = "Video")]
+    pub streaming: bool,
+
+    /// Video, for measurements: use a metric model as a relative one, each frame's
     /// disparity (1 / depth) min-max normalised to [0, 1], as a relative model's output is
     /// known only up to a scale and shift of its own per frame (docs/video.md).
-    #[arg(long, requires = "video", help_heading = "Video")]
+    #[arg(long, help_heading = "Video")]
     pub as_relative: bool,
 
     #[command(flatten)]
@@ -430,8 +442,17 @@ fn with_suffix(base: &Path, suffix: &str) -> PathBuf {
 }
 
 pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
-    if args.video {
+    if crate::cmd::predict_video::wanted(&args) {
         return crate::cmd::predict_video::run(args);
+    }
+    let video_only = [
+        (args.temporal != TemporalArg::Auto, "--temporal"),
+        (args.independent_frames, "--independent-frames"),
+        (args.streaming, "--streaming"),
+        (args.as_relative, "--as-relative"),
+    ];
+    if let Some((_, flag)) = video_only.iter().find(|(on, _)| *on) {
+        anyhow::bail!("{flag} is for videos: pass --video with folders of frames, or video files");
     }
     let device = args.device.device()?;
     let precision = args.dtype.precision();

@@ -1,10 +1,12 @@
-//! `depthkit predict --video`: each input folder is one video, its frames in natural order.
+//! `depthkit predict --video` and `depthkit predict video.mp4`: a folder of frames (natural
+//! order) or a video file (H.264 in MP4, decoded frame by frame) as one video.
 //!
-//! Two passes over the frames, never holding more than one: the first predicts every frame,
-//! stabilises it (unless `--independent-frames`) and writes the lossless outputs (`.npy`,
-//! `_16bit.png`), tracking the sequence's colour range; the second reads each `.npy` back and
-//! writes the 8-bit images (`.png`, `_color.png`, `_side.png`) with that one range. The
-//! recipe: `docs/video.md`.
+//! Frames are streamed, never more than one held: with a fixed colour range (stable mode) in
+//! two passes, the first predicting every frame, stabilising it and writing the lossless
+//! outputs (`.npy`, `_16bit.png`) while tracking the video's colour range, the second reading
+//! each `.npy` back and writing the 8-bit images (`.png`, `_color.png`, `_side.png`) and the
+//! depth video with that one range; in one pass with `--streaming` (a smoothed running range)
+//! or in independent mode (each frame's own min-max). The recipe: `docs/video.md`.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -14,10 +16,13 @@ use anyhow::Context;
 use depthkit::fsutil::{self, shown};
 use depthkit::image_io::{self, ImageLimits};
 use depthkit::pipeline::DepthMap;
-use depthkit::video::{self, FrameFit, RangeTracker, Stabilizer, StabilizerConfig};
+use depthkit::video::{
+    self, FrameFit, RangeTracker, Stabilizer, StabilizerConfig, VideoInfo, VideoReader,
+    VideoWriter,
+};
 use depthkit::viz::Colormap;
 use depthkit::{output, viz, DepthKind, Predictor};
-use image::GrayImage;
+use image::{GrayImage, RgbImage};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::cmd::common;
@@ -27,21 +32,75 @@ use crate::Outcome;
 /// The summary each video's folder gets.
 const SUMMARY: &str = "video.json";
 
-/// One input folder and where its outputs go.
+/// `--streaming`: the weight of each new frame's range in the moving average of the colour
+/// range (a time constant of about 10 frames, a third of a second at 30 frames per second).
+pub const STREAMING_RANGE_WEIGHT: f32 = 0.1;
+
+/// Pixels between the input and the depth in side-by-side images and videos.
+const SIDE_GAP: u32 = 50;
+
+/// True when `predict` runs as video: `--video`, or an input that is a video file.
+pub fn wanted(args: &PredictArgs) -> bool {
+    args.video || args.inputs.iter().any(|p| p.is_file() && video::is_video_file(p))
+}
+
+/// Where a video's frames come from.
+enum Source {
+    /// A folder's image files, in natural order.
+    Folder(Vec<PathBuf>),
+    /// A video file, as [`VideoReader::open`] found it.
+    File(VideoInfo),
+}
+
+/// One input video and where its outputs go.
 struct Video {
     input: PathBuf,
-    frames: Vec<PathBuf>,
+    source: Source,
+    /// Each frame's output stem: a frame file's own, or the frame's number in a video file.
+    stems: Vec<String>,
     out: PathBuf,
 }
 
 impl Video {
-    fn base(&self, frame: &Path) -> PathBuf {
-        let stem = frame.file_stem().map_or_else(|| "frame".into(), |s| s.to_os_string());
-        self.out.join(stem)
+    fn base(&self, i: usize) -> PathBuf {
+        self.out.join(&self.stems[i])
+    }
+
+    /// A video file's colourised depth video, `<file stem>_depth.mp4`.
+    fn depth_video(&self) -> Option<PathBuf> {
+        let Source::File(_) = self.source else { return None };
+        let stem = self.input.file_stem().map_or_else(|| "video".into(), |s| s.to_os_string());
+        Some(self.out.join(format!("{}_depth.mp4", stem.to_string_lossy())))
+    }
+
+    /// The frames, decoded (a file) or loaded (a folder) one at a time, from the first.
+    fn frames(&self, limits: &ImageLimits) -> anyhow::Result<Frames<'_>> {
+        Ok(match &self.source {
+            Source::Folder(paths) => Frames::Folder(paths.iter(), *limits),
+            Source::File(_) => Frames::File(Box::new(VideoReader::open(&self.input)?)),
+        })
     }
 }
 
-/// Runs `depthkit predict --video`.
+/// An iterator over a video's frames that can fail.
+enum Frames<'a> {
+    Folder(std::slice::Iter<'a, PathBuf>, ImageLimits),
+    File(Box<VideoReader>),
+}
+
+impl Frames<'_> {
+    fn next(&mut self) -> anyhow::Result<Option<RgbImage>> {
+        Ok(match self {
+            Frames::Folder(paths, limits) => match paths.next() {
+                Some(p) => Some(image_io::load_rgb(p, limits)?),
+                None => None,
+            },
+            Frames::File(reader) => reader.next_frame()?,
+        })
+    }
+}
+
+/// Runs `depthkit predict` on videos.
 pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     refuse_other_modes(&args)?;
     let device = args.device.device()?;
@@ -60,7 +119,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let relative = model.kind() == DepthKind::Relative || args.as_relative;
     let stable = is_stable(&args, relative);
     let stop = common::interrupt_flag("finishing the current frame, then stopping");
-    let total: usize = videos.iter().map(|v| v.frames.len()).sum();
+    let total: usize = videos.iter().map(|v| v.stems.len()).sum();
     let bar = frame_bar(total as u64, args.quiet);
     let start = Instant::now();
     let mut forward = 0.0f64;
@@ -68,18 +127,16 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
         std::fs::create_dir_all(&v.out)
             .with_context(|| format!("cannot create {}", shown(&v.out)))?;
         let _ = fsutil::remove_stale_temporaries(&v.out);
-        let mode = Mode { stable, relative };
-        match run_video(&model, v, &args, mode, &limits, &bar, &stop, &mut forward)? {
-            Some(()) => {}
-            None => {
-                bar.finish_and_clear();
-                eprintln!(
-                    "interrupted in {}: its colour images are not written; rerun the same \
-                     command with --overwrite",
-                    shown(&v.input)
-                );
-                return Ok(Outcome::Interrupted);
-            }
+        let mode = Mode { stable, relative, streaming: args.streaming };
+        let run = Run { model: &model, args: &args, mode, limits: &limits, bar: &bar, stop: &stop };
+        if run.video(v, &mut forward)?.is_none() {
+            bar.finish_and_clear();
+            eprintln!(
+                "interrupted in {}: its colour images and depth video are not all written; \
+                 rerun the same command with --overwrite",
+                shown(&v.input)
+            );
+            return Ok(Outcome::Interrupted);
         }
     }
     bar.finish_and_clear();
@@ -98,8 +155,8 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     Ok(Outcome::Success)
 }
 
-/// `--video` takes whole folders: the per-image options of large runs and of geometry are
-/// refused (exit status 2).
+/// Video takes whole videos: the per-image options of large runs and of geometry are refused
+/// (exit status 2).
 fn refuse_other_modes(args: &PredictArgs) -> anyhow::Result<()> {
     let refused = [
         (args.ply, "--ply"),
@@ -113,34 +170,48 @@ fn refuse_other_modes(args: &PredictArgs) -> anyhow::Result<()> {
         ),
     ];
     if let Some((_, flag)) = refused.iter().find(|(on, _)| *on) {
-        anyhow::bail!("{flag} cannot be used with --video");
+        anyhow::bail!("{flag} cannot be used with --video or video files");
     }
     Ok(())
 }
 
-/// The videos: every input is a folder of frames; one input writes into --out, several into
-/// --out/<folder name>.
+/// The videos: every input is a folder of frames or a video file (opened and checked here,
+/// before the model loads); one input writes into --out, several into --out/<name> (a
+/// folder's name, a file's stem).
 fn plan(args: &PredictArgs) -> anyhow::Result<Vec<Video>> {
     let mut videos = Vec::new();
     let mut names = std::collections::HashSet::new();
     for input in &args.inputs {
-        anyhow::ensure!(
-            input.is_dir(),
-            "{}: --video takes folders of frames (video files are not supported yet: extract \
-             the frames first, e.g. ffmpeg -i video.mp4 frames/%06d.png)",
-            shown(input)
-        );
-        let frames = video::list_frames(input)?;
-        let out = if args.inputs.len() == 1 {
-            args.out.clone()
-        } else {
+        let (source, stems, name) = if input.is_dir() {
+            let frames = video::list_frames(input)?;
+            let stems = frames
+                .iter()
+                .map(|f| f.file_stem().map_or("frame".into(), |s| s.to_string_lossy().into()))
+                .collect();
             let name = std::fs::canonicalize(input)
                 .ok()
                 .and_then(|p| p.file_name().map(|n| n.to_os_string()))
                 .unwrap_or_else(|| "video".into());
+            (Source::Folder(frames), stems, name)
+        } else {
+            anyhow::ensure!(
+                (input.is_file() && video::is_video_file(input)) || !input.exists(),
+                "{}: not a video file or a folder of frames (video files: H.264 in MP4 or MOV)",
+                shown(input)
+            );
+            let info = VideoReader::open(input)?.info().clone();
+            let n = info.frames();
+            let digits = (n.saturating_sub(1).max(1).ilog10() as usize + 1).max(6);
+            let stems = (0..n).map(|i| format!("{i:0digits$}")).collect();
+            let name = input.file_stem().map_or_else(|| "video".into(), |s| s.to_os_string());
+            (Source::File(info), stems, name)
+        };
+        let out = if args.inputs.len() == 1 {
+            args.out.clone()
+        } else {
             anyhow::ensure!(
                 names.insert(name.clone()),
-                "two input folders are named {}; give them in separate runs",
+                "two inputs are named {}; give them in separate runs",
                 name.to_string_lossy()
             );
             args.out.join(name)
@@ -152,14 +223,26 @@ fn plan(args: &PredictArgs) -> anyhow::Result<Vec<Video>> {
             "--out {} is the input folder; choose another",
             shown(&out)
         );
-        videos.push(Video { input: input.clone(), frames, out });
+        videos.push(Video { input: input.clone(), source, stems, out });
     }
-    anyhow::ensure!(!videos.is_empty(), "no input folder given");
+    anyhow::ensure!(!videos.is_empty(), "no input given");
     Ok(videos)
 }
 
-/// Every output of a frame, then the video's summary.
+/// Every output of a frame, then the video's summary and depth video.
 fn targets(v: &Video, args: &PredictArgs) -> Vec<PathBuf> {
+    let mut out: Vec<PathBuf> = (0..v.stems.len())
+        .flat_map(|i| {
+            let base = v.base(i);
+            frame_suffixes(args).into_iter().map(move |s| with_suffix(&base, s))
+        })
+        .collect();
+    out.push(v.out.join(SUMMARY));
+    out.extend(v.depth_video());
+    out
+}
+
+fn frame_suffixes(args: &PredictArgs) -> Vec<&'static str> {
     let mut suffixes = vec![".npy", ".png", "_color.png"];
     if args.png16 {
         suffixes.push("_16bit.png");
@@ -167,16 +250,7 @@ fn targets(v: &Video, args: &PredictArgs) -> Vec<PathBuf> {
     if args.side_by_side {
         suffixes.push("_side.png");
     }
-    let mut out: Vec<PathBuf> = v
-        .frames
-        .iter()
-        .flat_map(|f| {
-            let base = v.base(f);
-            suffixes.iter().map(move |s| with_suffix(&base, s)).collect::<Vec<_>>()
-        })
-        .collect();
-    out.push(v.out.join(SUMMARY));
-    out
+    suffixes
 }
 
 fn with_suffix(base: &Path, suffix: &str) -> PathBuf {
@@ -185,16 +259,21 @@ fn with_suffix(base: &Path, suffix: &str) -> PathBuf {
 }
 
 /// Nothing is replaced without --overwrite, and only depthkit's own files with it; an output
-/// is never an input frame.
+/// is never an input.
 fn check_outputs(v: &Video, args: &PredictArgs) -> anyhow::Result<()> {
-    let inputs: std::collections::HashSet<PathBuf> =
-        v.frames.iter().filter_map(|f| std::fs::canonicalize(f).ok()).collect();
+    let mut inputs: std::collections::HashSet<PathBuf> = std::collections::HashSet::new();
+    match &v.source {
+        Source::Folder(frames) => {
+            inputs.extend(frames.iter().filter_map(|f| std::fs::canonicalize(f).ok()));
+        }
+        Source::File(_) => inputs.extend(std::fs::canonicalize(&v.input).ok()),
+    }
     for t in targets(v, args) {
         if t.symlink_metadata().is_err() {
             continue;
         }
         if std::fs::canonicalize(&t).is_ok_and(|c| inputs.contains(&c)) {
-            anyhow::bail!("{} would overwrite an input frame; choose another --out", shown(&t));
+            anyhow::bail!("{} would overwrite an input; choose another --out", shown(&t));
         }
         anyhow::ensure!(
             args.overwrite,
@@ -229,96 +308,218 @@ struct Mode {
     stable: bool,
     /// Relative values (a relative model, or `--as-relative`): a scale and a shift per frame.
     relative: bool,
+    /// `--streaming`: one pass, the colour range a moving average.
+    streaming: bool,
 }
 
-/// One video, both passes; `None` when interrupted.
-#[allow(clippy::too_many_arguments)]
-fn run_video(
-    model: &Predictor,
-    v: &Video,
-    args: &PredictArgs,
-    mode: Mode,
-    limits: &ImageLimits,
-    bar: &ProgressBar,
-    stop: &std::sync::atomic::AtomicBool,
-    forward: &mut f64,
-) -> anyhow::Result<Option<()>> {
-    let stable = mode.stable;
-    let cfg = StabilizerConfig { shift: mode.relative, ..StabilizerConfig::default() };
-    let mut stabilizer = Stabilizer::new(cfg);
-    let mut range = RangeTracker::fixed();
-    let mut fits: Vec<FrameFit> = Vec::with_capacity(v.frames.len());
-    let mut size = None;
-    let mut kind = DepthKind::Relative;
-    let began = Instant::now();
-    for frame in &v.frames {
-        if stop.load(Ordering::SeqCst) {
-            return Ok(None);
-        }
-        bar.set_message(shown(frame));
-        let image = image_io::load_rgb(frame, limits)?;
-        let t = Instant::now();
-        let mut depth = model
-            .predict(&image)
-            .with_context(|| format!("{}: prediction failed", shown(frame)))?;
-        *forward += t.elapsed().as_secs_f64();
-        let this = (depth.width, depth.height);
-        anyhow::ensure!(
-            size.is_none_or(|s| s == this),
-            "{}: frame is {}x{}, the first frame of {} is {}x{}",
-            shown(frame),
-            this.0,
-            this.1,
-            shown(&v.input),
-            size.map_or(0, |s: (usize, usize)| s.0),
-            size.map_or(0, |s: (usize, usize)| s.1)
-        );
-        size = Some(this);
-        if args.as_relative {
-            to_relative(&mut depth);
-        }
-        kind = depth.kind;
-        if stable {
-            let fit = stabilize(&mut stabilizer, &mut depth)
-                .with_context(|| format!("stabilising {}", shown(frame)))?;
-            fits.push(fit);
-            range.add(&depth.data);
-        }
-        let base = v.base(frame);
-        output::write_npy(&depth, &with_suffix(&base, ".npy"))?;
-        if args.png16 {
-            output::write_png16(&depth, &with_suffix(&base, "_16bit.png"))?;
-        }
-        bar.inc(1);
+impl Mode {
+    /// A fixed colour range for the whole video needs a second pass.
+    fn two_passes(self) -> bool {
+        self.stable && !self.streaming
     }
-    let predicted = began.elapsed().as_secs_f64();
-    // Second pass: the 8-bit images, with the sequence's range in stable mode.
-    let cmap = args.color.unwrap_or(Colormap::Spectral);
-    for frame in &v.frames {
-        if stop.load(Ordering::SeqCst) {
-            return Ok(None);
-        }
-        let base = v.base(frame);
-        let npy = depthkit::npy::read_npy(&with_suffix(&base, ".npy"))?;
-        let (h, w) = match npy.shape.as_slice() {
-            [h, w] => (*h, *w),
-            other => anyhow::bail!("{}: unexpected shape {other:?}", shown(&base)),
+}
+
+/// What every video of a run shares.
+struct Run<'a> {
+    model: &'a Predictor,
+    args: &'a PredictArgs,
+    mode: Mode,
+    limits: &'a ImageLimits,
+    bar: &'a ProgressBar,
+    stop: &'a std::sync::atomic::AtomicBool,
+}
+
+/// The 8-bit side of a video: its colour map, and the depth video being written.
+struct Painter {
+    cmap: Colormap,
+    side_by_side: bool,
+    writer: Option<VideoWriter>,
+    durations: Vec<u32>,
+}
+
+impl Painter {
+    fn new(v: &Video, args: &PredictArgs) -> Self {
+        let durations = match &v.source {
+            Source::File(info) => info.durations.clone(),
+            Source::Folder(_) => Vec::new(),
         };
-        let depth = DepthMap { width: w, height: h, data: npy.data, kind };
-        let r = if stable { range.range } else { depth.range() };
-        let (lo, hi) = r.unwrap_or((0.0, 0.0));
-        let gray = gray_in_range(&depth, lo, hi)?;
-        let colored = viz::colorize(&depth.data, w, h, cmap, Some((lo, hi.max(lo))), None)?;
+        Painter {
+            cmap: args.color.unwrap_or(Colormap::Spectral),
+            side_by_side: args.side_by_side,
+            writer: None,
+            durations,
+        }
+    }
+
+    /// Writes frame `i`'s 8-bit images with the range `(lo, hi)` and appends it to the depth
+    /// video (`image`, the input frame, is needed only side by side).
+    fn paint(
+        &mut self,
+        v: &Video,
+        i: usize,
+        depth: &DepthMap,
+        (lo, hi): (f32, f32),
+        image: Option<&RgbImage>,
+    ) -> anyhow::Result<()> {
+        let base = v.base(i);
+        let (w, h) = (depth.width, depth.height);
+        let gray = gray_in_range(depth, lo, hi)?;
+        let colored = viz::colorize(&depth.data, w, h, self.cmap, Some((lo, hi.max(lo))), None)?;
         output::write_gray_png(&gray, &with_suffix(&base, ".png"))?;
         viz::save_rgb(&colored, &with_suffix(&base, "_color.png"))?;
-        if args.side_by_side {
-            let image = image_io::load_rgb(frame, limits)?;
-            let side = viz::side_by_side(&[&image, &colored], 50);
-            viz::save_rgb(&side, &with_suffix(&base, "_side.png"))?;
+        let side = match (self.side_by_side, image) {
+            (true, Some(image)) => {
+                let side = viz::side_by_side(&[image, &colored], SIDE_GAP);
+                viz::save_rgb(&side, &with_suffix(&base, "_side.png"))?;
+                Some(side)
+            }
+            _ => None,
+        };
+        let Some(path) = v.depth_video() else { return Ok(()) };
+        let Source::File(info) = &v.source else { return Ok(()) };
+        let frame = side.as_ref().unwrap_or(&colored);
+        if self.writer.is_none() {
+            let (fw, fh) = frame.dimensions();
+            self.writer =
+                Some(VideoWriter::create(&path, fw, fh, info.timescale, info.frame_rate())?);
+        }
+        if let Some(writer) = self.writer.as_mut() {
+            writer.push(frame, self.durations.get(i).copied().unwrap_or(1))?;
+        }
+        Ok(())
+    }
+
+    /// Finishes the depth video (renamed into place).
+    fn finish(self) -> anyhow::Result<()> {
+        if let Some(w) = self.writer {
+            w.finish()?;
+        }
+        Ok(())
+    }
+}
+
+impl Run<'_> {
+    /// One video; `None` when interrupted.
+    fn video(&self, v: &Video, forward: &mut f64) -> anyhow::Result<Option<()>> {
+        let (args, mode) = (self.args, self.mode);
+        let cfg = StabilizerConfig { shift: mode.relative, ..StabilizerConfig::default() };
+        let mut stabilizer = Stabilizer::new(cfg);
+        let mut range = if mode.streaming {
+            RangeTracker::smoothed(STREAMING_RANGE_WEIGHT)
+        } else {
+            RangeTracker::fixed()
+        };
+        let mut fits: Vec<FrameFit> = Vec::with_capacity(v.stems.len());
+        let mut ranges: Vec<Option<(f32, f32)>> = Vec::new();
+        let mut painter = Painter::new(v, args);
+        let mut size = None;
+        let mut kind = DepthKind::Relative;
+        let began = Instant::now();
+        let mut frames = v.frames(self.limits)?;
+        let mut i = 0;
+        while let Some(image) = frames.next()? {
+            if self.stop.load(Ordering::SeqCst) {
+                return Ok(None);
+            }
+            anyhow::ensure!(
+                i < v.stems.len(),
+                "{}: more frames decoded than the file lists ({})",
+                shown(&v.input),
+                v.stems.len()
+            );
+            let name = self.frame_name(v, i);
+            self.bar.set_message(name.clone());
+            let t = Instant::now();
+            let mut depth = self
+                .model
+                .predict(&image)
+                .with_context(|| format!("{name}: prediction failed"))?;
+            *forward += t.elapsed().as_secs_f64();
+            let this = (depth.width, depth.height);
+            anyhow::ensure!(
+                size.is_none_or(|s| s == this),
+                "{name}: frame is {}x{}, the first frame of {} is {}x{}",
+                this.0,
+                this.1,
+                shown(&v.input),
+                size.map_or(0, |s: (usize, usize)| s.0),
+                size.map_or(0, |s: (usize, usize)| s.1)
+            );
+            size = Some(this);
+            if args.as_relative {
+                to_relative(&mut depth);
+            }
+            kind = depth.kind;
+            if mode.stable {
+                let fit = stabilize(&mut stabilizer, &mut depth)
+                    .with_context(|| format!("stabilising {name}"))?;
+                fits.push(fit);
+                range.add(&depth.data);
+            }
+            let base = v.base(i);
+            output::write_npy(&depth, &with_suffix(&base, ".npy"))?;
+            if args.png16 {
+                output::write_png16(&depth, &with_suffix(&base, "_16bit.png"))?;
+            }
+            if !mode.two_passes() {
+                let r = if mode.stable { range.range } else { depth.range() };
+                ranges.push(r);
+                painter.paint(v, i, &depth, r.unwrap_or((0.0, 0.0)), Some(&image))?;
+            }
+            self.bar.inc(1);
+            i += 1;
+        }
+        anyhow::ensure!(
+            i == v.stems.len(),
+            "{}: {i} frame(s) decoded, the file lists {}",
+            shown(&v.input),
+            v.stems.len()
+        );
+        drop(frames);
+        if mode.two_passes() {
+            // Second pass: the 8-bit images and the depth video, with the video's range.
+            self.bar.set_message(format!("{}: colour images", shown(&v.input)));
+            let mut frames = if args.side_by_side { Some(v.frames(self.limits)?) } else { None };
+            for i in 0..v.stems.len() {
+                if self.stop.load(Ordering::SeqCst) {
+                    return Ok(None);
+                }
+                let base = v.base(i);
+                let npy = depthkit::npy::read_npy(&with_suffix(&base, ".npy"))?;
+                let (h, w) = match npy.shape.as_slice() {
+                    [h, w] => (*h, *w),
+                    other => anyhow::bail!("{}: unexpected shape {other:?}", shown(&base)),
+                };
+                let depth = DepthMap { width: w, height: h, data: npy.data, kind };
+                let image = match frames.as_mut() {
+                    Some(f) => Some(f.next()?.with_context(|| {
+                        format!("{}: frame {i} is gone on the second pass", shown(&v.input))
+                    })?),
+                    None => None,
+                };
+                painter.paint(v, i, &depth, range.range.unwrap_or((0.0, 0.0)), image.as_ref())?;
+            }
+        }
+        painter.finish()?;
+        let seconds = began.elapsed().as_secs_f64();
+        let summary = Summary {
+            stabilizer: mode.stable.then_some(cfg),
+            fits: &fits,
+            range: range.range,
+            ranges: &ranges,
+            seconds,
+        };
+        write_summary(v, args, self.model, mode, &summary)?;
+        Ok(Some(()))
+    }
+
+    /// How messages name frame `i`: a frame file's path, or the video file and the number.
+    fn frame_name(&self, v: &Video, i: usize) -> String {
+        match &v.source {
+            Source::Folder(frames) => shown(&frames[i]),
+            Source::File(_) => format!("{} frame {i}", shown(&v.input)),
         }
     }
-    write_summary(v, args, model, stable.then_some(cfg), &fits, range.range, predicted)?;
-    Ok(Some(()))
 }
 
 /// Whether frames are stabilised: `--temporal`, or by default for relative models.
@@ -383,48 +584,88 @@ fn gray_in_range(depth: &DepthMap, lo: f32, hi: f32) -> anyhow::Result<GrayImage
         .context("depth map size does not match its data")
 }
 
-#[allow(clippy::too_many_arguments)]
+/// What a video's `video.json` reports beyond its inputs.
+struct Summary<'a> {
+    stabilizer: Option<StabilizerConfig>,
+    fits: &'a [FrameFit],
+    /// The fixed range (two passes) or the last smoothed one.
+    range: Option<(f32, f32)>,
+    /// Each frame's range, in one pass.
+    ranges: &'a [Option<(f32, f32)>],
+    seconds: f64,
+}
+
 fn write_summary(
     v: &Video,
     args: &PredictArgs,
     model: &Predictor,
-    stabilizer: Option<StabilizerConfig>,
-    fits: &[FrameFit],
-    range: Option<(f32, f32)>,
-    seconds: f64,
+    mode: Mode,
+    s: &Summary<'_>,
 ) -> anyhow::Result<()> {
-    let stable = stabilizer.is_some();
+    let stable = s.stabilizer.is_some();
     let frames: Vec<serde_json::Value> = v
-        .frames
+        .stems
         .iter()
         .enumerate()
-        .map(|(i, f)| {
-            let name = f.file_name().map(|n| n.to_string_lossy().into_owned());
-            let fit = fits.get(i);
+        .map(|(i, stem)| {
+            let name = match &v.source {
+                Source::Folder(f) => f[i].file_name().map(|n| n.to_string_lossy().into_owned()),
+                Source::File(_) => Some(stem.clone()),
+            };
+            let fit = s.fits.get(i);
+            let range = s.ranges.get(i).copied().flatten();
             serde_json::json!({
                 "frame": name,
                 "scale": fit.map(|f| f.scale),
                 "shift": fit.map(|f| f.shift),
                 "inliers": fit.map(|f| f.inliers),
+                "color_range": if mode.two_passes() { None } else { range.map(|r| [r.0, r.1]) },
             })
         })
         .collect();
+    let rule = match (stable, mode.streaming) {
+        (true, false) => "union of the frames' 1st-99th percentiles (stabilised values)".into(),
+        (true, true) => format!(
+            "moving average (weight {STREAMING_RANGE_WEIGHT} per new frame) of the frames' \
+             1st-99th percentiles (stabilised values)"
+        ),
+        (false, _) => "each frame's min-max".to_string(),
+    };
+    let source = match &v.source {
+        Source::Folder(_) => serde_json::json!({ "kind": "frames" }),
+        Source::File(info) => serde_json::json!({
+            "kind": "file",
+            "container": info.container,
+            "codec": info.codec,
+            "width": info.width,
+            "height": info.height,
+            "frames": info.frames(),
+            "frame_rate": info.frame_rate(),
+            "timescale": info.timescale,
+        }),
+    };
+    let depth_video =
+        v.depth_video().and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()));
     let json = serde_json::json!({
         "software": "depthkit",
         "input": v.input.display().to_string(),
+        "source": source,
         "model": model.source(),
         "mode": if stable { "stable" } else { "independent" },
-        "stabilizer": stabilizer.map(|c| serde_json::json!({
+        "passes": if mode.two_passes() { 2 } else { 1 },
+        "stabilizer": s.stabilizer.map(|c| serde_json::json!({
             "reference_weight": c.reference_weight,
             "trim": c.trim,
             "refits": c.refits,
             "max_fit_pixels": c.max_fit_pixels,
             "shift": c.shift,
         })),
-        "color_range": if stable { range.map(|r| [r.0, r.1]) } else { None },
-        "color_range_rule": if stable { "union of the frames' 1st-99th percentiles (stabilised values)" } else { "each frame's min-max" },
+        "color_range": if mode.two_passes() { s.range.map(|r| [r.0, r.1]) } else { None },
+        "color_range_rule": rule,
         "colormap": args.color.unwrap_or(Colormap::Spectral).name(),
-        "frames_per_second": v.frames.len() as f64 / seconds.max(1e-9),
+        "depth_video": depth_video,
+        "side_by_side": args.side_by_side,
+        "frames_per_second": v.stems.len() as f64 / s.seconds.max(1e-9),
         "frames": frames,
     });
     let text = serde_json::to_string_pretty(&json)? + "\n";

@@ -11,13 +11,20 @@
 //!   percentiles (two passes over a folder of frames), or their exponential moving average
 //!   when frames stream.
 //! - [`list_frames`]: the frames of a folder in natural order (`frame2` before `frame10`).
+//! - [`VideoReader`] and [`VideoWriter`]: video files, H.264 in MP4, decoded and encoded one
+//!   frame at a time by OpenH264 (built from its source with the crate, so nothing needs to be
+//!   installed).
 //!
 //! The recipe and its measurements: `docs/video.md`.
 
+mod decode;
+mod encode;
 mod frames;
 mod range;
 mod stabilize;
 
+pub use decode::{is_video_file, VideoInfo, VideoReader, VIDEO_EXTENSIONS};
+pub use encode::VideoWriter;
 pub use frames::{list_frames, natural_cmp};
 pub use range::{percentiles, RangeTracker};
 pub use stabilize::{FrameFit, Stabilizer, StabilizerConfig};
