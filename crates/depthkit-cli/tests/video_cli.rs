@@ -140,3 +140,196 @@ fn video_refusals_are_clear() {
     assert!(stderr(&o).contains("no image frames"), "{}", stderr(&o));
     assert!(!out.exists(), "nothing is written when nothing can run");
 }
+
+/// Six frames of a synthetic sequence (32 × 24) encoded into `<dir>/clip.mp4` at 29.97 frames
+/// per second (timescale 30000, 1001 per frame) with depthkit's own writer; returns its path.
+fn clip(dir: &Path) -> PathBuf {
+    let data = dir.join("seqs");
+    let o = depthkit_in(
+        dir,
+        args![
+            "synth",
+            "--sequence",
+            "6",
+            "--out",
+            data,
+            "--domains",
+            "indoors",
+            "--scenes",
+            "1",
+            "--scans-per-scene",
+            "1",
+            "--size",
+            "32x24"
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let seq = data.join("val/indoors/scene_00000/seq_00000");
+    let path = dir.join("clip.mp4");
+    let mut w = depthkit::video::VideoWriter::create(&path, 32, 24, 30000, 30000.0 / 1001.0)
+        .unwrap();
+    for f in depthkit::video::list_frames(&seq).unwrap() {
+        w.push(&image::open(f).unwrap().to_rgb8(), 1001).unwrap();
+    }
+    w.finish().unwrap();
+    path
+}
+
+/// Every frame of a video file, decoded by depthkit's reader.
+fn decode_all(path: &Path) -> (depthkit::video::VideoInfo, Vec<image::RgbImage>) {
+    let mut r = depthkit::video::VideoReader::open(path).unwrap();
+    let mut frames = Vec::new();
+    while let Some(f) = r.next_frame().unwrap() {
+        frames.push(f);
+    }
+    (r.info().clone(), frames)
+}
+
+fn mean_abs_diff(a: &image::RgbImage, b: &image::RgbImage) -> f64 {
+    assert_eq!(a.dimensions(), b.dimensions());
+    let s: f64 = a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| f64::from(x.abs_diff(*y))).sum();
+    s / a.as_raw().len() as f64
+}
+
+#[test]
+fn a_video_file_gives_the_frames_folder_outputs_and_a_depth_video() {
+    let tmp = tempfile::tempdir().unwrap();
+    let video = clip(tmp.path());
+    // The same decoded frames as a folder, for the frames-folder mode (the codec is lossy, so
+    // the comparison is with the decoded frames, not the originals).
+    let (info, decoded) = decode_all(&video);
+    assert_eq!((decoded.len(), info.width, info.height), (6, 32, 24));
+    let folder = tmp.path().join("decoded");
+    std::fs::create_dir_all(&folder).unwrap();
+    for (i, f) in decoded.iter().enumerate() {
+        f.save(folder.join(format!("{i:06}.png"))).unwrap();
+    }
+    // A video file is a video without --video.
+    let a = tmp.path().join("a");
+    let o = depthkit_in(tmp.path(), args!["predict", "--model", tiny_model(), "--out", a, video]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("6 frame(s) of 1 video(s)"), "{}", stderr(&o));
+    let b = tmp.path().join("b");
+    let o = depthkit_in(
+        tmp.path(),
+        args!["predict", "--video", "--model", tiny_model(), "--out", b, folder],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    for i in 0..6 {
+        for suffix in [".npy", ".png", "_color.png"] {
+            let name = format!("{i:06}{suffix}");
+            let (x, y) = (std::fs::read(a.join(&name)).unwrap(), std::fs::read(b.join(&name)));
+            assert!(x == y.unwrap(), "{name} differs between the file and the folder");
+        }
+    }
+    let s = summary(&a);
+    assert_eq!(s["source"]["kind"], "file");
+    assert_eq!(s["source"]["frames"], 6);
+    assert!((s["source"]["frame_rate"].as_f64().unwrap() - 29.97).abs() < 0.01);
+    assert_eq!(s["depth_video"], "clip_depth.mp4");
+    assert_eq!(s["passes"], 2);
+    // The depth video: H.264 at the input's rate, one frame per input frame, showing the
+    // colour images.
+    let depth_video = a.join("clip_depth.mp4");
+    let (dinfo, dframes) = decode_all(&depth_video);
+    assert_eq!(dinfo.durations, info.durations);
+    assert_eq!((dframes.len(), dinfo.width, dinfo.height), (6, 32, 24));
+    for (i, f) in dframes.iter().enumerate() {
+        let color = image::open(a.join(format!("{i:06}_color.png"))).unwrap().to_rgb8();
+        let d = mean_abs_diff(f, &color);
+        assert!(d < 10.0, "depth video frame {i}: mean difference {d} from its _color.png");
+    }
+    ffprobe_check(&depth_video, 6, "30000/1001", (32, 24));
+    // Nothing is replaced without --overwrite; with it, depthkit's own video is.
+    let o = depthkit_in(tmp.path(), args!["predict", "--model", tiny_model(), "--out", a, video]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--overwrite"), "{}", stderr(&o));
+    // One pass, side by side: the input and the depth, a smoothed range per frame.
+    let o = depthkit_in(
+        tmp.path(),
+        args![
+            "predict",
+            "--overwrite",
+            "--streaming",
+            "--side-by-side",
+            "--model",
+            tiny_model(),
+            "--out",
+            a,
+            video
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = summary(&a);
+    assert_eq!(s["passes"], 1);
+    assert!(s["frames"][5]["color_range"][0].as_f64().is_some());
+    let (sinfo, sframes) = decode_all(&depth_video);
+    assert_eq!((sframes.len(), sinfo.width, sinfo.height), (6, 32 + 50 + 32, 24));
+    let side = image::open(a.join("000003_side.png")).unwrap().to_rgb8();
+    assert!(mean_abs_diff(&sframes[3], &side) < 10.0);
+    // The lossless outputs do not depend on the colour range's passes.
+    let x = std::fs::read(a.join("000004.npy")).unwrap();
+    assert!(x == std::fs::read(b.join("000004.npy")).unwrap());
+}
+
+/// Checks a video with FFmpeg's `ffprobe` when it is installed (it is not needed otherwise:
+/// the test is skipped with a note).
+fn ffprobe_check(path: &Path, frames: u64, rate: &str, size: (u64, u64)) {
+    let probe = std::process::Command::new("ffprobe")
+        .args(["-v", "error", "-count_frames", "-select_streams", "v:0", "-of", "json"])
+        .args(["-show_entries", "stream=codec_name,nb_read_frames,r_frame_rate,width,height"])
+        .arg(path)
+        .output();
+    let Ok(out) = probe else {
+        eprintln!("note: ffprobe is not installed; the depth video is checked by depthkit only");
+        return;
+    };
+    assert!(out.status.success(), "ffprobe: {}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let s = &v["streams"][0];
+    assert_eq!(s["codec_name"], "h264");
+    assert_eq!(s["nb_read_frames"].as_str().and_then(|n| n.parse().ok()), Some(frames));
+    assert_eq!(s["r_frame_rate"], rate);
+    assert_eq!((s["width"].as_u64().unwrap(), s["height"].as_u64().unwrap()), size);
+}
+
+#[test]
+fn bad_video_files_fail_with_one_clear_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let video = clip(tmp.path());
+    let bytes = std::fs::read(&video).unwrap();
+    let truncated = tmp.path().join("truncated.mp4");
+    std::fs::write(&truncated, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let text = tmp.path().join("notes.mp4");
+    std::fs::write(&text, "not a video\n").unwrap();
+    // The same file with its sample entry renamed to H.265's.
+    let at = bytes.windows(4).position(|w| w == b"stsd").unwrap();
+    let entry = at + bytes[at..].windows(4).position(|w| w == b"avc1").unwrap();
+    let mut hevc = bytes.clone();
+    hevc[entry..entry + 4].copy_from_slice(b"hvc1");
+    let hevc_path = tmp.path().join("hevc.mp4");
+    std::fs::write(&hevc_path, hevc).unwrap();
+    let mkv = tmp.path().join("clip.mkv");
+    std::fs::write(&mkv, [0x1a, 0x45, 0xdf, 0xa3, 0x9f, 0x42, 0x86, 0x81, 1, 0, 0, 0]).unwrap();
+    let image = tmp.path().join("still.png");
+    image::RgbImage::new(4, 4).save(&image).unwrap();
+    let cases: [(&Path, &[&str], &str); 5] = [
+        (&truncated, &[], "truncated MP4"),
+        (&text, &[], "not a video file"),
+        (&hevc_path, &[], "H.265/HEVC (`hvc1`), which depthkit does not decode"),
+        (&mkv, &[], "Matroska/WebM files are not supported"),
+        (&image, &["--video"], "not a video file or a folder of frames"),
+    ];
+    let out = tmp.path().join("o");
+    for (input, flags, want) in cases {
+        let mut args: Vec<&std::ffi::OsStr> = vec!["predict".as_ref()];
+        args.extend(flags.iter().map(std::ffi::OsStr::new));
+        args.extend(args!["--model", tiny_model(), "--out", out, input].iter().copied());
+        let o = depthkit_in(tmp.path(), &args);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{}: {err}", input.display());
+        assert!(err.contains(want) && err.contains(&*input.to_string_lossy()), "{err}");
+        assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+        assert!(!out.exists(), "nothing is written for {}", input.display());
+    }
+}

@@ -18,8 +18,8 @@ use crate::{fsutil, Error, Result};
 /// The MP4 track's id (the only track).
 const TRACK: u32 = 1;
 
-/// Bits per pixel per frame the encoder aims at: colour-mapped depth is smooth, so this gives
-/// near-transparent quality at modest sizes (5.5 Mbit/s at 1280 × 720, 30 frames/s).
+/// The bit rate the encoder's parameter check is given (with rate control off it only has to
+/// be valid): about 0.2 bits per pixel per frame.
 const BITS_PER_PIXEL: f64 = 0.2;
 
 /// An H.264 MP4 being written.
@@ -69,8 +69,10 @@ impl VideoWriter {
         let config = EncoderConfig::new()
             .bitrate(BitRate::from_bps(bps))
             .max_frame_rate(FrameRate::from_hz(fps as f32))
-            .rate_control_mode(RateControlMode::Bitrate)
-            // Every frame must be kept: the depth video has the input's frames, one for one.
+            // A constant quantiser (OpenH264's default, 26: colour-mapped depth is smooth, so
+            // this is near-transparent at small sizes); every frame is kept, one for one with
+            // the input's (rate control without frame skipping also warns on stderr).
+            .rate_control_mode(RateControlMode::Off)
             .skip_frames(false)
             // A key frame every two seconds or so, for seeking.
             .intra_frame_period(IntraFramePeriod::from_num_frames((fps * 2.0).round() as u32));
