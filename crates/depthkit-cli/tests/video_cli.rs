@@ -112,7 +112,7 @@ fn video_refusals_are_clear() {
         args!["predict", "--video", "--model", tiny_model(), "--out", out, one],
     );
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("folders of frames"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("not a video file or a folder of frames"), "{}", stderr(&o));
     let o = depthkit_in(
         tmp.path(),
         args![
@@ -234,10 +234,14 @@ fn a_video_file_gives_the_frames_folder_outputs_and_a_depth_video() {
     let (dinfo, dframes) = decode_all(&depth_video);
     assert_eq!(dinfo.durations, info.durations);
     assert_eq!((dframes.len(), dinfo.width, dinfo.height), (6, 32, 24));
+    // H.264 halves the colour resolution and the random-weight model's depth is noise at
+    // 32 × 24, so a frame is checked against its own colour image and its neighbours'.
+    let colors: Vec<image::RgbImage> = (0..6)
+        .map(|i| image::open(a.join(format!("{i:06}_color.png"))).unwrap().to_rgb8())
+        .collect();
     for (i, f) in dframes.iter().enumerate() {
-        let color = image::open(a.join(format!("{i:06}_color.png"))).unwrap().to_rgb8();
-        let d = mean_abs_diff(f, &color);
-        assert!(d < 10.0, "depth video frame {i}: mean difference {d} from its _color.png");
+        let d: Vec<f64> = colors.iter().map(|c| mean_abs_diff(f, c)).collect();
+        assert!(d[i] < 25.0 && d.iter().all(|&x| x >= d[i]), "depth video frame {i}: {d:?}");
     }
     ffprobe_check(&depth_video, 6, "30000/1001", (32, 24));
     // Nothing is replaced without --overwrite; with it, depthkit's own video is.
@@ -321,10 +325,11 @@ fn bad_video_files_fail_with_one_clear_line() {
         (&image, &["--video"], "not a video file or a folder of frames"),
     ];
     let out = tmp.path().join("o");
+    let model = tiny_model();
     for (input, flags, want) in cases {
         let mut args: Vec<&std::ffi::OsStr> = vec!["predict".as_ref()];
         args.extend(flags.iter().map(std::ffi::OsStr::new));
-        args.extend(args!["--model", tiny_model(), "--out", out, input].iter().copied());
+        args.extend(args!["--model", model, "--out", out, input].iter().copied());
         let o = depthkit_in(tmp.path(), &args);
         let err = stderr(&o);
         assert_eq!(o.status.code(), Some(2), "{}: {err}", input.display());
