@@ -166,8 +166,8 @@ fn clip(dir: &Path) -> PathBuf {
     assert!(o.status.success(), "{}", stderr(&o));
     let seq = data.join("val/indoors/scene_00000/seq_00000");
     let path = dir.join("clip.mp4");
-    let mut w = depthkit::video::VideoWriter::create(&path, 32, 24, 30000, 30000.0 / 1001.0)
-        .unwrap();
+    let mut w =
+        depthkit::video::VideoWriter::create(&path, 32, 24, 30000, 30000.0 / 1001.0).unwrap();
     for f in depthkit::video::list_frames(&seq).unwrap() {
         w.push(&image::open(f).unwrap().to_rgb8(), 1001).unwrap();
     }
@@ -337,4 +337,52 @@ fn bad_video_files_fail_with_one_clear_line() {
         assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
         assert!(!out.exists(), "nothing is written for {}", input.display());
     }
+}
+
+/// A clip from another encoder: x264's High profile with B-frames (CABAC, frames stored out of
+/// presentation order), made and decoded by FFmpeg when it is installed (skipped otherwise).
+/// depthkit's frames must be FFmpeg's, in the same order.
+#[test]
+fn x264_b_frames_decode_in_presentation_order_like_ffmpeg() {
+    let tmp = tempfile::tempdir().unwrap();
+    let clip = tmp.path().join("x264.mp4");
+    let made = std::process::Command::new("ffmpeg")
+        .args(["-v", "error", "-f", "lavfi", "-i", "testsrc=size=64x48:rate=25"])
+        .args(["-frames:v", "12", "-c:v", "libx264", "-profile:v", "high", "-bf", "2"])
+        .args(["-pix_fmt", "yuv420p", "-g", "12"])
+        .arg(&clip)
+        .output();
+    let Ok(made) = made else {
+        eprintln!("note: ffmpeg is not installed; the x264 clip is not tested");
+        return;
+    };
+    if !made.status.success() {
+        eprintln!("note: this ffmpeg cannot encode with libx264: {}", stderr(&made));
+        return;
+    }
+    let raw = std::process::Command::new("ffmpeg")
+        .args(["-v", "error", "-i"])
+        .arg(&clip)
+        .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
+        .output()
+        .unwrap();
+    assert!(raw.status.success(), "{}", stderr(&raw));
+    let theirs: Vec<image::RgbImage> = raw
+        .stdout
+        .chunks(64 * 48 * 3)
+        .map(|c| image::RgbImage::from_raw(64, 48, c.to_vec()).unwrap())
+        .collect();
+    let (info, ours) = decode_all(&clip);
+    assert_eq!((ours.len(), theirs.len()), (12, 12));
+    assert!((info.frame_rate() - 25.0).abs() < 1e-9, "{}", info.frame_rate());
+    for (i, f) in ours.iter().enumerate() {
+        let d: Vec<f64> = theirs.iter().map(|t| mean_abs_diff(f, t)).collect();
+        // The RGB conversions differ by rounding only.
+        assert!(d[i] < 2.0 && d.iter().all(|&x| x >= d[i]), "frame {i}: {d:?}");
+    }
+    // And through the CLI, the file's frames in order.
+    let out = tmp.path().join("o");
+    let o = depthkit_in(tmp.path(), args!["predict", "--model", tiny_model(), "--out", out, clip]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    ffprobe_check(&out.join("x264_depth.mp4"), 12, "25/1", (64, 48));
 }

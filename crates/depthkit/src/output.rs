@@ -156,7 +156,9 @@ fn mp4_is_own(path: &Path) -> bool {
     // A depthkit MP4 has four top-level boxes; a bound keeps a hostile file from looping long.
     for _ in 0..64 {
         let mut head = [0u8; 8];
-        if pos + 8 > len || f.seek(SeekFrom::Start(pos)).is_err() || f.read_exact(&mut head).is_err()
+        if pos + 8 > len
+            || f.seek(SeekFrom::Start(pos)).is_err()
+            || f.read_exact(&mut head).is_err()
         {
             return false;
         }

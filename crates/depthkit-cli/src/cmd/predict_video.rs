@@ -17,8 +17,7 @@ use depthkit::fsutil::{self, shown};
 use depthkit::image_io::{self, ImageLimits};
 use depthkit::pipeline::DepthMap;
 use depthkit::video::{
-    self, FrameFit, RangeTracker, Stabilizer, StabilizerConfig, VideoInfo, VideoReader,
-    VideoWriter,
+    self, FrameFit, RangeTracker, Stabilizer, StabilizerConfig, VideoInfo, VideoReader, VideoWriter,
 };
 use depthkit::viz::Colormap;
 use depthkit::{output, viz, DepthKind, Predictor};
@@ -430,10 +429,8 @@ impl Run<'_> {
             let name = self.frame_name(v, i);
             self.bar.set_message(name.clone());
             let t = Instant::now();
-            let mut depth = self
-                .model
-                .predict(&image)
-                .with_context(|| format!("{name}: prediction failed"))?;
+            let mut depth =
+                self.model.predict(&image).with_context(|| format!("{name}: prediction failed"))?;
             *forward += t.elapsed().as_secs_f64();
             let this = (depth.width, depth.height);
             anyhow::ensure!(

@@ -212,7 +212,12 @@ impl VideoReader {
         if info.timescale == 0 {
             return Err(Error::video(path, "damaged MP4: the video track's timescale is 0"));
         }
-        let decoder = openh264::decoder::Decoder::new()
+        // No flush after each sample: B-frames wait in the decoder's reordering buffer and
+        // come out in presentation order (flushing would hand them out in decoding order).
+        let config = openh264::decoder::DecoderConfig::new()
+            .flush_after_decode(openh264::decoder::Flush::NoFlush);
+        let api = openh264::OpenH264API::from_source();
+        let decoder = openh264::decoder::Decoder::with_api_config(api, config)
             .map_err(|e| Error::video(path, format!("cannot start the H.264 decoder: {e}")))?;
         Ok(VideoReader {
             path: path.to_path_buf(),
@@ -364,10 +369,8 @@ fn presentation_durations(track: &mp4::Mp4Track) -> Result<Vec<u32>, String> {
         dts += i64::from(*d);
     }
     pts.sort_by_key(|p| p.0);
-    let mut out: Vec<u32> = pts
-        .windows(2)
-        .map(|w| u32::try_from(w[1].0 - w[0].0).unwrap_or(u32::MAX).max(1))
-        .collect();
+    let mut out: Vec<u32> =
+        pts.windows(2).map(|w| u32::try_from(w[1].0 - w[0].0).unwrap_or(u32::MAX).max(1)).collect();
     if let Some(last) = pts.last() {
         out.push(last.1.max(1));
     }

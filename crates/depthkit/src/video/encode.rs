@@ -64,8 +64,8 @@ impl VideoWriter {
         }
         let size = (width.div_ceil(2) * 2, height.div_ceil(2) * 2);
         let fps = if frame_rate.is_finite() && frame_rate > 0.0 { frame_rate } else { 30.0 };
-        let bps = (f64::from(size.0) * f64::from(size.1) * fps * BITS_PER_PIXEL)
-            .clamp(200e3, 50e6) as u32;
+        let bps = (f64::from(size.0) * f64::from(size.1) * fps * BITS_PER_PIXEL).clamp(200e3, 50e6)
+            as u32;
         let config = EncoderConfig::new()
             .bitrate(BitRate::from_bps(bps))
             .max_frame_rate(FrameRate::from_hz(fps as f32))
@@ -278,7 +278,9 @@ mod tests {
         // An odd size: the encoder pads to 24 × 18, the reader gives the padded frames.
         let (w, h) = (23u32, 17u32);
         let frame = |i: u32| {
-            RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 10) as u8, (y * 14) as u8, (i * 40) as u8]))
+            RgbImage::from_fn(w, h, |x, y| {
+                image::Rgb([(x * 10) as u8, (y * 14) as u8, (i * 40) as u8])
+            })
         };
         let mut v = VideoWriter::create(&path, w, h, 600, 25.0).unwrap();
         for i in 0..5 {
