@@ -10,6 +10,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -328,6 +329,49 @@ struct Run<'a> {
     stop: &'a std::sync::atomic::AtomicBool,
 }
 
+/// Frames that may wait between the reader, the model and the writer: a bound on memory.
+const QUEUE: usize = 2;
+
+/// What the writer thread does with one frame.
+struct FrameJob {
+    i: usize,
+    depth: DepthMap,
+    /// Write the lossless files (`.npy`, `_16bit.png`): the first pass.
+    lossless: bool,
+    /// Write the 8-bit images and the video frame with this range (the input frame is needed
+    /// side by side only).
+    paint: Option<((f32, f32), Option<RgbImage>)>,
+}
+
+enum Job {
+    Frame(Box<FrameJob>),
+    /// Answer once every job before this one is done.
+    Barrier(SyncSender<()>),
+    /// Every frame was sent: finish the depth video. (Without it, as when interrupted, the
+    /// unfinished video is dropped and its temporary file removed.)
+    Finish,
+}
+
+/// Writes a video's outputs from the jobs it receives, in order, on its own thread, so that
+/// encoding and writing overlap the model's next frame.
+fn write_jobs(v: &Video, args: &PredictArgs, jobs: Receiver<Job>) -> anyhow::Result<()> {
+    let mut painter = Painter::new(v, args);
+    for job in jobs {
+        match job {
+            Job::Finish => {
+                if let Some(w) = painter.writer.take() {
+                    w.finish()?;
+                }
+            }
+            Job::Barrier(done) => {
+                let _ = done.send(());
+            }
+            Job::Frame(f) => painter.write(v, args, *f)?,
+        }
+    }
+    Ok(())
+}
+
 /// The 8-bit side of a video: its colour map, and the depth video being written.
 struct Painter {
     cmap: Colormap,
@@ -350,33 +394,59 @@ impl Painter {
         }
     }
 
-    /// Writes frame `i`'s 8-bit images with the range `(lo, hi)` and appends it to the depth
-    /// video (`image`, the input frame, is needed only side by side).
-    fn paint(
-        &mut self,
-        v: &Video,
-        i: usize,
-        depth: &DepthMap,
-        (lo, hi): (f32, f32),
-        image: Option<&RgbImage>,
-    ) -> anyhow::Result<()> {
-        let base = v.base(i);
+    /// One frame's files, written at the same time (each file's sync waits for the disk),
+    /// while the video frame is encoded here.
+    fn write(&mut self, v: &Video, args: &PredictArgs, job: FrameJob) -> anyhow::Result<()> {
+        let base = v.base(job.i);
+        let depth = &job.depth;
         let (w, h) = (depth.width, depth.height);
-        let gray = gray_in_range(depth, lo, hi)?;
-        let colored = viz::colorize(&depth.data, w, h, self.cmap, Some((lo, hi.max(lo))), None)?;
-        output::write_gray_png(&gray, &with_suffix(&base, ".png"))?;
-        viz::save_rgb(&colored, &with_suffix(&base, "_color.png"))?;
-        let side = match (self.side_by_side, image) {
-            (true, Some(image)) => {
-                let side = viz::side_by_side(&[image, &colored], SIDE_GAP);
-                viz::save_rgb(&side, &with_suffix(&base, "_side.png"))?;
-                Some(side)
+        let painted = match &job.paint {
+            Some(((lo, hi), image)) => {
+                let gray = gray_in_range(depth, *lo, *hi)?;
+                let range = Some((*lo, hi.max(*lo)));
+                let colored = viz::colorize(&depth.data, w, h, self.cmap, range, None)?;
+                let side = match (self.side_by_side, image) {
+                    (true, Some(image)) => Some(viz::side_by_side(&[image, &colored], SIDE_GAP)),
+                    _ => None,
+                };
+                Some((gray, colored, side))
             }
-            _ => None,
+            None => None,
         };
-        let Some(path) = v.depth_video() else { return Ok(()) };
-        let Source::File(info) = &v.source else { return Ok(()) };
-        let frame = side.as_ref().unwrap_or(&colored);
+        std::thread::scope(|s| -> anyhow::Result<()> {
+            let mut files: Vec<std::thread::ScopedJoinHandle<'_, depthkit::Result<()>>> =
+                Vec::new();
+            if job.lossless {
+                let npy = with_suffix(&base, ".npy");
+                files.push(s.spawn(move || output::write_npy(depth, &npy)));
+                if args.png16 {
+                    let png16 = with_suffix(&base, "_16bit.png");
+                    files.push(s.spawn(move || output::write_png16(depth, &png16)));
+                }
+            }
+            if let Some((gray, colored, side)) = &painted {
+                let png = with_suffix(&base, ".png");
+                files.push(s.spawn(move || output::write_gray_png(gray, &png)));
+                let color = with_suffix(&base, "_color.png");
+                files.push(s.spawn(move || viz::save_rgb(colored, &color)));
+                if let Some(side) = side {
+                    let path = with_suffix(&base, "_side.png");
+                    files.push(s.spawn(move || viz::save_rgb(side, &path)));
+                }
+                self.push_video_frame(v, job.i, side.as_ref().unwrap_or(colored))?;
+            }
+            for f in files {
+                f.join().map_err(|_| anyhow::anyhow!("a file-writing thread panicked"))??;
+            }
+            Ok(())
+        })
+    }
+
+    /// Appends frame `i` to a video file's depth video (started at the first frame).
+    fn push_video_frame(&mut self, v: &Video, i: usize, frame: &RgbImage) -> anyhow::Result<()> {
+        let (Some(path), Source::File(info)) = (v.depth_video(), &v.source) else {
+            return Ok(());
+        };
         if self.writer.is_none() {
             let (fw, fh) = frame.dimensions();
             self.writer =
@@ -387,20 +457,77 @@ impl Painter {
         }
         Ok(())
     }
+}
 
-    /// Finishes the depth video (renamed into place).
-    fn finish(self) -> anyhow::Result<()> {
-        if let Some(w) = self.writer {
-            w.finish()?;
+/// Decodes or loads a video's frames on their own thread, ahead of the model.
+fn read_frames(v: &Video, limits: &ImageLimits, out: SyncSender<RgbImage>) -> anyhow::Result<()> {
+    let mut frames = v.frames(limits)?;
+    while let Some(image) = frames.next()? {
+        if out.send(image).is_err() {
+            break; // the model stopped (an error, or Ctrl-C)
         }
-        Ok(())
+    }
+    Ok(())
+}
+
+/// The writer thread stopped (its own error says why).
+#[derive(Debug)]
+struct Hangup;
+
+impl std::fmt::Display for Hangup {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("the output thread stopped")
     }
 }
 
+impl std::error::Error for Hangup {}
+
+/// Waits until the writer has done every job sent so far.
+fn barrier(jobs: &SyncSender<Job>) -> anyhow::Result<()> {
+    let (done, wait) = sync_channel(1);
+    jobs.send(Job::Barrier(done)).map_err(|_| anyhow::Error::new(Hangup))?;
+    wait.recv().map_err(|_| anyhow::Error::new(Hangup))
+}
+
+/// The first error of a video's threads: a thread's own before the channel errors it causes.
+fn joined(h: std::thread::ScopedJoinHandle<'_, anyhow::Result<()>>) -> anyhow::Result<()> {
+    h.join().map_err(|_| anyhow::anyhow!("a video thread panicked"))?
+}
+
 impl Run<'_> {
-    /// One video; `None` when interrupted.
+    /// One video: frames read on one thread, predicted on this one, written on a third;
+    /// `None` when interrupted.
     fn video(&self, v: &Video, forward: &mut f64) -> anyhow::Result<Option<()>> {
+        std::thread::scope(|s| {
+            let (frame_tx, frames) = sync_channel::<RgbImage>(QUEUE);
+            let (job_tx, jobs) = sync_channel::<Job>(QUEUE);
+            let limits = self.limits;
+            let reader = s.spawn(move || read_frames(v, limits, frame_tx));
+            let args = self.args;
+            let writer = s.spawn(move || write_jobs(v, args, jobs));
+            let result = self.passes(v, forward, &frames, &job_tx);
+            drop(frames);
+            drop(job_tx);
+            // A thread's own error explains what this side saw (a closed channel, fewer
+            // frames), so it comes first.
+            let (r, w) = (joined(reader), joined(writer));
+            r?;
+            w?;
+            result
+        })
+    }
+
+    /// Both passes (or the one), with the frames from the reader thread and the outputs sent
+    /// to the writer thread.
+    fn passes(
+        &self,
+        v: &Video,
+        forward: &mut f64,
+        frames: &Receiver<RgbImage>,
+        jobs: &SyncSender<Job>,
+    ) -> anyhow::Result<Option<()>> {
         let (args, mode) = (self.args, self.mode);
+        let send = |job: Job| jobs.send(job).map_err(|_| anyhow::Error::new(Hangup));
         let cfg = StabilizerConfig { shift: mode.relative, ..StabilizerConfig::default() };
         let mut stabilizer = Stabilizer::new(cfg);
         let mut range = if mode.streaming {
@@ -410,13 +537,11 @@ impl Run<'_> {
         };
         let mut fits: Vec<FrameFit> = Vec::with_capacity(v.stems.len());
         let mut ranges: Vec<Option<(f32, f32)>> = Vec::new();
-        let mut painter = Painter::new(v, args);
         let mut size = None;
         let mut kind = DepthKind::Relative;
         let began = Instant::now();
-        let mut frames = v.frames(self.limits)?;
         let mut i = 0;
-        while let Some(image) = frames.next()? {
+        for image in frames.iter() {
             if self.stop.load(Ordering::SeqCst) {
                 return Ok(None);
             }
@@ -453,16 +578,14 @@ impl Run<'_> {
                 fits.push(fit);
                 range.add(&depth.data);
             }
-            let base = v.base(i);
-            output::write_npy(&depth, &with_suffix(&base, ".npy"))?;
-            if args.png16 {
-                output::write_png16(&depth, &with_suffix(&base, "_16bit.png"))?;
-            }
-            if !mode.two_passes() {
+            let paint = if mode.two_passes() {
+                None
+            } else {
                 let r = if mode.stable { range.range } else { depth.range() };
                 ranges.push(r);
-                painter.paint(v, i, &depth, r.unwrap_or((0.0, 0.0)), Some(&image))?;
-            }
+                Some((r.unwrap_or((0.0, 0.0)), args.side_by_side.then_some(image)))
+            };
+            send(Job::Frame(Box::new(FrameJob { i, depth, lossless: true, paint })))?;
             self.bar.inc(1);
             i += 1;
         }
@@ -472,42 +595,73 @@ impl Run<'_> {
             shown(&v.input),
             v.stems.len()
         );
-        drop(frames);
         if mode.two_passes() {
-            // Second pass: the 8-bit images and the depth video, with the video's range.
+            // The first pass's files are complete once the writer has answered.
+            barrier(jobs)?;
             self.bar.set_message(format!("{}: colour images", shown(&v.input)));
-            let mut frames = if args.side_by_side { Some(v.frames(self.limits)?) } else { None };
-            for i in 0..v.stems.len() {
-                if self.stop.load(Ordering::SeqCst) {
-                    return Ok(None);
-                }
-                let base = v.base(i);
-                let npy = depthkit::npy::read_npy(&with_suffix(&base, ".npy"))?;
-                let (h, w) = match npy.shape.as_slice() {
-                    [h, w] => (*h, *w),
-                    other => anyhow::bail!("{}: unexpected shape {other:?}", shown(&base)),
-                };
-                let depth = DepthMap { width: w, height: h, data: npy.data, kind };
-                let image = match frames.as_mut() {
-                    Some(f) => Some(f.next()?.with_context(|| {
-                        format!("{}: frame {i} is gone on the second pass", shown(&v.input))
-                    })?),
-                    None => None,
-                };
-                painter.paint(v, i, &depth, range.range.unwrap_or((0.0, 0.0)), image.as_ref())?;
+            if self.second_pass(v, kind, range.range.unwrap_or((0.0, 0.0)), jobs)? {
+                return Ok(None);
             }
         }
-        painter.finish()?;
-        let seconds = began.elapsed().as_secs_f64();
+        send(Job::Finish)?;
+        barrier(jobs)?;
         let summary = Summary {
             stabilizer: mode.stable.then_some(cfg),
             fits: &fits,
             range: range.range,
             ranges: &ranges,
-            seconds,
+            seconds: began.elapsed().as_secs_f64(),
         };
         write_summary(v, args, self.model, mode, &summary)?;
         Ok(Some(()))
+    }
+
+    /// The second pass: every `.npy` read back and sent to be painted with the video's range
+    /// (side by side with the input decoded again on its own thread); true when interrupted.
+    fn second_pass(
+        &self,
+        v: &Video,
+        kind: DepthKind,
+        range: (f32, f32),
+        jobs: &SyncSender<Job>,
+    ) -> anyhow::Result<bool> {
+        std::thread::scope(|s| {
+            let (tx, second) = sync_channel::<RgbImage>(QUEUE);
+            let limits = self.limits;
+            let reader =
+                self.args.side_by_side.then(|| s.spawn(move || read_frames(v, limits, tx)));
+            let result = (|| -> anyhow::Result<bool> {
+                for i in 0..v.stems.len() {
+                    if self.stop.load(Ordering::SeqCst) {
+                        return Ok(true);
+                    }
+                    let base = v.base(i);
+                    let npy = depthkit::npy::read_npy(&with_suffix(&base, ".npy"))?;
+                    let (h, w) = match npy.shape.as_slice() {
+                        [h, w] => (*h, *w),
+                        other => anyhow::bail!("{}: unexpected shape {other:?}", shown(&base)),
+                    };
+                    let depth = DepthMap { width: w, height: h, data: npy.data, kind };
+                    let image = match reader {
+                        Some(_) => Some(second.recv().map_err(|_| {
+                            anyhow::anyhow!(
+                                "{}: frame {i} is gone on the second pass",
+                                shown(&v.input)
+                            )
+                        })?),
+                        None => None,
+                    };
+                    let job = FrameJob { i, depth, lossless: false, paint: Some((range, image)) };
+                    jobs.send(Job::Frame(Box::new(job))).map_err(|_| anyhow::Error::new(Hangup))?;
+                }
+                Ok(false)
+            })();
+            drop(second);
+            if let Some(r) = reader {
+                joined(r)?;
+            }
+            result
+        })
     }
 
     /// How messages name frame `i`: a frame file's path, or the video file and the number.
