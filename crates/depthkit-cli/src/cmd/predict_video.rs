@@ -356,28 +356,43 @@ enum Job {
 /// encoding and writing overlap the model's next frame.
 fn write_jobs(v: &Video, args: &PredictArgs, jobs: Receiver<Job>) -> anyhow::Result<()> {
     let mut painter = Painter::new(v, args);
-    for job in jobs {
-        match job {
-            Job::Finish => {
-                if let Some(w) = painter.writer.take() {
-                    w.finish()?;
+    let result = (|| -> anyhow::Result<()> {
+        for job in jobs {
+            match job {
+                Job::Finish => {
+                    painter.drain()?;
+                    if let Some(w) = painter.writer.take() {
+                        w.finish()?;
+                    }
                 }
+                Job::Barrier(done) => {
+                    painter.drain()?;
+                    let _ = done.send(());
+                }
+                Job::Frame(f) => painter.write(v, args, *f)?,
             }
-            Job::Barrier(done) => {
-                let _ = done.send(());
-            }
-            Job::Frame(f) => painter.write(v, args, *f)?,
         }
-    }
-    Ok(())
+        Ok(())
+    })();
+    // Files being written are completed (or fail) before the run ends, whatever happened.
+    let drained = painter.drain();
+    result.and(drained)
 }
 
-/// The 8-bit side of a video: its colour map, and the depth video being written.
+/// Frames whose files may be in the writing at once: their syncs wait for the disk together.
+const IN_FLIGHT: usize = 4;
+
+/// One file to write.
+type FileWrite = Box<dyn FnOnce() -> depthkit::Result<()> + Send>;
+
+/// The 8-bit side of a video: its colour map, the depth video being written, and the frames
+/// whose files are being written.
 struct Painter {
     cmap: Colormap,
     side_by_side: bool,
     writer: Option<VideoWriter>,
     durations: Vec<u32>,
+    in_flight: std::collections::VecDeque<std::thread::JoinHandle<depthkit::Result<()>>>,
 }
 
 impl Painter {
@@ -391,55 +406,70 @@ impl Painter {
             side_by_side: args.side_by_side,
             writer: None,
             durations,
+            in_flight: std::collections::VecDeque::new(),
         }
     }
 
-    /// One frame's files, written at the same time (each file's sync waits for the disk),
-    /// while the video frame is encoded here.
+    /// One frame: its images made and its video frame encoded here, its files written on a
+    /// thread of their own (at most [`IN_FLIGHT`] frames at once).
     fn write(&mut self, v: &Video, args: &PredictArgs, job: FrameJob) -> anyhow::Result<()> {
         let base = v.base(job.i);
-        let depth = &job.depth;
+        let depth = std::sync::Arc::new(job.depth);
         let (w, h) = (depth.width, depth.height);
-        let painted = match &job.paint {
-            Some(((lo, hi), image)) => {
-                let gray = gray_in_range(depth, *lo, *hi)?;
-                let range = Some((*lo, hi.max(*lo)));
-                let colored = viz::colorize(&depth.data, w, h, self.cmap, range, None)?;
-                let side = match (self.side_by_side, image) {
-                    (true, Some(image)) => Some(viz::side_by_side(&[image, &colored], SIDE_GAP)),
-                    _ => None,
-                };
-                Some((gray, colored, side))
+        let mut files: Vec<FileWrite> = Vec::new();
+        if job.lossless {
+            let (d, npy) = (depth.clone(), with_suffix(&base, ".npy"));
+            files.push(Box::new(move || output::write_npy(&d, &npy)));
+            if args.png16 {
+                let (d, png16) = (depth.clone(), with_suffix(&base, "_16bit.png"));
+                files.push(Box::new(move || output::write_png16(&d, &png16)));
             }
-            None => None,
-        };
-        std::thread::scope(|s| -> anyhow::Result<()> {
-            let mut files: Vec<std::thread::ScopedJoinHandle<'_, depthkit::Result<()>>> =
-                Vec::new();
-            if job.lossless {
-                let npy = with_suffix(&base, ".npy");
-                files.push(s.spawn(move || output::write_npy(depth, &npy)));
-                if args.png16 {
-                    let png16 = with_suffix(&base, "_16bit.png");
-                    files.push(s.spawn(move || output::write_png16(depth, &png16)));
-                }
+        }
+        if let Some(((lo, hi), image)) = job.paint {
+            let gray = gray_in_range(&depth, lo, hi)?;
+            let colored =
+                viz::colorize(&depth.data, w, h, self.cmap, Some((lo, hi.max(lo))), None)?;
+            let side = match (self.side_by_side, image) {
+                (true, Some(image)) => Some(viz::side_by_side(&[&image, &colored], SIDE_GAP)),
+                _ => None,
+            };
+            self.push_video_frame(v, job.i, side.as_ref().unwrap_or(&colored))?;
+            let png = with_suffix(&base, ".png");
+            files.push(Box::new(move || output::write_gray_png(&gray, &png)));
+            if let Some(side) = side {
+                let path = with_suffix(&base, "_side.png");
+                files.push(Box::new(move || viz::save_rgb(&side, &path)));
             }
-            if let Some((gray, colored, side)) = &painted {
-                let png = with_suffix(&base, ".png");
-                files.push(s.spawn(move || output::write_gray_png(gray, &png)));
-                let color = with_suffix(&base, "_color.png");
-                files.push(s.spawn(move || viz::save_rgb(colored, &color)));
-                if let Some(side) = side {
-                    let path = with_suffix(&base, "_side.png");
-                    files.push(s.spawn(move || viz::save_rgb(side, &path)));
-                }
-                self.push_video_frame(v, job.i, side.as_ref().unwrap_or(colored))?;
+            let color = with_suffix(&base, "_color.png");
+            files.push(Box::new(move || viz::save_rgb(&colored, &color)));
+        }
+        self.in_flight
+            .push_back(std::thread::spawn(move || files.into_iter().try_for_each(|f| f())));
+        while self.in_flight.len() > IN_FLIGHT {
+            self.wait_oldest()?;
+        }
+        Ok(())
+    }
+
+    fn wait_oldest(&mut self) -> anyhow::Result<()> {
+        match self.in_flight.pop_front() {
+            Some(h) => {
+                Ok(h.join().map_err(|_| anyhow::anyhow!("a file-writing thread panicked"))??)
             }
-            for f in files {
-                f.join().map_err(|_| anyhow::anyhow!("a file-writing thread panicked"))??;
+            None => Ok(()),
+        }
+    }
+
+    /// Waits for every file being written; the first error, after all have ended.
+    fn drain(&mut self) -> anyhow::Result<()> {
+        let mut first = Ok(());
+        while !self.in_flight.is_empty() {
+            let r = self.wait_oldest();
+            if first.is_ok() {
+                first = r;
             }
-            Ok(())
-        })
+        }
+        first
     }
 
     /// Appends frame `i` to a video file's depth video (started at the first frame).
