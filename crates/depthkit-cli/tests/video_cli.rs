@@ -130,6 +130,13 @@ fn video_refusals_are_clear() {
     );
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--ply cannot be used with --video"), "{}", stderr(&o));
+    // The video flags need a video.
+    let o = depthkit_in(
+        tmp.path(),
+        args!["predict", "--streaming", "--model", tiny_model(), "--out", out, one],
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--streaming is for videos"), "{}", stderr(&o));
     let empty = tmp.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     let o = depthkit_in(

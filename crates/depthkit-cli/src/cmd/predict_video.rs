@@ -341,6 +341,31 @@ struct FrameJob {
     /// Write the 8-bit images and the video frame with this range (the input frame is needed
     /// side by side only).
     paint: Option<((f32, f32), Option<RgbImage>)>,
+    /// Or those images already made (the second pass makes them on its own thread, so that
+    /// making and encoding overlap).
+    painted: Option<Painted>,
+}
+
+/// A frame's 8-bit images: gray, colour-mapped, and side by side with the input.
+struct Painted {
+    gray: GrayImage,
+    colored: RgbImage,
+    side: Option<RgbImage>,
+}
+
+impl Painted {
+    fn new(
+        depth: &DepthMap,
+        (lo, hi): (f32, f32),
+        image: Option<&RgbImage>,
+        cmap: Colormap,
+    ) -> anyhow::Result<Self> {
+        let (w, h) = (depth.width, depth.height);
+        let gray = gray_in_range(depth, lo, hi)?;
+        let colored = viz::colorize(&depth.data, w, h, cmap, Some((lo, hi.max(lo))), None)?;
+        let side = image.map(|image| viz::side_by_side(&[image, &colored], SIDE_GAP));
+        Ok(Painted { gray, colored, side })
+    }
 }
 
 enum Job {
@@ -379,8 +404,9 @@ fn write_jobs(v: &Video, args: &PredictArgs, jobs: Receiver<Job>) -> anyhow::Res
     result.and(drained)
 }
 
-/// Frames whose files may be in the writing at once: their syncs wait for the disk together.
-const IN_FLIGHT: usize = 4;
+/// Files that may be in the writing at once, each on its own thread: the time goes to the
+/// sync that makes each one durable, and those wait for the disk together.
+const IN_FLIGHT: usize = 12;
 
 /// One file to write.
 type FileWrite = Box<dyn FnOnce() -> depthkit::Result<()> + Send>;
@@ -411,11 +437,10 @@ impl Painter {
     }
 
     /// One frame: its images made and its video frame encoded here, its files written on a
-    /// thread of their own (at most [`IN_FLIGHT`] frames at once).
+    /// thread each (at most [`IN_FLIGHT`] files at once).
     fn write(&mut self, v: &Video, args: &PredictArgs, job: FrameJob) -> anyhow::Result<()> {
         let base = v.base(job.i);
         let depth = std::sync::Arc::new(job.depth);
-        let (w, h) = (depth.width, depth.height);
         let mut files: Vec<FileWrite> = Vec::new();
         if job.lossless {
             let (d, npy) = (depth.clone(), with_suffix(&base, ".npy"));
@@ -425,14 +450,15 @@ impl Painter {
                 files.push(Box::new(move || output::write_png16(&d, &png16)));
             }
         }
-        if let Some(((lo, hi), image)) = job.paint {
-            let gray = gray_in_range(&depth, lo, hi)?;
-            let colored =
-                viz::colorize(&depth.data, w, h, self.cmap, Some((lo, hi.max(lo))), None)?;
-            let side = match (self.side_by_side, image) {
-                (true, Some(image)) => Some(viz::side_by_side(&[&image, &colored], SIDE_GAP)),
-                _ => None,
-            };
+        let painted = match (job.painted, job.paint) {
+            (Some(p), _) => Some(p),
+            (None, Some((range, image))) => {
+                let image = image.as_ref().filter(|_| self.side_by_side);
+                Some(Painted::new(&depth, range, image, self.cmap)?)
+            }
+            (None, None) => None,
+        };
+        if let Some(Painted { gray, colored, side }) = painted {
             self.push_video_frame(v, job.i, side.as_ref().unwrap_or(&colored))?;
             let png = with_suffix(&base, ".png");
             files.push(Box::new(move || output::write_gray_png(&gray, &png)));
@@ -443,8 +469,7 @@ impl Painter {
             let color = with_suffix(&base, "_color.png");
             files.push(Box::new(move || viz::save_rgb(&colored, &color)));
         }
-        self.in_flight
-            .push_back(std::thread::spawn(move || files.into_iter().try_for_each(|f| f())));
+        self.in_flight.extend(files.into_iter().map(std::thread::spawn));
         while self.in_flight.len() > IN_FLIGHT {
             self.wait_oldest()?;
         }
@@ -615,7 +640,8 @@ impl Run<'_> {
                 ranges.push(r);
                 Some((r.unwrap_or((0.0, 0.0)), args.side_by_side.then_some(image)))
             };
-            send(Job::Frame(Box::new(FrameJob { i, depth, lossless: true, paint })))?;
+            let job = FrameJob { i, depth, lossless: true, paint, painted: None };
+            send(Job::Frame(Box::new(job)))?;
             self.bar.inc(1);
             i += 1;
         }
@@ -681,7 +707,9 @@ impl Run<'_> {
                         })?),
                         None => None,
                     };
-                    let job = FrameJob { i, depth, lossless: false, paint: Some((range, image)) };
+                    let cmap = self.args.color.unwrap_or(Colormap::Spectral);
+                    let painted = Some(Painted::new(&depth, range, image.as_ref(), cmap)?);
+                    let job = FrameJob { i, depth, lossless: false, paint: None, painted };
                     jobs.send(Job::Frame(Box::new(job))).map_err(|_| anyhow::Error::new(Hangup))?;
                 }
                 Ok(false)
