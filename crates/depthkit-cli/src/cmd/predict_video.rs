@@ -469,7 +469,12 @@ impl Painter {
             let color = with_suffix(&base, "_color.png");
             files.push(Box::new(move || viz::save_rgb(&colored, &color)));
         }
-        self.in_flight.extend(files.into_iter().map(std::thread::spawn));
+        for f in files {
+            let h = std::thread::Builder::new()
+                .spawn(f)
+                .context("cannot start a thread to write a file")?;
+            self.in_flight.push_back(h);
+        }
         while self.in_flight.len() > IN_FLIGHT {
             self.wait_oldest()?;
         }
@@ -557,9 +562,14 @@ impl Run<'_> {
             let (frame_tx, frames) = sync_channel::<RgbImage>(QUEUE);
             let (job_tx, jobs) = sync_channel::<Job>(QUEUE);
             let limits = self.limits;
-            let reader = s.spawn(move || read_frames(v, limits, frame_tx));
+            let thread = || std::thread::Builder::new();
+            let reader = thread()
+                .spawn_scoped(s, move || read_frames(v, limits, frame_tx))
+                .context("cannot start the thread that reads the frames")?;
             let args = self.args;
-            let writer = s.spawn(move || write_jobs(v, args, jobs));
+            let writer = thread()
+                .spawn_scoped(s, move || write_jobs(v, args, jobs))
+                .context("cannot start the thread that writes the outputs")?;
             let result = self.passes(v, forward, &frames, &job_tx);
             drop(frames);
             drop(job_tx);
@@ -684,8 +694,15 @@ impl Run<'_> {
         std::thread::scope(|s| {
             let (tx, second) = sync_channel::<RgbImage>(QUEUE);
             let limits = self.limits;
-            let reader =
-                self.args.side_by_side.then(|| s.spawn(move || read_frames(v, limits, tx)));
+            let reader = self
+                .args
+                .side_by_side
+                .then(|| {
+                    std::thread::Builder::new()
+                        .spawn_scoped(s, move || read_frames(v, limits, tx))
+                        .context("cannot start the thread that reads the frames")
+                })
+                .transpose()?;
             let result = (|| -> anyhow::Result<bool> {
                 for i in 0..v.stems.len() {
                     if self.stop.load(Ordering::SeqCst) {
