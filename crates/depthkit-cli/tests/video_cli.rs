@@ -10,15 +10,17 @@ use std::path::{Path, PathBuf};
 
 use serde_json::Value;
 
-/// Four frames of one indoor sequence; returns their folder.
-fn frames(dir: &Path) -> PathBuf {
+/// `frames` frames of one indoor sequence of `size` (WxH) under `<dir>/seqs`; returns their
+/// folder.
+fn sequence(dir: &Path, frames: usize, size: &str) -> PathBuf {
     let data = dir.join("seqs");
+    let frames = frames.to_string();
     let o = depthkit_in(
         dir,
         args![
             "synth",
             "--sequence",
-            "4",
+            frames,
             "--out",
             data,
             "--domains",
@@ -28,11 +30,16 @@ fn frames(dir: &Path) -> PathBuf {
             "--scans-per-scene",
             "1",
             "--size",
-            "28x21"
+            size
         ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
     data.join("val/indoors/scene_00000/seq_00000")
+}
+
+/// Four frames of one indoor sequence; returns their folder.
+fn frames(dir: &Path) -> PathBuf {
+    sequence(dir, 4, "28x21")
 }
 
 fn summary(out: &Path) -> Value {
@@ -151,27 +158,7 @@ fn video_refusals_are_clear() {
 /// Six frames of a synthetic sequence (32 × 24) encoded into `<dir>/clip.mp4` at 29.97 frames
 /// per second (timescale 30000, 1001 per frame) with depthkit's own writer; returns its path.
 fn clip(dir: &Path) -> PathBuf {
-    let data = dir.join("seqs");
-    let o = depthkit_in(
-        dir,
-        args![
-            "synth",
-            "--sequence",
-            "6",
-            "--out",
-            data,
-            "--domains",
-            "indoors",
-            "--scenes",
-            "1",
-            "--scans-per-scene",
-            "1",
-            "--size",
-            "32x24"
-        ],
-    );
-    assert!(o.status.success(), "{}", stderr(&o));
-    let seq = data.join("val/indoors/scene_00000/seq_00000");
+    let seq = sequence(dir, 6, "32x24");
     let path = dir.join("clip.mp4");
     let mut w =
         depthkit::video::VideoWriter::create(&path, 32, 24, 30000, 30000.0 / 1001.0).unwrap();
