@@ -20,6 +20,13 @@ use crate::Outcome;
 /// (config.json, model.safetensors, preprocessor_config.json) for depthkit predict/eval
 /// --model and transformers.
 ///
+/// With --supervision stereo the U-Net learns depth from rectified stereo pairs without ever
+/// reading depth (Monodepth: it predicts both views' disparities from the left image and is
+/// trained by how well each view, warped by them, rebuilds the other; docs/self-supervised.md).
+/// --data is then the root of a stereo dataset (depthkit synth --stereo B): the left views,
+/// their right views at the same paths below right/, and stereo.json (baseline, focal length),
+/// which the run records, so that predict/eval --model RUN_DIR give metres from one image.
+///
 /// The configuration is layered: the preset, then --config FILE, then the other flags.
 /// RUN_DIR receives run.json (the configuration used, before the first step), last/ and
 /// best/ checkpoints (each replaced as a whole, so a kill at any moment leaves a run that
@@ -123,6 +130,19 @@ pub struct TrainArgs {
     #[arg(long, value_enum, requires = "model")]
     pub init_from: Option<InitArg>,
 
+    /// What the U-Net learns from: depth (the default: log-depth targets, MSE + 0.1·Huber) or
+    /// stereo (self-supervised from rectified image pairs, Monodepth's appearance,
+    /// smoothness and left-right consistency loss; the depth files are read only to report
+    /// validation AbsRel/δ1, in metres through the rig with no alignment).
+    #[arg(long, value_enum, conflicts_with = "model")]
+    pub supervision: Option<SupervisionArg>,
+
+    /// With --supervision stereo: the disparity heads' largest value, a fraction of the image
+    /// width (max-disp · sigmoid; Monodepth's 0.3). Lower it for a rig whose disparities are
+    /// all small (a short baseline, far scenes).
+    #[arg(long, value_name = "FRACTION")]
+    pub max_disp: Option<f64>,
+
     /// Average the loss over all pixels, as the tutorial does (default: valid pixels only).
     #[arg(long)]
     pub loss_all_pixels: bool,
@@ -180,6 +200,15 @@ impl From<PresetArg> for Preset {
             PresetArg::Tiny => Preset::Tiny,
         }
     }
+}
+
+/// `--supervision`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SupervisionArg {
+    /// Depth targets (the tutorial's training).
+    Depth,
+    /// Self-supervised from stereo pairs (Monodepth).
+    Stereo,
 }
 
 /// `--target`.
@@ -243,6 +272,8 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
             ("--color-aug", args.color_aug),
             ("--no-color-aug", args.no_color_aug),
             ("--model", args.model.is_some()),
+            ("--supervision", args.supervision.is_some()),
+            ("--max-disp", args.max_disp.is_some()),
         ];
         let given: Vec<&str> = ignored.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
         anyhow::ensure!(
@@ -280,6 +311,15 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
             given.join(", ")
         );
     }
+    let stereo = args.supervision == Some(SupervisionArg::Stereo);
+    anyhow::ensure!(
+        !(stereo && args.loss_all_pixels),
+        "--loss-all-pixels sets the depth loss; --supervision stereo has no depth target"
+    );
+    anyhow::ensure!(
+        args.max_disp.is_none() || stereo,
+        "--max-disp sets the disparity heads of --supervision stereo"
+    );
     let mut cfg = match (&args.config, &args.model) {
         (Some(path), _) => TrainConfig::from_json_file_with(path, preset)?,
         (None, Some(model)) => TrainConfig::fine_tune(model),
@@ -308,6 +348,14 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         if args.freeze_encoder {
             ft.freeze_encoder = true;
         }
+    }
+    match args.supervision {
+        Some(SupervisionArg::Stereo) => {
+            let st = cfg.stereo.get_or_insert_with(Default::default);
+            set_opt(&mut st.max_disp, args.max_disp);
+        }
+        Some(SupervisionArg::Depth) => cfg.stereo = None,
+        None => {}
     }
     set_opt(&mut cfg.adam.weight_decay, args.weight_decay);
     if let Some(d) = &args.data {
@@ -374,6 +422,20 @@ pub fn run(args: TrainArgs) -> anyhow::Result<Outcome> {
             cfg.epochs,
             cfg.adam.lr,
             ft.head_lr_mult,
+            args.out.display()
+        );
+    } else if let Some(st) = &cfg.stereo {
+        eprintln!(
+            "training {} + U-Net (widths / {}) from stereo pairs (disparity ≤ {} of the width, \
+             {} scales) at {}², batch {}, {} epochs, pretrained: {} → {}",
+            cfg.model.encoder.name(),
+            cfg.model.width_scale,
+            st.max_disp,
+            st.scales,
+            cfg.img_size,
+            cfg.batch_size,
+            cfg.epochs,
+            cfg.pretrained,
             args.out.display()
         );
     } else {

@@ -199,6 +199,7 @@ pub fn crop_sample(
         target,
         mask,
         max_depth: deepest,
+        right: Vec::new(),
     })
 }
 

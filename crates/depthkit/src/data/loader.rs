@@ -15,6 +15,7 @@
 //! [`BadSamplePolicy::Fail`] the iterator yields the error and stops.
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::{Arc, Condvar, Mutex};
@@ -28,7 +29,7 @@ use super::augment::{ColorAugment, ColorParams};
 use super::crop::{crop_sample, CropOffset};
 use super::diode::Sample;
 use super::rng;
-use super::target::{load_sample, Example, PreprocessConfig};
+use super::target::{load_image, load_sample, Example, PreprocessConfig};
 
 const ORDER_STREAM: u64 = 0x004F_5244_4552; // "ORDER"
 const FLIP_STREAM: u64 = 0x464C_4950; // "FLIP"
@@ -89,6 +90,16 @@ pub enum TargetKind {
         /// Random crops (training) instead of the centre (validation).
         random: bool,
     },
+    /// A rectified stereo pair for self-supervised training: the left image and the right
+    /// view ([`Loader::with_right_views`]), both resized to the training size like the
+    /// tutorial's image. With `depth` the left view's log-depth target and mask are loaded too
+    /// (validation scoring); without, no depth file is opened and target and mask are 0.
+    /// Flips mirror and swap the two views ([`Example::flip_stereo`]); colour augmentation
+    /// applies the same transform to both.
+    Stereo {
+        /// Load the left view's depth target (validation), or not (training).
+        depth: bool,
+    },
 }
 
 impl Default for LoaderConfig {
@@ -122,7 +133,8 @@ pub struct SkippedSample {
 ///
 /// # Shapes
 /// `images` is `[B, 3, H, W]` in `[0, 1]`; `targets` `[B, 1, H, W]` (log-depth, 0 where invalid);
-/// `masks` `[B, 1, H, W]` (0/1). All float32, on the loader's device.
+/// `masks` `[B, 1, H, W]` (0/1); `right` `[B, 3, H, W]` for stereo pairs. All float32, on the
+/// loader's device.
 #[derive(Debug, Clone)]
 pub struct Batch {
     /// Images, `[B, 3, H, W]`.
@@ -135,12 +147,16 @@ pub struct Batch {
     pub stems: Vec<String>,
     /// Each sample's `m = min(300, P99(depth))` in metres.
     pub max_depths: Vec<f32>,
+    /// The right views of stereo pairs ([`TargetKind::Stereo`]), `[B, 3, H, W]`.
+    pub right: Option<Tensor>,
 }
 
 /// A reusable loader over a list of samples.
 #[derive(Debug, Clone)]
 pub struct Loader {
     samples: Arc<Vec<Sample>>,
+    /// Each sample's right view, for [`TargetKind::Stereo`].
+    right: Option<Arc<Vec<PathBuf>>>,
     cfg: LoaderConfig,
     device: Device,
 }
@@ -156,7 +172,45 @@ impl Loader {
         }
         cfg.preprocess.validate()?;
         cfg.color.validate()?;
-        Ok(Loader { samples: Arc::new(samples), cfg, device: device.clone() })
+        if matches!(cfg.target, TargetKind::Stereo { .. }) {
+            return Err(Error::bad_input(
+                "a stereo loader needs the right views: use Loader::with_right_views",
+            ));
+        }
+        Ok(Loader { samples: Arc::new(samples), right: None, cfg, device: device.clone() })
+    }
+
+    /// A loader of stereo pairs ([`TargetKind::Stereo`]): `right[i]` is the right view of
+    /// `samples[i]`.
+    ///
+    /// # Errors
+    /// As [`Loader::new`]; lists of different lengths; a target other than a stereo one.
+    pub fn with_right_views(
+        samples: Vec<Sample>,
+        right: Vec<PathBuf>,
+        cfg: LoaderConfig,
+        device: &Device,
+    ) -> Result<Loader> {
+        if !matches!(cfg.target, TargetKind::Stereo { .. }) {
+            return Err(Error::bad_input("right views are only loaded for a stereo target"));
+        }
+        if right.len() != samples.len() {
+            return Err(Error::bad_input(format!(
+                "{} right views for {} samples",
+                right.len(),
+                samples.len()
+            )));
+        }
+        let mono = LoaderConfig { target: TargetKind::LogDepth, ..cfg.clone() };
+        let mut loader = Loader::new(samples, mono, device)?;
+        loader.cfg = cfg;
+        loader.right = Some(Arc::new(right));
+        Ok(loader)
+    }
+
+    /// The right views of a stereo loader, in the order of [`Loader::samples`].
+    pub fn right_views(&self) -> Option<&[PathBuf]> {
+        self.right.as_deref().map(Vec::as_slice)
     }
 
     /// The samples, in their original order.
@@ -241,6 +295,7 @@ impl Loader {
                 flips: Arc::clone(&flips),
                 colors: Arc::clone(&colors),
                 crops: Arc::clone(&crops),
+                right: self.right.clone(),
                 target: self.cfg.target,
                 shared: Arc::clone(&shared),
                 tx: tx.clone(),
@@ -291,6 +346,7 @@ struct Job {
     colors: Arc<Vec<ColorParams>>,
     /// One crop per position, or empty for centre crops.
     crops: Arc<Vec<CropOffset>>,
+    right: Option<Arc<Vec<PathBuf>>>,
     target: TargetKind,
     shared: Arc<Shared>,
     tx: Sender<(usize, Result<Example>)>,
@@ -318,8 +374,10 @@ impl Job {
             if self.shared.stop.load(Ordering::Acquire) {
                 return;
             }
-            let result = match self.order.get(i).and_then(|&k| self.samples.get(k)) {
+            let k = self.order.get(i).copied().unwrap_or(usize::MAX);
+            let result = match self.samples.get(k) {
                 Some(sample) => {
+                    let right = self.right.as_ref().and_then(|r| r.get(k));
                     let flip = self.flips.get(i).copied().unwrap_or(false);
                     let color = self.colors.get(i).copied();
                     let pre = self.preprocess;
@@ -333,12 +391,16 @@ impl Job {
                                 crop_sample(&raw, pre.height, multiple, crop)
                                     .map_err(|m| Error::dataset(&sample.image, m))?
                             }
+                            TargetKind::Stereo { depth } => load_pair(sample, right, &pre, depth)?,
                         };
-                        if flip {
-                            ex.flip_horizontal();
+                        match (flip, target) {
+                            (false, _) => {}
+                            (true, TargetKind::Stereo { .. }) => ex.flip_stereo(),
+                            (true, _) => ex.flip_horizontal(),
                         }
                         if let Some(c) = color {
                             c.apply(&mut ex.image);
+                            c.apply(&mut ex.right);
                         }
                         Ok(ex)
                     });
@@ -353,6 +415,45 @@ impl Job {
             }
         }
     }
+}
+
+/// A stereo pair's example: the left view (with its depth target when `depth`, else 0 and
+/// invalid, no depth file opened) and the right view, of the same size.
+fn load_pair(
+    sample: &Sample,
+    right: Option<&PathBuf>,
+    pre: &PreprocessConfig,
+    depth: bool,
+) -> Result<Example> {
+    let right_path = right.ok_or_else(|| {
+        Error::dataset(&sample.image, "no right view for this sample (a stereo loader's bug)")
+    })?;
+    let (image, lw, lh) = load_image(&sample.image, pre)?;
+    let (right, rw, rh) = load_image(right_path, pre)?;
+    if (lw, lh) != (rw, rh) {
+        return Err(Error::dataset(
+            right_path,
+            format!("the right view is {rw}×{rh}, the left view {lw}×{lh}"),
+        ));
+    }
+    let mut ex = if depth {
+        load_sample(sample, pre)?
+    } else {
+        let plane = pre.height * pre.width;
+        Example {
+            stem: sample.stem.clone(),
+            height: pre.height,
+            width: pre.width,
+            image: Vec::new(),
+            target: vec![0.0; plane],
+            mask: vec![0.0; plane],
+            max_depth: 0.0,
+            right: Vec::new(),
+        }
+    };
+    ex.image = image;
+    ex.right = right;
+    Ok(ex)
 }
 
 /// One epoch's batches; see [`Loader::epoch`]. Dropping it stops the workers.
@@ -490,12 +591,15 @@ pub fn make_batch(examples: Vec<Example>, device: &Device) -> Result<Batch> {
     let mut masks = Vec::with_capacity(b * plane);
     let mut stems = Vec::with_capacity(b);
     let mut max_depths = Vec::with_capacity(b);
+    let stereo = examples.iter().all(|e| !e.right.is_empty());
+    let mut right = Vec::with_capacity(if stereo { b * 3 * plane } else { 0 });
     for e in examples {
         if e.height != h
             || e.width != w
             || e.image.len() != 3 * plane
             || e.target.len() != plane
             || e.mask.len() != plane
+            || (stereo && e.right.len() != 3 * plane)
         {
             return Err(Error::bad_input(format!(
                 "{}: example is {}x{}, the batch is {w}x{h}",
@@ -505,6 +609,9 @@ pub fn make_batch(examples: Vec<Example>, device: &Device) -> Result<Batch> {
         images.extend_from_slice(&e.image);
         targets.extend_from_slice(&e.target);
         masks.extend_from_slice(&e.mask);
+        if stereo {
+            right.extend_from_slice(&e.right);
+        }
         stems.push(e.stem);
         max_depths.push(e.max_depth);
     }
@@ -514,5 +621,6 @@ pub fn make_batch(examples: Vec<Example>, device: &Device) -> Result<Batch> {
         masks: Tensor::from_vec(masks, (b, 1, h, w), device)?,
         stems,
         max_depths,
+        right: if stereo { Some(Tensor::from_vec(right, (b, 3, h, w), device)?) } else { None },
     })
 }

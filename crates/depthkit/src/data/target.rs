@@ -71,6 +71,8 @@ pub struct Example {
     pub mask: Vec<f32>,
     /// This image's `m = min(300, P99(depth))` in metres; the target lies in `[0.1, ln m]`.
     pub max_depth: f32,
+    /// The right view of a rectified stereo pair, `[3, H, W]` like `image`; empty otherwise.
+    pub right: Vec<f32>,
 }
 
 impl Example {
@@ -85,6 +87,24 @@ impl Example {
                 row.reverse();
             }
         }
+    }
+
+    /// Monodepth's flip of a stereo pair: both views mirrored and swapped, so that the new left
+    /// view (the mirrored right one) still sees its points at `x − d` in the new right view.
+    /// The target and mask described the old left view: they are cleared (0, invalid).
+    pub fn flip_stereo(&mut self) {
+        let w = self.width;
+        if w == 0 || self.right.len() != self.image.len() {
+            return;
+        }
+        for plane in [&mut self.image, &mut self.right] {
+            for row in plane.chunks_exact_mut(w) {
+                row.reverse();
+            }
+        }
+        std::mem::swap(&mut self.image, &mut self.right);
+        self.target.iter_mut().for_each(|v| *v = 0.0);
+        self.mask.iter_mut().for_each(|v| *v = 0.0);
     }
 
     /// Number of valid pixels in the resized mask.
@@ -128,7 +148,31 @@ fn preprocess_raw(raw: &RawSample, cfg: &PreprocessConfig) -> std::result::Resul
     let yt = linear_taps(h, oh);
     let image = resize_rgb8_chw(raw.image.as_raw(), w, &xt, &yt);
     let (target, mask) = resize_target(&raw.depth, &raw.mask, w, max_depth, &xt, &yt);
-    Ok(Example { stem: raw.stem.clone(), height: oh, width: ow, image, target, mask, max_depth })
+    Ok(Example {
+        stem: raw.stem.clone(),
+        height: oh,
+        width: ow,
+        image,
+        target,
+        mask,
+        max_depth,
+        right: Vec::new(),
+    })
+}
+
+/// The image at `path` resized to the training size as [`load_sample`] resizes a sample's
+/// image (`[3, H, W]` in `[0, 1]`), with its own size `(width, height)`. No depth is read: the
+/// images of a self-supervised stereo training.
+pub fn load_image(
+    path: &std::path::Path,
+    cfg: &PreprocessConfig,
+) -> Result<(Vec<f32>, usize, usize)> {
+    cfg.validate()?;
+    let img = super::diode::decode_rgb(path)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let xt = linear_taps(w, cfg.width);
+    let yt = linear_taps(h, cfg.height);
+    Ok((resize_rgb8_chw(img.as_raw(), w, &xt, &yt), w, h))
 }
 
 /// The full-resolution target of one pixel: `clip(ln(clip(d, 0.1, m)), 0.1, ln m)`, with numpy's
@@ -461,10 +505,29 @@ mod tests {
             target: vec![1.0, 2.0, 3.0],
             mask: vec![1.0, 0.0, 0.0],
             max_depth: 1.0,
+            right: Vec::new(),
         };
         ex.flip_horizontal();
         assert_eq!(ex.image, vec![3.0, 2.0, 1.0, 6.0, 5.0, 4.0, 9.0, 8.0, 7.0]);
         assert_eq!(ex.target, vec![3.0, 2.0, 1.0]);
         assert_eq!(ex.mask, vec![0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn stereo_flip_mirrors_and_swaps_the_views() {
+        let mut ex = Example {
+            stem: "s".into(),
+            height: 1,
+            width: 2,
+            image: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+            target: vec![1.0, 2.0],
+            mask: vec![1.0, 1.0],
+            max_depth: 1.0,
+            right: vec![7.0, 8.0, 9.0, 10.0, 11.0, 12.0],
+        };
+        ex.flip_stereo();
+        assert_eq!(ex.image, vec![8.0, 7.0, 10.0, 9.0, 12.0, 11.0]);
+        assert_eq!(ex.right, vec![2.0, 1.0, 4.0, 3.0, 6.0, 5.0]);
+        assert_eq!(ex.mask, vec![0.0, 0.0]);
     }
 }

@@ -7,6 +7,7 @@
 pub(crate) mod config;
 pub(crate) mod depth_anything_v2;
 pub(crate) mod dinov2;
+pub mod disparity;
 pub(crate) mod dpt;
 pub(crate) mod interp;
 pub(crate) mod layers;

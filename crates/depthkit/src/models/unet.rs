@@ -70,7 +70,7 @@ impl UNetConfig {
 }
 
 /// A 3×3 "same" conv with bias and Keras's init (Glorot uniform kernel, zero bias).
-fn conv_keras(vb: VarBuilder, c_in: usize, c_out: usize, k: usize) -> Result<Conv2d> {
+pub(crate) fn conv_keras(vb: VarBuilder, c_in: usize, c_out: usize, k: usize) -> Result<Conv2d> {
     let fan_in = c_in * k * k;
     let fan_out = c_out * k * k;
     let limit = (6.0 / (fan_in + fan_out) as f64).sqrt();

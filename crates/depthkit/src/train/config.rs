@@ -121,6 +121,11 @@ pub struct TrainConfig {
     /// are then unused); see [`TrainConfig::fine_tune`]. Absent in the U-Net's `run.json`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub finetune: Option<FineTuneConfig>,
+    /// Train self-supervised from rectified stereo pairs (Monodepth) instead of on depth: the
+    /// U-Net (`model`, `pretrained`) with disparity heads; `loss` is unused. Absent in a
+    /// depth-supervised `run.json`. See [`StereoTrainConfig`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stereo: Option<StereoTrainConfig>,
 }
 
 impl Default for TrainConfig {
@@ -150,6 +155,7 @@ impl TrainConfig {
             workers: 0,
             max_train_samples: None,
             finetune: None,
+            stereo: None,
         };
         match preset {
             Preset::Tutorial => base,
@@ -214,6 +220,11 @@ impl TrainConfig {
         let bad = |m: String| Err(Error::bad_input(m));
         if self.epochs == 0 {
             return bad("epochs must be at least 1".into());
+        }
+        if self.finetune.is_some() && self.stereo.is_some() {
+            return bad(
+                "a run fine-tunes Depth Anything or trains from stereo pairs, not both".into()
+            );
         }
         if self.batch_size < 2 && self.finetune.is_none() {
             // BatchNorm in training mode needs more than one value per channel at layer4.
@@ -298,6 +309,9 @@ impl TrainConfig {
             )));
         }
         self.model.decoder_widths()?;
+        if let Some(st) = &self.stereo {
+            st.validate()?;
+        }
         Ok(())
     }
 
@@ -353,7 +367,7 @@ impl TrainConfig {
 }
 
 /// The fields that a file sets key by key rather than as a whole.
-const NESTED: [&str; 4] = ["model", "adam", "color", "finetune"];
+const NESTED: [&str; 5] = ["model", "adam", "color", "finetune", "stereo"];
 
 fn json_kind(v: &serde_json::Value) -> &'static str {
     match v {
@@ -436,6 +450,9 @@ fn layered(
     if !merged.contains_key("finetune") {
         // Known as a key (null in a U-Net configuration), so that it is layered, not unknown.
         merged.insert("finetune".into(), Value::Null);
+    }
+    if !merged.contains_key("stereo") {
+        merged.insert("stereo".into(), Value::Null);
     }
     let mut unknown = Vec::new();
     unknown_keys(file, &merged, "", &mut unknown);
@@ -554,6 +571,106 @@ impl Default for FineTuneConfig {
             ssi_trim: 0.2,
             ssi_gradient_weight: 0.5,
         }
+    }
+}
+
+/// Self-supervised training from rectified stereo pairs (`"stereo"` in `run.json`), after
+/// Monodepth (`docs/self-supervised.md`): the left image in, both views' disparities out at
+/// `scales` scales, [`crate::stereo::stereo_loss`] with these weights.
+///
+/// The rig (`baseline_m`, `fx`, `rig_width`) is read from the dataset's `stereo.json` when the
+/// run opens and recorded here, so that a trained run turns disparity (a fraction of the
+/// width) into metres without the dataset: `Z = (fx / rig_width) · baseline_m / d`. Zero means
+/// "not read yet" (a configuration before the run opens).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StereoTrainConfig {
+    /// Distance between the two cameras, metres (from `stereo.json`).
+    pub baseline_m: f64,
+    /// Horizontal focal length in pixels of `rig_width`-wide images (from `stereo.json`).
+    pub fx: f64,
+    /// The image width `fx` refers to (from `stereo.json`).
+    pub rig_width: usize,
+    /// The heads' largest disparity, a fraction of the width: `max_disp · sigmoid` (0.3,
+    /// Monodepth's).
+    pub max_disp: f64,
+    /// Output scales, 1 to 4 (4: full resolution, ½, ¼, ⅛).
+    pub scales: usize,
+    /// SSIM's share of the appearance term, α (0.85).
+    pub alpha: f64,
+    /// Edge-aware smoothness weight at full resolution (0.1, divided by each scale's factor).
+    pub smoothness: f64,
+    /// Left-right consistency weight (1).
+    pub left_right: f64,
+    /// Smooth along y as well as x (the paper's; false: the released code's x only).
+    pub smooth_y: bool,
+}
+
+impl Default for StereoTrainConfig {
+    fn default() -> Self {
+        let w = crate::stereo::SelfSupWeights::default();
+        StereoTrainConfig {
+            baseline_m: 0.0,
+            fx: 0.0,
+            rig_width: 0,
+            max_disp: 0.3,
+            scales: crate::models::disparity::MAX_DISP_SCALES,
+            alpha: w.alpha,
+            smoothness: w.smoothness,
+            left_right: w.left_right,
+            smooth_y: w.smooth_y,
+        }
+    }
+}
+
+impl StereoTrainConfig {
+    /// Checks every field; the error names it.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::bad_input(m));
+        let max = crate::models::disparity::MAX_DISP_SCALES;
+        if !(1..=max).contains(&self.scales) {
+            return bad(format!("stereo.scales must be between 1 and {max}, got {}", self.scales));
+        }
+        if !(self.max_disp.is_finite() && self.max_disp > 0.0 && self.max_disp <= 1.0) {
+            return bad(format!(
+                "stereo.max_disp (a fraction of the width) must lie in (0, 1], got {}",
+                self.max_disp
+            ));
+        }
+        if !(self.alpha.is_finite() && (0.0..=1.0).contains(&self.alpha)) {
+            return bad(format!("stereo.alpha must lie in [0, 1], got {}", self.alpha));
+        }
+        for (name, v) in [("smoothness", self.smoothness), ("left_right", self.left_right)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("stereo.{name} must be >= 0, got {v}"));
+            }
+        }
+        for (name, v) in [("baseline_m", self.baseline_m), ("fx", self.fx)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!(
+                    "stereo.{name} must be positive (or 0: from stereo.json), got {v}"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The loss's weights.
+    pub fn weights(&self) -> crate::stereo::SelfSupWeights {
+        crate::stereo::SelfSupWeights {
+            alpha: self.alpha,
+            appearance: 1.0,
+            smoothness: self.smoothness,
+            left_right: self.left_right,
+            smooth_y: self.smooth_y,
+        }
+    }
+
+    /// Metres per unit of inverse disparity: `Z = k / d` with `k = (fx / rig_width) · B` and `d`
+    /// a fraction of the width; `None` before the rig is read.
+    pub fn depth_per_inverse_disparity(&self) -> Option<f64> {
+        let k = self.fx / self.rig_width as f64 * self.baseline_m;
+        (self.rig_width > 0 && k.is_finite() && k > 0.0).then_some(k)
     }
 }
 

@@ -189,6 +189,16 @@ impl Parts {
         resume_from: Option<&Path>,
         progress: &mut dyn Progress,
     ) -> Result<Parts> {
+        if let Some(st) = &config.stereo {
+            return super::stereo::build_parts(
+                config,
+                st,
+                device,
+                fresh,
+                pretrained_file,
+                progress,
+            );
+        }
         let Some(ft) = &config.finetune else {
             return Parts::build(config, device, fresh, pretrained_file, progress);
         };

@@ -43,15 +43,39 @@ pub fn depth_loss(pred: &Tensor, target: &Tensor, mask: &Tensor, mode: LossMode)
     }
 }
 
+/// What a network gives a loss: the prediction that validation scores, and any further
+/// outputs the loss needs (a stereo network's disparities of both views at every scale).
+#[derive(Debug, Clone)]
+pub struct ModelOutput {
+    /// The prediction of the target's shape, `[b, 1, h, w]`.
+    pub pred: Tensor,
+    /// Further outputs, in the order the network documents (empty for most).
+    pub extra: Vec<Tensor>,
+}
+
+impl ModelOutput {
+    /// A prediction with nothing else.
+    pub fn single(pred: Tensor) -> Self {
+        ModelOutput { pred, extra: Vec::new() }
+    }
+}
+
 /// The loss a [`Trainer`](super::Trainer) minimises on a batch: a scalar from the prediction,
-/// the target and the validity mask. The tutorial's loss ([`LossMode`]) is one; a SiLog or
-/// scale-and-shift-invariant loss for Depth Anything would be another.
+/// the target and the validity mask. The tutorial's loss ([`LossMode`]) is one; SiLog and the
+/// scale-and-shift-invariant loss of a Depth Anything fine-tuning are others; the
+/// self-supervised stereo loss reads the batch's images instead ([`Objective::batch_loss`]).
 pub trait Objective {
     /// The batch's loss.
     ///
     /// # Shapes
     /// `pred`, `target`, `mask`: the same shape, e.g. `[b, 1, h, w]` → scalar.
     fn loss(&self, pred: &Tensor, target: &Tensor, mask: &Tensor) -> Result<Tensor>;
+
+    /// The loss of `batch` from everything the network gave: by default
+    /// [`loss`](Objective::loss) of the prediction against the batch's target and mask.
+    fn batch_loss(&self, out: &ModelOutput, batch: &crate::data::Batch) -> Result<Tensor> {
+        self.loss(&out.pred, &batch.targets, &batch.masks)
+    }
 }
 
 impl Objective for LossMode {

@@ -104,6 +104,18 @@ pub enum Scoring {
     /// A relative model's disparity against depth in metres, aligned per image first with the
     /// evaluation protocol's least squares in disparity ([`Alignment::LsqDisparity`]).
     Disparity(DepthRange),
+    /// A stereo-trained network's disparity (a fraction of the width) against the loader's
+    /// log-depth target: depth `k / d` through the rig, **no alignment**; DIODE's range.
+    StereoDisparity {
+        /// `k = (fx / width) · baseline`, metres.
+        depth_per_inverse_disparity: f64,
+    },
+}
+
+/// Depth in metres of a disparity `d` (a fraction of the width): `k / d`, with `d` kept above
+/// 1e-9 (a sigmoid that underflowed) so that the depth stays finite.
+pub fn disparity_to_depth(d: f32, k: f64) -> f32 {
+    (k / f64::from(d).max(1e-9)) as f32
 }
 
 /// Accumulates the validation metrics batch by batch.
@@ -170,6 +182,11 @@ impl ValidationAccumulator {
                     (pd, td, DepthRange::DIODE)
                 }
                 Scoring::Metres(range) => (p.clone(), t.clone(), range),
+                Scoring::StereoDisparity { depth_per_inverse_disparity: k } => {
+                    let pd: Vec<f32> = p.iter().map(|&d| disparity_to_depth(d, k)).collect();
+                    let td: Vec<f32> = t.iter().map(|v| v.exp()).collect();
+                    (pd, td, DepthRange::DIODE)
+                }
                 Scoring::Disparity(range) => {
                     let a =
                         align(p, t, &valid, Alignment::LsqDisparity, PredKind::Disparity, range)?;

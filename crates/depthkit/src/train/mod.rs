@@ -10,6 +10,8 @@
 //! - [`loss`]: MSE + 0.1·Huber on valid pixels (and the tutorial's unmasked variant).
 //! - [`finetune`]: fine-tuning Depth Anything V2 ([`FineTuneConfig`]): its parts and the
 //!   Hugging Face files of its checkpoints; [`finetune_loss`]: SiLog and MiDaS's SSI.
+//! - [`stereo`]: self-supervised training from rectified stereo pairs (Monodepth): the
+//!   disparity U-Net, the stereo loss, the rig from `stereo.json`.
 //! - [`optim`]: Adam with Keras's defaults and update formula; LR schedules.
 //! - [`checkpoint`]: weights, optimiser state and progress, replaced as a whole and verified
 //!   against a manifest before use.
@@ -53,9 +55,12 @@ pub(crate) mod progress;
 pub mod run;
 pub(crate) mod run_data;
 pub(crate) mod run_info;
+pub mod stereo;
 pub(crate) mod trained;
 
-pub use config::{FineTuneConfig, FineTuneTarget, InitFrom, Preset, TrainConfig};
+pub use config::{
+    FineTuneConfig, FineTuneTarget, InitFrom, Preset, StereoTrainConfig, TrainConfig,
+};
 pub use finetune::build_parts as fine_tuning_parts;
 pub use loss::Objective;
 pub use metrics::EpochRecord;
@@ -64,7 +69,7 @@ pub use parts::{Parts, TrainModel};
 pub use progress::{NoProgress, Progress, StepInfo};
 pub use run::{train, StopReason, TrainOptions, TrainSummary, Trainer};
 pub use run_info::{check_resumable, run_config, RunInfo};
-pub use trained::{TrainedModel, WhichCheckpoint};
+pub use trained::{RunNetwork, TrainedModel, WhichCheckpoint};
 
 use candle::Var;
 use candle_nn::VarMap;

@@ -13,7 +13,7 @@ use candle_nn::VarMap;
 use super::checkpoint::Extras;
 use super::config::TrainConfig;
 use super::init::{trainable_var_builder, ParamSource};
-use super::loss::Objective;
+use super::loss::{ModelOutput, Objective};
 use super::metrics::Scoring;
 use super::optim::{Adam, Optimizer};
 use super::pretrained::load_pretrained;
@@ -31,6 +31,12 @@ pub trait TrainModel {
     /// # Shapes
     /// `images`: `[b, 3, h, w]` → `[b, 1, h, w]`.
     fn forward_t(&self, images: &Tensor, train: bool) -> Result<Tensor>;
+
+    /// Everything the loss reads; by default the prediction alone
+    /// ([`ModelOutput::single`] of [`forward_t`](TrainModel::forward_t)).
+    fn forward_output(&self, images: &Tensor, train: bool) -> Result<ModelOutput> {
+        Ok(ModelOutput::single(self.forward_t(images, train)?))
+    }
 }
 
 impl TrainModel for ResNetUNet {
@@ -77,35 +83,12 @@ impl Parts {
         pretrained_file: Option<PathBuf>,
         progress: &mut dyn Progress,
     ) -> Result<Parts> {
-        let mut source = ParamSource { seed: config.seed, ..Default::default() };
-        let mut pretrained_file = pretrained_file;
-        if config.uses_pretrained() && fresh {
-            let (tensors, path) = load_pretrained(&config.pretrained)?;
-            progress.message(&format!("encoder weights from {}", path.display()));
-            source.tensors = tensors;
-            source.require_prefix = Some("encoder.".into());
-            pretrained_file = Some(path);
-        }
+        let (source, pretrained_file) =
+            Self::encoder_source(config, fresh, pretrained_file, progress)?;
         let varmap = VarMap::new();
         let (vb, report) = trainable_var_builder(&varmap, source.clone(), DType::F32, device);
         let model = ResNetUNet::new(config.model, vb)?;
-        if !source.tensors.is_empty() {
-            let report =
-                report.lock().map_err(|_| Error::bad_input("init report lock poisoned"))?;
-            let unused = report.unused(&source);
-            if !unused.is_empty() {
-                let shown: Vec<&str> = unused.iter().take(8).copied().collect();
-                return Err(Error::checkpoint(
-                    pretrained_file.as_deref().unwrap_or(Path::new(&config.pretrained)),
-                    format!(
-                        "{} tensor(s) are not used by a {} encoder: {} (another architecture?)",
-                        unused.len(),
-                        config.model.encoder.name(),
-                        shown.join(", ")
-                    ),
-                ));
-            }
-        }
+        check_all_used(config, &source, &report, pretrained_file.as_deref())?;
         let optimizer = Adam::new(trainable_vars(&varmap)?, config.adam)?;
         Ok(Parts {
             varmap,
@@ -117,4 +100,50 @@ impl Parts {
             extras: Extras::default(),
         })
     }
+
+    /// Where the U-Net's variables start: seeded init, and for a fresh run with
+    /// `config.pretrained` the encoder's weights (reported to `progress`), with the file.
+    pub(crate) fn encoder_source(
+        config: &TrainConfig,
+        fresh: bool,
+        pretrained_file: Option<PathBuf>,
+        progress: &mut dyn Progress,
+    ) -> Result<(ParamSource, Option<PathBuf>)> {
+        let mut source = ParamSource { seed: config.seed, ..Default::default() };
+        let mut pretrained_file = pretrained_file;
+        if config.uses_pretrained() && fresh {
+            let (tensors, path) = load_pretrained(&config.pretrained)?;
+            progress.message(&format!("encoder weights from {}", path.display()));
+            source.tensors = tensors;
+            source.require_prefix = Some("encoder.".into());
+            pretrained_file = Some(path);
+        }
+        Ok((source, pretrained_file))
+    }
+}
+
+/// Refuses pretrained weights with tensors the encoder did not use (another architecture).
+pub(crate) fn check_all_used(
+    config: &TrainConfig,
+    source: &ParamSource,
+    report: &std::sync::Mutex<super::init::InitReport>,
+    pretrained_file: Option<&Path>,
+) -> Result<()> {
+    if !source.tensors.is_empty() {
+        let report = report.lock().map_err(|_| Error::bad_input("init report lock poisoned"))?;
+        let unused = report.unused(&source);
+        if !unused.is_empty() {
+            let shown: Vec<&str> = unused.iter().take(8).copied().collect();
+            return Err(Error::checkpoint(
+                pretrained_file.unwrap_or(Path::new(&config.pretrained)),
+                format!(
+                    "{} tensor(s) are not used by a {} encoder: {} (another architecture?)",
+                    unused.len(),
+                    config.model.encoder.name(),
+                    shown.join(", ")
+                ),
+            ));
+        }
+    }
+    Ok(())
 }

@@ -231,6 +231,8 @@ impl Trainer {
             Error::dataset(&config.data, format!("cannot open the dataset: {e}{hint}"))
         })?;
         let config = TrainConfig { data: data_path, ..config.clone() };
+        // A stereo run's rig, from the dataset's stereo.json (checked against run.json's).
+        let config = super::stereo::with_rig(&config)?;
         if let Some(prev) = &previous {
             let diff = differing_fields(&config, &prev.config);
             if !diff.is_empty() {
@@ -412,8 +414,9 @@ impl Trainer {
             let parts = &mut self.parts;
             let lr = self.schedule.lr(self.config.adam.lr, parts.optimizer.iterations());
             parts.optimizer.set_learning_rate(lr);
-            let pred = parts.model.forward_t(&batch.images, true)?;
-            let loss = parts.objective.loss(&pred, &batch.targets, &batch.masks)?;
+            let out = parts.model.forward_output(&batch.images, true)?;
+            let loss = parts.objective.batch_loss(&out, &batch)?;
+            drop(out);
             let value = scalar(&loss)?;
             if !value.is_finite() {
                 let optimizer_step = parts.optimizer.iterations() + 1;
@@ -473,9 +476,9 @@ impl Trainer {
         let mut batches = 0usize;
         for batch in it.by_ref() {
             let batch = batch?;
-            let pred = self.parts.model.forward_t(&batch.images, false)?;
-            let loss = scalar(&self.parts.objective.loss(&pred, &batch.targets, &batch.masks)?)?;
-            acc.add_batch(loss, &rows(&pred)?, &rows(&batch.targets)?, &rows(&batch.masks)?)?;
+            let out = self.parts.model.forward_output(&batch.images, false)?;
+            let loss = scalar(&self.parts.objective.batch_loss(&out, &batch)?)?;
+            acc.add_batch(loss, &rows(&out.pred)?, &rows(&batch.targets)?, &rows(&batch.masks)?)?;
             batches += 1;
             if self.stop_requested() {
                 // Saved as "every batch of the epoch trained": a resume validates again.

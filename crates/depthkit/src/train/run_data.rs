@@ -7,6 +7,7 @@ use super::checkpoint;
 use super::config::FineTuneConfig;
 use super::config::TrainConfig;
 use super::progress::Progress;
+use super::stereo;
 use crate::data::diode::{self, DiodeIndex, ScanOptions};
 use crate::data::{BadSamplePolicy, ColorAugment, Loader, LoaderConfig, Sample, TargetKind};
 use crate::{Error, Result};
@@ -63,9 +64,11 @@ impl RunData {
             // A last batch of one sample would put BatchNorm's training statistics on a single
             // image (and on 1×1 maps, nothing at all): skip it, as `validate` refuses batch 1.
             drop_last: config.finetune.is_none() && train.len() % config.batch_size == 1,
-            target: match config.finetune {
-                Some(_) => TargetKind::MetricCrop { multiple: PATCH, random: true },
-                None => TargetKind::LogDepth,
+            target: match (&config.finetune, &config.stereo) {
+                (Some(_), _) => TargetKind::MetricCrop { multiple: PATCH, random: true },
+                // The training pairs without depth: no depth file is opened for the loss.
+                (None, Some(_)) => TargetKind::Stereo { depth: false },
+                (None, None) => TargetKind::LogDepth,
             },
         };
         let val_cfg = LoaderConfig {
@@ -77,12 +80,27 @@ impl RunData {
                 TargetKind::MetricCrop { multiple, .. } => {
                     TargetKind::MetricCrop { multiple, random: false }
                 }
+                // Validation reads the left view's depth, for the reported metrics only.
+                TargetKind::Stereo { .. } => TargetKind::Stereo { depth: true },
                 other => other,
             },
             ..base.clone()
         };
+        let split_hash = split_hash(&train, &val);
+        if let Some(st) = &config.stereo {
+            // Every pair found and of one size, before any work.
+            let right_train = stereo::right_views(&config.data, &train)?;
+            let right_val = stereo::right_views(&config.data, &val)?;
+            stereo::check_pair_sizes(&train, &right_train, st)?;
+            stereo::check_pair_sizes(&val, &right_val, st)?;
+            return Ok(RunData {
+                split_hash,
+                train: Loader::with_right_views(train, right_train, base, device)?,
+                val: Loader::with_right_views(val, right_val, val_cfg, device)?,
+            });
+        }
         Ok(RunData {
-            split_hash: split_hash(&train, &val),
+            split_hash,
             train: Loader::new(train, base, device)?,
             val: Loader::new(val, val_cfg, device)?,
         })
@@ -100,8 +118,15 @@ impl RunData {
             [(&self.train, 2usize, "training"), (&self.val, 1usize, "validation")]
         {
             let (mut good, mut first_error) = (0usize, None);
+            let stereo_train = config.stereo.is_some() && what == "training";
             for s in loader.samples() {
-                match crate::data::load_sample(s, &pre) {
+                // A stereo training sample is its image pair (checked already); no depth.
+                let loaded = if stereo_train {
+                    crate::data::target::load_image(&s.image, &pre).map(|_| ())
+                } else {
+                    crate::data::load_sample(s, &pre).map(|_| ())
+                };
+                match loaded {
                     Ok(_) => good += 1,
                     Err(e) => {
                         first_error.get_or_insert(e.to_string());
