@@ -1,0 +1,192 @@
+//! Parity of one self-supervised stereo training step (`depthkit train --supervision stereo`)
+//! with PyTorch: the disparity U-Net's train-mode forward at every scale, Monodepth's loss
+//! through the trainer's objective, and the gradients of every parameter.
+//!
+//! Fixtures: `tests/fixtures/stereo_step/`, written by `scripts/reference/export_stereo_step.py`
+//! (torch version and seeds in its `manifest.json`). Initial parameters are the splitmix64 hash
+//! of `export_unet_fixtures.py`, recomputed here; BatchNorm running statistics start at their
+//! defaults (a train-mode step does not read them).
+//!
+//! "Relative error" is `max |rust − torch| / max |torch|` over a tensor. Gradients are checked
+//! in float64 only (a ReLU input within float32 noise of its kink flips single gradient
+//! elements; see the U-Net fixture script); float32 checks the loss.
+
+mod common;
+
+use std::collections::HashMap;
+
+use candle::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use depthkit::data::Batch;
+use depthkit::models::disparity::DisparityUNet;
+use depthkit::models::resnet::ResNetDepth;
+use depthkit::models::unet::UNetConfig;
+use depthkit::stereo::SelfSupWeights;
+use depthkit::train::init::{trainable_var_builder, ParamSource};
+use depthkit::train::loss::{ModelOutput, Objective};
+use depthkit::train::stereo::StereoObjective;
+use depthkit::train::trainable_vars;
+use serde_json::Value;
+
+/// float64: forward, loss and gradients (measured: see the test's output).
+const TOL_F64: f64 = 1e-10;
+/// float32: the loss and its terms.
+const TOL_F32: f64 = 1e-5;
+
+fn load() -> HashMap<String, Tensor> {
+    candle::safetensors::load(
+        common::fixtures("stereo_step").join("step.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap()
+}
+
+/// The script's `hash_uniform`: u in [0, 1).
+fn hash_uniform(name: &str, seed: u64, n: usize) -> impl Iterator<Item = f64> {
+    let key = common::fnv1a64(name.as_bytes()) ^ seed;
+    (1..=n as u64).map(move |i| {
+        let mut z = key.wrapping_add(i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        (z >> 11) as f64 * 2f64.powi(-53)
+    })
+}
+
+/// The model on a fresh VarMap holding the script's initial parameters, in `dtype`.
+fn parity_model(m: &Value, dtype: DType) -> (DisparityUNet, VarMap) {
+    let seed = m["init"]["seed"].as_u64().unwrap();
+    let mut tensors = HashMap::new();
+    for spec in m["init_spec"].as_array().unwrap() {
+        let name = spec["name"].as_str().unwrap();
+        let shape: Vec<usize> = spec["shape"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d.as_u64().unwrap() as usize)
+            .collect();
+        let (offset, scale) = (spec["offset"].as_f64().unwrap(), spec["scale"].as_f64().unwrap());
+        let vals: Vec<f64> = hash_uniform(name, seed, shape.iter().product())
+            .map(|u| offset + scale * (2.0 * u - 1.0))
+            .collect();
+        let t = Tensor::from_vec(vals, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
+        tensors.insert(name.to_string(), t);
+    }
+    let source = ParamSource { seed: 0, tensors, ..Default::default() };
+    let varmap = VarMap::new();
+    let (vb, report) = trainable_var_builder(&varmap, source.clone(), dtype, &Device::Cpu);
+    let cfg = &m["model"];
+    let ws = cfg["width_scale"].as_u64().unwrap() as usize;
+    let model = DisparityUNet::new(
+        UNetConfig { encoder: ResNetDepth::Resnet18, width_scale: ws },
+        cfg["scales"].as_u64().unwrap() as usize,
+        cfg["max_disp"].as_f64().unwrap(),
+        vb,
+    )
+    .unwrap();
+    let report = report.lock().unwrap().clone();
+    assert!(report.unused(&source).is_empty(), "unused: {:?}", report.unused(&source));
+    // Only BatchNorm's running statistics start from their defaults.
+    assert!(report.initialised.iter().all(|n| depthkit::train::is_buffer(n)), "{report:?}");
+    (model, varmap)
+}
+
+/// The trainer's objective on the fixture's batch: the loss and its terms' total.
+fn step(model: &DisparityUNet, e: &HashMap<String, Tensor>, dtype: DType) -> (Vec<Tensor>, Tensor) {
+    let left = e["left"].to_dtype(dtype).unwrap();
+    let right = e["right"].to_dtype(dtype).unwrap();
+    let disps = model.forward_t(&left, true).unwrap();
+    let (b, _, h, w) = left.dims4().unwrap();
+    let zeros = Tensor::zeros((b, 1, h, w), dtype, &Device::Cpu).unwrap();
+    let batch = Batch {
+        images: left,
+        targets: zeros.clone(),
+        masks: zeros,
+        stems: vec!["a".into(), "b".into()],
+        max_depths: vec![0.0; 2],
+        right: Some(right),
+    };
+    let out = ModelOutput { pred: disps[0].narrow(1, 0, 1).unwrap(), extra: disps.clone() };
+    let objective = StereoObjective { weights: SelfSupWeights::default() };
+    let loss = objective.batch_loss(&out, &batch).unwrap();
+    (disps, loss)
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    (a - b).abs() / b.abs().max(f64::MIN_POSITIVE)
+}
+
+#[test]
+fn f32_loss_matches_pytorch() {
+    let m = common::manifest("stereo_step");
+    let e = load();
+    let (model, _) = parity_model(&m, DType::F32);
+    let (_, loss) = step(&model, &e, DType::F32);
+    let l = f64::from(loss.to_scalar::<f32>().unwrap());
+    let err = rel(l, m["loss_f32"]["total"].as_f64().unwrap());
+    eprintln!("f32 loss {l}: relative error {err:e}");
+    assert!(err <= TOL_F32, "f32 loss relative error {err}");
+}
+
+#[test]
+fn one_stereo_training_step_matches_pytorch() {
+    let m = common::manifest("stereo_step");
+    let e = load();
+    let (model, varmap) = parity_model(&m, DType::F64);
+    let (disps, loss) = step(&model, &e, DType::F64);
+    // Scales ½ to ⅛ in full, the full-resolution map by its statistics.
+    let mut worst = 0f64;
+    for (i, d) in disps.iter().enumerate().skip(1) {
+        worst = worst.max(common::tensor_rel_err(d, &e[&format!("disp.{i}")]));
+    }
+    let d0 = &disps[0];
+    let s0 = &m["disp0_stats"];
+    let sum = d0.sum_all().unwrap().to_scalar::<f64>().unwrap();
+    let l2 = d0.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f64>().unwrap();
+    worst =
+        worst.max(rel(sum, s0["sum"].as_f64().unwrap())).max(rel(l2, s0["l2"].as_f64().unwrap()));
+    eprintln!("disparities at 4 scales: worst relative error {worst:e}");
+    assert!(worst <= TOL_F64, "disparity relative error {worst}");
+
+    let l = loss.to_scalar::<f64>().unwrap();
+    let err = rel(l, m["loss_f64"]["total"].as_f64().unwrap());
+    eprintln!("f64 loss {l}: relative error {err:e}");
+    assert!(err <= TOL_F64, "f64 loss relative error {err}");
+
+    let grads = loss.backward().unwrap();
+    let vars = trainable_vars(&varmap).unwrap();
+    let mut worst = (0f64, String::new());
+    for name in m["selected"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()) {
+        let var = &vars.iter().find(|(n, _)| n == name).unwrap().1;
+        let err = common::tensor_rel_err(
+            grads.get(var.as_tensor()).unwrap(),
+            &e[&format!("grad.{name}")],
+        );
+        if err > worst.0 {
+            worst = (err, name.to_string());
+        }
+    }
+    eprintln!("selected gradients: worst relative error {:e} ({})", worst.0, worst.1);
+    assert!(worst.0 <= TOL_F64, "gradient {} relative error {}", worst.1, worst.0);
+    let gstats = m["grad_stats"].as_object().unwrap();
+    assert_eq!(gstats.len(), vars.len(), "one gradient per parameter");
+    let mut worst = (0f64, String::new());
+    for (name, var) in &vars {
+        let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
+        let s = &gstats[name];
+        let l2 = g.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f64>().unwrap();
+        let l1 = g.abs().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        for err in [rel(l2, s["l2"].as_f64().unwrap()), rel(l1, s["abs_sum"].as_f64().unwrap())] {
+            if err > worst.0 {
+                worst = (err, name.clone());
+            }
+        }
+    }
+    eprintln!(
+        "all {} gradients (L1, L2): worst relative error {:e} ({})",
+        vars.len(),
+        worst.0,
+        worst.1
+    );
+    assert!(worst.0 <= TOL_F64, "gradient norm of {} relative error {}", worst.1, worst.0);
+}
