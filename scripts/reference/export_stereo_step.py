@@ -7,7 +7,8 @@ the log-depth head: `decoder.disp.{i}` (i = 0 full resolution, then 1/2, 1/4, 1/
 conv on the output of decoder stage 4 - i to two channels (left, right view), through
 MAX_DISP * sigmoid. The loss is Monodepth's, as export_selfsup_fixtures.py writes it (SSIM+L1
 appearance with alpha 0.85, edge-aware smoothness 0.1 / r in x and y, left-right consistency,
-both views, images area-averaged to each scale), on the left image's predicted disparities.
+both views, images area-averaged to each scale), on the left image's predicted disparities,
+with the trainer's default warp: border padding (Monodepth2's) instead of Monodepth's zeros.
 
 For one batch of two 64 x 64 stereo pairs (a texture and its shift by a slanted disparity,
 with noise), in train mode (BatchNorm batch statistics), this records:
@@ -46,6 +47,7 @@ import torchvision
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import export_selfsup_fixtures  # noqa: E402
 from export_selfsup_fixtures import monodepth_loss  # noqa: E402
 from export_unet_fixtures import INIT_SEED, hash_uniform, init_rule  # noqa: E402
 from unet_torch import ResNetUNet  # noqa: E402
@@ -60,6 +62,24 @@ MAX_DISP = 0.3
 SCALES = 4
 DATA_SEED = 20261224
 TORCH_THREADS = 1
+# The trainer's default (StereoTrainConfig::border_padding): the warps read the nearest border
+# pixel outside the other view (Monodepth2's padding_mode), not Monodepth's zeros.
+PADDING = "border"
+
+
+def warp(image, shift):
+    """export_selfsup_fixtures.warp with PADDING outside the image."""
+    b, _, h, w = image.shape
+    base_x = torch.tensor([2.0 * x / (w - 1) - 1.0 for x in range(w)], dtype=torch.float64)
+    base_y = torch.tensor([2.0 * y / (h - 1) - 1.0 for y in range(h)], dtype=torch.float64)
+    gx = shift[:, 0] * (2.0 * w / (w - 1)) + base_x.to(image.dtype).view(1, 1, w)
+    gy = base_y.to(image.dtype).view(1, h, 1).expand(b, h, w)
+    grid = torch.stack([gx, gy], dim=-1)
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode=PADDING, align_corners=True)
+
+
+# monodepth_loss looks `warp` up in its module.
+export_selfsup_fixtures.warp = warp
 
 SELECTED = [
     "encoder.bn1.weight",
@@ -195,6 +215,7 @@ def main():
         "model": {"encoder": "resnet18", "width_scale": WIDTH_SCALE, "decoder_widths": WIDTHS,
                   "max_disp": MAX_DISP, "scales": SCALES},
         "batch": [BATCH, 3, H, W],
+        "warp_padding": PADDING,
         "init": {"seed": INIT_SEED, "hash": "export_unet_fixtures.hash_uniform / init_rule",
                  "buffers": "PyTorch defaults (running mean 0, variance 1)"},
         "init_spec": spec,

@@ -55,6 +55,22 @@ impl Predictor {
         }
     }
 
+    /// The predictor with Monodepth's flipped-image post-processing on or off (a stereo-trained
+    /// run's; see [`TrainedModel::with_post_process`]).
+    ///
+    /// # Errors
+    /// Turning it on for anything but a stereo-trained run.
+    pub fn with_post_process(self, on: bool) -> Result<Self> {
+        match self {
+            Predictor::Run(m) => Ok(Predictor::Run(Box::new(m.with_post_process(on)?))),
+            Predictor::DepthAnything(_) if on => Err(crate::Error::bad_input(
+                "post-processing (--post-process) applies to stereo-trained runs \
+                 (depthkit train --supervision stereo), not to Depth Anything",
+            )),
+            other => Ok(other),
+        }
+    }
+
     /// The precision of the matrix products in force (f32 for a training run).
     pub fn precision(&self) -> Precision {
         match self {

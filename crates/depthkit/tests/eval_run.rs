@@ -270,6 +270,7 @@ fn tiny_depth_anything_runs_with_lsq_disparity() {
     let spec = SourceSpec::Model {
         spec: common::tiny_model("tiny-relative").display().to_string(),
         load: LoadOptions::default(),
+        post_process: false,
     };
     let source = runner::open_source(&spec).unwrap();
     assert_eq!(source.kind(), PredKind::Disparity);

@@ -2,6 +2,9 @@
 //! with PyTorch: the disparity U-Net's train-mode forward at every scale, Monodepth's loss
 //! through the trainer's objective, and the gradients of every parameter.
 //!
+//! The loss is the trainer's default, with the warps' border padding (the zeros of Monodepth's
+//! own sampler are `tests/selfsup.rs`'s).
+//!
 //! Fixtures: `tests/fixtures/stereo_step/`, written by `scripts/reference/export_stereo_step.py`
 //! (torch version and seeds in its `manifest.json`). Initial parameters are the splitmix64 hash
 //! of `export_unet_fixtures.py`, recomputed here; BatchNorm running statistics start at their
@@ -21,11 +24,10 @@ use depthkit::data::Batch;
 use depthkit::models::disparity::DisparityUNet;
 use depthkit::models::resnet::ResNetDepth;
 use depthkit::models::unet::UNetConfig;
-use depthkit::stereo::SelfSupWeights;
 use depthkit::train::init::{trainable_var_builder, ParamSource};
 use depthkit::train::loss::{ModelOutput, Objective};
 use depthkit::train::stereo::StereoObjective;
-use depthkit::train::trainable_vars;
+use depthkit::train::{trainable_vars, StereoTrainConfig};
 use serde_json::Value;
 
 /// float64: forward, loss and gradients (measured: see the test's output).
@@ -107,7 +109,8 @@ fn step(model: &DisparityUNet, e: &HashMap<String, Tensor>, dtype: DType) -> (Ve
         right: Some(right),
     };
     let out = ModelOutput { pred: disps[0].narrow(1, 0, 1).unwrap(), extra: disps.clone() };
-    let objective = StereoObjective { weights: SelfSupWeights::default() };
+    // The trainer's defaults (border padding in the warps: the fixture's `warp_padding`).
+    let objective = StereoObjective { weights: StereoTrainConfig::default().weights() };
     let loss = objective.batch_loss(&out, &batch).unwrap();
     (disps, loss)
 }
@@ -132,6 +135,7 @@ fn f32_loss_matches_pytorch() {
 fn one_stereo_training_step_matches_pytorch() {
     let m = common::manifest("stereo_step");
     let e = load();
+    assert_eq!(m["warp_padding"], "border", "the fixture of the trainer's default warp");
     let (model, varmap) = parity_model(&m, DType::F64);
     let (disps, loss) = step(&model, &e, DType::F64);
     // Scales ½ to ⅛ in full, the full-resolution map by its statistics.

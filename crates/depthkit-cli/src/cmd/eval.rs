@@ -53,6 +53,11 @@ pub struct EvalArgs {
     #[arg(long, short, value_name = "ID|DIR|RUN_DIR", conflicts_with = "pred_dir")]
     pub model: Option<String>,
 
+    /// With a stereo-trained run as --model: Monodepth's flipped-image post-processing, as
+    /// `predict --post-process` (two forward passes per image).
+    #[arg(long, requires = "model")]
+    pub post_process: bool,
+
     /// Score saved predictions instead of running a model: one <stem>.npy per image
     /// ([H, W] or [1, H, W]), anywhere below DIR (e.g. the output of `depthkit predict`).
     #[arg(long, value_name = "DIR")]
@@ -243,6 +248,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<Outcome> {
             SourceSpec::Model {
                 spec: args.model.clone().unwrap_or_else(|| common::DEFAULT_MODEL.to_string()),
                 load: LoadOptions { device, precision, ..LoadOptions::default() },
+                post_process: args.post_process,
             }
         }
     };

@@ -56,6 +56,13 @@ pub struct PredictArgs {
     #[arg(long, value_name = "FILE", help_heading = "Large runs")]
     pub log: Option<PathBuf>,
 
+    /// With a stereo-trained run (depthkit train --supervision stereo): Monodepth's
+    /// post-processing, the disparity of the image and of its mirror image averaged, each
+    /// taken alone at the border it sees best (the outer 5% of the width, ramping over the next
+    /// 5%). Two forward passes per image.
+    #[arg(long)]
+    pub post_process: bool,
+
     /// Model: a Hugging Face hub id (optionally `@revision`), a local directory with
     /// config.json + model.safetensors (+ preprocessor_config.json), an original
     /// Depth-Anything-V2 checkpoint (depth_anything_v2_vits.pth), or a `depthkit train` run
@@ -485,6 +492,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let load_start = Instant::now();
     let opts = depthkit::pipeline::LoadOptions { device, precision, ..Default::default() };
     let model = Predictor::open(&args.model, &opts)
+        .and_then(|m| m.with_post_process(args.post_process))
         .with_context(|| format!("loading model {}", args.model))?;
     let load_time = load_start.elapsed();
     extras.check_model(&model)?;

@@ -331,6 +331,9 @@ pub enum SourceSpec {
         spec: String,
         /// Device and dtype.
         load: LoadOptions,
+        /// Monodepth's post-processing of a stereo-trained run
+        /// ([`Predictor::with_post_process`]).
+        post_process: bool,
     },
     /// Read saved `<stem>.npy` predictions.
     PredDir {
@@ -351,7 +354,10 @@ pub use crate::run_dir::is_run_dir;
 pub fn open_source(spec: &SourceSpec) -> Result<Box<dyn DepthSource>> {
     match spec {
         SourceSpec::PredDir { dir, kind } => Ok(Box::new(PredDirSource::open(dir.clone(), *kind)?)),
-        SourceSpec::Model { spec, load } => Ok(Box::new(ModelSource::load(spec, load)?)),
+        SourceSpec::Model { spec, load, post_process } => {
+            let model = Predictor::open(spec, load)?.with_post_process(*post_process)?;
+            Ok(Box::new(ModelSource::new(model, spec.as_str())))
+        }
     }
 }
 
@@ -582,6 +588,7 @@ mod tests {
         let spec = SourceSpec::Model {
             spec: dir.path().display().to_string(),
             load: LoadOptions::default(),
+            post_process: false,
         };
         let err = open_source(&spec).err().unwrap().to_string();
         assert!(err.contains("run.json"), "{err}");

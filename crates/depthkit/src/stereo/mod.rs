@@ -41,7 +41,7 @@ pub use calib::Calibration;
 pub use disparity::DisparityMap;
 pub use metrics::{read_mask, stereo_metrics, StereoMetrics};
 pub use pfm::{read_pfm, write_pfm};
-pub use selfsup::{stereo_loss, warp_horizontal, SelfSupWeights, StereoLoss};
+pub use selfsup::{stereo_loss, warp_horizontal, warp_horizontal_with, SelfSupWeights, StereoLoss};
 pub use sgm::{match_stereo, match_stereo_with, to_gray, SgmParams, SgmPaths, Stage};
 
 use crate::image_io::{self, ImageLimits};

@@ -48,11 +48,23 @@ pub struct SelfSupWeights {
     /// Smooth along y as well as x (true, the paper's Eq. 3); false reproduces the released
     /// code, whose loss averages only the x terms.
     pub smooth_y: bool,
+    /// What the warps read outside the other image: zeros (Monodepth's sampler, the default)
+    /// or the nearest border pixel (Monodepth2's `padding_mode="border"`). With zeros, a pixel
+    /// whose match lies outside the other view is rebuilt best by a disparity of 0, which pulls
+    /// the border bands of both views towards infinite depth (`docs/self-supervised.md`).
+    pub padding: GridPadding,
 }
 
 impl Default for SelfSupWeights {
     fn default() -> Self {
-        Self { alpha: 0.85, appearance: 1.0, smoothness: 0.1, left_right: 1.0, smooth_y: true }
+        Self {
+            alpha: 0.85,
+            appearance: 1.0,
+            smoothness: 0.1,
+            left_right: 1.0,
+            smooth_y: true,
+            padding: GridPadding::Zeros,
+        }
     }
 }
 
@@ -90,6 +102,22 @@ impl StereoLoss {
 /// # Errors
 /// Shapes other than these (named in the error), sides below 2, dtypes other than f32/f64.
 pub fn warp_horizontal(image: &Tensor, shift: &Tensor) -> Result<Tensor> {
+    warp_horizontal_with(image, shift, GridPadding::Zeros)
+}
+
+/// [`warp_horizontal`] with `padding` outside the image (zeros: Monodepth's; border: the
+/// nearest pixel of the row, Monodepth2's).
+///
+/// # Shapes
+/// As [`warp_horizontal`].
+///
+/// # Errors
+/// As [`warp_horizontal`].
+pub fn warp_horizontal_with(
+    image: &Tensor,
+    shift: &Tensor,
+    padding: GridPadding,
+) -> Result<Tensor> {
     let op = "warp_horizontal";
     let (b, _, h, w) = image
         .dims4()
@@ -112,7 +140,7 @@ pub fn warp_horizontal(image: &Tensor, shift: &Tensor) -> Result<Tensor> {
         shift.squeeze(1)?.affine(2.0 * w as f64 / (w - 1) as f64, 0.0)?.broadcast_add(&base_x)?;
     let gy = base_y.broadcast_as((b, h, w))?;
     let grid = Tensor::stack(&[gx, gy.contiguous()?], D::Minus1)?;
-    Ok(grid_sample(image, &grid, GridPadding::Zeros, true)?)
+    Ok(grid_sample(image, &grid, padding, true)?)
 }
 
 /// The loss of one batch (see the module docs).
@@ -189,15 +217,16 @@ pub fn stereo_loss(
     let mut left_right = Vec::new();
     for ((dl, dr), &r) in disp_left.iter().zip(disp_right).zip(&factors) {
         let (il, ir) = (area_downsample(left, r)?, area_downsample(right, r)?);
-        let left_est = warp_horizontal(&ir, &dl.neg()?)?;
-        let right_est = warp_horizontal(&il, dr)?;
+        let warp = |t: &Tensor, s: &Tensor| warp_horizontal_with(t, s, weights.padding);
+        let left_est = warp(&ir, &dl.neg()?)?;
+        let right_est = warp(&il, dr)?;
         appearance.push(photometric(&left_est, &il, weights.alpha)?);
         appearance.push(photometric(&right_est, &ir, weights.alpha)?);
         let rs = 1.0 / r as f64;
         smoothness.push(edge_aware_smoothness(dl, &il, weights.smooth_y)?.affine(rs, 0.0)?);
         smoothness.push(edge_aware_smoothness(dr, &ir, weights.smooth_y)?.affine(rs, 0.0)?);
-        let r_to_l = warp_horizontal(dr, &dl.neg()?)?;
-        let l_to_r = warp_horizontal(dl, dr)?;
+        let r_to_l = warp(dr, &dl.neg()?)?;
+        let l_to_r = warp(dl, dr)?;
         left_right.push((r_to_l - dl)?.abs()?.mean_all()?);
         left_right.push((l_to_r - dr)?.abs()?.mean_all()?);
     }

@@ -604,6 +604,10 @@ pub struct StereoTrainConfig {
     pub left_right: f64,
     /// Smooth along y as well as x (the paper's; false: the released code's x only).
     pub smooth_y: bool,
+    /// The warps read the nearest border pixel outside the other view (true, Monodepth2's
+    /// choice) instead of zeros (false, Monodepth's): with zeros the views' border bands
+    /// collapse to zero disparity, infinite depth (measured: `docs/self-supervised.md`).
+    pub border_padding: bool,
 }
 
 impl Default for StereoTrainConfig {
@@ -619,6 +623,7 @@ impl Default for StereoTrainConfig {
             smoothness: w.smoothness,
             left_right: w.left_right,
             smooth_y: w.smooth_y,
+            border_padding: true,
         }
     }
 }
@@ -663,6 +668,11 @@ impl StereoTrainConfig {
             smoothness: self.smoothness,
             left_right: self.left_right,
             smooth_y: self.smooth_y,
+            padding: if self.border_padding {
+                crate::ops::GridPadding::Border
+            } else {
+                crate::ops::GridPadding::Zeros
+            },
         }
     }
 

@@ -57,6 +57,8 @@ pub struct TrainedModel {
     device: Device,
     checkpoint: PathBuf,
     epoch: u64,
+    /// Monodepth's flipped-image post-processing in [`predict`](Self::predict).
+    post_process: bool,
 }
 
 /// The folder of the checkpoint `which` of the run in `run_dir`, found without changing the
@@ -159,7 +161,24 @@ impl TrainedModel {
             device: device.clone(),
             checkpoint: dir,
             epoch: state.epoch,
+            post_process: false,
         })
+    }
+
+    /// The model with Monodepth's post-processing in [`predict`](Self::predict) turned on or
+    /// off ([`predict_log_depth_post_processed`](Self::predict_log_depth_post_processed)).
+    ///
+    /// # Errors
+    /// Turning it on for a depth-supervised run.
+    pub fn with_post_process(mut self, on: bool) -> Result<Self> {
+        if on && !matches!(self.model, RunNetwork::Stereo(_)) {
+            return Err(Error::bad_input(
+                "post-processing (--post-process) applies to stereo-trained runs \
+                 (--supervision stereo)",
+            ));
+        }
+        self.post_process = on;
+        Ok(self)
     }
 
     /// The run's configuration.
@@ -267,7 +286,7 @@ impl TrainedModel {
 
     /// Metric depth (metres) for `image`, at the image's own size.
     pub fn predict(&self, image: &RgbImage) -> Result<DepthMap> {
-        self.predict_with(image, false)
+        self.predict_with(image, self.post_process)
     }
 
     /// [`predict`](Self::predict), with Monodepth's post-processing when `post_process`
