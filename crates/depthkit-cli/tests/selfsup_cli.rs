@@ -111,7 +111,7 @@ fn stereo_run_trains_resumes_predicts_and_evaluates_in_metres() {
         data,
         "--align",
         "none",
-        "--out",
+        "--report",
         dir.path().join("report.json")
     ]);
     assert!(o.status.success(), "{}", stderr(&o));

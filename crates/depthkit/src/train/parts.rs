@@ -131,7 +131,7 @@ pub(crate) fn check_all_used(
 ) -> Result<()> {
     if !source.tensors.is_empty() {
         let report = report.lock().map_err(|_| Error::bad_input("init report lock poisoned"))?;
-        let unused = report.unused(&source);
+        let unused = report.unused(source);
         if !unused.is_empty() {
             let shown: Vec<&str> = unused.iter().take(8).copied().collect();
             return Err(Error::checkpoint(

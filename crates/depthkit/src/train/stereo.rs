@@ -241,3 +241,61 @@ pub fn check_pair_sizes(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{
+        generate_stereo, DiodeIndex, Domain, Loader, LoaderConfig, PreprocessConfig, SynthConfig,
+        TargetKind,
+    };
+
+    /// The training loader of a stereo run opens no depth file: with every depth file made
+    /// unreadable it still delivers every pair, while the validation loader (which reads depth
+    /// for the metrics) skips them all.
+    #[test]
+    fn the_training_pairs_are_loaded_without_depth() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("data");
+        let cfg = SynthConfig {
+            out: root.clone(),
+            split: "train".into(),
+            domains: vec![Domain::Indoors],
+            scenes: 1,
+            scans_per_scene: 1,
+            images_per_scan: 3,
+            width: 32,
+            height: 24,
+            seed: 5,
+        };
+        generate_stereo(&cfg, 0.1).unwrap();
+        let (index, _) = DiodeIndex::scan(&root).unwrap();
+        let samples = index.samples().to_vec();
+        for s in &samples {
+            std::fs::write(&s.depth, b"not a depth map").unwrap();
+        }
+        let right = right_views(&root, &samples).unwrap();
+        let base = LoaderConfig {
+            batch_size: 3,
+            preprocess: PreprocessConfig { height: 32, width: 32 },
+            workers: 1,
+            flip: true,
+            target: TargetKind::Stereo { depth: false },
+            ..LoaderConfig::default()
+        };
+        let train =
+            Loader::with_right_views(samples.clone(), right.clone(), base.clone(), &Device::Cpu)
+                .unwrap();
+        let mut it = train.epoch(0);
+        let batch = it.next().unwrap().unwrap();
+        assert!(it.skipped().is_empty(), "{:?}", it.skipped());
+        assert_eq!(batch.right.as_ref().unwrap().dims(), &[3, 3, 32, 32]);
+        assert_eq!(batch.masks.sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        drop(it);
+        let val_cfg = LoaderConfig { target: TargetKind::Stereo { depth: true }, ..base };
+        let val = Loader::with_right_views(samples, right, val_cfg, &Device::Cpu).unwrap();
+        let mut it = val.epoch(0);
+        assert!(it.next().is_none());
+        assert_eq!(it.skipped().len(), 3, "the depth files are read for validation");
+    }
+}
