@@ -147,7 +147,8 @@ pub struct TrainArgs {
     #[arg(long)]
     pub loss_all_pixels: bool,
 
-    /// Random horizontal flips of training samples.
+    /// Random horizontal flips of training samples (with --supervision stereo Monodepth's: both
+    /// views mirrored and swapped, so that the pair stays a left-right pair).
     #[arg(long)]
     pub flip: bool,
 
