@@ -202,49 +202,16 @@ fn one_training_step_matches_pytorch() {
 
     let grads = loss.backward().unwrap();
     let vars = trainable_vars(&varmap).unwrap();
-    // Selected gradients in full.
-    let mut worst = (0f64, String::new());
-    for name in m["selected"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()) {
-        let var = &vars.iter().find(|(n, _)| n == name).unwrap().1;
-        let err = common::tensor_rel_err(
-            grads.get(var.as_tensor()).unwrap(),
-            &e[&format!("grad.{name}")],
-        );
-        if err > worst.0 {
-            worst = (err, name.to_string());
-        }
-    }
-    eprintln!("selected gradients: worst relative error {:e} ({})", worst.0, worst.1);
-    assert!(worst.0 <= TOL, "gradient {} relative error {}", worst.1, worst.0);
-    // Every gradient's L2 norm and L1 sum.
-    let gstats = m["grad_stats"].as_object().unwrap();
-    assert_eq!(gstats.len(), vars.len());
-    let mut worst = (0f64, String::new());
-    for (name, var) in &vars {
-        let g = grads
-            .get(var.as_tensor())
-            .unwrap_or_else(|| panic!("no gradient for {name}"))
-            .to_dtype(DType::F64)
-            .unwrap();
-        let s = &gstats[name];
-        let l2 = g.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f64>().unwrap();
-        let l1 = g.abs().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
-        for (ours, theirs) in
-            [(l2, s["l2"].as_f64().unwrap()), (l1, s["abs_sum"].as_f64().unwrap())]
-        {
-            let err = (ours - theirs).abs() / theirs.abs().max(f64::MIN_POSITIVE);
-            if err > worst.0 {
-                worst = (err, name.clone());
-            }
-        }
-    }
+    let (selected, all) = common::gradient_errors(&m, &e, &vars, &grads);
+    eprintln!("selected gradients: worst relative error {:e} ({})", selected.0, selected.1);
+    assert!(selected.0 <= TOL, "gradient {} relative error {}", selected.1, selected.0);
     eprintln!(
         "all {} gradients (L1, L2): worst relative error {:e} ({})",
         vars.len(),
-        worst.0,
-        worst.1
+        all.0,
+        all.1
     );
-    assert!(worst.0 <= TOL, "gradient norm of {} relative error {}", worst.1, worst.0);
+    assert!(all.0 <= TOL, "gradient norm of {} relative error {}", all.1, all.0);
 
     // One Adam step.
     let cfg = AdamConfig::default();

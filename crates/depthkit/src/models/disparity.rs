@@ -16,7 +16,9 @@ use candle::{ModuleT, Tensor};
 use candle_nn::VarBuilder;
 
 use super::resnet::{ResNet, ResNetConfig};
-use super::unet::{conv_keras, DecoderStage, UNetConfig, IMAGENET_MEAN, IMAGENET_STD};
+use super::unet::{
+    conv_keras, normalised_input, DecoderStage, UNetConfig, IMAGENET_MEAN, IMAGENET_STD,
+};
 use crate::ops::Conv2d;
 use crate::{Error, Result};
 
@@ -100,16 +102,7 @@ impl DisparityUNet {
     /// `[b, 2, h / 2^i, w / 2^i]` for `i` in `0..scales` (channel 0 the left view's, 1 the
     /// right view's), in `(0, max_disp)`.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
-        let (_, c, h, w) = x.dims4().map_err(|_| {
-            Error::bad_input(format!("model input must be [b, 3, h, w], got {:?}", x.dims()))
-        })?;
-        if c != 3 || h % 32 != 0 || w % 32 != 0 || h == 0 || w == 0 {
-            return Err(Error::bad_input(format!(
-                "model input must be [b, 3, h, w] with h and w positive multiples of 32, got {:?}",
-                x.dims()
-            )));
-        }
-        let x = x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        let x = normalised_input(x, &self.mean, &self.std)?;
         let f = self.encoder.forward_features(&x, train)?;
         let skips = [Some(&f.layer3), Some(&f.layer2), Some(&f.layer1), Some(&f.stem), None];
         let mut y = f.layer4.clone();

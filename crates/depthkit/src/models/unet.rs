@@ -29,6 +29,22 @@ pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations (RGB), as torchvision's weights expect.
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
+/// `x` checked as a `[b, 3, h, w]` batch with `h` and `w` positive multiples of 32 (the
+/// encoder's total stride) and normalised with `mean` and `std`: the input step of the U-Net
+/// family.
+pub(crate) fn normalised_input(x: &Tensor, mean: &Tensor, std: &Tensor) -> Result<Tensor> {
+    let (_, c, h, w) = x.dims4().map_err(|_| {
+        Error::bad_input(format!("model input must be [b, 3, h, w], got {:?}", x.dims()))
+    })?;
+    if c != 3 || h % 32 != 0 || w % 32 != 0 || h == 0 || w == 0 {
+        return Err(Error::bad_input(format!(
+            "model input must be [b, 3, h, w] with h and w positive multiples of 32, got {:?}",
+            x.dims()
+        )));
+    }
+    Ok(x.broadcast_sub(mean)?.broadcast_div(std)?)
+}
+
 /// The decoder widths of the tutorial, before `width_scale`.
 pub const DECODER_WIDTHS: [usize; 5] = [1024, 512, 256, 128, 64];
 
@@ -205,16 +221,7 @@ impl ResNetUNet {
     /// # Shapes
     /// `x`: `[b, 3, h, w]` RGB in `[0, 1]`, `h` and `w` multiples of 32 → `[b, 1, h, w]`.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let (_, c, h, w) = x.dims4().map_err(|_| {
-            Error::bad_input(format!("model input must be [b, 3, h, w], got {:?}", x.dims()))
-        })?;
-        if c != 3 || h % 32 != 0 || w % 32 != 0 || h == 0 || w == 0 {
-            return Err(Error::bad_input(format!(
-                "model input must be [b, 3, h, w] with h and w positive multiples of 32, got {:?}",
-                x.dims()
-            )));
-        }
-        let x = x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        let x = normalised_input(x, &self.mean, &self.std)?;
         let features = self.encoder.forward_features(&x, train)?;
         self.decoder.forward(&features)
     }

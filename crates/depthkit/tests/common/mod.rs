@@ -77,6 +77,52 @@ pub fn tensor_rel_err(ours: &Tensor, theirs: &Tensor) -> f64 {
     d / tensor_max_abs(theirs).max(f64::MIN_POSITIVE)
 }
 
+/// The worst relative error of a fixture's gradients against `grads`: the `selected` ones in
+/// full (`grad.NAME` in `expected`), and every variable's L2 norm and L1 sum against
+/// `grad_stats` (`l2`, `abs_sum`), as `(selected, all)` with the variable's name.
+pub fn gradient_errors(
+    manifest: &serde_json::Value,
+    expected: &std::collections::HashMap<String, Tensor>,
+    vars: &[(String, candle::Var)],
+    grads: &candle::backprop::GradStore,
+) -> ((f64, String), (f64, String)) {
+    let grad = |name: &str, var: &candle::Var| {
+        grads
+            .get(var.as_tensor())
+            .unwrap_or_else(|| panic!("no gradient for {name}"))
+            .to_dtype(DType::F64)
+            .unwrap()
+    };
+    let worse = |w: &mut (f64, String), err: f64, name: &str| {
+        if err > w.0 {
+            *w = (err, name.to_string());
+        }
+    };
+    let mut selected = (0f64, String::new());
+    for name in manifest["selected"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()) {
+        let var = &vars.iter().find(|(n, _)| n == name).unwrap().1;
+        worse(
+            &mut selected,
+            tensor_rel_err(&grad(name, var), &expected[&format!("grad.{name}")]),
+            name,
+        );
+    }
+    let stats = manifest["grad_stats"].as_object().unwrap();
+    assert_eq!(stats.len(), vars.len(), "one gradient per parameter");
+    let mut all = (0f64, String::new());
+    for (name, var) in vars {
+        let (g, s) = (grad(name, var), &stats[name]);
+        let l2 = g.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f64>().unwrap();
+        let l1 = g.abs().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        for (ours, theirs) in
+            [(l2, s["l2"].as_f64().unwrap()), (l1, s["abs_sum"].as_f64().unwrap())]
+        {
+            worse(&mut all, (ours - theirs).abs() / theirs.abs().max(f64::MIN_POSITIVE), name);
+        }
+    }
+    (selected, all)
+}
+
 // ---------------------------------------------------------------------------------------------
 // Hashes
 
