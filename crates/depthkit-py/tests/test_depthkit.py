@@ -269,9 +269,15 @@ def test_the_gil_is_released_while_depth_is_computed():
 def test_ctrl_c_interrupts_a_long_batch():
     m = depthkit.DepthAnything.from_pretrained(model_dir("tiny-relative"), threads=1)
     image = image_cases()[0][1]
-    timer = threading.Timer(0.3, lambda: signal.raise_signal(signal.SIGINT))
-    start = time.perf_counter()
-    timer.start()
-    with pytest.raises(KeyboardInterrupt):
-        m.predict_batch([image] * 2000, batch_size=1)
-    assert time.perf_counter() - start < 30
+    # Python installs its Ctrl-C handler only where SIGINT is not ignored, and a process
+    # started in the background by a non-interactive shell inherits it ignored.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        timer = threading.Timer(0.3, lambda: signal.raise_signal(signal.SIGINT))
+        start = time.perf_counter()
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            m.predict_batch([image] * 2000, batch_size=1)
+        assert time.perf_counter() - start < 30
+    finally:
+        signal.signal(signal.SIGINT, previous)
