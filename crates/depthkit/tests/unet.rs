@@ -35,43 +35,14 @@ fn batch(dtype: DType) -> HashMap<String, Tensor> {
     load("batch.safetensors").into_iter().map(|(k, v)| (k, v.to_dtype(dtype).unwrap())).collect()
 }
 
-/// The script's `hash_uniform`: u in [0, 1).
-fn hash_uniform(name: &str, seed: u64, n: usize) -> impl Iterator<Item = f64> {
-    let key = common::fnv1a64(name.as_bytes()) ^ seed;
-    (1..=n as u64).map(move |i| {
-        let mut z = key.wrapping_add(i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        (z >> 11) as f64 * 2f64.powi(-53)
-    })
-}
-
 /// The initial parameters of the script (hash, float64) and its initial running statistics,
 /// in `dtype`.
 fn initial_state(m: &Value, dtype: DType) -> HashMap<String, Tensor> {
-    let seed = m["init"]["seed"].as_u64().unwrap();
     let mut out: HashMap<String, Tensor> = load("state0.safetensors")
         .into_iter()
         .map(|(k, v)| (k, v.to_dtype(dtype).unwrap()))
         .collect();
-    for spec in m["init_spec"].as_array().unwrap() {
-        let name = spec["name"].as_str().unwrap();
-        let shape: Vec<usize> = spec["shape"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|d| d.as_u64().unwrap() as usize)
-            .collect();
-        let (offset, scale) = (spec["offset"].as_f64().unwrap(), spec["scale"].as_f64().unwrap());
-        let n = shape.iter().product();
-        let vals: Vec<f64> =
-            hash_uniform(name, seed, n).map(|u| offset + scale * (2.0 * u - 1.0)).collect();
-        out.insert(
-            name.to_string(),
-            Tensor::from_vec(vals, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap(),
-        );
-    }
+    out.extend(common::hashed_init(m, dtype));
     out
 }
 

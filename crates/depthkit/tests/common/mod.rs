@@ -123,6 +123,41 @@ pub fn gradient_errors(
     (selected, all)
 }
 
+/// The fixture scripts' `hash_uniform`: `n` values of u in [0, 1) for the tensor `name`.
+pub fn hash_uniform(name: &str, seed: u64, n: usize) -> impl Iterator<Item = f64> {
+    let key = fnv1a64(name.as_bytes()) ^ seed;
+    (1..=n as u64).map(move |i| {
+        let mut z = key.wrapping_add(i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        (z >> 11) as f64 * 2f64.powi(-53)
+    })
+}
+
+/// The initial parameters a fixture script made by hash (its manifest's `init_spec`: per
+/// tensor `offset + scale · (2u − 1)`, in float64, with `init.seed`), in `dtype`.
+pub fn hashed_init(m: &Value, dtype: DType) -> std::collections::HashMap<String, Tensor> {
+    let seed = m["init"]["seed"].as_u64().unwrap();
+    let mut out = std::collections::HashMap::new();
+    for spec in m["init_spec"].as_array().unwrap() {
+        let name = spec["name"].as_str().unwrap();
+        let shape: Vec<usize> = spec["shape"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d.as_u64().unwrap() as usize)
+            .collect();
+        let (offset, scale) = (spec["offset"].as_f64().unwrap(), spec["scale"].as_f64().unwrap());
+        let vals: Vec<f64> = hash_uniform(name, seed, shape.iter().product())
+            .map(|u| offset + scale * (2.0 * u - 1.0))
+            .collect();
+        let t = Tensor::from_vec(vals, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
+        out.insert(name.to_string(), t);
+    }
+    out
+}
+
 // ---------------------------------------------------------------------------------------------
 // Hashes
 
