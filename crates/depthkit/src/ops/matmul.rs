@@ -324,7 +324,7 @@ impl Linear {
                 Activation::GeluErf => y.gelu_erf()?,
             };
             return match post {
-                Some((s, r)) => r + y.broadcast_mul(s)?,
+                Some((s, r)) => super::residual::scaled_residual(&y, s, r),
                 None => Ok(y),
             };
         }

@@ -1,4 +1,6 @@
-//! A residual block's last step, `relu(y + shortcut)`, as one op with its backward.
+//! Residual joins as single ops with their backwards: a ResNet block's `relu(y + shortcut)`
+//! ([`add_relu`]) and a transformer layer's LayerScale join `residual + scale ⊙ y`
+//! ([`scaled_residual`]).
 //!
 //! As two candle ops the forward makes two passes and the backward about ten: candle's ReLU
 //! gradient compares its input with a fresh zero tensor, converts the mask to floats and
@@ -9,7 +11,7 @@
 //! candle's `relu` and depthkit's fused BatchNorm + ReLU do.
 
 use candle::backend::BackendStorage;
-use candle::{CpuStorage, CustomOp2, DType, Device, Layout, Shape, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
 use super::matmul::with_cpu_slice;
@@ -128,6 +130,192 @@ impl CustomOp2 for AddRelu {
     }
 }
 
+/// `residual + scale ⊙ y`, `scale` broadcast along the last axis (DINOv2's LayerScale and
+/// residual add), differentiable in all three.
+///
+/// As candle ops the backward broadcasts `scale` to `y`'s shape, gives that view and the
+/// product a zero-filled gradient each, and sums `scale`'s gradient on one thread through
+/// strided reads: half a second of a V2-Small 518² batch-2 step on 2 cores. Here the forward
+/// is one pass and the backward one pass for `y` and one parallel column sum for `scale`;
+/// `residual`'s gradient is the output's. The forward rounds like the two separate ops
+/// (`y·s`, then `+ r`), so it equals candle's and PyTorch's bit for bit. f32 and f64 CPU
+/// tensors take the op; anything else, candle's ops.
+///
+/// # Shapes
+/// `y`, `residual`: `[.., C]` (the same), `scale`: `[C]` → `[.., C]`.
+///
+/// # Errors
+/// If the shapes or dtypes disagree.
+pub fn scaled_residual(y: &Tensor, scale: &Tensor, residual: &Tensor) -> candle::Result<Tensor> {
+    let c = y.dim(candle::D::Minus1)?;
+    if y.dims() != residual.dims() || scale.dims() != [c] {
+        candle::bail!(
+            "scaled_residual: y {:?}, scale {:?}, residual {:?}",
+            y.dims(),
+            scale.dims(),
+            residual.dims()
+        )
+    }
+    let fused = matches!(y.device(), Device::Cpu)
+        && y.dtype() == scale.dtype()
+        && y.dtype() == residual.dtype()
+        && matches!(y.dtype(), DType::F32 | DType::F64);
+    if !fused {
+        return residual + y.broadcast_mul(scale)?;
+    }
+    y.contiguous()?.apply_op3(&scale.contiguous()?, &residual.contiguous()?, ScaledResidual)
+}
+
+struct ScaledResidual;
+
+/// Rows per parallel task of the forward and of `y`'s gradient.
+fn rows_per_task(c: usize) -> usize {
+    (CHUNK / c.max(1)).max(1)
+}
+
+fn scaled_residual_slices<T: WithDType>(y: &[T], s: &[T], r: &[T]) -> Vec<T> {
+    let c = s.len();
+    let mut out = vec![T::zero(); y.len()];
+    let step = rows_per_task(c) * c;
+    out.par_chunks_mut(step).zip(y.par_chunks(step).zip(r.par_chunks(step))).for_each(
+        |(o, (y, r))| {
+            for ((o, y), r) in o.chunks_mut(c).zip(y.chunks(c)).zip(r.chunks(c)) {
+                for (((o, &y), &s), &r) in o.iter_mut().zip(y).zip(s).zip(r) {
+                    *o = y * s + r;
+                }
+            }
+        },
+    );
+    out
+}
+
+/// `(g ⊙ s, Σ_rows g ⊙ y)`: `y`'s and `scale`'s gradients; the column sums are accumulated
+/// in f64 per task and over tasks.
+fn scaled_residual_grads<T: WithDType>(
+    g: &[T],
+    s: &[T],
+    y: &[T],
+    want_y: bool,
+    want_s: bool,
+) -> (Vec<T>, Vec<T>) {
+    let c = s.len();
+    let step = rows_per_task(c) * c;
+    let gy = if want_y {
+        let mut gy = vec![T::zero(); g.len()];
+        gy.par_chunks_mut(step).zip(g.par_chunks(step)).for_each(|(o, g)| {
+            for (o, g) in o.chunks_mut(c).zip(g.chunks(c)) {
+                for ((o, &g), &s) in o.iter_mut().zip(g).zip(s) {
+                    *o = g * s;
+                }
+            }
+        });
+        gy
+    } else {
+        Vec::new()
+    };
+    let gs = if want_s {
+        let sums = g
+            .par_chunks(step)
+            .zip(y.par_chunks(step))
+            .map(|(g, y)| {
+                let mut acc = vec![0f64; c];
+                for (g, y) in g.chunks(c).zip(y.chunks(c)) {
+                    for ((a, &g), &y) in acc.iter_mut().zip(g).zip(y) {
+                        *a += g.to_f64() * y.to_f64();
+                    }
+                }
+                acc
+            })
+            .reduce(
+                || vec![0f64; c],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                    a
+                },
+            );
+        sums.into_iter().map(T::from_f64).collect()
+    } else {
+        Vec::new()
+    };
+    (gy, gs)
+}
+
+impl CustomOp3 for ScaledResidual {
+    fn name(&self) -> &'static str {
+        "scaled-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle::Result<(CpuStorage, Shape)> {
+        use super::custom::contiguous as c;
+        let n = "scaled_residual";
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(y), CpuStorage::F32(s), CpuStorage::F32(r)) => {
+                CpuStorage::F32(scaled_residual_slices(
+                    c(y, l1, n, "y")?,
+                    c(s, l2, n, "scale")?,
+                    c(r, l3, n, "residual")?,
+                ))
+            }
+            (CpuStorage::F64(y), CpuStorage::F64(s), CpuStorage::F64(r)) => {
+                CpuStorage::F64(scaled_residual_slices(
+                    c(y, l1, n, "y")?,
+                    c(s, l2, n, "scale")?,
+                    c(r, l3, n, "residual")?,
+                ))
+            }
+            (y, _, _) => candle::bail!("scaled_residual: dtype {:?}", y.dtype()),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        y: &Tensor,
+        scale: &Tensor,
+        residual: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (want_y, want_s) = (y.track_op(), scale.track_op());
+        let grad = grad.contiguous()?;
+        let (gy, gs) = if want_y || want_s {
+            let _s = super::profile::scope("bwd: layerscale + residual", 0.0);
+            let dev = y.device();
+            macro_rules! grads {
+                ($t:ty) => {{
+                    let (gy, gs) = with_cpu_slice::<$t, _>(&grad, |g| {
+                        with_cpu_slice::<$t, _>(scale, |s| {
+                            with_cpu_slice::<$t, _>(y, |y| {
+                                scaled_residual_grads(g, s, y, want_y, want_s)
+                            })
+                        })
+                    })???;
+                    let gy = want_y.then(|| Tensor::from_vec(gy, y.shape(), dev)).transpose()?;
+                    let gs =
+                        want_s.then(|| Tensor::from_vec(gs, scale.shape(), dev)).transpose()?;
+                    (gy, gs)
+                }};
+            }
+            match grad.dtype() {
+                DType::F32 => grads!(f32),
+                DType::F64 => grads!(f64),
+                d => candle::bail!("scaled_residual: gradient of {d:?}"),
+            }
+        } else {
+            (None, None)
+        };
+        Ok((gy, gs, residual.track_op().then_some(grad)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -185,5 +373,51 @@ mod tests {
         assert_eq!(y.to_vec1::<f32>().unwrap(), [0.0, 1.0, 0.0]);
         let g = y.sum_all().unwrap().backward().unwrap();
         assert_eq!(g.get(a.as_tensor()).unwrap().to_vec1::<f32>().unwrap(), [0.0, 1.0, 0.0]);
+    }
+    /// The LayerScale join equals candle's `r + y ⊙ s` (forward and `y`'s and `r`'s
+    /// gradients bit for bit; `s`'s summed in another order), in f32 and f64, with any of the
+    /// three constant, and refuses mismatched shapes.
+    #[test]
+    fn scaled_residual_matches_candle_ops() {
+        for dtype in [DType::F32, DType::F64] {
+            // 300 rows of 37: several parallel tasks, the last one short.
+            let (shape, c) = ([3, 100, 37], 37);
+            let y = Var::from_tensor(&rand(&shape, 11, dtype)).unwrap();
+            let s = Var::from_tensor(&rand(&[c], 12, dtype)).unwrap();
+            let r = Var::from_tensor(&rand(&shape, 13, dtype)).unwrap();
+            let up = rand(&shape, 14, dtype);
+            let run = |fused: bool| {
+                let (yt, st, rt) = (y.as_tensor(), s.as_tensor(), r.as_tensor());
+                let out = if fused {
+                    scaled_residual(yt, st, rt).unwrap()
+                } else {
+                    (rt + yt.broadcast_mul(st).unwrap()).unwrap()
+                };
+                let g = (&out * &up).unwrap().sum_all().unwrap().backward().unwrap();
+                let v = |t: &Tensor| {
+                    t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()
+                };
+                (v(&out), v(g.get(yt).unwrap()), v(g.get(st).unwrap()), v(g.get(rt).unwrap()))
+            };
+            let (ours, theirs) = (run(true), run(false));
+            assert_eq!(ours.0, theirs.0, "{dtype:?} forward");
+            assert_eq!(ours.1, theirs.1, "{dtype:?} y's gradient");
+            assert_eq!(ours.3, theirs.3, "{dtype:?} residual's gradient");
+            let tol = if dtype == DType::F64 { 1e-13 } else { 1e-5 };
+            for (a, b) in ours.2.iter().zip(&theirs.2) {
+                assert!((a - b).abs() <= tol * b.abs().max(1.0), "{dtype:?} scale: {a} vs {b}");
+            }
+        }
+        // Constant scale and residual: only y gets a gradient.
+        let y = Var::from_tensor(&rand(&[4, 6], 15, DType::F32)).unwrap();
+        let (s, r) = (rand(&[6], 16, DType::F32), rand(&[4, 6], 17, DType::F32));
+        let g = scaled_residual(y.as_tensor(), &s, &r).unwrap().sum_all().unwrap().backward();
+        let g = g.unwrap();
+        assert!(g.get(&s).is_none() && g.get(&r).is_none());
+        let want = s.broadcast_as((4, 6)).unwrap().flatten_all().unwrap().to_vec1::<f32>();
+        let got = g.get(y.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>();
+        assert_eq!(got.unwrap(), want.unwrap());
+        assert!(scaled_residual(y.as_tensor(), &rand(&[5], 18, DType::F32), &r).is_err());
+        assert!(scaled_residual(y.as_tensor(), &s, &rand(&[4, 5], 19, DType::F32)).is_err());
     }
 }
