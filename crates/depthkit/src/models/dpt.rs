@@ -133,7 +133,7 @@ impl ResidualUnit {
     }
 
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
-        let h = conv_act(&self.convolution1, &x.relu()?, "dpt.fusion.residual (conv 3x3)", true)?;
+        let h = conv_act(&self.convolution1, &crate::ops::relu(x)?, "dpt.fusion.residual (conv 3x3)", true)?;
         let h = conv_fwd(&self.convolution2, &h, "dpt.fusion.residual (conv 3x3)")?;
         h + x
     }
@@ -311,7 +311,7 @@ impl Head {
         let x = conv_act(&self.conv2, &x, "dpt.head.conv2 (conv 3x3)", true)?;
         let x = conv_fwd(&self.conv3, &x, "dpt.head.conv3 (conv 1x1)")?;
         let x = match self.kind {
-            DepthKind::Relative => x.relu()?,
+            DepthKind::Relative => crate::ops::relu(&x)?,
             DepthKind::Metric => candle_nn::ops::sigmoid(&x)?,
         };
         let x = if self.max_depth == 1.0 { x } else { (x * self.max_depth)? };

@@ -23,7 +23,7 @@
 //!   op (candle's upsampling backward is a grouped convolution, one per channel).
 //! - [`add_relu`]: a residual block's `relu(y + shortcut)` as one op (one pass forward, one
 //!   backward, instead of candle's two and about ten); [`scaled_residual`]: a transformer's
-//!   LayerScale join `residual + scale ⊙ y` likewise.
+//!   LayerScale join `residual + scale ⊙ y` likewise; [`relu`] with PyTorch's gradient at 0.
 //! - [`gelu_erf`]: the exact GELU with an exact derivative (candle's rounds `1/√(2π)`).
 //! - [`layer_norm()`]: two-pass LayerNorm as one op with its backward.
 //! - [`box_mean3`]: the mean of every 3 × 3 window (`avg_pool2d(x, 3, stride=1)`) with its
@@ -65,6 +65,6 @@ pub use grid_sample::{grid_sample, GridPadding};
 pub use layer_norm::layer_norm;
 pub use matmul::{linear, matmul, matmul_at, Activation, Linear};
 pub use maxpool::{max_pool2d, MaxPool2d};
-pub use residual::{add_relu, scaled_residual};
+pub use residual::{add_relu, relu, scaled_residual};
 pub use ssim::dssim3;
 pub use upsample::upsample2x_cat;

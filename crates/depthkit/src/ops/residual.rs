@@ -1,6 +1,6 @@
 //! Residual joins as single ops with their backwards: a ResNet block's `relu(y + shortcut)`
-//! ([`add_relu`]) and a transformer layer's LayerScale join `residual + scale ⊙ y`
-//! ([`scaled_residual`]).
+//! ([`add_relu`]), a transformer layer's LayerScale join `residual + scale ⊙ y`
+//! ([`scaled_residual`]), and the plain [`relu`] of a pre-activation residual unit.
 //!
 //! As two candle ops the forward makes two passes and the backward about ten: candle's ReLU
 //! gradient compares its input with a fresh zero tensor, converts the mask to floats and
@@ -11,7 +11,7 @@
 //! candle's `relu` and depthkit's fused BatchNorm + ReLU do.
 
 use candle::backend::BackendStorage;
-use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
+use candle::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
 use super::matmul::with_cpu_slice;
@@ -127,6 +127,66 @@ impl CustomOp2 for AddRelu {
         };
         let ga = a.track_op().then(|| g.clone());
         Ok((ga, b.track_op().then_some(g)))
+    }
+}
+
+/// `max(x, 0)` with PyTorch's gradient: none where the output is 0 (candle's `relu` passes
+/// it at exactly 0), and one pass backward instead of candle's comparison with a fresh zero
+/// tensor, conversion and product. A NaN gives 0, as candle's `relu` does. f32 and f64 CPU
+/// tensors take the op; anything else, candle's `relu`.
+///
+/// # Errors
+/// On a failed copy to contiguous memory.
+pub fn relu(x: &Tensor) -> candle::Result<Tensor> {
+    let fused = matches!(x.device(), Device::Cpu) && matches!(x.dtype(), DType::F32 | DType::F64);
+    if !fused {
+        return x.relu();
+    }
+    x.contiguous()?.apply_op1(Relu)
+}
+
+struct Relu;
+
+fn relu_slice<T: WithDType>(x: &[T]) -> Vec<T> {
+    zip_map(x, x, |x, _| if x > T::zero() { x } else { T::zero() })
+}
+
+impl CustomOp1 for Relu {
+    fn name(&self) -> &'static str {
+        "relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle::Result<(CpuStorage, Shape)> {
+        use super::custom::contiguous as c;
+        let out = match s {
+            CpuStorage::F32(x) => CpuStorage::F32(relu_slice(c(x, l, "relu", "input")?)),
+            CpuStorage::F64(x) => CpuStorage::F64(relu_slice(c(x, l, "relu", "input")?)),
+            x => candle::bail!("relu: dtype {:?}", x.dtype()),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
+        let grad = grad.contiguous()?;
+        let (shape, dev) = (res.shape().clone(), res.device().clone());
+        let g = match res.dtype() {
+            DType::F32 => Tensor::from_vec(
+                with_cpu_slice::<f32, _>(res, |o| {
+                    with_cpu_slice::<f32, _>(&grad, |d| masked(o, d))
+                })??,
+                shape,
+                &dev,
+            )?,
+            DType::F64 => Tensor::from_vec(
+                with_cpu_slice::<f64, _>(res, |o| {
+                    with_cpu_slice::<f64, _>(&grad, |d| masked(o, d))
+                })??,
+                shape,
+                &dev,
+            )?,
+            d => candle::bail!("relu: gradient of {d:?}"),
+        };
+        Ok(Some(g))
     }
 }
 
@@ -419,5 +479,27 @@ mod tests {
         assert_eq!(got.unwrap(), want.unwrap());
         assert!(scaled_residual(y.as_tensor(), &rand(&[5], 18, DType::F32), &r).is_err());
         assert!(scaled_residual(y.as_tensor(), &s, &rand(&[4, 5], 19, DType::F32)).is_err());
+    }
+    /// [`relu`] equals candle's away from 0 and, at exactly 0, passes no gradient (PyTorch).
+    #[test]
+    fn relu_matches_candle_and_pytorch_at_zero() {
+        for dtype in [DType::F32, DType::F64] {
+            let x = Var::from_tensor(&rand(&[3, 50, 7], 21, dtype)).unwrap();
+            let up = rand(&[3, 50, 7], 22, dtype);
+            let run = |ours: bool| {
+                let y = if ours { relu(x.as_tensor()) } else { x.as_tensor().relu() }.unwrap();
+                let g = (&y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+                let v = |t: &Tensor| {
+                    t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()
+                };
+                (v(&y), v(g.get(x.as_tensor()).unwrap()))
+            };
+            assert_eq!(run(true), run(false), "{dtype:?}");
+        }
+        let x = Var::from_slice(&[-1f32, 0.0, 2.0, f32::NAN], 4, &Device::Cpu).unwrap();
+        let y = relu(x.as_tensor()).unwrap();
+        assert_eq!(y.to_vec1::<f32>().unwrap(), [0.0, 0.0, 2.0, 0.0]);
+        let g = y.sum_all().unwrap().backward().unwrap();
+        assert_eq!(g.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap(), [0.0, 0.0, 1.0, 0.0]);
     }
 }
