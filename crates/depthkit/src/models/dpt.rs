@@ -133,7 +133,12 @@ impl ResidualUnit {
     }
 
     fn forward(&self, x: &Tensor) -> candle::Result<Tensor> {
-        let h = conv_act(&self.convolution1, &crate::ops::relu(x)?, "dpt.fusion.residual (conv 3x3)", true)?;
+        let h = conv_act(
+            &self.convolution1,
+            &crate::ops::relu(x)?,
+            "dpt.fusion.residual (conv 3x3)",
+            true,
+        )?;
         let h = conv_fwd(&self.convolution2, &h, "dpt.fusion.residual (conv 3x3)")?;
         h + x
     }

@@ -74,6 +74,11 @@ pub fn upsample_bilinear_ac(
         }
         return x.contiguous()?.apply_op1(BilinearAc { out_h, out_w });
     }
+    if x.track_op() {
+        // candle's `upsample_bilinear2d` has no backward; products with the two axes' weight
+        // matrices have one on every device.
+        return upsample_bilinear_ac_by_matrices(x, out_h, out_w);
+    }
     if !x.device().is_cpu() || x.dtype() != candle::DType::F32 || h == 0 || w == 0 {
         return x.upsample_bilinear2d(out_h, out_w, true);
     }
@@ -83,6 +88,53 @@ pub fn upsample_bilinear_ac(
     let src = x.flatten_all()?.to_vec1::<f32>()?;
     let out = bilinear_f32(&src, h, w, out_h, out_w);
     candle::Tensor::from_vec(out, (b, c, out_h, out_w), x.device())
+}
+
+/// [`upsample_bilinear_ac`] as `My · x · Mxᵀ` per plane, with the two axes' dense weight
+/// matrices (PyTorch's f32 coordinates; f64 ones for f64 tensors): candle's matmuls, so it runs
+/// and differentiates on any device. The path of tracked tensors off the CPU; on the CPU the
+/// custom op is faster and used instead.
+///
+/// # Errors
+/// On an empty input or output, or a dtype other than f16, bf16, f32 or f64.
+pub(crate) fn upsample_bilinear_ac_by_matrices(
+    x: &candle::Tensor,
+    out_h: usize,
+    out_w: usize,
+) -> candle::Result<candle::Tensor> {
+    use candle::{DType, Tensor};
+    let (b, c, h, w) = x.dims4()?;
+    if h == 0 || w == 0 || out_h == 0 || out_w == 0 {
+        candle::bail!("upsample_bilinear_ac: {:?} to {out_h}×{out_w}", x.dims())
+    }
+    let dev = x.device();
+    let matrix = |n_in: usize, n_out: usize| -> candle::Result<Tensor> {
+        match x.dtype() {
+            DType::F64 => Tensor::from_vec(dense_matrix::<f64>(n_in, n_out), (n_out, n_in), dev),
+            DType::F32 | DType::F16 | DType::BF16 => {
+                Tensor::from_vec(dense_matrix::<f32>(n_in, n_out), (n_out, n_in), dev)?
+                    .to_dtype(x.dtype())
+            }
+            dt => candle::bail!("upsample_bilinear_ac: no resize for {dt:?}"),
+        }
+    };
+    let (my, mx) = (matrix(h, out_h)?, matrix(w, out_w)?);
+    // Along x: [B·C·H, W] · Mxᵀ → [B·C, H, W']; along y on the transposed planes.
+    let y = x.contiguous()?.reshape((b * c * h, w))?.matmul(&mx.t()?)?;
+    let y = y.reshape((b * c, h, out_w))?.transpose(1, 2)?.contiguous()?;
+    let y = y.reshape((b * c * out_w, h))?.matmul(&my.t()?)?;
+    y.reshape((b, c, out_w, out_h))?.transpose(2, 3)?.contiguous()
+}
+
+/// The dense `[n_out, n_in]` matrix (row-major) of one axis of the resize, from `T`'s taps.
+fn dense_matrix<T: Sample>(n_in: usize, n_out: usize) -> Vec<T> {
+    let mut m = vec![T::zero(); n_out * n_in];
+    for o in 0..n_out {
+        let (x0, x1, w0, w1) = T::tap(n_in, n_out, o);
+        m[o * n_in + x0] += w0;
+        m[o * n_in + x1] += w1;
+    }
+    m
 }
 
 /// The taps of every output column and row.
@@ -320,13 +372,7 @@ mod tests {
 
     /// The dense `[n_out, n_in]` matrix of one axis, from `T`'s taps, in f64.
     fn dense<T: Sample>(n_in: usize, n_out: usize) -> Vec<f64> {
-        let mut m = vec![0f64; n_out * n_in];
-        for o in 0..n_out {
-            let (x0, x1, w0, w1) = T::tap(n_in, n_out, o);
-            m[o * n_in + x0] += w0.to_f64();
-            m[o * n_in + x1] += w1.to_f64();
-        }
-        m
+        dense_matrix::<T>(n_in, n_out).iter().map(|v| v.to_f64()).collect()
     }
 
     #[test]
@@ -376,6 +422,35 @@ mod tests {
                 let tol = if dtype == DType::F64 { 1e-12 } else { 1e-6 };
                 let (ey, eg) = (rel(&y, &want_y), rel(&got, want));
                 assert!(ey < tol && eg < tol, "{h}x{w}->{oh}x{ow} {dtype:?}: {ey:e}, {eg:e}");
+            }
+            // The device-independent path (tracked tensors off the CPU), run here on the CPU:
+            // the same values and gradients as the custom op, to rounding.
+            for dtype in [DType::F64, DType::F32] {
+                let run = |matrices: bool| {
+                    let v = Var::from_tensor(&x.to_dtype(dtype).unwrap()).unwrap();
+                    let y = if matrices {
+                        upsample_bilinear_ac_by_matrices(&v, oh, ow).unwrap()
+                    } else {
+                        upsample_bilinear_ac(&v, oh, ow).unwrap()
+                    };
+                    let l = (&y * up.to_dtype(dtype).unwrap()).unwrap().sum_all().unwrap();
+                    let g = l.backward().unwrap().get(&v).unwrap().clone();
+                    let f = |t: &Tensor| {
+                        t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>()
+                    };
+                    (f(&y).unwrap(), f(&g).unwrap())
+                };
+                let ((y0, g0), (y1, g1)) = (run(false), run(true));
+                let tol = if dtype == DType::F64 { 1e-13 } else { 1e-6 };
+                let worst = |a: &[f64], b: &[f64]| {
+                    let s = b.iter().fold(0f64, |m, v| m.max(v.abs()));
+                    a.iter().zip(b).fold(0f64, |m, (p, q)| m.max((p - q).abs())) / s
+                };
+                let (ey, eg) = (worst(&y1, &y0), worst(&g1, &g0));
+                assert!(
+                    ey < tol && eg < tol,
+                    "matrices {h}x{w}->{oh}x{ow} {dtype:?}: {ey:e} {eg:e}"
+                );
             }
             // With gradients the f32 forward is the inference forward, bit for bit.
             let x32 = x.to_dtype(DType::F32).unwrap();

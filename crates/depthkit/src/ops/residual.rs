@@ -11,7 +11,9 @@
 //! candle's `relu` and depthkit's fused BatchNorm + ReLU do.
 
 use candle::backend::BackendStorage;
-use candle::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType};
+use candle::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor, WithDType,
+};
 use rayon::prelude::*;
 
 use super::matmul::with_cpu_slice;
