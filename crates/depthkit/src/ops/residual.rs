@@ -70,6 +70,20 @@ fn masked<T: WithDType>(out: &[T], grad: &[T]) -> Vec<T> {
     zip_map(out, grad, |o, d| if o > T::zero() { d } else { T::zero() })
 }
 
+/// The output gradient where the ReLU's output `res` is positive, as a tensor.
+fn masked_gradient(res: &Tensor, grad: &Tensor, op: &str) -> candle::Result<Tensor> {
+    fn typed<T: WithDType>(res: &Tensor, grad: &Tensor) -> candle::Result<Tensor> {
+        let g = with_cpu_slice::<T, _>(res, |o| with_cpu_slice::<T, _>(grad, |d| masked(o, d)))??;
+        Tensor::from_vec(g, res.shape(), res.device())
+    }
+    let (res, grad) = (res.contiguous()?, grad.contiguous()?);
+    match res.dtype() {
+        DType::F32 => typed::<f32>(&res, &grad),
+        DType::F64 => typed::<f64>(&res, &grad),
+        d => candle::bail!("{op}: gradient of {d:?}"),
+    }
+}
+
 impl CustomOp2 for AddRelu {
     fn name(&self) -> &'static str {
         "add-relu"
@@ -110,23 +124,7 @@ impl CustomOp2 for AddRelu {
         if !a.track_op() && !b.track_op() {
             return Ok((None, None));
         }
-        let (res, grad) = (res.contiguous()?, grad.contiguous()?);
-        let (shape, dev) = (res.shape().clone(), res.device().clone());
-        let g = match res.dtype() {
-            DType::F32 => {
-                let g = with_cpu_slice::<f32, _>(&res, |o| {
-                    with_cpu_slice::<f32, _>(&grad, |d| masked(o, d))
-                })??;
-                Tensor::from_vec(g, shape, &dev)?
-            }
-            DType::F64 => {
-                let g = with_cpu_slice::<f64, _>(&res, |o| {
-                    with_cpu_slice::<f64, _>(&grad, |d| masked(o, d))
-                })??;
-                Tensor::from_vec(g, shape, &dev)?
-            }
-            d => candle::bail!("add_relu: gradient of {d:?}"),
-        };
+        let g = masked_gradient(res, grad, "add_relu")?;
         let ga = a.track_op().then(|| g.clone());
         Ok((ga, b.track_op().then_some(g)))
     }
@@ -169,25 +167,7 @@ impl CustomOp1 for Relu {
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> candle::Result<Option<Tensor>> {
-        let grad = grad.contiguous()?;
-        let (shape, dev) = (res.shape().clone(), res.device().clone());
-        let g = match res.dtype() {
-            DType::F32 => Tensor::from_vec(
-                with_cpu_slice::<f32, _>(res, |o| {
-                    with_cpu_slice::<f32, _>(&grad, |d| masked(o, d))
-                })??,
-                shape,
-                &dev,
-            )?,
-            DType::F64 => Tensor::from_vec(
-                with_cpu_slice::<f64, _>(res, |o| {
-                    with_cpu_slice::<f64, _>(&grad, |d| masked(o, d))
-                })??,
-                shape,
-                &dev,
-            )?,
-            d => candle::bail!("relu: gradient of {d:?}"),
-        };
+        let g = masked_gradient(res, grad, "relu")?;
         Ok(Some(g))
     }
 }
