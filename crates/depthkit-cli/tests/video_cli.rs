@@ -324,7 +324,14 @@ fn bad_video_files_fail_with_one_clear_line() {
         let mut args: Vec<&std::ffi::OsStr> = vec!["predict".as_ref()];
         args.extend(flags.iter().map(std::ffi::OsStr::new));
         args.extend(args!["--model", model, "--out", out, input].iter().copied());
-        let o = depthkit_in(tmp.path(), &args);
+        // Without ffmpeg (as on a machine that has none): the built-in reader's refusals.
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_depthkit"))
+            .current_dir(tmp.path())
+            .args(&args)
+            .env("HF_HUB_OFFLINE", "1")
+            .env(depthkit::video::FFMPEG_ENV, "none")
+            .output()
+            .unwrap();
         let err = stderr(&o);
         assert_eq!(o.status.code(), Some(2), "{}: {err}", input.display());
         assert!(err.contains(want) && err.contains(&*input.to_string_lossy()), "{err}");
@@ -379,4 +386,73 @@ fn x264_b_frames_decode_in_presentation_order_like_ffmpeg() {
     let o = depthkit_in(tmp.path(), args!["predict", "--model", tiny_model(), "--out", out, clip]);
     assert!(o.status.success(), "{}", stderr(&o));
     ffprobe_check(&out.join("x264_depth.mp4"), 12, "25/1", (64, 48));
+}
+
+/// Runs ffmpeg with `args`; `None` (and a note) when it is not installed or fails (e.g. an
+/// encoder this build lacks).
+fn ffmpeg(args: &[&str]) -> Option<()> {
+    let o = std::process::Command::new("ffmpeg").args(["-v", "error", "-y"]).args(args).output();
+    match o {
+        Ok(o) if o.status.success() => Some(()),
+        Ok(o) => {
+            eprintln!("note: ffmpeg {args:?} failed: {}", stderr(&o));
+            None
+        }
+        Err(_) => {
+            eprintln!("note: ffmpeg is not installed; the ffmpeg fallback is not tested");
+            None
+        }
+    }
+}
+
+/// Formats the built-in reader does not take go through ffmpeg when it is installed (skipped
+/// otherwise): MPEG-4 Part 2 in AVI (ffmpeg's own encoder) gives ffmpeg's frames, its frame
+/// rate and, through the CLI, a depth video; a rotated H.265 clip comes out upright; a file
+/// ffmpeg cannot read either is one clear line.
+#[test]
+fn other_formats_decode_through_ffmpeg_when_installed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let avi = tmp.path().join("clip.avi");
+    let src = ["-f", "lavfi", "-i", "testsrc=size=64x48:rate=25", "-frames:v", "10"];
+    let avi_s = avi.to_str().unwrap();
+    if ffmpeg(&[&src[..], &["-c:v", "mpeg4", "-q:v", "3", avi_s]].concat()).is_none() {
+        return;
+    }
+    let raw = tmp.path().join("clip.rgb");
+    ffmpeg(&["-i", avi_s, "-f", "rawvideo", "-pix_fmt", "rgb24", raw.to_str().unwrap()]).unwrap();
+    let theirs = std::fs::read(&raw).unwrap();
+    let (info, ours) = decode_all(&avi);
+    assert_eq!(ours.len(), 10);
+    assert_eq!((info.width, info.height), (64, 48));
+    assert!(info.container.contains("avi") && info.codec.contains("MPEG-4"), "{info:?}");
+    assert!((info.frame_rate() - 25.0).abs() < 1e-9, "{}", info.frame_rate());
+    let all: Vec<u8> = ours.iter().flat_map(|f| f.as_raw().iter().copied()).collect();
+    assert!(all == theirs, "the frames are ffmpeg's own");
+
+    let out = tmp.path().join("o");
+    let o = depthkit_in(tmp.path(), args!["predict", "--model", tiny_model(), "--out", out, avi]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    ffprobe_check(&out.join("clip_depth.mp4"), 10, "25/1", (64, 48));
+
+    // A portrait phone clip: H.265 stored 64 × 48 with a 90° rotation, read as 48 × 64.
+    let hevc = tmp.path().join("portrait.mov");
+    let hevc_args = ["-c:v", "libx265", "-x265-params", "log-level=error", "-pix_fmt", "yuv420p"];
+    let rot = ["-display_rotation:v:0", "90"];
+    let made = ffmpeg(&[&rot[..], &src, &hevc_args, &[hevc.to_str().unwrap()]].concat());
+    if made.is_some() {
+        let (info, frames) = decode_all(&hevc);
+        assert_eq!((info.width, info.height, frames.len()), (48, 64, 10), "{info:?}");
+        assert_eq!(frames[0].dimensions(), (48, 64));
+    }
+
+    // Matroska's signature and nothing else: ffprobe's complaint, in one line.
+    let mkv = tmp.path().join("broken.mkv");
+    std::fs::write(&mkv, [0x1a, 0x45, 0xdf, 0xa3, 0x9f, 0x42, 0x86, 0x81, 1, 0, 0, 0]).unwrap();
+    let out = tmp.path().join("o2");
+    let o = depthkit_in(tmp.path(), args!["predict", "--model", tiny_model(), "--out", out, mkv]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("ffprobe cannot read it") && err.contains("broken.mkv"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    assert!(!out.exists());
 }

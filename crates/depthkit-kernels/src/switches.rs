@@ -70,6 +70,11 @@ pub const ALL: &[Switch] = &[
         meaning: "0 keeps 3x3 stride-1 convolutions off the Winograd kernel",
     },
     Switch {
+        name: "DEPTHKIT_FFMPEG",
+        values: "a path | none",
+        meaning: "the ffmpeg program for video formats the built-in reader lacks (default: PATH)",
+    },
+    Switch {
         name: "DEPTHKIT_VIZ_OUT",
         values: "a folder",
         meaning: "tests only: `tests/viz.rs` writes its example figures there for a visual check",
@@ -163,7 +168,7 @@ impl Switches {
                     "1" | "" => true,
                     _ => false,
                 },
-                "DEPTHKIT_VIZ_OUT" => true,
+                "DEPTHKIT_VIZ_OUT" | "DEPTHKIT_FFMPEG" => true,
                 _ => {
                     s.unknown.push(name.to_string());
                     true

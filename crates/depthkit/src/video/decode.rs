@@ -1,11 +1,13 @@
 //! Reading video files: H.264 in MP4 (or QuickTime `.mov`), demultiplexed by the `mp4` crate
 //! and decoded frame by frame with OpenH264, so that a video holds one decoded frame in memory
-//! (and the decoder's reference frames), never the whole clip.
+//! (and the decoder's reference frames), never the whole clip; other formats through ffmpeg
+//! when it is installed (`video::ffmpeg`).
 //!
 //! Before any frame is decoded, [`VideoReader::open`] walks the file's boxes itself: a box that
-//! runs past the end of the file (a truncated download), a missing `moov` (a recording that was
-//! never finished), a fragmented file, or a video track in another codec is refused with one
-//! message that says what is wrong.
+//! runs past the end of the file (a truncated download) or a missing `moov` (a recording that
+//! was never finished) is refused with one message that says what is wrong; a fragmented file,
+//! another container or a video track in another codec goes to ffmpeg, or is refused when
+//! there is none.
 
 use std::collections::VecDeque;
 use std::fs::File;
@@ -68,10 +70,10 @@ fn container(head: &[u8]) -> Option<&'static str> {
 /// What a video file holds, known before its first frame is decoded.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VideoInfo {
-    /// `MP4`.
-    pub container: &'static str,
-    /// `H.264`.
-    pub codec: &'static str,
+    /// `MP4`, or what ffprobe calls the container, with ` (ffmpeg)`.
+    pub container: String,
+    /// `H.264`, or ffprobe's name of the codec.
+    pub codec: String,
     /// The coded size of the video track, in pixels.
     pub width: u32,
     pub height: u32,
@@ -98,8 +100,114 @@ impl VideoInfo {
     }
 }
 
-/// A video file's frames, decoded one at a time in presentation order.
+/// A video file's frames, decoded one at a time in presentation order: H.264 in MP4 by the
+/// built-in reader, anything else by ffmpeg when it is installed (`video::ffmpeg`).
 pub struct VideoReader {
+    info: VideoInfo,
+    backend: Backend,
+}
+
+enum Backend {
+    Native(Box<Mp4Reader>),
+    Ffmpeg(super::ffmpeg::FfmpegReader),
+}
+
+/// What the built-in reader makes of a file: its own, or another format (and why not).
+enum Support {
+    Native,
+    Other(String),
+}
+
+impl VideoReader {
+    /// Opens a video file and checks everything that can be checked without decoding.
+    ///
+    /// # Errors
+    /// [`Error::Video`]: not a video file, a truncated or damaged MP4, no video track; a
+    /// container other than MP4 or a codec other than H.264 when ffmpeg is not installed (or
+    /// cannot read it either); [`Error::Io`] when the file cannot be read.
+    pub fn open(path: &Path) -> Result<Self> {
+        match support(path)? {
+            Support::Native => {
+                let r = Mp4Reader::open(path)?;
+                Ok(VideoReader { info: r.info.clone(), backend: Backend::Native(Box::new(r)) })
+            }
+            Support::Other(why) => {
+                let Some((ffmpeg, ffprobe)) = super::ffmpeg::programs() else {
+                    return Err(Error::video(
+                        path,
+                        format!(
+                            "{why}; convert it, e.g. ffmpeg -i IN -c:v libx264 OUT.mp4 (with ffmpeg                              installed depthkit reads such files itself)"
+                        ),
+                    ));
+                };
+                let info = super::ffmpeg::probe(&ffprobe, path)?;
+                let r = super::ffmpeg::FfmpegReader::start(&ffmpeg, path, info.width, info.height)?;
+                Ok(VideoReader { info, backend: Backend::Ffmpeg(r) })
+            }
+        }
+    }
+
+    /// What the file holds.
+    pub fn info(&self) -> &VideoInfo {
+        &self.info
+    }
+
+    /// The next frame in presentation order, or `None` after the last.
+    ///
+    /// # Errors
+    /// [`Error::Video`]: a frame that cannot be read (the file changed or is damaged) or
+    /// decoded.
+    pub fn next_frame(&mut self) -> Result<Option<RgbImage>> {
+        match &mut self.backend {
+            Backend::Native(r) => r.next_frame(),
+            Backend::Ffmpeg(r) => r.next_frame(),
+        }
+    }
+}
+
+/// Whether the built-in reader takes `path`: an MP4 (or MOV), not fragmented, with an H.264
+/// (`avc1`) track. A truncated MP4 or one without `moov` is an error, not another format.
+fn support(path: &Path) -> Result<Support> {
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if !meta.is_file() {
+        return Err(Error::video(path, "not a regular file"));
+    }
+    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut head = [0u8; 16];
+    let n = read_up_to(&mut file, &mut head).map_err(|e| Error::io(path, e))?;
+    match container(&head[..n]) {
+        Some("MP4") => {}
+        Some(other) => {
+            return Ok(Support::Other(format!(
+                "{other} files are not supported by the built-in reader (H.264 video in MP4 or MOV)"
+            )))
+        }
+        None => {
+            return Err(Error::video(
+                path,
+                "not a video file (no MP4, Matroska, AVI or other container signature)",
+            ))
+        }
+    }
+    let boxes = top_level_boxes(&mut file, meta.len()).map_err(|m| Error::video(path, m))?;
+    if boxes.iter().any(|b| &b.kind == b"moof") {
+        return Ok(Support::Other("fragmented MP4 is not supported by the built-in reader".into()));
+    }
+    let Some(moov) = boxes.iter().find(|b| &b.kind == b"moov") else {
+        return Err(Error::video(
+            path,
+            "no `moov` box: the file is truncated or its recording was not finished",
+        ));
+    };
+    let codec = video_codec(&mut file, moov).map_err(|m| Error::video(path, m))?;
+    if codec != *b"avc1" {
+        return Ok(Support::Other(unsupported_codec(codec)));
+    }
+    Ok(Support::Native)
+}
+
+/// The built-in reader: H.264 in MP4, demultiplexed by the `mp4` crate, decoded by OpenH264.
+struct Mp4Reader {
     path: PathBuf,
     info: VideoInfo,
     mp4: mp4::Mp4Reader<BufReader<File>>,
@@ -119,54 +227,11 @@ pub struct VideoReader {
     annex_b: Vec<u8>,
 }
 
-impl VideoReader {
-    /// Opens a video file and checks everything that can be checked without decoding.
-    ///
-    /// # Errors
-    /// [`Error::Video`]: not a video file, a truncated or damaged one, a container other than
-    /// MP4, no video track, or a video codec other than H.264; [`Error::Io`] when the file
-    /// cannot be read.
-    pub fn open(path: &Path) -> Result<Self> {
-        let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
-        if !meta.is_file() {
-            return Err(Error::video(path, "not a regular file"));
-        }
+impl Mp4Reader {
+    /// Opens a file [`support`] found to be the built-in reader's.
+    fn open(path: &Path) -> Result<Self> {
         let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
-        let len = meta.len();
-        let mut head = [0u8; 16];
-        let n = read_up_to(&mut file, &mut head).map_err(|e| Error::io(path, e))?;
-        match container(&head[..n]) {
-            Some("MP4") => {}
-            Some(other) => {
-                return Err(Error::video(
-                    path,
-                    format!(
-                        "{other} files are not supported (depthkit reads H.264 video in MP4 or \
-                         MOV; convert it, e.g. ffmpeg -i IN -c:v libx264 OUT.mp4)"
-                    ),
-                ))
-            }
-            None => {
-                return Err(Error::video(
-                    path,
-                    "not a video file (no MP4, Matroska, AVI or other container signature)",
-                ))
-            }
-        }
-        let boxes = top_level_boxes(&mut file, len).map_err(|m| Error::video(path, m))?;
-        if boxes.iter().any(|b| &b.kind == b"moof") {
-            return Err(Error::video(path, "fragmented MP4 is not supported"));
-        }
-        let Some(moov) = boxes.iter().find(|b| &b.kind == b"moov") else {
-            return Err(Error::video(
-                path,
-                "no `moov` box: the file is truncated or its recording was not finished",
-            ));
-        };
-        let codec = video_codec(&mut file, moov).map_err(|m| Error::video(path, m))?;
-        if codec != *b"avc1" {
-            return Err(Error::video(path, unsupported_codec(codec)));
-        }
+        let len = file.metadata().map_err(|e| Error::io(path, e))?.len();
         file.seek(SeekFrom::Start(0)).map_err(|e| Error::io(path, e))?;
         // The demuxer is third-party code reading untrusted bytes: a panic in it is an error.
         let parsed = std::panic::catch_unwind(move || {
@@ -202,8 +267,8 @@ impl VideoReader {
             return Err(Error::video(path, "the video track has no frames"));
         }
         let info = VideoInfo {
-            container: "MP4",
-            codec: "H.264",
+            container: "MP4".into(),
+            codec: "H.264".into(),
             width: u32::from(avc1.width),
             height: u32::from(avc1.height),
             timescale: t.timescale(),
@@ -219,7 +284,7 @@ impl VideoReader {
         let api = openh264::OpenH264API::from_source();
         let decoder = openh264::decoder::Decoder::with_api_config(api, config)
             .map_err(|e| Error::video(path, format!("cannot start the H.264 decoder: {e}")))?;
-        Ok(VideoReader {
+        Ok(Mp4Reader {
             path: path.to_path_buf(),
             info,
             mp4,
@@ -234,17 +299,8 @@ impl VideoReader {
         })
     }
 
-    /// What the file holds.
-    pub fn info(&self) -> &VideoInfo {
-        &self.info
-    }
-
     /// The next frame in presentation order, or `None` after the last.
-    ///
-    /// # Errors
-    /// [`Error::Video`]: a sample that cannot be read (the file changed or is damaged) or
-    /// decoded.
-    pub fn next_frame(&mut self) -> Result<Option<RgbImage>> {
+    fn next_frame(&mut self) -> Result<Option<RgbImage>> {
         loop {
             if let Some(frame) = self.pending.pop_front() {
                 return Ok(Some(frame));
@@ -515,8 +571,8 @@ fn unsupported_codec(fourcc: [u8; 4]) -> String {
     let tag: String =
         fourcc.iter().map(|&c| if c.is_ascii_graphic() { c as char } else { '?' }).collect();
     format!(
-        "its video track is {name} (`{tag}`), which depthkit does not decode: it reads H.264 \
-         (`avc1`) in MP4 or MOV; convert it, e.g. ffmpeg -i IN -c:v libx264 OUT.mp4"
+        "its video track is {name} (`{tag}`), which depthkit does not decode: the built-in \
+         reader takes H.264 (`avc1`) in MP4 or MOV"
     )
 }
 

@@ -13,18 +13,21 @@
 //! - [`list_frames`]: the frames of a folder in natural order (`frame2` before `frame10`).
 //! - [`VideoReader`] and [`VideoWriter`]: video files, H.264 in MP4, decoded and encoded one
 //!   frame at a time by OpenH264 (built from its source with the crate, so nothing needs to be
-//!   installed).
+//!   installed); other codecs and containers decoded by the `ffmpeg` program when it is
+//!   installed ([`FFMPEG_ENV`] chooses it or turns it off).
 //!
 //! The recipe and its measurements: `docs/video.md`.
 
 mod decode;
 mod encode;
+mod ffmpeg;
 mod frames;
 mod range;
 mod stabilize;
 
 pub use decode::{is_video_file, VideoInfo, VideoReader, VIDEO_EXTENSIONS};
 pub use encode::VideoWriter;
+pub use ffmpeg::FFMPEG_ENV;
 pub use frames::{list_frames, natural_cmp};
 pub use range::{percentiles, RangeTracker};
 pub use stabilize::{FrameFit, Stabilizer, StabilizerConfig};
