@@ -1,5 +1,5 @@
 //! The page at `GET /`: its assets over HTTP (types, caching, the key), and the page itself in
-//! a real browser: headless Chromium (the Debian package, `scripts/dev/install-chromium.sh`)
+//! a real browser: headless Chromium (the Debian package, `scripts/dev/install-test-packages.sh`)
 //! driven by Playwright (`tests/python/page_check.py`), against the real binary on 127.0.0.1.
 
 #[macro_use]
@@ -12,14 +12,14 @@ use common::python;
 use common::server::{fast_model, fixture_image, Server};
 
 /// The browser: `$SERVE_PAGE_CHROMIUM`, else the Debian package's binary, which
-/// `scripts/dev/install-chromium.sh` installs first when it is missing (as root on Debian), so
+/// `scripts/dev/install-test-packages.sh` installs first when it is missing (as root on Debian), so
 /// that `cargo test --workspace` on a fresh machine needs no step of its own.
 fn chromium() -> PathBuf {
     let path =
         std::env::var_os("SERVE_PAGE_CHROMIUM").map_or("/usr/bin/chromium".into(), PathBuf::from);
     if !path.is_file() && std::env::var_os("SERVE_PAGE_CHROMIUM").is_none() {
-        let script =
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/dev/install-chromium.sh");
+        let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../scripts/dev/install-test-packages.sh");
         // One installer at a time: the page tests run in parallel.
         let lock = std::fs::File::create(
             PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(".chromium-lock"),
@@ -38,7 +38,7 @@ fn chromium() -> PathBuf {
     assert!(
         path.is_file(),
         "{} not found: the page test needs Chromium. Install it with \
-         `sudo scripts/dev/install-chromium.sh` (Debian's chromium package; .ci/run does this), \
+         `sudo scripts/dev/install-test-packages.sh` (Debian's chromium package; .ci/run does this), \
          or point SERVE_PAGE_CHROMIUM at a Chromium binary.",
         path.display()
     );
