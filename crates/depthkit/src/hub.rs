@@ -45,6 +45,88 @@ pub fn resolve(spec: &str) -> Result<ModelFiles> {
     resolve_hub(spec)
 }
 
+/// The `model_type` of a Video Depth Anything `config.json`.
+const VIDEO_MODEL_TYPE: &str = "video_depth_anything";
+
+/// Where a Video Depth Anything model's files are, or `None` when `spec` names another kind
+/// of model. Recognised without downloading anything but what the model needs:
+/// - a folder whose `config.json` has `"model_type": "video_depth_anything"` (with one
+///   checkpoint file), or a folder without `config.json` holding one official checkpoint
+///   (`[metric_]video_depth_anything_vit{s,b,l}.pth`);
+/// - such a checkpoint file itself;
+/// - a hub id of an official repository (`depth-anything/Video-Depth-Anything-{Small,Base,Large}`
+///   and `depth-anything/Metric-Video-Depth-Anything-*`): its checkpoint is downloaded, and its
+///   `config.json` when it has one (the official repositories have none: the checkpoint's name
+///   then gives the geometry).
+pub fn resolve_video(spec: &str) -> Result<Option<ModelFiles>> {
+    let path = Path::new(spec);
+    let official = |p: &Path| {
+        p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+            n.to_ascii_lowercase().contains(VIDEO_MODEL_TYPE)
+                && matches!(p.extension().and_then(|e| e.to_str()), Some("pth" | "safetensors"))
+        })
+    };
+    if path.is_dir() {
+        let config = path.join("config.json");
+        if config.is_file() {
+            let text = crate::fsutil::read_json_text(&config)?;
+            let video = serde_json::from_str::<serde_json::Value>(&text)
+                .ok()
+                .and_then(|v| v.get("model_type")?.as_str().map(|t| t == VIDEO_MODEL_TYPE))
+                .unwrap_or(false);
+            return if video { resolve_dir(spec, path).map(Some) } else { Ok(None) };
+        }
+        let mut found: Vec<PathBuf> = std::fs::read_dir(path)
+            .map_err(|e| Error::io(path, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file() && official(p))
+            .collect();
+        return Ok(match found.len() {
+            1 => Some(ModelFiles {
+                source: spec.to_string(),
+                config: None,
+                weights: found.remove(0),
+                preprocessor: None,
+            }),
+            _ => None,
+        });
+    }
+    if path.is_file() {
+        return Ok(official(path).then(|| ModelFiles {
+            source: spec.to_string(),
+            config: None,
+            weights: path.to_path_buf(),
+            preprocessor: None,
+        }));
+    }
+    if looks_like_path(spec) {
+        return Ok(None);
+    }
+    match video_checkpoint_name(split_revision(spec).0) {
+        Some(name) => resolve_video_hub(spec, &name).map(Some),
+        None => Ok(None),
+    }
+}
+
+/// The checkpoint file of an official Video Depth Anything repository id:
+/// `depth-anything/Video-Depth-Anything-Small` → `video_depth_anything_vits.pth`,
+/// `depth-anything/Metric-Video-Depth-Anything-Large` → `metric_video_depth_anything_vitl.pth`.
+pub fn video_checkpoint_name(id: &str) -> Option<String> {
+    let name = id.rsplit('/').next()?.to_ascii_lowercase();
+    let (metric, rest) = match name.strip_prefix("metric-") {
+        Some(r) => (true, r),
+        None => (false, name.as_str()),
+    };
+    let size = rest.strip_prefix("video-depth-anything-")?;
+    let vit = match size {
+        "small" => "vits",
+        "base" => "vitb",
+        "large" => "vitl",
+        _ => return None,
+    };
+    Some(format!("{}video_depth_anything_{vit}.pth", if metric { "metric_" } else { "" }))
+}
+
 fn looks_like_path(spec: &str) -> bool {
     spec.starts_with('.')
         || spec.starts_with('/')
@@ -227,6 +309,48 @@ fn resolve_hub(spec: &str) -> Result<ModelFiles> {
     Ok(ModelFiles { source: spec.to_string(), config: Some(config), weights, preprocessor })
 }
 
+#[cfg(feature = "hub")]
+fn resolve_video_hub(spec: &str, checkpoint: &str) -> Result<ModelFiles> {
+    let repo = HubRepo::open(spec)?;
+    let id = repo.id();
+    let weights = match repo.get(checkpoint) {
+        Ok(Some(p)) => p,
+        Ok(None) if repo.is_offline() => {
+            return Err(Error::Hub(format!(
+                "model {id:?}: {checkpoint} is not in the local cache {} and HF_HUB_OFFLINE is \
+                 set; download it once online, or pass a local checkpoint to --model",
+                repo.cache_path().display()
+            )))
+        }
+        Ok(None) => {
+            return Err(Error::Hub(format!(
+                "model {id:?} on {} has no {checkpoint}",
+                HubRepo::endpoint()
+            )))
+        }
+        Err(e) => {
+            return Err(Error::Hub(format!(
+                "cannot download {checkpoint} of model {id:?} from {}: {e} (no network? set \
+                 HF_HUB_OFFLINE=1 to use the cache only, or pass a local checkpoint)",
+                HubRepo::endpoint()
+            )))
+        }
+    };
+    // Optional: a repository may describe another geometry than its file name says.
+    let config = repo.get("config.json").map_err(|e| {
+        Error::Hub(format!(
+            "cannot download config.json of model {id:?} from {}: {e}",
+            HubRepo::endpoint()
+        ))
+    })?;
+    Ok(ModelFiles { source: spec.to_string(), config, weights, preprocessor: None })
+}
+
+#[cfg(not(feature = "hub"))]
+fn resolve_video_hub(spec: &str, _checkpoint: &str) -> Result<ModelFiles> {
+    resolve_hub(spec)
+}
+
 #[cfg(not(feature = "hub"))]
 fn resolve_hub(spec: &str) -> Result<ModelFiles> {
     let _ = split_revision(spec);
@@ -247,6 +371,22 @@ mod tests {
         assert!(looks_like_path("weights.pth"));
         assert_eq!(split_revision("a/b@v1"), ("a/b", Some("v1")));
         assert_eq!(split_revision("a/b"), ("a/b", None));
+    }
+
+    #[test]
+    fn video_repositories_name_their_checkpoints() {
+        let name = |id: &str| video_checkpoint_name(id);
+        assert_eq!(
+            name("depth-anything/Video-Depth-Anything-Small").as_deref(),
+            Some("video_depth_anything_vits.pth")
+        );
+        assert_eq!(
+            name("depth-anything/Metric-Video-Depth-Anything-Large").as_deref(),
+            Some("metric_video_depth_anything_vitl.pth")
+        );
+        assert_eq!(name("depth-anything/Depth-Anything-V2-Small-hf"), None);
+        assert_eq!(name("depth-anything/Video-Depth-Anything-Huge"), None);
+        assert!(resolve_video("depth-anything/Depth-Anything-V2-Small-hf").unwrap().is_none());
     }
 
     #[test]

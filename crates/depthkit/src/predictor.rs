@@ -1,5 +1,5 @@
 //! One front door for "a model that turns an image into a depth map": a Depth Anything V2
-//! model or a depthkit training run. `depthkit predict` and `depthkit eval` both open their
+//! model, a Video Depth Anything model or a depthkit training run. `depthkit predict` and `depthkit eval` both open their
 //! `--model` here, so the choice between the two is made in one place.
 
 use std::path::Path;
@@ -10,6 +10,7 @@ use crate::models::DepthKind;
 use crate::ops::Precision;
 use crate::pipeline::{DepthAnything, DepthMap, LoadOptions};
 use crate::train::trained::{fine_tuned_model_dir, TrainedModel, WhichCheckpoint};
+use crate::video::vda::VideoDepth;
 use crate::Result;
 
 /// A loaded model that predicts a [`DepthMap`] at an image's own size.
@@ -20,6 +21,9 @@ pub enum Predictor {
     DepthAnything(Box<DepthAnything>),
     /// The tutorial's ResNet U-Net from a `depthkit train` run folder: metres.
     Run(Box<TrainedModel>),
+    /// Video Depth Anything: videos through its windows or streaming mode
+    /// ([`Predictor::video`]); an image alone as a clip of one frame.
+    Video(Box<VideoDepth>),
 }
 
 impl Predictor {
@@ -41,17 +45,48 @@ impl Predictor {
             let model = TrainedModel::load_with(path, WhichCheckpoint::BestOrLast, &opts.device)?;
             return Ok(Predictor::Run(Box::new(model)));
         }
+        if let Some(video) = VideoDepth::open(spec, opts)? {
+            return Ok(Predictor::Video(Box::new(video)));
+        }
         Ok(Predictor::DepthAnything(Box::new(DepthAnything::from_pretrained(spec, opts)?)))
     }
 
+    /// A Video Depth Anything model with another network input size (the official
+    /// `input_size`, 518 by default: the frames' shorter side is resized to at least this).
+    ///
+    /// # Errors
+    /// A size below 14, or any other kind of model (whose input size its own rule sets).
+    pub fn with_input_size(self, size: usize) -> Result<Self> {
+        match self {
+            Predictor::Video(m) if size >= 14 => {
+                Ok(Predictor::Video(Box::new(m.with_input_size(size))))
+            }
+            Predictor::Video(_) => Err(crate::Error::bad_input(format!(
+                "an input size of {size} pixels is too small (at least one 14-pixel patch)"
+            ))),
+            _ => Err(crate::Error::bad_input(
+                "an input size applies to Video Depth Anything models only",
+            )),
+        }
+    }
+
+    /// The Video Depth Anything model, when this is one.
+    pub fn video(&self) -> Option<&VideoDepth> {
+        match self {
+            Predictor::Video(m) => Some(m),
+            _ => None,
+        }
+    }
+
     /// The predictor with its matrix products at `precision` (see
-    /// [`DepthAnything::with_precision`]; a training run's U-Net is unchanged).
+    /// [`DepthAnything::with_precision`]; a training run's U-Net and Video Depth Anything,
+    /// f32 only, are unchanged).
     pub fn with_precision(self, precision: Precision) -> Self {
         match self {
             Predictor::DepthAnything(m) => {
                 Predictor::DepthAnything(Box::new(m.with_precision(precision)))
             }
-            run @ Predictor::Run(_) => run,
+            other => other,
         }
     }
 
@@ -63,10 +98,12 @@ impl Predictor {
     pub fn with_post_process(self, on: bool) -> Result<Self> {
         match self {
             Predictor::Run(m) => Ok(Predictor::Run(Box::new(m.with_post_process(on)?))),
-            Predictor::DepthAnything(_) if on => Err(crate::Error::bad_input(
-                "post-processing (--post-process) applies to stereo-trained runs \
-                 (depthkit train --supervision stereo), not to Depth Anything",
-            )),
+            Predictor::DepthAnything(_) | Predictor::Video(_) if on => {
+                Err(crate::Error::bad_input(
+                    "post-processing (--post-process) applies to stereo-trained runs \
+                     (depthkit train --supervision stereo), not to Depth Anything",
+                ))
+            }
             other => Ok(other),
         }
     }
@@ -75,7 +112,7 @@ impl Predictor {
     pub fn precision(&self) -> Precision {
         match self {
             Predictor::DepthAnything(m) => m.precision(),
-            Predictor::Run(_) => Precision::F32,
+            Predictor::Run(_) | Predictor::Video(_) => Precision::F32,
         }
     }
 
@@ -87,6 +124,7 @@ impl Predictor {
         match self {
             Predictor::DepthAnything(m) => m.predict(image),
             Predictor::Run(m) => m.predict(image),
+            Predictor::Video(m) => m.predict(image),
         }
     }
 
@@ -100,6 +138,7 @@ impl Predictor {
         match self {
             Predictor::DepthAnything(m) => m.predict_batch(images),
             Predictor::Run(m) => images.iter().map(|image| m.predict(image)).collect(),
+            Predictor::Video(m) => images.iter().map(|image| m.predict(image)).collect(),
         }
     }
 
@@ -116,6 +155,7 @@ impl Predictor {
                 Err(crate::Error::bad_input(format!("image has no pixels ({height}x{width})")))
             }
             Predictor::Run(m) => Ok((m.config().img_size, m.config().img_size)),
+            Predictor::Video(m) => m.input_size(width, height),
         }
     }
 
@@ -124,6 +164,7 @@ impl Predictor {
         match self {
             Predictor::DepthAnything(m) => m.kind(),
             Predictor::Run(_) => DepthKind::Metric,
+            Predictor::Video(m) => m.kind(),
         }
     }
 
@@ -144,6 +185,7 @@ impl Predictor {
         match self {
             Predictor::DepthAnything(m) => m.source().to_string(),
             Predictor::Run(m) => m.checkpoint().display().to_string(),
+            Predictor::Video(m) => m.source().to_string(),
         }
     }
 
@@ -151,7 +193,7 @@ impl Predictor {
     pub fn run(&self) -> Option<&TrainedModel> {
         match self {
             Predictor::Run(m) => Some(m),
-            Predictor::DepthAnything(_) => None,
+            Predictor::DepthAnything(_) | Predictor::Video(_) => None,
         }
     }
 }

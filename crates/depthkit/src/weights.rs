@@ -123,6 +123,39 @@ pub fn canonical_depth_anything_names(
     }
 }
 
+/// True for the keys of an official Video Depth Anything checkpoint (`pretrained.*` and a
+/// `head.*` with `head.motion_modules.*`).
+pub fn is_video_depth_anything<'a>(mut keys: impl Iterator<Item = &'a String>) -> bool {
+    keys.any(|k| k.starts_with("head.motion_modules."))
+}
+
+/// Renames an official Video Depth Anything checkpoint to the names
+/// [`crate::models::VideoDepthAnything`] reads: the backbone and the DPT as Depth Anything V2's
+/// original layout maps them (its `head.*` is V2's `depth_head.*`), the motion modules
+/// `head.motion_modules.*` as `neck.motion_modules.*`. Other keys are kept, for the audit.
+pub fn canonical_video_depth_anything_names(
+    tensors: HashMap<String, Tensor>,
+) -> candle::Result<HashMap<String, Tensor>> {
+    let mut motion = HashMap::new();
+    let mut rest = HashMap::with_capacity(tensors.len());
+    for (k, v) in tensors {
+        if let Some(m) = k.strip_prefix("head.motion_modules.") {
+            motion.insert(format!("neck.motion_modules.{m}"), v);
+        } else if let Some(h) = k.strip_prefix("head.") {
+            rest.insert(format!("depth_head.{h}"), v);
+        } else {
+            rest.insert(k, v);
+        }
+    }
+    let mut out = if rest.keys().any(|k| k.starts_with("pretrained.")) {
+        canonical_depth_anything_names(rest)?
+    } else {
+        rest
+    };
+    out.extend(motion);
+    Ok(out)
+}
+
 fn rename_new_attention(k: &str) -> String {
     // `...attention.q_proj.weight` (and the double `attention.attention.q_proj` spelling).
     let k = k.replace("attention.attention.q_proj.", "attention.q_proj.");

@@ -18,9 +18,9 @@
 
 use super::diode::RawSample;
 use super::target::Example;
+use crate::transform::official::{cubic_rgb_chw, cubic_taps};
 
-/// OpenCV's cubic coefficient.
-const CUBIC_A: f64 = -0.75;
+pub use crate::transform::official::resized_size;
 
 /// Where a crop starts, as fractions in `[0, 1)` of the free room along each axis: the start
 /// is `floor(u · (room + 1))`, i.e. uniform over `0..=room` for a uniform `u`.
@@ -41,106 +41,10 @@ impl CropOffset {
     }
 }
 
-/// numpy's `round`: half to even.
-fn round_half_even(x: f64) -> f64 {
-    x.round_ties_even()
-}
-
-/// Upstream's `constrain_to_multiple_of(x, min_val)`.
-fn constrain(x: f64, multiple: usize, min: usize) -> usize {
-    let m = multiple as f64;
-    let y = (round_half_even(x / m) * m) as usize;
-    if y < min {
-        ((x / m).ceil() * m) as usize
-    } else {
-        y
-    }
-}
-
-/// The size (height, width) the image of `height × width` is resized to before the crop of
-/// `size` (lower bound, aspect ratio kept, multiples of `multiple`).
-pub fn resized_size(height: usize, width: usize, size: usize, multiple: usize) -> (usize, usize) {
-    let (sh, sw) = (size as f64 / height as f64, size as f64 / width as f64);
-    let scale = sh.max(sw);
-    let nh = constrain(scale * height as f64, multiple, size);
-    let nw = constrain(scale * width as f64, multiple, size);
-    (nh, nw)
-}
-
-/// Source indices and weights of OpenCV's `INTER_CUBIC` along one axis.
-fn cubic_taps(src: usize, dst: usize) -> Vec<([usize; 4], [f32; 4])> {
-    // As OpenCV: the scale is 1 / (dst / src) in f64, the position and its fraction in f32,
-    // the coefficients in f32.
-    let scale = 1.0 / (dst as f64 / src as f64);
-    let last = src as i64 - 1;
-    let a = CUBIC_A as f32;
-    (0..dst)
-        .map(|d| {
-            let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
-            let s = f.floor();
-            let x = f - s;
-            let s = s as i64;
-            let w0 = ((a * (x + 1.0) - 5.0 * a) * (x + 1.0) + 8.0 * a) * (x + 1.0) - 4.0 * a;
-            let w1 = ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0;
-            let w2 = ((a + 2.0) * (1.0 - x) - (a + 3.0)) * (1.0 - x) * (1.0 - x) + 1.0;
-            let w3 = 1.0 - w0 - w1 - w2;
-            let idx = |k: i64| (s + k).clamp(0, last) as usize;
-            ([idx(-1), idx(0), idx(1), idx(2)], [w0, w1, w2, w3])
-        })
-        .collect()
-}
-
 /// OpenCV's `INTER_NEAREST` source index along one axis.
 fn nearest_taps(src: usize, dst: usize) -> Vec<usize> {
     let scale = 1.0 / (dst as f64 / src as f64);
     (0..dst).map(|d| ((d as f64 * scale).floor() as usize).min(src - 1)).collect()
-}
-
-/// The image (float in `[0, 1]`) resized with `INTER_CUBIC`, channel-first, only the rows and
-/// columns of the crop computed.
-///
-/// # Shapes
-/// `src`: interleaved RGB8 `[sh, sw, 3]`; out: `[3, rows.len(), cols.len()]`.
-fn cubic_rgb_chw(
-    src: &[u8],
-    sw: usize,
-    rows: &[([usize; 4], [f32; 4])],
-    cols: &[([usize; 4], [f32; 4])],
-) -> Vec<f32> {
-    let (oh, ow) = (rows.len(), cols.len());
-    let plane = oh * ow;
-    let mut out = vec![0f32; 3 * plane];
-    // Horizontal pass per needed source row, then the vertical pass, as OpenCV does.
-    let mut needed: Vec<usize> = rows.iter().flat_map(|(i, _)| i.iter().copied()).collect();
-    needed.sort_unstable();
-    needed.dedup();
-    let mut hrow = std::collections::HashMap::with_capacity(needed.len());
-    for &y in &needed {
-        let mut line = vec![0f32; 3 * ow];
-        for (ox, (xi, xw)) in cols.iter().enumerate() {
-            for c in 0..3 {
-                let mut acc = 0f32;
-                for k in 0..4 {
-                    let v = src.get((y * sw + xi[k]) * 3 + c).copied().unwrap_or(0) as f32 / 255.0;
-                    acc += v * xw[k];
-                }
-                line[c * ow + ox] = acc;
-            }
-        }
-        hrow.insert(y, line);
-    }
-    for (oy, (yi, yw)) in rows.iter().enumerate() {
-        for c in 0..3 {
-            for ox in 0..ow {
-                let mut acc = 0f32;
-                for k in 0..4 {
-                    acc += hrow[&yi[k]][c * ow + ox] * yw[k];
-                }
-                out[c * plane + oy * ow + ox] = acc;
-            }
-        }
-    }
-    out
 }
 
 /// The training example of `raw` for a crop of `size × size` at `offset`: the image resized
@@ -208,30 +112,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn sizes_follow_upstreams_rounding() {
-        // DIODE 1024×768 at 518: scale 518/768, width 690.67 → 49.33·14 → 686.
-        assert_eq!(resized_size(768, 1024, 518, 14), (518, 686));
-        // Square and already the size.
-        assert_eq!(resized_size(518, 518, 518, 14), (518, 518));
-        // Half-to-even: 2.5 · 14 = 35 rounds to 28 (< 35 = min), so up to 42.
-        assert_eq!(constrain(35.0, 14, 35), 42);
-        assert_eq!(round_half_even(2.5), 2.0);
-        assert_eq!(round_half_even(3.5), 4.0);
-        assert_eq!(round_half_even(-0.5), -0.0);
-    }
-
-    #[test]
-    fn cubic_weights_sum_to_one_and_identity_is_exact() {
-        for (s, d) in [(10, 7), (7, 10), (64, 518), (5, 5)] {
-            for (_, w) in cubic_taps(s, d) {
-                let sum: f32 = w.iter().sum();
-                assert!((sum - 1.0).abs() < 1e-6, "{s}->{d}: {sum}");
-            }
-        }
-        // Same size: x = 0, weights (0, 1, 0, 0).
-        for (i, (idx, w)) in cubic_taps(5, 5).into_iter().enumerate() {
-            assert_eq!((idx[1], w), (i, [0.0, 1.0, 0.0, 0.0]));
-        }
+    fn nearest_taps_floor() {
         assert_eq!(nearest_taps(4, 8), vec![0, 0, 1, 1, 2, 2, 3, 3]);
         assert_eq!(nearest_taps(8, 3), vec![0, 2, 5]);
     }

@@ -52,6 +52,9 @@ struct Embeddings {
     patch_embeddings: PatchEmbeddings,
     /// Side of the square grid the position table was trained for (37 for 518 px).
     grid: usize,
+    /// `Some(offset)`: the original DINOv2 resize of the table (a scale factor of
+    /// `(g + offset) / grid` per side) instead of transformers' resize to the size.
+    scale_factor_offset: Option<f64>,
 }
 
 impl Embeddings {
@@ -76,7 +79,14 @@ impl Embeddings {
         }
         let position_embeddings = vb.get((1, rows, d), "position_embeddings")?;
         let patch_embeddings = PatchEmbeddings::new(cfg, vb.pp("patch_embeddings"))?;
-        Ok(Self { cls_token, _mask_token: mask_token, position_embeddings, patch_embeddings, grid })
+        Ok(Self {
+            cls_token,
+            _mask_token: mask_token,
+            position_embeddings,
+            patch_embeddings,
+            grid,
+            scale_factor_offset: None,
+        })
     }
 
     /// The position table for a `gh × gw` grid (`docs/reference/depth-anything-v2.md` §4.3):
@@ -95,6 +105,15 @@ impl Embeddings {
         let dtype = grid.dtype();
         let matrix = |n_out: usize| -> candle::Result<Tensor> {
             let shape = (n_out, self.grid);
+            if let Some(offset) = self.scale_factor_offset {
+                // The original code asks for `floor(grid · factor)` rows, n_out by construction.
+                let factor = (n_out as f64 + offset) / self.grid as f64;
+                if (self.grid as f64 * factor).floor() as usize != n_out {
+                    candle::bail!("position table: no scale factor gives {n_out} rows");
+                }
+                let m = interp::bicubic_matrix_scale_factor(self.grid, n_out, factor);
+                return Tensor::from_vec(m, shape, dev)?.to_dtype(dtype);
+            }
             if dtype == DType::F64 {
                 // torch's float64 weights (the gradient tests' f64 model).
                 return Tensor::from_vec(interp::bicubic_matrix_f64(self.grid, n_out), shape, dev);
@@ -353,6 +372,13 @@ impl Dinov2 {
     /// caller merges them. `None` keeps every activation (the default).
     pub fn recompute_layers(&mut self, sink: Option<GradSink>) {
         self.recompute = sink;
+    }
+
+    /// Resizes the position table as the original DINOv2 code does (Video Depth Anything's
+    /// backbone): `F.interpolate(scale_factor = (g + offset) / grid)` per side, whose source
+    /// step is `1 / scale_factor`, instead of transformers' `size = (gh, gw)`.
+    pub(crate) fn use_scale_factor_positions(&mut self, offset: f64) {
+        self.embeddings.scale_factor_offset = Some(offset);
     }
 
     /// Sets the precision of every matrix product (the linear layers and attention; the patch

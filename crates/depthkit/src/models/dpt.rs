@@ -237,6 +237,33 @@ impl Neck {
     /// stages: [B, 1 + gh·gw, D] each → the finest fused map [B, F, 8·gh, 8·gw]
     /// (for the default factors).
     pub fn forward(&self, stages: &[Tensor], gh: usize, gw: usize) -> candle::Result<Tensor> {
+        let features = self
+            .reassemble(stages, gh, gw)?
+            .iter()
+            .enumerate()
+            .map(|(j, x)| self.project(j, x))
+            .collect::<candle::Result<Vec<_>>>()?;
+        // Coarsest first: features[n-1] (stride 28) ... features[0] (stride 3.5).
+        let n = features.len();
+        let mut fused: Option<Tensor> = None;
+        for k in 0..n {
+            let next = (k + 1 < n).then(|| &features[n - 2 - k]);
+            fused = Some(self.fuse(k, fused.as_ref(), &features[n - 1 - k], next)?);
+        }
+        fused.ok_or_else(|| candle::Error::msg("the neck has no fusion layers"))
+    }
+
+    /// The reassemble stage alone: each backbone stage projected and resized (the original
+    /// code's `projects` and `resize_layers`), before the neck convolutions.
+    ///
+    /// # Shapes
+    /// stages: [B, 1 + gh·gw, D] each → [B, N_j, gh·f_j, gw·f_j] each.
+    pub fn reassemble(
+        &self,
+        stages: &[Tensor],
+        gh: usize,
+        gw: usize,
+    ) -> candle::Result<Vec<Tensor>> {
         if stages.len() != self.reassemble.len() {
             candle::bail!(
                 "the neck takes {} backbone stages, got {}",
@@ -244,32 +271,44 @@ impl Neck {
                 stages.len()
             );
         }
-        let features = stages
+        stages
             .iter()
             .zip(&self.reassemble)
-            .zip(&self.convs)
-            .map(|((s, r), c)| {
-                let x = r.forward(s, gh, gw, self.precision)?;
-                conv_fwd(c, &x, "dpt.neck.convs (conv 3x3)")
-            })
-            .collect::<candle::Result<Vec<_>>>()?;
-        // Coarsest first: features[n-1] (stride 28) ... features[0] (stride 3.5).
-        let reversed: Vec<&Tensor> = features.iter().rev().collect();
-        let mut fused: Option<Tensor> = None;
-        for (k, layer) in self.fusion.iter().enumerate() {
-            let out_hw = match reversed.get(k + 1) {
-                Some(next) => {
-                    let (_, _, h, w) = next.dims4()?;
-                    Some((h, w))
-                }
-                None => None,
-            };
-            fused = Some(match &fused {
-                None => layer.forward(reversed[k], None, out_hw)?,
-                Some(prev) => layer.forward(prev, Some(reversed[k]), out_hw)?,
-            });
+            .map(|(s, r)| r.forward(s, gh, gw, self.precision))
+            .collect()
+    }
+
+    /// Neck convolution `j` (the original `scratch.layer{j+1}_rn`): N_j → F channels.
+    pub fn project(&self, j: usize, x: &Tensor) -> candle::Result<Tensor> {
+        let c = self.convs.get(j).ok_or_else(|| candle::Error::msg(format!("no neck conv {j}")))?;
+        conv_fwd(c, x, "dpt.neck.convs (conv 3x3)")
+    }
+
+    /// Fusion layer `k` (the original `scratch.refinenet{n−k}`): `prev` (none for the first)
+    /// plus the refined `skip`, resized to `next`'s size (doubled when there is none).
+    ///
+    /// # Shapes
+    /// prev, skip: [B, F, h, w] → [B, F, h', w'].
+    pub fn fuse(
+        &self,
+        k: usize,
+        prev: Option<&Tensor>,
+        skip: &Tensor,
+        next: Option<&Tensor>,
+    ) -> candle::Result<Tensor> {
+        let layer =
+            self.fusion.get(k).ok_or_else(|| candle::Error::msg(format!("no fusion layer {k}")))?;
+        let out_hw = match next {
+            Some(t) => {
+                let (_, _, h, w) = t.dims4()?;
+                Some((h, w))
+            }
+            None => None,
+        };
+        match prev {
+            None => layer.forward(skip, None, out_hw),
+            Some(p) => layer.forward(p, Some(skip), out_hw),
         }
-        fused.ok_or_else(|| candle::Error::msg("the neck has no fusion layers"))
     }
 }
 

@@ -6,8 +6,19 @@
 /// Dense `[n_out, n_in]` matrix (row-major) of a bicubic resize along one axis, with the same
 /// weights as [`crate::transform::resize_bicubic`].
 pub fn bicubic_matrix(n_in: usize, n_out: usize) -> Vec<f32> {
-    let mut m = vec![0f32; n_out * n_in];
-    for (dst, tap) in crate::transform::bicubic::axis_taps(n_in, n_out).iter().enumerate() {
+    taps_matrix(n_in, &crate::transform::bicubic::axis_taps(n_in, n_out))
+}
+
+/// [`bicubic_matrix`] for `F.interpolate(scale_factor=..)`: torch then steps through the
+/// source by `1 / scale_factor` (computed in f64, used in f32), not by `n_in / n_out`.
+pub fn bicubic_matrix_scale_factor(n_in: usize, n_out: usize, scale_factor: f64) -> Vec<f32> {
+    let step = (1.0 / scale_factor) as f32;
+    taps_matrix(n_in, &crate::transform::bicubic::axis_taps_scaled(n_in, n_out, step))
+}
+
+fn taps_matrix(n_in: usize, taps: &[crate::transform::bicubic::Tap]) -> Vec<f32> {
+    let mut m = vec![0f32; taps.len() * n_in];
+    for (dst, tap) in taps.iter().enumerate() {
         for (i, wi) in tap.idx.iter().zip(tap.w) {
             m[dst * n_in + i] += wi;
         }

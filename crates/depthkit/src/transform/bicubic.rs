@@ -50,7 +50,12 @@ pub(crate) struct Tap {
 
 /// The taps of every output coordinate of one axis, `n_in → n_out`.
 pub(crate) fn axis_taps(n_in: usize, n_out: usize) -> Vec<Tap> {
-    let scale = n_in as f32 / n_out as f32;
+    axis_taps_scaled(n_in, n_out, n_in as f32 / n_out as f32)
+}
+
+/// [`axis_taps`] with the source step `scale` given, as torch uses `1 / scale_factor` when
+/// `F.interpolate` gets a `scale_factor` (and no `recompute_scale_factor`) instead of a size.
+pub(crate) fn axis_taps_scaled(n_in: usize, n_out: usize, scale: f32) -> Vec<Tap> {
     let last = n_in as i64 - 1;
     (0..n_out)
         .map(|i| {

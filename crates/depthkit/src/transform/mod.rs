@@ -10,8 +10,12 @@
 //! 4. [`resize_bicubic`]: `F.interpolate(mode="bicubic", align_corners=False)` in f32, for
 //!    resizing `predicted_depth` back to the image size and for the position-embedding table.
 //! 5. [`depth_to_u8`]: the pipeline's `depth` image (min-max, ×255, truncation).
+//!
+//! [`official`]: the original repositories' other rule (OpenCV cubic, lower bound), for
+//! Depth Anything V2's training crops and Video Depth Anything.
 
 pub(crate) mod bicubic;
+pub mod official;
 mod resize;
 
 use std::path::Path;

@@ -15,6 +15,9 @@
 //!   frame at a time by OpenH264 (built from its source with the crate, so nothing needs to be
 //!   installed).
 //!
+//! - [`vda`]: Video Depth Anything's own temporal inference (its 32-frame windows with
+//!   keyframes and a scale and shift between windows, or its streaming mode).
+//!
 //! The recipe and its measurements: `docs/video.md`.
 
 mod decode;
@@ -22,9 +25,11 @@ mod encode;
 mod frames;
 mod range;
 mod stabilize;
+pub mod vda;
 
 pub use decode::{is_video_file, VideoInfo, VideoReader, VIDEO_EXTENSIONS};
 pub use encode::VideoWriter;
 pub use frames::{list_frames, natural_cmp};
 pub use range::{percentiles, RangeTracker};
 pub use stabilize::{FrameFit, Stabilizer, StabilizerConfig};
+pub use vda::VideoDepth;
