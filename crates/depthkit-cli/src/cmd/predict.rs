@@ -67,7 +67,10 @@ pub struct PredictArgs {
     /// Model: a Hugging Face hub id (optionally `@revision`), a local directory with
     /// config.json + model.safetensors (+ preprocessor_config.json), an original
     /// Depth-Anything-V2 checkpoint (depth_anything_v2_vits.pth), or a `depthkit train` run
-    /// folder (its best checkpoint; metric depth in metres).
+    /// folder (its best checkpoint; metric depth in metres). Video Depth Anything:
+    /// depth-anything/Video-Depth-Anything-{Small,Base,Large} (or Metric-Video-...), an
+    /// official checkpoint (video_depth_anything_vits.pth) or a folder with one; videos then
+    /// go through its temporal model (see --video), an image alone is a clip of one frame.
     #[arg(long, short, default_value = common::DEFAULT_MODEL)]
     pub model: String,
 
@@ -199,15 +202,20 @@ pub struct PredictArgs {
     /// as H.264 at the input's frame rate (side by side with the input with --side-by-side).
     /// For a relative model the depth is stable by default: each frame's prediction is aligned
     /// in disparity to a running reference (one robust scale and shift per frame) and all
-    /// 8-bit images share the video's colour range; see docs/video.md. One input writes into
-    /// --out, several into --out/<folder name or file stem>.
+    /// 8-bit images share the video's colour range; see docs/video.md. With a Video Depth
+    /// Anything model the frames go through its temporal model instead (32-frame windows with
+    /// keyframes and a scale and shift between windows, as the official code), relative or
+    /// metric, with the same colour range. One input writes into --out, several into
+    /// --out/<folder name or file stem>.
     #[arg(long, help_heading = "Video")]
     pub video: bool,
 
     /// Video: stable (align every frame to the running reference; metric models by a scale
     /// alone), independent (every frame on its own, coloured by its own min-max: the
     /// flickering behaviour of per-image tools), or auto: stable for relative models,
-    /// independent for metric ones (their metres are the model's own).
+    /// independent for metric ones (their metres are the model's own). A Video Depth Anything
+    /// model is temporal in auto and stable (no frame alignment: the model's own), each frame
+    /// alone in independent.
     #[arg(long, value_enum, default_value = "auto", help_heading = "Video")]
     pub temporal: TemporalArg,
 
@@ -219,9 +227,18 @@ pub struct PredictArgs {
     /// its frame is predicted, with the colour range a moving average of the frames' 1st-99th
     /// percentiles (weight 0.1 for each new frame) instead of one range for the whole video
     /// (which needs all frames predicted before the first 8-bit image). For pipes and very
-    /// long videos; the lossless outputs (.npy, _16bit.png) are the same either way.
+    /// long videos; the lossless outputs (.npy, _16bit.png) are the same either way, except
+    /// with a Video Depth Anything model, which then runs its streaming mode (each frame
+    /// attends to cached features of earlier ones; no windows, no waiting for later frames).
     #[arg(long, help_heading = "Video")]
     pub streaming: bool,
+
+    /// Video Depth Anything: the size of the network input (the official --input_size,
+    /// default 518): frames are resized so that both sides are at least this, in multiples of
+    /// 14 (a smaller size for frames more elongated than 16:9, as upstream). Smaller is faster
+    /// and coarser. Refused with other models.
+    #[arg(long, value_name = "PX", help_heading = "Video")]
+    pub input_size: Option<usize>,
 
     /// Video, for measurements: use a metric model as a relative one, each frame's
     /// disparity (1 / depth) min-max normalised to [0, 1], as a relative model's output is
@@ -514,6 +531,10 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let opts = depthkit::pipeline::LoadOptions { device, precision, ..Default::default() };
     let model = Predictor::open(&args.model, &opts)
         .and_then(|m| m.with_post_process(args.post_process))
+        .and_then(|m| match args.input_size {
+            Some(n) => m.with_input_size(n),
+            None => Ok(m),
+        })
         .with_context(|| format!("loading model {}", args.model))?;
     let load_time = load_start.elapsed();
     extras.check_model(&model)?;

@@ -17,6 +17,7 @@ use anyhow::Context;
 use depthkit::fsutil::{self, shown};
 use depthkit::image_io::{self, ImageLimits};
 use depthkit::pipeline::DepthMap;
+use depthkit::video::vda::{Streaming, WindowFit, Windows};
 use depthkit::video::{
     self, FrameFit, RangeTracker, Stabilizer, StabilizerConfig, VideoInfo, VideoReader, VideoWriter,
 };
@@ -114,10 +115,17 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
     let load_start = Instant::now();
     let opts = depthkit::pipeline::LoadOptions { device, precision, ..Default::default() };
     let model = Predictor::open(&args.model, &opts)
+        .and_then(|m| match args.input_size {
+            Some(n) => m.with_input_size(n),
+            None => Ok(m),
+        })
         .with_context(|| format!("loading model {}", args.model))?;
     let load_time = load_start.elapsed();
     let relative = model.kind() == DepthKind::Relative || args.as_relative;
-    let stable = is_stable(&args, relative);
+    // Video Depth Anything is temporal by itself: by default whatever its kind, and without
+    // the frame-to-frame alignment.
+    let temporal_model = model.video().is_some();
+    let stable = is_stable(&args, relative || temporal_model);
     let stop = common::interrupt_flag("finishing the current frame, then stopping");
     let total: usize = videos.iter().map(|v| v.stems.len()).sum();
     let bar = frame_bar(total as u64, args.quiet);
@@ -127,7 +135,8 @@ pub fn run(args: PredictArgs) -> anyhow::Result<Outcome> {
         std::fs::create_dir_all(&v.out)
             .with_context(|| format!("cannot create {}", shown(&v.out)))?;
         let _ = fsutil::remove_stale_temporaries(&v.out);
-        let mode = Mode { stable, relative, streaming: args.streaming };
+        let mode =
+            Mode { stable, align: stable && !temporal_model, relative, streaming: args.streaming };
         let run = Run { model: &model, args: &args, mode, limits: &limits, bar: &bar, stop: &stop };
         if run.video(v, &mut forward)?.is_none() {
             bar.finish_and_clear();
@@ -304,8 +313,11 @@ fn frame_bar(len: u64, quiet: bool) -> ProgressBar {
 /// How the frames of a video are made.
 #[derive(Clone, Copy)]
 struct Mode {
-    /// Aligned to the running reference.
+    /// Temporally consistent: through Video Depth Anything's temporal model, or aligned to the
+    /// running reference; one colour range.
     stable: bool,
+    /// Aligned to the running reference (stable, and not a temporal model).
+    align: bool,
     /// Relative values (a relative model, or `--as-relative`): a scale and a shift per frame.
     relative: bool,
     /// `--streaming`: one pass, the colour range a moving average.
@@ -605,23 +617,21 @@ impl Run<'_> {
         let mut size = None;
         let mut kind = DepthKind::Relative;
         let began = Instant::now();
-        let mut i = 0;
-        for image in frames.iter() {
-            if self.stop.load(Ordering::SeqCst) {
-                return Ok(None);
-            }
-            anyhow::ensure!(
-                i < v.stems.len(),
-                "{}: more frames decoded than the file lists ({})",
-                shown(&v.input),
-                v.stems.len()
-            );
+        // Video Depth Anything's own inference, which may hand out depth maps later than their
+        // frames (its windows); the input frames wait for them only where they are drawn.
+        let mut temporal = match self.model.video() {
+            Some(vd) if mode.stable && mode.streaming => Some(Temporal::Streaming(vd.streaming())),
+            Some(vd) if mode.stable => Some(Temporal::Windows(vd.windows())),
+            _ => None,
+        };
+        let keep_images = args.side_by_side && !mode.two_passes();
+        let mut waiting: std::collections::VecDeque<RgbImage> = std::collections::VecDeque::new();
+        let mut window_fits: Vec<WindowFit> = Vec::new();
+        let mut done = 0;
+        let mut emit = |depth: DepthMap, image: Option<RgbImage>| -> anyhow::Result<()> {
+            let i = done;
             let name = self.frame_name(v, i);
-            self.bar.set_message(name.clone());
-            let t = Instant::now();
-            let mut depth =
-                self.model.predict(&image).with_context(|| format!("{name}: prediction failed"))?;
-            *forward += t.elapsed().as_secs_f64();
+            let mut depth = depth;
             let this = (depth.width, depth.height);
             anyhow::ensure!(
                 size.is_none_or(|s| s == this),
@@ -637,10 +647,12 @@ impl Run<'_> {
                 to_relative(&mut depth);
             }
             kind = depth.kind;
-            if mode.stable {
+            if mode.align {
                 let fit = stabilize(&mut stabilizer, &mut depth)
                     .with_context(|| format!("stabilising {name}"))?;
                 fits.push(fit);
+            }
+            if mode.stable {
                 range.add(&depth.data);
             }
             let paint = if mode.two_passes() {
@@ -648,15 +660,56 @@ impl Run<'_> {
             } else {
                 let r = if mode.stable { range.range } else { depth.range() };
                 ranges.push(r);
-                Some((r.unwrap_or((0.0, 0.0)), args.side_by_side.then_some(image)))
+                Some((r.unwrap_or((0.0, 0.0)), image))
             };
             let job = FrameJob { i, depth, lossless: true, paint, painted: None };
             send(Job::Frame(Box::new(job)))?;
             self.bar.inc(1);
+            done += 1;
+            Ok(())
+        };
+        let mut i = 0;
+        for image in frames.iter() {
+            if self.stop.load(Ordering::SeqCst) {
+                return Ok(None);
+            }
+            anyhow::ensure!(
+                i < v.stems.len(),
+                "{}: more frames decoded than the file lists ({})",
+                shown(&v.input),
+                v.stems.len()
+            );
+            let name = self.frame_name(v, i);
+            self.bar.set_message(name.clone());
+            let t = Instant::now();
+            let depths = match temporal.as_mut() {
+                Some(run) => run.push(&image),
+                None => self.model.predict(&image).map(|d| vec![d]),
+            }
+            .with_context(|| format!("{name}: prediction failed"))?;
+            *forward += t.elapsed().as_secs_f64();
+            if keep_images {
+                waiting.push_back(image);
+            }
+            for depth in depths {
+                let image = if keep_images { waiting.pop_front() } else { None };
+                emit(depth, image)?;
+            }
             i += 1;
         }
+        if let Some(run) = temporal {
+            let t = Instant::now();
+            let (depths, fits) =
+                run.finish().with_context(|| format!("{}: prediction failed", shown(&v.input)))?;
+            *forward += t.elapsed().as_secs_f64();
+            window_fits = fits;
+            for depth in depths {
+                let image = if keep_images { waiting.pop_front() } else { None };
+                emit(depth, image)?;
+            }
+        }
         anyhow::ensure!(
-            i == v.stems.len(),
+            i == v.stems.len() && done == i,
             "{}: {i} frame(s) decoded, the file lists {}",
             shown(&v.input),
             v.stems.len()
@@ -672,7 +725,15 @@ impl Run<'_> {
         send(Job::Finish)?;
         barrier(jobs)?;
         let summary = Summary {
-            stabilizer: mode.stable.then_some(cfg),
+            stabilizer: mode.align.then_some(cfg),
+            temporal_model: self.model.video().filter(|_| mode.stable).map(|_| {
+                if mode.streaming {
+                    "streaming"
+                } else {
+                    "windows"
+                }
+            }),
+            window_fits: &window_fits,
             fits: &fits,
             range: range.range,
             ranges: &ranges,
@@ -748,6 +809,30 @@ impl Run<'_> {
     }
 }
 
+/// Video Depth Anything's inference over one video.
+enum Temporal<'a> {
+    Windows(Windows<'a>),
+    Streaming(Streaming<'a>),
+}
+
+impl Temporal<'_> {
+    /// The depth maps that became final with this frame.
+    fn push(&mut self, frame: &RgbImage) -> depthkit::Result<Vec<DepthMap>> {
+        match self {
+            Temporal::Windows(w) => w.push(frame),
+            Temporal::Streaming(s) => s.push(frame).map(|d| vec![d]),
+        }
+    }
+
+    /// The rest, once every frame was pushed, and the windows' fits.
+    fn finish(self) -> depthkit::Result<(Vec<DepthMap>, Vec<WindowFit>)> {
+        match self {
+            Temporal::Windows(w) => w.finish(),
+            Temporal::Streaming(_) => Ok((Vec::new(), Vec::new())),
+        }
+    }
+}
+
 /// Whether frames are stabilised: `--temporal`, or by default for relative models.
 fn is_stable(args: &PredictArgs, relative: bool) -> bool {
     match (args.independent_frames, args.temporal) {
@@ -813,6 +898,10 @@ fn gray_in_range(depth: &DepthMap, lo: f32, hi: f32) -> anyhow::Result<GrayImage
 /// What a video's `video.json` reports beyond its inputs.
 struct Summary<'a> {
     stabilizer: Option<StabilizerConfig>,
+    /// Video Depth Anything's inference: `"windows"` or `"streaming"`.
+    temporal_model: Option<&'static str>,
+    /// Its windows' scale and shift (the first window's is (1, 0)).
+    window_fits: &'a [WindowFit],
     fits: &'a [FrameFit],
     /// The fixed range (two passes) or the last smoothed one.
     range: Option<(f32, f32)>,
@@ -828,7 +917,7 @@ fn write_summary(
     mode: Mode,
     s: &Summary<'_>,
 ) -> anyhow::Result<()> {
-    let stable = s.stabilizer.is_some();
+    let stable = mode.stable;
     let frames: Vec<serde_json::Value> = v
         .stems
         .iter()
@@ -879,6 +968,11 @@ fn write_summary(
         "model": model.source(),
         "mode": if stable { "stable" } else { "independent" },
         "passes": if mode.two_passes() { 2 } else { 1 },
+        "temporal_model": s.temporal_model.map(|m| serde_json::json!({
+            "model": "video_depth_anything",
+            "inference": m,
+            "window_fits": s.window_fits.iter().map(|f| [f.scale, f.shift]).collect::<Vec<_>>(),
+        })),
         "stabilizer": s.stabilizer.map(|c| serde_json::json!({
             "reference_weight": c.reference_weight,
             "trim": c.trim,

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 pub mod http;
+pub mod hub;
 pub mod package;
 pub mod python;
 pub mod server;

@@ -473,7 +473,9 @@ impl Streaming<'_> {
         let x = self.vd.frame_tensor(frame, &g)?.unsqueeze(0)?.unsqueeze(0)?;
         let depth = if self.caches.is_empty() {
             let (depth, cache) = self.vd.model.forward_streaming(&x, None)?;
-            self.caches = vec![Arc::new(cache); INFER_LEN];
+            // The official list holds the first frame's cache INFER_LEN times (shared here).
+            let first = Arc::new(cache);
+            self.caches = (0..INFER_LEN).map(|_| first.clone()).collect();
             depth
         } else {
             let n = self.caches.len();
