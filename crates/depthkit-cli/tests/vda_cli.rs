@@ -74,6 +74,7 @@ fn a_video_through_the_official_small_id_uses_the_temporal_model() {
     let tmp = tempfile::tempdir().unwrap();
     let endpoint = common::hub::serve(vec![(SMALL.to_string(), small_repo(tmp.path()))]);
     let (input, images) = frames(tmp.path(), 5);
+    let input = &input;
     let out = tmp.path().join("out");
     let o = online(
         tmp.path(),
@@ -132,6 +133,27 @@ fn a_video_through_the_official_small_id_uses_the_temporal_model() {
     for (t, im) in images.iter().enumerate() {
         assert_eq!(npy(&out.join(format!("f{t}.npy"))), stream.push(im).unwrap().data);
     }
+
+    // A size the stand-in does not serve: the error names the checkpoint and the server.
+    let base = "depth-anything/Video-Depth-Anything-Base";
+    let o = online(tmp.path(), &endpoint, args!["predict", "--video", "--model", base, input]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("video_depth_anything_vitb.pth"), "{}", stderr(&o));
+    assert!(stderr(&o).contains(&endpoint), "{}", stderr(&o));
+    // Offline with an empty cache: the checkpoint, the cache and what to do instead.
+    let o = Command::new(env!("CARGO_BIN_EXE_depthkit"))
+        .current_dir(tmp.path())
+        .args(args!["predict", "--video", "--model", SMALL, tmp.path().join("frames")])
+        .env("HF_HOME", tmp.path().join("empty"))
+        .env("HF_HUB_OFFLINE", "1")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(
+        err.contains("video_depth_anything_vits.pth") && err.contains("HF_HUB_OFFLINE"),
+        "{err}"
+    );
 }
 
 #[test]

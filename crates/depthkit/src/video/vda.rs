@@ -96,8 +96,14 @@ impl VideoDepth {
     }
 
     /// Loads a model from resolved files: the geometry from `config.json`, or from the
-    /// checkpoint's official name; the official checkpoint layout, audited.
+    /// checkpoint's official name; the official checkpoint layout, audited. f32 only.
     pub fn from_files(files: &ModelFiles, opts: &LoadOptions) -> Result<Self> {
+        if opts.dtype != candle::DType::F32 || opts.precision != crate::ops::Precision::F32 {
+            // Tested against the official model in f32 only; bf16 is not wired through it.
+            return Err(Error::bad_input(
+                "Video Depth Anything runs in f32 only (no bf16 weights or matrix products)",
+            ));
+        }
         let config = match &files.config {
             Some(path) => VideoDepthAnythingConfig::from_file(path)?,
             None => {
