@@ -169,8 +169,13 @@ fn windowed_inference_matches_infer_video_depth() {
 
         let mut windows = vd.windows();
         let mut out = Vec::new();
-        for f in &frames {
-            out.extend(windows.push(f).unwrap());
+        for (t, f) in frames.iter().enumerate() {
+            let ready = windows.push(f).unwrap();
+            // A clip of real frames runs as soon as its last frame arrives, and hands out all
+            // but the 8 frames the next clip blends.
+            let want = if t + 1 == 32 { 24 } else { 0 };
+            assert_eq!(ready.len(), want, "{name}: frame {t}");
+            out.extend(ready);
         }
         let (rest, fits) = windows.finish().unwrap();
         out.extend(rest);
