@@ -16,6 +16,9 @@
 //!   installed); other codecs and containers decoded by the `ffmpeg` program when it is
 //!   installed ([`FFMPEG_ENV`] chooses it or turns it off).
 //!
+//! - [`vda`]: Video Depth Anything's own temporal inference (its 32-frame windows with
+//!   keyframes and a scale and shift between windows, or its streaming mode).
+//!
 //! The recipe and its measurements: `docs/video.md`.
 
 mod decode;
@@ -24,6 +27,7 @@ mod ffmpeg;
 mod frames;
 mod range;
 mod stabilize;
+pub mod vda;
 
 pub use decode::{is_video_file, VideoInfo, VideoReader, VIDEO_EXTENSIONS};
 pub use encode::VideoWriter;
@@ -31,3 +35,4 @@ pub use ffmpeg::FFMPEG_ENV;
 pub use frames::{list_frames, natural_cmp};
 pub use range::{percentiles, RangeTracker};
 pub use stabilize::{FrameFit, Stabilizer, StabilizerConfig};
+pub use vda::VideoDepth;
