@@ -456,3 +456,82 @@ fn other_formats_decode_through_ffmpeg_when_installed() {
     assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
     assert!(!out.exists());
 }
+
+/// A folder of frames gets a depth video too, at `--fps` (30 by default); a folder whose
+/// frames differ in size is refused before any output; `--fps` is refused for a video file and
+/// out of range.
+#[test]
+fn a_frames_folder_gets_a_depth_video_at_its_fps() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = sequence(tmp.path(), 5, "32x24");
+    let out = tmp.path().join("o");
+    let o = depthkit_in(
+        tmp.path(),
+        args!["predict", "--video", "--fps", "12.5", "--model", tiny_model(), "--out", out, seq],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (info, frames) = decode_all(&out.join("seq_00000_depth.mp4"));
+    assert_eq!(frames.len(), 5);
+    assert!((info.frame_rate() - 12.5).abs() < 1e-9, "{}", info.frame_rate());
+    assert_eq!(summary(&out)["depth_video"], "seq_00000_depth.mp4");
+    assert_eq!(summary(&out)["source"]["frame_rate"], 12.5);
+    // Each video frame is nearest its own colour image (H.264 is lossy).
+    let colored: Vec<image::RgbImage> = depthkit::video::list_frames(&seq)
+        .unwrap()
+        .iter()
+        .map(|f| {
+            let stem = f.file_stem().unwrap().to_string_lossy().into_owned();
+            image::open(out.join(format!("{stem}_color.png"))).unwrap().to_rgb8()
+        })
+        .collect();
+    for (i, f) in frames.iter().enumerate() {
+        let d: Vec<f64> = colored.iter().map(|c| mean_abs_diff(f, c)).collect();
+        assert!(d.iter().all(|&x| x >= d[i]), "frame {i}: {d:?}");
+    }
+
+    // One frame of another size: refused before anything is written.
+    let mixed = tmp.path().join("mixed");
+    std::fs::create_dir(&mixed).unwrap();
+    for (i, f) in depthkit::video::list_frames(&seq).unwrap().iter().enumerate().take(3) {
+        let img = image::open(f).unwrap();
+        let img = if i == 2 { img.resize_exact(30, 24, image::imageops::Nearest) } else { img };
+        img.save(mixed.join(format!("f{i}.png"))).unwrap();
+    }
+    let out2 = tmp.path().join("o2");
+    let o = depthkit_in(
+        tmp.path(),
+        args!["predict", "--video", "--model", tiny_model(), "--out", out2, mixed],
+    );
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("the frames differ in size") && err.contains("f2.png is 30×24"), "{err}");
+    assert!(!out2.exists());
+
+    // --fps for a video file, and out of range.
+    let elsewhere = tmp.path().join("c");
+    std::fs::create_dir(&elsewhere).unwrap();
+    let clip = clip(&elsewhere);
+    for (input, fps, want) in [
+        (&clip, "24", "--fps sets a folder of frames' rate"),
+        (&seq, "0", "--fps must be from 0.01 to 1000"),
+    ] {
+        let out3 = tmp.path().join("o3");
+        let o = depthkit_in(
+            tmp.path(),
+            args![
+                "predict",
+                "--video",
+                "--fps",
+                fps,
+                "--model",
+                tiny_model(),
+                "--out",
+                out3,
+                input
+            ],
+        );
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains(want), "{}", stderr(&o));
+        assert!(!out3.exists());
+    }
+}

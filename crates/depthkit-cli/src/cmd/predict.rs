@@ -198,8 +198,9 @@ pub struct PredictArgs {
     /// a video without --video). Per frame: <stem>.npy, <stem>.png and <stem>_color.png
     /// (--color, default spectral), with --png16 and --side-by-side as for images (a video
     /// file's frames are numbered 000000, 000001, ...); per video, video.json (the per-frame
-    /// fits, the colour range) and, for a video file, <name>_depth.mp4: the colourised depth
-    /// as H.264 at the input's frame rate (side by side with the input with --side-by-side).
+    /// fits, the colour range) and <name>_depth.mp4 (the file's stem or the folder's name):
+    /// the colourised depth as H.264 at the input's frame rate or --fps (side by side with the
+    /// input with --side-by-side). A folder's frames must all have one size.
     /// For a relative model the depth is stable by default: each frame's prediction is aligned
     /// in disparity to a running reference (one robust scale and shift per frame) and all
     /// 8-bit images share the video's colour range; see docs/video.md. With a Video Depth
@@ -209,6 +210,11 @@ pub struct PredictArgs {
     /// --out/<folder name or file stem>.
     #[arg(long, help_heading = "Video")]
     pub video: bool,
+
+    /// Video: the frame rate of a folder of frames, for its depth video (default 30; a video
+    /// file keeps its own).
+    #[arg(long, value_name = "FPS", help_heading = "Video")]
+    pub fps: Option<f64>,
 
     /// Video: stable (align every frame to the running reference; metric models by a scale
     /// alone), independent (every frame on its own, coloured by its own min-max: the

@@ -60,6 +60,10 @@ struct Video {
     /// Each frame's output stem: a frame file's own, or the frame's number in a video file.
     stems: Vec<String>,
     out: PathBuf,
+    /// The depth video's file name: `<name>_depth.mp4` (a file's stem, a folder's name).
+    depth_video: Option<String>,
+    /// A folder's frame rate (`--fps`), for its depth video.
+    fps: f64,
 }
 
 impl Video {
@@ -67,11 +71,9 @@ impl Video {
         self.out.join(&self.stems[i])
     }
 
-    /// A video file's colourised depth video, `<file stem>_depth.mp4`.
+    /// The colourised depth video, `<file stem or folder name>_depth.mp4`.
     fn depth_video(&self) -> Option<PathBuf> {
-        let Source::File(_) = self.source else { return None };
-        let stem = self.input.file_stem().map_or_else(|| "video".into(), |s| s.to_os_string());
-        Some(self.out.join(format!("{}_depth.mp4", stem.to_string_lossy())))
+        self.depth_video.as_ref().map(|n| self.out.join(n))
     }
 
     /// The frames, decoded (a file) or loaded (a folder) one at a time, from the first.
@@ -188,6 +190,11 @@ fn refuse_other_modes(args: &PredictArgs) -> anyhow::Result<()> {
 /// before the model loads); one input writes into --out, several into --out/<name> (a
 /// folder's name, a file's stem).
 fn plan(args: &PredictArgs) -> anyhow::Result<Vec<Video>> {
+    let fps = args.fps.unwrap_or(DEFAULT_FOLDER_FPS);
+    anyhow::ensure!(
+        fps.is_finite() && (0.01..=1000.0).contains(&fps),
+        "--fps must be from 0.01 to 1000 frames per second, got {fps}"
+    );
     let mut videos = Vec::new();
     let mut names = std::collections::HashSet::new();
     for input in &args.inputs {
@@ -208,6 +215,11 @@ fn plan(args: &PredictArgs) -> anyhow::Result<Vec<Video>> {
                 "{}: not a video file or a folder of frames (video files: H.264 in MP4 or MOV)",
                 shown(input)
             );
+            anyhow::ensure!(
+                args.fps.is_none(),
+                "{}: --fps sets a folder of frames' rate; a video file keeps its own",
+                shown(input)
+            );
             let info = VideoReader::open(input)?.info().clone();
             let n = info.frames();
             let digits = (n.saturating_sub(1).max(1).ilog10() as usize + 1).max(6);
@@ -223,7 +235,7 @@ fn plan(args: &PredictArgs) -> anyhow::Result<Vec<Video>> {
                 "two inputs are named {}; give them in separate runs",
                 name.to_string_lossy()
             );
-            args.out.join(name)
+            args.out.join(&name)
         };
         let out_canon = std::fs::canonicalize(&out).ok();
         let in_canon = std::fs::canonicalize(input).ok();
@@ -232,10 +244,44 @@ fn plan(args: &PredictArgs) -> anyhow::Result<Vec<Video>> {
             "--out {} is the input folder; choose another",
             shown(&out)
         );
-        videos.push(Video { input: input.clone(), source, stems, out });
+        if let Source::Folder(frames) = &source {
+            // Stabilising and the depth video both need one size: refused before any output.
+            one_frame_size(frames).map_err(|why| anyhow::anyhow!("{}: {why}", shown(input)))?;
+        }
+        let depth_video = Some(format!("{}_depth.mp4", name.to_string_lossy()));
+        videos.push(Video { input: input.clone(), source, stems, out, depth_video, fps });
     }
     anyhow::ensure!(!videos.is_empty(), "no input given");
     Ok(videos)
+}
+
+/// A folder's frame rate when `--fps` is not given.
+const DEFAULT_FOLDER_FPS: f64 = 30.0;
+
+/// `Ok` when every frame has the first one's size (read from the files' headers), else what
+/// differs; a frame whose header cannot be read is skipped here (its load fails later with
+/// its own error).
+fn one_frame_size(frames: &[PathBuf]) -> Result<(), String> {
+    let mut first: Option<(&PathBuf, (u32, u32))> = None;
+    for f in frames {
+        let Ok(size) = image::image_dimensions(f) else { continue };
+        match first {
+            None => first = Some((f, size)),
+            Some((f0, s0)) if s0 != size => {
+                return Err(format!(
+                    "the frames differ in size ({} is {}×{}, {} is {}×{}); a video needs one",
+                    shown(f0),
+                    s0.0,
+                    s0.1,
+                    shown(f),
+                    size.0,
+                    size.1
+                ))
+            }
+            Some(_) => {}
+        }
+    }
+    Ok(())
 }
 
 /// Every output of a frame, then the video's summary and depth video.
@@ -516,16 +562,20 @@ impl Painter {
 
     /// Appends frame `i` to a video file's depth video (started at the first frame).
     fn push_video_frame(&mut self, v: &Video, i: usize, frame: &RgbImage) -> anyhow::Result<()> {
-        let (Some(path), Source::File(info)) = (v.depth_video(), &v.source) else {
-            return Ok(());
+        let Some(path) = v.depth_video() else { return Ok(()) };
+        // A folder: 1000 units per frame at `fps · 1000` units per second (29.97 is exact).
+        let (timescale, rate, duration) = match &v.source {
+            Source::File(info) => {
+                (info.timescale, info.frame_rate(), self.durations.get(i).copied().unwrap_or(1))
+            }
+            Source::Folder(_) => ((v.fps * 1000.0).round().max(1.0) as u32, v.fps, 1000),
         };
         if self.writer.is_none() {
             let (fw, fh) = frame.dimensions();
-            self.writer =
-                Some(VideoWriter::create(&path, fw, fh, info.timescale, info.frame_rate())?);
+            self.writer = Some(VideoWriter::create(&path, fw, fh, timescale, rate)?);
         }
         if let Some(writer) = self.writer.as_mut() {
-            writer.push(frame, self.durations.get(i).copied().unwrap_or(1))?;
+            writer.push(frame, duration)?;
         }
         Ok(())
     }
@@ -947,7 +997,7 @@ fn write_summary(
         (false, _) => "each frame's min-max".to_string(),
     };
     let source = match &v.source {
-        Source::Folder(_) => serde_json::json!({ "kind": "frames" }),
+        Source::Folder(_) => serde_json::json!({ "kind": "frames", "frame_rate": v.fps }),
         Source::File(info) => serde_json::json!({
             "kind": "file",
             "container": info.container,
