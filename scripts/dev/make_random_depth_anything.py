@@ -5,7 +5,7 @@ learning check in docs/fine-tuning.md), not a pretrained checkpoint.
 
     /work/pyref/bin/python scripts/dev/make_random_depth_anything.py --out DIR
         [--hidden 192] [--layers 4] [--heads 3] [--neck 24,48,96,192] [--fusion 32]
-        [--metric --max-depth 20] [--seed 0]
+        [--metric --max-depth 20] [--seed 0] [--head-bias 1.0]
 
 Unlike scripts/reference/bench_torch.py --make-random-model (which rescales the weights so
 that a random forward gives varied outputs, for timing and parity), this keeps
@@ -38,6 +38,14 @@ def main() -> None:
     ap.add_argument("--metric", action="store_true", help="a metric head (sigmoid × --max-depth)")
     ap.add_argument("--max-depth", type=int, default=20, help="the metric head's maximum, whole metres")
     ap.add_argument("--seed", type=int, default=0, help="torch's seed for the initialisation")
+    ap.add_argument(
+        "--head-bias",
+        type=float,
+        default=None,
+        help="set the head's last bias (head.conv3.bias) to this: with transformers' init a relative "
+        "head's output starts near 0, where Adam's first steps can push every pixel below its final "
+        "ReLU for good (a dead head); 1.0 starts it positive",
+    )
     args = ap.parse_args()
     if args.out.exists():
         ap.error(f"{args.out} exists; choose a new folder")
@@ -67,6 +75,9 @@ def main() -> None:
     )
     torch.manual_seed(args.seed)
     model = DepthAnythingForDepthEstimation(cfg).eval()
+    if args.head_bias is not None:
+        with torch.no_grad():
+            model.head.conv3.bias.fill_(args.head_bias)
     args.out.mkdir(parents=True)
     model.save_pretrained(args.out)
     (args.out / "preprocessor_config.json").write_text(json.dumps(PREPROCESSOR_CONFIG, indent=2) + "\n")

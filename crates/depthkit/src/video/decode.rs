@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 
 use image::RgbImage;
 
+use super::info::VideoInfo;
 use crate::{Error, Result};
 
 /// File extensions taken as video files (whatever their content: a `.mp4` that is not one is
@@ -64,39 +65,6 @@ fn container(head: &[u8]) -> Option<&'static str> {
         Some("MPEG transport stream")
     } else {
         None
-    }
-}
-
-/// What a video file holds, known before its first frame is decoded.
-#[derive(Debug, Clone, PartialEq)]
-pub struct VideoInfo {
-    /// `MP4`, or what ffprobe calls the container, with ` (ffmpeg)`.
-    pub container: String,
-    /// `H.264`, or ffprobe's name of the codec.
-    pub codec: String,
-    /// The coded size of the video track, in pixels.
-    pub width: u32,
-    pub height: u32,
-    /// The track's time units per second.
-    pub timescale: u32,
-    /// Every frame's duration in `timescale` units, in presentation order (the gaps between
-    /// presentation times; the last frame keeps its own).
-    pub durations: Vec<u32>,
-}
-
-impl VideoInfo {
-    /// The number of frames (samples of the video track).
-    pub fn frames(&self) -> usize {
-        self.durations.len()
-    }
-
-    /// Frames per second: frames over the track's duration.
-    pub fn frame_rate(&self) -> f64 {
-        let total: u64 = self.durations.iter().map(|&d| u64::from(d)).sum();
-        if total == 0 {
-            return 0.0;
-        }
-        self.frames() as f64 * f64::from(self.timescale) / total as f64
     }
 }
 

@@ -18,7 +18,7 @@ use std::sync::{Arc, Mutex};
 
 use image::RgbImage;
 
-use super::decode::VideoInfo;
+use super::info::VideoInfo;
 use crate::{Error, Result};
 
 /// The environment variable that names the ffmpeg program (or `none`).

@@ -25,14 +25,16 @@ mod decode;
 mod encode;
 mod ffmpeg;
 mod frames;
+mod info;
 mod range;
 mod stabilize;
 pub mod vda;
 
-pub use decode::{is_video_file, VideoInfo, VideoReader, VIDEO_EXTENSIONS};
+pub use decode::{is_video_file, VideoReader, VIDEO_EXTENSIONS};
 pub use encode::VideoWriter;
 pub use ffmpeg::FFMPEG_ENV;
 pub use frames::{list_frames, natural_cmp};
+pub use info::VideoInfo;
 pub use range::{percentiles, RangeTracker};
 pub use stabilize::{FrameFit, Stabilizer, StabilizerConfig};
 pub use vda::VideoDepth;
