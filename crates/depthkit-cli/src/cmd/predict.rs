@@ -194,8 +194,9 @@ pub struct PredictArgs {
     pub align_scale: Option<f64>,
 
     /// Each INPUT is one video: a folder of frames (images, in natural order of their names:
-    /// frame2 before frame10) or a video file (H.264 in MP4 or MOV; a video file is taken as
-    /// a video without --video). Per frame: <stem>.npy, <stem>.png and <stem>_color.png
+    /// frame2 before frame10) or a video file (H.264 in MP4 or MOV; other codecs and
+    /// containers through the ffmpeg program when installed; a video file is taken as a video
+    /// without --video). Per frame: <stem>.npy, <stem>.png and <stem>_color.png
     /// (--color, default spectral), with --png16 and --side-by-side as for images (a video
     /// file's frames are numbered 000000, 000001, ...); per video, video.json (the per-frame
     /// fits, the colour range) and <name>_depth.mp4 (the file's stem or the folder's name):
