@@ -85,9 +85,9 @@ def fnv1a64(s: str) -> int:
     return h
 
 
-def hash_uniform(name: str, n: int) -> np.ndarray:
-    """u_i in [0, 1), f64: splitmix64 finaliser of fnv1a64(name) ^ INIT_SEED + (i + 1) * golden."""
-    key = np.uint64((fnv1a64(name) ^ INIT_SEED) & M64)
+def hash_uniform(name: str, n: int, seed: int = INIT_SEED) -> np.ndarray:
+    """u_i in [0, 1), f64: splitmix64 finaliser of fnv1a64(name) ^ seed + (i + 1) * golden."""
+    key = np.uint64((fnv1a64(name) ^ seed) & M64)
     i = np.arange(1, n + 1, dtype=np.uint64)
     with np.errstate(over="ignore"):
         z = key + i * np.uint64(0x9E3779B97F4A7C15)

@@ -66,6 +66,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from export_depth_anything import input_pattern, mix32, save_sample, sha256  # noqa: E402
+from export_unet_fixtures import hash_uniform as unet_hash_uniform  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = REPO_ROOT / "crates/depthkit/tests/fixtures/video_depth_anything"
@@ -122,7 +123,6 @@ WINDOWED_CASES = {
 }
 STREAMING_CASES = {"streaming_14": (14, 72, 100, 70)}
 
-M64 = (1 << 64) - 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -224,23 +224,9 @@ def depthkit_config(geometry: str) -> dict:
 # hashed weights
 
 
-def fnv1a64(s: str) -> int:
-    h = 0xCBF29CE484222325
-    for b in s.encode():
-        h = ((h ^ b) * 0x100000001B3) & M64
-    return h
-
-
 def hash_uniform(name: str, n: int) -> np.ndarray:
-    """u_i in [0, 1), f64: splitmix64 finaliser of fnv1a64(name) ^ INIT_SEED + (i + 1) * golden."""
-    key = np.uint64((fnv1a64(name) ^ INIT_SEED) & M64)
-    i = np.arange(1, n + 1, dtype=np.uint64)
-    with np.errstate(over="ignore"):
-        z = key + i * np.uint64(0x9E3779B97F4A7C15)
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        z = z ^ (z >> np.uint64(31))
-    return (z >> np.uint64(11)).astype(np.float64) * (2.0**-53)
+    """u_i in [0, 1), f64: export_unet_fixtures.py's hashed uniforms under this script's INIT_SEED."""
+    return unet_hash_uniform(name, n, INIT_SEED)
 
 
 def init_rule(name: str, shape: list[int]) -> tuple[float, float]:

@@ -84,6 +84,17 @@ pub fn read_json_text(path: &Path) -> Result<String> {
     })
 }
 
+/// A `config.json`'s text parsed into `T` and checked by `validate`; the error is a message
+/// without a path (the caller names the file).
+pub fn parse_config<T: serde::de::DeserializeOwned>(
+    text: &str,
+    validate: impl FnOnce(&T) -> std::result::Result<(), String>,
+) -> std::result::Result<T, String> {
+    let cfg: T = serde_json::from_str(text).map_err(|e| format!("invalid JSON: {e}"))?;
+    validate(&cfg)?;
+    Ok(cfg)
+}
+
 /// What [`write_atomic`]'s temporary names carry between the file name and `<pid>-<n>`.
 const TMP_MARK: &str = ".tmp-";
 

@@ -218,9 +218,7 @@ impl DepthAnythingConfig {
 
     /// Parses and validates the text of `config.json`; the error is a message without a path.
     pub fn from_json(text: &str) -> std::result::Result<Self, String> {
-        let cfg: Self = serde_json::from_str(text).map_err(|e| format!("invalid JSON: {e}"))?;
-        cfg.validate()?;
-        Ok(cfg)
+        crate::fsutil::parse_config(text, Self::validate)
     }
 
     /// The backbone configuration (with the fallback applied).

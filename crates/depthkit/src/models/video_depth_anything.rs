@@ -128,9 +128,7 @@ impl VideoDepthAnythingConfig {
 
     /// Parses and validates the text of `config.json`.
     pub fn from_json(text: &str) -> std::result::Result<Self, String> {
-        let cfg: Self = serde_json::from_str(text).map_err(|e| format!("invalid JSON: {e}"))?;
-        cfg.validate()?;
-        Ok(cfg)
+        crate::fsutil::parse_config(text, Self::validate)
     }
 
     /// True when the JSON text is a Video Depth Anything config (its `model_type`).
