@@ -158,6 +158,22 @@ pub enum Variant {
     Large,
 }
 
+impl Variant {
+    /// The size an official checkpoint's file name gives (`vits`, `vitb`, `vitl`, any case).
+    pub fn from_file_name(name: &str) -> Option<Self> {
+        let n = name.to_ascii_lowercase();
+        if n.contains("vits") {
+            Some(Variant::Small)
+        } else if n.contains("vitb") {
+            Some(Variant::Base)
+        } else if n.contains("vitl") {
+            Some(Variant::Large)
+        } else {
+            None
+        }
+    }
+}
+
 impl DepthAnythingConfig {
     /// The configuration of a published variant (`docs/reference/depth-anything-v2.md` §2.1):
     /// relative when `max_depth` is `None`, metric with that maximum otherwise (20 for
@@ -191,15 +207,7 @@ impl DepthAnythingConfig {
     /// name, e.g. `depth_anything_v2_vits.pth` or `depth_anything_v2_metric_hypersim_vitl.pth`.
     pub fn from_original_file_name(name: &str) -> Option<Self> {
         let n = name.to_ascii_lowercase();
-        let variant = if n.contains("vits") {
-            Variant::Small
-        } else if n.contains("vitb") {
-            Variant::Base
-        } else if n.contains("vitl") {
-            Variant::Large
-        } else {
-            return None;
-        };
+        let variant = Variant::from_file_name(&n)?;
         let max_depth = if n.contains("hypersim") || n.contains("indoor") {
             Some(20.0)
         } else if n.contains("vkitti") || n.contains("outdoor") {

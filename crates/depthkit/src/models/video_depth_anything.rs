@@ -108,15 +108,7 @@ impl VideoDepthAnythingConfig {
         if !n.contains("video_depth_anything") {
             return None;
         }
-        let variant = if n.contains("vits") {
-            Variant::Small
-        } else if n.contains("vitb") {
-            Variant::Base
-        } else if n.contains("vitl") {
-            Variant::Large
-        } else {
-            return None;
-        };
+        let variant = Variant::from_file_name(&n)?;
         Some(Self::preset(variant, n.contains("metric")))
     }
 
