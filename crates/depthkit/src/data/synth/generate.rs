@@ -63,6 +63,34 @@ fn generate_views(cfg: &SynthConfig, baseline_m: Option<f32>) -> Result<SynthRep
         stereo::check_baseline(b, &cfg.split)?;
     }
     check_empty_output(&cfg.out)?;
+    let existed = cfg.out.exists();
+    undo_on_error(&cfg.out, existed, write_views(cfg, baseline_m))
+}
+
+/// `result`, after removing everything written into `out` when it is an error: `out` was
+/// checked empty (or absent, `existed` false) before the first file, so nothing in it is
+/// anyone else's, and a failed run leaves no half-written dataset behind.
+pub(super) fn undo_on_error<T>(out: &Path, existed: bool, result: Result<T>) -> Result<T> {
+    if result.is_err() {
+        if existed {
+            if let Ok(entries) = std::fs::read_dir(out) {
+                for e in entries.flatten() {
+                    let p = e.path();
+                    let _ = if p.is_dir() {
+                        std::fs::remove_dir_all(&p)
+                    } else {
+                        std::fs::remove_file(&p)
+                    };
+                }
+            }
+        } else {
+            let _ = std::fs::remove_dir_all(out);
+        }
+    }
+    result
+}
+
+fn write_views(cfg: &SynthConfig, baseline_m: Option<f32>) -> Result<SynthReport> {
     let mut jobs = Vec::with_capacity(cfg.sample_count());
     for &domain in &cfg.domains {
         // DIODE numbers scenes and scans across domains; so do we.
@@ -175,4 +203,34 @@ fn render_stereo_job(
                 job.stem
             ))
         })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A failed run leaves the output as it found it: an empty folder empty, an absent one
+    /// absent; a successful one keeps its files.
+    #[test]
+    fn a_failed_run_removes_what_it_wrote() {
+        let tmp = tempfile::tempdir().unwrap();
+        let write = |out: &Path| {
+            std::fs::create_dir_all(out.join("train/indoors")).unwrap();
+            std::fs::write(out.join("train/indoors/a.png"), b"x").unwrap();
+            std::fs::write(out.join("stereo.json"), b"{}").unwrap();
+        };
+        let failed = || -> Result<()> { Err(Error::dataset("view 3", "a surface in the way")) };
+        let empty = tmp.path().join("empty");
+        std::fs::create_dir(&empty).unwrap();
+        write(&empty);
+        assert!(undo_on_error(&empty, true, failed()).is_err());
+        assert_eq!(std::fs::read_dir(&empty).unwrap().count(), 0);
+        let absent = tmp.path().join("absent");
+        write(&absent);
+        assert!(undo_on_error(&absent, false, failed()).is_err());
+        assert!(!absent.exists());
+        write(&absent);
+        assert!(undo_on_error(&absent, false, Ok(())).is_ok());
+        assert!(absent.join("stereo.json").is_file());
+    }
 }

@@ -115,6 +115,11 @@ struct Job {
 pub fn generate_sequences(cfg: &SequenceConfig) -> Result<SequenceReport> {
     cfg.validate()?;
     super::generate::check_empty_output(&cfg.out)?;
+    let existed = cfg.out.exists();
+    super::generate::undo_on_error(&cfg.out, existed, write_sequences(cfg))
+}
+
+fn write_sequences(cfg: &SequenceConfig) -> Result<SequenceReport> {
     let k = Intrinsics::diode(cfg.width, cfg.height);
     let mut jobs = Vec::new();
     for &domain in &cfg.domains {
