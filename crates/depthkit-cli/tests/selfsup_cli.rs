@@ -54,12 +54,7 @@ fn stereo_run_trains_resumes_predicts_and_evaluates_in_metres() {
     let o = train(&data, &run, &["--epochs", "1"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("from stereo pairs"), "{}", stderr(&o));
-    for f in ["run.json", "metrics.csv", "loss.png", "last/weights.safetensors", "best/state.json"]
-    {
-        assert!(run.join(f).is_file(), "missing {f}");
-    }
-    let info: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    let info = common::assert_run_files(&run);
     let st = &info["config"]["stereo"];
     assert_eq!(st["baseline_m"], 0.1, "{st}");
     assert_eq!(st["rig_width"], 64, "{st}");

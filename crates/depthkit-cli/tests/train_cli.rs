@@ -30,12 +30,7 @@ fn train_resume_refuse_and_predict_with_the_run() {
     let o = train(&flags);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("epoch   1: train loss"), "{}", stderr(&o));
-    for f in ["run.json", "metrics.csv", "loss.png", "last/weights.safetensors", "best/state.json"]
-    {
-        assert!(run.join(f).is_file(), "missing {f}");
-    }
-    let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    let cfg = common::assert_run_files(&run);
     assert_eq!(cfg["config"]["img_size"], 32);
     assert_eq!(cfg["config"]["model"]["encoder"], "resnet18");
     assert_eq!(cfg["config"]["pretrained"], "none");
@@ -123,10 +118,6 @@ fn train_cmd(cwd: &Path, args: &[&std::ffi::OsStr]) -> Command {
     c
 }
 
-fn run_json(run: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap()
-}
-
 /// The entries of `dir` whose names contain `.tmp-` or end in `.old` (leftovers of saves).
 fn leftovers(dir: &Path) -> Vec<String> {
     std::fs::read_dir(dir)
@@ -166,7 +157,7 @@ fn preset_then_config_file_then_flags_and_run_json_records_what_was_used() {
     .output()
     .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
-    let c = &run_json(&run)["config"];
+    let c = &common::run_json(&run)["config"];
     assert_eq!(c["preset"], "tiny", "{c}");
     assert_eq!(c["model"]["encoder"], "resnet18", "{c}");
     assert_eq!(c["model"]["width_scale"], 32, "{c}");
@@ -186,7 +177,7 @@ fn preset_then_config_file_then_flags_and_run_json_records_what_was_used() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
-    let c = &run_json(&run2)["config"];
+    let c = &common::run_json(&run2)["config"];
     assert_eq!(
         (c["preset"].as_str(), c["model"]["encoder"].as_str()),
         (Some("tiny"), Some("resnet18"))
@@ -295,9 +286,10 @@ fn resume_names_a_missing_run_reads_canonical_paths_takes_data_and_checks_the_sp
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
-    let recorded = run_json(&root.join("run"))["config"]["data"].as_str().unwrap().to_string();
+    let recorded =
+        common::run_json(&root.join("run"))["config"]["data"].as_str().unwrap().to_string();
     assert_eq!(Path::new(&recorded), root.join("data").canonicalize().unwrap());
-    assert!(run_json(&root.join("run"))["split_hash"].is_string());
+    assert!(common::run_json(&root.join("run"))["split_hash"].is_string());
     let elsewhere = root.join("elsewhere");
     std::fs::create_dir(&elsewhere).unwrap();
     let o = train_cmd(
@@ -329,7 +321,8 @@ fn resume_names_a_missing_run_reads_canonical_paths_takes_data_and_checks_the_sp
     .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(last_epoch(&root.join("run")), 3);
-    let recorded = run_json(&root.join("run"))["config"]["data"].as_str().unwrap().to_string();
+    let recorded =
+        common::run_json(&root.join("run"))["config"]["data"].as_str().unwrap().to_string();
     assert_eq!(Path::new(&recorded), root.join("moved").canonicalize().unwrap());
 
     // Fewer epochs than the run has done would train nothing: refused, not a silent success.

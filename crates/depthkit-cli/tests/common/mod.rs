@@ -112,3 +112,17 @@ pub fn files_under(dir: &Path) -> Vec<PathBuf> {
     out.sort();
     out
 }
+
+/// A run folder's `run.json`.
+pub fn run_json(run: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap()
+}
+
+/// The files every finished training run holds; returns its `run.json`.
+pub fn assert_run_files(run: &Path) -> serde_json::Value {
+    for f in ["run.json", "metrics.csv", "loss.png", "last/weights.safetensors", "best/state.json"]
+    {
+        assert!(run.join(f).is_file(), "missing {f}");
+    }
+    run_json(run)
+}
