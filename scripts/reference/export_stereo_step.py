@@ -49,7 +49,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import export_selfsup_fixtures  # noqa: E402
 from export_selfsup_fixtures import monodepth_loss  # noqa: E402
-from export_unet_fixtures import INIT_SEED, hash_uniform, init_rule  # noqa: E402
+from export_unet_fixtures import INIT_SEED, hashed_init  # noqa: E402
 from unet_torch import ResNetUNet  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -127,15 +127,7 @@ class DisparityUNet(nn.Module):
 
 def init_model():
     model = DisparityUNet().double()
-    spec = []
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            shape = list(p.shape)
-            offset, scale = init_rule(name, shape)
-            u = hash_uniform(name, p.numel())
-            p.copy_(torch.from_numpy((offset + scale * (2.0 * u - 1.0)).reshape(shape)))
-            spec.append({"name": name, "shape": shape, "offset": offset, "scale": scale})
-    return model, spec
+    return model, hashed_init(model)
 
 
 def pair(rng):

@@ -131,8 +131,8 @@ def stats(t):
     }
 
 
-def init_model():
-    model = ResNetUNet("resnet18", WIDTHS).double()
+def hashed_init(model):
+    """Sets every parameter to offset + scale * (2u - 1) (init_rule, hash_uniform); returns the spec."""
     init_spec = []
     with torch.no_grad():
         for name, p in model.named_parameters():
@@ -141,7 +141,12 @@ def init_model():
             u = hash_uniform(name, p.numel())
             p.copy_(torch.from_numpy((offset + scale * (2.0 * u - 1.0)).reshape(shape)))
             init_spec.append({"name": name, "shape": shape, "offset": offset, "scale": scale})
-    return model, init_spec
+    return init_spec
+
+
+def init_model():
+    model = ResNetUNet("resnet18", WIDTHS).double()
+    return model, hashed_init(model)
 
 
 def main():
