@@ -75,7 +75,7 @@ def grid_cases(rng):
     return out
 
 
-def warp(image, shift):
+def warp(image, shift, padding="zeros"):
     """`image` sampled at x + shift * w along its rows (shift [b, 1, h, w], fractions of w)."""
     b, _, h, w = image.shape
     base_x = torch.tensor([2.0 * x / (w - 1) - 1.0 for x in range(w)], dtype=torch.float64)
@@ -83,7 +83,7 @@ def warp(image, shift):
     gx = shift[:, 0] * (2.0 * w / (w - 1)) + base_x.to(image.dtype).view(1, 1, w)
     gy = base_y.to(image.dtype).view(1, h, 1).expand(b, h, w)
     grid = torch.stack([gx, gy], dim=-1)
-    return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode=padding, align_corners=True)
 
 
 def monodepth_sampler(image, offset):

@@ -49,6 +49,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import export_selfsup_fixtures  # noqa: E402
 from export_selfsup_fixtures import monodepth_loss  # noqa: E402
+from export_selfsup_fixtures import warp as selfsup_warp  # noqa: E402
 from export_unet_fixtures import INIT_SEED, hashed_init  # noqa: E402
 from unet_torch import ResNetUNet  # noqa: E402
 
@@ -69,13 +70,7 @@ PADDING = "border"
 
 def warp(image, shift):
     """export_selfsup_fixtures.warp with PADDING outside the image."""
-    b, _, h, w = image.shape
-    base_x = torch.tensor([2.0 * x / (w - 1) - 1.0 for x in range(w)], dtype=torch.float64)
-    base_y = torch.tensor([2.0 * y / (h - 1) - 1.0 for y in range(h)], dtype=torch.float64)
-    gx = shift[:, 0] * (2.0 * w / (w - 1)) + base_x.to(image.dtype).view(1, 1, w)
-    gy = base_y.to(image.dtype).view(1, h, 1).expand(b, h, w)
-    grid = torch.stack([gx, gy], dim=-1)
-    return F.grid_sample(image, grid, mode="bilinear", padding_mode=PADDING, align_corners=True)
+    return selfsup_warp(image, shift, PADDING)
 
 
 # monodepth_loss looks `warp` up in its module.
