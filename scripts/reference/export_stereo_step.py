@@ -106,13 +106,7 @@ class DisparityUNet(nn.Module):
         self.register_buffer("std", base.std, persistent=False)
 
     def forward(self, x):
-        e = self.encoder
-        x = (x - self.mean) / self.std
-        stem = e.relu(e.bn1(e.conv1(x)))
-        l1 = e.layer1(e.maxpool(stem))
-        l2 = e.layer2(l1)
-        l3 = e.layer3(l2)
-        l4 = e.layer4(l3)
+        stem, l1, l2, l3, l4 = ResNetUNet.encode(self, x)  # the same attribute names
         y, outs = l4, []
         for stage, skip in zip(self.decoder.stages, [l3, l2, l1, stem, None]):
             y = stage(y, skip)

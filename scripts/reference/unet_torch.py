@@ -59,15 +59,18 @@ class ResNetUNet(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, x):
+    def encode(self, x):
+        """The normalised input's encoder features [stem, layer1, ..., layer4]."""
         e = self.encoder
         x = (x - self.mean) / self.std
         stem = e.relu(e.bn1(e.conv1(x)))
         l1 = e.layer1(e.maxpool(stem))
         l2 = e.layer2(l1)
         l3 = e.layer3(l2)
-        l4 = e.layer4(l3)
-        return self.decoder([stem, l1, l2, l3, l4])
+        return [stem, l1, l2, l3, e.layer4(l3)]
+
+    def forward(self, x):
+        return self.decoder(self.encode(x))
 
 
 def huber(d):
