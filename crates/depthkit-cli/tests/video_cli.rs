@@ -336,6 +336,7 @@ fn bad_video_files_fail_with_one_clear_line() {
         assert_eq!(o.status.code(), Some(2), "{}: {err}", input.display());
         assert!(err.contains(want) && err.contains(&*input.to_string_lossy()), "{err}");
         assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+        assert!(!err.contains("  "), "a message without runs of spaces: {err}");
         assert!(!out.exists(), "nothing is written for {}", input.display());
     }
 }

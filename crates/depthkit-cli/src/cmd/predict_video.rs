@@ -49,7 +49,7 @@ pub fn wanted(args: &PredictArgs) -> bool {
 enum Source {
     /// A folder's image files, in natural order.
     Folder(Vec<PathBuf>),
-    /// A video file, as [`VideoReader::open`] found it.
+    /// A video file, as [`VideoReader::probe`] found it.
     File(VideoInfo),
 }
 
@@ -220,7 +220,7 @@ fn plan(args: &PredictArgs) -> anyhow::Result<Vec<Video>> {
                 "{}: --fps sets a folder of frames' rate; a video file keeps its own",
                 shown(input)
             );
-            let info = VideoReader::open(input)?.info().clone();
+            let info = VideoReader::probe(input)?;
             let n = info.frames();
             let digits = (n.saturating_sub(1).max(1).ilog10() as usize + 1).max(6);
             let stems = (0..n).map(|i| format!("{i:0digits$}")).collect();

@@ -100,18 +100,23 @@ impl VideoReader {
                 Ok(VideoReader { info: r.info.clone(), backend: Backend::Native(Box::new(r)) })
             }
             Support::Other(why) => {
-                let Some((ffmpeg, ffprobe)) = super::ffmpeg::programs() else {
-                    return Err(Error::video(
-                        path,
-                        format!(
-                            "{why}; convert it, e.g. ffmpeg -i IN -c:v libx264 OUT.mp4 (with ffmpeg                              installed depthkit reads such files itself)"
-                        ),
-                    ));
-                };
+                let (ffmpeg, ffprobe) = ffmpeg_or_refuse(path, &why)?;
                 let info = super::ffmpeg::probe(&ffprobe, path)?;
                 let r = super::ffmpeg::FfmpegReader::start(&ffmpeg, path, info.width, info.height)?;
                 Ok(VideoReader { info, backend: Backend::Ffmpeg(r) })
             }
+        }
+    }
+
+    /// What [`VideoReader::open`] would find, without starting to decode (for a file that
+    /// needs ffmpeg, only ffprobe runs).
+    ///
+    /// # Errors
+    /// Those of [`VideoReader::open`].
+    pub fn probe(path: &Path) -> Result<VideoInfo> {
+        match support(path)? {
+            Support::Native => Ok(Mp4Reader::open(path)?.info),
+            Support::Other(why) => super::ffmpeg::probe(&ffmpeg_or_refuse(path, &why)?.1, path),
         }
     }
 
@@ -131,6 +136,20 @@ impl VideoReader {
             Backend::Ffmpeg(r) => r.next_frame(),
         }
     }
+}
+
+/// The ffmpeg and ffprobe programs for a file the built-in reader does not take (`why`), or
+/// the refusal that names the format and the conversion.
+fn ffmpeg_or_refuse(path: &Path, why: &str) -> Result<(PathBuf, PathBuf)> {
+    super::ffmpeg::programs().ok_or_else(|| {
+        Error::video(
+            path,
+            format!(
+                "{why}; convert it, e.g. ffmpeg -i IN -c:v libx264 OUT.mp4 (with ffmpeg installed \
+                 depthkit reads such files itself)"
+            ),
+        )
+    })
 }
 
 /// Whether the built-in reader takes `path`: an MP4 (or MOV), not fragmented, with an H.264
