@@ -18,7 +18,7 @@ pub struct Blocking {
     /// The slab of the inner dimension the model asks for (see [`Blocking::slab`] for the
     /// length one product uses).
     pub kc: usize,
-    /// The longest slab whose A and B micro-panels still fit in L1 with one way to spare.
+    /// The longest slab a product's inner dimension is cut into ([`Blocking::slab`]).
     pub kc_max: usize,
     /// Rows per block of A.
     pub mc: usize,
@@ -30,24 +30,24 @@ pub struct Blocking {
 }
 
 impl Blocking {
-    /// The blocking for an `mr × nr` micro-kernel on a CPU with these caches (the BLIS
-    /// analytical model of Low et al., 2016, for `kc`; half of a level for `mc` and `nc`):
+    /// The blocking for an `mr × nr` micro-kernel on a CPU with these caches:
     ///
-    /// - `kc`: an `mr × kc` panel of A and a `kc × nr` panel of B stay in L1 together, in
-    ///   whole ways of the set-associative cache, one way left for C and the stream of
-    ///   loads: A gets `⌊(W − 1)·mr / (mr + nr)⌋` ways (at least one), so
-    ///   `kc = ways_A · (L1d / W) / (4·mr)`. `kc_max`: both panels in `W − 1` ways without
-    ///   rounding to whole ways, the bound a slab may stretch to.
+    /// - `kc`: the `kc × nr` micro-panel of packed B fills the L1d (`kc = L1d / (4·nr)`).
+    ///   Every slab loads and stores each tile of C once, and V2-Small's outputs (8 MB for
+    ///   q/k/v) do not stay in L2 between slabs, so fewer, longer slabs pay less C traffic;
+    ///   A is read in place from row-major activations, one stream per row of the tile, and
+    ///   its lines come from L2 at a few bytes a cycle, so it need not share L1 with B (the
+    ///   BLIS model of Low et al., 2016, which keeps both micro-panels in L1, gave 146–170
+    ///   and measured 4–10 % slower on Zen 2 and Zen 4: docs/performance.md).
+    /// - `kc_max`: `1.5 · kc`, the bound a slab may stretch to rather than add a slab.
     /// - `mc`: the task's `mc × kc` block of A, reused by every B panel, fills a quarter of
-    ///   L2 (the rest: the B panels and C tiles streaming through; A is mostly read in place
-    ///   from row-major activations, rows `lda` apart, so it does not sit in L2 as compactly
-    ///   as a packed block, and smaller blocks give the task grid more tasks per thread).
+    ///   L2 (the rest: the B panels and C tiles streaming through; read in place, rows `lda`
+    ///   apart, A does not sit in L2 as compactly as a packed block, and smaller blocks give
+    ///   the task grid more tasks per thread).
     /// - `nc`: the `kc × nc` slab of packed B fills half of this core's share of the L3.
     pub fn derive(c: &cpu::Caches, mr: usize, nr: usize) -> Blocking {
-        let ways = c.l1d_ways.max(2);
-        let ways_a = ((ways - 1) * mr / (mr + nr)).max(1);
-        let kc = (ways_a * (c.l1d / ways) / (4 * mr)).clamp(32, 1024);
-        let kc_max = ((ways - 1) * (c.l1d / ways) / (4 * (mr + nr))).clamp(kc, 1024);
+        let kc = (c.l1d / (4 * nr)).clamp(32, 1024);
+        let kc_max = (kc + kc / 2).min(1024).max(kc);
         let mc = (c.l2 / 4 / (4 * kc) / mr).max(1) * mr;
         let nc = (c.l3_per_core / 2 / (4 * kc) / nr).clamp(1, 8192 / nr) * nr;
         Blocking { mr, nr, kc, kc_max, mc, nc, balanced: true }
@@ -144,7 +144,8 @@ mod tests {
             ] {
                 let b = Blocking::derive(&c, mr, nr);
                 assert_eq!((b.mr, b.nr), (mr, nr));
-                assert!(4 * b.kc_max * (mr + nr) <= c.l1d && b.kc <= b.kc_max, "{c:?} {b:?}");
+                assert!(4 * b.kc * nr <= c.l1d && b.kc <= b.kc_max, "{c:?} {b:?}");
+                assert!(2 * b.kc_max <= 3 * b.kc, "{c:?} {b:?}");
                 assert!(4 * b.kc * b.mc <= c.l2 / 4 + 4 * b.kc * mr, "{c:?} {b:?}");
                 assert!(b.mc.is_multiple_of(mr) && b.nc.is_multiple_of(nr), "{b:?}");
             }
@@ -152,10 +153,15 @@ mod tests {
             let large = Blocking::derive(&Caches::of(48, 12, 2048, 2), mr, nr);
             assert!(small.kc <= large.kc && small.kc * small.mc <= large.kc * large.mc);
         }
-        // The AVX2 tile on 32 KiB 8-way L1d, 512 KiB L2 (AMD Zen 2 and Zen 3): one way of
-        // L1 for A's 6 rows, 4096 / 24 = 170 steps.
+        // The AVX2 tile on 32 KiB L1d, 512 KiB L2 (AMD Zen 2 and Zen 3): B's 16 columns fill
+        // L1 at 512 steps; a quarter of L2 holds 64 rows of A, 60 in whole tiles.
         let zen3 = Blocking::derive(&Caches::of(32, 8, 512, 2), 6, 16);
-        assert_eq!((zen3.kc, zen3.kc_max, zen3.mc), (170, 325, 192));
+        assert_eq!((zen3.kc, zen3.kc_max, zen3.mc), (512, 768, 60));
+        // The AVX-512 tile on 32 KiB / 1 MiB (Skylake-SP, Zen 4) and 48 KiB / 2 MiB.
+        let skx = Blocking::derive(&Caches::of(32, 8, 1024, 2), 14, 32);
+        assert_eq!((skx.kc, skx.mc), (256, 252));
+        let icx = Blocking::derive(&Caches::of(48, 12, 2048, 2), 14, 32);
+        assert_eq!((icx.kc, icx.mc), (384, 336));
     }
 
     #[test]

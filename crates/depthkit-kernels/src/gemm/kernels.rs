@@ -236,20 +236,32 @@ pub(crate) mod x86 {
         const MR: usize = 6;
         let mut lo = [_mm256_setzero_ps(); MR];
         let mut hi = [_mm256_setzero_ps(); MR];
-        let mut bp = b;
+        // In place, one pointer per row: each step's broadcasts then address `row + 4·p`
+        // with no arithmetic of their own (Zen 2 issues this loop at 4+ instructions a cycle).
+        let rows: [*const f32; MR] =
+            std::array::from_fn(|i| a.wrapping_add(if ROW_MAJOR { i * lda } else { i }));
+        let step = if ROW_MAJOR { 1 } else { MR };
         // SAFETY (whole body): as in `avx512_14x32_impl`, for a 6 × 16 tile.
         unsafe {
             prefetch_tile::<MR, 16>(c, ldc);
-            for p in 0..k {
-                let b0 = _mm256_loadu_ps(bp);
-                let b1 = _mm256_loadu_ps(bp.add(8));
+            let mut fma = |p: usize| {
+                let b0 = _mm256_loadu_ps(b.add(p * 16));
+                let b1 = _mm256_loadu_ps(b.add(p * 16 + 8));
                 for i in 0..MR {
-                    let ap = if ROW_MAJOR { a.add(i * lda + p) } else { a.add(p * MR + i) };
-                    let ai = _mm256_broadcast_ss(&*ap);
+                    let ai = _mm256_broadcast_ss(&*rows[i].add(p * step));
                     lo[i] = _mm256_fmadd_ps(ai, b0, lo[i]);
                     hi[i] = _mm256_fmadd_ps(ai, b1, hi[i]);
                 }
-                bp = bp.add(16);
+            };
+            // Two steps a trip halves the loop's own instructions.
+            let mut p = 0;
+            while p + 2 <= k {
+                fma(p);
+                fma(p + 1);
+                p += 2;
+            }
+            if p < k {
+                fma(p);
             }
             store_tile_avx2(c, ldc, &lo, &hi, accumulate);
         }
@@ -266,11 +278,16 @@ pub(crate) mod x86 {
     unsafe fn prefetch_tile<const MR: usize, const NR: usize>(c: *const f32, ldc: usize) {
         for i in 0..MR {
             let row = c.wrapping_add(i * ldc);
-            // A row of NR floats spans at most NR / 16 + 1 lines of 64 bytes.
-            for j in (0..NR).step_by(16).chain([NR - 1]) {
+            // A row of NR floats spans at most NR / 16 + 1 lines of 64 bytes. (Plain counted
+            // loops, which unroll; an iterator chain here compiled to a loop with branches.)
+            let mut j = 0;
+            while j < NR {
                 // SAFETY: a prefetch is a hint; any address is allowed.
                 unsafe { _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(j).cast()) };
+                j += 16;
             }
+            // SAFETY: as above.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(NR - 1).cast()) };
         }
     }
 
