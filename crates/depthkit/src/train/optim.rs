@@ -175,10 +175,7 @@ impl Adam {
         for slot in &mut self.slots {
             let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
             let g = g.detach();
-            if let Some((w, m, v)) = fused_f32(slot, &g, c, lr, alpha)? {
-                slot.var.set(&w)?;
-                slot.m = m;
-                slot.v = v;
+            if fused_f32(slot, &g, c, lr, alpha)? {
                 continue;
             }
             let mut w = slot.var.as_detached_tensor();
@@ -228,6 +225,8 @@ pub trait Optimizer {
     /// One step from the gradients in `grads`.
     fn step(&mut self, grads: &GradStore) -> Result<()>;
     /// The state as named tensors, for a checkpoint (the step count is [`Self::iterations`]).
+    /// They share storage with the optimiser's moments, which the CPU's f32 steps update in
+    /// place: write them out before the next step.
     fn state_tensors(&self) -> HashMap<String, Tensor>;
     /// Restores a state saved by [`Self::state_tensors`] and the step count.
     fn load_state(&mut self, tensors: &HashMap<String, Tensor>, iterations: u64) -> Result<()>;
@@ -341,10 +340,7 @@ impl Optimizer for AdamW {
                 bc2_sqrt,
                 eps: c.eps,
             };
-            if let Some((w, m, v)) = adamw_fused_f32(slot, &g, k)? {
-                slot.var.set(&w)?;
-                slot.m = m;
-                slot.v = v;
+            if adamw_fused_f32(slot, &g, k)? {
                 continue;
             }
             let w = (slot.var.as_detached_tensor() * k.decay)?;
@@ -385,11 +381,7 @@ struct StepConstants {
 
 /// [`AdamW::step`]'s update element by element in one pass for f32 tensors on the CPU, in
 /// torch's order of operations (`None` elsewhere).
-fn adamw_fused_f32(
-    slot: &Slot,
-    g: &Tensor,
-    k: StepConstants,
-) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+fn adamw_fused_f32(slot: &Slot, g: &Tensor, k: StepConstants) -> Result<bool> {
     let (decay, b1, beta2, b2) = (k.decay as f32, k.b1 as f32, k.beta2 as f32, k.b2 as f32);
     let (step_size, bc2_sqrt, eps) = (k.step_size as f32, k.bc2_sqrt as f32, k.eps as f32);
     fused_update(slot, g, |w, g, m, v| {
@@ -402,13 +394,7 @@ fn adamw_fused_f32(
 
 /// The same update as [`Adam::step`]'s tensor ops, element by element in one pass, for f32
 /// tensors on the CPU (`None` elsewhere): three allocations per parameter instead of a dozen.
-fn fused_f32(
-    slot: &Slot,
-    g: &Tensor,
-    c: AdamConfig,
-    lr: f64,
-    alpha: f64,
-) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+fn fused_f32(slot: &Slot, g: &Tensor, c: AdamConfig, lr: f64, alpha: f64) -> Result<bool> {
     let (b1, b2) = ((1.0 - c.beta1) as f32, (1.0 - c.beta2) as f32);
     let (decay, alpha, eps) = ((c.weight_decay * lr) as f32, alpha as f32, c.eps as f32);
     fused_update(slot, g, |w, g, m, v| {
@@ -419,52 +405,68 @@ fn fused_f32(
     })
 }
 
-/// New `(weight, m, v)` of `slot` from its gradient `g`, one `update(w, g, m, v)` per element
-/// in parallel chunks, for f32 tensors on the CPU; `None` elsewhere (the caller's tensor ops).
+/// `slot`'s weight and moments updated in place from its gradient `g`, one `update(w, g, m,
+/// v)` per element in parallel chunks, for contiguous f32 tensors on the CPU; `false`
+/// elsewhere (the caller's tensor ops). In place, the step reads four arrays and writes three
+/// once; new tensors would be zero-filled, fault in fresh pages for every parameter each step,
+/// and `Var::set` would copy the weights once more.
 fn fused_update(
     slot: &Slot,
     g: &Tensor,
     update: impl Fn(f32, f32, f32, f32) -> (f32, f32, f32) + Sync,
-) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+) -> Result<bool> {
     use crate::ops::matmul::with_cpu_slice;
     use candle::DType;
     use rayon::prelude::*;
-    let w = slot.var.as_detached_tensor();
-    let all_f32 = [&w, g, &slot.m, &slot.v].iter().all(|t| t.dtype() == DType::F32);
-    if !all_f32 || !matches!(w.device(), candle::Device::Cpu) || g.shape() != w.shape() {
-        return Ok(None);
+    let w = slot.var.as_tensor();
+    let plain = |t: &Tensor| {
+        t.dtype() == DType::F32
+            && matches!(t.device(), candle::Device::Cpu)
+            && t.is_contiguous()
+            && t.shape() == w.shape()
+    };
+    if ![w, g, &slot.m, &slot.v].into_iter().all(plain) {
+        return Ok(false);
     }
-    let (w, g, m, v) =
-        (w.contiguous()?, g.contiguous()?, slot.m.contiguous()?, slot.v.contiguous()?);
-    let n = w.elem_count();
-    let (mut w2, mut m2, mut v2) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
-    with_cpu_slice(&w, |w: &[f32]| {
-        with_cpu_slice(&g, |g: &[f32]| {
-            with_cpu_slice(&m, |m: &[f32]| {
-                with_cpu_slice(&v, |v: &[f32]| {
+    let g = g.contiguous()?;
+    with_cpu_slice(&g, |g: &[f32]| {
+        in_place(&slot.m, &mut |m: &mut [f32]| {
+            in_place(&slot.v, &mut |v: &mut [f32]| {
+                in_place(w, &mut |w: &mut [f32]| {
                     const CHUNK: usize = 1 << 14;
-                    w2.par_chunks_mut(CHUNK)
-                        .zip(m2.par_chunks_mut(CHUNK))
-                        .zip(v2.par_chunks_mut(CHUNK))
-                        .enumerate()
-                        .for_each(|(i, ((wo, mo), vo))| {
-                            let r = i * CHUNK..i * CHUNK + wo.len();
-                            let (w, g, m, v) = (&w[r.clone()], &g[r.clone()], &m[r.clone()], &v[r]);
-                            for j in 0..wo.len() {
-                                (wo[j], mo[j], vo[j]) = update(w[j], g[j], m[j], v[j]);
+                    w.par_chunks_mut(CHUNK)
+                        .zip(m.par_chunks_mut(CHUNK))
+                        .zip(v.par_chunks_mut(CHUNK))
+                        .zip(g.par_chunks(CHUNK))
+                        .for_each(|(((w, m), v), g)| {
+                            for j in 0..w.len() {
+                                (w[j], m[j], v[j]) = update(w[j], g[j], m[j], v[j]);
                             }
-                        })
+                        });
+                    Ok(())
                 })
             })
         })
-    })????;
-    let shape = w.shape();
-    let dev = w.device();
-    Ok(Some((
-        Tensor::from_vec(w2, shape, dev)?,
-        Tensor::from_vec(m2, shape, dev)?,
-        Tensor::from_vec(v2, shape, dev)?,
-    )))
+    })??;
+    Ok(true)
+}
+
+/// Runs `f` on the values of a contiguous f32 CPU tensor, mutably and in its own storage
+/// (candle's in-place op: the storage is locked for writing, so nothing reads it meanwhile).
+fn in_place(t: &Tensor, f: &mut dyn FnMut(&mut [f32]) -> candle::Result<()>) -> candle::Result<()> {
+    struct Op<'a>(std::cell::RefCell<&'a mut dyn FnMut(&mut [f32]) -> candle::Result<()>>);
+    impl candle::InplaceOp1 for Op<'_> {
+        fn name(&self) -> &'static str {
+            "optimiser-step"
+        }
+        fn cpu_fwd(&self, s: &mut candle::CpuStorage, l: &candle::Layout) -> candle::Result<()> {
+            let (candle::CpuStorage::F32(data), Some((a, b))) = (s, l.contiguous_offsets()) else {
+                candle::bail!("optimiser step: a contiguous f32 tensor expected")
+            };
+            (self.0.borrow_mut())(&mut data[a..b])
+        }
+    }
+    t.inplace_op1(&Op(std::cell::RefCell::new(f)))
 }
 
 /// The moments of `slots` as named tensors (`<prefix>.m.<name>`, `<prefix>.v.<name>`).
@@ -503,7 +505,8 @@ fn restore_moments<'a>(
                     s.var.shape()
                 )));
             }
-            Ok(t.to_device(s.var.device())?.to_dtype(s.var.dtype())?)
+            // A copy of its own: the steps update the moments in place.
+            Ok(t.to_device(s.var.device())?.to_dtype(s.var.dtype())?.contiguous()?.copy()?)
         };
         restored
             .push((get(format!("{prefix}.m.{}", s.name))?, get(format!("{prefix}.v.{}", s.name))?));
