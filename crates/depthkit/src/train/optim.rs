@@ -451,11 +451,14 @@ fn fused_update(
     Ok(true)
 }
 
+/// What [`in_place`] runs on a tensor's values.
+type SliceFn<'a> = dyn FnMut(&mut [f32]) -> candle::Result<()> + 'a;
+
 /// Runs `f` on the values of a contiguous f32 CPU tensor, mutably and in its own storage
 /// (candle's in-place op: the storage is locked for writing, so nothing reads it meanwhile).
-fn in_place(t: &Tensor, f: &mut dyn FnMut(&mut [f32]) -> candle::Result<()>) -> candle::Result<()> {
-    struct Op<'a>(std::cell::RefCell<&'a mut dyn FnMut(&mut [f32]) -> candle::Result<()>>);
-    impl candle::InplaceOp1 for Op<'_> {
+fn in_place(t: &Tensor, f: &mut SliceFn<'_>) -> candle::Result<()> {
+    struct Op<'a, 'b>(std::cell::RefCell<&'a mut SliceFn<'b>>);
+    impl candle::InplaceOp1 for Op<'_, '_> {
         fn name(&self) -> &'static str {
             "optimiser-step"
         }
