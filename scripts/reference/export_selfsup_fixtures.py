@@ -124,17 +124,25 @@ def smoothness(disp, img):
     return (gx(disp) * wx).abs().mean() + (gy(disp) * wy).abs().mean()
 
 
-def monodepth_loss(left, right, disp_l, disp_r):
+def monodepth_loss(left, right, disp_l, disp_r, full_res=False):
+    """Monodepth's loss; with full_res, Monodepth2's multi-scale estimation (ICCV 2019, 3.3):
+    each coarser disparity resized bilinearly (align_corners=False) to the images' size before
+    the warps, so appearance and left-right are scored there; smoothness stays at its scale."""
     ap, ds, lr = [], [], []
+    h, w = left.shape[-2:]
     for dl, dr, r in zip(disp_l, disp_r, FACTORS):
         il = left if r == 1 else F.avg_pool2d(left, r)
         ir = right if r == 1 else F.avg_pool2d(right, r)
+        dl_s, dr_s, il_s, ir_s = dl, dr, il, ir
+        if full_res and r > 1:
+            up = lambda d: F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False)
+            dl, dr, il, ir = up(dl), up(dr), left, right
         left_est = warp(ir, -dl)
         right_est = warp(il, dr)
         for est, tgt in [(left_est, il), (right_est, ir)]:
             ap.append(ALPHA * dssim(est, tgt).mean() + (1 - ALPHA) * (est - tgt).abs().mean())
-        ds.append(smoothness(dl, il) / r)
-        ds.append(smoothness(dr, ir) / r)
+        ds.append(smoothness(dl_s, il_s) / r)
+        ds.append(smoothness(dr_s, ir_s) / r)
         lr.append((warp(dr, -dl) - dl).abs().mean())
         lr.append((warp(dl, dr) - dr).abs().mean())
     ap, ds, lr = sum(ap), sum(ds), sum(lr)

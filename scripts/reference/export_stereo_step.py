@@ -18,7 +18,10 @@ with noise), in train mode (BatchNorm batch statistics), this records:
     the gradient of every parameter;
   * float32: the loss and its terms, from the same initial state rounded to float32
     (gradients are checked in float64 only: a ReLU input within float32 noise of its kink
-    flips single gradient elements, see export_unet_fixtures.py).
+    flips single gradient elements, see export_unet_fixtures.py);
+  * under `full_res` (tensors `full_res.grad.*`): the loss, its terms and the gradients of the
+    same step with the trainer's "full_res_scales" (Monodepth2's multi-scale estimation: the
+    coarser disparities resized bilinearly to 64 x 64 before the warps).
 
 Initial parameters are the hash of export_unet_fixtures.py (`hash_uniform`, `init_rule`), a
 pure function of (name, index) that the Rust test recomputes; BatchNorm running statistics
@@ -134,11 +137,11 @@ def pair(rng):
     return left, right
 
 
-def step(model, left, right):
+def step(model, left, right, full_res=False):
     disps = model(left)
     dl = [d[:, 0:1] for d in disps]
     dr = [d[:, 1:2] for d in disps]
-    total, ap, ds, lr = monodepth_loss(left, right, dl, dr)
+    total, ap, ds, lr = monodepth_loss(left, right, dl, dr, full_res=full_res)
     return disps, torch.stack([total, ap, ds, lr])
 
 
@@ -167,6 +170,15 @@ def main():
     disps, terms = step(model, left32.double(), right32.double())
     terms[0].backward()
     grads = {n: p.grad.detach().clone() for n, p in model.named_parameters()}
+    # The same step with every scale scored at full resolution (the trainer's
+    # "full_res_scales"); a train-mode forward does not read the running statistics that the
+    # first one updated.
+    with torch.no_grad():
+        _, terms32_full = step(m32, left32, right32, full_res=True)
+    model.zero_grad()
+    _, terms_full = step(model, left32.double(), right32.double(), full_res=True)
+    terms_full[0].backward()
+    grads_full = {n: p.grad.detach().clone() for n, p in model.named_parameters()}
 
     tensors = {"left": left32, "right": right32}
     # Scales 1/2 to 1/8 in full; the full-resolution map (128 KiB) by its statistics.
@@ -174,6 +186,7 @@ def main():
         tensors[f"disp.{i}"] = d.detach()
     for n in SELECTED:
         tensors[f"grad.{n}"] = grads[n]
+        tensors[f"full_res.grad.{n}"] = grads_full[n]
     if args.out.exists():
         shutil.rmtree(args.out)
     args.out.mkdir(parents=True)
@@ -205,6 +218,11 @@ def main():
         "disp0_stats": stats(disps[0]),
         "selected": SELECTED,
         "grad_stats": {n: stats(g) for n, g in grads.items()},
+        "full_res": {
+            "loss_f64": dict(zip(names, terms_full.detach().tolist())),
+            "loss_f32": dict(zip(names, terms32_full.tolist())),
+            "grad_stats": {n: stats(g) for n, g in grads_full.items()},
+        },
         "files_sha256": {path.name: hashlib.sha256(path.read_bytes()).hexdigest()},
     }
     (args.out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")

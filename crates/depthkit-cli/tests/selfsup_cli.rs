@@ -51,11 +51,14 @@ fn stereo_run_trains_resumes_predicts_and_evaluates_in_metres() {
     let dir = tempfile::tempdir().unwrap();
     let data = stereo_dataset(dir.path(), true);
     let run = dir.path().join("run");
-    let o = train(&data, &run, &["--epochs", "1"]);
+    // Monodepth2's full-resolution scoring of every scale (the resume below reads it back).
+    let o = train(&data, &run, &["--epochs", "1", "--full-res-scales"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("from stereo pairs"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("scored at full resolution"), "{}", stderr(&o));
     let info = common::assert_run_files(&run);
     let st = &info["config"]["stereo"];
+    assert_eq!(st["full_res_scales"], true, "{st}");
     assert_eq!(st["baseline_m"], 0.1, "{st}");
     assert_eq!(st["rig_width"], 64, "{st}");
     assert!(st["fx"].as_f64().unwrap() > 50.0, "{st}");
@@ -154,6 +157,16 @@ fn bad_stereo_datasets_are_refused_before_any_work() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--max-disp"), "{}", stderr(&o));
+    let o = depthkit(args![
+        "train",
+        "--data",
+        data,
+        "--out",
+        dir.path().join("x"),
+        "--full-res-scales"
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--full-res-scales"), "{}", stderr(&o));
 }
 
 fn walk(dir: &Path) -> Vec<PathBuf> {

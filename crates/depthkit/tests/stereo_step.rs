@@ -65,8 +65,14 @@ fn parity_model(m: &Value, dtype: DType) -> (DisparityUNet, VarMap) {
     (model, varmap)
 }
 
-/// The trainer's objective on the fixture's batch: the loss and its terms' total.
-fn step(model: &DisparityUNet, e: &HashMap<String, Tensor>, dtype: DType) -> (Vec<Tensor>, Tensor) {
+/// The trainer's objective on the fixture's batch: the loss and its terms' total. `full_res`:
+/// the configuration's `full_res_scales` (the fixture's `full_res` part).
+fn step(
+    model: &DisparityUNet,
+    e: &HashMap<String, Tensor>,
+    dtype: DType,
+    full_res: bool,
+) -> (Vec<Tensor>, Tensor) {
     let left = e["left"].to_dtype(dtype).unwrap();
     let right = e["right"].to_dtype(dtype).unwrap();
     let disps = model.forward_t(&left, true).unwrap();
@@ -82,7 +88,8 @@ fn step(model: &DisparityUNet, e: &HashMap<String, Tensor>, dtype: DType) -> (Ve
     };
     let out = ModelOutput { pred: disps[0].narrow(1, 0, 1).unwrap(), extra: disps.clone() };
     // The trainer's defaults (border padding in the warps: the fixture's `warp_padding`).
-    let objective = StereoObjective { weights: StereoTrainConfig::default().weights() };
+    let config = StereoTrainConfig { full_res_scales: full_res, ..StereoTrainConfig::default() };
+    let objective = StereoObjective { weights: config.weights() };
     let loss = objective.batch_loss(&out, &batch).unwrap();
     (disps, loss)
 }
@@ -96,11 +103,13 @@ fn f32_loss_matches_pytorch() {
     let m = common::manifest("stereo_step");
     let e = load();
     let (model, _) = parity_model(&m, DType::F32);
-    let (_, loss) = step(&model, &e, DType::F32);
-    let l = f64::from(loss.to_scalar::<f32>().unwrap());
-    let err = rel(l, m["loss_f32"]["total"].as_f64().unwrap());
-    eprintln!("f32 loss {l}: relative error {err:e}");
-    assert!(err <= TOL_F32, "f32 loss relative error {err}");
+    for (full_res, want) in [(false, &m["loss_f32"]), (true, &m["full_res"]["loss_f32"])] {
+        let (_, loss) = step(&model, &e, DType::F32, full_res);
+        let l = f64::from(loss.to_scalar::<f32>().unwrap());
+        let err = rel(l, want["total"].as_f64().unwrap());
+        eprintln!("f32 loss (full_res_scales {full_res}) {l}: relative error {err:e}");
+        assert!(err <= TOL_F32, "f32 loss (full_res_scales {full_res}) relative error {err}");
+    }
 }
 
 #[test]
@@ -109,7 +118,7 @@ fn one_stereo_training_step_matches_pytorch() {
     let e = load();
     assert_eq!(m["warp_padding"], "border", "the fixture of the trainer's default warp");
     let (model, varmap) = parity_model(&m, DType::F64);
-    let (disps, loss) = step(&model, &e, DType::F64);
+    let (disps, loss) = step(&model, &e, DType::F64, false);
     // Scales ½ to ⅛ in full, the full-resolution map by its statistics.
     let mut worst = 0f64;
     for (i, d) in disps.iter().enumerate().skip(1) {
@@ -132,6 +141,42 @@ fn one_stereo_training_step_matches_pytorch() {
     let grads = loss.backward().unwrap();
     let vars = trainable_vars(&varmap).unwrap();
     let (selected, all) = common::gradient_errors(&m, &e, &vars, &grads);
+    eprintln!("selected gradients: worst relative error {:e} ({})", selected.0, selected.1);
+    assert!(selected.0 <= TOL_F64, "gradient {} relative error {}", selected.1, selected.0);
+    eprintln!(
+        "all {} gradients (L1, L2): worst relative error {:e} ({})",
+        vars.len(),
+        all.0,
+        all.1
+    );
+    assert!(all.0 <= TOL_F64, "gradient norm of {} relative error {}", all.1, all.0);
+}
+
+/// The same step with `full_res_scales` (Monodepth2's multi-scale estimation): the coarser
+/// disparities resized to the images' size before the warps, through the resize's gradient.
+#[test]
+fn one_stereo_training_step_with_full_res_scales_matches_pytorch() {
+    let m = common::manifest("stereo_step");
+    let e = load();
+    let (model, varmap) = parity_model(&m, DType::F64);
+    let (_, loss) = step(&model, &e, DType::F64, true);
+    let want = &m["full_res"];
+    let l = loss.to_scalar::<f64>().unwrap();
+    let err = rel(l, want["loss_f64"]["total"].as_f64().unwrap());
+    eprintln!("f64 loss {l}: relative error {err:e}");
+    assert!(err <= TOL_F64, "f64 loss relative error {err}");
+    // Against the default step's, so that the option is seen to change the loss.
+    assert!(rel(l, m["loss_f64"]["total"].as_f64().unwrap()) > 1e-3);
+
+    let grads = loss.backward().unwrap();
+    let vars = trainable_vars(&varmap).unwrap();
+    // The full-resolution part in the layout `gradient_errors` reads.
+    let sub = serde_json::json!({"selected": m["selected"], "grad_stats": want["grad_stats"]});
+    let expected: HashMap<String, Tensor> = e
+        .iter()
+        .filter_map(|(k, v)| Some((k.strip_prefix("full_res.")?.to_string(), v.clone())))
+        .collect();
+    let (selected, all) = common::gradient_errors(&sub, &expected, &vars, &grads);
     eprintln!("selected gradients: worst relative error {:e} ({})", selected.0, selected.1);
     assert!(selected.0 <= TOL_F64, "gradient {} relative error {}", selected.1, selected.0);
     eprintln!(

@@ -149,6 +149,16 @@ pub struct TrainArgs {
     #[arg(long, value_name = "FRACTION")]
     pub max_disp: Option<f64>,
 
+    /// With --supervision stereo: score every disparity scale at the training size
+    /// (Monodepth2's multi-scale estimation): the ½, ¼ and ⅛ disparities are resized
+    /// bilinearly to the images' size before the warps, so their appearance and left-right
+    /// terms compare full-resolution images; the smoothness stays at each scale. Default:
+    /// each scale scored at its own size, as Monodepth. The other loss settings are the
+    /// "stereo" object of a --config file: scales, alpha, smoothness, left_right, smooth_y,
+    /// border_padding, full_res_scales (docs/self-supervised.md).
+    #[arg(long)]
+    pub full_res_scales: bool,
+
     /// Average the loss over all pixels, as the tutorial does (default: valid pixels only).
     #[arg(long)]
     pub loss_all_pixels: bool,
@@ -281,6 +291,7 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
             ("--model", args.model.is_some()),
             ("--supervision", args.supervision.is_some()),
             ("--max-disp", args.max_disp.is_some()),
+            ("--full-res-scales", args.full_res_scales),
         ];
         let given: Vec<&str> = ignored.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
         anyhow::ensure!(
@@ -327,6 +338,10 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         args.max_disp.is_none() || stereo,
         "--max-disp sets the disparity heads of --supervision stereo"
     );
+    anyhow::ensure!(
+        !args.full_res_scales || stereo,
+        "--full-res-scales sets the loss of --supervision stereo"
+    );
     let mut cfg = match (&args.config, &args.model) {
         (Some(path), _) => TrainConfig::from_json_file_with(path, preset)?,
         (None, Some(model)) => TrainConfig::fine_tune(model),
@@ -363,6 +378,9 @@ pub fn resolve_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         Some(SupervisionArg::Stereo) => {
             let st = cfg.stereo.get_or_insert_with(Default::default);
             set_opt(&mut st.max_disp, args.max_disp);
+            if args.full_res_scales {
+                st.full_res_scales = true;
+            }
         }
         Some(SupervisionArg::Depth) => cfg.stereo = None,
         None => {}
@@ -437,11 +455,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<Outcome> {
     } else if let Some(st) = &cfg.stereo {
         eprintln!(
             "training {} + U-Net (widths / {}) from stereo pairs (disparity ≤ {} of the width, \
-             {} scales) at {}², batch {}, {} epochs, pretrained: {} → {}",
+             {} scales{}) at {}², batch {}, {} epochs, pretrained: {} → {}",
             cfg.model.encoder.name(),
             cfg.model.width_scale,
             st.max_disp,
             st.scales,
+            if st.full_res_scales { ", each scored at full resolution" } else { "" },
             cfg.img_size,
             cfg.batch_size,
             cfg.epochs,

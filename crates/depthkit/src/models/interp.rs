@@ -114,7 +114,7 @@ pub(crate) fn upsample_bilinear_ac_by_matrices(
     out_w: usize,
 ) -> candle::Result<candle::Tensor> {
     use candle::{DType, Tensor};
-    let (b, c, h, w) = x.dims4()?;
+    let (_, _, h, w) = x.dims4()?;
     if h == 0 || w == 0 || out_h == 0 || out_w == 0 {
         candle::bail!("upsample_bilinear_ac: {:?} to {out_h}×{out_w}", x.dims())
     }
@@ -129,12 +129,66 @@ pub(crate) fn upsample_bilinear_ac_by_matrices(
             dt => candle::bail!("upsample_bilinear_ac: no resize for {dt:?}"),
         }
     };
-    let (my, mx) = (matrix(h, out_h)?, matrix(w, out_w)?);
+    separable(x, &matrix(h, out_h)?, &matrix(w, out_w)?)
+}
+
+/// `My · x · Mxᵀ` per plane of `x` `[b, c, h, w]`, with `my` `[h', h]` and `mx` `[w', w]`:
+/// candle's matmuls, so it differentiates on any device.
+fn separable(
+    x: &candle::Tensor,
+    my: &candle::Tensor,
+    mx: &candle::Tensor,
+) -> candle::Result<candle::Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let (out_h, out_w) = (my.dim(0)?, mx.dim(0)?);
     // Along x: [B·C·H, W] · Mxᵀ → [B·C, H, W']; along y on the transposed planes.
     let y = x.contiguous()?.reshape((b * c * h, w))?.matmul(&mx.t()?)?;
     let y = y.reshape((b * c, h, out_w))?.transpose(1, 2)?.contiguous()?;
     let y = y.reshape((b * c * out_w, h))?.matmul(&my.t()?)?;
     y.reshape((b, c, out_w, out_h))?.transpose(2, 3)?.contiguous()
+}
+
+/// One output coordinate of a bilinear `align_corners = False` resize (half-pixel centres:
+/// output pixel `j` at input coordinate `(j + ½) · n_in / n_out − ½`, clamped to the first
+/// pixel, as PyTorch's), in f64: the two inputs and their weights.
+fn bilinear_half_pixel_tap(n_in: usize, n_out: usize, dst: usize) -> Tap<f64> {
+    let src = (n_in as f64 / n_out as f64 * (dst as f64 + 0.5) - 0.5).max(0.0);
+    let x0 = (src.floor() as usize).min(n_in - 1);
+    let x1 = if x0 + 1 < n_in { x0 + 1 } else { x0 };
+    let l1 = (src - x0 as f64).clamp(0.0, 1.0);
+    (x0, x1, 1.0 - l1, l1)
+}
+
+/// `F.interpolate(x, size, mode="bilinear", align_corners=False)` for a `[b, c, h, w]` tensor,
+/// differentiable on any device (the two axes' dense weight matrices and candle's matmuls):
+/// Monodepth2's upsampling of each scale's disparity to the input size. The weights are
+/// computed in f64 (for the integer factors of a disparity pyramid they are exact in f32 too).
+///
+/// # Errors
+/// On an empty input or output, or a dtype other than f16, bf16, f32 or f64.
+pub fn resize_bilinear_half_pixel(
+    x: &candle::Tensor,
+    out_h: usize,
+    out_w: usize,
+) -> candle::Result<candle::Tensor> {
+    use candle::{DType, Tensor};
+    let (_, _, h, w) = x.dims4()?;
+    if h == 0 || w == 0 || out_h == 0 || out_w == 0 {
+        candle::bail!("resize_bilinear_half_pixel: {:?} to {out_h}×{out_w}", x.dims())
+    }
+    if !matches!(x.dtype(), DType::F16 | DType::BF16 | DType::F32 | DType::F64) {
+        candle::bail!("resize_bilinear_half_pixel: no resize for {:?}", x.dtype())
+    }
+    let matrix = |n_in: usize, n_out: usize| -> candle::Result<Tensor> {
+        let mut m = vec![0f64; n_out * n_in];
+        for o in 0..n_out {
+            let (x0, x1, w0, w1) = bilinear_half_pixel_tap(n_in, n_out, o);
+            m[o * n_in + x0] += w0;
+            m[o * n_in + x1] += w1;
+        }
+        Tensor::from_vec(m, (n_out, n_in), x.device())?.to_dtype(x.dtype())
+    };
+    separable(x, &matrix(h, out_h)?, &matrix(w, out_w)?)
 }
 
 /// The dense `[n_out, n_in]` matrix (row-major) of one axis of the resize, from `T`'s taps.
@@ -470,6 +524,36 @@ mod tests {
             let (a, b) = (tracked.flatten_all().unwrap(), plain.flatten_all().unwrap());
             assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
         }
+    }
+
+    /// PyTorch's `align_corners=False` values (`F.interpolate([[0, 1]], size=4)` is
+    /// `[0, 0.25, 0.75, 1]`; ×2 of `[a, b, c]` blends in quarters and repeats the ends), a
+    /// constant kept, and the gradient the transposed map.
+    #[test]
+    fn half_pixel_bilinear_is_torchs_default_resize() {
+        use candle::{Device, Tensor, Var};
+        let dev = Device::Cpu;
+        let x = Tensor::new(&[[[[0f64, 1.0]]]], &dev).unwrap();
+        let y = resize_bilinear_half_pixel(&x, 1, 4).unwrap().flatten_all().unwrap();
+        assert_eq!(y.to_vec1::<f64>().unwrap(), [0.0, 0.25, 0.75, 1.0]);
+        let (a, b, c) = (1.0, 3.0, 11.0);
+        let x = Tensor::new(&[[[[a, b, c], [a, b, c]]]], &dev).unwrap();
+        let y = resize_bilinear_half_pixel(&x, 4, 6).unwrap();
+        let want = [a, 0.75 * a + 0.25 * b, 0.25 * a + 0.75 * b, 0.75 * b + 0.25 * c];
+        let want = [&want[..], &[0.25 * b + 0.75 * c, c]].concat();
+        for row in y.squeeze(0).unwrap().squeeze(0).unwrap().to_vec2::<f64>().unwrap() {
+            assert_eq!(row, want);
+        }
+        let ones = Tensor::ones((2, 1, 3, 4), candle::DType::F32, &dev).unwrap();
+        let up = resize_bilinear_half_pixel(&ones, 24, 32).unwrap();
+        assert_eq!(up.min_all().unwrap().to_scalar::<f32>().unwrap(), 1.0);
+        assert_eq!(up.max_all().unwrap().to_scalar::<f32>().unwrap(), 1.0);
+        // d/dx of Σ u·resize(x) is resizeᵀ u: here u = 1 at output 1 of 4 (weights ¾, ¼).
+        let v = Var::from_tensor(&Tensor::new(&[[[[0f64, 1.0]]]], &dev).unwrap()).unwrap();
+        let u = Tensor::new(&[[[[0f64, 1.0, 0.0, 0.0]]]], &dev).unwrap();
+        let l = (resize_bilinear_half_pixel(&v, 1, 4).unwrap() * u).unwrap().sum_all().unwrap();
+        let g = l.backward().unwrap().get(&v).unwrap().flatten_all().unwrap();
+        assert_eq!(g.to_vec1::<f64>().unwrap(), [0.75, 0.25]);
     }
 
     #[test]

@@ -23,13 +23,17 @@
 //! - left-right consistency `C_lr^l = mean|d^l − warp(d^r, −d^l)|`;
 //! - and the same for the right view with `+d^r`. Weights: `w_ap = 1`, `w_ds = 0.1`, `w_lr = 1`.
 //!
-//! Images (in `[0, 1]`) are area-averaged to each disparity's size (integer factors).
+//! Images (in `[0, 1]`) are area-averaged to each disparity's size (integer factors). With
+//! [`SelfSupWeights::full_res_scales`] (Monodepth2's multi-scale estimation) the appearance and
+//! left-right terms of every scale are computed instead at the images' size, on the scale's
+//! disparities resized bilinearly to it; the smoothness term stays at the scale's own size.
 //! [`warp_horizontal`] is [`grid_sample`] with zeros outside the image and `align_corners`
 //! (pixel centres at −1 and 1): exactly Monodepth's sampler, which pads the image with one
 //! pixel of zeros and clamps the coordinate into that pad.
 
 use candle::{DType, Tensor, D};
 
+use crate::models::interp::resize_bilinear_half_pixel;
 use crate::ops::{dssim3, grid_sample, GridPadding};
 use crate::{Error, Result};
 
@@ -53,6 +57,12 @@ pub struct SelfSupWeights {
     /// whose match lies outside the other view is rebuilt best by a disparity of 0, which pulls
     /// the border bands of both views towards infinite depth (`docs/self-supervised.md`).
     pub padding: GridPadding,
+    /// Score every scale at the input's size (false: each at its own, Monodepth's). True is
+    /// Monodepth2's multi-scale estimation (Godard et al., ICCV 2019, §3.3): each coarser
+    /// disparity is resized bilinearly (`align_corners = False`) to the images' size before the
+    /// warps, so its appearance and left-right terms compare full-resolution images and maps;
+    /// its smoothness stays at its own scale (also Monodepth2's).
+    pub full_res_scales: bool,
 }
 
 impl Default for SelfSupWeights {
@@ -64,6 +74,7 @@ impl Default for SelfSupWeights {
             left_right: 1.0,
             smooth_y: true,
             padding: GridPadding::Zeros,
+            full_res_scales: false,
         }
     }
 }
@@ -215,20 +226,28 @@ pub fn stereo_loss(
     let mut appearance = Vec::new();
     let mut smoothness = Vec::new();
     let mut left_right = Vec::new();
-    for ((dl, dr), &r) in disp_left.iter().zip(disp_right).zip(&factors) {
-        let (il, ir) = (area_downsample(left, r)?, area_downsample(right, r)?);
+    for ((dl_s, dr_s), &r) in disp_left.iter().zip(disp_right).zip(&factors) {
+        let (il_s, ir_s) = (area_downsample(left, r)?, area_downsample(right, r)?);
+        // The maps and images the warps compare: the scale's own, or all at the input's size.
+        let (dl, dr, il, ir) = if weights.full_res_scales && r > 1 {
+            let up = |d: &Tensor| resize_bilinear_half_pixel(d, h, w);
+            (up(dl_s)?, up(dr_s)?, left.clone(), right.clone())
+        } else {
+            (dl_s.clone(), dr_s.clone(), il_s.clone(), ir_s.clone())
+        };
         let warp = |t: &Tensor, s: &Tensor| warp_horizontal_with(t, s, weights.padding);
         let left_est = warp(&ir, &dl.neg()?)?;
-        let right_est = warp(&il, dr)?;
+        let right_est = warp(&il, &dr)?;
         appearance.push(photometric(&left_est, &il, weights.alpha)?);
         appearance.push(photometric(&right_est, &ir, weights.alpha)?);
         let rs = 1.0 / r as f64;
-        smoothness.push(edge_aware_smoothness(dl, &il, weights.smooth_y)?.affine(rs, 0.0)?);
-        smoothness.push(edge_aware_smoothness(dr, &ir, weights.smooth_y)?.affine(rs, 0.0)?);
-        let r_to_l = warp(dr, &dl.neg()?)?;
-        let l_to_r = warp(dl, dr)?;
-        left_right.push((r_to_l - dl)?.abs()?.mean_all()?);
-        left_right.push((l_to_r - dr)?.abs()?.mean_all()?);
+        let smooth = |d: &Tensor, i: &Tensor| edge_aware_smoothness(d, i, weights.smooth_y);
+        smoothness.push(smooth(dl_s, &il_s)?.affine(rs, 0.0)?);
+        smoothness.push(smooth(dr_s, &ir_s)?.affine(rs, 0.0)?);
+        let r_to_l = warp(&dr, &dl.neg()?)?;
+        let l_to_r = warp(&dl, &dr)?;
+        left_right.push((r_to_l - &dl)?.abs()?.mean_all()?);
+        left_right.push((l_to_r - &dr)?.abs()?.mean_all()?);
     }
     let sum = |v: Vec<Tensor>| -> Result<Tensor> { Ok(Tensor::stack(&v, 0)?.sum_all()?) };
     let (appearance, smoothness, left_right) =
@@ -348,6 +367,33 @@ mod tests {
         for k in [0, 1] {
             assert!(truth[k] < short[k] && truth[k] < long[k], "{truth:?} {short:?} {long:?}");
         }
+    }
+
+    /// With `full_res_scales` a coarse scale's appearance and left-right terms are those of
+    /// its disparities resized to the images' size and scored there; its smoothness is the
+    /// coarse map's own.
+    #[test]
+    fn full_res_scales_score_the_resized_disparities_at_the_images_size() {
+        let (h, w) = (8, 12);
+        let tex = |i: usize| ((i * 7 + (i / w) * 3) % 11) as f64 / 10.0;
+        let left = t(&[1, 3, h, w], tex);
+        let right = t(&[1, 3, h, w], |i| tex(i + 2));
+        let coarse =
+            |k: usize| t(&[1, 1, h / 2, w / 2], move |i| 0.05 + 0.01 * ((i * k) % 5) as f64);
+        let (dl, dr) = (coarse(3), coarse(7));
+        let full = SelfSupWeights { full_res_scales: true, ..SelfSupWeights::default() };
+        let own = SelfSupWeights::default();
+        let got =
+            stereo_loss(&left, &right, std::slice::from_ref(&dl), std::slice::from_ref(&dr), &full)
+                .unwrap();
+        let up = |d: &Tensor| resize_bilinear_half_pixel(d, h, w).unwrap();
+        let at_full = stereo_loss(&left, &right, &[up(&dl)], &[up(&dr)], &own).unwrap();
+        let at_own = stereo_loss(&left, &right, &[dl], &[dr], &own).unwrap();
+        let (got, at_full, at_own) =
+            (got.values().unwrap(), at_full.values().unwrap(), at_own.values().unwrap());
+        assert_eq!((got[1], got[3]), (at_full[1], at_full[3]), "appearance, left-right");
+        assert_eq!(got[2], at_own[2], "smoothness at the coarse scale");
+        assert_ne!(got[1], at_own[1]);
     }
 
     #[test]

@@ -612,6 +612,11 @@ pub struct StereoTrainConfig {
     /// choice) instead of zeros (false, Monodepth's): with zeros the views' border bands
     /// collapse to zero disparity, infinite depth (measured: `docs/self-supervised.md`).
     pub border_padding: bool,
+    /// Score every scale at the input's size (Monodepth2's multi-scale estimation): each
+    /// coarser disparity is resized bilinearly to the training size before the warps, so its
+    /// appearance and left-right terms are full-resolution ones (the smoothness stays at its
+    /// scale). False: each scale at its own size, Monodepth's.
+    pub full_res_scales: bool,
 }
 
 impl Default for StereoTrainConfig {
@@ -628,6 +633,7 @@ impl Default for StereoTrainConfig {
             left_right: w.left_right,
             smooth_y: w.smooth_y,
             border_padding: true,
+            full_res_scales: w.full_res_scales,
         }
     }
 }
@@ -677,6 +683,7 @@ impl StereoTrainConfig {
             } else {
                 crate::ops::GridPadding::Zeros
             },
+            full_res_scales: self.full_res_scales,
         }
     }
 
