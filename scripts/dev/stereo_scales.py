@@ -43,6 +43,7 @@ def main():
     ws = model["width_scale"]
     es.WIDTHS = [w // ws for w in (1024, 512, 256, 128, 64)]
     es.MAX_DISP, es.SCALES = st["max_disp"], st["scales"]
+    es.DECODER_ELU = st.get("decoder_elu", False)
     net = es.DisparityUNet().float()
     sd = load_file(str(Path(a.run, a.checkpoint, "weights.safetensors")))
     missing, unexpected = net.load_state_dict(sd, strict=False)

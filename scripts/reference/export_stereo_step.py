@@ -21,7 +21,9 @@ with noise), in train mode (BatchNorm batch statistics), this records:
     flips single gradient elements, see export_unet_fixtures.py);
   * under `full_res` (tensors `full_res.grad.*`): the loss, its terms and the gradients of the
     same step with the trainer's "full_res_scales" (Monodepth2's multi-scale estimation: the
-    coarser disparities resized bilinearly to 64 x 64 before the warps).
+    coarser disparities resized bilinearly to 64 x 64 before the warps);
+  * under `elu` (tensors `elu.grad.*`): the same for the default loss with ELU after the
+    decoder's convolutions (the trainer's "decoder_elu").
 
 Initial parameters are the hash of export_unet_fixtures.py (`hash_uniform`, `init_rule`), a
 pure function of (name, index) that the Rust test recomputes; BatchNorm running statistics
@@ -69,6 +71,9 @@ TORCH_THREADS = 1
 # The trainer's default (StereoTrainConfig::border_padding): the warps read the nearest border
 # pixel outside the other view (Monodepth2's padding_mode), not Monodepth's zeros.
 PADDING = "border"
+# The trainer's "decoder_elu" (ELU after the decoder's convolutions instead of ReLU); off in the
+# fixture, set by scripts/dev/stereo_scales.py for runs that use it.
+DECODER_ELU = False
 
 
 def warp(image, shift):
@@ -112,9 +117,17 @@ class DisparityUNet(nn.Module):
         stem, l1, l2, l3, l4 = ResNetUNet.encode(self, x)  # the same attribute names
         y, outs = l4, []
         for stage, skip in zip(self.decoder.stages, [l3, l2, l1, stem, None]):
-            y = stage(y, skip)
+            y = elu_stage(stage, y, skip) if DECODER_ELU else stage(y, skip)
             outs.append(y)
         return [MAX_DISP * torch.sigmoid(self.decoder.disp[i](outs[4 - i])) for i in range(SCALES)]
+
+
+def elu_stage(stage, x, skip):
+    """unet_torch.Stage with ELU instead of ReLU (depthkit's DecoderStage::forward_with)."""
+    x = F.interpolate(x, scale_factor=2, mode="nearest")
+    if skip is not None:
+        x = torch.cat([x, skip], 1)
+    return F.elu(stage.conv2(F.elu(stage.conv1(x))))
 
 
 def init_model():
@@ -179,6 +192,16 @@ def main():
     _, terms_full = step(model, left32.double(), right32.double(), full_res=True)
     terms_full[0].backward()
     grads_full = {n: p.grad.detach().clone() for n, p in model.named_parameters()}
+    # And with ELU in the decoder (the trainer's "decoder_elu"), the default loss.
+    global DECODER_ELU
+    DECODER_ELU = True
+    with torch.no_grad():
+        _, terms32_elu = step(m32, left32, right32)
+    model.zero_grad()
+    _, terms_elu = step(model, left32.double(), right32.double())
+    terms_elu[0].backward()
+    grads_elu = {n: p.grad.detach().clone() for n, p in model.named_parameters()}
+    DECODER_ELU = False
 
     tensors = {"left": left32, "right": right32}
     # Scales 1/2 to 1/8 in full; the full-resolution map (128 KiB) by its statistics.
@@ -187,6 +210,7 @@ def main():
     for n in SELECTED:
         tensors[f"grad.{n}"] = grads[n]
         tensors[f"full_res.grad.{n}"] = grads_full[n]
+        tensors[f"elu.grad.{n}"] = grads_elu[n]
     if args.out.exists():
         shutil.rmtree(args.out)
     args.out.mkdir(parents=True)
@@ -222,6 +246,11 @@ def main():
             "loss_f64": dict(zip(names, terms_full.detach().tolist())),
             "loss_f32": dict(zip(names, terms32_full.tolist())),
             "grad_stats": {n: stats(g) for n, g in grads_full.items()},
+        },
+        "elu": {
+            "loss_f64": dict(zip(names, terms_elu.detach().tolist())),
+            "loss_f32": dict(zip(names, terms32_elu.tolist())),
+            "grad_stats": {n: stats(g) for n, g in grads_elu.items()},
         },
         "files_sha256": {path.name: hashlib.sha256(path.read_bytes()).hexdigest()},
     }

@@ -103,12 +103,16 @@ fn f32_loss_matches_pytorch() {
     let m = common::manifest("stereo_step");
     let e = load();
     let (model, _) = parity_model(&m, DType::F32);
-    for (full_res, want) in [(false, &m["loss_f32"]), (true, &m["full_res"]["loss_f32"])] {
+    for (part, full_res, elu) in
+        [("", false, false), ("full_res", true, false), ("elu", false, true)]
+    {
+        let want = if part.is_empty() { &m["loss_f32"] } else { &m[part]["loss_f32"] };
+        let model = model.clone().with_decoder_elu(elu);
         let (_, loss) = step(&model, &e, DType::F32, full_res);
         let l = f64::from(loss.to_scalar::<f32>().unwrap());
         let err = rel(l, want["total"].as_f64().unwrap());
-        eprintln!("f32 loss (full_res_scales {full_res}) {l}: relative error {err:e}");
-        assert!(err <= TOL_F32, "f32 loss (full_res_scales {full_res}) relative error {err}");
+        eprintln!("f32 loss {part:?} {l}: relative error {err:e}");
+        assert!(err <= TOL_F32, "f32 loss {part:?} relative error {err}");
     }
 }
 
@@ -152,38 +156,53 @@ fn one_stereo_training_step_matches_pytorch() {
     assert!(all.0 <= TOL_F64, "gradient norm of {} relative error {}", all.1, all.0);
 }
 
-/// The same step with `full_res_scales` (Monodepth2's multi-scale estimation): the coarser
-/// disparities resized to the images' size before the warps, through the resize's gradient.
-#[test]
-fn one_stereo_training_step_with_full_res_scales_matches_pytorch() {
+/// A variant of the step against the fixture's `part` (`full_res`, `elu`): the f64 loss and
+/// the gradients of every parameter, with the configuration's `full_res_scales` and
+/// `decoder_elu` as given.
+fn variant_matches_pytorch(part: &str, full_res: bool, elu: bool) {
     let m = common::manifest("stereo_step");
     let e = load();
     let (model, varmap) = parity_model(&m, DType::F64);
-    let (_, loss) = step(&model, &e, DType::F64, true);
-    let want = &m["full_res"];
+    let model = model.with_decoder_elu(elu);
+    let (_, loss) = step(&model, &e, DType::F64, full_res);
+    let want = &m[part];
     let l = loss.to_scalar::<f64>().unwrap();
     let err = rel(l, want["loss_f64"]["total"].as_f64().unwrap());
-    eprintln!("f64 loss {l}: relative error {err:e}");
-    assert!(err <= TOL_F64, "f64 loss relative error {err}");
+    eprintln!("{part}: f64 loss {l}: relative error {err:e}");
+    assert!(err <= TOL_F64, "{part}: f64 loss relative error {err}");
     // Against the default step's, so that the option is seen to change the loss.
     assert!(rel(l, m["loss_f64"]["total"].as_f64().unwrap()) > 1e-3);
 
     let grads = loss.backward().unwrap();
     let vars = trainable_vars(&varmap).unwrap();
-    // The full-resolution part in the layout `gradient_errors` reads.
+    // The part in the layout `gradient_errors` reads.
     let sub = serde_json::json!({"selected": m["selected"], "grad_stats": want["grad_stats"]});
+    let prefix = format!("{part}.");
     let expected: HashMap<String, Tensor> = e
         .iter()
-        .filter_map(|(k, v)| Some((k.strip_prefix("full_res.")?.to_string(), v.clone())))
+        .filter_map(|(k, v)| Some((k.strip_prefix(&prefix)?.to_string(), v.clone())))
         .collect();
     let (selected, all) = common::gradient_errors(&sub, &expected, &vars, &grads);
-    eprintln!("selected gradients: worst relative error {:e} ({})", selected.0, selected.1);
-    assert!(selected.0 <= TOL_F64, "gradient {} relative error {}", selected.1, selected.0);
+    eprintln!("{part}: selected gradients: worst relative error {:e} ({})", selected.0, selected.1);
+    assert!(selected.0 <= TOL_F64, "{part}: gradient {} relative error {}", selected.1, selected.0);
     eprintln!(
-        "all {} gradients (L1, L2): worst relative error {:e} ({})",
+        "{part}: all {} gradients (L1, L2): worst relative error {:e} ({})",
         vars.len(),
         all.0,
         all.1
     );
-    assert!(all.0 <= TOL_F64, "gradient norm of {} relative error {}", all.1, all.0);
+    assert!(all.0 <= TOL_F64, "{part}: gradient norm of {} relative error {}", all.1, all.0);
+}
+
+/// The step with `full_res_scales` (Monodepth2's multi-scale estimation): the coarser
+/// disparities resized to the images' size before the warps, through the resize's gradient.
+#[test]
+fn one_stereo_training_step_with_full_res_scales_matches_pytorch() {
+    variant_matches_pytorch("full_res", true, false);
+}
+
+/// The step with `decoder_elu`: ELU after the decoder's convolutions (Monodepth's).
+#[test]
+fn one_stereo_training_step_with_decoder_elu_matches_pytorch() {
+    variant_matches_pytorch("elu", false, true);
 }

@@ -155,7 +155,7 @@ pub struct TrainArgs {
     /// terms compare full-resolution images; the smoothness stays at each scale. Default:
     /// each scale scored at its own size, as Monodepth. The other loss settings are the
     /// "stereo" object of a --config file: scales, alpha, smoothness, left_right, smooth_y,
-    /// border_padding, full_res_scales (docs/self-supervised.md).
+    /// border_padding, full_res_scales, decoder_elu (docs/self-supervised.md).
     #[arg(long)]
     pub full_res_scales: bool,
 

@@ -7,7 +7,8 @@
 //! Monodepth's `get_disp` (0.3): disparities in fractions of the image width
 //! (`stereo::selfsup`'s units). The heads read the outputs of decoder stages 4, 3, 2 and 1.
 //! Monodepth also feeds each upsampled coarser disparity into the next decoder stage; this
-//! network does not (the decoder is the tutorial's, unchanged).
+//! network does not (the decoder is the tutorial's, unchanged). Its stages use ReLU, the
+//! tutorial's, or ELU as Monodepth's and Monodepth2's ([`DisparityUNet::with_decoder_elu`]).
 //!
 //! Parameter names: `encoder.*` (torchvision), `decoder.stages.{0..4}.conv{1,2}`,
 //! `decoder.disp.{i}`; no `decoder.head`.
@@ -33,6 +34,7 @@ pub struct DisparityUNet {
     heads: Vec<Conv2d>,
     config: UNetConfig,
     max_disp: f64,
+    decoder_elu: bool,
     mean: Tensor,
     std: Tensor,
 }
@@ -81,7 +83,13 @@ impl DisparityUNet {
             .reshape((1, 3, 1, 1))?;
         let std =
             Tensor::new(&IMAGENET_STD, vb.device())?.to_dtype(vb.dtype())?.reshape((1, 3, 1, 1))?;
-        Ok(Self { encoder, stages, heads, config, max_disp, mean, std })
+        Ok(Self { encoder, stages, heads, config, max_disp, decoder_elu: false, mean, std })
+    }
+
+    /// The network with ELU (`elu`) or ReLU (the default, the tutorial's) after the decoder's
+    /// convolutions: the same parameters either way.
+    pub fn with_decoder_elu(self, elu: bool) -> Self {
+        Self { decoder_elu: elu, ..self }
     }
 
     /// The encoder and decoder configuration.
@@ -108,7 +116,7 @@ impl DisparityUNet {
         let mut y = f.layer4.clone();
         let mut outs = Vec::with_capacity(5);
         for (stage, skip) in self.stages.iter().zip(skips) {
-            y = stage.forward(&y, skip)?;
+            y = stage.forward_with(&y, skip, self.decoder_elu)?;
             outs.push(y.clone());
         }
         let mut disps = Vec::with_capacity(self.heads.len());

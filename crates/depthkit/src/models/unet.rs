@@ -116,6 +116,16 @@ impl DecoderStage {
     /// # Shapes
     /// `x`: `[b, c, h, w]`, `skip`: `[b, s, 2h, 2w]` → `[b, width, 2h, 2w]`.
     pub fn forward(&self, x: &Tensor, skip: Option<&Tensor>) -> Result<Tensor> {
+        self.forward_with(x, skip, false)
+    }
+
+    /// [`Self::forward`] with ELU (α = 1) after each conv instead of ReLU when `elu`: the
+    /// activation of Monodepth's and Monodepth2's decoders, whose units cannot die (a ReLU unit
+    /// whose input stays negative gets no gradient again; `docs/self-supervised.md`).
+    ///
+    /// # Shapes
+    /// As [`Self::forward`].
+    pub fn forward_with(&self, x: &Tensor, skip: Option<&Tensor>, elu: bool) -> Result<Tensor> {
         let (_, _, h, w) = x.dims4()?;
         if let Some(s) = skip {
             let (_, _, sh, sw) = s.dims4()?;
@@ -136,6 +146,10 @@ impl DecoderStage {
         } else {
             None
         };
+        if elu {
+            let y = self.conv1.forward_fused(&y, false)?.elu(1.0)?;
+            return Ok(self.conv2.forward_fused(&y, false)?.elu(1.0)?);
+        }
         let y = self.conv1.forward_fused(&y, true)?;
         Ok(self.conv2.forward_fused(&y, true)?)
     }

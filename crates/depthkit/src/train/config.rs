@@ -617,6 +617,10 @@ pub struct StereoTrainConfig {
     /// appearance and left-right terms are full-resolution ones (the smoothness stays at its
     /// scale). False: each scale at its own size, Monodepth's.
     pub full_res_scales: bool,
+    /// ELU after the decoder's convolutions (Monodepth's and Monodepth2's activation) instead
+    /// of the tutorial U-Net's ReLU (false), whose units can die for good: the proof run's
+    /// full-resolution stage did (`docs/self-supervised.md`).
+    pub decoder_elu: bool,
 }
 
 impl Default for StereoTrainConfig {
@@ -634,6 +638,7 @@ impl Default for StereoTrainConfig {
             smooth_y: w.smooth_y,
             border_padding: true,
             full_res_scales: w.full_res_scales,
+            decoder_elu: false,
         }
     }
 }

@@ -96,7 +96,8 @@ pub fn build_parts(
         Parts::encoder_source(config, fresh, pretrained_file, progress)?;
     let varmap = VarMap::new();
     let (vb, report) = trainable_var_builder(&varmap, source.clone(), DType::F32, device);
-    let model = DisparityUNet::new(config.model, st.scales, st.max_disp, vb)?;
+    let model = DisparityUNet::new(config.model, st.scales, st.max_disp, vb)?
+        .with_decoder_elu(st.decoder_elu);
     check_all_used(config, &source, &report, pretrained_file.as_deref())?;
     let optimizer = Adam::new(trainable_vars(&varmap)?, config.adam)?;
     Ok(Parts {

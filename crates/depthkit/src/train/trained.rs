@@ -150,7 +150,10 @@ impl TrainedModel {
                     tensors,
                     DType::F32,
                     device,
-                    |vb| DisparityUNet::new(cfg, st.scales, st.max_disp, vb),
+                    |vb| {
+                        Ok(DisparityUNet::new(cfg, st.scales, st.max_disp, vb)?
+                            .with_decoder_elu(st.decoder_elu))
+                    },
                 )?)
             }
         };
