@@ -64,15 +64,9 @@ def main():
         x = torch.from_numpy(np.asarray(im, np.float32) / 255).permute(2, 0, 1)[None]
         gt = np.load(f[:-4] + "_depth.npy")[..., 0]
         ok = (np.load(f[:-4] + "_depth_mask.npy") > 0) & (gt >= 0.6) & (gt <= 350)
-        feats = []
-        hooks = [
-            s.register_forward_hook(lambda m, i, o: feats.append(o)) for s in net.decoder.stages
-        ]
         with torch.no_grad():
             disps = net(x)
-        for h in hooks:
-            h.remove()
-        act.append([(o.mean().item(), (o > 0).float().mean().item()) for o in feats])
+        act.append([(o.mean().item(), (o > 0).float().mean().item()) for o in net.stage_outputs])
         for s, d in enumerate(disps):
             spread[s, j] = d[0, 0].std().item()
             d = F.interpolate(d[:, :1], size=gt.shape, mode="bilinear", align_corners=False)

@@ -119,6 +119,7 @@ class DisparityUNet(nn.Module):
         for stage, skip in zip(self.decoder.stages, [l3, l2, l1, stem, None]):
             y = elu_stage(stage, y, skip) if DECODER_ELU else stage(y, skip)
             outs.append(y)
+        self.stage_outputs = outs  # for scripts/dev/stereo_scales.py's probe
         return [MAX_DISP * torch.sigmoid(self.decoder.disp[i](outs[4 - i])) for i in range(SCALES)]
 
 
