@@ -18,7 +18,12 @@ with noise), in train mode (BatchNorm batch statistics), this records:
     the gradient of every parameter;
   * float32: the loss and its terms, from the same initial state rounded to float32
     (gradients are checked in float64 only: a ReLU input within float32 noise of its kink
-    flips single gradient elements, see export_unet_fixtures.py).
+    flips single gradient elements, see export_unet_fixtures.py);
+  * under `full_res` (tensors `full_res.grad.*`): the loss, its terms and the gradients of the
+    same step with the trainer's "full_res_scales" (Monodepth2's multi-scale estimation: the
+    coarser disparities resized bilinearly to 64 x 64 before the warps);
+  * under `elu` (tensors `elu.grad.*`): the same for the default loss with ELU after the
+    decoder's convolutions (the trainer's "decoder_elu").
 
 Initial parameters are the hash of export_unet_fixtures.py (`hash_uniform`, `init_rule`), a
 pure function of (name, index) that the Rust test recomputes; BatchNorm running statistics
@@ -66,6 +71,9 @@ TORCH_THREADS = 1
 # The trainer's default (StereoTrainConfig::border_padding): the warps read the nearest border
 # pixel outside the other view (Monodepth2's padding_mode), not Monodepth's zeros.
 PADDING = "border"
+# The trainer's "decoder_elu" (ELU after the decoder's convolutions instead of ReLU); off in the
+# fixture, set by scripts/dev/stereo_scales.py for runs that use it.
+DECODER_ELU = False
 
 
 def warp(image, shift):
@@ -109,9 +117,18 @@ class DisparityUNet(nn.Module):
         stem, l1, l2, l3, l4 = ResNetUNet.encode(self, x)  # the same attribute names
         y, outs = l4, []
         for stage, skip in zip(self.decoder.stages, [l3, l2, l1, stem, None]):
-            y = stage(y, skip)
+            y = elu_stage(stage, y, skip) if DECODER_ELU else stage(y, skip)
             outs.append(y)
+        self.stage_outputs = outs  # for scripts/dev/stereo_scales.py's probe
         return [MAX_DISP * torch.sigmoid(self.decoder.disp[i](outs[4 - i])) for i in range(SCALES)]
+
+
+def elu_stage(stage, x, skip):
+    """unet_torch.Stage with ELU instead of ReLU (depthkit's DecoderStage::forward_with)."""
+    x = F.interpolate(x, scale_factor=2, mode="nearest")
+    if skip is not None:
+        x = torch.cat([x, skip], 1)
+    return F.elu(stage.conv2(F.elu(stage.conv1(x))))
 
 
 def init_model():
@@ -134,11 +151,11 @@ def pair(rng):
     return left, right
 
 
-def step(model, left, right):
+def step(model, left, right, full_res=False):
     disps = model(left)
     dl = [d[:, 0:1] for d in disps]
     dr = [d[:, 1:2] for d in disps]
-    total, ap, ds, lr = monodepth_loss(left, right, dl, dr)
+    total, ap, ds, lr = monodepth_loss(left, right, dl, dr, full_res=full_res)
     return disps, torch.stack([total, ap, ds, lr])
 
 
@@ -167,6 +184,25 @@ def main():
     disps, terms = step(model, left32.double(), right32.double())
     terms[0].backward()
     grads = {n: p.grad.detach().clone() for n, p in model.named_parameters()}
+    # The same step with every scale scored at full resolution (the trainer's
+    # "full_res_scales"); a train-mode forward does not read the running statistics that the
+    # first one updated.
+    with torch.no_grad():
+        _, terms32_full = step(m32, left32, right32, full_res=True)
+    model.zero_grad()
+    _, terms_full = step(model, left32.double(), right32.double(), full_res=True)
+    terms_full[0].backward()
+    grads_full = {n: p.grad.detach().clone() for n, p in model.named_parameters()}
+    # And with ELU in the decoder (the trainer's "decoder_elu"), the default loss.
+    global DECODER_ELU
+    DECODER_ELU = True
+    with torch.no_grad():
+        _, terms32_elu = step(m32, left32, right32)
+    model.zero_grad()
+    _, terms_elu = step(model, left32.double(), right32.double())
+    terms_elu[0].backward()
+    grads_elu = {n: p.grad.detach().clone() for n, p in model.named_parameters()}
+    DECODER_ELU = False
 
     tensors = {"left": left32, "right": right32}
     # Scales 1/2 to 1/8 in full; the full-resolution map (128 KiB) by its statistics.
@@ -174,6 +210,8 @@ def main():
         tensors[f"disp.{i}"] = d.detach()
     for n in SELECTED:
         tensors[f"grad.{n}"] = grads[n]
+        tensors[f"full_res.grad.{n}"] = grads_full[n]
+        tensors[f"elu.grad.{n}"] = grads_elu[n]
     if args.out.exists():
         shutil.rmtree(args.out)
     args.out.mkdir(parents=True)
@@ -205,6 +243,16 @@ def main():
         "disp0_stats": stats(disps[0]),
         "selected": SELECTED,
         "grad_stats": {n: stats(g) for n, g in grads.items()},
+        "full_res": {
+            "loss_f64": dict(zip(names, terms_full.detach().tolist())),
+            "loss_f32": dict(zip(names, terms32_full.tolist())),
+            "grad_stats": {n: stats(g) for n, g in grads_full.items()},
+        },
+        "elu": {
+            "loss_f64": dict(zip(names, terms_elu.detach().tolist())),
+            "loss_f32": dict(zip(names, terms32_elu.tolist())),
+            "grad_stats": {n: stats(g) for n, g in grads_elu.items()},
+        },
         "files_sha256": {path.name: hashlib.sha256(path.read_bytes()).hexdigest()},
     }
     (args.out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
