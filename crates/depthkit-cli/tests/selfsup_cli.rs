@@ -146,27 +146,15 @@ fn bad_stereo_datasets_are_refused_before_any_work() {
     refused(&data, "missing", "no right view");
     std::fs::write(&pngs[0], keep).unwrap();
 
-    let o = depthkit(args![
-        "train",
-        "--data",
-        data,
-        "--out",
-        dir.path().join("x"),
-        "--max-disp",
-        "0.1"
-    ]);
-    assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("--max-disp"), "{}", stderr(&o));
-    let o = depthkit(args![
-        "train",
-        "--data",
-        data,
-        "--out",
-        dir.path().join("x"),
-        "--full-res-scales"
-    ]);
-    assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("--full-res-scales"), "{}", stderr(&o));
+    // The stereo loss's flags without --supervision stereo: refused, naming the flag.
+    for flag in [&["--max-disp", "0.1"][..], &["--full-res-scales"]] {
+        let out = dir.path().join("x");
+        let mut a = args!["train", "--data", data, "--out", out].to_vec();
+        a.extend(flag.iter().map(std::ffi::OsStr::new));
+        let o = depthkit(&a);
+        assert_eq!(o.status.code(), Some(2));
+        assert!(stderr(&o).contains(flag[0]), "{}", stderr(&o));
+    }
 }
 
 fn walk(dir: &Path) -> Vec<PathBuf> {

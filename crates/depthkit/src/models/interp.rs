@@ -114,10 +114,7 @@ pub(crate) fn upsample_bilinear_ac_by_matrices(
     out_w: usize,
 ) -> candle::Result<candle::Tensor> {
     use candle::{DType, Tensor};
-    let (_, _, h, w) = x.dims4()?;
-    if h == 0 || w == 0 || out_h == 0 || out_w == 0 {
-        candle::bail!("upsample_bilinear_ac: {:?} to {out_h}×{out_w}", x.dims())
-    }
+    let (h, w) = resize_dims("upsample_bilinear_ac", x, out_h, out_w)?;
     let dev = x.device();
     let matrix = |n_in: usize, n_out: usize| -> candle::Result<Tensor> {
         match x.dtype() {
@@ -130,6 +127,21 @@ pub(crate) fn upsample_bilinear_ac_by_matrices(
         }
     };
     separable(x, &matrix(h, out_h)?, &matrix(w, out_w)?)
+}
+
+/// The input's `(h, w)` for a resize of `x` `[b, c, h, w]` to `out_h × out_w`; an error
+/// naming `op` when either size is empty.
+fn resize_dims(
+    op: &str,
+    x: &candle::Tensor,
+    out_h: usize,
+    out_w: usize,
+) -> candle::Result<(usize, usize)> {
+    let (_, _, h, w) = x.dims4()?;
+    if h == 0 || w == 0 || out_h == 0 || out_w == 0 {
+        candle::bail!("{op}: {:?} to {out_h}×{out_w}", x.dims())
+    }
+    Ok((h, w))
 }
 
 /// `My · x · Mxᵀ` per plane of `x` `[b, c, h, w]`, with `my` `[h', h]` and `mx` `[w', w]`:
@@ -172,10 +184,7 @@ pub fn resize_bilinear_half_pixel(
     out_w: usize,
 ) -> candle::Result<candle::Tensor> {
     use candle::{DType, Tensor};
-    let (_, _, h, w) = x.dims4()?;
-    if h == 0 || w == 0 || out_h == 0 || out_w == 0 {
-        candle::bail!("resize_bilinear_half_pixel: {:?} to {out_h}×{out_w}", x.dims())
-    }
+    let (h, w) = resize_dims("resize_bilinear_half_pixel", x, out_h, out_w)?;
     if !matches!(x.dtype(), DType::F16 | DType::BF16 | DType::F32 | DType::F64) {
         candle::bail!("resize_bilinear_half_pixel: no resize for {:?}", x.dtype())
     }
