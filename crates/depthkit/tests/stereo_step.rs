@@ -144,16 +144,7 @@ fn one_stereo_training_step_matches_pytorch() {
 
     let grads = loss.backward().unwrap();
     let vars = trainable_vars(&varmap).unwrap();
-    let (selected, all) = common::gradient_errors(&m, &e, &vars, &grads);
-    eprintln!("selected gradients: worst relative error {:e} ({})", selected.0, selected.1);
-    assert!(selected.0 <= TOL_F64, "gradient {} relative error {}", selected.1, selected.0);
-    eprintln!(
-        "all {} gradients (L1, L2): worst relative error {:e} ({})",
-        vars.len(),
-        all.0,
-        all.1
-    );
-    assert!(all.0 <= TOL_F64, "gradient norm of {} relative error {}", all.1, all.0);
+    common::assert_gradients("", &m, &e, &vars, &grads, TOL_F64);
 }
 
 /// A variant of the step against the fixture's `part` (`full_res`, `elu`): the f64 loss and
@@ -182,16 +173,7 @@ fn variant_matches_pytorch(part: &str, full_res: bool, elu: bool) {
         .iter()
         .filter_map(|(k, v)| Some((k.strip_prefix(&prefix)?.to_string(), v.clone())))
         .collect();
-    let (selected, all) = common::gradient_errors(&sub, &expected, &vars, &grads);
-    eprintln!("{part}: selected gradients: worst relative error {:e} ({})", selected.0, selected.1);
-    assert!(selected.0 <= TOL_F64, "{part}: gradient {} relative error {}", selected.1, selected.0);
-    eprintln!(
-        "{part}: all {} gradients (L1, L2): worst relative error {:e} ({})",
-        vars.len(),
-        all.0,
-        all.1
-    );
-    assert!(all.0 <= TOL_F64, "{part}: gradient norm of {} relative error {}", all.1, all.0);
+    common::assert_gradients(&format!("{part}: "), &sub, &expected, &vars, &grads, TOL_F64);
 }
 
 /// The step with `full_res_scales` (Monodepth2's multi-scale estimation): the coarser

@@ -173,16 +173,7 @@ fn one_training_step_matches_pytorch() {
 
     let grads = loss.backward().unwrap();
     let vars = trainable_vars(&varmap).unwrap();
-    let (selected, all) = common::gradient_errors(&m, &e, &vars, &grads);
-    eprintln!("selected gradients: worst relative error {:e} ({})", selected.0, selected.1);
-    assert!(selected.0 <= TOL, "gradient {} relative error {}", selected.1, selected.0);
-    eprintln!(
-        "all {} gradients (L1, L2): worst relative error {:e} ({})",
-        vars.len(),
-        all.0,
-        all.1
-    );
-    assert!(all.0 <= TOL, "gradient norm of {} relative error {}", all.1, all.0);
+    common::assert_gradients("", &m, &e, &vars, &grads, TOL);
 
     // One Adam step.
     let cfg = AdamConfig::default();

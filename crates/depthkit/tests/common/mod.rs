@@ -77,6 +77,28 @@ pub fn tensor_rel_err(ours: &Tensor, theirs: &Tensor) -> f64 {
     d / tensor_max_abs(theirs).max(f64::MIN_POSITIVE)
 }
 
+/// [`gradient_errors`] reported on stderr and asserted within `tol`, messages prefixed by
+/// `label` (empty for none).
+pub fn assert_gradients(
+    label: &str,
+    manifest: &serde_json::Value,
+    expected: &std::collections::HashMap<String, Tensor>,
+    vars: &[(String, candle::Var)],
+    grads: &candle::backprop::GradStore,
+    tol: f64,
+) {
+    let (selected, all) = gradient_errors(manifest, expected, vars, grads);
+    eprintln!("{label}selected gradients: worst relative error {:e} ({})", selected.0, selected.1);
+    assert!(selected.0 <= tol, "{label}gradient {} relative error {}", selected.1, selected.0);
+    eprintln!(
+        "{label}all {} gradients (L1, L2): worst relative error {:e} ({})",
+        vars.len(),
+        all.0,
+        all.1
+    );
+    assert!(all.0 <= tol, "{label}gradient norm of {} relative error {}", all.1, all.0);
+}
+
 /// The worst relative error of a fixture's gradients against `grads`: the `selected` ones in
 /// full (`grad.NAME` in `expected`), and every variable's L2 norm and L1 sum against
 /// `grad_stats` (`l2`, `abs_sum`), as `(selected, all)` with the variable's name.
